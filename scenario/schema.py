@@ -1,0 +1,360 @@
+"""Scenario files: one TOML file holds everything a flight needs.
+
+The schema is a tree of frozen dataclasses.  Each field's type annotation is its TOML
+type, and ``metadata`` carries its range (``ge``/``gt``/``le``/``lt``), its allowed
+values (``choices``) or its length (``length``).  :func:`parse` walks the tree and
+reports the first problem as a :class:`ScenarioError` naming the key by its dotted path,
+e.g. ``vehicle.mass_kg: must be > 0, got -1.0``.  Unknown keys are errors too.
+
+Units are in the key names (``_m``, ``_rad``, ``_hz``...).  Frames: positions are in the
+inertial NED frame I unless a key says otherwise (docs/CONVENTIONS.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+
+__all__ = ["ScenarioError", "Scenario", "parse"]
+
+
+class ScenarioError(ValueError):
+    """A scenario file is invalid.  ``key`` is the dotted path of the offending key."""
+
+    def __init__(self, key: str, message: str, source: str | None = None):
+        self.key = key
+        self.message = message
+        self.source = source
+        where = f"{source}: " if source else ""
+        super().__init__(f"{where}{key}: {message}" if key else f"{where}{message}")
+
+
+def _f(default, **meta):
+    """A field with a default and validation metadata."""
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """N1, N2 disturbances of the seed's (73)-(74): −gain · tanh(·)."""
+
+    force_gain_n: float = _f(0.5, ge=0.0)
+    torque_gain_n_m: float = _f(0.5, ge=0.0)
+
+
+@dataclass(frozen=True)
+class Rotors:
+    """Rotor map (7) constants."""
+
+    thrust_coefficient_b: float = _f(9.2e-6, gt=0.0)
+    arm_length_d_m: float = _f(0.2, gt=0.0)
+    drag_coefficient_k: float = _f(1.5e-7, gt=0.0)
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    mass_kg: float = _f(0.6, gt=0.0)  # (68)
+    inertia_kg_m2: list[float] = _f([0.4, 0.4, 0.6], length=3, gt=0.0)  # diag M, (69)
+    gravity_m_s2: float = _f(9.81, ge=0.0)
+    thrust_max_n: float = _f(20.0, gt=0.0)
+    torque_max_n_m: float = _f(5.0, gt=0.0)
+    physics_rate_hz: float = _f(1000.0, ge=500.0, le=20000.0)
+    # Start pose.  ``initial_position_relative_to = "leader"`` measures the position from
+    # the leader pattern's start point (axes of I), "ground" from I's origin.
+    initial_position_m: list[float] = _f([0.0, 0.0, -5.0], length=3)
+    initial_position_relative_to: str = _f("ground", choices=("ground", "leader"))
+    initial_rpy_rad: list[float] = _f([0.0, 0.0, 0.0], length=3)
+    disturbance: Disturbance = _f(None)
+    rotors: Rotors = _f(None)
+
+
+@dataclass(frozen=True)
+class Gimbal:
+    pan_limit_rad: float = _f(1.45, gt=0.0, lt=math.pi / 2)  # Assumption 4
+    tilt_limit_rad: float = _f(1.45, gt=0.0, le=math.pi / 2)
+    rate_limit_rad_s: float = _f(3.0, gt=0.0)
+    initial_pan_rad: float = _f(0.0, gt=-math.pi / 2, lt=math.pi / 2)
+    initial_tilt_rad: float = _f(0.0, ge=-math.pi / 2, le=math.pi / 2)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera A of eq. (18) and the sensor model."""
+
+    width_px: int = _f(640, ge=16, le=8192)
+    height_px: int = _f(480, ge=16, le=8192)
+    focal_px: float = _f(500.0, gt=0.0)
+    # Principal point; negative means the image centre ((w − 1)/2, (h − 1)/2).
+    cx_px: float = _f(-1.0)
+    cy_px: float = _f(-1.0)
+    rate_hz: float = _f(30.0, gt=0.0, le=1000.0)
+    jpeg_quality: int = _f(90, ge=1, le=100)
+    color: bool = _f(False)  # mono by default: 3× cheaper to render, encode, decode
+    noise_std_dn: float = _f(2.0, ge=0.0, le=64.0)
+    blur_sigma_px: float = _f(0.0, ge=0.0, le=10.0)
+
+
+@dataclass(frozen=True)
+class LeaderPath:
+    kind: str = _f("circle", choices=("circle", "line", "figure-eight", "waypoints"))
+    center_m: list[float] = _f([0.0, 0.0], length=2)  # circle/eight centre, line start
+    radius_m: float = _f(10.0, gt=0.0)  # circle radius; figure-eight half-length
+    speed_m_s: float = _f(0.5, ge=0.0)  # circle, line
+    start_angle_rad: float = _f(0.0)  # circle
+    clockwise: bool = _f(False)  # circle, seen from above
+    heading_rad: float = _f(0.0)  # line
+    period_s: float = _f(120.0, gt=0.0)  # figure-eight
+    waypoints: list[list[float]] = _f([], item_length=3)  # [[t_s, x_m, y_m], ...]
+
+
+@dataclass(frozen=True)
+class Leader:
+    """The ground robot and its eight coplanar features (seed section 5)."""
+
+    path: LeaderPath = _f(None)
+    pattern_outer_m: float = _f(4.0, gt=0.0)  # side of the outer square
+    pattern_inner_m: float = _f(2.0, gt=0.0)  # side of the inner square
+    plate_margin_m: float = _f(0.4, gt=0.0)  # white border around the outer square
+    height_m: float = _f(0.5, gt=0.0)  # top plate (feature plane) above the ground
+
+
+@dataclass(frozen=True)
+class Controller:
+    """Gains of the seed's controller: (70)-(72), (75)-(76); Appendix I (113)-(115)."""
+
+    kp: float = _f(20.0, gt=0.0)
+    kr: float = _f(10.0, gt=0.0)
+    k_eta: float = _f(100.0, gt=0.0)
+    eps1: float = _f(1.0, gt=0.0)
+    eps2: float = _f(0.1, gt=0.0)
+    delta: list[float] = _f([0.1, 0.0, 0.5], length=3)
+    zeta1_gain: float = _f(0.1, ge=0.0)  # ζ1 = g ‖v‖_s   (75)
+    zeta2_v_gain: float = _f(0.1, ge=0.0)  # ζ2 = g_v ‖v‖ + g_ω ‖ω‖   (76)
+    zeta2_w_gain: float = _f(0.1, ge=0.0)
+    sigma: float = _f(1e-3, gt=0.0)  # modified norm (56)
+
+
+@dataclass(frozen=True)
+class Follow:
+    """Leader-following objective: the desired relative pose (seed section 5)."""
+
+    desired_height_m: float = _f(10.0, gt=0.0)  # above the leader's feature plane
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Appendix I desired path: a circle at constant altitude."""
+
+    center_m: list[float] = _f([0.0, 25.0], length=2)
+    radius_m: float = _f(25.0, gt=0.0)
+    altitude_m: float = _f(10.0, gt=0.0)
+    speed_m_s: float = _f(1.0, gt=0.0)
+    start_angle_rad: float = _f(-math.pi / 2)
+    clockwise: bool = _f(True)
+
+
+@dataclass(frozen=True)
+class MarkerRing:
+    """ArUco markers centred on a circle, one every ``spacing_m`` of arc."""
+
+    center_m: list[float] = _f([0.0, 0.0], length=2)
+    radius_m: float = _f(25.0, gt=0.0)
+    marker_size_m: float = _f(2.0, gt=0.0)
+    spacing_m: float = _f(3.5, gt=0.0)
+
+
+@dataclass(frozen=True)
+class MarkerGrid:
+    """ArUco markers on a square grid covering ``extent_m`` around ``center_m``."""
+
+    center_m: list[float] = _f([0.0, 0.0], length=2)
+    extent_m: list[float] = _f([4.0, 4.0], length=2, gt=0.0)
+    marker_size_m: float = _f(0.35, gt=0.0)
+    pitch_m: float = _f(0.5, gt=0.0)
+
+
+@dataclass(frozen=True)
+class Ground:
+    """Static ground: texture and the coded-marker field for trajectory tracking."""
+
+    texture_m_per_px: float = _f(0.02, gt=0.0, le=1.0)
+    extent_margin_m: float = _f(20.0, ge=0.0)
+    aruco_dictionary: str = _f("DICT_4X4_250", choices=("DICT_4X4_250", "DICT_5X5_250",
+                                                        "DICT_6X6_250", "DICT_4X4_1000"))
+    marker_clearance_m: float = _f(0.15, ge=0.0)
+    grids: list[MarkerGrid] = _f([])
+    rings: list[MarkerRing] = _f([])
+
+
+@dataclass(frozen=True)
+class ReferenceView:
+    """Where the reference image F* is taken from (a nadir camera with its own A)."""
+
+    position_m: list[float] = _f([0.0, 25.0, -60.0], length=3)
+    yaw_rad: float = _f(0.0)
+    width_px: int = _f(4000, ge=16, le=16384)
+    height_px: int = _f(4000, ge=16, le=16384)
+    focal_px: float = _f(3600.0, gt=0.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = _f("unnamed")
+    mode: str = _f("leader-follow", choices=("leader-follow", "track", "record"))
+    description: str = _f("")
+    seed: int = _f(1, ge=0)
+    duration_s: float = _f(60.0, gt=0.0)
+    vehicle: Vehicle = _f(None)
+    gimbal: Gimbal = _f(None)
+    camera: Camera = _f(None)
+    leader: Leader = _f(None)
+    controller: Controller = _f(None)
+    follow: Follow = _f(None)
+    trajectory: Trajectory = _f(None)
+    ground: Ground = _f(None)
+    reference: ReferenceView = _f(None)
+
+
+# --------------------------------------------------------------------------- parsing
+
+_TYPE_NAMES = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}
+
+
+def _check_scalar(tp, value, key):
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(key, f"must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(key, f"must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(key, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ScenarioError(key, f"must be finite, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(key, f"must be a string, got {value!r}")
+        return value
+    raise TypeError(tp)
+
+
+def _check_range(meta, value, key):
+    for op, test, word in (("gt", lambda a, b: a > b, ">"), ("ge", lambda a, b: a >= b, ">="),
+                           ("lt", lambda a, b: a < b, "<"), ("le", lambda a, b: a <= b, "<=")):
+        if op in meta and not test(value, meta[op]):
+            raise ScenarioError(key, f"must be {word} {meta[op]:g}, got {value!r}")
+    if "choices" in meta and value not in meta["choices"]:
+        choices = ", ".join(repr(c) for c in meta["choices"])
+        raise ScenarioError(key, f"must be one of {choices}, got {value!r}")
+
+
+def _parse_value(tp, meta, value, key):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ScenarioError(key, f"must be a table, got {value!r}")
+        return _parse_table(tp, value, key)
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ScenarioError(key, f"must be an array, got {value!r}")
+        if "length" in meta and len(value) != meta["length"]:
+            raise ScenarioError(key, f"must have {meta['length']} elements, got {len(value)}")
+        out = []
+        for i, item in enumerate(value):
+            ik = f"{key}[{i}]"
+            if typing.get_origin(item_tp) is list:
+                (inner,) = typing.get_args(item_tp)
+                if not isinstance(item, list):
+                    raise ScenarioError(ik, f"must be an array, got {item!r}")
+                if "item_length" in meta and len(item) != meta["item_length"]:
+                    raise ScenarioError(ik, f"must have {meta['item_length']} elements, "
+                                            f"got {len(item)}")
+                out.append([_check_scalar(inner, x, f"{ik}[{j}]") for j, x in enumerate(item)])
+            elif dataclasses.is_dataclass(item_tp):
+                if not isinstance(item, dict):
+                    raise ScenarioError(ik, f"must be a table, got {item!r}")
+                out.append(_parse_table(item_tp, item, ik))
+            else:
+                x = _check_scalar(item_tp, item, ik)
+                _check_range(meta, x, ik)
+                out.append(x)
+        return out
+    value = _check_scalar(tp, value, key)
+    _check_range(meta, value, key)
+    return value
+
+
+def _parse_table(cls, table: dict, prefix: str):
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for k in table:
+        if k not in fields:
+            key = f"{prefix}.{k}" if prefix else k
+            known = ", ".join(sorted(fields))
+            raise ScenarioError(key, f"unknown key (known here: {known})")
+    kwargs = {}
+    for name, f in fields.items():
+        key = f"{prefix}.{name}" if prefix else name
+        tp = hints[name]
+        if name in table:
+            kwargs[name] = _parse_value(tp, f.metadata, table[name], key)
+        elif dataclasses.is_dataclass(tp):
+            kwargs[name] = _parse_table(tp, {}, key)
+    obj = cls(**kwargs)
+    _cross_checks(obj, prefix)
+    return obj
+
+
+def _cross_checks(obj, prefix):
+    """Constraints between keys of one table."""
+    def k(name):
+        return f"{prefix}.{name}" if prefix else name
+
+    if isinstance(obj, Leader):
+        if obj.pattern_inner_m >= obj.pattern_outer_m:
+            raise ScenarioError(k("pattern_inner_m"), "must be smaller than pattern_outer_m "
+                                f"({obj.pattern_outer_m:g}), got {obj.pattern_inner_m:g}")
+    if isinstance(obj, LeaderPath) and obj.kind == "waypoints":
+        if len(obj.waypoints) < 2:
+            raise ScenarioError(k("waypoints"), "needs at least two [t_s, x_m, y_m] points")
+        ts = [p[0] for p in obj.waypoints]
+        for i in range(1, len(ts)):
+            if ts[i] <= ts[i - 1]:
+                raise ScenarioError(f"{k('waypoints')}[{i}][0]",
+                                    f"times must increase strictly, got {ts[i]:g} after "
+                                    f"{ts[i - 1]:g}")
+    if isinstance(obj, Controller):
+        d1, d2, d3 = obj.delta
+        # Remark 6: B2 (43) is invertible iff δ3 ≠ 0 and (δ1 ≠ 0 or δ2 ≠ 0).
+        if d3 == 0.0 or (d1 == 0.0 and d2 == 0.0):
+            raise ScenarioError(k("delta"), "B̄ of (41)-(43) is singular: Remark 6 needs "
+                                f"δ3 ≠ 0 and δ1 or δ2 ≠ 0, got {obj.delta}")
+    if isinstance(obj, MarkerGrid) and obj.pitch_m <= obj.marker_size_m:
+        raise ScenarioError(k("pitch_m"), f"must exceed marker_size_m ({obj.marker_size_m:g}) "
+                            f"so markers do not touch, got {obj.pitch_m:g}")
+    if isinstance(obj, MarkerRing) and obj.spacing_m <= obj.marker_size_m:
+        raise ScenarioError(k("spacing_m"), f"must exceed marker_size_m "
+                            f"({obj.marker_size_m:g}), got {obj.spacing_m:g}")
+
+
+def parse(table: dict, source: str | None = None) -> Scenario:
+    """Validate a TOML table (as ``tomllib`` returns it) into a :class:`Scenario`."""
+    try:
+        return _parse_table(Scenario, table, "")
+    except ScenarioError as e:
+        if source and not e.source:
+            raise ScenarioError(e.key, e.message, source) from None
+        raise

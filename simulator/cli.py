@@ -1,0 +1,66 @@
+"""``sitl``: the SITL command line.
+
+    sitl model SCENARIO [--duration S] [--out DIR]   single-process model flight + plot
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def _cmd_model(args) -> int:
+    import scenario
+    from simulator.model_flight import plot_model_flight, run_model_flight
+
+    try:
+        sc = scenario.load(args.scenario)
+    except scenario.ScenarioError as e:
+        print(f"sitl model: {e}", file=sys.stderr)
+        return 2
+    if sc.mode != "leader-follow":
+        print(f"sitl model: scenario {sc.name!r} has mode {sc.mode!r}; the model flight "
+              "supports 'leader-follow' so far", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/model-{sc.name}")
+    out.mkdir(parents=True, exist_ok=True)
+    duration = args.duration if args.duration is not None else sc.duration_s
+    t0 = time.perf_counter()
+    log = run_model_flight(sc, duration)
+    wall = time.perf_counter() - t0
+    log.save(out / "model.npz")
+    plot_model_flight(log, out / "report.png")
+    summary = {
+        "scenario": sc.name,
+        "rung": "model",
+        "sim_time_s": float(log.t[-1]),
+        "wall_time_s": wall,
+        "real_time_factor": float(log.t[-1]) / wall if wall > 0 else None,
+        "final_position_m": log.x_F[-1].tolist(),
+        "features_in_view_fraction": float(log.in_view.mean()),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"model flight of {sc.name}: {summary['sim_time_s']:.1f} s simulated in {wall:.1f} s "
+          f"({summary['real_time_factor']:.1f}x real time)")
+    print(f"report: {out / 'report.png'}")
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="sitl", description="vtrack software-in-the-loop tools")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    m = sub.add_parser("model", help="fly a scenario in one process with ideal features and "
+                       "write report.png, model.npz and summary.json")
+    m.add_argument("scenario", help="a name from scenarios/ (e.g. leader-follow) or a TOML path")
+    m.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    m.add_argument("--out", help="output folder (default: runs/model-<scenario>)")
+    m.set_defaults(func=_cmd_model)
+    args = ap.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""Single-process model flight: the first rung of the fidelity ladder (DESIGN.md).
+
+One process, ideal feature geometry (exact projections of the leader's eight features,
+no pixels), physics at the scenario's rate.  Until the seed's controller exists (the
+control issue), the follower is flown by the vehicle's own position hold: it climbs from
+its start to ``follow.desired_height_m`` above the leader's *starting* point, yaw
+aligned with the leader's starting heading, and holds there while the leader drives
+away.  The log carries the true error signals x̄_h and e_θ of (23), (30) and the ideal
+image coordinates of the features, so the plumbing from scenario file to figure exists
+for the controller to plug into.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geometry.camera import camera_pose, project
+from geometry.relative import leader_follow_errors, leader_in_camera
+from geometry.so3 import R_to_rpy, rpy_to_R
+from simulator.camera.sensor import intrinsics_from_scenario
+from simulator.flight_control.control import RateController, position_control
+from simulator.vehicle.gimbal import GimbalParams, GimbalState, gimbal_step
+from simulator.vehicle.quadrotor import QuadParams, QuadState, saturate, step
+from simulator.world.leader import Leader
+
+__all__ = ["quad_params", "gimbal_params", "initial_state", "run_model_flight", "ModelLog",
+           "plot_model_flight"]
+
+
+def quad_params(sc) -> QuadParams:
+    v = sc.vehicle
+    return QuadParams(mass=v.mass_kg, inertia=tuple(v.inertia_kg_m2), gravity=v.gravity_m_s2,
+                      thrust_max=v.thrust_max_n, torque_max=v.torque_max_n_m,
+                      force_disturbance_gain=v.disturbance.force_gain_n,
+                      torque_disturbance_gain=v.disturbance.torque_gain_n_m,
+                      rotor_b=v.rotors.thrust_coefficient_b, rotor_d=v.rotors.arm_length_d_m,
+                      rotor_k=v.rotors.drag_coefficient_k)
+
+
+def gimbal_params(sc) -> GimbalParams:
+    g = sc.gimbal
+    return GimbalParams(g.pan_limit_rad, g.tilt_limit_rad, g.rate_limit_rad_s)
+
+
+def initial_state(sc, leader: Leader | None = None):
+    """Start state of the follower and its gimbal from the scenario."""
+    x0 = np.array(sc.vehicle.initial_position_m, dtype=float)
+    if sc.vehicle.initial_position_relative_to == "leader":
+        leader = leader or Leader.from_scenario(sc)
+        x0 = x0 + leader.state(0.0).x_IL_I
+    q = QuadState(x=x0, R=rpy_to_R(sc.vehicle.initial_rpy_rad))
+    g = GimbalState(sc.gimbal.initial_pan_rad, sc.gimbal.initial_tilt_rad)
+    return q, g
+
+
+@dataclass
+class ModelLog:
+    t: np.ndarray  # (N,) s, at camera rate
+    x_F: np.ndarray  # (N,3) follower position, I
+    rpy_F: np.ndarray  # (N,3) follower roll, pitch, yaw
+    x_L: np.ndarray  # (N,3) leader plate centre, I
+    u1: np.ndarray  # (N,) thrust applied (N)
+    tau: np.ndarray  # (N,3) torques applied (N·m)
+    gimbal: np.ndarray  # (N,2) pan, tilt (rad)
+    gimbal_rate: np.ndarray  # (N,2) pan, tilt rates (rad/s)
+    xbar_h: np.ndarray  # (N,3) true x̄_h (30)
+    e_theta: np.ndarray  # (N,3) true e_θ (23), rad
+    uv: np.ndarray  # (N,8,2) ideal image coordinates of the features (px)
+    in_view: np.ndarray  # (N,) all eight features inside the image and in front
+    scenario: str = ""
+
+    def save(self, path):
+        np.savez_compressed(path, **{k: v for k, v in self.__dict__.items()})
+
+
+def run_model_flight(sc, duration: float | None = None) -> ModelLog:
+    duration = sc.duration_s if duration is None else duration
+    p = quad_params(sc)
+    gp = gimbal_params(sc)
+    leader = Leader.from_scenario(sc)
+    q, g = initial_state(sc, leader)
+    K = intrinsics_from_scenario(sc.camera)
+    d_star = sc.follow.desired_height_m
+    L0 = leader.state(0.0)
+    x_sp = L0.x_IL_I + np.array([0.0, 0.0, -d_star])
+    yaw_sp = float(R_to_rpy(L0.R_I_L)[2])
+    x_CLs = np.array([0.0, 0.0, d_star])  # desired: leader d* below the camera, aligned
+    R_Ls = np.eye(3)
+    rate = RateController(p.inertia, sc.controller.k_eta, sc.controller.eps2,
+                          sc.controller.zeta2_v_gain, sc.controller.zeta2_w_gain)
+    dt = 1.0 / sc.vehicle.physics_rate_hz
+    n_steps = int(round(duration / dt))
+    log_every = max(1, int(round(sc.vehicle.physics_rate_hz / sc.camera.rate_hz)))
+    rows = []
+    feats = leader.pattern.features_L()
+    for k in range(n_steps + 1):
+        t = k * dt
+        v_I = q.R @ q.v
+        u1, w_n = position_control(q.x, v_I, q.R, x_sp, np.zeros(3), yaw_sp, p.mass,
+                                   p.gravity, p.thrust_max)
+        tau = rate.torque(w_n, q.w, q.v, dt)
+        if k % log_every == 0:
+            L = leader.state(t)
+            x_IC, R_I_C = camera_pose(q.x, q.R, g.R_F_C)
+            x_CL, R_LC = leader_in_camera(x_IC, R_I_C, L.x_IL_I, L.R_I_L)
+            _, xh, eth = leader_follow_errors(x_CL, R_LC, x_CLs, R_Ls, d_star)
+            uv, z = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
+            vis = bool(np.all(z > 0) and np.all((uv >= -0.5) & (uv <= [K.width - 0.5,
+                                                                     K.height - 0.5])))
+            u1s, taus = saturate(u1, tau, p)
+            rows.append((t, q.x.copy(), R_to_rpy(q.R), L.x_IL_I.copy(), u1s, taus,
+                         (g.pan, g.tilt), (g.pan_rate, g.tilt_rate), xh, eth, uv, vis))
+        if k == n_steps:
+            break
+        q = step(q, u1, tau, dt, p)
+        g = gimbal_step(g, 0.0, 0.0, dt, gp)  # gimbal held at its start angles
+    cols = list(zip(*rows))
+    return ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
+
+
+def plot_model_flight(log: ModelLog, path, title: str | None = None):
+    """Figures in the manner of the seed's Figs. 3-6 for a model flight; writes a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(14, 9))
+    ax = fig.add_subplot(2, 3, 1, projection="3d")
+    ax.plot(log.x_L[:, 0], log.x_L[:, 1], -log.x_L[:, 2], "s-", ms=2, markevery=30,
+            label="leader (□)")
+    ax.plot(log.x_F[:, 0], log.x_F[:, 1], -log.x_F[:, 2], "^-", ms=2, markevery=30,
+            label="follower (△)")
+    ax.set_xlabel("x north (m)")
+    ax.set_ylabel("y east (m)")
+    ax.set_zlabel("altitude (m)")
+    ax.set_title("Trajectories (cf. seed Fig. 3)")
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(2, 3, 2)
+    for i, c in enumerate("xyz"):
+        ax.plot(log.t, log.xbar_h[:, i], label=f"x̄_h,{c}")
+    ax.set_xlabel("t (s)")
+    ax.set_title("True position error x̄_h (dimensionless, cf. Fig. 4)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = fig.add_subplot(2, 3, 3)
+    for i, c in enumerate("xyz"):
+        ax.plot(log.t, 1e3 * log.e_theta[:, i], label=f"e_θ,{c}")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("mrad")
+    ax.set_title("True orientation error e_θ (cf. Fig. 4)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = fig.add_subplot(2, 3, 4)
+    ax.plot(log.t, log.u1, label="u1 (N)")
+    for i in range(3):
+        ax.plot(log.t, log.tau[:, i], label=f"u{i + 2} (N·m)")
+    ax.set_xlabel("t (s)")
+    ax.set_title("Control effort (cf. Fig. 5)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = fig.add_subplot(2, 3, 5)
+    ax.plot(log.t, log.gimbal_rate[:, 0], label="θ̇_p")
+    ax.plot(log.t, log.gimbal_rate[:, 1], label="θ̇_t")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("rad/s")
+    ax.set_title("Pan-tilt rates (cf. Fig. 6)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = fig.add_subplot(2, 3, 6)
+    vis = log.in_view
+    for i in range(8):
+        ax.plot(np.where(vis, log.uv[:, i, 0], np.nan), np.where(vis, log.uv[:, i, 1], np.nan),
+                lw=0.8)
+    ax.set_xlim(0, 640)
+    ax.set_ylim(480, 0)
+    ax.set_aspect("equal")
+    ax.set_title("Ideal feature tracks in the image (px)")
+    fig.suptitle(title or f"Model flight: {log.scenario} — position hold (controller pending)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
