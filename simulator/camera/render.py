@@ -57,6 +57,7 @@ class Texture:
 
     levels: list
     texel: float  # m per texel at level 0
+    single: list | None = None  # ground tile only: one period per level (levels hold 2×2)
 
     @classmethod
     def from_image(cls, img: np.ndarray, texel: float, min_texels: int = 4) -> "Texture":
@@ -168,7 +169,12 @@ def ground_tile_texture(seed: int, texel: float, channels: int = 3) -> Texture:
     soil = _to_channels((88, 110, 136), channels) - base
     mix = np.clip(0.5 + acc / 60.0, 0.0, 1.0)[..., None]
     tex = base + mix * soil + (acc[..., None] * 0.6)
-    return Texture.from_image(np.clip(tex + 0.5, 0, 255).astype(np.uint8), texel)
+    tile = Texture.from_image(np.clip(tex + 0.5, 0, 255).astype(np.uint8), texel)
+    # Each level holds its tile 2×2 (see _draw_ground); halving a periodic tile of even
+    # size keeps it periodic, so the levels stay consistent.
+    tile.single = tile.levels  # one period per level, for the BORDER_WRAP fallback
+    tile.levels = [np.ascontiguousarray(np.tile(lv, (2, 2, 1))) for lv in tile.levels]
+    return tile
 
 
 # --------------------------------------------------------------------------- scene
@@ -409,22 +415,54 @@ def _draw_markers(img, K, x_IC, R_I_C, scene: Scene):
                       q.w * q.h)
 
 
+def _ground_footprint(K, x_IC, R_I_C):
+    """Ground points (x, y) of the four image corners, or None if a ray misses the ground."""
+    Ainv = K.A_inv
+    pts = []
+    for u, v in ((-0.5, -0.5), (K.width - 0.5, -0.5), (K.width - 0.5, K.height - 0.5),
+                 (-0.5, K.height - 0.5)):
+        d = R_I_C @ (Ainv @ np.array([u, v, 1.0]))
+        if d[2] <= 1e-6:
+            return None
+        pts.append(x_IC[:2] + d[:2] * (-x_IC[2] / d[2]))
+    return np.array(pts)
+
+
+def _draw_ground(out, K, x_IC, R_I_C, scene):
+    """The periodic ground tile over the whole frame.
+
+    The ground texture holds the tile 2×2.  When the view's footprint fits inside that,
+    the homography is shifted by whole tile periods so every pixel samples inside the
+    texture: OpenCV's fast path (BORDER_WRAP sends each pixel through the border code and
+    is 3-5× slower).  Larger footprints (high up, near the horizon) fall back to wrapping.
+    """
+    g = scene.ground
+    L = _ground_level(scene, K, x_IC, R_I_C)
+    H = plane_homography(K, x_IC, R_I_C, np.zeros(3), np.array([1.0, 0, 0]),
+                         np.array([0, 1.0, 0])) @ g.texel_to_plane(L)
+    tex = g.levels[L]
+    period = tex.shape[0] // 2  # texels of one tile at this level
+    fp = _ground_footprint(K, x_IC, R_I_C)
+    if fp is not None:
+        c = fp / (g.texel * (1 << L)) - 0.5  # texel coordinates at level L
+        k = np.floor(c.min(axis=0) / period) * period
+        if np.all(c.max(axis=0) - k < 2 * period - 2):
+            H = H @ np.array([[1.0, 0.0, k[0]], [0.0, 1.0, k[1]], [0.0, 0.0, 1.0]])
+            cv2.warpPerspective(tex, H, (K.width, K.height), dst=out, flags=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_REPLICATE)
+            return
+    cv2.warpPerspective(g.single[L], H, (K.width, K.height), dst=out,
+                        flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+
+
 def _atlas_covers_view(scene, K, x_IC, R_I_C) -> bool:
     if scene.atlas is None:
         return False
     h, w = scene.atlas.levels[0].shape[:2]
     lo = scene.atlas_origin[:2]
     hi = lo + np.array([w, h]) * scene.atlas.texel
-    Ainv = K.A_inv
-    for u, v in ((-0.5, -0.5), (K.width - 0.5, -0.5), (K.width - 0.5, K.height - 0.5),
-                 (-0.5, K.height - 0.5)):
-        d = R_I_C @ (Ainv @ np.array([u, v, 1.0]))
-        if d[2] <= 1e-6:
-            return False
-        g = x_IC[:2] + d[:2] * (-x_IC[2] / d[2])
-        if not (lo[0] < g[0] < hi[0] and lo[1] < g[1] < hi[1]):
-            return False
-    return True
+    fp = _ground_footprint(K, x_IC, R_I_C)
+    return fp is not None and bool(np.all((fp > lo) & (fp < hi)))
 
 
 def render(scene: Scene, K: Intrinsics, x_IC_I: np.ndarray, R_I_C: np.ndarray,
@@ -445,11 +483,7 @@ def render(scene: Scene, K: Intrinsics, x_IC_I: np.ndarray, R_I_C: np.ndarray,
     # Ground: full frame, infinite by wrapping the tile — unless the atlas (which holds
     # the same tile) covers the whole view.
     if not _atlas_covers_view(scene, K, x_IC, R_I_C):
-        L = _ground_level(scene, K, x_IC, R_I_C)
-        Hg = plane_homography(K, x_IC, R_I_C, np.zeros(3), np.array([1.0, 0, 0]),
-                              np.array([0, 1.0, 0])) @ scene.ground.texel_to_plane(L)
-        cv2.warpPerspective(scene.ground.levels[L], Hg, (W, H), dst=out,
-                            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        _draw_ground(out, K, x_IC, R_I_C, scene)
     if scene.atlas is not None:
         _draw_markers(out, K, x_IC, R_I_C, scene)
     if leader is not None and scene.pattern is not None:
