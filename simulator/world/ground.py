@@ -6,11 +6,11 @@ Why coded markers, and why this layout (docs/WORLD.md has the numbers):
   unique id, so correspondence across the three images is by id, never by guessing, at
   any yaw; and OpenCV detects them (``cv2.aruco``) with sub-pixel corner refinement.
 - The path is a 25 m circle at 10 m; from 10 m the 640×480, f = 500 px camera sees
-  12.8 m × 9.6 m of ground.  Three rings of 2 m markers, 3.5 m apart, along and either
-  side of the path keep several whole markers in view even 3 m off the path.
+  12.8 m × 9.6 m of ground.  Three rings of 2 m markers, 4 m apart, at 21, 25 and 29 m
+  from the circle's centre keep several whole markers in view even off the path.
 - The seed's start is [−1, 1, −1]: one metre up, the camera sees only 1.3 m × 0.96 m.
-  A launch pad of 0.35 m markers (0.5 m pitch) around the start fills that view; a grid
-  of 1 m markers (1.5 m pitch) bridges from 2.6 m up to where the rings take over.
+  A launch pad of 0.35 m markers (0.5 m pitch, the start between four of them) fills
+  that view; a grid of 1 m markers (1.5 m pitch) bridges from 2.6 m up to the rings.
 - The reference F* is one nadir survey image of the whole field from 60 m with its own,
   higher-resolution intrinsics (4000×4000 px, f = 3600 px, 1.7 cm/px): every marker,
   down to the 0.35 m ones (21 px), is resolved in it, so each live frame and each desired
