@@ -120,6 +120,17 @@ def run_model_flight(sc, duration: float | None = None) -> ModelLog:
     return ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
 
 
+def _series(ax, t, Y, labels, title, ylabel=None):
+    for i, lab in enumerate(labels):
+        ax.plot(t, Y[:, i], label=lab)
+    ax.set_xlabel("t (s)")
+    if ylabel:
+        ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+
 def plot_model_flight(log: ModelLog, path, title: str | None = None):
     """Figures in the manner of the seed's Figs. 3-6 for a model flight; writes a PNG."""
     import matplotlib
@@ -138,37 +149,14 @@ def plot_model_flight(log: ModelLog, path, title: str | None = None):
     ax.set_zlabel("altitude (m)")
     ax.set_title("Trajectories (cf. seed Fig. 3)")
     ax.legend(fontsize=8)
-    ax = fig.add_subplot(2, 3, 2)
-    for i, c in enumerate("xyz"):
-        ax.plot(log.t, log.xbar_h[:, i], label=f"x̄_h,{c}")
-    ax.set_xlabel("t (s)")
-    ax.set_title("True position error x̄_h (dimensionless, cf. Fig. 4)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    ax = fig.add_subplot(2, 3, 3)
-    for i, c in enumerate("xyz"):
-        ax.plot(log.t, 1e3 * log.e_theta[:, i], label=f"e_θ,{c}")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("mrad")
-    ax.set_title("True orientation error e_θ (cf. Fig. 4)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    ax = fig.add_subplot(2, 3, 4)
-    ax.plot(log.t, log.u1, label="u1 (N)")
-    for i in range(3):
-        ax.plot(log.t, log.tau[:, i], label=f"u{i + 2} (N·m)")
-    ax.set_xlabel("t (s)")
-    ax.set_title("Control effort (cf. Fig. 5)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    ax = fig.add_subplot(2, 3, 5)
-    ax.plot(log.t, log.gimbal_rate[:, 0], label="θ̇_p")
-    ax.plot(log.t, log.gimbal_rate[:, 1], label="θ̇_t")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("rad/s")
-    ax.set_title("Pan-tilt rates (cf. Fig. 6)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    _series(fig.add_subplot(2, 3, 2), log.t, log.xbar_h, ["x̄_h,x", "x̄_h,y", "x̄_h,z"],
+            "True position error x̄_h (dimensionless, cf. Fig. 4)")
+    _series(fig.add_subplot(2, 3, 3), log.t, 1e3 * log.e_theta, ["e_θ,x", "e_θ,y", "e_θ,z"],
+            "True orientation error e_θ (cf. Fig. 4)", "mrad")
+    _series(fig.add_subplot(2, 3, 4), log.t, np.column_stack((log.u1, log.tau)),
+            ["u1 (N)", "u2 (N·m)", "u3 (N·m)", "u4 (N·m)"], "Control effort (cf. Fig. 5)")
+    _series(fig.add_subplot(2, 3, 5), log.t, log.gimbal_rate, ["θ̇_p", "θ̇_t"],
+            "Pan-tilt rates (cf. Fig. 6)", "rad/s")
     ax = fig.add_subplot(2, 3, 6)
     vis = log.in_view
     for i in range(8):
