@@ -1,6 +1,8 @@
 """``sitl``: the SITL command line.
 
     sitl model SCENARIO [--duration S] [--out DIR]   single-process model flight + plot
+    sitl vehicle [options]                           one simulated vehicle (MAVLink over
+                                                     zenoh and UDP); ``sitl vehicle --help``
 """
 
 from __future__ import annotations
@@ -50,8 +52,16 @@ def _cmd_model(args) -> int:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "vehicle":
+        from simulator.vehicle_process import main as vehicle_main
+        return vehicle_main(argv[1:])
     ap = argparse.ArgumentParser(prog="sitl", description="vtrack software-in-the-loop tools")
     sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("vehicle", add_help=False,
+                   help="run one simulated vehicle: physics, pan-tilt camera and a "
+                        "PX4-compatible flight controller on zenoh and UDP MAVLink "
+                        "(sitl vehicle --help)")
     m = sub.add_parser("model", help="fly a scenario in one process with ideal features and "
                        "write report.png, model.npz and summary.json")
     m.add_argument("scenario", help="a name from scenarios/ (e.g. leader-follow) or a TOML path")

@@ -1,0 +1,83 @@
+"""MAVLink 2 encoding and decoding with pymavlink (the ``common`` dialect).
+
+pymavlink speaks MAVLink 1 unless ``MAVLINK20=1`` is set before it is imported; this
+module sets it, so import MAVLink through here.
+
+``Codec(sysid, compid)`` packs messages as one component (its own sequence numbers) and
+``Parser`` turns arbitrary bytes into messages, counting what it had to drop: bad CRCs,
+unknown message ids, garbage between frames.  Neither raises on bad input.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+__all__ = ["mavlink", "Codec", "Parser", "PX4"]
+
+
+class Codec:
+    """Packs messages as (sysid, compid)."""
+
+    def __init__(self, sysid: int, compid: int):
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+
+    def pack(self, msg) -> bytes:
+        return msg.pack(self.mav)
+
+
+class Parser:
+    """Robust MAVLink 2 parser: ``feed(bytes) -> [messages]``; never raises."""
+
+    def __init__(self):
+        self.mav = mavlink.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.received = 0
+        self.bad = 0  # frames dropped: bad CRC, bad length, garbage, truncation
+        self.unknown = 0  # frames with a message id this dialect does not know (dropped:
+        #                   without its CRC_EXTRA the CRC cannot be checked)
+
+    def feed(self, data: bytes) -> list:
+        """Parse one datagram (a zenoh sample or a UDP packet): whole frames only, so the
+        parse state starts fresh and garbage in one sample cannot eat the next."""
+        out = []
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        try:
+            msgs = self.mav.parse_buffer(bytes(data)) or []
+        except Exception:  # pymavlink raises on some malformed input despite robust mode
+            self.bad += 1
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            return out
+        for m in msgs:
+            t = m.get_type()
+            if t == "BAD_DATA":
+                self.bad += 1
+            elif t.startswith("UNKNOWN_"):
+                self.unknown += 1
+            else:
+                self.received += 1
+                out.append(m)
+        if len(self.mav.buf) - self.mav.buf_index > 0:
+            self.bad += 1  # a truncated frame at the end of the datagram
+        return out
+
+
+class PX4:
+    """PX4's custom_mode layout: main mode in bits 16-23, sub mode in bits 24-31."""
+
+    MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, \
+        MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
+    AUTO_READY, AUTO_TAKEOFF, AUTO_LOITER, AUTO_MISSION, AUTO_RTL, AUTO_LAND = 1, 2, 3, 4, 5, 6
+
+    @staticmethod
+    def custom_mode(main: int, sub: int = 0) -> int:
+        return (main << 16) | (sub << 24)
+
+    @staticmethod
+    def decode(custom_mode: int):
+        return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
