@@ -210,9 +210,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
             step_id = sim.k // steps_per_tick
-            pub_clock.put(json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9))}))
+            tick = json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9))})
+            pub_clock.put(tick)
             if not _await_acks(sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout,
-                               stop, drain_inputs):
+                               stop, drain_inputs, lambda: pub_clock.put(tick)):
                 if not stop["flag"]:
                     stats["lockstep_timeouts"] += 1
                     print(f"sitl vehicle: lockstep: no ack for step {step_id} within "
@@ -254,14 +255,23 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     return result
 
 
-def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting) -> bool:
+def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
+                republish_every=0.25) -> bool:
+    """Wait for ``n_clients`` acks of ``step_id``.  The tick is re-published every
+    ``republish_every`` s meanwhile, so a client that joins late still sees it (clients
+    must ignore ticks they have already answered)."""
     seen = set()
-    deadline = time.perf_counter() + timeout
+    now = time.perf_counter()
+    deadline, next_pub = now + timeout, now + republish_every
     while len(seen) < n_clients:
         s = sub_ack.try_recv()
         if s is None:
-            if stop["flag"] or time.perf_counter() > deadline:
+            now = time.perf_counter()
+            if stop["flag"] or now > deadline:
                 return False
+            if now > next_pub:
+                republish()
+                next_pub = now + republish_every
             while_waiting()
             time.sleep(0.0002)
             continue

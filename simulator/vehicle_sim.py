@@ -85,7 +85,11 @@ class VehicleSim:
     def step(self):
         """Advance one physics step.  Returns (list of MAVLink packets, list of frames)."""
         t = self.t
-        out = self._pack(self.telemetry.due(t, self.q, self.g, self.on_ground))
+        # Replies to what was received (acks first, as PX4), then scheduled telemetry
+        # (including messages those commands requested).
+        out = self._pack(self.fc.outbox)
+        self.fc.outbox.clear()
+        out += self._pack(self.telemetry.due(t, self.q, self.g, self.on_ground))
         frames = []
         if self.camera is not None and t + 1e-9 >= self.next_frame_t:
             self.next_frame_t += self.frame_period
