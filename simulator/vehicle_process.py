@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import select
 import signal
 import socket
 import sys
@@ -190,17 +189,28 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     stats = {"mavlink_in_zenoh": 0, "mavlink_in_udp": 0, "mavlink_out": 0, "frames": 0,
              "lockstep_ticks": 0, "lockstep_timeouts": 0}
 
-    def drain_inputs():
+    def drain_inputs() -> int:
+        n = 0
         while True:
             s = sub_in.try_recv()
             if s is None:
                 break
             stats["mavlink_in_zenoh"] += 1
             sim.receive(s.payload.to_bytes())
+            n += 1
         for link in links:
             for data in link.recv_all():
                 stats["mavlink_in_udp"] += 1
                 sim.receive(data)
+                n += 1
+        return n
+
+    def publish(packets):
+        for pkt in packets:
+            pub_out.put(pkt)
+            for link in links:
+                link.send(pkt)
+        stats["mavlink_out"] += len(packets)
 
     steps_per_tick = max(1, int(round(args.lockstep_period / sim.dt)))
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
@@ -223,24 +233,22 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             stats["lockstep_ticks"] += 1
         drain_inputs()
         out, frames = sim.step()
-        for pkt in out:
-            pub_out.put(pkt)
-            for link in links:
-                link.send(pkt)
-        stats["mavlink_out"] += len(out)
+        publish(out)
         for fr in frames:
             pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
             stats["frames"] += 1
         if truth_every and sim.k % truth_every == 0:
             pub_truth.put(sim.truth_json())
         if args.clock == "realtime":
-            ahead = sim.t / args.speed - (time.perf_counter() - wall0)
-            if ahead > 0.002:
-                socks = [link.sock for link in links]
-                if socks:
-                    select.select(socks, [], [], ahead)
-                else:
-                    time.sleep(ahead)
+            # Ahead of the wall clock: wait, but keep reading input and answer it at once
+            # (at the current sim time), so a command's round trip is not a sleep long.
+            while not stop["flag"]:
+                ahead = sim.t / args.speed - (time.perf_counter() - wall0)
+                if ahead <= 0.0:
+                    break
+                if drain_inputs():
+                    publish(sim.replies())
+                time.sleep(min(ahead, 0.0003))
     wall = time.perf_counter() - wall0
     summary = {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
                "real_time_factor": sim.t / wall if wall > 0 else None, **stats,

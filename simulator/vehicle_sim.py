@@ -82,13 +82,18 @@ class VehicleSim:
     def _pack(self, pairs) -> list[bytes]:
         return [self.codecs[c].pack(m) for c, m in pairs]
 
+    def replies(self) -> list[bytes]:
+        """Packets answering what was received since the last step (acks, values...)."""
+        out = self._pack(self.fc.outbox)
+        self.fc.outbox.clear()
+        return out
+
     def step(self):
         """Advance one physics step.  Returns (list of MAVLink packets, list of frames)."""
         t = self.t
         # Replies to what was received (acks first, as PX4), then scheduled telemetry
         # (including messages those commands requested).
-        out = self._pack(self.fc.outbox)
-        self.fc.outbox.clear()
+        out = self.replies()
         out += self._pack(self.telemetry.due(t, self.q, self.g, self.on_ground))
         frames = []
         if self.camera is not None and t + 1e-9 >= self.next_frame_t:

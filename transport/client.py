@@ -139,7 +139,7 @@ class VehicleLink:
                     return m
             if time.monotonic() > deadline:
                 raise LinkTimeout(f"no {types or 'message'} within {timeout:g} s")
-            time.sleep(0.001)
+            time.sleep(0.0002)
 
     def drain(self):
         self.pump()

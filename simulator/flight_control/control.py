@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry.so3 import vee
 
 __all__ = ["PositionGains", "position_control", "RateController"]
 
@@ -48,38 +47,48 @@ def position_control(x_I, v_I, R_I_F, x_sp, v_sp, yaw_sp: float, mass: float,
 
     ``v_sp`` is a feed-forward velocity (I).  The position error is first turned into a
     bounded velocity demand, so a far setpoint is approached at ``max_speed_*``.
+    Written on floats: it runs every physics step, and NumPy's per-call overhead on
+    3-vectors cost more than the arithmetic.
     """
-    e = np.asarray(x_sp, dtype=float) - x_I
-    v_dem = np.asarray(v_sp, dtype=float).copy()
-    kxy = g.kp_xy / g.kd_xy
-    kz = g.kp_z / g.kd_z
-    vxy = kxy * e[:2]
-    n = math.hypot(vxy[0], vxy[1])
+    ex, ey, ez = (float(x_sp[i]) - float(x_I[i]) for i in range(3))
+    kxy, kz = g.kp_xy / g.kd_xy, g.kp_z / g.kd_z
+    vx, vy = kxy * ex, kxy * ey
+    n = math.hypot(vx, vy)
     if n > g.max_speed_xy:
-        vxy *= g.max_speed_xy / n
-    v_dem[:2] += vxy
-    v_dem[2] += max(-g.max_speed_z, min(g.max_speed_z, kz * e[2]))
-    a = np.array([g.kd_xy, g.kd_xy, g.kd_z]) * (v_dem - v_I)
+        vx, vy = vx * g.max_speed_xy / n, vy * g.max_speed_xy / n
+    vz = max(-g.max_speed_z, min(g.max_speed_z, kz * ez))
+    ax = g.kd_xy * (float(v_sp[0]) + vx - float(v_I[0]))
+    ay = g.kd_xy * (float(v_sp[1]) + vy - float(v_I[1]))
+    az_dem = g.kd_z * (float(v_sp[2]) + vz - float(v_I[2]))
     # Tilt limit: horizontal acceleration at most tan(max_tilt) of the vertical.
-    az = gravity - a[2]  # upward specific force needed (> 0)
-    az = max(az, 0.2 * gravity)
-    ah = math.hypot(a[0], a[1])
+    az = max(gravity - az_dem, 0.2 * gravity)  # upward specific force needed (> 0)
+    ah = math.hypot(ax, ay)
     amax = az * math.tan(g.max_tilt)
     if ah > amax:
-        a[:2] *= amax / ah
-    f = mass * np.array([a[0], a[1], -az])  # thrust force in I (gravity added separately)
-    fn = float(np.linalg.norm(f))
-    b3 = -f / fn  # desired body z (thrust along −z)
-    b1c = np.array([math.cos(yaw_sp), math.sin(yaw_sp), 0.0])
-    b2 = np.cross(b3, b1c)
-    b2 /= np.linalg.norm(b2)
-    b1 = np.cross(b2, b3)
-    R_d = np.column_stack((b1, b2, b3))
-    u1 = float(f @ R_I_F[:, 2])  # projection on the current body z: negative lifts
+        ax, ay = ax * amax / ah, ay * amax / ah
+    fx, fy, fz = mass * ax, mass * ay, -mass * az  # thrust force in I (NED)
+    fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+    b3 = (-fx / fn, -fy / fn, -fz / fn)  # desired body z: thrust acts along −z
+    c1 = (math.cos(yaw_sp), math.sin(yaw_sp), 0.0)
+    b2 = _cross(b3, c1)
+    nb2 = math.sqrt(b2[0] ** 2 + b2[1] ** 2 + b2[2] ** 2)
+    b2 = (b2[0] / nb2, b2[1] / nb2, b2[2] / nb2)
+    b1 = _cross(b2, b3)
+    R = R_I_F
+    r = [[float(R[i][j]) for j in range(3)] for i in range(3)]
+    u1 = fx * r[0][2] + fy * r[1][2] + fz * r[2][2]  # on the current body z: < 0 lifts
     u1 = max(-thrust_max, min(0.0, u1))
-    e_R = 0.5 * vee(R_d.T @ R_I_F - R_I_F.T @ R_d)
-    w_n = np.clip(-g.k_att * e_R, -g.max_rate, g.max_rate)
+    # e_R = ½ vee(R_dᵀR − RᵀR_d), R_d = [b1 b2 b3]: with M = R_dᵀR, e_R = ½ vee(M − Mᵀ).
+    d = (b1, b2, b3)
+    M = [[sum(d[i][k] * r[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+    e = (0.5 * (M[2][1] - M[1][2]), 0.5 * (M[0][2] - M[2][0]), 0.5 * (M[1][0] - M[0][1]))
+    lim = g.max_rate
+    w_n = np.array([max(-lim, min(lim, -g.k_att * c)) for c in e])
     return u1, w_n
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
 class RateController:

@@ -139,7 +139,11 @@ class FlightController:
 
     # ------------------------------------------------------------------ helpers
     def _apply_rate_params(self):
+        """Push parameter values into the loops (at start and after every PARAM_SET)."""
         P = self.params
+        self.gains = PositionGains(max_tilt=math.radians(P.get("MPC_TILTMAX_AIR")),
+                                   max_speed_xy=P.get("MPC_XY_VEL_MAX"),
+                                   max_speed_z=P.get("MPC_Z_VEL_MAX_UP"))
         self.rate.k_eta = P.get("VT_RATE_K_ETA")
         self.rate.gv, self.rate.gw = P.get("VT_RATE_ZETA2_V"), P.get("VT_RATE_ZETA2_W")
         self.rate.eps2 = P.get("VT_RATE_EPS2")
@@ -460,8 +464,8 @@ class FlightController:
 
     def _on_timesync(self, msg, t, q, g, on_ground):
         if msg.tc1 == 0:
-            self.outbox.append((COMP_AUTOPILOT, A.MAVLink_timesync_message(
-                int(t * 1e9), msg.ts1, msg.get_srcSystem(), msg.get_srcComponent())))
+            self.outbox.append((COMP_AUTOPILOT, A.MAVLink_timesync_message(int(t * 1e9),
+                                                                          msg.ts1)))
 
     def _on_ping(self, msg, t, q, g, on_ground):
         if msg.target_system == 0:
@@ -477,9 +481,7 @@ class FlightController:
             self.thrust_sp, self.rates_sp = 0.0, np.zeros(3)
             return 0.0, np.zeros(3), pr, tr
         p = self.quad
-        gains = PositionGains(max_tilt=math.radians(self.params.get("MPC_TILTMAX_AIR")),
-                              max_speed_xy=self.params.get("MPC_XY_VEL_MAX"),
-                              max_speed_z=self.params.get("MPC_Z_VEL_MAX_UP"))
+        gains = self.gains
         v_I = q.R @ q.v
         sp = self.setpoint
         if self.mode == Mode.OFFBOARD and sp is not None and sp.kind in ("rates", "attitude"):
