@@ -166,7 +166,7 @@ def _lockstep_run(tmp_path, name):
                         "--camera-rate", "10") as vp:
         s = open_session(connect=[vp.endpoint])
         try:
-            out, frames = [], []
+            out, frames, metas = [], [], []
             sub_out = s.declare_subscriber(keys.key("mavlink/out", 1), zenoh.handlers.FifoChannel(10 ** 6))
             sub_cam = s.declare_subscriber(keys.key("camera/jpeg", 1), zenoh.handlers.FifoChannel(10 ** 4))
             sub_clk = s.declare_subscriber(keys.key("clock", 1), zenoh.handlers.FifoChannel(10 ** 5))
@@ -194,8 +194,10 @@ def _lockstep_run(tmp_path, name):
                 out.append(smp.payload.to_bytes())
             while (smp := sub_cam.try_recv()) is not None:
                 frames.append(smp.payload.to_bytes())
+                metas.append(smp.attachment.to_bytes())
         finally:
             s.close()
+    _lockstep_run.metas = metas
     return n, out, frames
 
 
@@ -208,6 +210,15 @@ def test_lockstep_runs_are_byte_identical(tmp_path):
     h = lambda xs: hashlib.sha256(b"".join(xs)).hexdigest()  # noqa: E731
     assert h(out1) == h(out2)
     assert h(fr1) == h(fr2)
+    # frames: at the configured rate, stamped in sim time, decodable, with metadata
+    import cv2
+
+    from simulator.camera.sensor import FrameMeta
+    metas = [FrameMeta.from_json(m) for m in _lockstep_run.metas]
+    assert [m.seq for m in metas] == list(range(30))
+    np.testing.assert_allclose(np.diff([m.t_exposure_s for m in metas]), 0.1, atol=1e-9)
+    img = cv2.imdecode(np.frombuffer(fr2[5], np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (metas[5].height, metas[5].width) == (480, 640)
     # the commands took effect: the run contains an ARM ack and a climb
     from transport.mav import Parser
     p = Parser()

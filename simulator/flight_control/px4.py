@@ -164,10 +164,13 @@ class FlightController:
         return Mode.NAMES.get(self.mode, str(self.mode))
 
     def set_mode(self, mode, t, q, reason: str | None = None):
+        """Change mode.  ``reason`` names a failsafe; a mode asked for by a user (reason
+        None) cancels any pending failsafe, even when it is the mode already active."""
+        if reason is None:
+            self.failsafe = None
         if mode == self.mode:
             return
         self.mode = mode
-        self.failsafe = None if reason is None else self.failsafe
         if mode == Mode.LOITER:
             self.hold_sp = q.x.copy()
             self.hold_yaw = float(R_to_rpy(q.R)[2])
