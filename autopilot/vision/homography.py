@@ -1,0 +1,150 @@
+"""Collineation G (19), Euclidean homography H (17) and its decomposition into R̄, x̄/d*, n*.
+
+    p_i ~ G p_i*,   G = A H A*⁻¹,   H = R̄ + (x̄/d*) n*ᵀ                      (17), (19)
+
+The seed uses one camera for both images (A* = A); here the reference keeps its own
+intrinsics A* (a reference may be a survey image, docs/WORLD.md), so H = A⁻¹ G A*.
+H is fixed in scale by its middle singular value (which is 1 for R + t nᵀ) and in sign
+by positive depth ratios α_i = z_i*/z_i of (19).
+
+Decomposition is OpenCV's (Malis-Vargas).  Its solutions come in an order that changes
+between frames, so they are matched by content, never by index: the two that keep the
+reference points in front of both cameras (``filterHomographyDecompByVisibleRefpoints``)
+are kept, and of those the one whose normal is nearest the known n* (fixed once from
+the reference), then nearest the previous R̄.  Near the goal (HᵀH ≈ I) OpenCV returns a
+single solution with n = 0: then R̄ is that rotation and x̄/d* = 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from .result import Reason, VisionError
+
+__all__ = ["estimate_collineation", "euclidean_homography", "decompose", "choose_solution",
+           "spread", "dlt_condition"]
+
+
+def spread(pts: np.ndarray) -> float:
+    """How far points are from collinear: σ_min/σ_max of their centred coordinates."""
+    c = pts - pts.mean(axis=0)
+    s = np.linalg.svd(c, compute_uv=False)
+    return float(s[-1] / s[0]) if s[0] > 0 else 0.0
+
+
+def _normalizer(pts):
+    c = pts.mean(axis=0)
+    d = np.mean(np.linalg.norm(pts - c, axis=1))
+    s = math.sqrt(2) / d if d > 0 else 1.0
+    return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1.0]])
+
+
+def dlt_condition(src: np.ndarray, dst: np.ndarray) -> float:
+    """Condition of the Hartley-normalised DLT system: σ_1 / σ_8 of its 2N×9 matrix.
+    It grows without bound as the points approach a degenerate (collinear) set."""
+    Ts, Td = _normalizer(src), _normalizer(dst)
+    s = (Ts @ np.column_stack((src, np.ones(len(src)))).T).T
+    d = (Td @ np.column_stack((dst, np.ones(len(dst)))).T).T
+    rows = []
+    for (x, y, _), (u, v, _) in zip(s, d):
+        rows.append([-x, -y, -1, 0, 0, 0, u * x, u * y, u])
+        rows.append([0, 0, 0, -x, -y, -1, v * x, v * y, v])
+    sv = np.linalg.svd(np.array(rows), compute_uv=False)
+    return float(sv[0] / sv[-2]) if sv[-2] > 0 else float("inf")
+
+
+def estimate_collineation(p_ref: np.ndarray, p_cur: np.ndarray, robust: bool = False,
+                          min_spread: float = 0.05, max_condition: float = 1e5,
+                          max_rms_px: float = 2.0):
+    """G of (19) from correspondences (N×2 each).  Least squares refined by
+    Levenberg-Marquardt (OpenCV); MAGSAC++ first when ``robust`` (many points, possible
+    outliers).  Returns (G, inlier mask, RMS reprojection error in px, condition)."""
+    n = len(p_ref)
+    if n < 4:
+        raise VisionError(Reason.TOO_FEW_MARKERS, f"{n} correspondences")
+    sp = min(spread(p_ref), spread(p_cur))
+    if sp < min_spread:
+        raise VisionError(Reason.COLLINEAR, f"spread {sp:.3f}")
+    src = p_ref.astype(np.float64).reshape(-1, 1, 2)
+    dst = p_cur.astype(np.float64).reshape(-1, 1, 2)
+    if robust and n > 8:
+        G, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 2.0, maxIters=500,
+                                     confidence=0.999)
+    else:
+        G, mask = cv2.findHomography(src, dst, 0)
+    if G is None or not np.all(np.isfinite(G)):
+        raise VisionError(Reason.HOMOGRAPHY, "no solution")
+    inl = mask.ravel().astype(bool) if mask is not None else np.ones(n, bool)
+    if inl.sum() < 4:
+        raise VisionError(Reason.HOMOGRAPHY, f"{int(inl.sum())} inliers")
+    cond = dlt_condition(p_ref[inl], p_cur[inl])
+    if not cond < max_condition:
+        raise VisionError(Reason.COLLINEAR, f"DLT condition {cond:.3g}")
+    proj = cv2.perspectiveTransform(src[inl], G).reshape(-1, 2)
+    rms = float(np.sqrt(np.mean(np.sum((proj - p_cur[inl]) ** 2, axis=1))))
+    if not rms < max_rms_px:
+        raise VisionError(Reason.REPROJECTION, f"{rms:.2f} px RMS")
+    return G, inl, rms, cond
+
+
+def euclidean_homography(G: np.ndarray, A_cur: np.ndarray, A_ref: np.ndarray,
+                         m_ref_n: np.ndarray) -> np.ndarray:
+    """H = A⁻¹ G A*, scaled so that its middle singular value is 1 and the depth ratios
+    α_i = (H m_i*)_z are positive (``m_ref_n``: normalised reference points, N×3)."""
+    H = np.linalg.solve(A_cur, G) @ A_ref
+    s = np.linalg.svd(H, compute_uv=False)
+    if not s[1] > 0:
+        raise VisionError(Reason.HOMOGRAPHY, "rank-deficient homography")
+    H = H / s[1]
+    z = (H @ m_ref_n.T)[2]
+    if np.median(z) < 0:
+        H = -H
+        z = -z
+    if np.any(z <= 0):
+        raise VisionError(Reason.HOMOGRAPHY, "points behind the camera")
+    return H
+
+
+def decompose(H: np.ndarray, m_ref_n: np.ndarray, m_cur_n: np.ndarray):
+    """OpenCV's decomposition of the Euclidean H into physically possible solutions
+    [(R, t = x̄/d*, n)], filtered by visibility of the reference points."""
+    n_sol, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
+    sols = [(np.asarray(R), np.asarray(t).ravel(), np.asarray(n).ravel())
+            for R, t, n in zip(Rs, ts, ns)]
+    if n_sol == 1 or all(np.linalg.norm(s[2]) < 1e-9 for s in sols):
+        return sols[:1]
+    before = m_ref_n[:, :2].reshape(-1, 1, 2).astype(np.float32)
+    after = m_cur_n[:, :2].reshape(-1, 1, 2).astype(np.float32)
+    keep = cv2.filterHomographyDecompByVisibleRefpoints(list(Rs), list(ns), before, after)
+    if keep is None or len(keep) == 0:
+        return sols  # nothing passed: let the normal decide
+    return [sols[int(i)] for i in np.asarray(keep).ravel()]
+
+
+def choose_solution(sols, n_star: np.ndarray, R_prev: np.ndarray | None = None,
+                    max_normal_angle: float = math.radians(35)):
+    """The solution matching the known n* (then the previous R̄), by content."""
+    if not sols:
+        raise VisionError(Reason.DECOMPOSITION, "no solution")
+    if len(sols) == 1 and np.linalg.norm(sols[0][2]) < 1e-9:
+        R, _, _ = sols[0]
+        return R, np.zeros(3), n_star.copy()  # HᵀH ≈ I: at the goal or a pure rotation
+
+    def angle(n):
+        nn = np.linalg.norm(n)
+        return math.acos(max(-1.0, min(1.0, float(n @ n_star) / nn))) if nn > 0 else math.pi
+
+    scored = sorted(sols, key=lambda s: angle(s[2]))
+    best = scored[0]
+    if len(scored) > 1 and R_prev is not None and \
+            abs(angle(scored[1][2]) - angle(best[2])) < math.radians(5):
+        # normals equally close: continuity with the previous rotation decides
+        best = min(scored[:2], key=lambda s: np.linalg.norm(s[0] - R_prev))
+    if angle(best[2]) > max_normal_angle:
+        raise VisionError(Reason.DECOMPOSITION, f"no solution within "
+                          f"{math.degrees(max_normal_angle):.0f}° of n* "
+                          f"(best {math.degrees(angle(best[2])):.0f}°)")
+    return best

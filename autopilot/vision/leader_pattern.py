@@ -1,0 +1,255 @@
+"""Find the leader's eight features in a grey image, with sub-pixel accuracy and a unique
+correspondence at any yaw.
+
+The pattern (simulator/world/leader.py, docs/WORLD.md): a black square (outer corners
+0-3) on a white plate, a white square inside it (inner corners 4-7) and a white disc,
+the cue, in the black ring on the front side.  Feature order is the leader frame's
+(front-left, front-right, back-right, back-left), outer then inner; seen from above,
+0 → 1 → 2 → 3 runs with positive signed area in image (u, v) coordinates.
+
+Steps:
+1. Threshold (Otsu, within a search window when tracking) and take contours with their
+   holes: the outer square is a dark region with a large four-sided hole (the inner
+   square) and a small round hole (the cue).
+2. Sub-pixel corners: each side of each square is located by searching, along its
+   normal, for the edge of the expected polarity (parabolic peak of the signed
+   gradient) at several points, fitting a line to those edge points with outlier
+   rejection, and intersecting neighbouring lines.  Unlike corner detectors on
+   L-shaped corners this has no systematic pull into the square.
+3. Correspondence: the side of the outer square nearest the cue is the front side;
+   its first corner in positive orientation is feature 0.  Inner corner k is the one
+   nearest outer corner k.  Without the cue, the previous frame's labels are carried
+   over by continuity if given, otherwise the frame is refused.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .result import Reason, VisionError
+
+__all__ = ["PatternDetection", "detect_pattern", "signed_area"]
+
+
+@dataclass
+class PatternDetection:
+    points: np.ndarray  # 8×2 image coordinates (px), feature order
+    cue: np.ndarray | None  # cue centre (px) or None if labels came from continuity
+    bbox: tuple  # (x0, y0, x1, y1) of the outer square
+    side_px: float  # mean side of the outer square (px)
+    edge_rms_px: float  # RMS of edge points about their fitted lines
+
+
+def signed_area(pts: np.ndarray) -> float:
+    x, y = pts[:, 0], pts[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def _quad(contour, eps_frac=0.04):
+    peri = cv2.arcLength(contour, True)
+    approx = cv2.approxPolyDP(contour, eps_frac * peri, True).reshape(-1, 2).astype(np.float64)
+    if len(approx) != 4 or not cv2.isContourConvex(approx.astype(np.float32)):
+        return None
+    if signed_area(approx) < 0:
+        approx = approx[::-1].copy()
+    return approx
+
+
+def _bilinear(img, xs, ys):
+    """Sample ``img`` at float coordinates (arrays of the same shape)."""
+    mx = xs.astype(np.float32)
+    my = ys.astype(np.float32)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+                     ).astype(np.float64)
+
+
+def _refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12):
+    """Sub-pixel lines for the four sides of ``quad`` and their intersections.
+
+    ``dark_inside``: the square is darker than its surroundings (outer square) or
+    lighter (the inner white square inside the black ring).  Returns (corners, rms).
+    """
+    lines = []
+    resid = []
+    for i in range(4):
+        a, b = quad[i], quad[(i + 1) % 4]
+        d = b - a
+        L = float(np.hypot(*d))
+        if L < 8:
+            raise VisionError(Reason.TOO_SMALL, f"side of {L:.1f} px")
+        t_hat = d / L
+        n_in = np.array([-t_hat[1], t_hat[0]])  # positive orientation: left of a→b is inside
+        half = max(2.5, min(10.0, 0.05 * L))
+        fr = np.linspace(band, 1.0 - band, n_samples)
+        base = a[None, :] + fr[:, None] * d[None, :]  # S×2
+        offs = np.arange(-half, half + 1e-9, 0.5)  # along the inward normal
+        P = base[:, None, :] + offs[None, :, None] * n_in[None, None, :]  # S×K×2
+        prof = _bilinear(img, P[..., 0], P[..., 1])  # S×K
+        g = np.diff(prof, axis=1)  # derivative along the inward normal, at offs+0.25
+        if dark_inside:
+            g = -g  # white → black going inward: make the edge a positive peak
+        k = np.argmax(g, axis=1)
+        k = np.clip(k, 1, g.shape[1] - 2)
+        rows = np.arange(len(k))
+        g0, g1, g2 = g[rows, k - 1], g[rows, k], g[rows, k + 1]
+        den = g0 - 2 * g1 + g2
+        delta = np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / np.where(den == 0, 1, den), 0.0)
+        delta = np.clip(delta, -0.5, 0.5)
+        s = offs[0] + 0.25 + 0.5 * (k + delta)  # edge offset along n_in (px)
+        strong = g1 > 0.25 * np.max(g1)
+        pts = base + s[:, None] * n_in[None, :]
+        pts = pts[strong]
+        if len(pts) < 6:
+            raise VisionError(Reason.OCCLUDED, "an edge of the pattern is not visible")
+        line, r = _fit_line(pts)
+        lines.append(line)
+        resid.append(r)
+    corners = []
+    for i in range(4):
+        p = _intersect(lines[(i - 1) % 4], lines[i])
+        if p is None:
+            raise VisionError(Reason.COLLINEAR, "neighbouring sides are parallel")
+        corners.append(p)
+    return np.array(corners), float(np.sqrt(np.mean(np.concatenate(resid) ** 2)))
+
+
+def _fit_line(pts, iters=2, k=2.5):
+    """Total-least-squares line through points, with outlier rejection.
+    Returns ((point, direction), residuals of the kept points)."""
+    keep = np.ones(len(pts), bool)
+    for _ in range(iters + 1):
+        c = pts[keep].mean(axis=0)
+        _, _, vt = np.linalg.svd(pts[keep] - c)
+        dirn = vt[0]
+        nrm = np.array([-dirn[1], dirn[0]])
+        r = (pts - c) @ nrm
+        sig = max(float(np.std(r[keep])), 0.05)
+        new = np.abs(r) < k * sig
+        if new.sum() < 4 or np.array_equal(new, keep):
+            break
+        keep = new
+    return (c, dirn), r[keep]
+
+
+def _intersect(l1, l2):
+    (p1, d1), (p2, d2) = l1, l2
+    A = np.array([d1, -d2]).T
+    if abs(np.linalg.det(A)) < 1e-6:
+        return None
+    s = np.linalg.solve(A, p2 - p1)
+    return p1 + s[0] * d1
+
+
+def _candidates(img, thr, offset):
+    _, mask = cv2.threshold(img, thr, 255, cv2.THRESH_BINARY_INV)  # dark = 255
+    contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if hier is None:
+        return []
+    hier = hier[0]
+    out = []
+    for i, c in enumerate(contours):
+        if hier[i][3] != -1:  # a hole; outer contours have no parent in RETR_CCOMP
+            continue
+        area = cv2.contourArea(c)
+        if area < 300:
+            continue
+        q = _quad(c)
+        if q is None:
+            continue
+        holes = []
+        j = hier[i][2]
+        while j != -1:
+            holes.append(contours[j])
+            j = hier[j][0]
+        out.append((area, c, q + offset, [h + offset.astype(np.int32) for h in holes]))
+    out.sort(key=lambda x: -x[0])
+    return out
+
+
+def detect_pattern(img: np.ndarray, roi=None, prev: np.ndarray | None = None,
+                   inner_ratio: float = 0.5) -> PatternDetection:
+    """The eight features of the leader's pattern in ``img`` (grey uint8).
+
+    ``roi`` = (x0, y0, x1, y1) restricts the search (tracking); ``prev`` (8×2) are the
+    previous frame's features, used to keep labels when the cue is not visible.
+    ``inner_ratio`` is the inner/outer side ratio of the pattern (2 m / 4 m).
+    Raises :class:`VisionError` with the reason it found nothing trustworthy.
+    """
+    H, W = img.shape[:2]
+    off = np.zeros(2)
+    sub = img
+    if roi is not None:
+        x0, y0, x1, y1 = (int(v) for v in roi)
+        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            raise VisionError(Reason.NOT_FOUND, "search window empty")
+        sub = img[y0:y1, x0:x1]
+        off = np.array([x0, y0], dtype=np.float64)
+    thr, _ = cv2.threshold(sub, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    lo, hi = np.percentile(sub[::4, ::4], [1, 99])
+    best_err = None
+    for t in (thr, 0.5 * (lo + hi)):
+        for area, c, q, holes in _candidates(sub, t, off):
+            try:
+                return _assemble(img, c, q, holes, off, prev, inner_ratio)
+            except VisionError as e:
+                best_err = best_err or e
+    raise best_err or VisionError(Reason.NOT_FOUND, "no dark four-sided region with holes")
+
+
+def _assemble(img, contour, quad, holes, off, prev, inner_ratio):
+    H, W = img.shape[:2]
+    cpts = contour.reshape(-1, 2) + off
+    if cpts[:, 0].min() <= 1 or cpts[:, 1].min() <= 1 or cpts[:, 0].max() >= W - 2 or \
+            cpts[:, 1].max() >= H - 2:
+        raise VisionError(Reason.OUT_OF_VIEW, "the outer square touches the image border")
+    outer_area = abs(signed_area(quad))
+    inner_q, cue = None, None
+    hole_info = sorted(((cv2.contourArea(h), h) for h in holes), key=lambda x: -x[0])
+    for a, h in hole_info:
+        if inner_q is None and 0.1 * outer_area < a < 0.5 * outer_area:
+            inner_q = _quad(h)
+            if inner_q is not None:
+                continue
+        if cue is None and 0.002 * outer_area < a < 0.04 * outer_area:
+            m = cv2.moments(h)
+            if m["m00"] > 0:
+                peri = cv2.arcLength(h, True)
+                roundness = 4 * math.pi * a / (peri * peri) if peri > 0 else 0
+                if roundness > 0.6:
+                    cue = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+    if inner_q is None:
+        raise VisionError(Reason.OCCLUDED, "the inner square is not a clean hole of the outer")
+    outer, rms_o = _refine_quad(img, quad, dark_inside=True)
+    inner, rms_i = _refine_quad(img, inner_q, dark_inside=False)
+    # geometry sanity: inner centred in outer, in the expected proportion
+    side = float(np.mean([np.hypot(*(outer[i] - outer[(i + 1) % 4])) for i in range(4)]))
+    ratio = math.sqrt(abs(signed_area(inner)) / abs(signed_area(outer)))
+    if not 0.5 * inner_ratio < ratio < 1.5 * inner_ratio:
+        raise VisionError(Reason.OCCLUDED, f"inner/outer size ratio {ratio:.2f}")
+    if np.linalg.norm(inner.mean(axis=0) - outer.mean(axis=0)) > 0.25 * side:
+        raise VisionError(Reason.OCCLUDED, "inner square is not centred in the outer one")
+    # correspondence
+    if cue is not None:
+        mids = [0.5 * (outer[i] + outer[(i + 1) % 4]) for i in range(4)]
+        k = int(np.argmin([np.linalg.norm(cue - m) for m in mids]))
+        outer = np.roll(outer, -k, axis=0)
+    elif prev is not None:
+        k = int(np.argmin([np.sum(np.linalg.norm(np.roll(outer, -j, axis=0) - prev[:4], axis=1))
+                           for j in range(4)]))
+        outer = np.roll(outer, -k, axis=0)
+    else:
+        raise VisionError(Reason.NO_CUE, "cannot tell the pattern's front side")
+    d = np.linalg.norm(outer[:, None, :] - inner[None, :, :], axis=2)
+    idx = np.argmin(d, axis=1)
+    if len(set(idx.tolist())) != 4:
+        raise VisionError(Reason.OCCLUDED, "inner and outer corners do not pair up")
+    pts = np.vstack((outer, inner[idx]))
+    x0, y0 = cpts.min(axis=0)
+    x1, y1 = cpts.max(axis=0)
+    return PatternDetection(pts, cue, (float(x0), float(y0), float(x1), float(y1)), side,
+                            max(rms_o, rms_i))
