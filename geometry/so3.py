@@ -28,6 +28,7 @@ __all__ = [
     "rpy_to_R",
     "R_to_rpy",
     "orthonormalize",
+    "project_to_SO3",
     "orthonormality_error",
 ]
 
@@ -63,8 +64,9 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Rotation vector ``μ φ`` of ``R`` (the seed's axis-angle of eq. (23)-(24)), φ in [0, π].
 
-    Well-behaved near φ = 0 (series) and near φ = π (axis from the symmetric part, where
-    the skew part of (24) carries no information).
+    Well-behaved near φ = 0 (series) and near φ = π: within 0.3 rad of π the axis comes
+    from the symmetric part, since the skew part of (24), sin φ μ, vanishes there and is
+    swamped by any error in R; the skew part then only gives the axis' sign.
     """
     c = (np.trace(R) - 1.0) * 0.5
     c = min(1.0, max(-1.0, c))
@@ -72,7 +74,7 @@ def log_so3(R: np.ndarray) -> np.ndarray:
     w = vee(R)  # = sin(phi) * mu
     if phi < 1e-6:
         return w * (1.0 + phi * phi / 6.0)
-    if math.pi - phi > 1e-3:
+    if math.pi - phi > 0.3:
         return w * (phi / math.sin(phi))
     # Near π the skew part carries little information; use the symmetric part instead:
     # (R + Rᵀ)/2 = cos φ I + (1 − cos φ) μ μᵀ, and its best-conditioned column.
@@ -120,6 +122,13 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
     every step, which keeps R orthonormal to round-off indefinitely.
     """
     return R @ (3.0 * np.eye(3) - R.T @ R) * 0.5
+
+
+def project_to_SO3(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest ``M`` in the Frobenius norm (SVD, with det = +1)."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)))])
+    return U @ D @ Vt
 
 
 def orthonormality_error(R: np.ndarray) -> float:

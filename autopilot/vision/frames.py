@@ -63,8 +63,8 @@ def check_exposure(img: np.ndarray, min_std: float = 3.0, sat_level: int = 250,
                    sat_fraction: float = 0.6) -> None:
     """A blank (no contrast) or saturated (mostly clipped) image carries no pattern."""
     small = img[::8, ::8]
+    clipped = float(np.mean(small >= sat_level))
+    if clipped > sat_fraction:
+        raise VisionError(Reason.SATURATED, f"{100 * clipped:.0f}% of pixels clipped")
     if float(small.std()) < min_std:
         raise VisionError(Reason.BLANK, f"contrast σ = {float(small.std()):.1f} DN")
-    if float(np.mean(small >= sat_level)) > sat_fraction:
-        raise VisionError(Reason.SATURATED, f"{100 * float(np.mean(small >= sat_level)):.0f}% "
-                                            "of pixels clipped")

@@ -22,6 +22,7 @@ import math
 import cv2
 import numpy as np
 
+from geometry.so3 import project_to_SO3
 from .result import Reason, VisionError
 
 __all__ = ["estimate_collineation", "euclidean_homography", "decompose", "choose_solution",
@@ -112,7 +113,9 @@ def decompose(H: np.ndarray, m_ref_n: np.ndarray, m_cur_n: np.ndarray):
     """OpenCV's decomposition of the Euclidean H into physically possible solutions
     [(R, t = x̄/d*, n)], filtered by visibility of the reference points."""
     n_sol, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
-    sols = [(np.asarray(R), np.asarray(t).ravel(), np.asarray(n).ravel())
+    # OpenCV's rotations are not exactly orthonormal (for HᵀH ≈ I it returns H itself):
+    # project them onto SO(3) so that e_θ = log(R̄) is well defined.
+    sols = [(project_to_SO3(np.asarray(R)), np.asarray(t).ravel(), np.asarray(n).ravel())
             for R, t, n in zip(Rs, ts, ns)]
     if n_sol == 1 or all(np.linalg.norm(s[2]) < 1e-9 for s in sols):
         return sols[:1]

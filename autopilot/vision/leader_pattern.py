@@ -144,12 +144,15 @@ def _intersect(l1, l2):
     return p1 + s[0] * d1
 
 
-def _candidates(img, thr, offset):
+def _regions(img, thr, offset):
+    """Dark regions (area ≥ 300 px) that have holes: (area, contour, quad or None, holes),
+    largest first, all in full-image coordinates."""
     _, mask = cv2.threshold(img, thr, 255, cv2.THRESH_BINARY_INV)  # dark = 255
     contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if hier is None:
         return []
     hier = hier[0]
+    off_i = offset.astype(np.int32)
     out = []
     for i, c in enumerate(contours):
         if hier[i][3] != -1:  # a hole; outer contours have no parent in RETR_CCOMP
@@ -157,17 +160,39 @@ def _candidates(img, thr, offset):
         area = cv2.contourArea(c)
         if area < 300:
             continue
-        q = _quad(c)
-        if q is None:
-            continue
         holes = []
         j = hier[i][2]
         while j != -1:
-            holes.append(contours[j])
+            if cv2.contourArea(contours[j]) > 4:
+                holes.append(contours[j] + off_i)
             j = hier[j][0]
-        out.append((area, c, q + offset, [h + offset.astype(np.int32) for h in holes]))
+        if not holes:
+            continue
+        q = _quad(c)
+        out.append((area, c + off_i, None if q is None else q + offset, holes))
     out.sort(key=lambda x: -x[0])
     return out
+
+
+# Which failure to report when several regions fail: the most pattern-like one's.
+_PRIORITY = {Reason.NO_CUE: 0, Reason.OCCLUDED: 0, Reason.TOO_SMALL: 0, Reason.COLLINEAR: 0,
+             Reason.OUT_OF_VIEW: 1, Reason.NOT_FOUND: 2}
+
+
+def _touches(pts, box, m=1.5):
+    x0, y0, x1, y1 = box
+    return bool(pts[:, 0].min() <= x0 + m or pts[:, 1].min() <= y0 + m or
+                pts[:, 0].max() >= x1 - 1 - m or pts[:, 1].max() >= y1 - 1 - m)
+
+
+def _is_black(img, cpts, holes) -> bool:
+    """Is this region as dark as the image's darkest tone (the pattern's black ring),
+    rather than mid-grey ground that merely has a lighter hole in it?"""
+    mask = np.zeros(img.shape[:2], np.uint8)
+    cv2.drawContours(mask, [cpts.astype(np.int32).reshape(-1, 1, 2)], -1, 255, -1)
+    cv2.drawContours(mask, holes, -1, 0, -1)
+    lo, hi = np.percentile(img[::4, ::4], [1, 99])
+    return cv2.mean(img, mask)[0] < lo + 0.25 * (hi - lo)
 
 
 def detect_pattern(img: np.ndarray, roi=None, prev: np.ndarray | None = None,
@@ -177,7 +202,8 @@ def detect_pattern(img: np.ndarray, roi=None, prev: np.ndarray | None = None,
     ``roi`` = (x0, y0, x1, y1) restricts the search (tracking); ``prev`` (8×2) are the
     previous frame's features, used to keep labels when the cue is not visible.
     ``inner_ratio`` is the inner/outer side ratio of the pattern (2 m / 4 m).
-    Raises :class:`VisionError` with the reason it found nothing trustworthy.
+    Raises :class:`VisionError` with the reason it found nothing trustworthy: of all
+    dark regions tried, the reason of the most pattern-like one.
     """
     H, W = img.shape[:2]
     off = np.zeros(2)
@@ -189,24 +215,37 @@ def detect_pattern(img: np.ndarray, roi=None, prev: np.ndarray | None = None,
             raise VisionError(Reason.NOT_FOUND, "search window empty")
         sub = img[y0:y1, x0:x1]
         off = np.array([x0, y0], dtype=np.float64)
+    window = (off[0], off[1], off[0] + sub.shape[1], off[1] + sub.shape[0])
     thr, _ = cv2.threshold(sub, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     lo, hi = np.percentile(sub[::4, ::4], [1, 99])
-    best_err = None
+    errors = []
     for t in (thr, 0.5 * (lo + hi)):
-        for area, c, q, holes in _candidates(sub, t, off):
+        for area, c, q, holes in _regions(sub, t, off):
             try:
-                return _assemble(img, c, q, holes, off, prev, inner_ratio)
+                return _assemble(img, c, q, holes, prev, inner_ratio, window)
             except VisionError as e:
-                best_err = best_err or e
-    raise best_err or VisionError(Reason.NOT_FOUND, "no dark four-sided region with holes")
+                errors.append(e)
+    if errors:
+        raise min(errors, key=lambda e: _PRIORITY.get(e.reason, 3))
+    raise VisionError(Reason.NOT_FOUND, "no dark region with holes")
 
 
-def _assemble(img, contour, quad, holes, off, prev, inner_ratio):
+def _assemble(img, cpts, quad, holes, prev, inner_ratio, window):
     H, W = img.shape[:2]
-    cpts = contour.reshape(-1, 2) + off
-    if cpts[:, 0].min() <= 1 or cpts[:, 1].min() <= 1 or cpts[:, 0].max() >= W - 2 or \
-            cpts[:, 1].max() >= H - 2:
-        raise VisionError(Reason.OUT_OF_VIEW, "the outer square touches the image border")
+    cpts = cpts.reshape(-1, 2).astype(np.float64)
+    # A region with a four-sided hole of a plausible size looks like the pattern.
+    region_area = cv2.contourArea(cpts.astype(np.float32).reshape(-1, 1, 2))
+    inner_like = any(_quad(h) is not None and cv2.contourArea(h) > 0.05 * region_area
+                     for h in holes)
+    if _touches(cpts, (0, 0, W, H)):
+        if inner_like and _is_black(img, cpts, holes):
+            raise VisionError(Reason.OUT_OF_VIEW, "the pattern touches the image border")
+        raise VisionError(Reason.NOT_FOUND, "a dark region at the image border")
+    if _touches(cpts, window):
+        raise VisionError(Reason.NOT_FOUND, "the pattern leaves the search window")
+    if quad is None:
+        raise VisionError(Reason.OCCLUDED if inner_like else Reason.NOT_FOUND,
+                          "the outer outline is not four-sided")
     outer_area = abs(signed_area(quad))
     inner_q, cue = None, None
     hole_info = sorted(((cv2.contourArea(h), h) for h in holes), key=lambda x: -x[0])
