@@ -30,10 +30,12 @@ __all__ = ["estimate_collineation", "euclidean_homography", "decompose", "choose
 
 
 def spread(pts: np.ndarray) -> float:
-    """How far points are from collinear: σ_min/σ_max of their centred coordinates."""
+    """How far points are from collinear: σ_min/σ_max of their centred coordinates
+    (square roots of the 2×2 scatter matrix's eigenvalues, in closed form)."""
     c = pts - pts.mean(axis=0)
-    s = np.linalg.svd(c, compute_uv=False)
-    return float(s[-1] / s[0]) if s[0] > 0 else 0.0
+    sxx, syy, sxy = float(c[:, 0] @ c[:, 0]), float(c[:, 1] @ c[:, 1]), float(c[:, 0] @ c[:, 1])
+    m, d = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
+    return math.sqrt(max(m - d, 0.0) / (m + d)) if m + d > 0 else 0.0
 
 
 def _normalizer(pts):
@@ -49,11 +51,13 @@ def dlt_condition(src: np.ndarray, dst: np.ndarray) -> float:
     Ts, Td = _normalizer(src), _normalizer(dst)
     s = (Ts @ np.column_stack((src, np.ones(len(src)))).T).T
     d = (Td @ np.column_stack((dst, np.ones(len(dst)))).T).T
-    rows = []
-    for (x, y, _), (u, v, _) in zip(s, d):
-        rows.append([-x, -y, -1, 0, 0, 0, u * x, u * y, u])
-        rows.append([0, 0, 0, -x, -y, -1, v * x, v * y, v])
-    sv = np.linalg.svd(np.array(rows), compute_uv=False)
+    n = len(s)
+    M = np.zeros((2 * n, 9))
+    M[0::2, 0:3] = -s
+    M[1::2, 3:6] = -s
+    M[0::2, 6:9] = s * d[:, 0:1]
+    M[1::2, 6:9] = s * d[:, 1:2]
+    sv = np.linalg.svd(M, compute_uv=False)
     return float(sv[0] / sv[-2]) if sv[-2] > 0 else float("inf")
 
 
@@ -113,9 +117,7 @@ def decompose(H: np.ndarray, m_ref_n: np.ndarray, m_cur_n: np.ndarray):
     """OpenCV's decomposition of the Euclidean H into physically possible solutions
     [(R, t = x̄/d*, n)], filtered by visibility of the reference points."""
     n_sol, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
-    # OpenCV's rotations are not exactly orthonormal (for HᵀH ≈ I it returns H itself):
-    # project them onto SO(3) so that e_θ = log(R̄) is well defined.
-    sols = [(project_to_SO3(np.asarray(R)), np.asarray(t).ravel(), np.asarray(n).ravel())
+    sols = [(np.asarray(R), np.asarray(t).ravel(), np.asarray(n).ravel())
             for R, t, n in zip(Rs, ts, ns)]
     if n_sol == 1 or all(np.linalg.norm(s[2]) < 1e-9 for s in sols):
         return sols[:1]
@@ -132,9 +134,11 @@ def choose_solution(sols, n_star: np.ndarray, R_prev: np.ndarray | None = None,
     """The solution matching the known n* (then the previous R̄), by content."""
     if not sols:
         raise VisionError(Reason.DECOMPOSITION, "no solution")
+    # OpenCV's rotations are not exactly orthonormal (for HᵀH ≈ I it returns H itself):
+    # the chosen one is projected onto SO(3) so that e_θ = log(R̄) is well defined.
     if len(sols) == 1 and np.linalg.norm(sols[0][2]) < 1e-9:
         R, _, _ = sols[0]
-        return R, np.zeros(3), n_star.copy()  # HᵀH ≈ I: at the goal or a pure rotation
+        return project_to_SO3(R), np.zeros(3), n_star.copy()  # HᵀH ≈ I: goal or pure rotation
 
     def angle(n):
         nn = np.linalg.norm(n)
@@ -150,4 +154,4 @@ def choose_solution(sols, n_star: np.ndarray, R_prev: np.ndarray | None = None,
         raise VisionError(Reason.DECOMPOSITION, f"no solution within "
                           f"{math.degrees(max_normal_angle):.0f}° of n* "
                           f"(best {math.degrees(angle(best[2])):.0f}°)")
-    return best
+    return project_to_SO3(best[0]), best[1], best[2]

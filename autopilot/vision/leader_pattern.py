@@ -45,8 +45,9 @@ class PatternDetection:
 
 
 def signed_area(pts: np.ndarray) -> float:
+    """Shoelace area, positive for the pattern's feature order (u right, v down)."""
     x, y = pts[:, 0], pts[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    return 0.5 * float(x[:-1] @ y[1:] - y[:-1] @ x[1:] + x[-1] * y[0] - y[-1] * x[0])
 
 
 def _quad(contour, eps_frac=0.04):
@@ -67,87 +68,91 @@ def _bilinear(img, xs, ys):
                      ).astype(np.float64)
 
 
-def _refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12):
+def _refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5):
     """Sub-pixel lines for the four sides of ``quad`` and their intersections.
 
     ``dark_inside``: the square is darker than its surroundings (outer square) or
-    lighter (the inner white square inside the black ring).  Returns (corners, rms).
+    lighter (the inner white square inside the black ring).  All four sides are
+    sampled in one ``remap``; each side's edge points get a total-least-squares line
+    (closed-form 2×2 eigenvector), refitted once without points beyond 2.5σ.
+    Returns (corners 4×2, RMS of edge points about their lines in px).
     """
-    lines = []
-    resid = []
-    for i in range(4):
-        a, b = quad[i], quad[(i + 1) % 4]
-        d = b - a
-        L = float(np.hypot(*d))
-        if L < 8:
-            raise VisionError(Reason.TOO_SMALL, f"side of {L:.1f} px")
-        t_hat = d / L
-        n_in = np.array([-t_hat[1], t_hat[0]])  # positive orientation: left of a→b is inside
-        half = max(2.5, min(10.0, 0.05 * L))
-        fr = np.linspace(band, 1.0 - band, n_samples)
-        base = a[None, :] + fr[:, None] * d[None, :]  # S×2
-        offs = np.arange(-half, half + 1e-9, 0.5)  # along the inward normal
-        P = base[:, None, :] + offs[None, :, None] * n_in[None, None, :]  # S×K×2
-        prof = _bilinear(img, P[..., 0], P[..., 1])  # S×K
-        g = np.diff(prof, axis=1)  # derivative along the inward normal, at offs+0.25
-        if dark_inside:
-            g = -g  # white → black going inward: make the edge a positive peak
-        k = np.argmax(g, axis=1)
-        k = np.clip(k, 1, g.shape[1] - 2)
-        rows = np.arange(len(k))
-        g0, g1, g2 = g[rows, k - 1], g[rows, k], g[rows, k + 1]
-        den = g0 - 2 * g1 + g2
-        delta = np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / np.where(den == 0, 1, den), 0.0)
-        delta = np.clip(delta, -0.5, 0.5)
-        s = offs[0] + 0.25 + 0.5 * (k + delta)  # edge offset along n_in (px)
-        strong = g1 > 0.25 * np.max(g1)
-        pts = base + s[:, None] * n_in[None, :]
-        pts = pts[strong]
-        if len(pts) < 6:
-            raise VisionError(Reason.OCCLUDED, "an edge of the pattern is not visible")
-        line, r = _fit_line(pts)
-        lines.append(line)
-        resid.append(r)
+    a = quad
+    b = np.roll(quad, -1, axis=0)
+    d = b - a  # 4×2
+    L = np.hypot(d[:, 0], d[:, 1])
+    if L.min() < 8:
+        raise VisionError(Reason.TOO_SMALL, f"side of {L.min():.1f} px")
+    t_hat = d / L[:, None]
+    n_in = np.column_stack((-t_hat[:, 1], t_hat[:, 0]))  # positive orientation: inside
+    half = float(np.clip(0.05 * L.min(), 2.5, 10.0))
+    fr = np.linspace(band, 1.0 - band, n_samples)
+    offs = np.arange(-half, half + 1e-9, step)
+    base = a[:, None, :] + fr[None, :, None] * d[:, None, :]  # 4×S×2
+    P = base[:, :, None, :] + offs[None, None, :, None] * n_in[:, None, None, :]  # 4×S×K×2
+    S, K = n_samples, len(offs)
+    prof = _bilinear(img, P[..., 0].reshape(4 * S, K), P[..., 1].reshape(4 * S, K))
+    g = np.diff(prof, axis=1)
+    if dark_inside:
+        g = -g  # white → black going inward: make the edge a positive peak
+    k = np.clip(np.argmax(g, axis=1), 1, g.shape[1] - 2)
+    rows = np.arange(len(k))
+    g0, g1, g2 = g[rows, k - 1], g[rows, k], g[rows, k + 1]
+    den = g0 - 2 * g1 + g2
+    delta = np.clip(np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / np.where(den == 0, 1, den),
+                             0.0), -0.5, 0.5)
+    off_e = (offs[0] + 0.5 * step + step * (k + delta)).reshape(4, S)
+    strong = (g1.reshape(4, S) > 0.25 * g1.reshape(4, S).max(axis=1, keepdims=True))
+    pts = base + off_e[..., None] * n_in[:, None, :]  # 4×S×2
+    if np.any(strong.sum(axis=1) < 6):
+        raise VisionError(Reason.OCCLUDED, "an edge of the pattern is not visible")
+    w = strong.astype(np.float64)
+    c, dirn, r = _tls4(pts, w)
+    # refit once without edge points beyond 2.5σ of their side's line
+    sig = np.maximum(np.sqrt((w * r * r).sum(axis=1) / w.sum(axis=1)), 0.05)
+    w2 = w * (np.abs(r) < 2.5 * sig[:, None])
+    if np.all(w2.sum(axis=1) >= 4):
+        w = w2
+        c, dirn, r = _tls4(pts, w)
+    lines = [(c[i], dirn[i]) for i in range(4)]
     corners = []
     for i in range(4):
         p = _intersect(lines[(i - 1) % 4], lines[i])
         if p is None:
             raise VisionError(Reason.COLLINEAR, "neighbouring sides are parallel")
         corners.append(p)
-    return np.array(corners), float(np.sqrt(np.mean(np.concatenate(resid) ** 2)))
+    rms = float(np.sqrt((w * r * r).sum() / w.sum()))
+    return np.array(corners), rms
 
 
-def _fit_line(pts, iters=2, k=2.5):
-    """Total-least-squares line through points, with outlier rejection.
-    Returns ((point, direction), residuals of the kept points)."""
-    keep = np.ones(len(pts), bool)
-    for _ in range(iters + 1):
-        c = pts[keep].mean(axis=0)
-        _, _, vt = np.linalg.svd(pts[keep] - c)
-        dirn = vt[0]
-        nrm = np.array([-dirn[1], dirn[0]])
-        r = (pts - c) @ nrm
-        sig = max(float(np.std(r[keep])), 0.05)
-        new = np.abs(r) < k * sig
-        if new.sum() < 4 or np.array_equal(new, keep):
-            break
-        keep = new
-    return (c, dirn), r[keep]
+def _tls4(pts, w):
+    """Weighted total-least-squares lines for 4 sides at once (closed form, 2×2).
+    Returns centres (4×2), unit directions (4×2), signed residuals (4×S)."""
+    sw = w.sum(axis=1)
+    c = (w[..., None] * pts).sum(axis=1) / sw[:, None]
+    d = pts - c[:, None, :]
+    sxx = (w * d[..., 0] ** 2).sum(axis=1)
+    syy = (w * d[..., 1] ** 2).sum(axis=1)
+    sxy = (w * d[..., 0] * d[..., 1]).sum(axis=1)
+    ang = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of largest spread
+    dirn = np.column_stack((np.cos(ang), np.sin(ang)))
+    r = d[..., 0] * (-dirn[:, 1:2]) + d[..., 1] * dirn[:, 0:1]
+    return c, dirn, r
 
 
 def _intersect(l1, l2):
     (p1, d1), (p2, d2) = l1, l2
-    A = np.array([d1, -d2]).T
-    if abs(np.linalg.det(A)) < 1e-6:
+    det = d1[0] * (-d2[1]) + d2[0] * d1[1]
+    if abs(det) < 1e-6:
         return None
-    s = np.linalg.solve(A, p2 - p1)
-    return p1 + s[0] * d1
+    r = p2 - p1
+    s = (r[0] * (-d2[1]) + d2[0] * r[1]) / det
+    return p1 + s * d1
 
 
-def _regions(img, thr, offset):
-    """Dark regions (area ≥ 300 px) that have holes: (area, contour, quad or None, holes),
-    largest first, all in full-image coordinates."""
-    _, mask = cv2.threshold(img, thr, 255, cv2.THRESH_BINARY_INV)  # dark = 255
+def _regions(mask, offset):
+    """Dark regions (area ≥ 300 px) of a binary ``mask`` (dark = 255) that have holes:
+    (area, contour, quad or None, holes), pattern-like first, in full-image coordinates."""
     contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if hier is None:
         return []
@@ -163,15 +168,19 @@ def _regions(img, thr, offset):
         holes = []
         j = hier[i][2]
         while j != -1:
-            if cv2.contourArea(contours[j]) > 4:
+            # the pattern's holes are the inner square (~25 %) and the cue (~1 %)
+            if cv2.contourArea(contours[j]) > 0.002 * area:
                 holes.append(contours[j] + off_i)
             j = hier[j][0]
         if not holes:
             continue
-        q = _quad(c)
-        out.append((area, c + off_i, None if q is None else q + offset, holes))
-    out.sort(key=lambda x: -x[0])
-    return out
+        x, y, w, h = cv2.boundingRect(c)
+        edge = x <= 1 or y <= 1 or x + w >= mask.shape[1] - 1 or y + h >= mask.shape[0] - 1
+        q = None if edge else _quad(c)
+        out.append((edge, q is None, -area, c + off_i, None if q is None else q + offset, holes))
+    # four-sided regions away from the border first: the pattern is usually the first try
+    out.sort(key=lambda x: x[:3])
+    return [(-o[2], o[3], o[4], o[5]) for o in out]
 
 
 # Which failure to report when several regions fail: the most pattern-like one's.
@@ -216,11 +225,13 @@ def detect_pattern(img: np.ndarray, roi=None, prev: np.ndarray | None = None,
         sub = img[y0:y1, x0:x1]
         off = np.array([x0, y0], dtype=np.float64)
     window = (off[0], off[1], off[0] + sub.shape[1], off[1] + sub.shape[0])
-    thr, _ = cv2.threshold(sub, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    lo, hi = np.percentile(sub[::4, ::4], [1, 99])
+    _, mask = cv2.threshold(sub, 0, 255, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
     errors = []
-    for t in (thr, 0.5 * (lo + hi)):
-        for area, c, q, holes in _regions(sub, t, off):
+    for attempt in range(2):
+        if attempt == 1:  # Otsu failed: try the mid-level between the darkest and lightest
+            lo, hi = np.percentile(sub[::4, ::4], [1, 99])
+            _, mask = cv2.threshold(sub, 0.5 * (lo + hi), 255, cv2.THRESH_BINARY_INV)
+        for area, c, q, holes in _regions(mask, off):
             try:
                 return _assemble(img, c, q, holes, prev, inner_ratio, window)
             except VisionError as e:
@@ -235,16 +246,19 @@ def _assemble(img, cpts, quad, holes, prev, inner_ratio, window):
     cpts = cpts.reshape(-1, 2).astype(np.float64)
     # A region with a four-sided hole of a plausible size looks like the pattern.
     region_area = cv2.contourArea(cpts.astype(np.float32).reshape(-1, 1, 2))
-    inner_like = any(_quad(h) is not None and cv2.contourArea(h) > 0.05 * region_area
-                     for h in holes)
+
+    def inner_like():
+        return any(cv2.contourArea(h) > 0.05 * region_area and _quad(h) is not None
+                   for h in holes)
+
     if _touches(cpts, (0, 0, W, H)):
-        if inner_like and _is_black(img, cpts, holes):
+        if inner_like() and _is_black(img, cpts, holes):
             raise VisionError(Reason.OUT_OF_VIEW, "the pattern touches the image border")
         raise VisionError(Reason.NOT_FOUND, "a dark region at the image border")
     if _touches(cpts, window):
         raise VisionError(Reason.NOT_FOUND, "the pattern leaves the search window")
     if quad is None:
-        raise VisionError(Reason.OCCLUDED if inner_like else Reason.NOT_FOUND,
+        raise VisionError(Reason.OCCLUDED if inner_like() else Reason.NOT_FOUND,
                           "the outer outline is not four-sided")
     outer_area = abs(signed_area(quad))
     inner_q, cue = None, None
