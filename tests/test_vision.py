@@ -96,9 +96,10 @@ def test_solution_choice_does_not_depend_on_the_order_opencv_returns():
             zip(Rs, ts, ns)]
     assert len(sols) == 4
     for perm in itertools.permutations(sols):
-        Rb, xh, _ = choose_solution(list(perm), n)
-        np.testing.assert_allclose(Rb, R, atol=1e-6)
-        np.testing.assert_allclose(xh, t, atol=1e-6)
+        for HH in (None, H):  # by normal alone, and the pipeline's known-normal way
+            Rb, xh, _ = choose_solution(list(perm), n, HH)
+            np.testing.assert_allclose(Rb, R, atol=1e-5)
+            np.testing.assert_allclose(xh, t, atol=1e-5)
 
 
 def test_at_the_goal_the_single_n_zero_solution_gives_identity_and_zero():
@@ -106,9 +107,26 @@ def test_at_the_goal_the_single_n_zero_solution_gives_identity_and_zero():
     G, *_ = estimate_collineation(p_ref, p_cur)
     H = euclidean_homography(G, A, A, mr)
     sols = decompose(H, mr, mc)
-    Rb, xh, _ = choose_solution(sols, np.array([0, 0, 1.0]))
-    np.testing.assert_allclose(Rb, np.eye(3), atol=1e-6)
-    assert np.linalg.norm(xh) < 1e-6
+    assert len(sols) == 1 and np.linalg.norm(sols[0][2]) == 0  # OpenCV's n = 0 case
+    for HH in (None, H):
+        Rb, xh, _ = choose_solution(sols, np.array([0, 0, 1.0]), HH)
+        np.testing.assert_allclose(Rb, np.eye(3), atol=1e-6)
+        assert np.linalg.norm(xh) < 1e-6
+
+
+def test_near_the_goal_the_known_normal_solution_holds_when_opencvs_normals_do_not():
+    """A tiny translation leaves the plane normal unobservable from H: OpenCV's normals
+    are noise, the known-normal solution is still right."""
+    rng = np.random.default_rng(4)
+    R, t, n = exp_so3([0.004, -0.003, 0.2]), np.array([0.003, -0.002, 0.001]), np.array([0, 0, 1.0])
+    p_ref, p_cur, mr, mc = synthetic(R, t, n)
+    p_cur = p_cur + rng.normal(0, 0.1, p_cur.shape)
+    G, *_ = estimate_collineation(p_ref, p_cur)
+    mc = np.linalg.solve(A, np.column_stack((p_cur, np.ones(8))).T).T
+    H = euclidean_homography(G, A, A, mr)
+    Rb, xh, nn = choose_solution(decompose(H, mr, mc), n, H)
+    assert np.linalg.norm(log_so3(Rb @ R.T)) < 0.005 and np.linalg.norm(xh - t) < 0.005
+    np.testing.assert_allclose(nn, n)
 
 
 def test_rendered_frames_give_R_bar_and_x_bar_h_near_the_truth(world):

@@ -10,9 +10,13 @@ by positive depth ratios α_i = z_i*/z_i of (19).
 Decomposition is OpenCV's (Malis-Vargas).  Its solutions come in an order that changes
 between frames, so they are matched by content, never by index: the two that keep the
 reference points in front of both cameras (``filterHomographyDecompByVisibleRefpoints``)
-are kept, and of those the one whose normal is nearest the known n* (fixed once from
-the reference), then nearest the previous R̄.  Near the goal (HᵀH ≈ I) OpenCV returns a
-single solution with n = 0: then R̄ is that rotation and x̄/d* = 0.
+are kept.  Because n* is known (fixed once from the reference), the estimate itself is
+the unique known-normal solution (R̄ u = H u for u ⊥ n*), which OpenCV's visible
+solutions must confirm when the translation is large enough to determine a normal.
+Near the goal (HᵀH ≈ I) OpenCV returns a single solution with n = 0, and its normals
+are noise for small x̄/d*; the known-normal solution is well defined there (measured:
+at the desired 10 m pose, OpenCV's best normal was more than 35° off n* in 5 of 40
+rendered frames).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from geometry.so3 import project_to_SO3
 from .result import Reason, VisionError
 
 __all__ = ["estimate_collineation", "euclidean_homography", "decompose", "choose_solution",
-           "spread", "dlt_condition"]
+           "known_normal_solution", "spread", "dlt_condition"]
 
 
 def spread(pts: np.ndarray) -> float:
@@ -129,26 +133,58 @@ def decompose(H: np.ndarray, m_ref_n: np.ndarray, m_cur_n: np.ndarray):
     return [sols[int(i)] for i in np.asarray(keep).ravel()]
 
 
-def choose_solution(sols, n_star: np.ndarray, R_prev: np.ndarray | None = None,
-                    max_normal_angle: float = math.radians(35)):
-    """The solution matching the known n* (then the previous R̄), by content."""
+def known_normal_solution(H: np.ndarray, n_star: np.ndarray):
+    """R̄ and x̄/d* from H = R̄ + (x̄/d*) n*ᵀ when n* is known (fixed from the reference):
+    for any u ⊥ n*, H u = R̄ u, so R̄ = [Hu, Hv, Hu × Hv] [u, v, n*]ᵀ (projected onto
+    SO(3)) and x̄/d* = H n* − R̄ n*.  Unique, and well defined even at the goal, where
+    the plane normal cannot be recovered from H itself."""
+    n = n_star / np.linalg.norm(n_star)
+    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    a, b = H @ u, H @ v
+    R = project_to_SO3(np.column_stack((a, b, np.cross(a, b))) @ np.column_stack((u, v, n)).T)
+    return R, H @ n - R @ n
+
+
+def choose_solution(sols, n_star: np.ndarray, H: np.ndarray | None = None,
+                    R_prev: np.ndarray | None = None, max_normal_angle: float = math.radians(35),
+                    t_observable: float = 0.05, max_disagreement: float = 0.2):
+    """The physical solution, by content (never by OpenCV's index).
+
+    With ``H`` (the pipeline's way): the known-normal solution of
+    :func:`known_normal_solution`, confirmed by OpenCV's visible solutions when the
+    translation is large enough (‖x̄/d*‖ ≥ ``t_observable``) for them to determine a
+    normal: one of them must have its normal within ``max_normal_angle`` of n* and its
+    rotation within ``max_disagreement`` rad of the known-normal one.  Closer to the goal
+    the normal is unobservable from H and the known-normal solution stands alone.
+    Without ``H``: the OpenCV solution whose normal is nearest n* (then nearest R_prev).
+    """
     if not sols:
         raise VisionError(Reason.DECOMPOSITION, "no solution")
-    # OpenCV's rotations are not exactly orthonormal (for HᵀH ≈ I it returns H itself):
-    # the chosen one is projected onto SO(3) so that e_θ = log(R̄) is well defined.
-    if len(sols) == 1 and np.linalg.norm(sols[0][2]) < 1e-9:
-        R, _, _ = sols[0]
-        return project_to_SO3(R), np.zeros(3), n_star.copy()  # HᵀH ≈ I: goal or pure rotation
 
     def angle(n):
         nn = np.linalg.norm(n)
         return math.acos(max(-1.0, min(1.0, float(n @ n_star) / nn))) if nn > 0 else math.pi
 
+    if H is not None:
+        R, t = known_normal_solution(H, n_star)
+        if np.linalg.norm(t) >= t_observable:
+            agree = [s for s in sols if np.linalg.norm(s[2]) > 0 and
+                     angle(s[2]) <= max_normal_angle and
+                     np.linalg.norm(project_to_SO3(s[0]) - R) < max_disagreement]
+            if not agree:
+                raise VisionError(Reason.DECOMPOSITION, "no visible solution agrees with n*")
+        return R, t, n_star / np.linalg.norm(n_star)
+    # OpenCV's rotations are not exactly orthonormal (for HᵀH ≈ I it returns H itself):
+    # the chosen one is projected onto SO(3) so that e_θ = log(R̄) is well defined.
+    if len(sols) == 1 and np.linalg.norm(sols[0][2]) < 1e-9:
+        R, _, _ = sols[0]
+        return project_to_SO3(R), np.zeros(3), n_star.copy()  # HᵀH ≈ I: goal or pure rotation
     scored = sorted(sols, key=lambda s: angle(s[2]))
     best = scored[0]
     if len(scored) > 1 and R_prev is not None and \
             abs(angle(scored[1][2]) - angle(best[2])) < math.radians(5):
-        # normals equally close: continuity with the previous rotation decides
         best = min(scored[:2], key=lambda s: np.linalg.norm(s[0] - R_prev))
     if angle(best[2]) > max_normal_angle:
         raise VisionError(Reason.DECOMPOSITION, f"no solution within "

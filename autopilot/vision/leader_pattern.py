@@ -34,6 +34,8 @@ from .result import Reason, VisionError
 
 __all__ = ["PatternDetection", "detect_pattern", "signed_area"]
 
+SMOOTH = True
+
 
 @dataclass
 class PatternDetection:
@@ -95,6 +97,9 @@ def _refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5
     g = np.diff(prof, axis=1)
     if dark_inside:
         g = -g  # white → black going inward: make the edge a positive peak
+    if SMOOTH:
+        g = np.concatenate((g[:, :1], 0.25 * g[:, :-2] + 0.5 * g[:, 1:-1] + 0.25 * g[:, 2:],
+                            g[:, -1:]), axis=1)  # [1 2 1]/4: JPEG ringing is finer than an edge
     k = np.clip(np.argmax(g, axis=1), 1, g.shape[1] - 2)
     rows = np.arange(len(k))
     g0, g1, g2 = g[rows, k - 1], g[rows, k], g[rows, k + 1]

@@ -104,7 +104,7 @@ class LeaderVision:
         m_cur_n = np.linalg.solve(A, np.column_stack((det.points, np.ones(8))).T).T
         H = euclidean_homography(G, A, self.ref.A, self.m_ref_n)
         sols = decompose(H, self.m_ref_n, m_cur_n)
-        R, xh, n = choose_solution(sols, self.ref.n_star, self.prev_R)
+        R, xh, n = choose_solution(sols, self.ref.n_star, H)
         timing["geometry"] = (time.perf_counter() - t) * 1e3
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(xh))):
             raise VisionError(Reason.DECOMPOSITION, "non-finite solution")

@@ -8,8 +8,8 @@ write.  Reference points are undistorted with those coefficients.
 The leader reference must show the whole pattern: all eight features, the cue, and a
 shape consistent with the pattern's model (two concentric squares with the given side
 ratio) — otherwise it is refused with a reason.  n* and d* of (16) follow from the
-pattern's model by a planar pose fit (IPPE): n* is the plane's normal in C*, d* its
-distance (metres when the model's size is known).
+pattern's model by a planar pose fit (:func:`planar_pose`): n* is the plane's normal in
+C*, d* its distance (metres when the model's size is known).
 """
 
 from __future__ import annotations
@@ -20,12 +20,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from geometry.so3 import project_to_SO3
+
 from .homography import spread
 from .leader_pattern import detect_pattern
 from .result import Reason, VisionError
 
 __all__ = ["Reference", "load_intrinsics", "save_intrinsics", "leader_reference",
-           "load_leader_reference", "pattern_model"]
+           "load_leader_reference", "pattern_model", "planar_pose"]
 
 
 def pattern_model(outer: float = 4.0, inner: float = 2.0) -> np.ndarray:
@@ -89,6 +91,22 @@ def save_intrinsics(path, A, size, dist=None):
     fs.release()
 
 
+def planar_pose(XY: np.ndarray, pts: np.ndarray, A: np.ndarray):
+    """Pose (R, t) of the plane z = 0 carrying points ``XY`` seen at pixels ``pts``, from
+    their homography (Zhang's closed form: A⁻¹G = λ[r1 r2 t]).  Unlike SOLVEPNP_IPPE it
+    has no singularity for a square seen exactly face-on."""
+    G, _ = cv2.findHomography(XY.astype(np.float64), pts.astype(np.float64), 0)
+    if G is None:
+        raise VisionError(Reason.WRONG_THING, "no plane fits the features")
+    M = np.linalg.solve(A, G)
+    lam = 2.0 / (np.linalg.norm(M[:, 0]) + np.linalg.norm(M[:, 1]))
+    if M[2, 2] * lam < 0:
+        lam = -lam  # the plane is in front of the camera
+    r1, r2, t = lam * M[:, 0], lam * M[:, 1], lam * M[:, 2]
+    R = project_to_SO3(np.column_stack((r1, r2, np.cross(r1, r2))))
+    return R, t
+
+
 def leader_reference(img: np.ndarray, A: np.ndarray, dist=None, outer: float = 4.0,
                      inner: float = 2.0, source: str = "") -> Reference:
     """Validate a grey reference image of the leader's pattern and extract p*, n*, d*."""
@@ -104,16 +122,13 @@ def leader_reference(img: np.ndarray, A: np.ndarray, dist=None, outer: float = 4
     model = pattern_model(outer, inner)
     if spread(pts) < 0.2:
         raise VisionError(Reason.WRONG_THING, "the pattern is seen nearly edge-on")
-    ok, rvec, tvec = cv2.solvePnP(model, pts, A, None, flags=cv2.SOLVEPNP_IPPE)
-    if not ok:
-        raise VisionError(Reason.WRONG_THING, "no planar pose fits the features")
-    proj, _ = cv2.projectPoints(model, rvec, tvec, A, None)
-    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - pts) ** 2, axis=1))))
-    if rms > 1.5:
+    R, t = planar_pose(model[:, :2], pts, A)
+    proj = (A @ (model @ R.T + t).T).T
+    proj = proj[:, :2] / proj[:, 2:]
+    rms = float(np.sqrt(np.mean(np.sum((proj - pts) ** 2, axis=1))))
+    if not rms <= 1.5:
         raise VisionError(Reason.WRONG_THING, f"features do not match the pattern's shape "
                           f"({rms:.2f} px RMS)")
-    R, _ = cv2.Rodrigues(rvec)
-    t = tvec.ravel()
     n = R[:, 2].copy()  # the plane z_L = 0's normal in C*
     if float(n @ t) < 0:
         n = -n
