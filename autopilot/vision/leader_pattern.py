@@ -32,7 +32,7 @@ import numpy as np
 
 from .result import Reason, VisionError
 
-__all__ = ["PatternDetection", "detect_pattern", "signed_area"]
+__all__ = ["PatternDetection", "detect_pattern", "signed_area", "refine_quad"]
 
 SMOOTH = True
 
@@ -70,7 +70,7 @@ def _bilinear(img, xs, ys):
                      ).astype(np.float64)
 
 
-def _refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5):
+def refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5):
     """Sub-pixel lines for the four sides of ``quad`` and their intersections.
 
     ``dark_inside``: the square is darker than its surroundings (outer square) or
@@ -282,8 +282,8 @@ def _assemble(img, cpts, quad, holes, prev, inner_ratio, window):
                     cue = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
     if inner_q is None:
         raise VisionError(Reason.OCCLUDED, "the inner square is not a clean hole of the outer")
-    outer, rms_o = _refine_quad(img, quad, dark_inside=True)
-    inner, rms_i = _refine_quad(img, inner_q, dark_inside=False)
+    outer, rms_o = refine_quad(img, quad, dark_inside=True)
+    inner, rms_i = refine_quad(img, inner_q, dark_inside=False)
     # geometry sanity: inner centred in outer, in the expected proportion
     side = float(np.mean([np.hypot(*(outer[i] - outer[(i + 1) % 4])) for i in range(4)]))
     ratio = math.sqrt(abs(signed_area(inner)) / abs(signed_area(outer)))

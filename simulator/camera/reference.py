@@ -15,7 +15,7 @@ from simulator.world.leader import Leader
 from .render import Scene, render
 from .sensor import intrinsics_from_scenario
 
-__all__ = ["leader_reference_view"]
+__all__ = ["leader_reference_view", "survey_reference_view"]
 
 
 def leader_reference_view(sc, scene: Scene | None = None):
@@ -28,3 +28,18 @@ def leader_reference_view(sc, scene: Scene | None = None):
     x_IC, R_I_C = camera_pose(x, L0.R_I_L, np.eye(3))
     img = render(scene, K, x_IC, R_I_C, L0)
     return img[..., 0] if img.shape[2] == 1 else img.mean(axis=2).astype(np.uint8), K
+
+
+def survey_reference_view(sc, scene: Scene | None = None):
+    """(grey image, intrinsics, x_IC*, R_I_C*) of the trajectory-tracking reference F*:
+    the scenario's ``[reference]`` nadir survey camera (docs/WORLD.md)."""
+    from geometry.camera import Intrinsics
+    from geometry.so3 import rot_z
+
+    scene = scene or Scene.from_scenario(sc, with_leader=False)
+    r = sc.reference
+    K = Intrinsics(r.width_px, r.height_px, r.focal_px, r.focal_px, (r.width_px - 1) / 2,
+                   (r.height_px - 1) / 2)
+    x, R = np.array(r.position_m, dtype=float), rot_z(r.yaw_rad)
+    img = render(scene, K, x, R)
+    return (img[..., 0] if img.shape[2] == 1 else img.mean(axis=2).astype(np.uint8)), K, x, R

@@ -177,6 +177,32 @@ def ground_tile_texture(seed: int, texel: float, channels: int = 3) -> Texture:
     return tile
 
 
+def _bake_marker_exact(atlas, mk, q, lo, texel, bits, channels):
+    """Paint an axis-aligned marker (with its quiet zone) into the atlas with exact area
+    coverage: texel value = Cy · colours · Cxᵀ, Cx/Cy the coverage of each module's
+    columns/rows over each texel.  No resampling, so the corners stay exact."""
+    n = bits.shape[0]
+    x0 = (q.o[0] - lo[0]) / texel  # quiet-zone corner in texel units (x → columns)
+    y0 = (q.o[1] - lo[1]) / texel
+    w = q.w / texel
+    c0, c1 = int(math.floor(x0)), int(math.ceil(x0 + w))
+    r0, r1 = int(math.floor(y0)), int(math.ceil(y0 + w))
+    edges = np.linspace(0.0, w, n + 1)
+    cols = np.arange(c0, c1, dtype=np.float64) - x0
+    rows = np.arange(r0, r1, dtype=np.float64) - y0
+    Cx = np.clip(np.minimum(cols[:, None] + 1, edges[None, 1:]) -
+                 np.maximum(cols[:, None], edges[None, :-1]), 0.0, 1.0)
+    Cy = np.clip(np.minimum(rows[:, None] + 1, edges[None, 1:]) -
+                 np.maximum(rows[:, None], edges[None, :-1]), 0.0, 1.0)
+    lo_c, hi_c = _to_channels(C_BLACK, channels), _to_channels(C_MARKER_WHITE, channels)
+    white = Cy @ bits.astype(np.float64) @ Cx.T  # fraction of each texel that is white
+    cover = np.outer(Cy.sum(axis=1), Cx.sum(axis=1))  # fraction covered by the marker
+    view = atlas[r0:r1, c0:c1].astype(np.float32)
+    val = lo_c[None, None, :] * (cover - white)[..., None] + hi_c[None, None, :] * white[..., None]
+    view = view * (1.0 - cover[..., None]) + val
+    atlas[r0:r1, c0:c1] = np.clip(view + 0.5, 0, 255).astype(np.uint8)
+
+
 # --------------------------------------------------------------------------- scene
 
 
@@ -213,8 +239,13 @@ class Scene:
         self.atlas = None
         if self.markers:
             d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, aruco_dictionary))
+            self._marker_bits = {}
             for mk in self.markers:
                 tex = marker_texture(d, mk.id, mk.size, aruco_dictionary, channels)
+                m = modules(aruco_dictionary)
+                bits = cv2.aruco.generateImageMarker(d, mk.id, m, borderBits=1)
+                self._marker_bits[mk.id] = np.pad(bits > 127, QUIET_ZONE_MODULES,
+                                                  constant_values=True)  # True = white
                 q = mk.quiet_size(aruco_dictionary)
                 c, sn = math.cos(mk.yaw), math.sin(mk.yaw)
                 e1, e2 = np.array([c, sn, 0.0]), np.array([-sn, c, 0.0])
@@ -248,11 +279,15 @@ class Scene:
         # Plane (x, y) → atlas texel centre: ((x − lo)/texel − 0.5).
         P = np.array([[1 / texel, 0, -lo[0] / texel - 0.5],
                       [0, 1 / texel, -lo[1] / texel - 0.5], [0, 0, 1.0]])
-        for q in self._marker_quads:
-            Hq = P @ np.array([[q.e1[0], q.e2[0], q.o[0]], [q.e1[1], q.e2[1], q.o[1]],
-                               [0, 0, 1.0]])
-            uv = (P @ np.column_stack((_quad_corners(q)[:, :2], np.ones(4))).T).T[:, :2]
-            _warp_texture(img, q.texture, Hq, uv, q.w * q.h)
+        for mk, q in zip(self.markers, self._marker_quads):
+            if abs(math.remainder(mk.yaw, math.pi / 2)) < 1e-12:
+                _bake_marker_exact(img, mk, q, lo, texel, self._marker_bits[mk.id],
+                                   self.channels)
+            else:  # not axis-aligned: resample its texture
+                Hq = P @ np.array([[q.e1[0], q.e2[0], q.o[0]], [q.e1[1], q.e2[1], q.o[1]],
+                                   [0, 0, 1.0]])
+                uv = (P @ np.column_stack((_quad_corners(q)[:, :2], np.ones(4))).T).T[:, :2]
+                _warp_texture(img, q.texture, Hq, uv, q.w * q.h)
         return Texture.from_image(img, texel), np.array([lo[0], lo[1], 0.0])
 
     @classmethod
