@@ -337,11 +337,12 @@ def _cross_checks(obj, prefix):
                                     f"times must increase strictly, got {ts[i]:g} after "
                                     f"{ts[i - 1]:g}")
     if isinstance(obj, Controller):
-        d1, d2, d3 = obj.delta
-        # Remark 6: B2 (43) is invertible iff δ3 ≠ 0 and (δ1 ≠ 0 or δ2 ≠ 0).
-        if d3 == 0.0 or (d1 == 0.0 and d2 == 0.0):
+        # det B2 = δ3 α1 / m (43), (121): δ3 = 0 makes B̄ singular at every pan angle (the
+        # pan-dependent condition α1 ≠ 0 is checked with the gimbal's range, see
+        # autopilot/control/leader_follower.check_remark6).
+        if obj.delta[2] == 0.0:
             raise ScenarioError(k("delta"), "B̄ of (41)-(43) is singular: Remark 6 needs "
-                                f"δ3 ≠ 0 and δ1 or δ2 ≠ 0, got {obj.delta}")
+                                f"δ3 ≠ 0, got {obj.delta}")
     if isinstance(obj, MarkerGrid) and obj.pitch_m <= obj.marker_size_m:
         raise ScenarioError(k("pitch_m"), f"must exceed marker_size_m ({obj.marker_size_m:g}) "
                             f"so markers do not touch, got {obj.pitch_m:g}")

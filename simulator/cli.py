@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import json
+
+import numpy as np
 import sys
 import time
 from pathlib import Path
@@ -31,10 +33,13 @@ def _cmd_model(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     duration = args.duration if args.duration is not None else sc.duration_s
     t0 = time.perf_counter()
-    log = run_model_flight(sc, duration)
+    log = run_model_flight(sc, duration, controller=args.controller)
     wall = time.perf_counter() - t0
     log.save(out / "model.npz")
-    plot_model_flight(log, out / "report.png")
+    title = (f"Model rung: {sc.name}, the seed's controller (23)-(58), ideal features"
+             if args.controller == "seed" else
+             f"Model flight: {sc.name}, vehicle position hold (no vision)")
+    plot_model_flight(log, out / "report.png", title)
     summary = {
         "scenario": sc.name,
         "rung": "model",
@@ -43,7 +48,14 @@ def _cmd_model(args) -> int:
         "real_time_factor": float(log.t[-1]) / wall if wall > 0 else None,
         "final_position_m": log.x_F[-1].tolist(),
         "features_in_view_fraction": float(log.in_view.mean()),
+        "controller": args.controller,
     }
+    late = log.t >= min(20.0, 0.5 * float(log.t[-1]))
+    if late.any():
+        summary["after_s"] = float(log.t[late][0])
+        summary["xbar_h_norm_max"] = float(np.max(np.linalg.norm(log.xbar_h[late], axis=1)))
+        summary["e_theta_norm_max_rad"] = float(np.max(np.linalg.norm(log.e_theta[late],
+                                                                      axis=1)))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"model flight of {sc.name}: {summary['sim_time_s']:.1f} s simulated in {wall:.1f} s "
           f"({summary['real_time_factor']:.1f}x real time)")
@@ -67,6 +79,9 @@ def main(argv=None) -> int:
     m.add_argument("scenario", help="a name from scenarios/ (e.g. leader-follow) or a TOML path")
     m.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     m.add_argument("--out", help="output folder (default: runs/model-<scenario>)")
+    m.add_argument("--controller", choices=("seed", "hold"), default="seed",
+                   help="seed: the paper's (23)-(58) on ideal features (default); hold: the "
+                        "vehicle's position hold over the leader's start")
     m.set_defaults(func=_cmd_model)
     args = ap.parse_args(argv)
     return args.func(args)

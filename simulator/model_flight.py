@@ -75,7 +75,12 @@ class ModelLog:
         np.savez_compressed(path, **{k: v for k, v in self.__dict__.items()})
 
 
-def run_model_flight(sc, duration: float | None = None) -> ModelLog:
+def run_model_flight(sc, duration: float | None = None, controller: str = "hold") -> ModelLog:
+    """``controller``: "hold" (the vehicle's position hold over the leader's start) or
+    "seed" (the seed's (23)-(58) exactly, at the physics rate, on ideal features: R̄ and
+    x̄_h from the true poses, v and ω from the true state)."""
+    if controller == "seed":
+        return _run_seed(sc, duration)
     duration = sc.duration_s if duration is None else duration
     p = quad_params(sc)
     gp = gimbal_params(sc)
@@ -116,6 +121,48 @@ def run_model_flight(sc, duration: float | None = None) -> ModelLog:
             break
         q = step(q, u1, tau, dt, p)
         g = gimbal_step(g, 0.0, 0.0, dt, gp)  # gimbal held at its start angles
+    cols = list(zip(*rows))
+    return ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
+
+
+def _run_seed(sc, duration):
+    from autopilot.control.leader_follower import (Gains, LFState, check_remark6,
+                                                   control_inputs, torque)
+
+    duration = sc.duration_s if duration is None else duration
+    p, gp = quad_params(sc), gimbal_params(sc)
+    g = Gains.from_scenario(sc)
+    check_remark6(g.delta, gp.pan_limit)
+    leader = Leader.from_scenario(sc)
+    q, gim = initial_state(sc, leader)
+    K = intrinsics_from_scenario(sc.camera)
+    d_star = sc.follow.desired_height_m
+    x_CLs, R_Ls = np.array([0.0, 0.0, d_star]), np.eye(3)
+    dt = 1.0 / sc.vehicle.physics_rate_hz
+    n_steps = int(round(duration / dt))
+    log_every = max(1, int(round(sc.vehicle.physics_rate_hz / sc.camera.rate_hz)))
+    feats = leader.pattern.features_L()
+    rows = []
+    for k in range(n_steps + 1):
+        t = k * dt
+        L = leader.state(t)
+        x_IC, R_I_C = camera_pose(q.x, q.R, gim.R_F_C)
+        x_CL, R_LC = leader_in_camera(x_IC, R_I_C, L.x_IL_I, L.R_I_L)
+        Rb, xh, eth = leader_follow_errors(x_CL, R_LC, x_CLs, R_Ls, d_star)
+        st = LFState(Rb, xh, q.v, q.w, gim.pan, gim.tilt)
+        Un, U, r, Bbar = control_inputs(st, g)  # (50)
+        Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
+        u1s, taus = saturate(Un[0], Ft, p)
+        if k % log_every == 0:
+            uv, z = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
+            vis = bool(np.all(z > 0) and np.all((uv >= -0.5) & (uv <= [K.width - 0.5,
+                                                                     K.height - 0.5])))
+            rows.append((t, q.x.copy(), R_to_rpy(q.R), L.x_IL_I.copy(), u1s, taus,
+                         (gim.pan, gim.tilt), (Un[4], Un[5]), xh, eth, uv, vis))
+        if k == n_steps:
+            break
+        q = step(q, u1s, taus, dt, p)
+        gim = gimbal_step(gim, float(Un[4]), float(Un[5]), dt, gp)
     cols = list(zip(*rows))
     return ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
 

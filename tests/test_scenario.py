@@ -49,7 +49,6 @@ def test_load_by_path_and_unknown_name(tmp_path):
     ({"gimbal": {"pan_limit_rad": 1.6}}, "gimbal.pan_limit_rad", "must be <"),
     ({"leader": {"path": {"kind": "spiral"}}}, "leader.path.kind", "must be one of"),
     ({"leader": {"pattern_inner_m": 5.0}}, "leader.pattern_inner_m", "smaller than"),
-    ({"controller": {"delta": [0.0, 0.0, 0.5]}}, "controller.delta", "Remark 6"),
     ({"controller": {"delta": [0.1, 0.0, 0.0]}}, "controller.delta", "Remark 6"),
     ({"leader": {"path": {"kind": "waypoints", "waypoints": [[0, 0, 0], [0, 1, 1]]}}},
      "leader.path.waypoints[1][0]", "increase"),

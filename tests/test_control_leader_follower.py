@@ -1,0 +1,129 @@
+"""The seed's leader-follower control laws (23)-(58), and the model rung's closed loop."""
+
+import math
+
+import numpy as np
+import pytest
+
+import scenario
+from autopilot.control.leader_follower import (B2_matrix, Gains, LFState, L_omega, L_omega_inv,
+                                               Un_dot_known, check_remark6, control_inputs,
+                                               lyapunov, torque)
+from geometry.so3 import exp_so3, log_so3
+from simulator.model_flight import run_model_flight
+
+
+def test_L_omega_maps_the_rotation_rate_to_the_rate_of_e_theta():
+    """ė_θ = L_ω ω_CL^C when Ṙ̄ = S(ω_CL^C) R̄ — (25), (27) — by finite differences."""
+    rng = np.random.default_rng(0)
+    h = 1e-6
+    for ang in list(rng.uniform(0, 3.0, 30)) + [1e-8, 1e-4, 2e-3, 2.9]:
+        ax = rng.normal(size=3)
+        R = exp_so3(ax / np.linalg.norm(ax) * ang)
+        w = rng.normal(size=3)
+        e0, e1 = log_so3(exp_so3(-h * w) @ R), log_so3(exp_so3(h * w) @ R)
+        np.testing.assert_allclose((e1 - e0) / (2 * h), L_omega(log_so3(R)) @ w, atol=2e-6)
+
+
+def test_det_L_omega_and_its_inverse():
+    rng = np.random.default_rng(1)
+    for phi in [0.0, 1e-6, 1e-3, 0.3, 1.0, 2.0, 3.0]:
+        ax = rng.normal(size=3)
+        e = ax / np.linalg.norm(ax) * phi
+        sinc = 1.0 if phi == 0 else math.sin(phi / 2) / (phi / 2)
+        assert np.linalg.det(L_omega(e)) == pytest.approx(1.0 / sinc ** 2, rel=1e-9)  # (29)
+        np.testing.assert_allclose(L_omega(e) @ L_omega_inv(e), np.eye(3), atol=1e-10)
+
+
+def test_B2_is_singular_exactly_where_its_determinant_says():
+    """det B2 = δ3 α1 / m, α1 = cos θ_p δ3 − sin θ_p δ2 (121): singular iff δ3 = 0 or
+    α1 = 0.  (Remark 6's extra "δ1 or δ2 ≠ 0" is not needed: δ1 does not enter.)"""
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        d = rng.normal(size=3)
+        p = rng.uniform(-1.5, 1.5)
+        a1 = math.cos(p) * d[2] - math.sin(p) * d[1]
+        assert np.linalg.det(B2_matrix(d, p, 0.6)) == pytest.approx(d[2] * a1 / 0.6, abs=1e-9)
+    for pan in np.linspace(-1.4, 1.4, 15):
+        assert abs(np.linalg.det(B2_matrix([0.1, 0.0, 0.5], pan, 0.6))) > 1e-2  # the seed's δ
+        assert abs(np.linalg.det(B2_matrix([0.1, 0.3, 0.0], pan, 0.6))) < 1e-12
+        assert abs(np.linalg.det(B2_matrix([0.0, 0.0, 0.5], pan, 0.6))) > 1e-2
+    p_sing = math.atan(0.5 / 0.2)
+    assert abs(np.linalg.det(B2_matrix([0.0, 0.2, 0.5], p_sing, 0.6))) < 1e-12
+    with pytest.raises(ValueError, match="δ3 = 0"):
+        check_remark6([0.1, 0.3, 0.0])
+    with pytest.raises(ValueError, match="singular at pan"):
+        check_remark6([0.0, 0.2, 0.5], pan_limit=1.45)
+    check_remark6([0.1, 0.0, 0.5], pan_limit=1.45)
+    check_remark6([0.0, 0.0, 0.5], pan_limit=1.45)
+
+
+def _random_state(rng, big=False):
+    s = 0.6 if big else 0.1
+    return LFState(exp_so3(rng.normal(size=3) * s), rng.normal(size=3) * s,
+                   rng.normal(size=3) * s, rng.normal(size=3) * s, rng.uniform(-0.5, 0.5),
+                   rng.uniform(-0.5, 0.5))
+
+
+def test_U_n_solves_B_bar_U_n_equals_U_and_U_dot_n1_matches_the_measurable_motion():
+    g = Gains()
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        s = _random_state(rng)
+        Un, U, r, B = control_inputs(s, g)
+        np.testing.assert_allclose(B @ Un, U, atol=1e-9)  # (50)
+        # U̇_n1 as the directional derivative is linear in the step used
+        a, b = Un_dot_known(s, g, 1e-6), Un_dot_known(s, g, 1e-5)
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
+
+
+def test_the_model_closed_loop_makes_V_of_61_decrease_outside_the_ultimate_bound():
+    """From random states with large errors (no leader motion, no disturbance, exact
+    (58), no saturation), V of (61) decreases along the closed loop."""
+    from simulator.vehicle.quadrotor import QuadParams, QuadState, step
+    from simulator.vehicle.gimbal import GimbalParams, GimbalState, gimbal_step
+    from geometry.pantilt import R_F_C
+
+    g = Gains()
+    p = QuadParams(force_disturbance_gain=0, torque_disturbance_gain=0, thrust_max=1e6,
+                   torque_max=1e6, gravity=0.0)  # the seed's N1 without its unknown parts
+    gp = GimbalParams(rate_limit=1e6)
+    rng = np.random.default_rng(3)
+    d_star = 10.0
+    for _ in range(8):
+        # a leader at rest; the follower off the desired pose (the claim is about the
+        # continuous loop: a 0.1 ms step keeps the discretisation out of it)
+        R_IL = np.eye(3)
+        x_IL = np.zeros(3)
+        q = QuadState(x=np.array([0, 0, -d_star]) + rng.normal(size=3) * 0.5,
+                      R=exp_so3(rng.normal(size=3) * 0.1), v=rng.normal(size=3) * 0.2,
+                      w=rng.normal(size=3) * 0.1)
+        gim = GimbalState(rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1))
+
+        def lf(q, gim):
+            R_IC = q.R @ R_F_C(gim.pan, gim.tilt)
+            x_CL, R_LC = R_IC.T @ (x_IL - q.x), R_IC.T @ R_IL
+            Rb = R_LC
+            xh = (x_CL - Rb @ np.array([0, 0, d_star])) / d_star
+            return LFState(Rb, xh, q.v, q.w, gim.pan, gim.tilt)
+
+        V0 = lyapunov(lf(q, gim), g, d_star)
+        dt = 1e-4
+        for _ in range(200):
+            s = lf(q, gim)
+            Un, U, r, B = control_inputs(s, g)
+            Ft, _ = torque(s, g, Un, B, r)
+            q = step(q, Un[0], Ft, dt, p)
+            gim = gimbal_step(gim, Un[4], Un[5], dt, gp)
+        V1 = lyapunov(lf(q, gim), g, d_star)
+        assert V1 < V0, (V0, V1)
+
+
+@pytest.mark.slow
+def test_the_model_rung_converges_within_seconds():
+    sc = scenario.load("leader-follow")
+    log = run_model_flight(sc, duration=8.0, controller="seed")
+    late = log.t > 5.0
+    assert np.max(np.linalg.norm(log.xbar_h[late], axis=1)) < 0.1
+    assert np.max(np.linalg.norm(log.e_theta[late], axis=1)) < 0.02
+    assert np.all(log.in_view[log.t > 2.0])  # the leader stays in view
