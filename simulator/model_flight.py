@@ -70,17 +70,25 @@ class ModelLog:
     uv: np.ndarray  # (N,8,2) ideal image coordinates of the features (px)
     in_view: np.ndarray  # (N,) all eight features inside the image and in front
     scenario: str = ""
+    vision_ok: np.ndarray | None = None  # per frame, vision rung only
 
     def save(self, path):
         np.savez_compressed(path, **{k: v for k, v in self.__dict__.items()})
 
 
 def run_model_flight(sc, duration: float | None = None, controller: str = "hold") -> ModelLog:
-    """``controller``: "hold" (the vehicle's position hold over the leader's start) or
-    "seed" (the seed's (23)-(58) exactly, at the physics rate, on ideal features: R̄ and
-    x̄_h from the true poses, v and ω from the true state)."""
+    """``controller``: "hold" (the vehicle's position hold over the leader's start),
+    "seed" (ladder rung 1: the seed's (23)-(58) exactly, at the physics rate, on ideal
+    features: R̄ and x̄_h from the true poses, v and ω from the true state) or
+    "seed-vision" (rung 2: the same controller, R̄ and x̄_h from rendered JPEG frames at
+    the camera rate through the companion's vision, applied 20 ms after exposure and
+    propagated between frames from 250 Hz telemetry by the estimator, whose frame
+    correction gain is 0.12: measured stable for 0.08-0.15 and divergent from 0.2 up,
+    from the seed's start, where even ideal features leave the view for ~0.4 s)."""
     if controller == "seed":
         return _run_seed(sc, duration)
+    if controller == "seed-vision":
+        return _run_seed(sc, duration, vision=True)
     duration = sc.duration_s if duration is None else duration
     p = quad_params(sc)
     gp = gimbal_params(sc)
@@ -125,9 +133,11 @@ def run_model_flight(sc, duration: float | None = None, controller: str = "hold"
     return ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
 
 
-def _run_seed(sc, duration):
+def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
+              telemetry_hz: float = 250.0, estimator_gain: float = 0.12):
     from autopilot.control.leader_follower import (Gains, LFState, check_remark6,
                                                    control_inputs, torque)
+    from autopilot.estimator.relative_pose import RelativePoseEstimator, Telemetry
 
     duration = sc.duration_s if duration is None else duration
     p, gp = quad_params(sc), gimbal_params(sc)
@@ -143,13 +153,53 @@ def _run_seed(sc, duration):
     log_every = max(1, int(round(sc.vehicle.physics_rate_hz / sc.camera.rate_hz)))
     feats = leader.pattern.features_L()
     rows = []
+    if vision:
+        from autopilot.vision.pipeline import LeaderVision
+        from autopilot.vision.reference import leader_reference
+        from simulator.camera.reference import leader_reference_view
+        from simulator.camera.render import Scene
+        from simulator.camera.sensor import CameraSensor
+
+        scene = Scene.from_scenario(sc, with_leader=True)
+        cam = CameraSensor.from_scenario(sc, scene)
+        ref_img, Kr = leader_reference_view(sc, scene)
+        Lc = sc.leader
+        ref = leader_reference(ref_img, Kr.A, outer=Lc.pattern_outer_m, inner=Lc.pattern_inner_m)
+        vision_pipe = LeaderVision(ref, inner_ratio=Lc.pattern_inner_m / Lc.pattern_outer_m)
+        est = RelativePoseEstimator(ref.d_star, gain=estimator_gain)
+        frame_period, next_frame = 1.0 / sc.camera.rate_hz, 0.0
+        tel_every = max(1, int(round(1.0 / (telemetry_hz * dt))))
+        pending = []  # (t_available, result)
+    vis_ok, vision_reasons, est_log = [], [], []
     for k in range(n_steps + 1):
         t = k * dt
         L = leader.state(t)
         x_IC, R_I_C = camera_pose(q.x, q.R, gim.R_F_C)
         x_CL, R_LC = leader_in_camera(x_IC, R_I_C, L.x_IL_I, L.R_I_L)
         Rb, xh, eth = leader_follow_errors(x_CL, R_LC, x_CLs, R_Ls, d_star)
-        st = LFState(Rb, xh, q.v, q.w, gim.pan, gim.tilt)
+        if vision:
+            if k % tel_every == 0:
+                est.on_telemetry(Telemetry(t, q.v.copy(), q.w.copy(), gim.pan, gim.tilt,
+                                           gim.pan_rate, gim.tilt_rate))
+            if t + 1e-9 >= next_frame:
+                next_frame += frame_period
+                fr = cam.capture(t, q.x, q.R, gim, L)
+                pending.append((t + latency, vision_pipe.process(fr.jpeg, fr.meta)))
+            while pending and pending[0][0] <= t + 1e-9:
+                _, r = pending.pop(0)
+                vis_ok.append(r.ok)
+                vision_reasons.append(r.reason)
+                if r.ok:
+                    est.on_measurement(r.t_exposure_s, r.R_bar, r.xbar_h)
+            if est.valid:
+                Rb_c, xh_c = est.estimate(t)
+            else:  # no frame yet: nothing to servo on, hold the start (zero errors)
+                Rb_c, xh_c = np.eye(3), np.zeros(3)
+            st = LFState(Rb_c, xh_c, q.v, q.w, gim.pan, gim.tilt)
+            if k % log_every == 0:
+                est_log.append((log_rotation_error(Rb_c, Rb), float(np.linalg.norm(xh_c - xh))))
+        else:
+            st = LFState(Rb, xh, q.v, q.w, gim.pan, gim.tilt)
         Un, U, r, Bbar = control_inputs(st, g)  # (50)
         Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
         u1s, taus = saturate(Un[0], Ft, p)
@@ -164,7 +214,16 @@ def _run_seed(sc, duration):
         q = step(q, u1s, taus, dt, p)
         gim = gimbal_step(gim, float(Un[4]), float(Un[5]), dt, gp)
     cols = list(zip(*rows))
-    return ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
+    log = ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
+    log.vision_ok = np.array(vis_ok, dtype=bool)
+    log.vision_reasons = vision_reasons
+    log.estimate_error = np.array(est_log)  # (rotation error rad, ‖x̄_h error‖) per frame
+    return log
+
+
+def log_rotation_error(Ra, Rb) -> float:
+    from geometry.so3 import log_so3
+    return float(np.linalg.norm(log_so3(Ra @ Rb.T)))
 
 
 def _series(ax, t, Y, labels, title, ylabel=None):

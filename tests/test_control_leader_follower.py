@@ -127,3 +127,16 @@ def test_the_model_rung_converges_within_seconds():
     assert np.max(np.linalg.norm(log.xbar_h[late], axis=1)) < 0.1
     assert np.max(np.linalg.norm(log.e_theta[late], axis=1)) < 0.02
     assert np.all(log.in_view[log.t > 2.0])  # the leader stays in view
+
+
+@pytest.mark.slow
+def test_the_vision_rung_converges_through_rendered_frames():
+    """Rung 2: rendered JPEG frames at 30 Hz through the companion's vision, the
+    estimator between frames, from the seed's start (which even on ideal features sweeps
+    the pattern partly out of view for ~0.4 s)."""
+    sc = scenario.load("leader-follow")
+    log = run_model_flight(sc, duration=8.0, controller="seed-vision")
+    late = log.t > 5.0
+    assert log.vision_ok.mean() > 0.9
+    assert np.max(np.linalg.norm(log.xbar_h[late], axis=1)) < 0.12
+    assert np.sqrt(np.mean(np.sum(log.e_theta[late] ** 2, axis=1))) < 0.03

@@ -1,0 +1,88 @@
+"""The fidelity ladder for leader-following (DESIGN.md), measured from ground truth.
+
+    python bench/ladder_leader_follow.py [--duration 60] [--seeds 5] [--rungs model,vision]
+
+Rungs: ``model`` (one process, ideal features, (58) exactly at 1 kHz) and ``vision``
+(the same, R̄ and x̄_h from rendered JPEG frames at 30 Hz through the companion's vision,
+20 ms latency, the estimator between frames).  (The SITL rung needs the companion
+process.)  Each seed perturbs the start (±0.3 m, ±0.02 rad) and the sensor noise.
+Figures after 20 s: RMS and max of ‖x_CL − x_CL*‖ (m) and of the orientation error
+‖log(R_L^C R_{L*}^Cᵀ)‖ (rad); a run whose position error exceeds 5 m counts as diverged.
+Targets (issue 5): vision within 1.25× of the model rung's position error, orientation
+RMS ≤ 0.03 rad, no seed diverging.
+"""
+
+import argparse
+import dataclasses
+import multiprocessing as mp
+import time
+
+import _common  # noqa: F401
+import numpy as np
+
+import scenario
+from geometry.so3 import exp_so3
+from simulator.model_flight import run_model_flight
+
+
+def perturbed(sc, seed):
+    rng = np.random.default_rng(seed)
+    v = sc.vehicle
+    v = dataclasses.replace(v, initial_position_m=list(np.array(v.initial_position_m) +
+                                                       rng.uniform(-0.3, 0.3, 3)),
+                            initial_rpy_rad=list(np.array(v.initial_rpy_rad) +
+                                                 rng.uniform(-0.02, 0.02, 3)))
+    return dataclasses.replace(sc, seed=seed, vehicle=v)
+
+
+def one(args):
+    rung, seed, duration = args
+    sc = perturbed(scenario.load("leader-follow"), seed)
+    t0 = time.perf_counter()
+    log = run_model_flight(sc, duration, controller="seed" if rung == "model" else "seed-vision")
+    wall = time.perf_counter() - t0
+    d = sc.follow.desired_height_m
+    x_s = np.array([0.0, 0.0, d])
+    late = log.t >= 20.0
+    pos = np.array([np.linalg.norm(d * xh + (exp_so3(e) - np.eye(3)) @ x_s)
+                    for xh, e in zip(log.xbar_h[late], log.e_theta[late])])
+    ori = np.linalg.norm(log.e_theta[late], axis=1)
+    vis = float(log.vision_ok.mean()) if log.vision_ok is not None and len(log.vision_ok) else 1.0
+    return rung, seed, pos, ori, vis, wall
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--rungs", default="model,vision")
+    a = ap.parse_args()
+    print(f"command: python bench/ladder_leader_follow.py --duration {a.duration:g} "
+          f"--seeds {a.seeds} --rungs {a.rungs}")
+    jobs = [(r, s, a.duration) for r in a.rungs.split(",") for s in range(a.seeds)]
+    with mp.Pool(2) as pool:
+        res = pool.map(one, jobs)
+    summary = {}
+    for rung in a.rungs.split(","):
+        rows = [r for r in res if r[0] == rung]
+        print(f"\n{rung} rung ({a.duration:g} s simulated, figures after 20 s):")
+        for _, seed, pos, ori, vis, wall in rows:
+            div = pos.max() > 5.0
+            print(f"  seed {seed}: position RMS {np.sqrt(np.mean(pos ** 2)):.3f} m max "
+                  f"{pos.max():.3f} m | orientation RMS {np.sqrt(np.mean(ori ** 2)):.4f} rad "
+                  f"max {ori.max():.4f} | vision ok {100 * vis:.0f}% | "
+                  f"{'DIVERGED' if div else 'ok'} | wall {wall:.0f} s")
+        allpos = np.concatenate([r[2] for r in rows])
+        allori = np.concatenate([r[3] for r in rows])
+        summary[rung] = (np.sqrt(np.mean(allpos ** 2)), allpos.max(),
+                         np.sqrt(np.mean(allori ** 2)), sum(r[2].max() > 5 for r in rows))
+        print(f"  all seeds: position RMS {summary[rung][0]:.3f} m, max {summary[rung][1]:.3f}"
+              f" m; orientation RMS {summary[rung][2]:.4f} rad; diverged {summary[rung][3]}")
+    if "model" in summary and "vision" in summary:
+        print(f"\nvision / model position RMS = {summary['vision'][0] / summary['model'][0]:.2f}"
+              f" (target <= 1.25); vision orientation RMS {summary['vision'][2]:.4f} rad "
+              f"(target <= 0.03)")
+
+
+if __name__ == "__main__":
+    main()
