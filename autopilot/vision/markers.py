@@ -25,7 +25,7 @@ import numpy as np
 from .frames import check_exposure, decode_grey
 from .homography import choose_solution, decompose, estimate_collineation, euclidean_homography
 from .leader_pattern import refine_quad
-from .reference import load_intrinsics, planar_pose
+from .reference import planar_pose, read_reference_image
 from .result import Reason, VisionError, VisionResult
 
 __all__ = ["MarkerDetector", "MarkerReference", "GroundVision", "marker_reference"]
@@ -103,17 +103,8 @@ def marker_reference(img: np.ndarray, A, dictionary="DICT_4X4_250", marker_side_
 
 
 def load_marker_reference(image_path, intrinsics_path, **kw) -> MarkerReference:
-    import os
-
-    if not os.path.isfile(image_path):
-        raise VisionError(Reason.FILE, str(image_path))
-    A, _, size = load_intrinsics(intrinsics_path)
-    img = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise VisionError(Reason.NOT_IMAGE, f"{image_path}: not a readable PNG or JPEG")
-    if (img.shape[1], img.shape[0]) != tuple(size):
-        raise VisionError(Reason.SIZE, f"{image_path} is {img.shape[1]}×{img.shape[0]}, its "
-                          f"intrinsics say {size[0]}×{size[1]}")
+    """A survey reference image file with its intrinsics, validated."""
+    img, A, dist = read_reference_image(image_path, intrinsics_path)
     return marker_reference(img, A, source=str(image_path), **kw)
 
 

@@ -27,7 +27,7 @@ from .leader_pattern import detect_pattern
 from .result import Reason, VisionError
 
 __all__ = ["Reference", "load_intrinsics", "save_intrinsics", "leader_reference",
-           "load_leader_reference", "pattern_model", "planar_pose"]
+           "load_leader_reference", "read_reference_image", "pattern_model", "planar_pose"]
 
 
 def pattern_model(outer: float = 4.0, inner: float = 2.0) -> np.ndarray:
@@ -136,9 +136,9 @@ def leader_reference(img: np.ndarray, A: np.ndarray, dist=None, outer: float = 4
                      float(n @ t), R, t, source)
 
 
-def load_leader_reference(image_path, intrinsics_path, outer: float = 4.0,
-                          inner: float = 2.0) -> Reference:
-    """A reference image (PNG or JPEG) with its intrinsics file, validated."""
+def read_reference_image(image_path, intrinsics_path):
+    """(grey image, A, dist) of a reference image file (PNG or JPEG) and its intrinsics,
+    checked against each other.  Raises VisionError with the reason."""
     if not os.path.isfile(image_path):
         raise VisionError(Reason.FILE, str(image_path))
     A, dist, size = load_intrinsics(intrinsics_path)
@@ -148,4 +148,11 @@ def load_leader_reference(image_path, intrinsics_path, outer: float = 4.0,
     if (img.shape[1], img.shape[0]) != tuple(size):
         raise VisionError(Reason.SIZE, f"{image_path} is {img.shape[1]}×{img.shape[0]}, its "
                           f"intrinsics say {size[0]}×{size[1]}")
+    return img, A, dist
+
+
+def load_leader_reference(image_path, intrinsics_path, outer: float = 4.0,
+                          inner: float = 2.0) -> Reference:
+    """A reference image (PNG or JPEG) with its intrinsics file, validated."""
+    img, A, dist = read_reference_image(image_path, intrinsics_path)
     return leader_reference(img, A, dist, outer, inner, str(image_path))
