@@ -134,7 +134,8 @@ def run_model_flight(sc, duration: float | None = None, controller: str = "hold"
 
 
 def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
-              telemetry_hz: float = 250.0, estimator_gain: float = 0.12):
+              telemetry_hz: float = 250.0, estimator_gain: float = 0.12,
+              ideal_frames: bool = False):
     from autopilot.control.leader_follower import (Gains, LFState, check_remark6,
                                                    control_inputs, torque)
     from autopilot.estimator.relative_pose import RelativePoseEstimator, Telemetry
@@ -183,8 +184,13 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                                            gim.pan_rate, gim.tilt_rate))
             if t + 1e-9 >= next_frame:
                 next_frame += frame_period
-                fr = cam.capture(t, q.x, q.R, gim, L)
-                pending.append((t + latency, vision_pipe.process(fr.jpeg, fr.meta)))
+                if ideal_frames:  # diagnostic: the truth at the frame's exposure, no FOV
+                    from autopilot.vision.result import VisionResult
+                    res = VisionResult(True, R_bar=Rb.copy(), xbar_h=xh.copy(), t_exposure_s=t)
+                else:
+                    fr = cam.capture(t, q.x, q.R, gim, L)
+                    res = vision_pipe.process(fr.jpeg, fr.meta)
+                pending.append((t + latency, res))
             while pending and pending[0][0] <= t + 1e-9:
                 _, r = pending.pop(0)
                 vis_ok.append(r.ok)

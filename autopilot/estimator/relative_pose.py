@@ -66,13 +66,19 @@ def propagate(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float):
 
 
 class RelativePoseEstimator:
-    """The controller's R̄, x̄_h at any time from the last frame plus telemetry."""
+    """The controller's R̄, x̄_h at any time from the frames plus telemetry.
+
+    ``gain`` α in (0, 1] chooses how a frame corrects the estimate:
+    - α = 1: the frame replaces the estimate at its exposure time and the buffered
+      telemetry is replayed up to now (exact latency compensation);
+    - α < 1: the innovation against the estimate *at the exposure time* (kept in a short
+      history), scaled by α, is applied to the current estimate: a complementary filter
+      whose propagation carries the fast motion while frames correct its drift.
+    Why it matters: measured, 0.1 mrad of white noise on R̄ at 1 kHz makes even the
+    ideal model rung diverge (5 N·m saturation); see the issue-5 note.
+    """
 
     def __init__(self, d_star: float, history_s: float = 2.0, gain: float = 1.0):
-        """``gain`` α in (0, 1]: how much of a frame's innovation is taken (1: the frame
-        replaces the estimate).  Below 1 it is a complementary filter — the propagation
-        carries the fast motion, frames correct its drift — which keeps the jumps of
-        pixel noise and reacquisition out of the high-gain inner loop."""
         if not 0.0 < gain <= 1.0:
             raise ValueError("gain must be in (0, 1]")
         self.d_star = float(d_star)
@@ -84,7 +90,7 @@ class RelativePoseEstimator:
         self.xbar_h = None
         self.t = None  # time of the estimate
         self.t_meas = None  # exposure time of the last frame used
-        self.R_c = self.x_c = self.t_c = None  # the estimate right after the last correction
+        self._hist: list = []  # (t, R̄, x̄_h) after each propagation step
 
     @property
     def valid(self) -> bool:
@@ -104,6 +110,8 @@ class RelativePoseEstimator:
         cut = bisect.bisect_left(self._t, tel.t - self.history_s)
         if cut > 0:
             del self.tel[:cut], self._t[:cut]
+        while self._hist and self._hist[0][0] < tel.t - self.history_s:
+            self._hist.pop(0)
 
     def _advance(self, t_to: float):
         """Propagate from self.t to t_to over the buffered samples (zero-order hold)."""
@@ -116,27 +124,34 @@ class RelativePoseEstimator:
                 self.R_bar, self.xbar_h = propagate(self.R_bar, self.xbar_h, self.tel[i],
                                                     seg_end - t, self.d_star)
                 t = seg_end
+                self._hist.append((t, self.R_bar, self.xbar_h))
             i += 1
         self.t = t_to
 
+    def _at(self, t):
+        """The estimate at a past time t, from the history (nearest step at or before)."""
+        k = bisect.bisect_right([h[0] for h in self._hist], t) - 1
+        if k < 0:
+            return None
+        return self._hist[k][1], self._hist[k][2]
+
     def on_measurement(self, t_exposure: float, R_bar, xbar_h):
-        """A frame exposed at ``t_exposure``: correct the estimate *at that time*, then
-        replay the buffered telemetry up to now."""
+        """A frame exposed at ``t_exposure`` corrects the estimate (see the class doc)."""
         now = self._t[-1] if self._t else t_exposure
         R_m, x_m = np.array(R_bar, float), np.array(xbar_h, float)
-        if self.valid and self.gain < 1.0 and self.t_c is not None and self.t_c <= t_exposure:
-            # the prediction at the exposure time, from the last correction
-            self.R_bar, self.xbar_h, self.t = self.R_c, self.x_c, self.t_c
-            self._advance(t_exposure)
-            a = self.gain
-            R_m = exp_so3(a * log_so3(R_m @ self.R_bar.T)) @ self.R_bar
-            x_m = self.xbar_h + a * (x_m - self.xbar_h)
-        self.R_bar, self.xbar_h = R_m, x_m
-        self.t = t_exposure
         self.t_meas = t_exposure
-        self.R_c, self.x_c, self.t_c = R_m, x_m, t_exposure  # the last corrected state
-        if now > t_exposure:
-            self._advance(now)
+        past = self._at(t_exposure) if self.valid else None
+        if past is None or self.gain == 1.0:
+            self.R_bar, self.xbar_h, self.t = R_m, x_m, t_exposure
+            self._hist = [h for h in self._hist if h[0] < t_exposure]
+            if now > t_exposure:
+                self._advance(now)
+            return
+        Rp, xp = past
+        dr = self.gain * log_so3(R_m @ Rp.T)
+        dx = self.gain * (x_m - xp)
+        self.R_bar = exp_so3(dr) @ self.R_bar
+        self.xbar_h = self.xbar_h + dx
 
     def estimate(self, t: float):
         """(R̄, x̄_h) at time t ≥ the estimate's time, the last telemetry sample held

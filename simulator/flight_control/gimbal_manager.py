@@ -1,101 +1,19 @@
-"""Gimbal protocol v2 for the seed's pan-tilt unit (component MAV_COMP_ID_GIMBAL = 154).
-
-How the seed's pan and tilt map onto MAVLink's gimbal frame (a fixed mapping, stated
-once here and in docs/MAVLINK.md):
-
-- Angular velocity.  MAVLink's gimbal angular velocity (x, y, z) = (roll, pitch, yaw
-  rate), in the vehicle's FRD frame, is read as ω_FC^F, the camera's angular velocity
-  relative to the body, eq. (9): ω_FC^F = J_c θ̇_c = [θ̇_p, cos θ_p θ̇_t, sin θ_p θ̇_t].
-  So pan is the gimbal's roll axis and tilt its pitch axis at θ_p = 0; a companion
-  commanding θ̇_c sends J_c θ̇_c, and the unit applies the least-squares inverse
-  θ̇_p = ω_x, θ̇_t = cos θ_p ω_y + sin θ_p ω_z (exact for any ω in the range of J_c).
-  Positive pan rolls the camera right, positive tilt pitches it up (towards forward).
-- Attitude.  MAVLink's gimbal frame G has x along the optical axis (neutral = forward).
-  The seed's camera C (OpenCV axes) has z along the optical axis, so
-  R_F_G = R_F_C R_C_G with R_C_G = [[0,1,0],[0,0,1],[1,0,0]]: at θ_p = θ_t = 0 the
-  gimbal reports pitch −90° (pointing down); image-right is body forward, so the
-  reported quaternion also carries a 90° turn about the optical axis.
-- Pitch/yaw angle commands (GIMBAL_MANAGER_SET_PITCHYAW, MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
-  GIMBAL_MANAGER_SET_ATTITUDE with a quaternion) ask for an optical-axis direction
-  d = [cos α cos β, cos α sin β, −sin α] (α pitch up, β yaw right, vehicle frame); a
-  two-axis unit reaches it with θ_t = asin(d_x), θ_p = atan2(−d_y, d_z).  The roll about
-  the optical axis is what the two axes leave, not commanded.
-"""
+"""Gimbal protocol v2 for the seed's pan-tilt unit (component MAV_COMP_ID_GIMBAL = 154):
+what the gimbal manager was last asked for.  The pan/tilt ↔ MAVLink gimbal-frame
+mapping is stated once, in :mod:`geometry.mavlink_gimbal` (and docs/MAVLINK.md)."""
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
-
-from geometry.pantilt import J_c, R_F_C
+from geometry.mavlink_gimbal import (R_C_G, R_from_quat, gimbal_quaternion,  # noqa: F401
+                                     mavlink_rates_from_pan_tilt, pan_tilt_from_pitch_yaw,
+                                     pan_tilt_rates_from_mavlink, pitch_yaw_from_pan_tilt,
+                                     quat_from_R)
 
 __all__ = ["R_C_G", "pan_tilt_rates_from_mavlink", "mavlink_rates_from_pan_tilt",
            "pan_tilt_from_pitch_yaw", "pitch_yaw_from_pan_tilt", "quat_from_R", "R_from_quat",
            "gimbal_quaternion", "GimbalCommand"]
-
-R_C_G = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
-
-
-def pan_tilt_rates_from_mavlink(pan: float, wx: float, wy: float, wz: float):
-    """(θ̇_p, θ̇_t) from MAVLink's gimbal angular velocity (vehicle frame)."""
-    return wx, math.cos(pan) * wy + math.sin(pan) * wz
-
-
-def mavlink_rates_from_pan_tilt(pan: float, pan_rate: float, tilt_rate: float):
-    """MAVLink gimbal angular velocity (x, y, z) for commanded (θ̇_p, θ̇_t): J_c θ̇_c."""
-    w = J_c(pan) @ np.array([pan_rate, tilt_rate])
-    return float(w[0]), float(w[1]), float(w[2])
-
-
-def pan_tilt_from_pitch_yaw(pitch: float, yaw: float):
-    d = np.array([math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw),
-                  -math.sin(pitch)])
-    tilt = math.asin(max(-1.0, min(1.0, d[0])))
-    pan = math.atan2(-d[1], d[2])
-    return pan, tilt
-
-
-def pitch_yaw_from_pan_tilt(pan: float, tilt: float):
-    d = R_F_C(pan, tilt)[:, 2]  # optical axis in F
-    pitch = math.asin(max(-1.0, min(1.0, -d[2])))
-    yaw = math.atan2(d[1], d[0]) if math.hypot(d[0], d[1]) > 1e-9 else 0.0
-    return pitch, yaw
-
-
-def quat_from_R(R: np.ndarray):
-    """(w, x, y, z) of a rotation matrix, w ≥ 0."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def R_from_quat(q) -> np.ndarray:
-    w, x, y, z = (float(v) for v in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def gimbal_quaternion(pan: float, tilt: float):
-    """Quaternion of R_F_G (gimbal frame → vehicle FRD) for GIMBAL_DEVICE_ATTITUDE_STATUS."""
-    return quat_from_R(R_F_C(pan, tilt) @ R_C_G)
 
 
 class GimbalCommand:
