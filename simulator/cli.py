@@ -3,6 +3,8 @@
     sitl model SCENARIO [--duration S] [--out DIR]   single-process model flight + plot
     sitl vehicle [options]                           one simulated vehicle (MAVLink over
                                                      zenoh and UDP); ``sitl vehicle --help``
+    sitl companion --reference IMG --intrinsics YAML the onboard companion
+
 """
 
 from __future__ import annotations
@@ -68,12 +70,18 @@ def main(argv=None) -> int:
     if argv and argv[0] == "vehicle":
         from simulator.vehicle_process import main as vehicle_main
         return vehicle_main(argv[1:])
+    if argv and argv[0] == "companion":
+        from autopilot.companion import main as companion_main
+        return companion_main(argv[1:])
     ap = argparse.ArgumentParser(prog="sitl", description="vtrack software-in-the-loop tools")
     sub = ap.add_subparsers(dest="cmd", required=True)
     sub.add_parser("vehicle", add_help=False,
                    help="run one simulated vehicle: physics, pan-tilt camera and a "
                         "PX4-compatible flight controller on zenoh and UDP MAVLink "
                         "(sitl vehicle --help)")
+    sub.add_parser("companion", add_help=False,
+                   help="run the onboard companion: vision, estimator and the seed's "
+                        "controller, commanding a vehicle over zenoh (sitl companion --help)")
     m = sub.add_parser("model", help="fly a scenario in one process with ideal features and "
                        "write report.png, model.npz and summary.json")
     m.add_argument("scenario", help="a name from scenarios/ (e.g. leader-follow) or a TOML path")

@@ -7,7 +7,8 @@ It wires the simulation to
   (QGroundControl, MAVProxy) and 127.0.0.1:14540 (MAVSDK), both shifted by sysid − 1, each
   link answering whoever last sent to it;
 - a clock: ``realtime`` (``--speed`` × wall time), ``lockstep`` (after each
-  ``--lockstep-period`` of sim time the vehicle publishes a tick on ``clock`` and waits
+  ``--lockstep-period`` of sim time the vehicle publishes a tick on ``clock`` — with the
+  number of frames published so far, so clients can wait for them — and waits
   until ``--lockstep-clients`` clients have acknowledged it on ``clock/ack``: a client
   sends its MAVLink for the period first, then the ack, so the run is reproducible), or
   ``free`` (as fast as possible).
@@ -174,7 +175,8 @@ def main(argv=None) -> int:
                                             congestion_control=zenoh.CongestionControl.BLOCK)
         pub_truth = session.declare_publisher(k("truth"))
         pub_clock = session.declare_publisher(k("clock"), express=True,
-                                              priority=zenoh.Priority.INTERACTIVE_HIGH)
+                                              priority=zenoh.Priority.INTERACTIVE_HIGH,
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
         sub_in = session.declare_subscriber(k("mavlink/in"), zenoh.handlers.FifoChannel(100000))
         sub_ack = session.declare_subscriber(k("clock/ack"), zenoh.handlers.FifoChannel(10000))
         return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ack,
@@ -220,7 +222,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
             step_id = sim.k // steps_per_tick
-            tick = json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9))})
+            tick = json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9)),
+                               "frames": stats["frames"]})
             pub_clock.put(tick)
             if not _await_acks(sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout,
                                stop, drain_inputs, lambda: pub_clock.put(tick)):

@@ -58,6 +58,7 @@ class VehicleSim:
         self.codecs = {COMP_AUTOPILOT: Codec(sysid, COMP_AUTOPILOT),
                        COMP_GIMBAL: Codec(sysid, COMP_GIMBAL)}
         self.parser = Parser()
+        self.forward: list[bytes] = []  # other components' STATUSTEXT, routed to the links
         self.camera = CameraSensor.from_scenario(sc) if camera else None
         self.frame_period = 1.0 / (camera_rate or sc.camera.rate_hz)
         self.next_frame_t = 0.0  # frames at their own rate, on the first step at or after
@@ -72,6 +73,9 @@ class VehicleSim:
         """Raw MAVLink bytes from any link; returns how many messages were accepted."""
         msgs = self.parser.feed(data)
         for m in msgs:
+            if m.get_type() == "STATUSTEXT" and m.get_srcComponent() != COMP_AUTOPILOT:
+                self.forward.append(bytes(m.get_msgbuf()))  # routed on, as PX4 does
+                continue
             try:
                 self.fc.handle(m, self.t, self.q, self.g, self.on_ground)
             except Exception as e:  # a malformed field must never stop the vehicle
@@ -84,8 +88,9 @@ class VehicleSim:
 
     def replies(self) -> list[bytes]:
         """Packets answering what was received since the last step (acks, values...)."""
-        out = self._pack(self.fc.outbox)
+        out = self._pack(self.fc.outbox) + self.forward
         self.fc.outbox.clear()
+        self.forward = []
         return out
 
     def step(self):

@@ -8,45 +8,16 @@ The metadata serialises to JSON so any transport can carry it next to the bytes.
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from geometry.camera import Intrinsics, camera_pose
+from transport.frame_meta import FrameMeta
 from .render import NoiseBank, Scene, render
 
 __all__ = ["FrameMeta", "Frame", "CameraSensor", "encode_jpeg", "intrinsics_from_scenario"]
-
-
-@dataclass(frozen=True)
-class FrameMeta:
-    seq: int  # 0, 1, 2, ... per camera
-    t_exposure_s: float  # sim time at which the image was exposed
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    pan_rad: float  # θ_p at exposure
-    tilt_rad: float  # θ_t at exposure
-    encoding: str = "jpeg"
-    channels: int = 1  # 1 = mono8, 3 = bgr8
-    jpeg_quality: int = 90
-
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return Intrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
-
-    def to_json(self) -> bytes:
-        return json.dumps(asdict(self), separators=(",", ":")).encode()
-
-    @classmethod
-    def from_json(cls, data: bytes | str) -> "FrameMeta":
-        d = json.loads(data)
-        return cls(**d)
 
 
 @dataclass(frozen=True)
