@@ -71,9 +71,12 @@ class ModelLog:
     in_view: np.ndarray  # (N,) all eight features inside the image and in front
     scenario: str = ""
     vision_ok: np.ndarray | None = None  # per frame, vision rung only
+    vision_reasons: list | None = None  # per frame: None if measured, else the reason
+    estimate_error: np.ndarray | None = None  # per logged step: (rotation rad, ‖x̄_h‖)
 
     def save(self, path):
-        np.savez_compressed(path, **{k: v for k, v in self.__dict__.items()})
+        np.savez_compressed(path, **{k: np.asarray(v) for k, v in self.__dict__.items()
+                                     if v is not None and k != "vision_reasons"})
 
 
 def run_model_flight(sc, duration: float | None = None, controller: str = "hold") -> ModelLog:
@@ -220,11 +223,9 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
         q = step(q, u1s, taus, dt, p)
         gim = gimbal_step(gim, float(Un[4]), float(Un[5]), dt, gp)
     cols = list(zip(*rows))
-    log = ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
-    log.vision_ok = np.array(vis_ok, dtype=bool)
-    log.vision_reasons = vision_reasons
-    log.estimate_error = np.array(est_log)  # (rotation error rad, ‖x̄_h error‖) per frame
-    return log
+    return ModelLog(*(np.array(c) for c in cols), scenario=sc.name,
+                    vision_ok=np.array(vis_ok, dtype=bool), vision_reasons=vision_reasons,
+                    estimate_error=np.array(est_log))
 
 
 def log_rotation_error(Ra, Rb) -> float:
@@ -268,7 +269,7 @@ def plot_model_flight(log: ModelLog, path, title: str | None = None):
     _series(fig.add_subplot(2, 3, 4), log.t, np.column_stack((log.u1, log.tau)),
             ["u1 (N)", "u2 (N·m)", "u3 (N·m)", "u4 (N·m)"], "Control effort (cf. Fig. 5)")
     _series(fig.add_subplot(2, 3, 5), log.t, log.gimbal_rate, ["θ̇_p", "θ̇_t"],
-            "Pan-tilt rates (cf. Fig. 6)", "rad/s")
+            "Pan-tilt rate commands θ̇_c (cf. Fig. 6)", "rad/s")
     ax = fig.add_subplot(2, 3, 6)
     vis = log.in_view
     for i in range(8):
