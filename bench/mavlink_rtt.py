@@ -9,7 +9,6 @@ adds (it reads its input once per physics step).
 """
 
 import argparse
-import os
 import subprocess
 import sys
 import time

@@ -15,7 +15,7 @@ Then the desired pose itself (10 m above, level, aligned; target: median <= 5 mr
 import argparse
 import math
 
-import _common
+import _common  # noqa: F401  (sets sys.path)
 import numpy as np
 
 import scenario

@@ -23,7 +23,7 @@ from simulator.camera.reference import leader_reference_view
 from simulator.camera.render import Scene
 from simulator.camera.sensor import CameraSensor
 from simulator.vehicle.gimbal import GimbalState
-from simulator.world.leader import LeaderPattern, LeaderState
+from simulator.world.leader import LeaderState
 
 
 def frames(n, sc, scene):
@@ -69,7 +69,7 @@ def main():
             ts.append(r.timing_ms["total"] * 1e-3)
         res[name] = ts
         share = paths.count("track" if track else "detect") / max(1, len(paths))
-        med = _common.report(f"{name} (decode..decomposition)", ts)
+        _common.report(f"{name} (decode..decomposition)", ts)
         print(f"{'':<44} {100 * share:.0f}% of frames on this path, {lost} lost")
     dm = _common.report("JPEG decode alone (baseline)", dec)
     for name, ts in res.items():

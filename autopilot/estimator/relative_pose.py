@@ -51,7 +51,6 @@ def propagate(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float):
     w_IC_C = R_FC @ (tel.w + w_FC_F)
     R_new = exp_so3(w_CL_C * dt) @ R_bar  # (27)
     # (34) is linear in x̄_h: exact for the held inputs with the rotation's exponential
-    A = -skew(w_IC_C)
     b = -R_FC @ tel.v / d_star
     E = exp_so3(-w_IC_C * dt)  # = exp(A dt)
     # x(dt) = E x0 + ∫ exp(A s) ds b; the integral by the closed form of the left Jacobian

@@ -7,7 +7,7 @@ MAVSDK >= 4 (PyPI `mavsdk`, the native binding) listens on udpin://0.0.0.0:14540
 the vehicle sends by default, discovers the autopilot and the gimbal, sets the take-off
 altitude (parameter protocol), arms, takes off, holds, lands and sees the auto-disarm.
 """
-import asyncio, sys
+import asyncio
 from mavsdk.asyncio import Mavsdk, Configuration, ComponentType
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
