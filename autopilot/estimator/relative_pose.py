@@ -73,8 +73,9 @@ class RelativePoseEstimator:
     - α < 1: the innovation against the estimate *at the exposure time* (kept in a short
       history), scaled by α, is applied to the current estimate: a complementary filter
       whose propagation carries the fast motion while frames correct its drift.
-    Why it matters: measured, 0.1 mrad of white noise on R̄ at 1 kHz makes even the
-    ideal model rung diverge (5 N·m saturation); see the issue-5 note.
+    Why it matters: each frame's correction is a step in R̄, which the seed's torque law
+    (58) (k_η = 100, 5 N·m limits) turns into a torque kick; measured, from the seed's
+    start the vision rung holds for α = 0.08-0.15 and diverges for α ≥ 0.2.
     """
 
     def __init__(self, d_star: float, history_s: float = 2.0, gain: float = 1.0):
