@@ -105,8 +105,6 @@ class Companion:
         self.counts = {"frames": 0, "vision_ok": 0, "setpoints": 0, "ticks": 0}
         self.last_result = None
         self.outbox: list = []
-        self.cmd_rates = (0.0, 0.0)  # last commanded (θ̇_p, θ̇_t), rate-limited
-        self.gimbal_rate_limit = sc.gimbal.rate_limit_rad_s
 
     # ---------------------------------------------------------------- inputs
     def on_mavlink(self, msg):
@@ -126,10 +124,7 @@ class Companion:
         from autopilot.estimator.relative_pose import Telemetry
 
         t, v, w = self.odo
-        p, tl, _, _ = self.gim
-        # the gimbal's rates over the interval ahead are the ones we commanded (rate-
-        # limited): the reported ones are a sample stale while the commands slew
-        pr, tr = self.cmd_rates
+        p, tl, pr, tr = self.gim
         self.est.on_telemetry(Telemetry(t, v, w, p, tl, pr, tr))
 
     def on_vision(self, r):
@@ -188,9 +183,6 @@ class Companion:
                 self.events.append((t, "holding"))
             self.mode = "holding" if self.last_ok is not None else "waiting"
         self.streaming = True
-        lim = self.gimbal_rate_limit
-        pr, tr = max(-lim, min(lim, pr)), max(-lim, min(lim, tr))
-        self.cmd_rates = (pr, tr)
         out.append(self.codec.pack(attitude_target_msg(self.sysid, t * 1000, rates, thrust)))
         out.append(self.codec.pack(gimbal_rate_msg(self.sysid, pan, pr, tr)))
         self.counts["setpoints"] += 1

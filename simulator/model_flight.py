@@ -182,6 +182,9 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
         x_CL, R_LC = leader_in_camera(x_IC, R_I_C, L.x_IL_I, L.R_I_L)
         Rb, xh, eth = leader_follow_errors(x_CL, R_LC, x_CLs, R_Ls, d_star)
         if vision:
+            if k % tel_every == 0:
+                est.on_telemetry(Telemetry(t, q.v.copy(), q.w.copy(), gim.pan, gim.tilt,
+                                           gim.pan_rate, gim.tilt_rate))
             if t + 1e-9 >= next_frame:
                 next_frame += frame_period
                 if ideal_frames:  # diagnostic: the truth at the frame's exposure, no FOV
@@ -209,14 +212,6 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
         Un, U, r, Bbar = control_inputs(st, g)  # (50)
         Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
         u1s, taus = saturate(Un[0], Ft, p)
-        if vision and k % tel_every == 0:
-            # telemetry sample for the interval ahead: v, ω and the gimbal angles as
-            # measured, the gimbal *rates as commanded* (rate-limited) — the reported
-            # rate is the last step's, a full step stale while the commands slew
-            lim = gp.rate_limit
-            est.on_telemetry(Telemetry(t, q.v.copy(), q.w.copy(), gim.pan, gim.tilt,
-                                       max(-lim, min(lim, float(Un[4]))),
-                                       max(-lim, min(lim, float(Un[5])))))
         if k % log_every == 0:
             uv, z = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
             vis = bool(np.all(z > 0) and np.all((uv >= -0.5) & (uv <= [K.width - 0.5,
