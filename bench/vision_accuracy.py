@@ -22,11 +22,10 @@ import scenario
 from autopilot.vision.homography import choose_solution, decompose, estimate_collineation, \
     euclidean_homography
 from autopilot.vision.pipeline import LeaderVision
-from autopilot.vision.reference import leader_reference
 from geometry.camera import project
 from geometry.relative import leader_follow_errors, leader_in_camera
 from geometry.so3 import log_so3, rot_x, rot_y, rot_z
-from simulator.camera.reference import leader_reference_view
+from simulator.camera.reference import scenario_leader_reference
 from simulator.camera.render import Scene
 from simulator.camera.sensor import CameraSensor, intrinsics_from_scenario
 from simulator.vehicle.gimbal import GimbalState
@@ -81,9 +80,8 @@ def main():
     sc = scenario.load("leader-follow")
     scene = Scene.from_scenario(sc)
     d_star = sc.follow.desired_height_m
-    img, Kr = leader_reference_view(sc, scene)
+    ref = scenario_leader_reference(sc, scene)
     Lc = sc.leader
-    ref = leader_reference(img, Kr.A, outer=Lc.pattern_outer_m, inner=Lc.pattern_inner_m)
     K = intrinsics_from_scenario(sc.camera)
     cam = CameraSensor.from_scenario(sc, scene)
     rng = np.random.default_rng(0)

@@ -17,9 +17,8 @@ import numpy as np
 
 import scenario
 from autopilot.vision.pipeline import LeaderVision
-from autopilot.vision.reference import leader_reference
 from geometry.so3 import rot_x, rot_y, rot_z
-from simulator.camera.reference import leader_reference_view
+from simulator.camera.reference import scenario_leader_reference
 from simulator.camera.render import Scene
 from simulator.camera.sensor import CameraSensor
 from simulator.vehicle.gimbal import GimbalState
@@ -50,8 +49,7 @@ def main():
     sc = scenario.load("leader-follow")
     L = sc.leader
     scene = Scene.from_scenario(sc)
-    img, K = leader_reference_view(sc, scene)
-    ref = leader_reference(img, K.A, outer=L.pattern_outer_m, inner=L.pattern_inner_m)
+    ref = scenario_leader_reference(sc, scene)
     fs = frames(a.frames, sc, scene)
     it = iter(fs * 3)
     dec = _common.timed(lambda: cv2.imdecode(np.frombuffer(next(it).jpeg, np.uint8),

@@ -159,16 +159,14 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
     rows = []
     if vision:
         from autopilot.vision.pipeline import LeaderVision
-        from autopilot.vision.reference import leader_reference
-        from simulator.camera.reference import leader_reference_view
+        from simulator.camera.reference import scenario_leader_reference
         from simulator.camera.render import Scene
         from simulator.camera.sensor import CameraSensor
 
         scene = Scene.from_scenario(sc, with_leader=True)
         cam = CameraSensor.from_scenario(sc, scene)
-        ref_img, Kr = leader_reference_view(sc, scene)
+        ref = scenario_leader_reference(sc, scene)
         Lc = sc.leader
-        ref = leader_reference(ref_img, Kr.A, outer=Lc.pattern_outer_m, inner=Lc.pattern_inner_m)
         vision_pipe = LeaderVision(ref, inner_ratio=Lc.pattern_inner_m / Lc.pattern_outer_m)
         est = RelativePoseEstimator(ref.d_star, gain=estimator_gain)
         frame_period, next_frame = 1.0 / sc.camera.rate_hz, 0.0

@@ -15,7 +15,7 @@ from simulator.world.leader import Leader
 from .render import Scene, render
 from .sensor import intrinsics_from_scenario
 
-__all__ = ["leader_reference_view", "survey_reference_view"]
+__all__ = ["leader_reference_view", "survey_reference_view", "scenario_leader_reference"]
 
 
 def leader_reference_view(sc, scene: Scene | None = None):
@@ -43,3 +43,13 @@ def survey_reference_view(sc, scene: Scene | None = None):
     x, R = np.array(r.position_m, dtype=float), rot_z(r.yaw_rad)
     img = render(scene, K, x, R)
     return (img[..., 0] if img.shape[2] == 1 else img.mean(axis=2).astype(np.uint8)), K, x, R
+
+
+def scenario_leader_reference(sc, scene: Scene | None = None):
+    """The companion's validated Reference (p*, n*, d*) of the desired view, with the
+    scenario's pattern shape — what the vision rung and the benchmarks servo on."""
+    from autopilot.vision.reference import leader_reference
+
+    img, K = leader_reference_view(sc, scene)
+    L = sc.leader
+    return leader_reference(img, K.A, outer=L.pattern_outer_m, inner=L.pattern_inner_m)
