@@ -57,6 +57,8 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
                     help="answer the vehicle's lockstep ticks (run it with --clock lockstep)")
     ap.add_argument("--control-rate", type=float, default=100.0,
                     help="control periods per second in real time (lockstep: one per tick)")
+    ap.add_argument("--telemetry-rate", type=float, default=250.0,
+                    help="ODOMETRY and gimbal status rate asked of the vehicle (Hz)")
     ap.add_argument("--vision-latency", type=float, default=0.02,
                     help="lockstep only: sim seconds from exposure to using a frame")
     ap.add_argument("--estimator-gain", type=float, default=0.12,
@@ -93,6 +95,8 @@ class Companion:
         self.thrust_max = sc.vehicle.thrust_max_n
         self.hover = sc.vehicle.mass_kg * sc.vehicle.gravity_m_s2 / self.thrust_max
         self.odo = None  # (t, v, w)
+        self._tel_pending = False
+        self.intervals_requested = False
         self.gim = (0.0, 0.0, 0.0, 0.0)  # pan, tilt, pan rate, tilt rate
         self.hb = None
         self.t = 0.0
@@ -110,17 +114,24 @@ class Companion:
     def on_mavlink(self, msg):
         t = msg.get_type()
         if t == "ODOMETRY":
+            self._flush_telemetry()
             self.t = msg.time_usec * 1e-6
             self.odo = (self.t, np.array([msg.vx, msg.vy, msg.vz]),
                         np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
-            self._telemetry()
+            self._tel_pending = True  # handed over once the same step's gimbal status is in
         elif t == "GIMBAL_DEVICE_ATTITUDE_STATUS":
             from autopilot.commands import pan_tilt_from_status
             self.gim = pan_tilt_from_status(msg)
         elif t == "HEARTBEAT" and msg.get_srcComponent() == 1:
             self.hb = msg
 
-    def _telemetry(self):
+    def _flush_telemetry(self):
+        """Hand the last ODOMETRY sample, with the newest gimbal state, to the estimator.
+        The vehicle sends a step's gimbal status after its ODOMETRY, so a sample waits
+        for the next ODOMETRY or control period instead of taking a stale gimbal rate."""
+        if not self._tel_pending:
+            return
+        self._tel_pending = False
         from autopilot.estimator.relative_pose import Telemetry
 
         t, v, w = self.odo
@@ -157,6 +168,16 @@ class Companion:
         out, self.outbox = self.outbox, []
         if self.odo is None:
             return out
+        self._flush_telemetry()
+        if not self.intervals_requested:
+            # The estimator integrates v, ω and the gimbal's rates between frames: ask for
+            # them at the telemetry rate (PX4 streams ODOMETRY at 30 Hz by default).
+            self.intervals_requested = True
+            for mid in (mavlink.MAVLINK_MSG_ID_ODOMETRY,
+                        mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS):
+                out.append(self.codec.pack(mavlink.MAVLink_command_long_message(
+                    self.sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
+                    1e6 / self.args.telemetry_rate, 0, 0, 0, 0, 0)))
         t = self.t
         lost_for = float("inf") if self.last_ok is None else t - self.last_ok
         if lost_for > self.args.loss_stop and self.last_ok is not None:
@@ -167,7 +188,12 @@ class Companion:
                 self.events.append((t, "stopped streaming"))
             return out
         pan, tilt, _, _ = self.gim
-        if self.est.valid and lost_for <= self.args.loss_hold:
+        in_offboard = self.hb is not None and PX4.decode(self.hb.custom_mode)[0] == \
+            PX4.MAIN_OFFBOARD
+        # The law runs only once the vehicle flies our setpoints: before OFFBOARD the
+        # stream is the hold setpoint, so the gimbal does not turn under a body that is
+        # still in position hold (which would sweep the leader out of view).
+        if self.est.valid and lost_for <= self.args.loss_hold and in_offboard:
             Rb, xh = self.est.estimate(t)
             Un, *_ = control_inputs(LFState(Rb, xh, self.odo[1], self.odo[2], pan, tilt), self.g)
             rates, thrust = rates_and_thrust(Un, self.thrust_max)
@@ -181,15 +207,15 @@ class Companion:
             if self.mode == "following":
                 out.append(self._statustext("Vision lost: holding"))
                 self.events.append((t, "holding"))
-            self.mode = "holding" if self.last_ok is not None else "waiting"
+            self.mode = ("engaging" if self.last_ok is not None and lost_for <=
+                         self.args.loss_hold else "holding" if self.last_ok is not None
+                         else "waiting")
         self.streaming = True
         out.append(self.codec.pack(attitude_target_msg(self.sysid, t * 1000, rates, thrust)))
         out.append(self.codec.pack(gimbal_rate_msg(self.sysid, pan, pr, tr)))
         self.counts["setpoints"] += 1
         if self.stream_since is None:
             self.stream_since = t
-        in_offboard = self.hb is not None and PX4.decode(self.hb.custom_mode)[0] == \
-            PX4.MAIN_OFFBOARD
         if not in_offboard and t - self.stream_since >= self.args.offboard_after and \
                 t - self.last_offboard_request > 1.0:
             self.last_offboard_request = t

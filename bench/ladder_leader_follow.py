@@ -25,7 +25,10 @@ from geometry.so3 import exp_so3
 from simulator.model_flight import run_model_flight
 
 
-def perturbed(sc, seed):
+def perturbed(sc, seed, body_rate_limit=None):
+    if body_rate_limit is not None:
+        sc = dataclasses.replace(sc, controller=dataclasses.replace(
+            sc.controller, body_rate_limit_rad_s=body_rate_limit))
     rng = np.random.default_rng(seed)
     v = sc.vehicle
     v = dataclasses.replace(v, initial_position_m=list(np.array(v.initial_position_m) +
@@ -36,8 +39,8 @@ def perturbed(sc, seed):
 
 
 def one(args):
-    rung, seed, duration = args
-    sc = perturbed(scenario.load("leader-follow"), seed)
+    rung, seed, duration, limit = args
+    sc = perturbed(scenario.load("leader-follow"), seed, limit)
     t0 = time.perf_counter()
     log = run_model_flight(sc, duration, controller="seed" if rung == "model" else "seed-vision")
     wall = time.perf_counter() - t0
@@ -56,10 +59,15 @@ def main():
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--rungs", default="model,vision")
+    ap.add_argument("--body-rate-limit", type=float, default=None,
+                    help="override controller.body_rate_limit_rad_s (0: the seed's law as "
+                         "printed, no clipping of ω_n)")
     a = ap.parse_args()
+    lim = "" if a.body_rate_limit is None else f" --body-rate-limit {a.body_rate_limit:g}"
     print(f"command: python bench/ladder_leader_follow.py --duration {a.duration:g} "
-          f"--seeds {a.seeds} --rungs {a.rungs}")
-    jobs = [(r, s, a.duration) for r in a.rungs.split(",") for s in range(a.seeds)]
+          f"--seeds {a.seeds} --rungs {a.rungs}{lim}")
+    jobs = [(r, s, a.duration, a.body_rate_limit) for r in a.rungs.split(",")
+            for s in range(a.seeds)]
     with mp.Pool(2) as pool:
         res = pool.map(one, jobs)
     summary = {}

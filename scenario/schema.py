@@ -112,6 +112,7 @@ class LeaderPath:
     heading_rad: float = _f(0.0)  # line
     period_s: float = _f(120.0, gt=0.0)  # figure-eight
     waypoints: list[list[float]] = _f([], item_length=3)  # [[t_s, x_m, y_m], ...]
+    start_delay_s: float = _f(0.0, ge=0.0)  # stands still at its start pose until then
 
 
 @dataclass(frozen=True)
@@ -139,6 +140,9 @@ class Controller:
     zeta2_v_gain: float = _f(0.1, ge=0.0)  # ζ2 = g_v ‖v‖ + g_ω ‖ω‖   (76)
     zeta2_w_gain: float = _f(0.1, ge=0.0)
     sigma: float = _f(1e-3, gt=0.0)  # modified norm (56)
+    # Per-axis limit on the body-rate command ω_n of (50) (rad/s); 0 = none (the seed's
+    # law as printed).  Not in the seed: see autopilot/control/leader_follower.py.
+    body_rate_limit_rad_s: float = _f(0.0, ge=0.0)
 
 
 @dataclass(frozen=True)

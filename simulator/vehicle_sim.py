@@ -11,6 +11,7 @@ scenario's exact pose (the seed's initial conditions), armed and holding there.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -104,8 +105,13 @@ class VehicleSim:
         if self.camera is not None and t + 1e-9 >= self.next_frame_t:
             self.next_frame_t += self.frame_period
             ls = self.leader.state(t) if self.leader else None
-            frames.append(self.camera.capture(t, self.q.x, self.q.R, self.g, ls))
-            self.frames_published += 1
+            fault = int(self.fc.params.get("SIM_CAM_FAIL"))
+            if fault != 1:  # SIM_CAM_FAIL: 1 = the camera delivers nothing
+                fr = self.camera.capture(t, self.q.x, self.q.R, self.g, ls)
+                if fault == 2:  # 2 = corrupt frames: the JPEG cut short after its header
+                    fr = dataclasses.replace(fr, jpeg=fr.jpeg[:600])
+                frames.append(fr)
+                self.frames_published += 1
         u1, tau, pr, tr = self.fc.control(t, self.dt, self.q, self.g, self.on_ground)
         out += self._pack(self.fc.outbox)
         self.fc.outbox.clear()

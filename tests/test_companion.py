@@ -19,30 +19,61 @@ from transport.session import open_session
 from vehicle_helpers import ROOT, VehicleProcess
 
 
+def _true_errors(d):
+    """True ‖x_CL − x_CL*‖ (m) and orientation error (rad) from a truth sample."""
+    import numpy as np
+
+    from geometry.camera import camera_pose
+    from geometry.pantilt import R_F_C
+    from geometry.relative import leader_in_camera
+    from geometry.so3 import log_so3
+
+    x_IC, R_IC = camera_pose(np.array(d["x_IF_I"]), np.array(d["R_I_F"]).reshape(3, 3),
+                             R_F_C(d["pan"], d["tilt"]))
+    x_CL, R_LC = leader_in_camera(x_IC, R_IC, np.array(d["x_IL_I"]),
+                                  np.array(d["R_I_L"]).reshape(3, 3))
+    return float(np.linalg.norm(x_CL - [0.0, 0.0, 10.0])), float(np.linalg.norm(log_so3(R_LC)))
+
+
 @pytest.mark.slow
-def test_companion_streams_takes_offboard_and_hands_over_to_the_failsafe(tmp_path):
+def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_failsafe(tmp_path):
+    """SITL rung, short: from the seed's start the companion takes OFFBOARD and the
+    follower converges (ground truth); then the camera fails (SIM_CAM_FAIL = 1): the
+    companion holds, stops streaming, and the vehicle's offboard-loss failsafe takes over."""
     import zenoh
+
+    from transport.mav import Codec, mavlink
 
     sc = scenario.load("leader-follow")
     img, K = leader_reference_view(sc)
     cv2.imwrite(str(tmp_path / "ref.png"), img)
     save_intrinsics(tmp_path / "ref.yaml", K.A, (K.width, K.height))
-    with VehicleProcess("--clock", "lockstep", "--start", "air", "--no-udp", "--duration", "6",
-                        stats=tmp_path / "veh.json") as vp:
+    fail_at, duration = 9.0, 13.5
+    with VehicleProcess("--clock", "lockstep", "--start", "air", "--no-udp", "--duration",
+                        str(duration), stats=tmp_path / "veh.json") as vp:
         s = open_session(connect=[vp.endpoint])
         sub = s.declare_subscriber(keys.key("mavlink/out", 1), zenoh.handlers.FifoChannel(10 ** 6))
         st = s.declare_subscriber(keys.key("companion/state", 1), zenoh.handlers.FifoChannel(10 ** 4))
+        tr = s.declare_subscriber(keys.key("truth", 1), zenoh.handlers.FifoChannel(10 ** 5))
+        pub = s.declare_publisher(keys.key("mavlink/in", 1))
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         comp = subprocess.Popen([sys.executable, "-m", "simulator.cli", "companion",
                                  "--reference", str(tmp_path / "ref.png"), "--intrinsics",
                                  str(tmp_path / "ref.yaml"), "--lockstep", "--connect",
                                  vp.endpoint, "--stats-out", str(tmp_path / "comp.json")],
                                 env=env, stderr=subprocess.PIPE, text=True)
-        msgs, states = [], []
+        msgs, states, truth = [], [], []
         p = Parser()
+        failed = False
         t0 = time.time()
         try:
             while vp.proc.poll() is None and time.time() - t0 < 240:
+                while (smp := tr.try_recv()) is not None:
+                    truth.append(json.loads(smp.payload.to_bytes()))
+                if not failed and truth and truth[-1]["t"] >= fail_at:
+                    failed = True
+                    pub.put(Codec(255, 190).pack(mavlink.MAVLink_param_set_message(
+                        1, 1, b"SIM_CAM_FAIL", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)))
                 smp = sub.try_recv()
                 if smp is None:
                     time.sleep(0.001)
@@ -52,6 +83,8 @@ def test_companion_streams_takes_offboard_and_hands_over_to_the_failsafe(tmp_pat
                 msgs += p.feed(smp.payload.to_bytes())
             while (smp := st.try_recv()) is not None:
                 states.append(json.loads(smp.payload.to_bytes()))
+            while (smp := tr.try_recv()) is not None:
+                truth.append(json.loads(smp.payload.to_bytes()))
         finally:
             comp.send_signal(signal.SIGINT)
             comp.wait(30)
@@ -59,17 +92,23 @@ def test_companion_streams_takes_offboard_and_hands_over_to_the_failsafe(tmp_pat
         assert vp.stop() == 0 and comp.returncode == 0, comp.stderr[-2000:]
     veh = json.loads((tmp_path / "veh.json").read_text())
     cst = json.loads((tmp_path / "comp.json").read_text())
-    assert veh["lockstep_timeouts"] == 0 and veh["sim_time_s"] == pytest.approx(6.0)
-    # it streamed, vision ran, and OFFBOARD was asked for and granted
-    assert cst["setpoints"] > 100 and cst["frames"] >= 170 and cst["vision_ok"] >= 1
+    assert veh["lockstep_timeouts"] == 0 and veh["sim_time_s"] == pytest.approx(duration)
     modes = [e[1] for e in veh["events"]]
     assert "mode OFFBOARD" in modes
+    # converged before the fault: 5 m and 90° of yaw away at the start; the standing
+    # offset of δ (DESIGN.md) and the leader's motion leave ≈ 0.8 m
+    start = _true_errors(truth[0])
+    late = [_true_errors(d) for d in truth if fail_at - 1.0 <= d["t"] < fail_at]
+    assert start[0] > 4.5 and start[1] > 1.5
+    assert late and max(e[0] for e in late) < 1.5 and max(e[1] for e in late) < 0.1, late[-1]
+    assert any(x["mode"] == "following" for x in states if x["t"] < fail_at)
     # the companion's events reach MAVLink users (STATUSTEXT routed by the vehicle)
     texts = [(m.get_srcComponent(), m.text) for m in msgs if m.get_type() == "STATUSTEXT"]
     assert any(c == 191 and "Vision" in t for c, t in texts)
-    # vision lost (the seed's start sweeps the pattern out of view): the companion holds,
-    # then stops streaming, and the vehicle's offboard-loss failsafe takes over
-    events = [e[1] for e in cst["events"]]
-    assert "holding" in events and "stopped streaming" in events
+    # camera failed: the companion holds, then stops streaming, and the vehicle's
+    # offboard-loss failsafe takes over
+    events = [e for e in cst["events"]]
+    assert any(e[1] == "holding" and e[0] > fail_at for e in events)
+    assert any(e[1] == "stopped streaming" and e[0] > fail_at for e in events)
     assert any("offboard lost" in t for _, t in texts)
     assert states and {"mode", "vision", "estimator_age_s", "setpoints"} <= set(states[-1])

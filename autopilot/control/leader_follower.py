@@ -32,7 +32,7 @@ from geometry.pantilt import J_c, R_F_C
 from geometry.so3 import exp_so3, log_so3, skew
 
 __all__ = ["Gains", "L_omega", "L_omega_inv", "B2_matrix", "check_remark6", "LFState",
-           "auxiliary", "control_inputs", "torque", "Un_dot_known", "lyapunov"]
+           "auxiliary", "control_inputs", "command_limits", "torque", "Un_dot_known", "lyapunov"]
 
 PI = np.zeros((3, 6))
 PI[0, 1] = PI[1, 2] = PI[2, 3] = 1.0  # (49)
@@ -52,12 +52,16 @@ class Gains:
     sigma: float = 1e-3
     mass: float = 0.6
     inertia: tuple = (0.4, 0.4, 0.6)
+    body_rate_limit: float = 0.0  # rad/s per axis on ω_n; 0 = none (see command_limits)
+    gimbal_rate_limit: float = 0.0  # rad/s per axis on θ̇_c; 0 = none
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
         c, v = sc.controller, sc.vehicle
         return cls(c.kp, c.kr, c.k_eta, c.eps1, c.eps2, tuple(c.delta), c.zeta1_gain,
-                   c.zeta2_v_gain, c.zeta2_w_gain, c.sigma, v.mass_kg, tuple(v.inertia_kg_m2))
+                   c.zeta2_v_gain, c.zeta2_w_gain, c.sigma, v.mass_kg, tuple(v.inertia_kg_m2),
+                   c.body_rate_limit_rad_s,
+                   sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0)
 
 
 def _sinc(x):
@@ -151,8 +155,31 @@ def control_inputs(s: LFState, g: Gains):
     vs = math.sqrt(float(s.v @ s.v) + g.sigma)  # (56)
     zeta1 = g.zeta1_gain * vs  # (75)
     U = -g.kr * r - np.concatenate((s.xbar_h, np.zeros(3))) - r * (zeta1 ** 2 / g.eps1)  # (57)
-    Un = np.linalg.solve(Bbar, U)  # (50)
+    Un = command_limits(np.linalg.solve(Bbar, U), g)  # (50)
     return Un, U, r, Bbar
+
+
+def command_limits(Un: np.ndarray, g: Gains) -> np.ndarray:
+    """Clip ω_n and θ̇_c of Ū_n (50) per axis to what the actuators can follow.
+
+    Not in the seed.  Why (measured, DESIGN.md ladder, issue 5): with k_p = 20, k_r = 10
+    and B2's lateral rows dividing by δ3 = 0.5, a lateral x̄_h error of 0.01 (0.1 m at
+    d* = 10 m) asks Δω_n ≈ 4 rad/s at once, while 5 N·m on M = 0.4 kg·m² gives 12.5 rad/s²;
+    the rate loop's η then saturates, the backstepping premise (η small) fails and whether
+    the flight recovers depends on millimetres of the start: the seed's law samples at
+    30 Hz diverged for 2-3 of 5 starts perturbed by ±0.3 m even with perfect, undelayed
+    frames.  With ω_n clipped to ±1 rad/s (reached in 0.08 s) all five converge.  Near
+    the goal the commands are far inside the limits, so the law there is the seed's.
+    U̇_n1 (Un_dot_known) differentiates this clipped Ū_n, so (58) stays consistent.
+    """
+    if g.body_rate_limit <= 0 and g.gimbal_rate_limit <= 0:
+        return Un
+    Un = Un.copy()
+    if g.body_rate_limit > 0:
+        Un[1:4] = np.clip(Un[1:4], -g.body_rate_limit, g.body_rate_limit)
+    if g.gimbal_rate_limit > 0:
+        Un[4:6] = np.clip(Un[4:6], -g.gimbal_rate_limit, g.gimbal_rate_limit)
+    return Un
 
 
 def _measurable_rates(s: LFState, Un: np.ndarray, g: Gains):

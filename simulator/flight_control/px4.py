@@ -62,6 +62,8 @@ PARAM_SPEC = {
     "VT_RATE_ZETA2_W": (0.1, 0.0, 10.0, "zeta2 rate gain of (76)"),
     "VT_RATE_EPS2": (0.1, 1e-3, 100.0, "epsilon2 of (58)"),
     "VT_OF_MAX_RATE": (6.0, 0.1, 20.0, "largest accepted offboard body rate (rad/s)"),
+    "SIM_CAM_FAIL": (0.0, 0.0, 2.0, "camera fault injection: 0 none, 1 no frames, 2 corrupt "
+                     "JPEG (as PX4 SITL's SIM_* parameters)"),
 }
 
 

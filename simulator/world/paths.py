@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PathSample", "Circle", "Line", "FigureEight", "Waypoints", "make_path"]
+__all__ = ["PathSample", "Circle", "Line", "FigureEight", "Waypoints", "Delayed", "make_path"]
 
 
 @dataclass(frozen=True)
@@ -102,8 +102,26 @@ class Waypoints:
                           np.array([vx, vy]), heading, 0.0)
 
 
+class Delayed:
+    """A path that waits ``delay`` s at its t = 0 pose (at rest) before it starts."""
+
+    def __init__(self, path, delay: float):
+        self.inner, self.delay = path, float(delay)
+
+    def __call__(self, t: float) -> PathSample:
+        if t >= self.delay:
+            return self.inner(t - self.delay)
+        s = self.inner(0.0)
+        return PathSample(s.xy, np.zeros(2), s.heading, 0.0)
+
+
 def make_path(cfg) -> object:
     """Build a path from a :class:`scenario.schema.LeaderPath` section."""
+    path = _make_path(cfg)
+    return Delayed(path, cfg.start_delay_s) if cfg.start_delay_s > 0 else path
+
+
+def _make_path(cfg) -> object:
     if cfg.kind == "circle":
         return Circle(tuple(cfg.center_m), cfg.radius_m, cfg.speed_m_s, cfg.start_angle_rad,
                       cfg.clockwise)
