@@ -17,6 +17,18 @@ still).  Lost for longer than ``--loss-stop`` s: stop streaming, so the vehicle'
 offboard-loss failsafe takes over (hold, then land).  Events go out as STATUSTEXT; the
 state (mode, vision quality, x̄_h, e_θ, estimator age) is published on
 ``<fleet>/vehicle/<sysid>/companion/state`` at 10 Hz.
+
+Ground-station commands arrive on the queryable ``<fleet>/vehicle/<sysid>/companion/
+command`` (JSON ``{"cmd", "args"}``, an uploaded file as the attachment) and are answered
+with ``{"ok": bool, "reason": str, ...}``: ``follow``, ``stop``, ``track``,
+``reference.load``, ``reference.capture``, ``sequence.load``, ``record.start``,
+``record.stop``, ``state`` (see :meth:`Companion.command`).  Without ``--follow`` the
+companion starts idle (no setpoints) until ``follow``; without ``--reference`` it has
+nothing to follow until ``reference.load`` or ``reference.capture``.
+
+``record.start`` writes ``flight.mcap`` and ``flight.tlog`` (flightlog/recorder.py) with
+every input in the order the companion consumed it, so ``sitl replay`` of a lockstep log
+reproduces its commands exactly.
 """
 
 from __future__ import annotations
@@ -44,10 +56,16 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
                                  "commanding the vehicle over MAVLink on zenoh.")
     ap.add_argument("--scenario", default="leader-follow",
                     help="scenario for gains, d* and the pattern's shape (default leader-follow)")
-    ap.add_argument("--reference", required=True, metavar="IMAGE",
-                    help="reference image F* (PNG or JPEG) of the leader's pattern")
-    ap.add_argument("--intrinsics", required=True, metavar="FILE",
+    ap.add_argument("--reference", metavar="IMAGE",
+                    help="reference image F* (PNG or JPEG) of the leader's pattern (else the "
+                         "ground station loads one: gcs reference load)")
+    ap.add_argument("--intrinsics", metavar="FILE",
                     help="the reference's intrinsics (OpenCV calibration YAML/JSON)")
+    ap.add_argument("--follow", action="store_true",
+                    help="start following at once (needs --reference); else wait for the "
+                         "ground station's follow command")
+    ap.add_argument("--record", metavar="DIR",
+                    help="record flight.mcap and flight.tlog into DIR from the start")
     ap.add_argument("--sysid", type=int, default=1, help="vehicle's MAVLink system id")
     ap.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="zenoh key prefix")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
@@ -76,41 +94,104 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
 
 
 class Companion:
-    """The companion's logic on decoded inputs; the shell below wires it to zenoh."""
+    """The companion's logic on decoded inputs; the shell below wires it to zenoh.
+
+    Inputs go through :meth:`feed_mavlink`, :meth:`feed_frame` (lockstep),
+    :meth:`on_vision`, :meth:`command` and :meth:`tick`; a recorder, when one runs,
+    logs each in that order (``sitl replay`` drives the same methods from a log)."""
 
     def __init__(self, sc, ref, sysid, args):
         from autopilot.control.leader_follower import Gains, check_remark6
-        from autopilot.estimator.relative_pose import RelativePoseEstimator
-        from autopilot.vision.pipeline import LeaderVision
-        from transport.mav import Codec
+        from transport.mav import Codec, Parser
 
         self.sc, self.sysid, self.args = sc, sysid, args
         self.g = Gains.from_scenario(sc)
         check_remark6(self.g.delta, sc.gimbal.pan_limit_rad)
-        L = sc.leader
-        self.vision = LeaderVision(ref, inner_ratio=L.pattern_inner_m / L.pattern_outer_m)
-        d_star = ref.d_star if ref.d_star and ref.d_star > 0 else sc.follow.desired_height_m
-        self.est = RelativePoseEstimator(d_star, gain=args.estimator_gain)
         self.codec = Codec(sysid, COMP_COMPANION)
+        self.parser = Parser()
         self.thrust_max = sc.vehicle.thrust_max_n
         self.hover = sc.vehicle.mass_kg * sc.vehicle.gravity_m_s2 / self.thrust_max
+        self.ref = self.vision = self.est = None
         self.odo = None  # (t, v, w)
         self._tel_pending = False
         self.intervals_requested = False
         self.gim = (0.0, 0.0, 0.0, 0.0)  # pan, tilt, pan rate, tilt rate
         self.hb = None
         self.t = 0.0
+        self.follow_requested = False
+        self.follow_since = None
         self.stream_since = None
-        self.streaming = True
+        self.streaming = False
         self.last_ok = None
-        self.mode = "waiting"
+        self.mode = "idle"
         self.last_offboard_request = -1e9
         self.events: list = []
-        self.counts = {"frames": 0, "vision_ok": 0, "setpoints": 0, "ticks": 0}
+        self.counts = {"frames": 0, "vision_ok": 0, "setpoints": 0, "ticks": 0,
+                       "commands": 0}
         self.last_result = None
+        self.last_frame = None  # (jpeg, FrameMeta) of the newest frame
+        self.pending: list = []  # lockstep: (t_available, VisionResult)
+        self.sequence = None
+        self.recorder = None
+        self._recorder_closing = None
+        self.vision_ms: list = []  # per processed frame
         self.outbox: list = []
+        if ref is not None:
+            self.set_reference(ref)
+        if getattr(args, "follow", False):
+            if ref is None:
+                raise ValueError("--follow needs --reference and --intrinsics")
+            self._start_following()
+
+    def set_reference(self, ref):
+        from autopilot.estimator.relative_pose import RelativePoseEstimator
+        from autopilot.vision.pipeline import LeaderVision
+
+        L = self.sc.leader
+        self.ref = ref
+        self.vision = LeaderVision(ref, inner_ratio=L.pattern_inner_m / L.pattern_outer_m)
+        d_star = ref.d_star if ref.d_star and ref.d_star > 0 else self.sc.follow.desired_height_m
+        self.est = RelativePoseEstimator(d_star, gain=self.args.estimator_gain)
+        self.last_ok = None
+        self.pending = []
+
+    def _start_following(self):
+        self.follow_requested = True
+        self.follow_since = self.t
+        self.stream_since = None
+        self.mode = "waiting"
 
     # ---------------------------------------------------------------- inputs
+    def feed_mavlink(self, data: bytes):
+        """Raw MAVLink bytes from the vehicle (zenoh ``mavlink/out``)."""
+        if self.recorder is not None:
+            self.recorder.mavlink("out", self.t, data)
+        for m in self.parser.feed(data):
+            if m.get_srcSystem() == self.sysid:
+                self.on_mavlink(m)
+
+    def feed_frame(self, data: bytes, meta, meta_json: bytes | None = None,
+                   latency: float = 0.0):
+        """A camera frame, processed now (lockstep) and used ``latency`` s after exposure."""
+        if self.recorder is not None:
+            self.recorder.frame(meta.t_exposure_s, data, meta_json or meta.to_json())
+        self.last_frame = (data, meta)
+        if self.vision is not None:
+            t0 = time.perf_counter()
+            r = self.vision.process(data, meta)
+            self.vision_ms.append(1e3 * (time.perf_counter() - t0))
+            self.pending.append((meta.t_exposure_s + latency, r))
+
+    def tick(self, tick: dict) -> list[bytes]:
+        """A lockstep tick: time moves on, due vision results apply, one control period."""
+        if self.recorder is not None:
+            self.recorder.json("/clock", tick["t_ns"] * 1e-9, tick)
+        self.t = max(self.t, tick["t_ns"] * 1e-9)
+        while self.pending and self.pending[0][0] <= self.t + 1e-9:
+            self.on_vision(self.pending.pop(0)[1])
+        self.counts["ticks"] += 1
+        return self.control()
+
     def on_mavlink(self, msg):
         t = msg.get_type()
         if t == "ODOMETRY":
@@ -129,7 +210,7 @@ class Companion:
         """Hand the last ODOMETRY sample, with the newest gimbal state, to the estimator.
         The vehicle sends a step's gimbal status after its ODOMETRY, so a sample waits
         for the next ODOMETRY or control period instead of taking a stale gimbal rate."""
-        if not self._tel_pending:
+        if not self._tel_pending or self.est is None:
             return
         self._tel_pending = False
         from autopilot.estimator.relative_pose import Telemetry
@@ -141,12 +222,143 @@ class Companion:
     def on_vision(self, r):
         self.counts["frames"] += 1
         self.last_result = r
-        if r.ok:
+        if r.ok and self.est is not None:
             self.counts["vision_ok"] += 1
             self.est.on_measurement(r.t_exposure_s, r.R_bar, r.xbar_h)
             if self.last_ok is None or self.t - self.last_ok > self.args.loss_hold:
                 self.event("Vision: leader acquired")
             self.last_ok = r.t_exposure_s
+
+    # ---------------------------------------------------------------- commands
+    def command(self, cmd: str, args: dict | None = None, blob: bytes | None = None) -> dict:
+        """A ground-station command; returns the reply (never raises)."""
+        args = args or {}
+        try:
+            reply = self._command(cmd, args, blob)
+        except Exception as e:  # a bad upload must never take the companion down
+            reply = {"ok": False, "reason": f"{cmd}: {type(e).__name__}: {e}"}
+        self.counts["commands"] += 1
+        rec = self.recorder or self._recorder_closing
+        if rec is not None:
+            import base64
+            rec.json("/companion/command", self.t, {
+                "cmd": cmd, "args": args, "reply": reply,
+                "attachment": base64.b64encode(blob).decode() if blob else None})
+        if self._recorder_closing is not None:
+            self._recorder_closing.close()
+            self._recorder_closing = None
+        return reply
+
+    def _command(self, cmd, args, blob) -> dict:
+        from autopilot.vision.result import VisionError
+
+        if cmd == "state":
+            return {"ok": True, "state": self.state()}
+        if cmd == "follow":
+            if self.ref is None:
+                return {"ok": False, "reason": "no reference image loaded (gcs reference load "
+                        "FILE --intrinsics FILE, or gcs reference capture)"}
+            if self.follow_requested:
+                return {"ok": True, "reason": "already following"}
+            self._start_following()
+            self.events.append((self.t, "follow requested"))
+            return {"ok": True}
+        if cmd == "stop":
+            if not self.follow_requested:
+                return {"ok": True, "reason": "not following"}
+            self.follow_requested = False
+            self.streaming = False
+            self.mode = "idle"
+            self.events.append((self.t, "stopped by the ground station"))
+            self.outbox.append(self._set_mode_msg(4, 3))  # AUTO.LOITER: hold where it is
+            return {"ok": True}
+        if cmd == "track":
+            if self.sequence is None:
+                return {"ok": False, "reason": "no desired image sequence loaded (gcs "
+                        "sequence load PATH)"}
+            return {"ok": False, "reason": "trajectory tracking (the seed's Appendix I) is not "
+                    "in this build yet"}
+        if cmd == "reference.load":
+            if not blob:
+                return {"ok": False, "reason": "no image uploaded"}
+            if len(blob) > 64 * 2 ** 20:
+                return {"ok": False, "reason": f"image of {len(blob)} bytes: over 64 MiB"}
+            try:
+                ref = self._reference_from_upload(blob, args)
+            except VisionError as e:
+                return {"ok": False, "reason": f"reference rejected: {e}"}
+            self.set_reference(ref)
+            self.events.append((self.t, "reference loaded"))
+            return {"ok": True, "d_star_m": ref.d_star, "features": int(len(ref.points))}
+        if cmd == "reference.capture":
+            if self.last_frame is None:
+                return {"ok": False, "reason": "no camera frame received yet"}
+            from autopilot.vision.frames import decode_grey
+            from autopilot.vision.reference import leader_reference
+
+            data, meta = self.last_frame
+            L = self.sc.leader
+            try:
+                img = decode_grey(data, meta.width, meta.height)
+                K = meta.intrinsics
+                A = np.array([[K.fx, 0, K.cx], [0, K.fy, K.cy], [0, 0, 1.0]])
+                ref = leader_reference(img, A, None, L.pattern_outer_m, L.pattern_inner_m,
+                                       f"frame {meta.seq}")
+            except VisionError as e:
+                return {"ok": False, "reason": f"frame {meta.seq} rejected as reference: {e}"}
+            self.set_reference(ref)
+            self.events.append((self.t, f"reference captured from frame {meta.seq}"))
+            return {"ok": True, "frame": meta.seq, "d_star_m": ref.d_star}
+        if cmd == "sequence.load":
+            from autopilot.vision.sequence import SequenceError, load_sequence
+            try:
+                self.sequence = load_sequence(args.get("path", ""))
+            except SequenceError as e:
+                return {"ok": False, "reason": f"sequence rejected: {e}"}
+            return {"ok": True, "frames": len(self.sequence),
+                    "duration_s": self.sequence.duration_s}
+        if cmd == "record.start":
+            if self.recorder is not None:
+                return {"ok": False, "reason": f"already recording to {self.recorder.folder}"}
+            from flightlog.recorder import FlightRecorder
+            folder = args.get("dir") or f"logs/flight-{time.strftime('%Y%m%d-%H%M%S')}"
+            meta = {"scenario": self.sc.name, "sysid": self.sysid, **args.get("metadata", {})}
+            self.recorder = FlightRecorder(folder, args.get("epoch_unix"), meta)
+            return {"ok": True, "dir": str(self.recorder.folder)}
+        if cmd == "record.stop":
+            if self.recorder is None:
+                return {"ok": False, "reason": "not recording"}
+            rec, self.recorder = self.recorder, None
+            self._recorder_closing = rec  # closed once this command is logged
+            return {"ok": True, "dir": str(rec.folder), "messages": rec.counts}
+        return {"ok": False, "reason": f"unknown command {cmd!r}"}
+
+    def _reference_from_upload(self, blob, args):
+        import tempfile
+
+        from autopilot.vision.reference import load_leader_reference
+        from autopilot.vision.result import Reason, VisionError
+
+        intr = args.get("intrinsics")
+        if not intr:
+            raise VisionError(Reason.INTRINSICS, "no intrinsics uploaded")
+        ext = ".json" if str(args.get("intrinsics_name", "")).endswith(".json") else ".yaml"
+        with tempfile.TemporaryDirectory() as d:
+            img_p, intr_p = f"{d}/reference.img", f"{d}/intrinsics{ext}"
+            with open(img_p, "wb") as f:
+                f.write(blob)
+            with open(intr_p, "w") as f:
+                f.write(intr)
+            L = self.sc.leader
+            ref = load_leader_reference(img_p, intr_p, L.pattern_outer_m, L.pattern_inner_m)
+        ref.source = str(args.get("image_name", "upload"))
+        return ref
+
+    def _set_mode_msg(self, main, sub=0):
+        from transport.mav import mavlink
+        return self.codec.pack(mavlink.MAVLink_command_long_message(
+            self.sysid, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0))
 
     def event(self, text):
         self.events.append((self.t, text))
@@ -159,7 +371,14 @@ class Companion:
 
     # ---------------------------------------------------------------- control
     def control(self) -> list[bytes]:
-        """One control period: the packets to send."""
+        """One control period: the packets to send (logged as ``/mavlink/in``)."""
+        out = self._control()
+        if self.recorder is not None:
+            for pkt in out:
+                self.recorder.mavlink("in", self.t, pkt)
+        return out
+
+    def _control(self) -> list[bytes]:
         from autopilot.commands import (attitude_target_msg, gimbal_rate_msg, hold_setpoint,
                                         rates_and_thrust)
         from autopilot.control.leader_follower import LFState, control_inputs
@@ -179,8 +398,12 @@ class Companion:
                     self.sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
                     1e6 / self.args.telemetry_rate, 0, 0, 0, 0, 0)))
         t = self.t
-        lost_for = float("inf") if self.last_ok is None else t - self.last_ok
-        if lost_for > self.args.loss_stop and self.last_ok is not None:
+        if not self.follow_requested:
+            self.mode = "idle"
+            return out
+        seen = self.last_ok if self.last_ok is not None else self.follow_since
+        lost_for = t - seen
+        if lost_for > self.args.loss_stop:
             if self.streaming:
                 self.streaming = False
                 self.mode = "stopped"
@@ -193,7 +416,8 @@ class Companion:
         # The law runs only once the vehicle flies our setpoints: before OFFBOARD the
         # stream is the hold setpoint, so the gimbal does not turn under a body that is
         # still in position hold (which would sweep the leader out of view).
-        if self.est.valid and lost_for <= self.args.loss_hold and in_offboard:
+        if self.est.valid and self.last_ok is not None and lost_for <= self.args.loss_hold \
+                and in_offboard:
             Rb, xh = self.est.estimate(t)
             Un, *_ = control_inputs(LFState(Rb, xh, self.odo[1], self.odo[2], pan, tilt), self.g)
             rates, thrust = rates_and_thrust(Un, self.thrust_max)
@@ -227,14 +451,20 @@ class Companion:
 
     def state(self) -> dict:
         r = self.last_result
+        valid = self.est is not None and self.est.valid
         d = {"t": self.t, "mode": self.mode, "streaming": self.streaming,
-             "estimator_age_s": self.est.age(self.t) if self.est.valid else None,
+             "reference": None if self.ref is None else {"source": self.ref.source,
+                                                         "d_star_m": self.ref.d_star},
+             "sequence": None if self.sequence is None else {
+                 "source": self.sequence.source, "frames": len(self.sequence)},
+             "recording": None if self.recorder is None else str(self.recorder.folder),
+             "estimator_age_s": self.est.age(self.t) if valid else None,
              "vision": None if r is None else {"ok": r.ok, "reason": r.reason,
                                                "features": r.features_used,
                                                "reproj_rms_px": r.reproj_rms_px if r.ok else None,
                                                "path": r.path},
              **self.counts}
-        if self.est.valid:
+        if valid:
             from geometry.so3 import log_so3
             Rb, xh = self.est.estimate(self.t)
             d["xbar_h"] = [float(v) for v in xh]
@@ -251,8 +481,10 @@ def main(argv=None) -> int:
     try:
         sc = scn.load(args.scenario)
         L = sc.leader
+        if bool(args.reference) != bool(args.intrinsics):
+            raise ValueError("--reference and --intrinsics go together")
         ref = load_leader_reference(args.reference, args.intrinsics, L.pattern_outer_m,
-                                    L.pattern_inner_m)
+                                    L.pattern_inner_m) if args.reference else None
         comp = Companion(sc, ref, args.sysid, args)
     except (scn.ScenarioError, VisionError, ValueError) as e:
         print(f"sitl companion: {e}", file=sys.stderr)
@@ -264,7 +496,6 @@ def main(argv=None) -> int:
     import zenoh
 
     from transport.frame_meta import FrameMeta
-    from transport.mav import Parser
     from transport.session import open_session
 
     connect = args.connect or [f"tcp/127.0.0.1:{7447 + args.sysid - 1}"]
@@ -277,6 +508,11 @@ def main(argv=None) -> int:
             zenoh.handlers.RingChannel(1)
         sub_cam = session.declare_subscriber(k("camera/jpeg"), cam_handler)
         sub_clk = session.declare_subscriber(k("clock"), zenoh.handlers.FifoChannel(10000))
+        # logged only (never used for control): ground truth and others' MAVLink
+        sub_truth = session.declare_subscriber(k("truth"), zenoh.handlers.FifoChannel(100000))
+        sub_others = session.declare_subscriber(k("mavlink/in"),
+                                                zenoh.handlers.FifoChannel(100000))
+        qbl = session.declare_queryable(k("companion/command"), zenoh.handlers.FifoChannel(100))
         pub_in = session.declare_publisher(k("mavlink/in"), express=True,
                                            priority=zenoh.Priority.INTERACTIVE_HIGH,
                                            congestion_control=zenoh.CongestionControl.BLOCK)
@@ -284,22 +520,56 @@ def main(argv=None) -> int:
                                             priority=zenoh.Priority.INTERACTIVE_HIGH,
                                             congestion_control=zenoh.CongestionControl.BLOCK)
         pub_state = session.declare_publisher(k("companion/state"))
-        parser = Parser()
         results: queue.Queue = queue.Queue()
         frames_in: queue.Queue = queue.Queue(maxsize=1)
+        own = set()  # packets we sent, to tell them from others' on mavlink/in
 
         def drain_tel():
-            while (s := sub_tel.try_recv()) is not None:
-                for m in parser.feed(s.payload.to_bytes()):
-                    if m.get_srcSystem() == args.sysid:
-                        comp.on_mavlink(m)
+            while (smp := sub_tel.try_recv()) is not None:
+                comp.feed_mavlink(smp.payload.to_bytes())
+
+        def drain_logged():
+            rec = comp.recorder
+            while (smp := sub_truth.try_recv()) is not None:
+                if rec is not None:
+                    data = smp.payload.to_bytes()
+                    rec.json("/truth", json.loads(data)["t"], data)
+            while (smp := sub_others.try_recv()) is not None:
+                data = smp.payload.to_bytes()
+                if data in own:
+                    own.discard(data)
+                elif rec is not None:
+                    rec.mavlink("in", comp.t, data)
+
+        def serve_commands():
+            while (q := qbl.try_recv()) is not None:
+                try:
+                    req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
+                    blob = q.attachment.to_bytes() if q.attachment is not None else None
+                    reply = comp.command(str(req.get("cmd", "")), req.get("args") or {}, blob)
+                except (ValueError, AttributeError) as e:
+                    reply = {"ok": False, "reason": f"malformed command: {e}"}
+                q.reply(q.key_expr, json.dumps(reply, default=str))
+                q.drop()
+            send(comp.outbox)
+            comp.outbox = []
 
         def take_frames():
             out = []
-            while (s := sub_cam.try_recv()) is not None:
-                out.append((s.payload.to_bytes(), FrameMeta.from_json(s.attachment.to_bytes())))
+            while (smp := sub_cam.try_recv()) is not None:
+                meta_json = smp.attachment.to_bytes()
+                out.append((smp.payload.to_bytes(), FrameMeta.from_json(meta_json), meta_json))
             return out
 
+        def send(packets):
+            for pkt in packets:
+                own.add(pkt)
+                pub_in.put(pkt)
+            if len(own) > 10000:
+                own.clear()
+
+        if args.record:
+            comp.command("record.start", {"dir": args.record})
         if not args.lockstep:
             def vision_loop():
                 while not stop.is_set():
@@ -307,21 +577,27 @@ def main(argv=None) -> int:
                         data, meta = frames_in.get(timeout=0.1)
                     except queue.Empty:
                         continue
-                    results.put(comp.vision.process(data, meta))
+                    vis = comp.vision
+                    if vis is not None:
+                        t0 = time.perf_counter()
+                        r = vis.process(data, meta)
+                        comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
+                        results.put(r)
 
             worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
             worker.start()
-        pending = []  # lockstep: (t_available, result)
         frames_seen = 0
         last_state = -1.0
         last_tick = -1
         period = 1.0 / args.control_rate
         next_t = time.perf_counter()
         while not stop.is_set():
+            serve_commands()
             if args.lockstep:
                 smp = sub_clk.try_recv()
                 if smp is None:
                     drain_tel()
+                    drain_logged()
                     time.sleep(0.0002)
                     continue
                 tick = json.loads(smp.payload.to_bytes())
@@ -331,7 +607,6 @@ def main(argv=None) -> int:
                     continue
                 last_tick = tick["step"]
                 drain_tel()
-                comp.t = max(comp.t, tick["t_ns"] * 1e-9)
                 # every frame the vehicle has published before this tick, in order (the
                 # tick says how many), so that a lockstep run is reproducible
                 want = int(tick.get("frames", 0))
@@ -340,13 +615,12 @@ def main(argv=None) -> int:
                     got = take_frames()
                     if not got:
                         time.sleep(0.0002)
-                    for data, meta in got:
+                    for data, meta, meta_json in got:
                         frames_seen += 1
-                        pending.append((meta.t_exposure_s + args.vision_latency,
-                                        comp.vision.process(data, meta)))
-                while pending and pending[0][0] <= comp.t + 1e-9:
-                    comp.on_vision(pending.pop(0)[1])
-                comp.counts["ticks"] += 1
+                        comp.feed_frame(data, meta, meta_json, args.vision_latency)
+                send(comp.tick(tick))
+                pub_ack.put(json.dumps({"step": last_tick, "client": "companion"}))
+                drain_logged()
             else:
                 now = time.perf_counter()
                 if now < next_t:
@@ -354,23 +628,28 @@ def main(argv=None) -> int:
                     continue
                 next_t += period
                 drain_tel()
-                for data, meta in take_frames()[-1:]:
+                drain_logged()
+                for data, meta, meta_json in take_frames()[-1:]:
+                    comp.last_frame = (data, meta)
+                    if comp.recorder is not None:
+                        comp.recorder.frame(meta.t_exposure_s, data, meta_json)
                     try:
                         frames_in.put_nowait((data, meta))
                     except queue.Full:
                         pass  # the worker is busy: this frame is dropped
                 while not results.empty():
                     comp.on_vision(results.get())
-            for pkt in comp.control():
-                pub_in.put(pkt)
-            if args.lockstep:
-                pub_ack.put(json.dumps({"step": last_tick, "client": "companion"}))
+                send(comp.control())
             if comp.t - last_state >= 0.1:
                 last_state = comp.t
-                pub_state.put(json.dumps(comp.state()))
+                st = comp.state()
+                pub_state.put(json.dumps(st))
+                if comp.recorder is not None:
+                    comp.recorder.json("/companion/state", comp.t, st)
             if args.duration and comp.t >= args.duration:
                 break
-        summary = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:]}
+        summary = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:],
+                   "vision_ms": _percentiles(comp.vision_ms)}
         print("sitl companion: " + json.dumps(summary), file=sys.stderr)
         if args.stats_out:
             with open(args.stats_out, "w") as f:
@@ -380,7 +659,17 @@ def main(argv=None) -> int:
         stop.set()
         if worker is not None:
             worker.join(timeout=2)
+        if comp.recorder is not None:
+            comp.recorder.close()
         session.close()
+
+
+def _percentiles(xs) -> dict | None:
+    if not xs:
+        return None
+    a = np.asarray(xs, dtype=float)
+    return {"n": int(a.size), "p50": float(np.percentile(a, 50)),
+            "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99))}
 
 
 if __name__ == "__main__":

@@ -209,6 +209,23 @@ class ReferenceView:
 
 
 @dataclass(frozen=True)
+class RunStep:
+    """One ground-station step of ``sitl run``: a ``gcs`` command line (without ``gcs``)
+    issued at simulated time ``at_s``.  ``{run_dir}`` expands to the run folder."""
+
+    at_s: float = _f(0.0, ge=0.0)
+    gcs: str = _f("")
+
+
+@dataclass(frozen=True)
+class Run:
+    """How ``sitl run`` flies the scenario."""
+
+    vehicle_start: str = _f("air", choices=("ground", "air"))  # air: the scenario's exact pose
+    steps: list[RunStep] = _f([])
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = _f("unnamed")
     mode: str = _f("leader-follow", choices=("leader-follow", "track", "record"))
@@ -224,6 +241,7 @@ class Scenario:
     trajectory: Trajectory = _f(None)
     ground: Ground = _f(None)
     reference: ReferenceView = _f(None)
+    run: Run = _f(None)
 
 
 # --------------------------------------------------------------------------- parsing

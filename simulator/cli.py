@@ -3,7 +3,11 @@
     sitl model SCENARIO [--duration S] [--out DIR]   single-process model flight + plot
     sitl vehicle [options]                           one simulated vehicle (MAVLink over
                                                      zenoh and UDP); ``sitl vehicle --help``
-    sitl companion --reference IMG --intrinsics YAML the onboard companion
+    sitl companion [--reference IMG --intrinsics YAML] the onboard companion
+    sitl run [SCENARIO]                              vehicle + companion + ground-station
+                                                     steps, logs and report in a run folder
+    sitl report LOG | sitl replay LOG                redraw a report / replay a log
+    sitl router                                      a zenoh router (several machines)
 
 """
 
@@ -73,6 +77,18 @@ def main(argv=None) -> int:
     if argv and argv[0] == "companion":
         from autopilot.companion import main as companion_main
         return companion_main(argv[1:])
+    if argv and argv[0] == "run":
+        from gcs.run import main as run_main
+        return run_main(argv[1:])
+    if argv and argv[0] == "report":
+        from flightlog.report import main as report_main
+        return report_main(argv[1:])
+    if argv and argv[0] == "replay":
+        from flightlog.replay import main as replay_main
+        return replay_main(argv[1:])
+    if argv and argv[0] == "router":
+        from transport.router import main as router_main
+        return router_main(argv[1:])
     ap = argparse.ArgumentParser(prog="sitl", description="vtrack software-in-the-loop tools")
     sub = ap.add_subparsers(dest="cmd", required=True)
     sub.add_parser("vehicle", add_help=False,
@@ -82,6 +98,17 @@ def main(argv=None) -> int:
     sub.add_parser("companion", add_help=False,
                    help="run the onboard companion: vision, estimator and the seed's "
                         "controller, commanding a vehicle over zenoh (sitl companion --help)")
+    sub.add_parser("run", add_help=False,
+                   help="fly a scenario end to end: vehicle and companion as separate "
+                        "processes, the scenario's ground-station steps, a run folder with "
+                        "flight.mcap, flight.tlog, summary.json, report.png (sitl run --help)")
+    sub.add_parser("report", add_help=False,
+                   help="redraw report.png (and summary.json) from a flight log (sitl report --help)")
+    sub.add_parser("replay", add_help=False,
+                   help="feed a log's frames and telemetry to a fresh companion and compare "
+                        "its commands with the recorded ones (sitl replay --help)")
+    sub.add_parser("router", add_help=False,
+                   help="run a zenoh router for multi-machine setups (sitl router --help)")
     m = sub.add_parser("model", help="fly a scenario in one process with ideal features and "
                        "write report.png, model.npz and summary.json")
     m.add_argument("scenario", help="a name from scenarios/ (e.g. leader-follow) or a TOML path")

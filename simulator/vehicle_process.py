@@ -215,6 +215,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         stats["mavlink_out"] += len(packets)
 
     steps_per_tick = max(1, int(round(args.lockstep_period / sim.dt)))
+    released: dict = {}  # lockstep client -> first step it must acknowledge again
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
     n_max = int(round(args.duration / sim.dt)) if args.duration > 0 else None
     wall0 = time.perf_counter()
@@ -225,8 +226,14 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             tick = json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9)),
                                "frames": stats["frames"]})
             pub_clock.put(tick)
+            def while_waiting():
+                # answer commands while the clock is held (a ground station that holds
+                # the clock waits for its acks), at the current sim time
+                if drain_inputs():
+                    publish(sim.replies())
+
             if not _await_acks(sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout,
-                               stop, drain_inputs, lambda: pub_clock.put(tick)):
+                               stop, while_waiting, lambda: pub_clock.put(tick), released):
                 if not stop["flag"]:
                     stats["lockstep_timeouts"] += 1
                     print(f"sitl vehicle: lockstep: no ack for step {step_id} within "
@@ -267,11 +274,14 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
 
 def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
-                republish_every=0.25) -> bool:
+                released=None, republish_every=0.25) -> bool:
     """Wait for ``n_clients`` acks of ``step_id``.  The tick is re-published every
     ``republish_every`` s meanwhile, so a client that joins late still sees it (clients
-    must ignore ticks they have already answered)."""
-    seen = set()
+    must ignore ticks they have already answered).  An ack may carry ``"until": S``: that
+    client need not acknowledge again before step S (a ground station that only holds the
+    clock at its scheduled steps, see gcs/run.py); ``released`` keeps those promises."""
+    released = {} if released is None else released
+    seen = {c for c, until in released.items() if until > step_id}
     now = time.perf_counter()
     deadline, next_pub = now + timeout, now + republish_every
     while len(seen) < n_clients:
@@ -290,6 +300,8 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
             d = json.loads(s.payload.to_bytes())
             if int(d["step"]) == step_id:
                 seen.add(str(d.get("client", "")))
+            if "until" in d:
+                released[str(d.get("client", ""))] = int(d["until"])
         except (ValueError, KeyError, TypeError):
             continue
     return True

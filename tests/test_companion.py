@@ -58,7 +58,7 @@ def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_fails
         pub = s.declare_publisher(keys.key("mavlink/in", 1))
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         comp = subprocess.Popen([sys.executable, "-m", "simulator.cli", "companion",
-                                 "--reference", str(tmp_path / "ref.png"), "--intrinsics",
+                                 "--reference", str(tmp_path / "ref.png"), "--follow", "--intrinsics",
                                  str(tmp_path / "ref.yaml"), "--lockstep", "--connect",
                                  vp.endpoint, "--stats-out", str(tmp_path / "comp.json")],
                                 env=env, stderr=subprocess.PIPE, text=True)

@@ -9,6 +9,9 @@ many, one vehicle or a fleet, look the same and wildcards select one vehicle or 
     <fleet>/vehicle/<sysid>/clock           lockstep tick: JSON {"step", "t_ns"}
     <fleet>/vehicle/<sysid>/clock/ack       lockstep answer: JSON {"step", "client"}
     <fleet>/vehicle/<sysid>/companion/state companion status for the ground station
+    <fleet>/vehicle/<sysid>/companion/command  queryable: ground-station commands to the
+                                            companion (JSON {"cmd", "args"}, attachment =
+                                            an uploaded file), reply JSON {"ok", "reason"}
 
 The default fleet is ``vtrack``.  ``<fleet>/vehicle/*/mavlink/out`` selects every
 vehicle's telemetry.  No chunk starts with ``@`` (reserved by zenoh).
@@ -21,7 +24,7 @@ __all__ = ["DEFAULT_FLEET", "STREAMS", "key", "vehicle_prefix"]
 DEFAULT_FLEET = "vtrack"
 
 STREAMS = ("mavlink/out", "mavlink/in", "camera/jpeg", "truth", "clock", "clock/ack",
-           "companion/state")
+           "companion/state", "companion/command")
 
 
 def vehicle_prefix(sysid: int | str, fleet: str = DEFAULT_FLEET) -> str:

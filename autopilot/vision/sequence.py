@@ -1,0 +1,132 @@
+"""Desired image sequences for trajectory tracking (Appendix I): loading and validation.
+
+Two sources are accepted:
+- a flight log: a run folder holding ``flight.mcap`` or the ``.mcap`` itself; frames from
+  ``/camera/image`` with their ``/camera/meta`` (exposure time, intrinsics);
+- a folder from anywhere: ``index.csv`` with a header ``t_s,file`` (time in seconds,
+  strictly increasing; image path relative to the folder, PNG or JPEG) and the camera's
+  intrinsics as an OpenCV calibration file ``intrinsics.yaml`` (or ``.yml``/``.json``).
+
+Every problem is a :class:`SequenceError` naming the file and the row.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["SequenceError", "DesiredSequence", "load_sequence"]
+
+INTRINSICS_NAMES = ("intrinsics.yaml", "intrinsics.yml", "intrinsics.json")
+
+
+class SequenceError(ValueError):
+    pass
+
+
+@dataclass
+class DesiredSequence:
+    source: str
+    t_s: np.ndarray  # (N,) seconds from the sequence's start
+    A: np.ndarray  # 3×3 intrinsics
+    size: tuple  # (width, height)
+    images: list = field(repr=False, default_factory=list)  # paths (folder) or JPEG bytes (log)
+
+    def __len__(self):
+        return len(self.t_s)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1] - self.t_s[0]) if len(self.t_s) else 0.0
+
+
+def load_sequence(path) -> DesiredSequence:
+    p = Path(path)
+    if not p.exists():
+        raise SequenceError(f"{p}: no such file or folder")
+    if p.is_dir() and (p / "flight.mcap").is_file():
+        return _from_log(p / "flight.mcap")
+    if p.is_file() and p.suffix == ".mcap":
+        return _from_log(p)
+    if p.is_dir():
+        return _from_folder(p)
+    raise SequenceError(f"{p}: expected a flight log (.mcap or a run folder) or a folder "
+                        "with index.csv, the images and intrinsics.yaml")
+
+
+def _from_log(path: Path) -> DesiredSequence:
+    from flightlog.reader import messages
+
+    metas, images = [], []
+    try:
+        for topic, _t, obj in messages(path, topics=["/camera/image", "/camera/meta"]):
+            (images if topic == "/camera/image" else metas).append(
+                obj["raw"] if topic == "/camera/image" else obj)
+    except Exception as e:  # mcap raises several kinds for a damaged file
+        raise SequenceError(f"{path}: not a readable flight log ({type(e).__name__}: {e})") \
+            from None
+    if len(images) < 2 or len(metas) != len(images):
+        raise SequenceError(f"{path}: {len(images)} camera frames with {len(metas)} "
+                            "metadata records; a sequence needs at least 2 of each")
+    t = np.array([m["t_exposure_s"] for m in metas], dtype=float)
+    if np.any(np.diff(t) <= 0):
+        raise SequenceError(f"{path}: frame times are not increasing")
+    m0 = metas[0]
+    A = np.array([[m0["fx"], 0.0, m0["cx"]], [0.0, m0["fy"], m0["cy"]], [0.0, 0.0, 1.0]])
+    return DesiredSequence(str(path), t - t[0], A, (m0["width"], m0["height"]), images)
+
+
+def _from_folder(folder: Path) -> DesiredSequence:
+    import cv2
+
+    from autopilot.vision.reference import load_intrinsics
+    from autopilot.vision.result import VisionError
+
+    index = folder / "index.csv"
+    if not index.is_file():
+        raise SequenceError(f"{folder}: index.csv missing (header t_s,file; one row per image)")
+    intr = next((folder / n for n in INTRINSICS_NAMES if (folder / n).is_file()), None)
+    if intr is None:
+        raise SequenceError(f"{folder}: intrinsics missing (one of {', '.join(INTRINSICS_NAMES)},"
+                            " an OpenCV calibration file)")
+    try:
+        A, _dist, size = load_intrinsics(intr)
+    except VisionError as e:
+        raise SequenceError(f"{intr}: {e}") from None
+    with open(index, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows or [c.strip() for c in rows[0][:2]] != ["t_s", "file"]:
+        raise SequenceError(f"{index}: the first line must be the header t_s,file")
+    times, files = [], []
+    for n, row in enumerate(rows[1:], start=2):
+        if not row or not "".join(row).strip():
+            continue
+        if len(row) < 2:
+            raise SequenceError(f"{index} line {n}: expected t_s,file")
+        try:
+            t = float(row[0])
+        except ValueError:
+            raise SequenceError(f"{index} line {n}: time {row[0]!r} is not a number") from None
+        if not np.isfinite(t):
+            raise SequenceError(f"{index} line {n}: time {row[0]!r} is not finite")
+        if times and t <= times[-1]:
+            raise SequenceError(f"{index} line {n}: time {t:g} s is out of order (after "
+                                f"{times[-1]:g} s; times must increase)")
+        img_path = folder / row[1].strip()
+        if not img_path.is_file():
+            raise SequenceError(f"{index} line {n}: frame {row[1].strip()!r} missing")
+        img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise SequenceError(f"{img_path}: unreadable image (expected PNG or JPEG)")
+        if (img.shape[1], img.shape[0]) != tuple(size):
+            raise SequenceError(f"{img_path}: {img.shape[1]}×{img.shape[0]}, the intrinsics "
+                                f"say {size[0]}×{size[1]}")
+        times.append(t)
+        files.append(str(img_path))
+    if len(times) < 2:
+        raise SequenceError(f"{index}: {len(times)} frames; a sequence needs at least 2")
+    t = np.array(times)
+    return DesiredSequence(str(folder), t - t[0], A, tuple(size), files)
