@@ -44,6 +44,7 @@ import time
 import numpy as np
 
 from transport import keys
+from transport.timing import Stages
 
 __all__ = ["main", "build_parser", "Companion"]
 
@@ -93,6 +94,18 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     return ap
 
 
+_USED_IDS = {None, 0, 285, 331}  # unknown layout, HEARTBEAT, GIMBAL_DEVICE_ATTITUDE_STATUS,
+#                                 ODOMETRY: what on_mavlink reads
+
+
+def _single_packet_id(data: bytes):
+    """The message id when ``data`` is exactly one MAVLink 2 packet, else None."""
+    if len(data) >= 12 and data[0] == 0xFD and \
+            len(data) == 12 + data[1] + (13 if data[2] & 1 else 0):
+        return data[7] | data[8] << 8 | data[9] << 16
+    return None
+
+
 class Companion:
     """The companion's logic on decoded inputs; the shell below wires it to zenoh.
 
@@ -134,6 +147,7 @@ class Companion:
         self.sequence = None
         self.recorder = None
         self._recorder_closing = None
+        self.recorder_busy_s = 0.0  # wall time spent writing logs (closed recorders)
         self.vision_ms: list = []  # per processed frame
         self.outbox: list = []
         if ref is not None:
@@ -166,6 +180,8 @@ class Companion:
         """Raw MAVLink bytes from the vehicle (zenoh ``mavlink/out``)."""
         if self.recorder is not None:
             self.recorder.mavlink("out", self.t, data)
+        if _single_packet_id(data) not in _USED_IDS:
+            return  # one packet of a message the companion does not use: not parsed
         for m in self.parser.feed(data):
             if m.get_srcSystem() == self.sysid:
                 self.on_mavlink(m)
@@ -245,8 +261,10 @@ class Companion:
                 "cmd": cmd, "args": args, "reply": reply,
                 "attachment": base64.b64encode(blob).decode() if blob else None})
         if self._recorder_closing is not None:
+            self.recorder_busy_s += self._recorder_closing.busy_s
             self._recorder_closing.close()
             self._recorder_closing = None
+        self.recorder_busy_s = 0.0  # wall time spent writing logs (closed recorders)
         return reply
 
     def _command(self, cmd, args, blob) -> dict:
@@ -322,7 +340,8 @@ class Companion:
                 return {"ok": False, "reason": f"already recording to {self.recorder.folder}"}
             from flightlog.recorder import FlightRecorder
             folder = args.get("dir") or f"logs/flight-{time.strftime('%Y%m%d-%H%M%S')}"
-            meta = {"scenario": self.sc.name, "sysid": self.sysid, **args.get("metadata", {})}
+            meta = {"scenario": self.sc.name, "sysid": self.sysid,
+                    "companion_args": json.dumps(vars(self.args)), **args.get("metadata", {})}
             self.recorder = FlightRecorder(folder, args.get("epoch_unix"), meta)
             return {"ok": True, "dir": str(self.recorder.folder)}
         if cmd == "record.stop":
@@ -524,9 +543,13 @@ def main(argv=None) -> int:
         frames_in: queue.Queue = queue.Queue(maxsize=1)
         own = set()  # packets we sent, to tell them from others' on mavlink/in
 
+        stages = Stages()
+
         def drain_tel():
+            t0 = time.perf_counter()
             while (smp := sub_tel.try_recv()) is not None:
                 comp.feed_mavlink(smp.payload.to_bytes())
+            stages.add("telemetry in", time.perf_counter() - t0)
 
         def drain_logged():
             rec = comp.recorder
@@ -551,8 +574,8 @@ def main(argv=None) -> int:
                     reply = {"ok": False, "reason": f"malformed command: {e}"}
                 q.reply(q.key_expr, json.dumps(reply, default=str))
                 q.drop()
-            send(comp.outbox)
-            comp.outbox = []
+            # packets a command produced (a mode change, STATUSTEXT) go out with the next
+            # control period, which logs them
 
         def take_frames():
             out = []
@@ -598,7 +621,9 @@ def main(argv=None) -> int:
                 if smp is None:
                     drain_tel()
                     drain_logged()
+                    t0 = time.perf_counter()
                     time.sleep(0.0002)
+                    stages.add("waiting for the clock", time.perf_counter() - t0)
                     continue
                 tick = json.loads(smp.payload.to_bytes())
                 if tick["step"] <= last_tick:
@@ -611,16 +636,24 @@ def main(argv=None) -> int:
                 # tick says how many), so that a lockstep run is reproducible
                 want = int(tick.get("frames", 0))
                 deadline = time.perf_counter() + 5.0
+                new_frames = []
                 while frames_seen < want and time.perf_counter() < deadline:
                     got = take_frames()
                     if not got:
                         time.sleep(0.0002)
-                    for data, meta, meta_json in got:
-                        frames_seen += 1
-                        comp.feed_frame(data, meta, meta_json, args.vision_latency)
-                send(comp.tick(tick))
+                    frames_seen += len(got)
+                    new_frames += got
+                with stages("control"):
+                    send(comp.tick(tick))
                 pub_ack.put(json.dumps({"step": last_tick, "client": "companion"}))
-                drain_logged()
+                # vision after the ack, while the vehicle steps on: its result is due
+                # --vision-latency after exposure, by a later tick, so the run stays
+                # reproducible (and the log keeps this order for replay)
+                for data, meta, meta_json in new_frames:
+                    with stages("vision (after the ack)"):
+                        comp.feed_frame(data, meta, meta_json, args.vision_latency)
+                with stages("log truth + others' MAVLink"):
+                    drain_logged()
             else:
                 now = time.perf_counter()
                 if now < next_t:
@@ -639,7 +672,8 @@ def main(argv=None) -> int:
                         pass  # the worker is busy: this frame is dropped
                 while not results.empty():
                     comp.on_vision(results.get())
-                send(comp.control())
+                n_rt = comp.counts["ticks"]
+                send(comp.tick({"step": n_rt, "t_ns": int(round(comp.t * 1e9))}))
             if comp.t - last_state >= 0.1:
                 last_state = comp.t
                 st = comp.state()
@@ -648,8 +682,11 @@ def main(argv=None) -> int:
                     comp.recorder.json("/companion/state", comp.t, st)
             if args.duration and comp.t >= args.duration:
                 break
+        if comp.recorder is not None:
+            stages.add("recorder (inside the above)", comp.recorder.busy_s)
+        stages.add("recorder (inside the above)", comp.recorder_busy_s)
         summary = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:],
-                   "vision_ms": _percentiles(comp.vision_ms)}
+                   "vision_ms": _percentiles(comp.vision_ms), "stages": stages.as_dict()}
         print("sitl companion: " + json.dumps(summary), file=sys.stderr)
         if args.stats_out:
             with open(args.stats_out, "w") as f:

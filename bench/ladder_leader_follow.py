@@ -1,11 +1,14 @@
 """The fidelity ladder for leader-following (DESIGN.md), measured from ground truth.
 
-    python bench/ladder_leader_follow.py [--duration 60] [--seeds 5] [--rungs model,vision]
+    python bench/ladder_leader_follow.py [--duration 60] [--seeds 5] [--rungs model,vision,sitl]
 
-Rungs: ``model`` (one process, ideal features, (58) exactly at 1 kHz) and ``vision``
+Rungs: ``model`` (one process, ideal features, (58) exactly at 1 kHz), ``vision``
 (the same, R̄ and x̄_h from rendered JPEG frames at 30 Hz through the companion's vision,
-20 ms latency, the estimator between frames).  (The SITL rung needs the companion
-process.)  Each seed perturbs the start (±0.3 m, ±0.02 rad) and the sensor noise.
+20 ms latency, the estimator between frames) and ``sitl`` (``sitl run``: vehicle and
+companion as separate processes over zenoh and MAVLink, lockstep, the rate loop in the
+vehicle; the follower holds at its start until OFFBOARD is granted, ~1.3 s).  Each seed
+perturbs the start (±0.3 m, ±0.02 rad) and the sensor noise.  The SITL rung runs one
+seed at a time (its two processes take both cores) and reads ``summary.json``.
 Figures after 20 s: RMS and max of ‖x_CL − x_CL*‖ (m) and of the orientation error
 ‖log(R_L^C R_{L*}^Cᵀ)‖ (rad); a run whose position error exceeds 5 m counts as diverged.
 Targets (issue 5): vision within 1.25× of the model rung's position error, orientation
@@ -38,8 +41,44 @@ def perturbed(sc, seed, body_rate_limit=None):
     return dataclasses.replace(sc, seed=seed, vehicle=v)
 
 
+def sitl_one(seed, duration, limit, out_root):
+    """One ``sitl run`` of the perturbed scenario; (pos, ori) series after 20 s from its log."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from flightlog.reader import load
+    from flightlog.summary import error_series
+
+    table, _ = scenario.load_table("leader-follow")
+    base = perturbed(scenario.load("leader-follow"), seed, limit)
+    table["seed"] = seed
+    table["vehicle"]["initial_position_m"] = [float(x) for x in base.vehicle.initial_position_m]
+    table["vehicle"]["initial_rpy_rad"] = [float(x) for x in base.vehicle.initial_rpy_rad]
+    if limit is not None:
+        table["controller"]["body_rate_limit_rad_s"] = float(limit)
+    out = Path(out_root) / f"seed{seed}"
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        f.write(scenario.dumps(table))
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "simulator.cli", "run", f.name, "--duration",
+                    f"{duration:g}", "--out", str(out), "--no-progress", "--no-report"],
+                   check=False, capture_output=True)
+    wall = time.perf_counter() - t0
+    truth = [o for _t, o in load(out / "flight.mcap", ["/truth"])["/truth"]]
+    t, pos, ori = error_series(truth, base)
+    late = t >= 20.0
+    summ = __import__("json").loads((out / "summary.json").read_text())
+    n = summ["frames"]["processed"]
+    vis = summ["vision"]["ok"] / n if n else 0.0
+    return "sitl", seed, pos[late], ori[late], vis, wall
+
+
 def one(args):
     rung, seed, duration, limit = args
+    if rung == "sitl":
+        return sitl_one(seed, duration, limit, "/tmp/vtrack-ladder")
     sc = perturbed(scenario.load("leader-follow"), seed, limit)
     t0 = time.perf_counter()
     log = run_model_flight(sc, duration, controller="seed" if rung == "model" else "seed-vision")
@@ -67,9 +106,11 @@ def main():
     print(f"command: python bench/ladder_leader_follow.py --duration {a.duration:g} "
           f"--seeds {a.seeds} --rungs {a.rungs}{lim}")
     jobs = [(r, s, a.duration, a.body_rate_limit) for r in a.rungs.split(",")
-            for s in range(a.seeds)]
+            for s in range(a.seeds) if r != "sitl"]
     with mp.Pool(2) as pool:
-        res = pool.map(one, jobs)
+        res = pool.map(one, jobs) if jobs else []
+    res += [one(("sitl", s, a.duration, a.body_rate_limit))
+            for s in range(a.seeds) if "sitl" in a.rungs.split(",")]
     summary = {}
     for rung in a.rungs.split(","):
         rows = [r for r in res if r[0] == rung]
@@ -86,10 +127,11 @@ def main():
                          np.sqrt(np.mean(allori ** 2)), sum(r[2].max() > 5 for r in rows))
         print(f"  all seeds: position RMS {summary[rung][0]:.3f} m, max {summary[rung][1]:.3f}"
               f" m; orientation RMS {summary[rung][2]:.4f} rad; diverged {summary[rung][3]}")
-    if "model" in summary and "vision" in summary:
-        print(f"\nvision / model position RMS = {summary['vision'][0] / summary['model'][0]:.2f}"
-              f" (target <= 1.25); vision orientation RMS {summary['vision'][2]:.4f} rad "
-              f"(target <= 0.03)")
+    for rung in ("vision", "sitl"):
+        if "model" in summary and rung in summary:
+            print(f"\n{rung} / model position RMS = "
+                  f"{summary[rung][0] / summary['model'][0]:.2f} (target <= 1.25); {rung} "
+                  f"orientation RMS {summary[rung][2]:.4f} rad (target <= 0.03)")
 
 
 if __name__ == "__main__":

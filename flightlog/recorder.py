@@ -103,14 +103,17 @@ class FlightRecorder:
         self.counts = {t: 0 for t in TOPICS}
         self.seq = 0
         self.closed = False
+        self.busy_s = 0.0  # wall time spent in the recorder
 
     def _put(self, topic: str, t_s: float, obj):
+        t0 = time.perf_counter()
         data = obj if isinstance(obj, bytes) else json.dumps(obj, separators=(",", ":")).encode()
         ns = max(0, int(round(t_s * 1e9)))
         self.w.add_message(self.ch[topic], log_time=ns, data=data, publish_time=ns,
                            sequence=self.seq)
         self.seq += 1
         self.counts[topic] += 1
+        self.busy_s += time.perf_counter() - t0
 
     # ----------------------------------------------------------------- streams
     def mavlink(self, direction: str, t_s: float, data: bytes):

@@ -168,16 +168,27 @@ class GroundStation:
             raise GcsError(f"{cmd}: the companion is reached over zenoh (give --connect)")
         t = self.timeout if timeout is None else timeout
         key = keys.key("companion/command", self.sysid, self.fleet)
-        replies = self.session.get(key, payload=json.dumps({"cmd": cmd, "args": args or {}}),
-                                   attachment=blob, timeout=t)
-        for r in replies:
-            if r.ok is None:
-                raise GcsError(f"{cmd}: companion error: {r.err.payload.to_string()}")
-            rep = json.loads(r.ok.payload.to_bytes())
-            if not rep.get("ok"):
-                raise GcsError(f"{cmd}: {rep.get('reason', 'refused')}")
-            return rep
-        raise GcsError(f"{cmd}: no companion answered for vehicle {self.sysid} within {t:g} s")
+        deadline = time.monotonic() + t
+        while True:
+            # a fresh session may not see the companion's queryable yet: then the query
+            # ends at once with no reply, and is asked again until the timeout
+            left = max(0.05, deadline - time.monotonic())
+            t_ask = time.monotonic()
+            replies = list(self.session.get(key, payload=json.dumps(
+                {"cmd": cmd, "args": args or {}}), attachment=blob, timeout=left))
+            waited = time.monotonic() - t_ask
+            for r in replies:
+                if r.ok is None:
+                    raise GcsError(f"{cmd}: companion error: {r.err.payload.to_string()}")
+                rep = json.loads(r.ok.payload.to_bytes())
+                if not rep.get("ok"):
+                    raise GcsError(f"{cmd}: {rep.get('reason', 'refused')}")
+                return rep
+            if time.monotonic() >= deadline or waited > 0.5 * left:
+                # it waited: the query may have reached a busy companion, do not repeat it
+                raise GcsError(f"{cmd}: no companion answered for vehicle {self.sysid} "
+                               f"within {t:g} s")
+            time.sleep(0.1)
 
     def companion_state(self) -> dict | None:
         try:

@@ -232,8 +232,11 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 if drain_inputs():
                     publish(sim.replies())
 
-            if not _await_acks(sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout,
-                               stop, while_waiting, lambda: pub_clock.put(tick), released):
+            t_wait = time.perf_counter()
+            ok = _await_acks(sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout,
+                             stop, while_waiting, lambda: pub_clock.put(tick), released)
+            sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
+            if not ok:
                 if not stop["flag"]:
                     stats["lockstep_timeouts"] += 1
                     print(f"sitl vehicle: lockstep: no ack for step {step_id} within "
@@ -241,14 +244,19 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                     result = 3
                 break
             stats["lockstep_ticks"] += 1
+        t_in = time.perf_counter()
         drain_inputs()
+        t_step = time.perf_counter()
+        sim.stages.add("mavlink in", t_step - t_in)
         out, frames = sim.step()
+        t_pub = time.perf_counter()
         publish(out)
         for fr in frames:
             pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
             stats["frames"] += 1
         if truth_every and sim.k % truth_every == 0:
             pub_truth.put(sim.truth_json())
+        sim.stages.add("publish", time.perf_counter() - t_pub)
         if args.clock == "realtime":
             # Ahead of the wall clock: wait, but keep reading input and answer it at once
             # (at the current sim time), so a command's round trip is not a sleep long.
@@ -265,7 +273,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                "parser_bad": sim.parser.bad, "parser_unknown": sim.parser.unknown,
                "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
-               "events": sim.fc.events[-50:]}
+               "events": sim.fc.events[-50:], "stages": sim.stages.as_dict()}
     print("sitl vehicle: " + json.dumps(summary), file=sys.stderr)
     if args.stats_out:
         with open(args.stats_out, "w") as f:

@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 
 import numpy as np
 
 from geometry.so3 import R_to_rpy, rot_z
 from transport.mav import Codec, Parser
+from transport.timing import Stages
 from .camera.sensor import CameraSensor
 from .flight_control.px4 import COMP_AUTOPILOT, COMP_GIMBAL, FlightController, Params
 from .model_flight import gimbal_params, initial_state, quad_params
@@ -65,6 +67,7 @@ class VehicleSim:
         self.next_frame_t = 0.0  # frames at their own rate, on the first step at or after
         self.u1, self.tau = 0.0, np.zeros(3)
         self.frames_published = 0
+        self.stages = Stages()  # wall time per part of step(), for the exit summary
 
     @property
     def t(self) -> float:
@@ -99,8 +102,11 @@ class VehicleSim:
         t = self.t
         # Replies to what was received (acks first, as PX4), then scheduled telemetry
         # (including messages those commands requested).
+        t0 = time.perf_counter()
         out = self.replies()
         out += self._pack(self.telemetry.due(t, self.q, self.g, self.on_ground))
+        t1 = time.perf_counter()
+        self.stages.add("telemetry", t1 - t0)
         frames = []
         if self.camera is not None and t + 1e-9 >= self.next_frame_t:
             self.next_frame_t += self.frame_period
@@ -112,6 +118,9 @@ class VehicleSim:
                     fr = dataclasses.replace(fr, jpeg=fr.jpeg[:600])
                 frames.append(fr)
                 self.frames_published += 1
+            t2 = time.perf_counter()
+            self.stages.add("camera render+encode", t2 - t1)
+            t1 = t2
         u1, tau, pr, tr = self.fc.control(t, self.dt, self.q, self.g, self.on_ground)
         out += self._pack(self.fc.outbox)
         self.fc.outbox.clear()
@@ -121,6 +130,7 @@ class VehicleSim:
         self.q, self.on_ground = apply_ground_contact(q, self.u1, self.qp)
         self.g = gimbal_step(self.g, pr, tr, self.dt, self.gp)
         self.k += 1
+        self.stages.add("flight control+physics", time.perf_counter() - t1)
         return out, frames
 
     def truth(self) -> dict:

@@ -1,0 +1,90 @@
+"""``sitl run``: the whole SITL from one command, its run folder, Ctrl-C, and replay."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from vehicle_helpers import ROOT
+
+ENV = dict(os.environ, PYTHONPATH=str(ROOT), MAVLINK20="1")
+
+
+def _children_of(run_dir) -> list[str]:
+    """Processes still running whose command line names this run folder."""
+    out = subprocess.run(["ps", "-eww", "-o", "pid,args"], capture_output=True, text=True).stdout
+    return [ln for ln in out.splitlines() if str(run_dir) in ln and "ps -eww" not in ln]
+
+
+@pytest.mark.slow
+def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
+    run = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "simulator.cli", "run", "leader-follow",
+                        "--duration", "5", "--seed", "3", "--out", str(run)], env=ENV,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert f"report: {run / 'report.png'}" in p.stdout
+    for name in ("flight.mcap", "flight.tlog", "summary.json", "report.png"):
+        assert (run / name).is_file() and (run / name).stat().st_size > 0, name
+    assert not _children_of(run)
+    # MCAP: readable by the mcap library, frames in Foxglove's CompressedImage schema
+    from mcap.reader import make_reader
+    with open(run / "flight.mcap", "rb") as f:
+        r = make_reader(f)
+        summ = r.get_summary()
+        chans = {c.topic: summ.schemas[c.schema_id].name for c in summ.channels.values()}
+        counts = summ.statistics.channel_message_counts
+        by_topic = {c.topic: counts.get(cid, 0) for cid, c in summ.channels.items()}
+    assert chans["/camera/image"] == "foxglove.CompressedImage"
+    assert by_topic["/camera/image"] >= 140 and by_topic["/truth"] >= 240
+    assert by_topic["/mavlink/out"] > 1000 and by_topic["/mavlink/in"] > 400
+    # tlog: pymavlink reads it, both directions are there
+    from pymavlink import mavutil
+    m = mavutil.mavlink_connection(str(run / "flight.tlog"))
+    types = set()
+    while (msg := m.recv_match(blocking=False)) is not None:
+        types.add(msg.get_type())
+    assert {"HEARTBEAT", "ODOMETRY", "SET_ATTITUDE_TARGET", "GIMBAL_MANAGER_SET_ATTITUDE",
+            "COMMAND_LONG", "COMMAND_ACK"} <= types
+    # summary.json: the documented fields, and a flight that converged
+    from flightlog.summary import validate
+    s = json.loads((run / "summary.json").read_text())
+    assert validate(s) == [], validate(s)
+    assert s["scenario"] == "leader-follow" and s["seed"] == 3 and s["sim_time_s"] == 5.0
+    assert s["diverged"] is False and s["interrupted"] is False
+    assert s["frames"]["published"] == 150 and s["frames"]["dropped"] == 0
+    assert s["tracking"]["window_s"] == [2.5, 5.0]
+    assert s["tracking"]["orientation_error_rms_rad"] < 0.5
+    # replay: a fresh companion, no vehicle, the same commands byte for byte
+    p = subprocess.run([sys.executable, "-m", "simulator.cli", "replay", str(run), "--json"],
+                       env=ENV, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rep = json.loads(p.stdout)
+    assert rep["exact"] and rep["commands_recorded"] > 400 and rep["frames"] == 150
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_process_and_leaves_readable_logs(tmp_path):
+    run = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "simulator.cli", "run", "leader-follow",
+                          "--duration", "120", "--out", str(run), "--no-progress"], env=ENV,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (run / "flight.mcap").is_file() or (run / "flight.mcap").stat().st_size < 10 ** 6:
+        assert time.time() < deadline and p.poll() is None
+        time.sleep(0.2)
+    assert len(_children_of(run)) >= 2  # vehicle and companion are running
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err[-2000:]
+    assert not _children_of(run), _children_of(run)
+    from flightlog.reader import load
+    d = load(run / "flight.mcap")  # finished: summary and index readable
+    assert d["/truth"] and d["/camera/image"]
+    s = json.loads((run / "summary.json").read_text())
+    assert s["interrupted"] is True and 0 < s["sim_time_s"] < 120
+    assert not list(run.glob("*.tmp"))
