@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/sitl model leader-follow --out runs/model-leader-follow
+	$(BIN)/sitl run leader-follow --out runs/leader-follow
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -84,8 +84,10 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
                     help="share of each frame's innovation taken by the estimator")
     ap.add_argument("--offboard-after", type=float, default=1.2,
                     help="seconds of streaming before asking for OFFBOARD")
-    ap.add_argument("--loss-hold", type=float, default=0.5,
-                    help="seconds without vision before holding")
+    ap.add_argument("--loss-hold", type=float, default=1.0,
+                    help="seconds without vision before holding (default 1; the engagement "
+                         "transient from the seed's 5 m start can hide the pattern for ~0.5 s, "
+                         "and holding then, at 0.5, made 4 of 5 perturbed starts diverge)")
     ap.add_argument("--loss-stop", type=float, default=3.0,
                     help="seconds without vision before streaming stops (vehicle failsafe)")
     ap.add_argument("--duration", type=float, default=0.0,

@@ -48,7 +48,7 @@ def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_fails
     img, K = leader_reference_view(sc)
     cv2.imwrite(str(tmp_path / "ref.png"), img)
     save_intrinsics(tmp_path / "ref.yaml", K.A, (K.width, K.height))
-    fail_at, duration = 9.0, 13.5
+    fail_at, duration = 9.0, 14.5
     with VehicleProcess("--clock", "lockstep", "--start", "air", "--no-udp", "--duration",
                         str(duration), stats=tmp_path / "veh.json") as vp:
         s = open_session(connect=[vp.endpoint])

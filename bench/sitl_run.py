@@ -1,0 +1,61 @@
+"""``sitl run leader-follow`` for 60 simulated seconds in lockstep: real-time factor and
+where the wall time goes, per process and per stage (the exit summaries' ``stages``).
+
+    python bench/sitl_run.py [--duration 60] [--scenario leader-follow]
+
+Target (issue 6): at least 5x real time, the whole pipeline included.  In lockstep the
+two processes mostly take turns (the vehicle waits for the companion's ack each 10 ms
+tick; the companion waits for the next tick), so the real-time factor is about
+sim time / (vehicle work + companion work not overlapped).
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import _common  # noqa: F401
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--scenario", default="leader-follow")
+    a = ap.parse_args()
+    print(f"command: python bench/sitl_run.py --duration {a.duration:g} --scenario {a.scenario}")
+    out = Path(tempfile.mkdtemp(prefix="vtrack-bench-")) / "run"
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "simulator.cli", "run", a.scenario, "--duration",
+                        f"{a.duration:g}", "--out", str(out), "--no-progress", "--no-report"],
+                       capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        print(p.stdout, p.stderr, sep="\n")
+        sys.exit(1)
+    s = json.loads((out / "summary.json").read_text())
+    print(f"\nsimulated {s['sim_time_s']:.1f} s; flight wall time {s['wall_time_s']:.1f} s "
+          f"(real-time factor {s['real_time_factor']:.2f}, target >= 5); the whole command "
+          f"with start-up and report-less summary {wall:.1f} s")
+    tr = s["tracking"]
+    print(f"tracking after {tr['window_s'][0]:g} s: position RMS {tr['position_error_rms_m']:.3f} "
+          f"m, orientation RMS {tr['orientation_error_rms_rad']:.4f} rad; frames "
+          f"{s['frames']}; vision latency ms {s['vision']['latency_ms']}")
+    for name in ("vehicle", "companion"):
+        d = json.loads((out / f"{name}.json").read_text())
+        st = d.get("stages", {})
+        total = sum(v["s"] for v in st.values())
+        print(f"\n{name}: stages (wall s, share of the flight's wall time, per call)")
+        for k, v in sorted(st.items(), key=lambda kv: -kv[1]["s"]):
+            print(f"  {k:36s} {v['s']:7.2f} s  {100 * v['s'] / s['wall_time_s']:5.1f} %  "
+                  f"{1e3 * v['s'] / max(1, v['n']):8.3f} ms x {v['n']}")
+        print(f"  {'(sum)':36s} {total:7.2f} s")
+    sizes = {f.name: f.stat().st_size for f in out.iterdir() if f.is_file()}
+    print(f"\nrun folder {out}: flight.mcap {sizes.get('flight.mcap', 0) / 1e6:.1f} MB, "
+          f"flight.tlog {sizes.get('flight.tlog', 0) / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()
