@@ -280,6 +280,7 @@ class Companion:
                         "FILE --intrinsics FILE, or gcs reference capture)"}
             if self.follow_requested:
                 return {"ok": True, "reason": "already following"}
+            self.last_ok = None  # a fresh start: wait for vision again
             self._start_following()
             self.events.append((self.t, "follow requested"))
             return {"ok": True}
@@ -420,16 +421,19 @@ class Companion:
                     1e6 / self.args.telemetry_rate, 0, 0, 0, 0, 0)))
         t = self.t
         if not self.follow_requested:
-            self.mode = "idle"
+            if self.mode != "stopped":
+                self.mode = "idle"
             return out
         seen = self.last_ok if self.last_ok is not None else self.follow_since
         lost_for = t - seen
         if lost_for > self.args.loss_stop:
-            if self.streaming:
-                self.streaming = False
-                self.mode = "stopped"
-                out.append(self._statustext("Vision lost: stopping setpoints"))
-                self.events.append((t, "stopped streaming"))
+            # the vehicle's failsafe takes over; following again needs a new `follow`
+            # (never re-engage on our own out of a failsafe)
+            self.streaming = False
+            self.follow_requested = False
+            self.mode = "stopped"
+            out.append(self._statustext("Vision lost: stopping setpoints"))
+            self.events.append((t, "stopped streaming"))
             return out
         pan, tilt, _, _ = self.gim
         in_offboard = self.hb is not None and PX4.decode(self.hb.custom_mode)[0] == \

@@ -47,6 +47,9 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                     help="run against the wall clock instead of lockstep")
     ap.add_argument("--speed", type=float, default=1.0,
                     help="with --realtime: simulated seconds per wall second (default 1)")
+    ap.add_argument("--lockstep-period", type=float, default=0.01,
+                    help="simulated seconds per lockstep tick = the companion's control "
+                         "period (default 0.01: 100 Hz)")
     ap.add_argument("--port", type=int, default=0,
                     help="zenoh port of the vehicle on 127.0.0.1 (default: a free one)")
     ap.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
@@ -157,7 +160,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     vcmd = py + ["vehicle", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--listen", endpoint, "--no-udp", "--start", sc.run.vehicle_start,
                  "--duration", f"{sc.duration_s:g}", "--stats-out", str(run_dir / "vehicle.json")]
-    vcmd += (["--clock", "lockstep", "--lockstep-clients", "2"] if lockstep else
+    vcmd += (["--clock", "lockstep", "--lockstep-clients", "2", "--lockstep-period",
+              f"{a.lockstep_period:g}"] if lockstep else
              ["--clock", "realtime", "--speed", f"{a.speed:g}"])
     ccmd = py + ["companion", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--connect", endpoint, "--stats-out", str(run_dir / "companion.json")]
@@ -232,7 +236,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 events.append([sim_t, f"gcs {line}: {out}"])
                 i += 1
             if lockstep:
-                period = 0.01
+                period = a.lockstep_period
                 nxt = FOREVER if i >= len(steps) else \
                     max(last_tick + 1, int(steps[i].at_s / period))
                 ack.put(json.dumps({"step": last_tick, "client": "gcs", "until": nxt}))

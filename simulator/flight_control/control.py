@@ -100,15 +100,30 @@ class RateController:
         self.k_eta = k_eta
         self.eps2 = eps2
         self.gv, self.gw = zeta2_v_gain, zeta2_w_gain
-        self._prev = None
+        self.reset()
 
     def reset(self):
-        self._prev = None
+        self._prev = None  # the last distinct setpoint ...
+        self._since = 0.0  # ... and the time since it came
+        self._wdot = np.zeros(3)
 
     def torque(self, w_n, w, v, dt: float) -> np.ndarray:
+        """``w_n`` is sampled every step; an offboard setpoint changes only when a new one
+        arrives (every 10 ms at 100 Hz) and is held in between.  The feed-forward M ω̇_n
+        of (58) is therefore the slope between successive *distinct* setpoints over the
+        time between them, held until the next one: a first-order hold.  (Differencing
+        the held samples every step instead turns each 10 ms update into a one-step
+        torque spike: measured, ±5 N·m chatter on every axis in the SITL rung.)"""
         w_n = np.asarray(w_n, dtype=float)
-        wdot_n = np.zeros(3) if self._prev is None else (w_n - self._prev) / dt
-        self._prev = w_n.copy()
+        self._since += dt
+        if self._prev is None:
+            self._prev, self._since = w_n.copy(), 0.0
+        elif np.any(w_n != self._prev):
+            self._wdot = (w_n - self._prev) / self._since
+            self._prev, self._since = w_n.copy(), 0.0
+        elif self._since > 0.1:  # no new setpoint for 0.1 s: nothing to feed forward
+            self._wdot = np.zeros(3)
+        wdot_n = self._wdot
         eta = w_n - w  # (47)
         zeta2 = self.gv * float(np.linalg.norm(v)) + self.gw * float(np.linalg.norm(w))  # (76)
         Mw = self.M * w
