@@ -266,7 +266,6 @@ class Companion:
             self.recorder_busy_s += self._recorder_closing.busy_s
             self._recorder_closing.close()
             self._recorder_closing = None
-        self.recorder_busy_s = 0.0  # wall time spent writing logs (closed recorders)
         return reply
 
     def _command(self, cmd, args, blob) -> dict:

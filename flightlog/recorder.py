@@ -106,39 +106,43 @@ class FlightRecorder:
         self.busy_s = 0.0  # wall time spent in the recorder
 
     def _put(self, topic: str, t_s: float, obj):
-        t0 = time.perf_counter()
         data = obj if isinstance(obj, bytes) else json.dumps(obj, separators=(",", ":")).encode()
         ns = max(0, int(round(t_s * 1e9)))
         self.w.add_message(self.ch[topic], log_time=ns, data=data, publish_time=ns,
                            sequence=self.seq)
         self.seq += 1
         self.counts[topic] += 1
-        self.busy_s += time.perf_counter() - t0
 
     # ----------------------------------------------------------------- streams
     def mavlink(self, direction: str, t_s: float, data: bytes):
         """A raw MAVLink packet; ``direction`` "out" (from the vehicle) or "in"."""
         if self.closed:
             return
+        t0 = time.perf_counter()
         msgid, sysid, compid = _packet_header(data)
         self._put(f"/mavlink/{direction}", t_s, {
             "msgid": msgid, "sysid": sysid, "compid": compid,
             "data": base64.b64encode(data).decode()})
         self._tlog.write(struct.pack(">Q", int(round((self.epoch + t_s) * 1e6))) + data)
+        self.busy_s += time.perf_counter() - t0
 
     def frame(self, t_s: float, jpeg: bytes, meta_json: bytes):
         if self.closed:
             return
+        t0 = time.perf_counter()
         sec = int(t_s)
         self._put("/camera/image", t_s, {
             "timestamp": {"sec": sec, "nsec": int(round((t_s - sec) * 1e9))},
             "frame_id": "camera", "format": "jpeg", "data": base64.b64encode(jpeg).decode()})
         self._put("/camera/meta", t_s, bytes(meta_json))
+        self.busy_s += time.perf_counter() - t0
 
     def json(self, topic: str, t_s: float, obj):
         """Truth, companion state, clock ticks, commands: JSON objects (or their bytes)."""
         if not self.closed:
+            t0 = time.perf_counter()
             self._put(topic, t_s, obj)
+            self.busy_s += time.perf_counter() - t0
 
     def close(self):
         if self.closed:
