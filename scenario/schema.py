@@ -143,6 +143,9 @@ class Controller:
     # Per-axis limit on the body-rate command ω_n of (50) (rad/s); 0 = none (the seed's
     # law as printed).  Not in the seed: see autopilot/control/leader_follower.py.
     body_rate_limit_rad_s: float = _f(0.0, ge=0.0)
+    # Trajectory tracker: cancel gravity's known part g R_I^F e3 in U of (103) (attitude
+    # from telemetry).  Not in the seed: autopilot/control/trajectory_tracker.py says why.
+    gravity_feedforward: bool = _f(False)
 
 
 @dataclass(frozen=True)

@@ -31,9 +31,11 @@ def _cmd_model(args) -> int:
     except scenario.ScenarioError as e:
         print(f"sitl model: {e}", file=sys.stderr)
         return 2
+    if sc.mode == "track":
+        return _model_track(sc, args)
     if sc.mode != "leader-follow":
         print(f"sitl model: scenario {sc.name!r} has mode {sc.mode!r}; the model flight "
-              "supports 'leader-follow' so far", file=sys.stderr)
+              "flies 'leader-follow' and 'track' scenarios", file=sys.stderr)
         return 2
     out = Path(args.out or f"runs/model-{sc.name}")
     out.mkdir(parents=True, exist_ok=True)
@@ -65,6 +67,34 @@ def _cmd_model(args) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"model flight of {sc.name}: {summary['sim_time_s']:.1f} s simulated in {wall:.1f} s "
           f"({summary['real_time_factor']:.1f}x real time)")
+    print(f"report: {out / 'report.png'}")
+    return 0
+
+
+def _model_track(sc, args) -> int:
+    """Model rung of trajectory tracking: the seed's (83)-(104), ideal features."""
+    from simulator.model_tracking import plot_track, run_track_model
+
+    out = Path(args.out or f"runs/model-{sc.name}")
+    out.mkdir(parents=True, exist_ok=True)
+    duration = args.duration if args.duration is not None else sc.duration_s
+    t0 = time.perf_counter()
+    log = run_track_model(sc, duration)
+    wall = time.perf_counter() - t0
+    plot_track(log, out / "report.png")
+    err = np.linalg.norm(log.x_F - log.x_d, axis=1)
+    late = log.t >= min(20.0, 0.5 * float(log.t[-1]))
+    summary = {"scenario": sc.name, "rung": "model", "sim_time_s": float(log.t[-1]),
+               "wall_time_s": wall, "real_time_factor": float(log.t[-1]) / wall,
+               "after_s": float(log.t[late][0]),
+               "position_error_rms_m": float(np.sqrt(np.mean(err[late] ** 2))),
+               "position_error_max_m": float(err[late].max()),
+               "orientation_error_rms_rad": float(np.sqrt(np.mean(np.sum(
+                   log.e_theta[late] ** 2, axis=1))))}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"model flight of {sc.name}: {summary['sim_time_s']:.1f} s simulated in {wall:.1f} s;"
+          f" ‖x − x_d‖ RMS {summary['position_error_rms_m']:.2f} m after "
+          f"{summary['after_s']:g} s")
     print(f"report: {out / 'report.png'}")
     return 0
 

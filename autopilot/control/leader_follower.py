@@ -54,6 +54,8 @@ class Gains:
     inertia: tuple = (0.4, 0.4, 0.6)
     body_rate_limit: float = 0.0  # rad/s per axis on ω_n; 0 = none (see command_limits)
     gimbal_rate_limit: float = 0.0  # rad/s per axis on θ̇_c; 0 = none
+    gravity_feedforward: bool = False  # trajectory tracker only (trajectory_tracker.py)
+    gravity: float = 9.81
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -61,7 +63,8 @@ class Gains:
         return cls(c.kp, c.kr, c.k_eta, c.eps1, c.eps2, tuple(c.delta), c.zeta1_gain,
                    c.zeta2_v_gain, c.zeta2_w_gain, c.sigma, v.mass_kg, tuple(v.inertia_kg_m2),
                    c.body_rate_limit_rad_s,
-                   sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0)
+                   sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0,
+                   c.gravity_feedforward, v.gravity_m_s2)
 
 
 def _sinc(x):

@@ -1,0 +1,132 @@
+"""Model rung of trajectory tracking (Appendix I): one process, ideal features, (104)
+exactly at the physics rate.
+
+The desired trajectory is the scenario's ``[trajectory]`` circle flown level at
+``altitude_m`` with the yaw along the path and the pan-tilt unit at nadir (pan = tilt =
+0): the pose the recording flight (``record-circle``) is asked to fly; a recorded
+sequence differs from it by that flight's own tracking error.  R̄, x̄_h, R̄_d, x̄_dh
+come from the true poses against the reference camera F* (``[reference]``, the nadir
+survey: d* is its height above the ground), exactly as vision would measure them with
+ideal features (trajectory_tracker.truth_signals).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geometry.so3 import R_to_rpy, rot_z
+from simulator.model_flight import gimbal_params, initial_state, quad_params
+from simulator.vehicle.gimbal import gimbal_step
+from simulator.vehicle.quadrotor import saturate, step
+from simulator.world.paths import Circle
+
+__all__ = ["desired_pose", "TrackLog", "run_track_model", "plot_track"]
+
+
+def desired_path(sc) -> Circle:
+    tr = sc.trajectory
+    return Circle(tuple(tr.center_m), tr.radius_m, tr.speed_m_s, tr.start_angle_rad,
+                  tr.clockwise)
+
+
+def desired_pose(path: Circle, sc, t: float):
+    """(x_IF_d, R_I^F_d as body → inertial, pan_d, tilt_d, ẋ_IF_d) at time t."""
+    s = path(t)
+    x = np.array([s.xy[0], s.xy[1], -sc.trajectory.altitude_m])
+    return x, rot_z(s.heading), 0.0, 0.0, np.array([s.vxy[0], s.vxy[1], 0.0])
+
+
+@dataclass
+class TrackLog:
+    t: np.ndarray
+    x_F: np.ndarray  # (N,3) actual position, I
+    x_d: np.ndarray  # (N,3) desired position, I
+    rpy_F: np.ndarray
+    e_p_m: np.ndarray  # (N,3) d* e_p = R_I^F (x − x_d), metres in F (83)
+    e_theta: np.ndarray  # (N,3) rad (88)
+    u1: np.ndarray
+    tau: np.ndarray
+    gimbal: np.ndarray
+    gimbal_rate: np.ndarray
+    scenario: str = ""
+
+
+def run_track_model(sc, duration: float | None = None) -> TrackLog:
+    from autopilot.control.leader_follower import Gains, check_remark6
+    from autopilot.control.trajectory_tracker import (TTState, control_inputs, errors,
+                                                      tracking_torque, truth_signals)
+
+    duration = sc.duration_s if duration is None else duration
+    p, gp = quad_params(sc), gimbal_params(sc)
+    g = Gains.from_scenario(sc)
+    check_remark6(g.delta, gp.pan_limit)
+    q, gim = initial_state(sc)
+    path = desired_path(sc)
+    x_Cs = np.array(sc.reference.position_m, dtype=float)
+    R_Cs = rot_z(sc.reference.yaw_rad)  # nadir survey camera → inertial
+    d_star = -float(x_Cs[2])  # the ground plane z = 0 below F*
+    dt = 1.0 / sc.vehicle.physics_rate_hz
+    n = int(round(duration / dt))
+    log_every = max(1, int(round(sc.vehicle.physics_rate_hz / sc.camera.rate_hz)))
+    rows = []
+    for k in range(n + 1):
+        t = k * dt
+        xd, Rd, pd, td, _vd = desired_pose(path, sc, t)
+        Rb, xh, Rbd, xdh = truth_signals(q.x, q.R, gim.pan, gim.tilt, xd, Rd, pd, td,
+                                         x_Cs, R_Cs, d_star)
+        st = TTState(Rb, xh, Rbd, xdh, q.v, q.w, gim.pan, gim.tilt, q.R)
+        Un, _U, r, Bbar = control_inputs(st, g)
+        Ft, _ = tracking_torque(st, g, Un, Bbar, r)  # (104)
+        u1s, taus = saturate(Un[0], Ft, p)
+        if k % log_every == 0:
+            _, e_p, e_th = errors(st)
+            rows.append((t, q.x.copy(), xd, R_to_rpy(q.R), d_star * e_p, e_th, u1s, taus,
+                         (gim.pan, gim.tilt), (Un[4], Un[5])))
+        if k == n:
+            break
+        q = step(q, u1s, taus, dt, p)
+        gim = gimbal_step(gim, float(Un[4]), float(Un[5]), dt, gp)
+    cols = list(zip(*rows))
+    return TrackLog(*(np.array(c) for c in cols), scenario=sc.name)
+
+
+def plot_track(log: TrackLog, path, title: str | None = None):
+    """The seed's Figures 8-11 for a tracking flight; writes a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from simulator.model_flight import _series
+
+    fig = plt.figure(figsize=(14, 9))
+    ax = fig.add_subplot(2, 3, 1, projection="3d")
+    ax.plot(log.x_d[:, 0], log.x_d[:, 1], -log.x_d[:, 2], "--", label="desired")
+    ax.plot(log.x_F[:, 0], log.x_F[:, 1], -log.x_F[:, 2], label="UAV")
+    ax.set_xlabel("x north (m)")
+    ax.set_ylabel("y east (m)")
+    ax.set_zlabel("altitude (m)")
+    ax.set_title("Desired and actual trajectory (cf. seed Fig. 8)")
+    ax.legend(fontsize=8)
+    _series(fig.add_subplot(2, 3, 2), log.t, log.e_p_m, ["x", "y", "z"],
+            "Position error d* e_p = R_I^F (x − x_d) (cf. Fig. 9)", "m")
+    _series(fig.add_subplot(2, 3, 3), log.t, 1e3 * log.e_theta, ["e_θ,x", "e_θ,y", "e_θ,z"],
+            "Orientation error e_θ of the camera vs desired (cf. Fig. 9)", "mrad")
+    _series(fig.add_subplot(2, 3, 4), log.t, np.column_stack((log.u1, log.tau)),
+            ["u1 (N)", "u2 (N·m)", "u3 (N·m)", "u4 (N·m)"], "Control effort (cf. Fig. 10)")
+    _series(fig.add_subplot(2, 3, 5), log.t, log.gimbal_rate, ["θ̇_p", "θ̇_t"],
+            "Pan-tilt rate commands (cf. Fig. 11)", "rad/s")
+    err = np.linalg.norm(log.x_F - log.x_d, axis=1)
+    ax = fig.add_subplot(2, 3, 6)
+    ax.semilogy(log.t, np.maximum(err, 1e-4))
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("m")
+    ax.set_title("‖x_IF − x_IF_d(t)‖")
+    ax.grid(alpha=0.3)
+    fig.suptitle(title or f"Model rung: {log.scenario}, the seed's tracker (83)-(104), "
+                 "ideal features")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -1,0 +1,88 @@
+"""The seed's trajectory tracker (Appendix I, (83)-(104)) and its model rung."""
+
+import numpy as np
+import pytest
+
+import scenario
+from autopilot.control.leader_follower import Gains
+from autopilot.control.trajectory_tracker import (TTState, control_inputs, errors,
+                                                  truth_signals)
+from geometry.pantilt import R_F_C
+from geometry.so3 import exp_so3, log_so3, rot_z
+
+
+def _poses(rng):
+    x = rng.uniform(-5, 5, 3) + [0, 0, -10]
+    xd = x + rng.uniform(-3, 3, 3)
+    R = exp_so3(rng.normal(size=3) * 0.3)
+    Rd = exp_so3(rng.normal(size=3) * 0.3)
+    pan, tilt, pd, td = rng.uniform(-0.5, 0.5, 4)
+    return x, R, pan, tilt, xd, Rd, pd, td
+
+
+def test_e_p_from_vision_signals_84_equals_its_definition_83():
+    """With DESIGN.md's reading of (78)-(81), (84) reproduces (83) exactly, and R_e of
+    (85) is the desired camera's attitude seen from the current camera."""
+    rng = np.random.default_rng(0)
+    x_Cs, R_Cs, d_star = np.array([0.0, 25.0, -60.0]), rot_z(0.3), 60.0
+    for _ in range(20):
+        x, R, pan, tilt, xd, Rd, pd, td = _poses(rng)
+        Rb, xh, Rbd, xdh = truth_signals(x, R, pan, tilt, xd, Rd, pd, td, x_Cs, R_Cs, d_star)
+        s = TTState(Rb, xh, Rbd, xdh, np.zeros(3), np.zeros(3), pan, tilt)
+        R_e, e_p, e_th = errors(s)
+        assert np.allclose(e_p, R.T @ (x - xd) / d_star, atol=1e-12)  # (83), R_I^F = Rᵀ
+        R_I_C, R_I_Cd = R @ R_F_C(pan, tilt), Rd @ R_F_C(pd, td)
+        assert np.allclose(R_e, R_I_C.T @ R_I_Cd, atol=1e-12)
+        assert np.allclose(e_th, log_so3(R_e))
+
+
+def test_U_n_solves_B_bar_U_n_equals_U():
+    g = Gains(kp=20, kr=2, k_eta=20, delta=(0.5, 0.0, 0.5))
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        x, R, pan, tilt, xd, Rd, pd, td = _poses(rng)
+        Rb, xh, Rbd, xdh = truth_signals(x, R, pan, tilt, xd, Rd, pd, td,
+                                         np.array([0, 0, -60.0]), np.eye(3), 60.0)
+        s = TTState(Rb, xh, Rbd, xdh, rng.normal(size=3), rng.normal(size=3) * 0.2, pan, tilt)
+        Un, U, r, B = control_inputs(s, g)
+        assert np.allclose(B @ Un, U)
+
+
+def _steady_lag(sc):
+    """UUB of the seed's law for a circle at constant speed (its equilibrium of (93),
+    (103) with v = the path velocity in F and gravity fed forward):
+    d* e_p = −d* k_r (v_d + δ) / (k_r k_p + 1)."""
+    c = sc.controller
+    d_star = -sc.reference.position_m[2]
+    v = np.array([sc.trajectory.speed_m_s, 0.0, 0.0])
+    return d_star * c.kr * np.linalg.norm(v + c.delta) / (c.kr * c.kp + 1.0)
+
+
+def test_model_rung_converges_to_the_laws_ultimate_bound():
+    from simulator.model_tracking import run_track_model
+
+    sc = scenario.load("track-circle")
+    log = run_track_model(sc, 14.0)
+    err = np.linalg.norm(log.x_F - log.x_d, axis=1)
+    bound = _steady_lag(sc)  # 4.6 m for d* = 60 m
+    assert err[0] > 9.0
+    late = log.t >= 12.0
+    assert np.all(np.abs(err[late] - bound) < 0.3 * bound), (err[late].min(), bound)
+    assert np.linalg.norm(log.e_theta[late], axis=1).max() < 0.05
+    assert np.all(np.isfinite(log.u1))
+
+
+@pytest.mark.parametrize("ff,expect_below_m", [(False, 12.0)])
+def test_without_gravity_feedforward_the_seeds_tracker_settles_far_below_the_path(
+        ff, expect_below_m):
+    """The seed's law as printed: gravity is part of N1, so the tracker settles where
+    (k_r k_p + 1) e_p,z = g − k_r δ3 — 12.9 m below the path for d* = 60 m."""
+    import dataclasses
+
+    from simulator.model_tracking import run_track_model
+
+    sc = scenario.load("track-circle")
+    sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller,
+                                                                gravity_feedforward=ff))
+    log = run_track_model(sc, 12.0)
+    assert log.x_F[-1, 2] - log.x_d[-1, 2] > expect_below_m
