@@ -141,12 +141,15 @@ class Companion:
         self.mode = "idle"
         self.last_offboard_request = -1e9
         self.events: list = []
-        self.counts = {"frames": 0, "vision_ok": 0, "setpoints": 0, "ticks": 0,
-                       "commands": 0}
+        self.counts = {"frames_in": 0, "frames": 0, "vision_ok": 0, "setpoints": 0,
+                       "ticks": 0, "commands": 0}
         self.last_result = None
         self.last_frame = None  # (jpeg, FrameMeta) of the newest frame
         self.pending: list = []  # lockstep: (t_available, VisionResult)
         self.sequence = None
+        self.desired = None  # DesiredTrack: R̄_d(t), x̄_dh(t) of the sequence against F*
+        self.track_t0 = None  # when the tracker engaged: the sequence's time origin
+        self.att = None  # R_I^F (body → inertial) from ODOMETRY, for gravity feed-forward
         self.recorder = None
         self._recorder_closing = None
         self.recorder_busy_s = 0.0  # wall time spent writing logs (closed recorders)
@@ -163,13 +166,31 @@ class Companion:
         from autopilot.estimator.relative_pose import RelativePoseEstimator
         from autopilot.vision.pipeline import LeaderVision
 
-        L = self.sc.leader
         self.ref = ref
-        self.vision = LeaderVision(ref, inner_ratio=L.pattern_inner_m / L.pattern_outer_m)
-        d_star = ref.d_star if ref.d_star and ref.d_star > 0 else self.sc.follow.desired_height_m
+        if self.tracking_mode:
+            from autopilot.vision.markers import GroundVision
+            self.vision = GroundVision(ref)
+            d_star = ref.d_star if ref.d_star else -float(self.sc.reference.position_m[2])
+        else:
+            L = self.sc.leader
+            self.vision = LeaderVision(ref, inner_ratio=L.pattern_inner_m / L.pattern_outer_m)
+            d_star = ref.d_star if ref.d_star and ref.d_star > 0 else \
+                self.sc.follow.desired_height_m
         self.est = RelativePoseEstimator(d_star, gain=self.args.estimator_gain)
         self.last_ok = None
         self.pending = []
+        if self.sequence is not None and self.tracking_mode:
+            self._measure_sequence()
+
+    @property
+    def tracking_mode(self) -> bool:
+        """Trajectory tracking (Appendix I: ground markers, a desired sequence) or leader
+        following, by the scenario's mode."""
+        return self.sc.mode == "track"
+
+    def _measure_sequence(self):
+        from autopilot.vision.sequence import desired_track
+        self.desired = desired_track(self.sequence, self.vision)
 
     def _start_following(self):
         self.follow_requested = True
@@ -194,6 +215,7 @@ class Companion:
         if self.recorder is not None:
             self.recorder.frame(meta.t_exposure_s, data, meta_json or meta.to_json())
         self.last_frame = (data, meta)
+        self.counts["frames_in"] += 1
         if self.vision is not None:
             t0 = time.perf_counter()
             r = self.vision.process(data, meta)
@@ -217,6 +239,9 @@ class Companion:
             self.t = msg.time_usec * 1e-6
             self.odo = (self.t, np.array([msg.vx, msg.vy, msg.vz]),
                         np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
+            if self.tracking_mode:
+                from geometry.mavlink_gimbal import R_from_quat
+                self.att = R_from_quat(msg.q)
             self._tel_pending = True  # handed over once the same step's gimbal status is in
         elif t == "GIMBAL_DEVICE_ATTITUDE_STATUS":
             from autopilot.commands import pan_tilt_from_status
@@ -244,7 +269,8 @@ class Companion:
             self.counts["vision_ok"] += 1
             self.est.on_measurement(r.t_exposure_s, r.R_bar, r.xbar_h)
             if self.last_ok is None or self.t - self.last_ok > self.args.loss_hold:
-                self.event("Vision: leader acquired")
+                self.event("Vision: markers acquired" if self.tracking_mode else
+                           "Vision: leader acquired")
             self.last_ok = r.t_exposure_s
 
     # ---------------------------------------------------------------- commands
@@ -274,6 +300,9 @@ class Companion:
         if cmd == "state":
             return {"ok": True, "state": self.state()}
         if cmd == "follow":
+            if self.tracking_mode:
+                return {"ok": False, "reason": f"scenario {self.sc.name!r} is trajectory "
+                        "tracking: use track"}
             if self.ref is None:
                 return {"ok": False, "reason": "no reference image loaded (gcs reference load "
                         "FILE --intrinsics FILE, or gcs reference capture)"}
@@ -296,8 +325,20 @@ class Companion:
             if self.sequence is None:
                 return {"ok": False, "reason": "no desired image sequence loaded (gcs "
                         "sequence load PATH)"}
-            return {"ok": False, "reason": "trajectory tracking (the seed's Appendix I) is not "
-                    "in this build yet"}
+            if not self.tracking_mode:
+                return {"ok": False, "reason": f"scenario {self.sc.name!r} is leader "
+                        "following: use follow"}
+            if self.ref is None or self.desired is None:
+                return {"ok": False, "reason": "no reference image loaded (gcs reference load "
+                        "FILE --intrinsics FILE)"}
+            if self.follow_requested:
+                return {"ok": True, "reason": "already tracking"}
+            self.last_ok = None
+            self.track_t0 = None
+            self._start_following()
+            self.events.append((self.t, "track requested"))
+            return {"ok": True, "frames": len(self.desired.t_s),
+                    "duration_s": self.desired.duration_s}
         if cmd == "reference.load":
             if not blob:
                 return {"ok": False, "reason": "no image uploaded"}
@@ -309,7 +350,9 @@ class Companion:
                 return {"ok": False, "reason": f"reference rejected: {e}"}
             self.set_reference(ref)
             self.events.append((self.t, "reference loaded"))
-            return {"ok": True, "d_star_m": ref.d_star, "features": int(len(ref.points))}
+            return {"ok": True, "d_star_m": self.est.d_star,
+                    "features": int(len(ref.points)) if hasattr(ref, "points") else
+                    4 * len(ref.markers)}
         if cmd == "reference.capture":
             if self.last_frame is None:
                 return {"ok": False, "reason": "no camera frame received yet"}
@@ -322,21 +365,31 @@ class Companion:
                 img = decode_grey(data, meta.width, meta.height)
                 K = meta.intrinsics
                 A = np.array([[K.fx, 0, K.cx], [0, K.fy, K.cy], [0, 0, 1.0]])
-                ref = leader_reference(img, A, None, L.pattern_outer_m, L.pattern_inner_m,
-                                       f"frame {meta.seq}")
+                if self.tracking_mode:
+                    from autopilot.vision.markers import marker_reference
+                    ref = marker_reference(img, A, source=f"frame {meta.seq}")
+                else:
+                    ref = leader_reference(img, A, None, L.pattern_outer_m,
+                                           L.pattern_inner_m, f"frame {meta.seq}")
             except VisionError as e:
                 return {"ok": False, "reason": f"frame {meta.seq} rejected as reference: {e}"}
             self.set_reference(ref)
             self.events.append((self.t, f"reference captured from frame {meta.seq}"))
-            return {"ok": True, "frame": meta.seq, "d_star_m": ref.d_star}
+            return {"ok": True, "frame": meta.seq, "d_star_m": self.est.d_star}
         if cmd == "sequence.load":
             from autopilot.vision.sequence import SequenceError, load_sequence
             try:
-                self.sequence = load_sequence(args.get("path", ""))
+                seq = load_sequence(args.get("path", ""))
+                if self.tracking_mode and self.vision is not None:
+                    from autopilot.vision.sequence import desired_track
+                    self.desired = desired_track(seq, self.vision)
             except SequenceError as e:
                 return {"ok": False, "reason": f"sequence rejected: {e}"}
-            return {"ok": True, "frames": len(self.sequence),
-                    "duration_s": self.sequence.duration_s}
+            self.sequence = seq
+            out = {"ok": True, "frames": len(seq), "duration_s": seq.duration_s}
+            if self.desired is not None:
+                out["measured"] = len(self.desired.t_s)
+            return out
         if cmd == "record.start":
             if self.recorder is not None:
                 return {"ok": False, "reason": f"already recording to {self.recorder.folder}"}
@@ -371,7 +424,12 @@ class Companion:
             with open(intr_p, "w") as f:
                 f.write(intr)
             L = self.sc.leader
-            ref = load_leader_reference(img_p, intr_p, L.pattern_outer_m, L.pattern_inner_m)
+            if self.tracking_mode:
+                from autopilot.vision.markers import load_marker_reference
+                ref = load_marker_reference(img_p, intr_p)
+            else:
+                ref = load_leader_reference(img_p, intr_p, L.pattern_outer_m,
+                                            L.pattern_inner_m)
         ref.source = str(args.get("image_name", "upload"))
         return ref
 
@@ -443,7 +501,17 @@ class Companion:
         if self.est.valid and self.last_ok is not None and lost_for <= self.args.loss_hold \
                 and in_offboard:
             Rb, xh = self.est.estimate(t)
-            Un, *_ = control_inputs(LFState(Rb, xh, self.odo[1], self.odo[2], pan, tilt), self.g)
+            if self.tracking_mode:
+                from autopilot.control import trajectory_tracker as tt
+                if self.track_t0 is None:
+                    self.track_t0 = t
+                    self.events.append((t, "tracking: sequence time starts"))
+                Rd, xd = self.desired.at(t - self.track_t0)
+                Un, *_ = tt.control_inputs(tt.TTState(Rb, xh, Rd, xd, self.odo[1], self.odo[2],
+                                                      pan, tilt, self.att), self.g)
+            else:
+                Un, *_ = control_inputs(LFState(Rb, xh, self.odo[1], self.odo[2], pan, tilt),
+                                        self.g)
             rates, thrust = rates_and_thrust(Un, self.thrust_max)
             pr, tr = float(Un[4]), float(Un[5])
             if self.mode != "following":
@@ -478,7 +546,7 @@ class Companion:
         valid = self.est is not None and self.est.valid
         d = {"t": self.t, "mode": self.mode, "streaming": self.streaming,
              "reference": None if self.ref is None else {"source": self.ref.source,
-                                                         "d_star_m": self.ref.d_star},
+                                                         "d_star_m": self.est.d_star},
              "sequence": None if self.sequence is None else {
                  "source": self.sequence.source, "frames": len(self.sequence)},
              "recording": None if self.recorder is None else str(self.recorder.folder),
@@ -507,8 +575,14 @@ def main(argv=None) -> int:
         L = sc.leader
         if bool(args.reference) != bool(args.intrinsics):
             raise ValueError("--reference and --intrinsics go together")
-        ref = load_leader_reference(args.reference, args.intrinsics, L.pattern_outer_m,
-                                    L.pattern_inner_m) if args.reference else None
+        if not args.reference:
+            ref = None
+        elif sc.mode == "track":
+            from autopilot.vision.markers import load_marker_reference
+            ref = load_marker_reference(args.reference, args.intrinsics)
+        else:
+            ref = load_leader_reference(args.reference, args.intrinsics, L.pattern_outer_m,
+                                        L.pattern_inner_m)
         comp = Companion(sc, ref, args.sysid, args)
     except (scn.ScenarioError, VisionError, ValueError) as e:
         print(f"sitl companion: {e}", file=sys.stderr)
@@ -667,7 +741,9 @@ def main(argv=None) -> int:
                 next_t += period
                 drain_tel()
                 drain_logged()
-                for data, meta, meta_json in take_frames()[-1:]:
+                got = take_frames()
+                comp.counts["frames_in"] += len(got)
+                for data, meta, meta_json in got[-1:]:
                     comp.last_frame = (data, meta)
                     if comp.recorder is not None:
                         comp.recorder.frame(meta.t_exposure_s, data, meta_json)

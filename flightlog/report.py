@@ -325,3 +325,40 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def draw_track_report(mcap_path, desired_path, t0: float, png_path, title=None):
+    """The seed's Figures 8-11 for a trajectory-tracking flight: this flight's truth
+    against the recording flight's truth (the desired trajectory), time origin ``t0``
+    (when the tracker engaged); the same plot as the model rung's (simulator/
+    model_tracking.py)."""
+    import numpy as np
+
+    from flightlog.reader import load
+    from geometry.pantilt import R_F_C
+    from geometry.so3 import R_to_rpy, log_so3
+    from simulator.model_tracking import TrackLog, plot_track
+
+    def truth_of(p):
+        p = Path(p)
+        p = p / "flight.mcap" if p.is_dir() else p
+        return [o for _t, o in load(p, ["/truth"]).get("/truth", [])]
+
+    cur, des = truth_of(mcap_path), truth_of(desired_path)
+    td = np.array([d["t"] for d in des]) - des[0]["t"]
+    xd = np.array([d["x_IF_I"] for d in des], dtype=float)
+    rows = []
+    for d in cur:
+        t = d["t"] - t0
+        k = int(np.clip(np.searchsorted(td, t), 0, len(td) - 1))
+        R = np.array(d["R_I_F"]).reshape(3, 3)
+        Rc = R @ R_F_C(d["pan"], d["tilt"])
+        Rcd = np.array(des[k]["R_I_F"]).reshape(3, 3) @ R_F_C(des[k]["pan"], des[k]["tilt"])
+        x = np.array(d["x_IF_I"], dtype=float)
+        x_d = xd[k] if t >= 0 else xd[0]
+        rows.append((d["t"], x, x_d, R_to_rpy(R), R.T @ (x - x_d), log_so3(Rc.T @ Rcd),
+                     d["u1"], d["tau"], (d["pan"], d["tilt"]), (d["pan_rate"], d["tilt_rate"])))
+    cols = list(zip(*rows))
+    log = TrackLog(*(np.array(c) for c in cols), scenario="track")
+    plot_track(log, png_path, title)
+    return log

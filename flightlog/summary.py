@@ -129,6 +129,54 @@ def tracking(truth, sc, window_start_s: float = 20.0) -> dict:
             "samples": len(sel), "nonfinite_samples": int((~ok).sum()), "diverged": diverged}
 
 
+def track_errors(truth, desired_truth, t0: float):
+    """Trajectory tracking (Appendix I) from ground truth: for each sample of ``truth``
+    at t ≥ t0, ‖x_IF − x_IF_d(t − t0)‖ (m) against the recording flight's truth
+    ``desired_truth`` (its time origin its first sample), and the camera's orientation
+    error ‖log(R_I^Cd R_C^I)‖ (rad) against the desired camera.  Returns (t, pos, ori)."""
+    from geometry.pantilt import R_F_C
+    from geometry.so3 import log_so3
+
+    des = _samples(desired_truth)
+    td = np.array([float(d["t"]) for d in des])
+    td = td - td[0]
+    xd = np.array([d["x_IF_I"] for d in des], dtype=float)
+    Rcd = [np.array(d["R_I_F"]).reshape(3, 3) @ R_F_C(d["pan"], d["tilt"]) for d in des]
+    out_t, pos, ori = [], [], []
+    for d in _samples(truth):
+        t = float(d["t"]) - t0
+        if t < 0 or t > td[-1]:
+            continue
+        k = int(min(max(np.searchsorted(td, t) - 1, 0), len(td) - 2))
+        a = (t - td[k]) / max(td[k + 1] - td[k], 1e-9)
+        x_d = (1 - a) * xd[k] + a * xd[k + 1]
+        Rc = np.array(d["R_I_F"]).reshape(3, 3) @ R_F_C(d["pan"], d["tilt"])
+        out_t.append(float(d["t"]))
+        pos.append(float(np.linalg.norm(np.array(d["x_IF_I"], dtype=float) - x_d)))
+        ori.append(float(np.linalg.norm(log_so3(Rcd[k if a < 0.5 else k + 1].T @ Rc))))
+    return np.array(out_t), np.array(pos), np.array(ori)
+
+
+def tracking_track(truth, desired_truth, t0: float, window_start_s: float = 20.0) -> dict:
+    """The ``tracking`` block for a trajectory-tracking run (see :func:`track_errors`);
+    the window starts ``window_start_s`` after the tracker engaged (or at half the
+    tracked time when that is shorter than twice it)."""
+    t, pe, oe = track_errors(truth, desired_truth, t0)
+    if not len(t):
+        return {"window_s": None, "position_error_rms_m": None, "position_error_max_m": None,
+                "orientation_error_rms_rad": None, "orientation_error_max_rad": None,
+                "samples": 0, "nonfinite_samples": 0, "diverged": False,
+                "note": "no tracked samples"}
+    w = window(float(t[-1] - t0), window_start_s)
+    sel = (t - t0 >= w[0]) & (t - t0 <= w[1])
+    ok = sel & np.isfinite(pe) & np.isfinite(oe)
+    return {"window_s": [w[0] + t0, w[1] + t0], "engaged_at_s": t0,
+            "position_error_rms_m": _rms(pe[ok]), "position_error_max_m": _max(pe[ok]),
+            "orientation_error_rms_rad": _rms(oe[ok]), "orientation_error_max_rad": _max(oe[ok]),
+            "samples": int(sel.sum()), "nonfinite_samples": int((sel & ~ok).sum()),
+            "diverged": bool((sel & ~ok).any() or (pe[ok] > 3 * DIVERGED_POSITION_ERROR_M).any())}
+
+
 # --------------------------------------------------------------------------- fields
 
 FIELDS: dict[str, str] = {

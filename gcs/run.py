@@ -55,6 +55,10 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
     ap.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-report", action="store_true", help="skip report.png")
+    ap.add_argument("--sequence", metavar="RUN_DIR",
+                    help="track scenarios: the desired sequence (a record-circle run folder "
+                         "or any `gcs sequence load` path); default: fly record-circle first, "
+                         "into <run folder>/record")
     return ap
 
 
@@ -117,26 +121,39 @@ def main(argv=None) -> int:
     except scn.ScenarioError as e:
         print(f"sitl run: {e}", file=sys.stderr)
         return 2
-    if sc.mode != "leader-follow":
-        print(f"sitl run: scenario {sc.name!r} has mode {sc.mode!r}; `sitl run` flies "
-              "'leader-follow' scenarios so far (trajectory tracking is not in this build)",
-              file=sys.stderr)
-        return 2
     run_dir = Path(a.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     scen_path = run_dir / "scenario.toml"
     _write_atomic(scen_path, f"# effective scenario of this run (from {src})\n" +
                   scn.dumps(table))
+    if sc.mode == "track" and a.sequence is None:
+        # no desired sequence given: record one first, as long as this flight plus margin
+        rec = run_dir / "record"
+        print(f"sitl run: no --sequence: flying record-circle into {rec} first",
+              file=sys.stderr)
+        r = subprocess.run([sys.executable, "-m", "simulator.cli", "run", "record-circle",
+                            "--duration", f"{sc.duration_s + 5:g}", "--out", str(rec),
+                            "--no-report"] + (["--no-progress"] if a.no_progress else []),
+                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        if r.returncode != 0:
+            print("sitl run: recording the desired sequence failed", file=sys.stderr)
+            return 1
+        a.sequence = str(rec)
     return _fly(a, sc, scen_path, run_dir)
 
 
 def _reference(sc, run_dir: Path):
+    """The scenario's reference image F* and its intrinsics, rendered into the run folder:
+    the leader's pattern seen from the desired pose, or the survey of the marker field."""
     import cv2
 
     from autopilot.vision.reference import save_intrinsics
-    from simulator.camera.reference import leader_reference_view
+    from simulator.camera.reference import leader_reference_view, survey_reference_view
 
-    img, K = leader_reference_view(sc)
+    if sc.mode == "leader-follow":
+        img, K = leader_reference_view(sc)
+    else:
+        img, K, _x, _R = survey_reference_view(sc)
     cv2.imwrite(str(run_dir / "reference.png"), img)
     save_intrinsics(run_dir / "reference.yaml", K.A, (K.width, K.height))
 
@@ -150,8 +167,9 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     from transport import keys
     from transport.session import open_session
 
-    if sc.mode == "leader-follow":
+    if sc.mode in ("leader-follow", "track"):
         _reference(sc, run_dir)
+    mission = _Mission(sc) if sc.mode == "record" else None
     port = a.port or _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     lockstep = not a.realtime
@@ -230,8 +248,11 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 gs.link.pump()
                 sim_t = st.time_usec * 1e-6 if st is not None else 0.0
                 time.sleep(0.01)
+            if mission is not None:
+                mission.step(gs, sim_t, events)
             while i < len(steps) and steps[i].at_s <= sim_t + 1e-9:
-                line = steps[i].gcs.replace("{run_dir}", str(run_dir))
+                line = steps[i].gcs.replace("{run_dir}", str(run_dir)).replace(
+                    "{sequence}", str(Path(a.sequence).resolve()) if a.sequence else "")
                 out = run_command(gs, parser.parse_args(shlex.split(line)))
                 events.append([sim_t, f"gcs {line}: {out}"])
                 i += 1
@@ -239,6 +260,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 period = a.lockstep_period
                 nxt = FOREVER if i >= len(steps) else \
                     max(last_tick + 1, int(steps[i].at_s / period))
+                if mission is not None:
+                    nxt = min(nxt, last_tick + mission.every_ticks(period))
                 ack.put(json.dumps({"step": last_tick, "client": "gcs", "until": nxt}))
             progress.update(sim_t)
     except GcsError as e:
@@ -264,13 +287,19 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     wall = time.perf_counter() - wall0
     progress.update(sim_t, final=True)
     summary = _summary(sc, run_dir, wall, events, interrupted, stop["why"] or error,
-                       children)
+                       children, a.sequence)
     _write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     if not a.no_report and (run_dir / "flight.mcap").is_file():
         try:
-            from flightlog.report import draw_report
-            draw_report(run_dir / "flight.mcap", run_dir / "report.png", sc,
-                        f"SITL rung: {sc.name}, seed {sc.seed}")
+            from flightlog.report import draw_report, draw_track_report
+            t0 = (summary.get("tracking") or {}).get("engaged_at_s")
+            if sc.mode == "track" and a.sequence and t0 is not None:
+                draw_track_report(run_dir / "flight.mcap", a.sequence, t0,
+                                  run_dir / "report.png", f"SITL rung: {sc.name}, seed "
+                                  f"{sc.seed}, the seed's tracker (83)-(104) from vision")
+            else:
+                draw_report(run_dir / "flight.mcap", run_dir / "report.png", sc,
+                            f"SITL rung: {sc.name}, seed {sc.seed}")
         except Exception as e:  # the summary and logs stand without the picture
             print(f"sitl run: report not drawn: {type(e).__name__}: {e}", file=sys.stderr)
     tr = summary.get("tracking") or {}
@@ -303,7 +332,53 @@ def _stop_children(children: dict, timeout: float = 15.0):
             p.wait()
 
 
-def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children) -> dict:
+class _Mission:
+    """record-circle: the ground station flies the vehicle's own position controller
+    along ``[trajectory]`` with SET_POSITION_TARGET_LOCAL_NED (position, velocity, yaw
+    along the path) at ``rate_hz``; after ``offboard_after`` s of setpoints it asks for
+    OFFBOARD, and the path's clock starts when OFFBOARD is granted."""
+
+    def __init__(self, sc, rate_hz: float = 20.0, offboard_after: float = 1.2):
+        from simulator.model_tracking import desired_path
+        self.sc, self.path = sc, desired_path(sc)
+        self.rate_hz, self.offboard_after = rate_hz, offboard_after
+        self.t_first = self.t_path0 = None
+        self.next_t = 0.0
+
+    def every_ticks(self, period: float) -> int:
+        return max(1, int(round(1.0 / (self.rate_hz * period))))
+
+    def step(self, gs, sim_t: float, events: list):
+        from simulator.model_tracking import desired_pose
+        from transport.mav import PX4
+
+        if sim_t + 1e-9 < self.next_t:
+            return
+        self.next_t = sim_t + 1.0 / self.rate_hz
+        if self.t_first is None:
+            self.t_first = sim_t
+        tp = 0.0 if self.t_path0 is None else sim_t - self.t_path0
+        x, R, _p, _t, v = desired_pose(self.path, self.sc, tp)
+        import math
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        if self.t_path0 is None:
+            v = 0.0 * v
+        gs.link.position_setpoint(float(x[0]), float(x[1]), float(x[2]), yaw, float(v[0]),
+                                  float(v[1]), float(v[2]))
+        if self.t_path0 is None and sim_t - self.t_first >= self.offboard_after:
+            gs.command("offboard", gs_mavlink().MAV_CMD_DO_SET_MODE,
+                       gs_mavlink().MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4.MAIN_OFFBOARD)
+            self.t_path0 = sim_t
+            events.append([sim_t, "record: OFFBOARD, the path's clock starts"])
+
+
+def gs_mavlink():
+    from transport.mav import mavlink
+    return mavlink
+
+
+def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
+             sequence=None) -> dict:
     def read(name):
         try:
             return json.loads((run_dir / name).read_text())
@@ -313,6 +388,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children)
     veh, comp = read("vehicle.json"), read("companion.json")
     sim_t = float(veh.get("sim_time_s") or comp.get("t") or 0.0)
     published, processed = int(veh.get("frames", 0)), int(comp.get("frames", 0))
+    received = int(comp.get("frames_in", processed))
     tracking, diverged = {"window_s": None, "position_error_rms_m": None,
                           "position_error_max_m": None, "orientation_error_rms_rad": None}, None
     if (run_dir / "flight.mcap").is_file():
@@ -320,7 +396,21 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children)
             from flightlog.reader import load
             from flightlog.summary import tracking as tracking_fn
             truth = [o for _t, o in load(run_dir / "flight.mcap", ["/truth"]).get("/truth", [])]
-            if truth:
+            if truth and sc.mode == "track" and sequence:
+                from flightlog.summary import tracking_track
+                seq = Path(sequence)
+                seq = seq / "flight.mcap" if seq.is_dir() else seq
+                des = [o for _t, o in load(seq, ["/truth"]).get("/truth", [])]
+                t0 = next((e[0] for e in comp.get("events", [])
+                           if "sequence time starts" in str(e[1])), None)
+                if des and t0 is not None:
+                    tracking = tracking_track(truth, des, t0)
+                    diverged = bool(tracking.pop("diverged", False))
+                else:
+                    tracking["note"] = "the tracker never engaged" if t0 is None else \
+                        "the sequence has no ground truth"
+                    diverged = t0 is None
+            elif truth:
                 tracking = tracking_fn(truth, sc)
                 diverged = bool(tracking.pop("diverged", False))
         except Exception as e:
@@ -336,7 +426,8 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children)
         else "realtime",
         "diverged": diverged,
         "frames": {"published": published, "processed": processed,
-                   "dropped": max(0, published - processed)},
+                   "dropped": max(0, published - processed) if published and processed else
+                   max(0, published - received)},
         "vision": {"ok": int(comp.get("vision_ok", 0)),
                    "lost": int(comp.get("frames", 0)) - int(comp.get("vision_ok", 0)),
                    "latency_ms": {k: vis.get(k) for k in ("p50", "p90", "p99")}},

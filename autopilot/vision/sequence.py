@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["SequenceError", "DesiredSequence", "load_sequence"]
+__all__ = ["SequenceError", "DesiredSequence", "load_sequence", "DesiredTrack", "desired_track"]
 
 INTRINSICS_NAMES = ("intrinsics.yaml", "intrinsics.yml", "intrinsics.json")
 
@@ -130,3 +130,66 @@ def _from_folder(folder: Path) -> DesiredSequence:
         raise SequenceError(f"{index}: {len(times)} frames; a sequence needs at least 2")
     t = np.array(times)
     return DesiredSequence(str(folder), t - t[0], A, tuple(size), files)
+
+
+@dataclass
+class DesiredTrack:
+    """R̄_d(t) and x̄_dh(t) (79), (86) of a desired sequence, measured frame by frame
+    against the reference F*, and how they are read "now".
+
+    The control loop runs at 100 Hz or more and the sequence was recorded at the camera's
+    rate (30 Hz), at other instants: :meth:`at` interpolates between the two frames that
+    bracket t (R̄_d along the geodesic, x̄_dh linearly) instead of taking the nearest
+    frame, because a desired signal that steps 30 times a second is a step in e_θ and
+    e_p each time, which the seed's torque law turns into kicks (the lesson of the
+    leader rung's 30 Hz measurements).  Before the first frame and after the last the
+    end poses are held (the tracker then hovers at the path's end)."""
+
+    t_s: np.ndarray  # (N,) from the sequence's start
+    R_bar_d: np.ndarray  # (N,3,3)
+    xbar_dh: np.ndarray  # (N,3)
+    dropped: int = 0  # frames vision could not measure (left out)
+
+    def at(self, t: float):
+        from geometry.so3 import exp_so3, log_so3
+
+        ts = self.t_s
+        if t <= ts[0]:
+            return self.R_bar_d[0], self.xbar_dh[0]
+        if t >= ts[-1]:
+            return self.R_bar_d[-1], self.xbar_dh[-1]
+        k = int(np.searchsorted(ts, t) - 1)
+        a = (t - ts[k]) / (ts[k + 1] - ts[k])
+        R0, R1 = self.R_bar_d[k], self.R_bar_d[k + 1]
+        R = exp_so3(a * log_so3(R1 @ R0.T)) @ R0
+        return R, (1 - a) * self.xbar_dh[k] + a * self.xbar_dh[k + 1]
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1] - self.t_s[0])
+
+
+def desired_track(seq: DesiredSequence, vision) -> DesiredTrack:
+    """Measure every frame of ``seq`` with ``vision`` (a GroundVision on the reference F*);
+    frames it cannot measure are left out.  Raises SequenceError if fewer than 2 remain."""
+    import cv2
+
+    ts, Rs, xs = [], [], []
+    A = seq.A
+    for t, im in zip(seq.t_s, seq.images):
+        if isinstance(im, (bytes, bytearray)):
+            img = cv2.imdecode(np.frombuffer(im, np.uint8), cv2.IMREAD_GRAYSCALE)
+        else:
+            img = cv2.imread(str(im), cv2.IMREAD_GRAYSCALE)
+        try:
+            r = vision.process_image(img, A)
+        except Exception:  # VisionError and friends: this frame is left out
+            continue
+        if r.ok:
+            ts.append(float(t))
+            Rs.append(r.R_bar)
+            xs.append(r.xbar_h)
+    if len(ts) < 2:
+        raise SequenceError(f"{seq.source}: only {len(ts)} of {len(seq)} frames share markers "
+                            "with the reference image")
+    return DesiredTrack(np.array(ts), np.array(Rs), np.array(xs), len(seq) - len(ts))
