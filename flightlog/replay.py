@@ -56,7 +56,6 @@ def replay(log) -> dict:
     from autopilot.companion import Companion, build_parser
     from flightlog.reader import messages, metadata
     from transport.frame_meta import FrameMeta
-    from transport.mav import Parser
 
     path = _resolve(log)
     meta = metadata(path)

@@ -142,7 +142,7 @@ def run_command(gs, a) -> str:
     if c == "reference":
         if a.action == "load":
             args, blob = upload_reference_args(a.file, a.intrinsics)
-            r = gs.companion("reference.load", args, blob)
+            r = gs.companion("reference.load", args, blob, timeout=max(gs.timeout, 60.0))
             return f"reference loaded: {a.file} (d* = {r['d_star_m']:.2f} m)"
         r = gs.companion("reference.capture")
         return f"reference captured from frame {r['frame']} (d* = {r['d_star_m']:.2f} m)"
@@ -152,7 +152,9 @@ def run_command(gs, a) -> str:
             seq = load_sequence(a.path)  # checked here first, then by the companion
         except SequenceError as e:
             raise GcsError(f"sequence load: {e}") from None
-        r = gs.companion("sequence.load", {"path": str(Path(a.path).resolve())})
+        # the companion measures every frame against the reference (~20 ms each)
+        r = gs.companion("sequence.load", {"path": str(Path(a.path).resolve())},
+                         timeout=max(gs.timeout, 30.0 + 0.05 * len(seq)))
         return f"sequence loaded: {len(seq)} frames, {r['duration_s']:.1f} s"
     if c == "record":
         if a.action == "start":

@@ -141,7 +141,7 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
               ideal_frames: bool = False):
     from autopilot.control.leader_follower import (Gains, LFState, check_remark6,
                                                    control_inputs, torque)
-    from autopilot.estimator.relative_pose import RelativePoseEstimator, Telemetry
+    from simulator.vision_rung import VisionRung
 
     duration = sc.duration_s if duration is None else duration
     p, gp = quad_params(sc), gimbal_params(sc)
@@ -168,11 +168,9 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
         ref = scenario_leader_reference(sc, scene)
         Lc = sc.leader
         vision_pipe = LeaderVision(ref, inner_ratio=Lc.pattern_inner_m / Lc.pattern_outer_m)
-        est = RelativePoseEstimator(ref.d_star, gain=estimator_gain)
-        frame_period, next_frame = 1.0 / sc.camera.rate_hz, 0.0
-        tel_every = max(1, int(round(1.0 / (telemetry_hz * dt))))
-        pending = []  # (t_available, result)
-    vis_ok, vision_reasons, est_log = [], [], []
+        rung = VisionRung(ref.d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
+                          estimator_gain)
+    est_log = []
     for k in range(n_steps + 1):
         t = k * dt
         L = leader.state(t)
@@ -180,28 +178,17 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
         x_CL, R_LC = leader_in_camera(x_IC, R_I_C, L.x_IL_I, L.R_I_L)
         Rb, xh, eth = leader_follow_errors(x_CL, R_LC, x_CLs, R_Ls, d_star)
         if vision:
-            if k % tel_every == 0:
-                est.on_telemetry(Telemetry(t, q.v.copy(), q.w.copy(), gim.pan, gim.tilt,
-                                           gim.pan_rate, gim.tilt_rate))
-            if t + 1e-9 >= next_frame:
-                next_frame += frame_period
+            def measure():
                 if ideal_frames:  # diagnostic: the truth at the frame's exposure, no FOV
                     from autopilot.vision.result import VisionResult
-                    res = VisionResult(True, R_bar=Rb.copy(), xbar_h=xh.copy(), t_exposure_s=t)
-                else:
-                    fr = cam.capture(t, q.x, q.R, gim, L)
-                    res = vision_pipe.process(fr.jpeg, fr.meta)
-                pending.append((t + latency, res))
-            while pending and pending[0][0] <= t + 1e-9:
-                _, r = pending.pop(0)
-                vis_ok.append(r.ok)
-                vision_reasons.append(r.reason)
-                if r.ok:
-                    est.on_measurement(r.t_exposure_s, r.R_bar, r.xbar_h)
-            if est.valid:
-                Rb_c, xh_c = est.estimate(t)
-            else:  # no frame yet: nothing to servo on, hold the start (zero errors)
-                Rb_c, xh_c = np.eye(3), np.zeros(3)
+                    return VisionResult(True, R_bar=Rb.copy(), xbar_h=xh.copy(),
+                                        t_exposure_s=t)
+                fr = cam.capture(t, q.x, q.R, gim, L)
+                return vision_pipe.process(fr.jpeg, fr.meta)
+
+            rung.step(k, t, q, gim, measure)
+            # no frame yet: nothing to servo on, hold the start (zero errors)
+            Rb_c, xh_c = rung.estimate(t, (np.eye(3), np.zeros(3)))
             st = LFState(Rb_c, xh_c, q.v, q.w, gim.pan, gim.tilt)
             if k % log_every == 0:
                 est_log.append((log_rotation_error(Rb_c, Rb), float(np.linalg.norm(xh_c - xh))))
@@ -221,9 +208,10 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
         q = step(q, u1s, taus, dt, p)
         gim = gimbal_step(gim, float(Un[4]), float(Un[5]), dt, gp)
     cols = list(zip(*rows))
+    res = rung.results if vision else []
     return ModelLog(*(np.array(c) for c in cols), scenario=sc.name,
-                    vision_ok=np.array(vis_ok, dtype=bool), vision_reasons=vision_reasons,
-                    estimate_error=np.array(est_log))
+                    vision_ok=np.array([r.ok for r in res], dtype=bool),
+                    vision_reasons=[r.reason for r in res], estimate_error=np.array(est_log))
 
 
 def log_rotation_error(Ra, Rb) -> float:

@@ -53,10 +53,45 @@ class TrackLog:
     scenario: str = ""
 
 
-def run_track_model(sc, duration: float | None = None) -> TrackLog:
+def _vision_rung_setup(sc, duration, path):
+    """(camera, GroundVision on the survey F*, DesiredTrack) for the vision rung: the
+    desired sequence is the desired pose rendered at the camera rate and measured by the
+    same vision against F*, as a recorded sequence would be."""
+    from autopilot.vision.markers import GroundVision, marker_reference
+    from autopilot.vision.sequence import DesiredSequence, desired_track
+    from simulator.camera.reference import survey_reference_view
+    from simulator.camera.render import Scene
+    from simulator.camera.sensor import CameraSensor
+    from simulator.vehicle.gimbal import GimbalState
+
+    scene = Scene.from_scenario(sc)
+    cam = CameraSensor.from_scenario(sc, scene)
+    img, Kr, _x, _R = survey_reference_view(sc, scene)
+    vis = GroundVision(marker_reference(img, Kr.A, source="survey"))
+    rec = CameraSensor.from_scenario(sc, scene)
+    ts = np.arange(0.0, duration + 1.0, 1.0 / sc.camera.rate_hz)
+    frames = []
+    for t in ts:
+        xd, Rd, pd, td, _ = desired_pose(path, sc, t)
+        frames.append(rec.capture(t, xd, Rd, GimbalState(pd, td)).jpeg)
+    seq = DesiredSequence("rendered desired poses", ts, rec.K.A, (rec.K.width, rec.K.height),
+                          frames)
+    return cam, vis, desired_track(seq, vis)
+
+
+def run_track_model(sc, duration: float | None = None, vision: bool = False,
+                    latency: float = 0.02, telemetry_hz: float = 250.0,
+                    estimator_gain: float = 0.12) -> TrackLog:
+    """``vision=False``: the model rung (ideal features).  ``vision=True``: the vision
+    rung: R̄, x̄_h from rendered JPEG frames at the camera rate through GroundVision,
+    applied ``latency`` s after exposure and propagated between frames from telemetry by
+    the same estimator as leader-following (the features are static, so its "leader
+    terms zero" is exact here); R̄_d, x̄_dh from the desired poses rendered and measured
+    the same way, interpolated in time (DesiredTrack.at)."""
     from autopilot.control.leader_follower import Gains, check_remark6
     from autopilot.control.trajectory_tracker import (TTState, control_inputs, errors,
                                                       tracking_torque, truth_signals)
+    from simulator.vision_rung import VisionRung
 
     duration = sc.duration_s if duration is None else duration
     p, gp = quad_params(sc), gimbal_params(sc)
@@ -71,17 +106,33 @@ def run_track_model(sc, duration: float | None = None) -> TrackLog:
     n = int(round(duration / dt))
     log_every = max(1, int(round(sc.vehicle.physics_rate_hz / sc.camera.rate_hz)))
     rows = []
+    if vision:
+        cam, vis, desired = _vision_rung_setup(sc, duration, path)
+        rung = VisionRung(d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
+                          estimator_gain)
     for k in range(n + 1):
         t = k * dt
         xd, Rd, pd, td, _vd = desired_pose(path, sc, t)
         Rb, xh, Rbd, xdh = truth_signals(q.x, q.R, gim.pan, gim.tilt, xd, Rd, pd, td,
                                          x_Cs, R_Cs, d_star)
+        if vision:
+            def measure():
+                fr = cam.capture(t, q.x, q.R, gim)
+                return vis.process(fr.jpeg, fr.meta)
+
+            rung.step(k, t, q, gim, measure)
+            Rbd, xdh = desired.at(t)
+            # before the first frame: nothing to servo on, zero errors (hold)
+            Rb, xh = rung.estimate(t, (Rbd, xdh))
         st = TTState(Rb, xh, Rbd, xdh, q.v, q.w, gim.pan, gim.tilt, q.R)
+        truth = st if not vision else TTState(*truth_signals(
+            q.x, q.R, gim.pan, gim.tilt, xd, Rd, pd, td, x_Cs, R_Cs, d_star), q.v, q.w,
+            gim.pan, gim.tilt, q.R)
         Un, _U, r, Bbar = control_inputs(st, g)
         Ft, _ = tracking_torque(st, g, Un, Bbar, r)  # (104)
         u1s, taus = saturate(Un[0], Ft, p)
         if k % log_every == 0:
-            _, e_p, e_th = errors(st)
+            _, e_p, e_th = errors(truth)  # the true errors, at every rung
             rows.append((t, q.x.copy(), xd, R_to_rpy(q.R), d_star * e_p, e_th, u1s, taus,
                          (gim.pan, gim.tilt), (Un[4], Un[5])))
         if k == n:

@@ -86,3 +86,18 @@ def test_without_gravity_feedforward_the_seeds_tracker_settles_far_below_the_pat
                                                                 gravity_feedforward=ff))
     log = run_track_model(sc, 12.0)
     assert log.x_F[-1, 2] - log.x_d[-1, 2] > expect_below_m
+
+
+@pytest.mark.slow
+def test_vision_rung_tracks_like_the_model_rung():
+    """R̄, x̄_h from rendered frames through GroundVision at 30 Hz (estimator between
+    frames) and R̄_d, x̄_dh from rendered desired frames: the flight matches the model's."""
+    from simulator.model_tracking import run_track_model
+
+    sc = scenario.load("track-circle")
+    m = run_track_model(sc, 6.0)
+    v = run_track_model(sc, 6.0, vision=True)
+    em = np.linalg.norm(m.x_F - m.x_d, axis=1)
+    ev = np.linalg.norm(v.x_F - v.x_d, axis=1)
+    assert ev[0] > 9.0 and ev[-1] < 5.0
+    assert np.max(np.abs(ev - em)) < 0.3, np.max(np.abs(ev - em))

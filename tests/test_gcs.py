@@ -149,8 +149,9 @@ def test_flight_commands_and_recording(stack):
         topics = {c.topic for _s, c, _m in make_reader(f).iter_messages()}
     assert {"/mavlink/out", "/mavlink/in", "/camera/image", "/companion/command"} <= topics
     assert (tmp / "log" / "flight.tlog").stat().st_size > 1000
-    # a recorded log is a desired sequence: accepted; tracking itself is not in this build
+    # a recorded log is a desired sequence: accepted; but this companion flies a
+    # leader-following scenario, so it will not track (tests/test_sequence.py tracks)
     rc, out, err = gcs(ep, "sequence", "load", str(tmp / "log"))
     assert rc == 0 and "sequence loaded" in out, err
     rc, _, err = gcs(ep, "track")
-    assert rc == 1 and "not in this build" in err
+    assert rc == 1 and "use follow" in err
