@@ -96,8 +96,8 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     return ap
 
 
-_USED_IDS = {None, 0, 285, 331}  # unknown layout, HEARTBEAT, GIMBAL_DEVICE_ATTITUDE_STATUS,
-#                                 ODOMETRY: what on_mavlink reads
+_USED_IDS = {None, 0, 77, 285, 331}  # unknown layout, HEARTBEAT, COMMAND_ACK,
+#                                     GIMBAL_DEVICE_ATTITUDE_STATUS, ODOMETRY: what on_mavlink reads
 
 
 def _single_packet_id(data: bytes):
@@ -132,6 +132,7 @@ class Companion:
         self.intervals_requested = False
         self.gim = (0.0, 0.0, 0.0, 0.0)  # pan, tilt, pan rate, tilt rate
         self.hb = None
+        self.offboard_acked = None  # sim time our OFFBOARD request was acknowledged
         self.t = 0.0
         self.follow_requested = False
         self.follow_since = None
@@ -193,6 +194,7 @@ class Companion:
         self.desired = desired_track(self.sequence, self.vision)
 
     def _start_following(self):
+        self.offboard_acked = None
         self.follow_requested = True
         self.follow_since = self.t
         self.stream_since = None
@@ -248,6 +250,15 @@ class Companion:
             self.gim = pan_tilt_from_status(msg)
         elif t == "HEARTBEAT" and msg.get_srcComponent() == 1:
             self.hb = msg
+            from transport.mav import PX4
+            if PX4.decode(msg.custom_mode)[0] != PX4.MAIN_OFFBOARD and \
+                    self.offboard_acked is not None and self.t - self.offboard_acked > 1.5:
+                self.offboard_acked = None  # the heartbeat says it left OFFBOARD since
+        elif t == "COMMAND_ACK" and msg.command == 176 and msg.result == 0 and \
+                getattr(msg, "target_component", COMP_COMPANION) in (0, COMP_COMPANION):
+            # MAV_CMD_DO_SET_MODE accepted: we asked only for OFFBOARD.  PX4 sends
+            # HEARTBEAT at 1 Hz, so waiting for it would engage up to a second late.
+            self.offboard_acked = self.t
 
     def _flush_telemetry(self):
         """Hand the last ODOMETRY sample, with the newest gimbal state, to the estimator.
@@ -316,6 +327,7 @@ class Companion:
             if not self.follow_requested:
                 return {"ok": True, "reason": "not following"}
             self.follow_requested = False
+            self.offboard_acked = None
             self.streaming = False
             self.mode = "idle"
             self.events.append((self.t, "stopped by the ground station"))
@@ -488,13 +500,14 @@ class Companion:
             # (never re-engage on our own out of a failsafe)
             self.streaming = False
             self.follow_requested = False
+            self.offboard_acked = None
             self.mode = "stopped"
             out.append(self._statustext("Vision lost: stopping setpoints"))
             self.events.append((t, "stopped streaming"))
             return out
         pan, tilt, _, _ = self.gim
-        in_offboard = self.hb is not None and PX4.decode(self.hb.custom_mode)[0] == \
-            PX4.MAIN_OFFBOARD
+        in_offboard = (self.hb is not None and PX4.decode(self.hb.custom_mode)[0] ==
+                       PX4.MAIN_OFFBOARD) or self.offboard_acked is not None
         # The law runs only once the vehicle flies our setpoints: before OFFBOARD the
         # stream is the hold setpoint, so the gimbal does not turn under a body that is
         # still in position hold (which would sweep the leader out of view).

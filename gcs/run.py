@@ -53,6 +53,8 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
     ap.add_argument("--port", type=int, default=0,
                     help="zenoh port of the vehicle on 127.0.0.1 (default: a free one)")
     ap.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+    ap.add_argument("--companion-args", default="", metavar="'ARGS'",
+                    help="extra `sitl companion` options, e.g. '--loss-hold 2'")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-report", action="store_true", help="skip report.png")
     ap.add_argument("--sequence", metavar="RUN_DIR",
@@ -185,6 +187,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                  "--connect", endpoint, "--stats-out", str(run_dir / "companion.json")]
     if lockstep:
         ccmd.append("--lockstep")
+    ccmd += shlex.split(a.companion_args)
     steps = sorted(sc.run.steps, key=lambda s: s.at_s)
     stop = {"flag": False, "why": None}
 
