@@ -47,9 +47,9 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                     help="run against the wall clock instead of lockstep")
     ap.add_argument("--speed", type=float, default=1.0,
                     help="with --realtime: simulated seconds per wall second (default 1)")
-    ap.add_argument("--lockstep-period", type=float, default=0.01,
+    ap.add_argument("--lockstep-period", type=float, default=None,
                     help="simulated seconds per lockstep tick = the companion's control "
-                         "period (default 0.01: 100 Hz)")
+                         "period (default: 1 / the scenario's run.control_rate_hz)")
     ap.add_argument("--port", type=int, default=0,
                     help="zenoh port of the vehicle on 127.0.0.1 (default: a free one)")
     ap.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
@@ -172,6 +172,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     if sc.mode in ("leader-follow", "track"):
         _reference(sc, run_dir)
     mission = _Mission(sc) if sc.mode == "record" else None
+    if a.lockstep_period is None:
+        a.lockstep_period = 1.0 / sc.run.control_rate_hz
     port = a.port or _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     lockstep = not a.realtime
@@ -184,7 +186,9 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
               f"{a.lockstep_period:g}"] if lockstep else
              ["--clock", "realtime", "--speed", f"{a.speed:g}"])
     ccmd = py + ["companion", "--scenario", str(scen_path), "--sysid", str(a.sysid),
-                 "--connect", endpoint, "--stats-out", str(run_dir / "companion.json")]
+                 "--connect", endpoint, "--stats-out", str(run_dir / "companion.json"),
+                 "--control-rate", f"{1.0 / a.lockstep_period:g}",
+                 "--telemetry-rate", f"{sc.run.telemetry_rate_hz:g}"]
     if lockstep:
         ccmd.append("--lockstep")
     ccmd += shlex.split(a.companion_args)

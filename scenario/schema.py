@@ -226,6 +226,8 @@ class Run:
 
     vehicle_start: str = _f("air", choices=("ground", "air"))  # air: the scenario's exact pose
     steps: list[RunStep] = _f([])
+    control_rate_hz: float = _f(100.0, gt=0.0, le=1000.0)  # companion control periods / s
+    telemetry_rate_hz: float = _f(250.0, gt=0.0, le=1000.0)  # ODOMETRY, gimbal status
 
 
 @dataclass(frozen=True)
