@@ -202,14 +202,18 @@ class Companion:
 
     # ---------------------------------------------------------------- inputs
     def feed_mavlink(self, data: bytes):
-        """Raw MAVLink bytes from the vehicle (zenoh ``mavlink/out``)."""
-        if self.recorder is not None:
-            self.recorder.mavlink("out", self.t, data)
-        if _single_packet_id(data) not in _USED_IDS:
-            return  # one packet of a message the companion does not use: not parsed
-        for m in self.parser.feed(data):
-            if m.get_srcSystem() == self.sysid:
-                self.on_mavlink(m)
+        """Raw MAVLink bytes from the vehicle (a zenoh ``mavlink/out`` sample: a physics
+        step's packets), logged and handled packet by packet."""
+        from transport.mav import split_packets
+
+        for pkt in split_packets(data):
+            if self.recorder is not None:
+                self.recorder.mavlink("out", self.t, pkt)
+            if _single_packet_id(pkt) not in _USED_IDS:
+                continue  # a message the companion does not use: not parsed
+            for m in self.parser.feed(pkt):
+                if m.get_srcSystem() == self.sysid:
+                    self.on_mavlink(m)
 
     def feed_frame(self, data: bytes, meta, meta_json: bytes | None = None,
                    latency: float = 0.0):
@@ -654,7 +658,9 @@ def main(argv=None) -> int:
                 if data in own:
                     own.discard(data)
                 elif rec is not None:
-                    rec.mavlink("in", comp.t, data)
+                    from transport.mav import split_packets
+                    for pkt in split_packets(data):
+                        rec.mavlink("in", comp.t, pkt)
 
         def serve_commands():
             while (q := qbl.try_recv()) is not None:

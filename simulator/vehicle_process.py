@@ -208,8 +208,12 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         return n
 
     def publish(packets):
+        # one zenoh sample per physics step holding that step's packets (a put costs
+        # ~80 µs with a subscriber under load, whatever its size); one datagram per
+        # packet on UDP, as PX4 SITL sends
+        if packets:
+            pub_out.put(b"".join(packets))
         for pkt in packets:
-            pub_out.put(pkt)
             for link in links:
                 link.send(pkt)
         stats["mavlink_out"] += len(packets)

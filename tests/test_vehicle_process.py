@@ -11,7 +11,8 @@ import pytest
 from geometry.pantilt import R_F_C
 from simulator.flight_control.gimbal_manager import R_C_G, R_from_quat
 from transport.client import VehicleLink
-from transport.mav import PX4, mavlink as A
+from transport.mav import PX4, split_packets
+from transport.mav import mavlink as A
 from vehicle_helpers import VehicleProcess, free_port, wait_until
 
 ACCEPTED = A.MAV_RESULT_ACCEPTED
@@ -191,7 +192,7 @@ def _lockstep_run(tmp_path, name):
                 n += 1
             vp.stop()
             while (smp := sub_out.try_recv()) is not None:
-                out.append(smp.payload.to_bytes())
+                out += split_packets(smp.payload.to_bytes())  # a sample: a step's packets
             while (smp := sub_cam.try_recv()) is not None:
                 frames.append(smp.payload.to_bytes())
                 metas.append(smp.attachment.to_bytes())

@@ -16,7 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-__all__ = ["mavlink", "Codec", "Parser", "PX4"]
+__all__ = ["mavlink", "Codec", "Parser", "PX4", "split_packets"]
 
 
 class Codec:
@@ -81,3 +81,24 @@ class PX4:
     @staticmethod
     def decode(custom_mode: int):
         return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+def split_packets(data: bytes) -> list[bytes]:
+    """Cut a datagram holding whole MAVLink frames into one bytes object per frame, by the
+    length fields alone (no CRC check: that is the parser's).  Whatever does not start a
+    frame, or is cut short, comes back as one last chunk, for the parser to reject."""
+    out, i, n = [], 0, len(data)
+    while i < n:
+        b = data[i]
+        if b == 0xFD and i + 3 <= n:
+            size = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        elif b == 0xFE and i + 2 <= n:
+            size = 8 + data[i + 1]
+        else:
+            size = 0
+        if size == 0 or i + size > n:
+            out.append(bytes(data[i:]))
+            break
+        out.append(bytes(data[i:i + size]))
+        i += size
+    return out
