@@ -356,8 +356,10 @@ class _Mission:
         return max(1, int(round(1.0 / (self.rate_hz * period))))
 
     def step(self, gs, sim_t: float, events: list):
+        import math
+
         from simulator.model_tracking import desired_pose
-        from transport.mav import PX4
+        from transport.mav import PX4, mavlink
 
         if sim_t + 1e-9 < self.next_t:
             return
@@ -366,22 +368,21 @@ class _Mission:
             self.t_first = sim_t
         tp = 0.0 if self.t_path0 is None else sim_t - self.t_path0
         x, R, _p, _t, v = desired_pose(self.path, self.sc, tp)
-        import math
         yaw = math.atan2(R[1, 0], R[0, 0])
         if self.t_path0 is None:
             v = 0.0 * v
         gs.link.position_setpoint(float(x[0]), float(x[1]), float(x[2]), yaw, float(v[0]),
                                   float(v[1]), float(v[2]))
         if self.t_path0 is None and sim_t - self.t_first >= self.offboard_after:
-            gs.command("offboard", gs_mavlink().MAV_CMD_DO_SET_MODE,
-                       gs_mavlink().MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4.MAIN_OFFBOARD)
+            gs.command("offboard", mavlink.MAV_CMD_DO_SET_MODE,
+                       mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4.MAIN_OFFBOARD)
             self.t_path0 = sim_t
             events.append([sim_t, "record: OFFBOARD, the path's clock starts"])
 
 
-def gs_mavlink():
-    from transport.mav import mavlink
-    return mavlink
+def comp_lockstep(children) -> bool:
+    p = children.get("companion")
+    return p is not None and "--lockstep" in p.args
 
 
 def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
@@ -428,9 +429,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
     return {
         "scenario": sc.name, "seed": sc.seed, "sim_time_s": sim_t, "wall_time_s": wall,
         "real_time_factor": sim_t / wall if wall > 0 else None,
-        "clock": "lockstep" if "--lockstep" in str(children.get("companion").args
-                                                   if children.get("companion") else "")
-        else "realtime",
+        "clock": "lockstep" if comp_lockstep(children) else "realtime",
         "diverged": diverged,
         "frames": {"published": published, "processed": processed,
                    "dropped": max(0, published - processed) if published and processed else
