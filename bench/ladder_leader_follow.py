@@ -76,12 +76,17 @@ def sitl_one(seed, duration, limit, out_root):
 
 
 def one(args):
-    rung, seed, duration, limit = args
+    rung, seed, duration, limit, dscale = args
     if rung == "sitl":
         return sitl_one(seed, duration, limit, "/tmp/vtrack-ladder")
     sc = perturbed(scenario.load("leader-follow"), seed, limit)
     t0 = time.perf_counter()
-    log = run_model_flight(sc, duration, controller="seed" if rung == "model" else "seed-vision")
+    if rung == "vision" and dscale != 1.0:
+        from simulator.model_flight import _run_seed
+        log = _run_seed(sc, duration, vision=True, d_star_scale=dscale)
+    else:
+        log = run_model_flight(sc, duration,
+                               controller="seed" if rung == "model" else "seed-vision")
     wall = time.perf_counter() - t0
     d = sc.follow.desired_height_m
     x_s = np.array([0.0, 0.0, d])
@@ -101,15 +106,18 @@ def main():
     ap.add_argument("--body-rate-limit", type=float, default=None,
                     help="override controller.body_rate_limit_rad_s (0: the seed's law as "
                          "printed, no clipping of ω_n)")
+    ap.add_argument("--d-star-scale", type=float, default=1.0,
+                    help="vision rung: the estimator's d* is the reference's times this")
     a = ap.parse_args()
-    lim = "" if a.body_rate_limit is None else f" --body-rate-limit {a.body_rate_limit:g}"
+    lim = "" if a.d_star_scale == 1.0 else f" --d-star-scale {a.d_star_scale:g}"
+    lim += "" if a.body_rate_limit is None else f" --body-rate-limit {a.body_rate_limit:g}"
     print(f"command: python bench/ladder_leader_follow.py --duration {a.duration:g} "
           f"--seeds {a.seeds} --rungs {a.rungs}{lim}")
-    jobs = [(r, s, a.duration, a.body_rate_limit) for r in a.rungs.split(",")
+    jobs = [(r, s, a.duration, a.body_rate_limit, a.d_star_scale) for r in a.rungs.split(",")
             for s in range(a.seeds) if r != "sitl"]
     with mp.Pool(2) as pool:
         res = pool.map(one, jobs) if jobs else []
-    res += [one(("sitl", s, a.duration, a.body_rate_limit))
+    res += [one(("sitl", s, a.duration, a.body_rate_limit, 1.0))
             for s in range(a.seeds) if "sitl" in a.rungs.split(",")]
     summary = {}
     for rung in a.rungs.split(","):

@@ -138,7 +138,9 @@ def run_model_flight(sc, duration: float | None = None, controller: str = "hold"
 
 def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
               telemetry_hz: float = 250.0, estimator_gain: float = 0.12,
-              ideal_frames: bool = False):
+              ideal_frames: bool = False, d_star_scale: float = 1.0):
+    """``d_star_scale``: the estimator's d* is the reference's times this (how wrong
+    d* may be, issue 5)."""
     from autopilot.control.leader_follower import (Gains, LFState, check_remark6,
                                                    control_inputs, torque)
     from simulator.vision_rung import VisionRung
@@ -168,8 +170,8 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
         ref = scenario_leader_reference(sc, scene)
         Lc = sc.leader
         vision_pipe = LeaderVision(ref, inner_ratio=Lc.pattern_inner_m / Lc.pattern_outer_m)
-        rung = VisionRung(ref.d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
-                          estimator_gain)
+        rung = VisionRung(ref.d_star * d_star_scale, sc.camera.rate_hz, dt, latency,
+                          telemetry_hz, estimator_gain)
     est_log = []
     for k in range(n_steps + 1):
         t = k * dt
