@@ -15,6 +15,11 @@ sample held until the next (zero-order hold).  R̄ moves on SO(3) by the exponen
 A frame's measurement replaces the estimate *at its exposure time*; the telemetry
 buffered since then is replayed up to now, so camera latency is compensated.
 d* comes from the scenario or the reference (the distance at which it was taken).
+How wrong it may be, measured on the vision rung (bench/ladder_leader_follow.py
+--d-star-scale): 20 % or 40 % too large is harmless (0.788, 0.785 m RMS against 0.796 m),
+20 % too small makes 1 of 5 perturbed starts diverge and 40 % too small the nominal one,
+because after engaging the flight runs ~1 s on propagation alone while the pattern is
+out of view.  When unsure, err high.
 """
 
 from __future__ import annotations
