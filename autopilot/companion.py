@@ -43,7 +43,10 @@ import time
 
 import numpy as np
 
+from autopilot.commands import pan_tilt_from_status
+from geometry.mavlink_gimbal import R_from_quat
 from transport import keys
+from transport.mav import PX4, packet_header, split_packets
 from transport.timing import Stages
 
 __all__ = ["main", "build_parser", "Companion"]
@@ -96,16 +99,8 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     return ap
 
 
-_USED_IDS = {None, 0, 77, 285, 331}  # unknown layout, HEARTBEAT, COMMAND_ACK,
-#                                     GIMBAL_DEVICE_ATTITUDE_STATUS, ODOMETRY: what on_mavlink reads
-
-
-def _single_packet_id(data: bytes):
-    """The message id when ``data`` is exactly one MAVLink 2 packet, else None."""
-    if len(data) >= 12 and data[0] == 0xFD and \
-            len(data) == 12 + data[1] + (13 if data[2] & 1 else 0):
-        return data[7] | data[8] << 8 | data[9] << 16
-    return None
+_USED_IDS = {-1, 0, 77, 285, 331}  # not a packet's start (parsed, so it is counted bad),
+#   HEARTBEAT, COMMAND_ACK, GIMBAL_DEVICE_ATTITUDE_STATUS, ODOMETRY: what on_mavlink reads
 
 
 class Companion:
@@ -204,12 +199,10 @@ class Companion:
     def feed_mavlink(self, data: bytes):
         """Raw MAVLink bytes from the vehicle (a zenoh ``mavlink/out`` sample: a physics
         step's packets), logged and handled packet by packet."""
-        from transport.mav import split_packets
-
         for pkt in split_packets(data):
             if self.recorder is not None:
                 self.recorder.mavlink("out", self.t, pkt)
-            if _single_packet_id(pkt) not in _USED_IDS:
+            if packet_header(pkt)[0] not in _USED_IDS:
                 continue  # a message the companion does not use: not parsed
             for m in self.parser.feed(pkt):
                 if m.get_srcSystem() == self.sysid:
@@ -246,15 +239,12 @@ class Companion:
             self.odo = (self.t, np.array([msg.vx, msg.vy, msg.vz]),
                         np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
             if self.tracking_mode:
-                from geometry.mavlink_gimbal import R_from_quat
                 self.att = R_from_quat(msg.q)
             self._tel_pending = True  # handed over once the same step's gimbal status is in
         elif t == "GIMBAL_DEVICE_ATTITUDE_STATUS":
-            from autopilot.commands import pan_tilt_from_status
             self.gim = pan_tilt_from_status(msg)
         elif t == "HEARTBEAT" and msg.get_srcComponent() == 1:
             self.hb = msg
-            from transport.mav import PX4
             if PX4.decode(msg.custom_mode)[0] != PX4.MAIN_OFFBOARD and \
                     self.offboard_acked is not None and self.t - self.offboard_acked > 1.5:
                 self.offboard_acked = None  # the heartbeat says it left OFFBOARD since
@@ -658,7 +648,6 @@ def main(argv=None) -> int:
                 if data in own:
                     own.discard(data)
                 elif rec is not None:
-                    from transport.mav import split_packets
                     for pkt in split_packets(data):
                         rec.mavlink("in", comp.t, pkt)
 

@@ -30,6 +30,8 @@ import struct
 import time
 from pathlib import Path
 
+from transport.mav import packet_header
+
 __all__ = ["FlightRecorder", "SCHEMAS", "TOPICS"]
 
 _PACKET = {"type": "object", "properties": {
@@ -69,15 +71,6 @@ TOPICS = {
     "/clock": "vtrack.ClockTick",
     "/companion/command": "vtrack.Command",
 }
-
-
-def _packet_header(data: bytes):
-    """(msgid, sysid, compid) of a MAVLink 2 (or 1) packet, without a full parse."""
-    if len(data) >= 10 and data[0] == 0xFD:
-        return data[7] | data[8] << 8 | data[9] << 16, data[5], data[6]
-    if len(data) >= 6 and data[0] == 0xFE:
-        return data[5], data[3], data[4]
-    return -1, 0, 0
 
 
 class FlightRecorder:
@@ -120,7 +113,7 @@ class FlightRecorder:
         if self.closed:
             return
         t0 = time.perf_counter()
-        msgid, sysid, compid = _packet_header(data)
+        msgid, sysid, compid = packet_header(data)
         self._put(f"/mavlink/{direction}", t_s, {
             "msgid": msgid, "sysid": sysid, "compid": compid,
             "data": base64.b64encode(data).decode()})

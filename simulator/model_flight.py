@@ -232,6 +232,26 @@ def _series(ax, t, Y, labels, title, ylabel=None):
     ax.grid(alpha=0.3)
 
 
+def _trajectories(fig, curves, title):
+    """Panel 1 of the seed's figures: 3-D paths (NED positions drawn as altitude)."""
+    ax = fig.add_subplot(2, 3, 1, projection="3d")
+    for X, style, label in curves:
+        ax.plot(X[:, 0], X[:, 1], -X[:, 2], style, ms=2, markevery=30, label=label)
+    ax.set_xlabel("x north (m)")
+    ax.set_ylabel("y east (m)")
+    ax.set_zlabel("altitude (m)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+
+
+def _effort_and_rates(fig, log, effort_title, rates_title):
+    """Panels 4 and 5: u1 and the torques applied, the pan-tilt rate commands."""
+    _series(fig.add_subplot(2, 3, 4), log.t, np.column_stack((log.u1, log.tau)),
+            ["u1 (N)", "u2 (N·m)", "u3 (N·m)", "u4 (N·m)"], effort_title)
+    _series(fig.add_subplot(2, 3, 5), log.t, log.gimbal_rate, ["θ̇_p", "θ̇_t"], rates_title,
+            "rad/s")
+
+
 def plot_model_flight(log: ModelLog, path, title: str | None = None):
     """Figures in the manner of the seed's Figs. 3-6 for a model flight; writes a PNG."""
     import matplotlib
@@ -240,24 +260,14 @@ def plot_model_flight(log: ModelLog, path, title: str | None = None):
     import matplotlib.pyplot as plt
 
     fig = plt.figure(figsize=(14, 9))
-    ax = fig.add_subplot(2, 3, 1, projection="3d")
-    ax.plot(log.x_L[:, 0], log.x_L[:, 1], -log.x_L[:, 2], "s-", ms=2, markevery=30,
-            label="leader (□)")
-    ax.plot(log.x_F[:, 0], log.x_F[:, 1], -log.x_F[:, 2], "^-", ms=2, markevery=30,
-            label="follower (△)")
-    ax.set_xlabel("x north (m)")
-    ax.set_ylabel("y east (m)")
-    ax.set_zlabel("altitude (m)")
-    ax.set_title("Trajectories (cf. seed Fig. 3)")
-    ax.legend(fontsize=8)
+    _trajectories(fig, [(log.x_L, "s-", "leader (□)"), (log.x_F, "^-", "follower (△)")],
+                  "Trajectories (cf. seed Fig. 3)")
     _series(fig.add_subplot(2, 3, 2), log.t, log.xbar_h, ["x̄_h,x", "x̄_h,y", "x̄_h,z"],
             "True position error x̄_h (dimensionless, cf. Fig. 4)")
     _series(fig.add_subplot(2, 3, 3), log.t, 1e3 * log.e_theta, ["e_θ,x", "e_θ,y", "e_θ,z"],
             "True orientation error e_θ (cf. Fig. 4)", "mrad")
-    _series(fig.add_subplot(2, 3, 4), log.t, np.column_stack((log.u1, log.tau)),
-            ["u1 (N)", "u2 (N·m)", "u3 (N·m)", "u4 (N·m)"], "Control effort (cf. Fig. 5)")
-    _series(fig.add_subplot(2, 3, 5), log.t, log.gimbal_rate, ["θ̇_p", "θ̇_t"],
-            "Pan-tilt rate commands θ̇_c (cf. Fig. 6)", "rad/s")
+    _effort_and_rates(fig, log, "Control effort (cf. Fig. 5)",
+                      "Pan-tilt rate commands θ̇_c (cf. Fig. 6)")
     ax = fig.add_subplot(2, 3, 6)
     vis = log.in_view
     for i in range(8):

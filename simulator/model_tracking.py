@@ -150,25 +150,17 @@ def plot_track(log: TrackLog, path, title: str | None = None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from simulator.model_flight import _series
+    from simulator.model_flight import _effort_and_rates, _series, _trajectories
 
     fig = plt.figure(figsize=(14, 9))
-    ax = fig.add_subplot(2, 3, 1, projection="3d")
-    ax.plot(log.x_d[:, 0], log.x_d[:, 1], -log.x_d[:, 2], "--", label="desired")
-    ax.plot(log.x_F[:, 0], log.x_F[:, 1], -log.x_F[:, 2], label="UAV")
-    ax.set_xlabel("x north (m)")
-    ax.set_ylabel("y east (m)")
-    ax.set_zlabel("altitude (m)")
-    ax.set_title("Desired and actual trajectory (cf. seed Fig. 8)")
-    ax.legend(fontsize=8)
+    _trajectories(fig, [(log.x_d, "--", "desired"), (log.x_F, "-", "UAV")],
+                  "Desired and actual trajectory (cf. seed Fig. 8)")
     _series(fig.add_subplot(2, 3, 2), log.t, log.e_p_m, ["x", "y", "z"],
             "Position error d* e_p = R_I^F (x − x_d) (cf. Fig. 9)", "m")
     _series(fig.add_subplot(2, 3, 3), log.t, 1e3 * log.e_theta, ["e_θ,x", "e_θ,y", "e_θ,z"],
             "Orientation error e_θ of the camera vs desired (cf. Fig. 9)", "mrad")
-    _series(fig.add_subplot(2, 3, 4), log.t, np.column_stack((log.u1, log.tau)),
-            ["u1 (N)", "u2 (N·m)", "u3 (N·m)", "u4 (N·m)"], "Control effort (cf. Fig. 10)")
-    _series(fig.add_subplot(2, 3, 5), log.t, log.gimbal_rate, ["θ̇_p", "θ̇_t"],
-            "Pan-tilt rate commands (cf. Fig. 11)", "rad/s")
+    _effort_and_rates(fig, log, "Control effort (cf. Fig. 10)",
+                      "Pan-tilt rate commands (cf. Fig. 11)")
     err = np.linalg.norm(log.x_F - log.x_d, axis=1)
     ax = fig.add_subplot(2, 3, 6)
     ax.semilogy(log.t, np.maximum(err, 1e-4))

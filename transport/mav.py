@@ -16,7 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-__all__ = ["mavlink", "Codec", "Parser", "PX4", "split_packets"]
+__all__ = ["mavlink", "Codec", "Parser", "PX4", "split_packets", "packet_header"]
 
 
 class Codec:
@@ -81,6 +81,16 @@ class PX4:
     @staticmethod
     def decode(custom_mode: int):
         return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+def packet_header(data: bytes):
+    """(msgid, sysid, compid) of a MAVLink 2 (or 1) packet from its header alone, without a
+    parse or a CRC check; (-1, 0, 0) if ``data`` does not start like one."""
+    if len(data) >= 10 and data[0] == 0xFD:
+        return data[7] | data[8] << 8 | data[9] << 16, data[5], data[6]
+    if len(data) >= 6 and data[0] == 0xFE:
+        return data[5], data[3], data[4]
+    return -1, 0, 0
 
 
 def split_packets(data: bytes) -> list[bytes]:

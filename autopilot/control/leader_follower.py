@@ -32,7 +32,7 @@ from geometry.pantilt import J_c, R_F_C
 from geometry.so3 import exp_so3, log_so3, skew
 
 __all__ = ["Gains", "L_omega", "L_omega_inv", "B2_matrix", "check_remark6", "LFState",
-           "auxiliary", "control_inputs", "command_limits", "torque", "Un_dot_known", "lyapunov"]
+           "auxiliary", "robust_U", "control_inputs", "command_limits", "torque", "Un_dot_known", "lyapunov"]
 
 PI = np.zeros((3, 6))
 PI[0, 1] = PI[1, 2] = PI[2, 3] = 1.0  # (49)
@@ -152,12 +152,17 @@ def auxiliary(s: LFState, g: Gains):
     return e, L, R_FC, r_p, r, Bbar
 
 
+def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.ndarray:
+    """U = −k_r r − [pos_err; 0] − r ζ1²/ε1, ζ1 = g1 ‖v‖_s: (57), and (103) with e_p."""
+    vs = math.sqrt(float(v @ v) + g.sigma)  # (56)
+    zeta1 = g.zeta1_gain * vs  # (75)
+    return -g.kr * r - np.concatenate((pos_err, np.zeros(3))) - r * (zeta1 ** 2 / g.eps1)
+
+
 def control_inputs(s: LFState, g: Gains):
     """Ū_n = B̄⁻¹ U of (50), with U of (57).  Returns (Ū_n, U, r, B̄)."""
     e, L, R_FC, r_p, r, Bbar = auxiliary(s, g)
-    vs = math.sqrt(float(s.v @ s.v) + g.sigma)  # (56)
-    zeta1 = g.zeta1_gain * vs  # (75)
-    U = -g.kr * r - np.concatenate((s.xbar_h, np.zeros(3))) - r * (zeta1 ** 2 / g.eps1)  # (57)
+    U = robust_U(r, s.xbar_h, s.v, g)  # (57)
     Un = command_limits(np.linalg.solve(Bbar, U), g)  # (50)
     return Un, U, r, Bbar
 

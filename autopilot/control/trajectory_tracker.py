@@ -24,7 +24,6 @@ velocity, v by (2) without N1, θ_c by the commanded θ̇_c.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +31,7 @@ import numpy as np
 from geometry.pantilt import J_c, R_F_C
 from geometry.so3 import exp_so3, log_so3
 
-from .leader_follower import B2_matrix, Gains, L_omega, command_limits, torque
+from .leader_follower import B2_matrix, Gains, L_omega, command_limits, robust_U, torque
 
 __all__ = ["TTState", "errors", "auxiliary", "control_inputs", "Un_dot_known",
            "tracking_torque", "lyapunov", "truth_signals", "Gains"]
@@ -79,9 +78,7 @@ def auxiliary(s: TTState, g: Gains):
 def control_inputs(s: TTState, g: Gains):
     """Ū_n = B̄⁻¹ U with U of (103).  Returns (Ū_n, U, r, B̄)."""
     e_p, e, L, R_FC, r, Bbar = auxiliary(s, g)
-    vs = math.sqrt(float(s.v @ s.v) + g.sigma)  # (56)
-    zeta1 = g.zeta1_gain * vs  # like (75)
-    U = -g.kr * r - np.concatenate((e_p, np.zeros(3))) - r * (zeta1 ** 2 / g.eps1)  # (103)
+    U = robust_U(r, e_p, s.v, g)  # (103), ζ1 like (75)
     if g.gravity_feedforward and s.R_I_F is not None:
         # not in the seed: cancel the known part of N1/m in (100), gravity g R_I^F e3 in F
         # (B1's upper block is I, so it enters U directly).  Without it the tracker
