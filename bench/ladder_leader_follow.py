@@ -23,9 +23,9 @@ import time
 import _common  # noqa: F401
 import numpy as np
 
-import scenario
-from geometry.so3 import exp_so3
-from simulator.model_flight import run_model_flight
+from vtrack import config as scenario
+from vtrack.geometry.so3 import exp_so3
+from vtrack.ladder.model_flight import run_model_flight
 
 
 def perturbed(sc, seed, body_rate_limit=None):
@@ -48,8 +48,8 @@ def sitl_one(seed, duration, limit, out_root):
     import tempfile
     from pathlib import Path
 
-    from flightlog.reader import load
-    from flightlog.summary import error_series
+    from vtrack.logs.reader import load
+    from vtrack.ladder.summary import error_series
 
     table, _ = scenario.load_table("leader-follow")
     base = perturbed(scenario.load("leader-follow"), seed, limit)
@@ -62,7 +62,7 @@ def sitl_one(seed, duration, limit, out_root):
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(scenario.dumps(table))
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "simulator.cli", "run", f.name, "--duration",
+    subprocess.run([sys.executable, "-m", "vtrack.cli", "run", f.name, "--duration",
                     f"{duration:g}", "--out", str(out), "--no-progress", "--no-report"],
                    check=False, capture_output=True)
     wall = time.perf_counter() - t0
@@ -82,7 +82,7 @@ def one(args):
     sc = perturbed(scenario.load("leader-follow"), seed, limit)
     t0 = time.perf_counter()
     if rung == "vision" and dscale != 1.0:
-        from simulator.model_flight import _run_seed
+        from vtrack.ladder.model_flight import _run_seed
         log = _run_seed(sc, duration, vision=True, d_star_scale=dscale)
     else:
         log = run_model_flight(sc, duration,

@@ -25,11 +25,11 @@ from pathlib import Path
 import _common  # noqa: F401
 import numpy as np
 
-import scenario
+from vtrack import config as scenario
 
 
 def model_like(vision: bool, duration: float):
-    from simulator.model_tracking import run_track_model
+    from vtrack.ladder.model_tracking import run_track_model
 
     sc = scenario.load("track-circle")
     t0 = time.perf_counter()
@@ -44,7 +44,7 @@ def model_like(vision: bool, duration: float):
 def sitl(duration: float):
     out = Path(tempfile.mkdtemp(prefix="vtrack-ladder-track-"))
     t0 = time.perf_counter()
-    py = [sys.executable, "-m", "simulator.cli", "run"]
+    py = [sys.executable, "-m", "vtrack.cli", "run"]
     subprocess.run(py + ["record-circle", "--duration", f"{duration + 5:g}", "--out",
                          str(out / "record"), "--no-progress", "--no-report"], check=True,
                    capture_output=True)
@@ -52,8 +52,8 @@ def sitl(duration: float):
                          str(out / "record"), "--out", str(out / "track"), "--no-progress"],
                    check=True, capture_output=True)
     wall = time.perf_counter() - t0
-    from flightlog.reader import load
-    from flightlog.summary import track_errors
+    from vtrack.logs.reader import load
+    from vtrack.ladder.summary import track_errors
 
     s = json.loads((out / "track" / "summary.json").read_text())
     t_eng = s["tracking"]["engaged_at_s"]

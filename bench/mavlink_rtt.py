@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 ECHO = r"""
 import sys, time, zenoh
 sys.path.insert(0, sys.argv[2])
-from transport.session import open_session
+from vtrack.wire.session import open_session
 s = open_session(listen=[sys.argv[1]])
 pub = s.declare_publisher("bench/echo/out", express=True, priority=zenoh.Priority.INTERACTIVE_HIGH)
 sub = s.declare_subscriber("bench/echo/in", lambda smp: pub.put(smp.payload.to_bytes()))
@@ -35,7 +35,7 @@ finally:
 def echo_rtt(count, payload):
     import zenoh
 
-    from transport.session import open_session
+    from vtrack.wire.session import open_session
     from vehicle_helpers import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -62,8 +62,8 @@ def echo_rtt(count, payload):
 
 
 def vehicle_rtt(count):
-    from transport.client import VehicleLink
-    from transport.mav import mavlink as A
+    from vtrack.wire.client import VehicleLink
+    from vtrack.wire.mav import mavlink as A
     from vehicle_helpers import VehicleProcess
 
     with VehicleProcess("--clock", "realtime", "--no-udp", "--no-camera") as vp:

@@ -12,11 +12,11 @@ import time
 import _common  # noqa: F401  (sets sys.path)
 import numpy as np
 
-import scenario
-from simulator.flight_control.control import RateController, position_control
-from simulator.model_flight import gimbal_params, initial_state, quad_params
-from simulator.vehicle.gimbal import gimbal_step
-from simulator.vehicle.quadrotor import step
+from vtrack import config as scenario
+from vtrack.vehicle.flight_control.control import RateController, position_control
+from vtrack.vehicle.physics.from_scenario import gimbal_params, initial_state, quad_params
+from vtrack.vehicle.physics.gimbal import gimbal_step
+from vtrack.vehicle.physics.quadrotor import step
 
 
 def main():

@@ -16,12 +16,12 @@ import _common
 import cv2
 import numpy as np
 
-import scenario
-from geometry.so3 import rot_x, rot_y, rot_z
-from simulator.camera.render import Scene
-from simulator.camera.sensor import CameraSensor, intrinsics_from_scenario
-from simulator.vehicle.gimbal import GimbalState
-from simulator.world.leader import Leader
+from vtrack import config as scenario
+from vtrack.geometry.so3 import rot_x, rot_y, rot_z
+from vtrack.vehicle.camera.render import Scene
+from vtrack.vehicle.camera.sensor import CameraSensor, intrinsics_from_scenario
+from vtrack.vehicle.physics.gimbal import GimbalState
+from vtrack.vehicle.world.leader import Leader
 
 
 def leader_poses(sc, n, rng):

@@ -28,7 +28,7 @@ def main():
     print(f"command: python bench/sitl_run.py --duration {a.duration:g} --scenario {a.scenario}")
     out = Path(tempfile.mkdtemp(prefix="vtrack-bench-")) / "run"
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "simulator.cli", "run", a.scenario, "--duration",
+    p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", a.scenario, "--duration",
                         f"{a.duration:g}", "--out", str(out), "--no-progress", "--no-report"],
                        capture_output=True, text=True)
     wall = time.perf_counter() - t0

@@ -23,7 +23,7 @@ def run(extra, duration):
     with tempfile.TemporaryDirectory() as d:
         stats = os.path.join(d, "s.json")
         port = 17700 + os.getpid() % 200
-        cmd = [sys.executable, "-m", "simulator.cli", "vehicle", "--clock", "free", "--no-udp",
+        cmd = [sys.executable, "-m", "vtrack.cli", "vehicle", "--clock", "free", "--no-udp",
                "--start", "air", "--duration", str(duration), "--listen",
                f"tcp/127.0.0.1:{port}", "--stats-out", stats, *extra]
         subprocess.run(cmd, check=True, capture_output=True, env=dict(os.environ,

@@ -18,18 +18,18 @@ import math
 import _common  # noqa: F401  (sets sys.path)
 import numpy as np
 
-import scenario
-from autopilot.vision.homography import choose_solution, decompose, estimate_collineation, \
+from vtrack import config as scenario
+from vtrack.companion.vision.homography import choose_solution, decompose, estimate_collineation, \
     euclidean_homography
-from autopilot.vision.pipeline import LeaderVision
-from geometry.camera import project
-from geometry.relative import leader_follow_errors, leader_in_camera
-from geometry.so3 import log_so3, rot_x, rot_y, rot_z
-from simulator.camera.reference import scenario_leader_reference
-from simulator.camera.render import Scene
-from simulator.camera.sensor import CameraSensor, intrinsics_from_scenario
-from simulator.vehicle.gimbal import GimbalState
-from simulator.world.leader import LeaderState
+from vtrack.companion.vision.pipeline import LeaderVision
+from vtrack.geometry.camera import project
+from vtrack.geometry.relative import leader_follow_errors, leader_in_camera
+from vtrack.geometry.so3 import log_so3, rot_x, rot_y, rot_z
+from vtrack.ladder.vision_rung import scenario_leader_reference
+from vtrack.vehicle.camera.render import Scene
+from vtrack.vehicle.camera.sensor import CameraSensor, intrinsics_from_scenario
+from vtrack.vehicle.physics.gimbal import GimbalState
+from vtrack.vehicle.world.leader import LeaderState
 
 
 def truth(x, R, L, d):

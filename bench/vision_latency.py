@@ -15,14 +15,14 @@ import _common
 import cv2
 import numpy as np
 
-import scenario
-from autopilot.vision.pipeline import LeaderVision
-from geometry.so3 import rot_x, rot_y, rot_z
-from simulator.camera.reference import scenario_leader_reference
-from simulator.camera.render import Scene
-from simulator.camera.sensor import CameraSensor
-from simulator.vehicle.gimbal import GimbalState
-from simulator.world.leader import LeaderState
+from vtrack import config as scenario
+from vtrack.companion.vision.pipeline import LeaderVision
+from vtrack.geometry.so3 import rot_x, rot_y, rot_z
+from vtrack.ladder.vision_rung import scenario_leader_reference
+from vtrack.vehicle.camera.render import Scene
+from vtrack.vehicle.camera.sensor import CameraSensor
+from vtrack.vehicle.physics.gimbal import GimbalState
+from vtrack.vehicle.world.leader import LeaderState
 
 
 def frames(n, sc, scene):

@@ -8,14 +8,7 @@
 FROM python:3.11-slim
 WORKDIR /app
 COPY pyproject.toml README.md ./
-COPY geometry geometry
-COPY scenario scenario
-COPY transport transport
-COPY simulator simulator
-COPY autopilot autopilot
-COPY gcs gcs
-COPY flightlog flightlog
-COPY scenarios scenarios
-RUN pip install --no-cache-dir -e .
+COPY vtrack vtrack
+RUN pip install --no-cache-dir .
 EXPOSE 7447
 CMD ["sitl", "--help"]

@@ -10,12 +10,12 @@ import time
 import cv2
 import pytest
 
-import scenario
-from autopilot.vision.reference import save_intrinsics
-from simulator.camera.reference import leader_reference_view
-from transport import keys
-from transport.mav import Parser
-from transport.session import open_session
+from vtrack import config as scenario
+from vtrack.companion.vision.reference import save_intrinsics
+from vtrack.vehicle.camera.reference import leader_reference_view
+from vtrack.wire import keys
+from vtrack.wire.mav import Parser
+from vtrack.wire.session import open_session
 from vehicle_helpers import ROOT, VehicleProcess
 
 
@@ -23,10 +23,10 @@ def _true_errors(d):
     """True ‖x_CL − x_CL*‖ (m) and orientation error (rad) from a truth sample."""
     import numpy as np
 
-    from geometry.camera import camera_pose
-    from geometry.pantilt import R_F_C
-    from geometry.relative import leader_in_camera
-    from geometry.so3 import log_so3
+    from vtrack.geometry.camera import camera_pose
+    from vtrack.geometry.pantilt import R_F_C
+    from vtrack.geometry.relative import leader_in_camera
+    from vtrack.geometry.so3 import log_so3
 
     x_IC, R_IC = camera_pose(np.array(d["x_IF_I"]), np.array(d["R_I_F"]).reshape(3, 3),
                              R_F_C(d["pan"], d["tilt"]))
@@ -42,7 +42,7 @@ def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_fails
     companion holds, stops streaming, and the vehicle's offboard-loss failsafe takes over."""
     import zenoh
 
-    from transport.mav import Codec, mavlink
+    from vtrack.wire.mav import Codec, mavlink
 
     sc = scenario.load("leader-follow")
     img, K = leader_reference_view(sc)
@@ -57,7 +57,7 @@ def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_fails
         tr = s.declare_subscriber(keys.key("truth", 1), zenoh.handlers.FifoChannel(10 ** 5))
         pub = s.declare_publisher(keys.key("mavlink/in", 1))
         env = dict(os.environ, PYTHONPATH=str(ROOT))
-        comp = subprocess.Popen([sys.executable, "-m", "simulator.cli", "companion",
+        comp = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "companion",
                                  "--reference", str(tmp_path / "ref.png"), "--follow", "--intrinsics",
                                  str(tmp_path / "ref.yaml"), "--lockstep", "--connect",
                                  vp.endpoint, "--stats-out", str(tmp_path / "comp.json")],

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-import scenario
-from autopilot.control.leader_follower import (B2_matrix, Gains, LFState, L_omega, L_omega_inv,
+from vtrack import config as scenario
+from vtrack.companion.control.leader_follower import (B2_matrix, Gains, LFState, L_omega, L_omega_inv,
                                                Un_dot_known, check_remark6, control_inputs,
                                                lyapunov, torque)
-from geometry.so3 import exp_so3, log_so3
-from simulator.model_flight import run_model_flight
+from vtrack.geometry.so3 import exp_so3, log_so3
+from vtrack.ladder.model_flight import run_model_flight
 
 
 def test_L_omega_maps_the_rotation_rate_to_the_rate_of_e_theta():
@@ -80,9 +80,9 @@ def test_U_n_solves_B_bar_U_n_equals_U_and_U_dot_n1_matches_the_measurable_motio
 def test_the_model_closed_loop_makes_V_of_61_decrease_outside_the_ultimate_bound():
     """From random states with large errors (no leader motion, no disturbance, exact
     (58), no saturation), V of (61) decreases along the closed loop."""
-    from simulator.vehicle.quadrotor import QuadParams, QuadState, step
-    from simulator.vehicle.gimbal import GimbalParams, GimbalState, gimbal_step
-    from geometry.pantilt import R_F_C
+    from vtrack.vehicle.physics.quadrotor import QuadParams, QuadState, step
+    from vtrack.vehicle.physics.gimbal import GimbalParams, GimbalState, gimbal_step
+    from vtrack.geometry.pantilt import R_F_C
 
     g = Gains()
     p = QuadParams(force_disturbance_gain=0, torque_disturbance_gain=0, thrust_max=1e6,

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-import scenario
-from autopilot.control.leader_follower import Gains
-from autopilot.control.trajectory_tracker import (TTState, control_inputs, errors,
+from vtrack import config as scenario
+from vtrack.companion.control.leader_follower import Gains
+from vtrack.companion.control.trajectory_tracker import (TTState, control_inputs, errors,
                                                   truth_signals)
-from geometry.pantilt import R_F_C
-from geometry.so3 import exp_so3, log_so3, rot_z
+from vtrack.geometry.pantilt import R_F_C
+from vtrack.geometry.so3 import exp_so3, log_so3, rot_z
 
 
 def _poses(rng):
@@ -59,7 +59,7 @@ def _steady_lag(sc):
 
 
 def test_model_rung_converges_to_the_laws_ultimate_bound():
-    from simulator.model_tracking import run_track_model
+    from vtrack.ladder.model_tracking import run_track_model
 
     sc = scenario.load("track-circle")
     log = run_track_model(sc, 14.0)
@@ -79,7 +79,7 @@ def test_without_gravity_feedforward_the_seeds_tracker_settles_far_below_the_pat
     (k_r k_p + 1) e_p,z = g − k_r δ3 — 12.9 m below the path for d* = 60 m."""
     import dataclasses
 
-    from simulator.model_tracking import run_track_model
+    from vtrack.ladder.model_tracking import run_track_model
 
     sc = scenario.load("track-circle")
     sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller,
@@ -92,7 +92,7 @@ def test_without_gravity_feedforward_the_seeds_tracker_settles_far_below_the_pat
 def test_vision_rung_tracks_like_the_model_rung():
     """R̄, x̄_h from rendered frames through GroundVision at 30 Hz (estimator between
     frames) and R̄_d, x̄_dh from rendered desired frames: the flight matches the model's."""
-    from simulator.model_tracking import run_track_model
+    from vtrack.ladder.model_tracking import run_track_model
 
     sc = scenario.load("track-circle")
     m = run_track_model(sc, 6.0)

@@ -25,17 +25,17 @@ def services():
 def parser_for(command):
     """The real argparse parser of a compose command and the arguments it gets."""
     if command[0] == "gcs":
-        from gcs.cli import build_parser  # written with the ground station; must exist
+        from vtrack.gcs.cli import build_parser  # written with the ground station; must exist
 
         return build_parser(), command[1:]
     assert command[0] == "sitl", f"not a sitl/gcs command: {command}"
     sub, args = command[1], command[2:]
     if sub == "vehicle":
-        from simulator.vehicle_process import build_parser
+        from vtrack.vehicle.vehicle_process import build_parser
     elif sub == "companion":
-        from autopilot.companion import build_parser
+        from vtrack.companion.companion import build_parser
     elif sub == "router":
-        from transport.router import build_parser
+        from vtrack.wire.router import build_parser
     else:
         raise AssertionError(f"unknown sitl subcommand {sub!r} in {command}")
     return build_parser(), args
@@ -71,7 +71,7 @@ def test_compose_command_is_a_real_invocation(compose, service):
         target = doc["services"][host]["command"]
         listens = option_values(target, "--listen")
         if not listens and target[:2] == ["sitl", "router"]:
-            from transport.router import DEFAULT_LISTEN
+            from vtrack.wire.router import DEFAULT_LISTEN
 
             listens = [DEFAULT_LISTEN]
         assert port_of(ep) in {port_of(x) for x in listens}, \
@@ -80,7 +80,7 @@ def test_compose_command_is_a_real_invocation(compose, service):
 
 def start_router(endpoint):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "simulator.cli", "router", "--listen",
+    proc = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "router", "--listen",
                              endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             env=env, text=True)
     ready, _, _ = select.select([proc.stderr], [], [], 10)
@@ -104,8 +104,8 @@ def stop(proc, timeout=15):
 
 
 def test_router_carries_vehicle_heartbeat_to_a_client_of_the_router_only():
-    from transport.client import VehicleLink
-    from transport.session import open_session
+    from vtrack.wire.client import VehicleLink
+    from vtrack.wire.session import open_session
 
     router_ep = f"tcp/127.0.0.1:{free_port()}"
     router = start_router(router_ep)

@@ -2,11 +2,11 @@
 
 import numpy as np
 
-from autopilot.estimator.relative_pose import RelativePoseEstimator, Telemetry, propagate
-from geometry.pantilt import R_F_C
-from geometry.so3 import exp_so3, log_so3
-from simulator.vehicle.gimbal import GimbalParams, GimbalState, gimbal_step
-from simulator.vehicle.quadrotor import QuadParams, QuadState, step
+from vtrack.companion.estimator.relative_pose import RelativePoseEstimator, Telemetry, propagate
+from vtrack.geometry.pantilt import R_F_C
+from vtrack.geometry.so3 import exp_so3, log_so3
+from vtrack.vehicle.physics.gimbal import GimbalParams, GimbalState, gimbal_step
+from vtrack.vehicle.physics.quadrotor import QuadParams, QuadState, step
 
 D = 10.0
 

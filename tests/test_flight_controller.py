@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-import scenario
-from simulator.vehicle_sim import VehicleSim
-from transport.mav import PX4, Codec, Parser, mavlink as A
+from vtrack import config as scenario
+from vtrack.vehicle.vehicle_sim import VehicleSim
+from vtrack.wire.mav import PX4, Codec, Parser, mavlink as A
 
 NAN = math.nan
 

@@ -12,9 +12,9 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported (transport/mav.py)
 
-import scenario  # noqa: E402
-from flightlog.recorder import SCHEMAS, TOPICS, FlightRecorder  # noqa: E402
-from flightlog.summary import FIELDS, REQUIRED, error_series, tracking, validate  # noqa: E402
+from vtrack import config as scenario  # noqa: E402
+from vtrack.logs.recorder import SCHEMAS, TOPICS, FlightRecorder  # noqa: E402
+from vtrack.ladder.summary import FIELDS, REQUIRED, error_series, tracking, validate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 DURATION = 4.0
@@ -30,7 +30,7 @@ def sc():
 def run(tmp_path_factory, sc):
     """A 4 s flight from the seed's start, held in the air by the vehicle: truth at
     50 Hz, MAVLink out, camera frames, all through FlightRecorder."""
-    from simulator.vehicle_sim import VehicleSim
+    from vtrack.vehicle.vehicle_sim import VehicleSim
 
     folder = tmp_path_factory.mktemp("run")
     sim = VehicleSim(sc, 1, "air", camera=True)
@@ -53,7 +53,7 @@ def run(tmp_path_factory, sc):
 
 @pytest.fixture(scope="module")
 def truth(run):
-    from flightlog.reader import load
+    from vtrack.logs.reader import load
 
     return [obj for _, obj in load(run / "flight.mcap", topics=["/truth"])["/truth"]]
 
@@ -137,7 +137,7 @@ def test_tracking_of_the_flight(truth, sc):
 
 def _perfect(sc, n=3001, rate=50.0):
     """Truth samples at the desired pose: the leader d* straight below the camera, aligned."""
-    from geometry.so3 import rot_z
+    from vtrack.geometry.so3 import rot_z
 
     d = sc.follow.desired_height_m
     out = []
@@ -206,7 +206,7 @@ def test_every_summary_field_is_in_docs_logs_md():
 # --------------------------------------------------------------------------- report
 
 def test_draw_report_writes_a_png(run, tmp_path, sc):
-    from flightlog.report import draw_report
+    from vtrack.ladder.report import draw_report
 
     png = tmp_path / "r.png"
     tr = draw_report(run / "flight.mcap", png, sc=sc)
@@ -216,7 +216,7 @@ def test_draw_report_writes_a_png(run, tmp_path, sc):
 
 
 def test_sitl_report_command(run, tmp_path, capsys):
-    from flightlog.report import main
+    from vtrack.ladder.report import main
 
     summary = _complete_summary()
     (run / "summary.json").write_text(json.dumps(summary))

@@ -12,16 +12,16 @@ import cv2
 import numpy as np
 import pytest
 
-import scenario
-from autopilot.vision.reference import save_intrinsics
-from simulator.camera.reference import leader_reference_view
+from vtrack import config as scenario
+from vtrack.companion.vision.reference import save_intrinsics
+from vtrack.vehicle.camera.reference import leader_reference_view
 from vehicle_helpers import ROOT, VehicleProcess
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 
 def gcs(endpoint, *args, timeout=60):
-    p = subprocess.run([sys.executable, "-m", "gcs.cli", "--connect", endpoint, *args],
+    p = subprocess.run([sys.executable, "-m", "vtrack.gcs.cli", "--connect", endpoint, *args],
                        env=ENV, capture_output=True, text=True, timeout=timeout)
     return p.returncode, p.stdout.strip(), p.stderr.strip()
 
@@ -34,7 +34,7 @@ def stack(tmp_path_factory):
     cv2.imwrite(str(tmp / "ref.png"), img)
     save_intrinsics(tmp / "ref.yaml", K.A, (K.width, K.height))
     with VehicleProcess("--clock", "realtime", "--start", "ground", "--no-udp") as vp:
-        comp = subprocess.Popen([sys.executable, "-m", "simulator.cli", "companion",
+        comp = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "companion",
                                  "--connect", vp.endpoint], env=ENV,
                                 stderr=subprocess.PIPE, text=True)
         try:
@@ -101,7 +101,7 @@ def test_unknown_vehicle_and_unreachable_endpoint(stack):
     ep, _ = stack
     rc, _, err = gcs(ep, "--sysid", "7", "--timeout", "2", "arm")
     assert rc == 1 and "no vehicle with system id 7" in err
-    p = subprocess.run([sys.executable, "-m", "gcs.cli", "--connect", "tcp/127.0.0.1:9",
+    p = subprocess.run([sys.executable, "-m", "vtrack.gcs.cli", "--connect", "tcp/127.0.0.1:9",
                         "--timeout", "1", "status"], env=ENV, capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 1 and "no vehicle" in p.stderr

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from geometry.pantilt import J_c, R_F_C, omega_FC_F
-from geometry.so3 import orthonormality_error, rot_x, rot_y, vee
-from simulator.vehicle.gimbal import GimbalParams, GimbalState, gimbal_step
+from vtrack.geometry.pantilt import J_c, R_F_C, omega_FC_F
+from vtrack.geometry.so3 import orthonormality_error, rot_x, rot_y, vee
+from vtrack.vehicle.physics.gimbal import GimbalParams, GimbalState, gimbal_step
 
 
 def test_R_F_C_is_pan_about_x_then_tilt_about_y_and_identity_at_zero():

@@ -5,14 +5,14 @@ import math
 import numpy as np
 import pytest
 
-import scenario
-from autopilot.vision.markers import GroundVision, marker_reference
-from autopilot.vision.result import Reason
-from geometry.so3 import log_so3, rot_x, rot_z
-from simulator.camera.reference import survey_reference_view
-from simulator.camera.render import Scene
-from simulator.camera.sensor import CameraSensor, encode_jpeg
-from simulator.vehicle.gimbal import GimbalState
+from vtrack import config as scenario
+from vtrack.companion.vision.markers import GroundVision, marker_reference
+from vtrack.companion.vision.result import Reason
+from vtrack.geometry.so3 import log_so3, rot_x, rot_z
+from vtrack.vehicle.camera.reference import survey_reference_view
+from vtrack.vehicle.camera.render import Scene
+from vtrack.vehicle.camera.sensor import CameraSensor, encode_jpeg
+from vtrack.vehicle.physics.gimbal import GimbalState
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scenario
-from simulator.model_flight import initial_state, run_model_flight
+from vtrack import config as scenario
+from vtrack.ladder.model_flight import initial_state, run_model_flight
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -18,10 +18,10 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_initial_state_is_the_seeds_start():
     sc = scenario.load("leader-follow")
     q, g = initial_state(sc)
-    from simulator.world.leader import Leader
+    from vtrack.vehicle.world.leader import Leader
     L0 = Leader.from_scenario(sc).state(0.0)
     np.testing.assert_allclose(q.x, L0.x_IL_I + [0, 0, -5.0])
-    from geometry.so3 import R_to_rpy
+    from vtrack.geometry.so3 import R_to_rpy
     np.testing.assert_allclose(R_to_rpy(q.R), [0.01, 0.01, 1.57], atol=1e-12)
     assert (g.pan, g.tilt) == (0.0, 0.0)
     q, _ = initial_state(scenario.load("track-circle"))
@@ -48,7 +48,7 @@ def test_position_hold_climbs_to_10_m_above_the_leaders_start_and_holds():
 def test_sitl_model_command_writes_report_and_summary(tmp_path):
     out = tmp_path / "run"
     env = dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=str(ROOT))
-    r = subprocess.run([sys.executable, "-m", "simulator.cli", "model", "leader-follow",
+    r = subprocess.run([sys.executable, "-m", "vtrack.cli", "model", "leader-follow",
                         "--duration", "2", "--out", str(out)], capture_output=True, text=True,
                        env=env, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -64,7 +64,7 @@ def test_sitl_model_rejects_a_bad_scenario_with_the_key(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('mode = "leader-follow"\n[vehicle]\nmass_kg = -2.0\n')
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    r = subprocess.run([sys.executable, "-m", "simulator.cli", "model", str(bad)],
+    r = subprocess.run([sys.executable, "-m", "vtrack.cli", "model", str(bad)],
                        capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 2
     assert "vehicle.mass_kg: must be > 0" in r.stderr

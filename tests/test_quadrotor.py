@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from geometry.so3 import orthonormality_error, rpy_to_R
-from simulator.vehicle.quadrotor import (QuadParams, QuadState, _rhs, derivatives,
+from vtrack.geometry.so3 import orthonormality_error, rpy_to_R
+from vtrack.vehicle.physics.quadrotor import (QuadParams, QuadState, _rhs, derivatives,
                                          inputs_to_rotor_speeds, kinetic_energy_rot,
                                          rotor_speeds_to_inputs, saturate, step)
 

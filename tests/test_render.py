@@ -6,14 +6,14 @@ import cv2
 import numpy as np
 import pytest
 
-import scenario
-from geometry.camera import Intrinsics, project
-from geometry.so3 import rot_x, rot_y, rot_z, rpy_to_R
-from simulator.camera.render import Scene, render
-from simulator.camera.sensor import CameraSensor, FrameMeta
-from simulator.vehicle.gimbal import GimbalState
-from simulator.world.ground import layout_markers, marker_corners_I
-from simulator.world.leader import LeaderPattern, LeaderState
+from vtrack import config as scenario
+from vtrack.geometry.camera import Intrinsics, project
+from vtrack.geometry.so3 import rot_x, rot_y, rot_z, rpy_to_R
+from vtrack.vehicle.camera.render import Scene, render
+from vtrack.vehicle.camera.sensor import CameraSensor, FrameMeta
+from vtrack.vehicle.physics.gimbal import GimbalState
+from vtrack.vehicle.world.ground import layout_markers, marker_corners_I
+from vtrack.vehicle.world.leader import LeaderPattern, LeaderState
 
 K = Intrinsics(640, 480, 500.0, 500.0, 319.5, 239.5)
 PATTERN = LeaderPattern(4.0, 2.0, 0.4, 0.5)

@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-import scenario
-from scenario import ScenarioError, parse
+from vtrack import config as scenario
+from vtrack.config import ScenarioError, parse
 
 
 def test_shipped_scenarios_carry_the_seeds_values():

@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from autopilot.vision.reference import save_intrinsics
-from autopilot.vision.sequence import DesiredTrack, SequenceError, load_sequence
-from geometry.so3 import exp_so3, log_so3
+from vtrack.companion.vision.reference import save_intrinsics
+from vtrack.companion.vision.sequence import DesiredTrack, SequenceError, load_sequence
+from vtrack.geometry.so3 import exp_so3, log_so3
 from vehicle_helpers import ROOT
 
 A = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
@@ -89,15 +89,15 @@ def test_record_a_short_sequence_then_track_it_from_vision(tmp_path):
     bound (≈ 4.6 m for d* = 60 m, tests/test_control_trajectory.py)."""
     run = tmp_path / "track"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "simulator.cli", "run", "track-circle",
+    p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "track-circle",
                         "--duration", "9", "--out", str(run), "--no-progress"], env=env,
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     assert (run / "record" / "flight.mcap").is_file()
     s = json.loads((run / "summary.json").read_text())
     assert s["diverged"] is False and s["tracking"]["engaged_at_s"] is not None
-    from flightlog.reader import load
-    from flightlog.summary import track_errors
+    from vtrack.logs.reader import load
+    from vtrack.ladder.summary import track_errors
     cur = [o for _t, o in load(run / "flight.mcap", ["/truth"])["/truth"]]
     des = [o for _t, o in load(run / "record" / "flight.mcap", ["/truth"])["/truth"]]
     t, pos, ori = track_errors(cur, des, s["tracking"]["engaged_at_s"])

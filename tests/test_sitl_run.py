@@ -23,7 +23,7 @@ def _children_of(run_dir) -> list[str]:
 @pytest.mark.slow
 def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
     run = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "simulator.cli", "run", "leader-follow",
+    p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "leader-follow",
                         "--duration", "5", "--seed", "3", "--out", str(run)], env=ENV,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -51,7 +51,7 @@ def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
     assert {"HEARTBEAT", "ODOMETRY", "SET_ATTITUDE_TARGET", "GIMBAL_MANAGER_SET_ATTITUDE",
             "COMMAND_LONG", "COMMAND_ACK"} <= types
     # summary.json: the documented fields, and a flight that converged
-    from flightlog.summary import validate
+    from vtrack.ladder.summary import validate
     s = json.loads((run / "summary.json").read_text())
     assert validate(s) == [], validate(s)
     assert s["scenario"] == "leader-follow" and s["seed"] == 3 and s["sim_time_s"] == 5.0
@@ -60,7 +60,7 @@ def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
     assert s["tracking"]["window_s"] == [2.5, 5.0]
     assert s["tracking"]["orientation_error_rms_rad"] < 0.5
     # replay: a fresh companion, no vehicle, the same commands byte for byte
-    p = subprocess.run([sys.executable, "-m", "simulator.cli", "replay", str(run), "--json"],
+    p = subprocess.run([sys.executable, "-m", "vtrack.cli", "replay", str(run), "--json"],
                        env=ENV, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     rep = json.loads(p.stdout)
@@ -70,7 +70,7 @@ def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_stops_every_process_and_leaves_readable_logs(tmp_path):
     run = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "simulator.cli", "run", "leader-follow",
+    p = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "run", "leader-follow",
                           "--duration", "120", "--out", str(run), "--no-progress"], env=ENV,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -82,7 +82,7 @@ def test_ctrl_c_stops_every_process_and_leaves_readable_logs(tmp_path):
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, err[-2000:]
     assert not _children_of(run), _children_of(run)
-    from flightlog.reader import load
+    from vtrack.logs.reader import load
     d = load(run / "flight.mcap")  # finished: summary and index readable
     assert d["/truth"] and d["/camera/image"]
     s = json.loads((run / "summary.json").read_text())

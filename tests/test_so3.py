@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 
-from geometry.so3 import R_to_rpy, exp_so3, log_so3, rpy_to_R, skew, vee
+from vtrack.geometry.so3 import R_to_rpy, exp_so3, log_so3, rpy_to_R, skew, vee
 
 
 def test_exp_log_round_trip_including_near_zero_and_near_pi():

@@ -7,8 +7,8 @@ import random
 
 import pytest
 
-from transport.client import VehicleLink
-from transport.mav import PX4, Codec, mavlink as A
+from vtrack.wire.client import VehicleLink
+from vtrack.wire.mav import PX4, Codec, mavlink as A
 from vehicle_helpers import VehicleProcess
 
 NAN = math.nan

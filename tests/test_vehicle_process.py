@@ -8,11 +8,11 @@ import signal
 import numpy as np
 import pytest
 
-from geometry.pantilt import R_F_C
-from simulator.flight_control.gimbal_manager import R_C_G, R_from_quat
-from transport.client import VehicleLink
-from transport.mav import PX4, split_packets
-from transport.mav import mavlink as A
+from vtrack.geometry.pantilt import R_F_C
+from vtrack.vehicle.flight_control.gimbal_manager import R_C_G, R_from_quat
+from vtrack.wire.client import VehicleLink
+from vtrack.wire.mav import PX4, split_packets
+from vtrack.wire.mav import mavlink as A
 from vehicle_helpers import VehicleProcess, free_port, wait_until
 
 ACCEPTED = A.MAV_RESULT_ACCEPTED
@@ -160,8 +160,8 @@ def _lockstep_run(tmp_path, name):
     """Run 3 s of sim time in lockstep, acking every tick, arming and taking off at tick 50."""
     import zenoh
 
-    from transport import keys
-    from transport.session import open_session
+    from vtrack.wire import keys
+    from vtrack.wire.session import open_session
 
     with VehicleProcess("--clock", "lockstep", "--no-udp", "--duration", "3",
                         "--camera-rate", "10") as vp:
@@ -214,14 +214,14 @@ def test_lockstep_runs_are_byte_identical(tmp_path):
     # frames: at the configured rate, stamped in sim time, decodable, with metadata
     import cv2
 
-    from simulator.camera.sensor import FrameMeta
+    from vtrack.vehicle.camera.sensor import FrameMeta
     metas = [FrameMeta.from_json(m) for m in _lockstep_run.metas]
     assert [m.seq for m in metas] == list(range(30))
     np.testing.assert_allclose(np.diff([m.t_exposure_s for m in metas]), 0.1, atol=1e-9)
     img = cv2.imdecode(np.frombuffer(fr2[5], np.uint8), cv2.IMREAD_UNCHANGED)
     assert img.shape == (metas[5].height, metas[5].width) == (480, 640)
     # the commands took effect: the run contains an ARM ack and a climb
-    from transport.mav import Parser
+    from vtrack.wire.mav import Parser
     p = Parser()
     msgs = [m for b in out1 for m in p.feed(b)]
     assert any(m.get_type() == "COMMAND_ACK" and m.result == ACCEPTED for m in msgs)
@@ -243,6 +243,6 @@ def test_bad_command_line_is_a_clear_error():
     import sys
 
     from vehicle_helpers import ROOT
-    r = subprocess.run([sys.executable, "-m", "simulator.cli", "vehicle", "--scenario", "nope"],
+    r = subprocess.run([sys.executable, "-m", "vtrack.cli", "vehicle", "--scenario", "nope"],
                        capture_output=True, text=True, env={"PYTHONPATH": str(ROOT)}, timeout=60)
     assert r.returncode == 2 and "no scenario named 'nope'" in r.stderr

@@ -7,21 +7,21 @@ import cv2
 import numpy as np
 import pytest
 
-import scenario
-from autopilot.vision.homography import (choose_solution, decompose, estimate_collineation,
+from vtrack import config as scenario
+from vtrack.companion.vision.homography import (choose_solution, decompose, estimate_collineation,
                                          euclidean_homography)
-from autopilot.vision.pipeline import LeaderVision
-from autopilot.vision.reference import (leader_reference, load_intrinsics, load_leader_reference,
+from vtrack.companion.vision.pipeline import LeaderVision
+from vtrack.companion.vision.reference import (leader_reference, load_intrinsics, load_leader_reference,
                                         save_intrinsics)
-from autopilot.vision.result import Reason, VisionError
-from geometry.camera import Intrinsics, project
-from geometry.relative import leader_follow_errors, leader_in_camera
-from geometry.so3 import exp_so3, log_so3, rot_x, rot_y, rot_z
-from simulator.camera.reference import leader_reference_view
-from simulator.camera.render import Scene
-from simulator.camera.sensor import CameraSensor, encode_jpeg
-from simulator.vehicle.gimbal import GimbalState
-from simulator.world.leader import LeaderPattern, LeaderState
+from vtrack.companion.vision.result import Reason, VisionError
+from vtrack.geometry.camera import Intrinsics, project
+from vtrack.geometry.relative import leader_follow_errors, leader_in_camera
+from vtrack.geometry.so3 import exp_so3, log_so3, rot_x, rot_y, rot_z
+from vtrack.vehicle.camera.reference import leader_reference_view
+from vtrack.vehicle.camera.render import Scene
+from vtrack.vehicle.camera.sensor import CameraSensor, encode_jpeg
+from vtrack.vehicle.physics.gimbal import GimbalState
+from vtrack.vehicle.world.leader import LeaderPattern, LeaderState
 
 K = Intrinsics(640, 480, 500.0, 500.0, 319.5, 239.5)
 A = K.A

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-import scenario
-from geometry.camera import Intrinsics, project
-from geometry.so3 import rot_z
-from simulator.world.ground import layout_markers, marker_corners_I
-from simulator.world.leader import Leader, LeaderPattern
-from simulator.world.paths import Circle, FigureEight, Line, Waypoints
+from vtrack import config as scenario
+from vtrack.geometry.camera import Intrinsics, project
+from vtrack.geometry.so3 import rot_z
+from vtrack.vehicle.world.ground import layout_markers, marker_corners_I
+from vtrack.vehicle.world.leader import Leader, LeaderPattern
+from vtrack.vehicle.world.paths import Circle, FigureEight, Line, Waypoints
 
 
 @pytest.mark.parametrize("path", [
@@ -66,7 +66,7 @@ def test_leader_state_follows_its_path_at_plate_height():
     K = Intrinsics(640, 480, sc.camera.focal_px, sc.camera.focal_px, 319.5, 239.5)
     s0 = L.state(0.0)
     for h, span_min in ((10.0, 199.0), (5.0, 399.0)):
-        from geometry.so3 import rpy_to_R
+        from vtrack.geometry.so3 import rpy_to_R
         R = rpy_to_R([0.01, 0.01, 1.57]) if h == 5.0 else s0.R_I_L
         uv, z = project(K, s0.x_IL_I + [0, 0, -h], R, s0.features_I(L.pattern))
         assert np.all(z > 0)

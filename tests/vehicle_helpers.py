@@ -22,7 +22,7 @@ class VehicleProcess:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.stats = stats
-        cmd = [sys.executable, "-m", "simulator.cli", "vehicle", "--listen", self.endpoint,
+        cmd = [sys.executable, "-m", "vtrack.cli", "vehicle", "--listen", self.endpoint,
                *args]
         if stats:
             cmd += ["--stats-out", str(stats)]

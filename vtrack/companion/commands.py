@@ -1,0 +1,56 @@
+"""From the controller's Ū_n = [u1, ω_n, θ̇_c] of (50) to what a real autopilot takes.
+
+- SET_ATTITUDE_TARGET, type_mask 128 (attitude ignored): body rates ω_n (FRD, rad/s) and
+  ``thrust`` = −u1 / thrust_max in 0..1 (the vehicle maps it linearly back to |u1|).
+- GIMBAL_MANAGER_SET_ATTITUDE with a NaN quaternion: angular velocity J_c θ̇_c, the
+  camera's rate relative to the body in the vehicle frame (docs/MAVLINK.md).
+- Hold: zero rates, hover thrust m g / thrust_max, gimbal still.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vtrack.geometry.mavlink_gimbal import pan_tilt_from_quaternion
+from vtrack.geometry.pantilt import J_c
+from vtrack.wire.mav import mavlink
+
+__all__ = ["rates_and_thrust", "hold_setpoint", "attitude_target_msg", "gimbal_rate_msg",
+           "pan_tilt_from_status"]
+
+NAN = math.nan
+
+
+def rates_and_thrust(Un: np.ndarray, thrust_max: float, max_rate: float = 6.0):
+    """(ω_n clipped to ±max_rate, thrust 0..1) from Ū_n (u1 ≤ 0 lifts)."""
+    thrust = min(1.0, max(0.0, -float(Un[0]) / thrust_max))
+    rates = np.clip(np.asarray(Un[1:4], dtype=float), -max_rate, max_rate)
+    return rates, thrust
+
+
+def hold_setpoint(mass: float, gravity: float, thrust_max: float):
+    return np.zeros(3), mass * gravity / thrust_max
+
+
+def attitude_target_msg(sysid: int, t_boot_ms: int, rates, thrust):
+    return mavlink.MAVLink_set_attitude_target_message(
+        int(t_boot_ms) & 0xFFFFFFFF, sysid, 1, mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE,
+        [1.0, 0.0, 0.0, 0.0], float(rates[0]), float(rates[1]), float(rates[2]), float(thrust))
+
+
+def gimbal_rate_msg(sysid: int, pan: float, pan_rate: float, tilt_rate: float,
+                    max_rate: float = 3.0):
+    pr = max(-max_rate, min(max_rate, float(pan_rate)))
+    tr = max(-max_rate, min(max_rate, float(tilt_rate)))
+    w = J_c(pan) @ np.array([pr, tr])
+    return mavlink.MAVLink_gimbal_manager_set_attitude_message(
+        sysid, 1, 0, 0, [NAN, NAN, NAN, NAN], float(w[0]), float(w[1]), float(w[2]))
+
+
+def pan_tilt_from_status(msg):
+    """(θ_p, θ_t, θ̇_p, θ̇_t) from GIMBAL_DEVICE_ATTITUDE_STATUS (docs/MAVLINK.md)."""
+    pan, tilt = pan_tilt_from_quaternion(msg.q)
+    wx, wy, wz = msg.angular_velocity_x, msg.angular_velocity_y, msg.angular_velocity_z
+    return pan, tilt, wx, math.cos(pan) * wy + math.sin(pan) * wz

@@ -1,0 +1,238 @@
+"""The seed's leader-follower controller, eqs. (23)-(58) and Appendix II, as pure functions.
+
+Frames and signals (docs/CONVENTIONS.md): R̄ = R_L^C (R_{L*}^C)ᵀ (14, erratum), x̄_h =
+x̄/d* (30), v = v_IF^F and ω = ω_IF^F in the body frame F, R_F^C = (R_C^F)ᵀ with R_C^F of
+(8) (``R_F_C`` in code is R_C^F: camera → body), θ_c = [θ_p, θ_t].
+
+    e_θ = μ φ = log(R̄)                                                        (23)-(24)
+    L_ω = I − (φ/2) S(μ) + (1 − sinc φ / sinc²(φ/2)) S(μ)²                          (26)
+    r_p = k_p x̄_h − R_F^C v + R_F^C δ,   r = [r_p; e_θ]                            (35)-(36)
+    B̄ = B1 B2,  B1 = diag(−R_F^C, −L_ω R_F^C)                                    (41)-(43)
+    U = −k_r r − [x̄_h; 0] − r ζ1²/ε1,   ζ1 = g1 ‖v‖_s,  ‖y‖_s = √(yᵀy + σ)     (57), (75), (56)
+    Ū_n = B̄⁻¹ U = [u1, ω_n, θ̇_c]                                                   (50)
+    F_t = M Π U̇_n1 + S(ω) M ω + k_η η − Π B̄ᵀ r + η ζ2²/ε2,   η = ω_n − ω      (58), (47)
+    ζ2 = g_v ‖v‖ + g_ω ‖ω‖                                                           (76)
+
+Erratum (DESIGN.md): (51) prints + B̄ Πᵀ η; from (48) it is − B̄ Πᵀ η, and only then does
+−Π B̄ᵀ r in (58) cancel the cross term of V̇ (61).  U̇_n1 is the measurable part of dŪ_n/dt
+(Appendix II): here it is computed as the directional derivative of Ū_n along the
+measurable part of the state's motion — (27) without ω_IL^C, (34) without the leader's
+terms and without the d*-scaled R_F^C v term (d* is unknown to the seed's controller),
+(2) without N1, and the commanded θ̇_c — which is what (117)-(130) expand analytically.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vtrack.geometry.pantilt import J_c, R_F_C
+from vtrack.geometry.so3 import exp_so3, log_so3, skew
+
+__all__ = ["Gains", "L_omega", "L_omega_inv", "B2_matrix", "check_remark6", "LFState",
+           "auxiliary", "robust_U", "control_inputs", "command_limits", "torque", "Un_dot_known", "lyapunov"]
+
+PI = np.zeros((3, 6))
+PI[0, 1] = PI[1, 2] = PI[2, 3] = 1.0  # (49)
+
+
+@dataclass(frozen=True)
+class Gains:
+    kp: float = 20.0
+    kr: float = 10.0
+    k_eta: float = 100.0
+    eps1: float = 1.0
+    eps2: float = 0.1
+    delta: tuple = (0.1, 0.0, 0.5)
+    zeta1_gain: float = 0.1
+    zeta2_v_gain: float = 0.1
+    zeta2_w_gain: float = 0.1
+    sigma: float = 1e-3
+    mass: float = 0.6
+    inertia: tuple = (0.4, 0.4, 0.6)
+    body_rate_limit: float = 0.0  # rad/s per axis on ω_n; 0 = none (see command_limits)
+    gimbal_rate_limit: float = 0.0  # rad/s per axis on θ̇_c; 0 = none
+    gravity_feedforward: bool = False  # trajectory tracker only (trajectory_tracker.py)
+    gravity: float = 9.81
+
+    @classmethod
+    def from_scenario(cls, sc) -> "Gains":
+        c, v = sc.controller, sc.vehicle
+        return cls(c.kp, c.kr, c.k_eta, c.eps1, c.eps2, tuple(c.delta), c.zeta1_gain,
+                   c.zeta2_v_gain, c.zeta2_w_gain, c.sigma, v.mass_kg, tuple(v.inertia_kg_m2),
+                   c.body_rate_limit_rad_s,
+                   sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0,
+                   c.gravity_feedforward, v.gravity_m_s2)
+
+
+def _sinc(x):
+    return 1.0 - x * x / 6.0 + x ** 4 / 120.0 if abs(x) < 1e-4 else math.sin(x) / x
+
+
+def L_omega(e_theta: np.ndarray) -> np.ndarray:
+    """L_ω of (26), the inverse left Jacobian of SO(3), from e_θ = μφ.
+    Series form near φ = 0: the S(μ)² coefficient over φ² tends to 1/12."""
+    phi = float(np.linalg.norm(e_theta))
+    S = skew(e_theta)  # = φ S(μ)
+    if phi < 1e-3:
+        c = 1.0 / 12.0 + phi * phi / 720.0
+    else:
+        c = (1.0 - _sinc(phi) / _sinc(phi / 2) ** 2) / (phi * phi)
+    return np.eye(3) - 0.5 * S + c * (S @ S)
+
+
+def L_omega_inv(e_theta: np.ndarray) -> np.ndarray:
+    """L_ω⁻¹ of (122): I + (φ/2) sinc²(φ/2) S(μ) + (1 − sinc φ) S(μ)²."""
+    phi = float(np.linalg.norm(e_theta))
+    S = skew(e_theta)
+    a = 0.5 * _sinc(phi / 2) ** 2
+    b = 1.0 / 6.0 - phi * phi / 120.0 if phi < 1e-3 else (1.0 - _sinc(phi)) / (phi * phi)
+    return np.eye(3) + a * S + b * (S @ S)
+
+
+def B2_matrix(delta, pan: float, mass: float) -> np.ndarray:
+    """B2 of (43)."""
+    d1, d2, d3 = delta
+    c, s = math.cos(pan), math.sin(pan)
+    return np.array([
+        [0.0, 0.0, -d3, d2, 0.0, 0.0],
+        [0.0, d3, 0.0, -d1, 0.0, 0.0],
+        [1.0 / mass, -d2, d1, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0, 0.0, c],
+        [0.0, 0.0, 0.0, 1.0, 0.0, s]])
+
+
+def check_remark6(delta, pan_limit: float = math.pi / 2) -> None:
+    """Invertibility of B̄ (41)-(43), checked at configuration time.
+
+    Expanding (43): det B2 = δ3 α1 / m with α1 = cos θ_p δ3 − sin θ_p δ2 of (121), so B2
+    is singular exactly when δ3 = 0 or α1 = 0, i.e. at θ_p = atan(δ3/δ2).  Remark 6 also
+    asks for δ1 or δ2 ≠ 0; that is not needed (δ1 does not enter det B2, and Remark 9
+    says as much for Appendix I) — what is needed is α1 ≠ 0 over the pan range used.
+    """
+    d1, d2, d3 = (float(v) for v in delta)
+    if d3 == 0:
+        raise ValueError(f"δ = {list(delta)}: B̄ of (41)-(43) is singular for δ3 = 0 "
+                         "(Remark 6; det B2 = δ3 α1 / m)")
+    if d2 != 0:
+        p_sing = math.atan(d3 / d2)
+        if abs(p_sing) < pan_limit:
+            raise ValueError(f"δ = {list(delta)}: B̄ is singular at pan θ_p = {p_sing:.3f} rad "
+                             f"(α1 = cos θ_p δ3 − sin θ_p δ2 = 0, (121)), inside the pan "
+                             f"range ±{pan_limit:.3f}")
+
+
+@dataclass
+class LFState:
+    """What the controller knows (Assumptions 1, 3, 5): measured or estimated signals."""
+
+    R_bar: np.ndarray  # R̄ (14)
+    xbar_h: np.ndarray  # x̄/d* (30)
+    v: np.ndarray  # v_IF^F
+    w: np.ndarray  # ω_IF^F
+    pan: float  # θ_p
+    tilt: float  # θ_t
+
+
+def auxiliary(s: LFState, g: Gains):
+    """(e_θ, L_ω, R_F^C, r_p, r, B̄): the error signals and input matrix of (23)-(43)."""
+    e = log_so3(s.R_bar)  # (23)
+    L = L_omega(e)  # (26)
+    R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C = (R_C^F)ᵀ: body → camera
+    delta = np.asarray(g.delta, dtype=float)
+    r_p = g.kp * s.xbar_h - R_FC @ s.v + R_FC @ delta  # (36)
+    r = np.concatenate((r_p, e))  # (35)
+    B1 = np.zeros((6, 6))
+    B1[:3, :3] = -R_FC
+    B1[3:, 3:] = -L @ R_FC  # (42)
+    Bbar = B1 @ B2_matrix(delta, s.pan, g.mass)  # (41)
+    return e, L, R_FC, r_p, r, Bbar
+
+
+def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.ndarray:
+    """U = −k_r r − [pos_err; 0] − r ζ1²/ε1, ζ1 = g1 ‖v‖_s: (57), and (103) with e_p."""
+    vs = math.sqrt(float(v @ v) + g.sigma)  # (56)
+    zeta1 = g.zeta1_gain * vs  # (75)
+    return -g.kr * r - np.concatenate((pos_err, np.zeros(3))) - r * (zeta1 ** 2 / g.eps1)
+
+
+def control_inputs(s: LFState, g: Gains):
+    """Ū_n = B̄⁻¹ U of (50), with U of (57).  Returns (Ū_n, U, r, B̄)."""
+    e, L, R_FC, r_p, r, Bbar = auxiliary(s, g)
+    U = robust_U(r, s.xbar_h, s.v, g)  # (57)
+    Un = command_limits(np.linalg.solve(Bbar, U), g)  # (50)
+    return Un, U, r, Bbar
+
+
+def command_limits(Un: np.ndarray, g: Gains) -> np.ndarray:
+    """Clip ω_n and θ̇_c of Ū_n (50) per axis to what the actuators can follow.
+
+    Not in the seed.  Why (measured, DESIGN.md ladder, issue 5): with k_p = 20, k_r = 10
+    and B2's lateral rows dividing by δ3 = 0.5, a lateral x̄_h error of 0.01 (0.1 m at
+    d* = 10 m) asks Δω_n ≈ 4 rad/s at once, while 5 N·m on M = 0.4 kg·m² gives 12.5 rad/s²;
+    the rate loop's η then saturates, the backstepping premise (η small) fails and whether
+    the flight recovers depends on millimetres of the start: the seed's law samples at
+    30 Hz diverged for 2-3 of 5 starts perturbed by ±0.3 m even with perfect, undelayed
+    frames.  With ω_n clipped to ±1 rad/s (reached in 0.08 s) all five converge.  Near
+    the goal the commands are far inside the limits, so the law there is the seed's.
+    U̇_n1 (Un_dot_known) differentiates this clipped Ū_n, so (58) stays consistent.
+    """
+    if g.body_rate_limit <= 0 and g.gimbal_rate_limit <= 0:
+        return Un
+    Un = Un.copy()
+    if g.body_rate_limit > 0:
+        Un[1:4] = np.clip(Un[1:4], -g.body_rate_limit, g.body_rate_limit)
+    if g.gimbal_rate_limit > 0:
+        Un[4:6] = np.clip(Un[4:6], -g.gimbal_rate_limit, g.gimbal_rate_limit)
+    return Un
+
+
+def _measurable_rates(s: LFState, Un: np.ndarray, g: Gains):
+    """Measurable parts of the state's time derivative (Appendix II's split)."""
+    u1, thc = Un[0], Un[4:6]
+    R_FC = R_F_C(s.pan, s.tilt).T
+    w_FC_F = J_c(s.pan) @ thc  # (9)
+    w_CL_C = -R_FC @ s.w - R_FC @ w_FC_F  # (25) without ω_IL^C
+    w_IC_C = R_FC @ (s.w + w_FC_F)  # camera rate in C
+    xh_dot = -skew(w_IC_C) @ s.xbar_h  # (34) without leader terms and without R v / d*
+    v_dot = -np.cross(s.w, s.v) + np.array([0.0, 0.0, u1 / g.mass])  # (2) without N1
+    return w_CL_C, xh_dot, v_dot, thc
+
+
+def Un_dot_known(s: LFState, g: Gains, h: float = 1e-6) -> np.ndarray:
+    """U̇_n1 (Appendix II, (117)): dŪ_n/dt along the measurable motion, by a central
+    difference of (50) along it (R̄ moves on SO(3) by (27), the rest linearly)."""
+    Un, *_ = control_inputs(s, g)
+    w_CL, xh_dot, v_dot, thc = _measurable_rates(s, Un, g)
+
+    def moved(k):
+        return LFState(exp_so3(k * h * w_CL) @ s.R_bar, s.xbar_h + k * h * xh_dot,
+                       s.v + k * h * v_dot, s.w, s.pan + k * h * thc[0], s.tilt + k * h * thc[1])
+
+    return (control_inputs(moved(1), g)[0] - control_inputs(moved(-1), g)[0]) / (2 * h)
+
+
+def torque(s: LFState, g: Gains, Un=None, Bbar=None, r=None, Un_dot1=None):
+    """F_t of (58) and η of (47)."""
+    if Un is None:
+        Un, _, r, Bbar = control_inputs(s, g)
+    if Un_dot1 is None:
+        Un_dot1 = Un_dot_known(s, g)
+    M = np.diag(np.asarray(g.inertia, dtype=float))
+    eta = Un[1:4] - s.w  # (47)
+    zeta2 = g.zeta2_v_gain * float(np.linalg.norm(s.v)) + g.zeta2_w_gain * float(np.linalg.norm(s.w))
+    Ft = (M @ (PI @ Un_dot1) + skew(s.w) @ (M @ s.w) + g.k_eta * eta - PI @ (Bbar.T @ r)
+          + eta * (zeta2 ** 2 / g.eps2))  # (58)
+    return Ft, eta
+
+
+def lyapunov(s: LFState, g: Gains, d_star: float) -> float:
+    """V of (61): ½ d* x̄_hᵀx̄_h + ½ rᵀr + ½ ηᵀMη."""
+    Un, _, r, _ = control_inputs(s, g)
+    eta = Un[1:4] - s.w
+    M = np.asarray(g.inertia, dtype=float)
+    return 0.5 * d_star * float(s.xbar_h @ s.xbar_h) + 0.5 * float(r @ r) + \
+        0.5 * float(eta @ (M * eta))

@@ -1,0 +1,168 @@
+"""Propagate R̄ and x̄_h between frames; correct at each frame's exposure time.
+
+DESIGN.md measured that the seed's gains diverge with a 30 Hz camera when commands are
+held between frames, and hold when the controller runs at telemetry rate on a
+propagated estimate.  Open-loop dynamics, leader terms set to zero (the follower cannot
+know them, Assumption 6):
+
+    ω_CL^C = −R_F^C ω − R_F^C J_c θ̇_c                  (25), leader term ω_IL^C = 0
+    Ṙ̄ = S(ω_CL^C) R̄                                     (27)
+    ẋ_h = −R_F^C v / d* − S(ω_IC^C) x̄_h,  ω_IC^C = R_F^C (ω + J_c θ̇_c)
+                                                         (34), leader terms = 0
+
+with v = v_IF^F, ω = ω_IF^F from ODOMETRY and θ_c, θ̇_c from the gimbal, each telemetry
+sample held until the next (zero-order hold).  R̄ moves on SO(3) by the exponential map.
+A frame's measurement replaces the estimate *at its exposure time*; the telemetry
+buffered since then is replayed up to now, so camera latency is compensated.
+d* comes from the scenario or the reference (the distance at which it was taken).
+How wrong it may be, measured on the vision rung (bench/ladder_leader_follow.py
+--d-star-scale): 20 % or 40 % too large is harmless (0.788, 0.785 m RMS against 0.796 m),
+20 % too small makes 1 of 5 perturbed starts diverge and 40 % too small the nominal one,
+because after engaging the flight runs ~1 s on propagation alone while the pattern is
+out of view.  When unsure, err high.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass
+
+import numpy as np
+
+from vtrack.geometry.pantilt import J_c, R_F_C
+from vtrack.geometry.so3 import exp_so3, log_so3, skew
+
+__all__ = ["Telemetry", "propagate", "RelativePoseEstimator"]
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    t: float  # s (sim time of the sample)
+    v: np.ndarray  # v_IF^F (m/s)
+    w: np.ndarray  # ω_IF^F (rad/s)
+    pan: float
+    tilt: float
+    pan_rate: float = 0.0
+    tilt_rate: float = 0.0
+
+
+def propagate(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float):
+    """One zero-order-hold step of (25)/(27) and (34) with the leader's terms zero."""
+    if dt <= 0:
+        return R_bar, xbar_h
+    R_FC = R_F_C(tel.pan, tel.tilt).T  # R_F^C: body → camera
+    w_FC_F = J_c(tel.pan) @ np.array([tel.pan_rate, tel.tilt_rate])  # (9)
+    w_CL_C = -R_FC @ (tel.w + w_FC_F)  # (25)
+    w_IC_C = R_FC @ (tel.w + w_FC_F)
+    R_new = exp_so3(w_CL_C * dt) @ R_bar  # (27)
+    # (34) is linear in x̄_h: exact for the held inputs with the rotation's exponential
+    b = -R_FC @ tel.v / d_star
+    E = exp_so3(-w_IC_C * dt)  # = exp(A dt)
+    # x(dt) = E x0 + ∫ exp(A s) ds b; the integral by the closed form of the left Jacobian
+    th = float(np.linalg.norm(w_IC_C * dt))
+    K = skew(-w_IC_C * dt)
+    if th < 1e-6:
+        Jl = np.eye(3) + 0.5 * K
+    else:
+        Jl = np.eye(3) + (1 - np.cos(th)) / th ** 2 * K + (th - np.sin(th)) / th ** 3 * (K @ K)
+    x_new = E @ xbar_h + dt * (Jl @ b)
+    return R_new, x_new
+
+
+class RelativePoseEstimator:
+    """The controller's R̄, x̄_h at any time from the frames plus telemetry.
+
+    ``gain`` α in (0, 1] chooses how a frame corrects the estimate:
+    - α = 1: the frame replaces the estimate at its exposure time and the buffered
+      telemetry is replayed up to now (exact latency compensation);
+    - α < 1: the innovation against the estimate *at the exposure time* (kept in a short
+      history), scaled by α, is applied to the current estimate: a complementary filter
+      whose propagation carries the fast motion while frames correct its drift.
+    Why it matters: each frame's correction is a step in R̄, which the seed's torque law
+    (58) (k_η = 100, 5 N·m limits) turns into a torque kick; measured, from the seed's
+    start the vision rung holds for α = 0.08-0.15 and diverges for α ≥ 0.2.
+    """
+
+    def __init__(self, d_star: float, history_s: float = 2.0, gain: float = 1.0):
+        if not 0.0 < gain <= 1.0:
+            raise ValueError("gain must be in (0, 1]")
+        self.d_star = float(d_star)
+        self.history_s = history_s
+        self.gain = float(gain)
+        self.tel: list[Telemetry] = []  # time-ordered
+        self._t: list[float] = []
+        self.R_bar = None
+        self.xbar_h = None
+        self.t = None  # time of the estimate
+        self.t_meas = None  # exposure time of the last frame used
+        self._hist: list = []  # (t, R̄, x̄_h) after each propagation step
+
+    @property
+    def valid(self) -> bool:
+        return self.R_bar is not None
+
+    def age(self, t: float) -> float:
+        return float("inf") if self.t_meas is None else t - self.t_meas
+
+    def on_telemetry(self, tel: Telemetry):
+        """Record a sample and carry the estimate forward to its time."""
+        if self._t and tel.t < self._t[-1]:
+            return  # out of order: ignored
+        if self.valid and self.t < tel.t:
+            self._advance(tel.t)
+        self.tel.append(tel)
+        self._t.append(tel.t)
+        cut = bisect.bisect_left(self._t, tel.t - self.history_s)
+        if cut > 0:
+            del self.tel[:cut], self._t[:cut]
+        while self._hist and self._hist[0][0] < tel.t - self.history_s:
+            self._hist.pop(0)
+
+    def _advance(self, t_to: float):
+        """Propagate from self.t to t_to over the buffered samples (zero-order hold)."""
+        i = max(0, bisect.bisect_right(self._t, self.t) - 1)
+        t = self.t
+        while t < t_to - 1e-12 and i < len(self.tel):
+            seg_end = self._t[i + 1] if i + 1 < len(self._t) else t_to
+            seg_end = min(seg_end, t_to)
+            if seg_end > t:
+                self.R_bar, self.xbar_h = propagate(self.R_bar, self.xbar_h, self.tel[i],
+                                                    seg_end - t, self.d_star)
+                t = seg_end
+                self._hist.append((t, self.R_bar, self.xbar_h))
+            i += 1
+        self.t = t_to
+
+    def _at(self, t):
+        """The estimate at a past time t, from the history (nearest step at or before)."""
+        k = bisect.bisect_right([h[0] for h in self._hist], t) - 1
+        if k < 0:
+            return None
+        return self._hist[k][1], self._hist[k][2]
+
+    def on_measurement(self, t_exposure: float, R_bar, xbar_h):
+        """A frame exposed at ``t_exposure`` corrects the estimate (see the class doc)."""
+        now = self._t[-1] if self._t else t_exposure
+        R_m, x_m = np.array(R_bar, float), np.array(xbar_h, float)
+        self.t_meas = t_exposure
+        past = self._at(t_exposure) if self.valid else None
+        if past is None or self.gain == 1.0:
+            self.R_bar, self.xbar_h, self.t = R_m, x_m, t_exposure
+            self._hist = [h for h in self._hist if h[0] < t_exposure]
+            if now > t_exposure:
+                self._advance(now)
+            return
+        Rp, xp = past
+        dr = self.gain * log_so3(R_m @ Rp.T)
+        dx = self.gain * (x_m - xp)
+        self.R_bar = exp_so3(dr) @ self.R_bar
+        self.xbar_h = self.xbar_h + dx
+
+    def estimate(self, t: float):
+        """(R̄, x̄_h) at time t ≥ the estimate's time, the last telemetry sample held
+        beyond it.  Does not move the stored estimate."""
+        if not self.valid:
+            return None
+        if t <= self.t or not self.tel:
+            return self.R_bar, self.xbar_h
+        return propagate(self.R_bar, self.xbar_h, self.tel[-1], t - self.t, self.d_star)

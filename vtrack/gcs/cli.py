@@ -1,0 +1,194 @@
+"""``gcs``: the ground station command line.
+
+    gcs [--connect ENDPOINT] [--sysid N] COMMAND ...
+
+Vehicle commands (MAVLink, acknowledged by COMMAND_ACK): ``arm``, ``disarm``,
+``takeoff [ALT]``, ``hold``, ``land``.  Companion commands (zenoh query, acknowledged by
+the companion's reply): ``follow``, ``track``, ``stop``, ``reference load FILE
+[--intrinsics FILE]``, ``reference capture``, ``sequence load PATH``, ``record start
+[--out DIR]``, ``record stop``.  ``status [--watch] [--json]`` shows both.
+
+Each command waits for its acknowledgement and exits 0, or prints the vehicle's or the
+companion's reason and exits 1 (denied, timeout, no such vehicle); 2 is a usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from vtrack.wire import keys
+
+__all__ = ["build_parser", "main", "run_command"]
+
+
+def _hostport(s: str):
+    host, _, port = s.rpartition(":")
+    if not host or not port.isdigit():
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {s!r}")
+    return host, int(port)
+
+
+def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog=prog, description="vtrack ground station: command a vehicle and its companion. "
+        "Each command waits for its acknowledgement; exit status 0 = done, 1 = refused or "
+        "no answer (the reason is printed), 2 = usage error.")
+    from vtrack import __version__
+    ap.add_argument("--version", action="version", version=f"gcs (vtrack) {__version__}")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh endpoint of the vehicle or a router (repeatable; default "
+                         "tcp/127.0.0.1:7447 + sysid-1, where `sitl vehicle` listens)")
+    ap.add_argument("--sysid", type=int, default=1, help="vehicle's MAVLink system id (default 1)")
+    ap.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="zenoh key prefix (default vtrack)")
+    ap.add_argument("--udp", type=_hostport, metavar="HOST:PORT",
+                    help="send vehicle commands over UDP MAVLink instead, listening on "
+                         "HOST:PORT as QGroundControl does (e.g. 127.0.0.1:14550); the "
+                         "companion is still reached over zenoh")
+    ap.add_argument("--timeout", type=float, default=5.0,
+                    help="seconds to wait for each acknowledgement (default 5)")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    st = sub.add_parser("status", help="mode, armed, position, attitude, gimbal, companion "
+                        "and vision state")
+    st.add_argument("--watch", action="store_true", help="refresh every second until Ctrl-C")
+    st.add_argument("--json", action="store_true", help="print JSON")
+    sub.add_parser("arm", help="arm the vehicle (pre-arm checks may refuse: reason printed)")
+    sub.add_parser("disarm", help="disarm the vehicle")
+    to = sub.add_parser("takeoff", help="take off to ALT metres above home (MIS_TAKEOFF_ALT)")
+    to.add_argument("alt", nargs="?", type=float, help="altitude (m); default the vehicle's")
+    sub.add_parser("hold", help="hold position (AUTO.LOITER)")
+    sub.add_parser("land", help="land where it is (AUTO.LAND)")
+    sub.add_parser("follow", help="start leader-following (refused without a reference)")
+    sub.add_parser("track", help="start trajectory tracking (refused without a sequence)")
+    sub.add_parser("stop", help="stop following/tracking; the vehicle holds (AUTO.LOITER)")
+    ref = sub.add_parser("reference", help="the reference image F*: load a file or capture "
+                         "the current frame")
+    rsub = ref.add_subparsers(dest="action", required=True, metavar="ACTION")
+    rl = rsub.add_parser("load", help="upload a reference image (PNG/JPEG) with its intrinsics")
+    rl.add_argument("file", help="the image")
+    rl.add_argument("--intrinsics", metavar="FILE",
+                    help="OpenCV calibration YAML/JSON (default: FILE with .yaml/.json)")
+    rsub.add_parser("capture", help="the companion's current camera frame becomes F*")
+    sq = sub.add_parser("sequence", help="the desired image sequence for trajectory tracking")
+    ssub = sq.add_subparsers(dest="action", required=True, metavar="ACTION")
+    sl = ssub.add_parser("load", help="a recorded log (run folder or .mcap) or a folder with "
+                         "index.csv (t_s,file), the images and intrinsics.yaml")
+    sl.add_argument("path")
+    rc = sub.add_parser("record", help="flight log (flight.mcap + flight.tlog) on the companion")
+    rcs = rc.add_subparsers(dest="action", required=True, metavar="ACTION")
+    rs = rcs.add_parser("start", help="start recording")
+    rs.add_argument("--out", metavar="DIR", help="folder on the companion's machine "
+                    "(default logs/flight-<time>)")
+    rcs.add_parser("stop", help="stop recording and close the files")
+    return ap
+
+
+def _fmt_status(v: dict, c: dict | None) -> str:
+    lines = [f"vehicle {v['sysid']}: {v['mode']}, {'ARMED' if v['armed'] else 'disarmed'}"]
+    if "position_ned_m" in v:
+        lines.append(f"  position NED (m)   {v['position_ned_m']}   t = {v.get('time_s', 0):.2f} s")
+    if "attitude_rpy_rad" in v:
+        lines.append(f"  roll/pitch/yaw     {v['attitude_rpy_rad']} rad")
+    if "gimbal_pan_tilt_rad" in v:
+        lines.append(f"  gimbal pan/tilt    {v['gimbal_pan_tilt_rad']} rad")
+    if "last_statustext" in v:
+        lines.append(f"  last message       {v['last_statustext']}")
+    if c is None:
+        lines.append("companion: not answering")
+    else:
+        vis = c.get("vision") or {}
+        lines.append(f"companion: {c['mode']}{', streaming' if c.get('streaming') else ''}"
+                     f"{', recording to ' + c['recording'] if c.get('recording') else ''}")
+        ref = c.get("reference")
+        lines.append(f"  reference          {ref['source'] + ' (d* %.2f m)' % ref['d_star_m'] if ref else 'none'}")
+        if c.get("sequence"):
+            lines.append(f"  sequence           {c['sequence']['source']} "
+                         f"({c['sequence']['frames']} frames)")
+        lines.append(f"  vision             {'ok' if vis.get('ok') else vis.get('reason') or '-'}"
+                     f"   frames {c.get('frames', 0)}, ok {c.get('vision_ok', 0)}")
+        if c.get("xbar_h") is not None:
+            lines.append(f"  x̄_h {[round(x, 4) for x in c['xbar_h']]}   e_θ "
+                         f"{[round(x, 4) for x in c['e_theta']]} rad   estimator age "
+                         f"{c['estimator_age_s']:.3f} s")
+    return "\n".join(lines)
+
+
+def run_command(gs, a) -> str:
+    """Execute one parsed command on a GroundStation; returns the line to print."""
+    from vtrack.gcs.client import GcsError, upload_reference_args
+
+    c = a.cmd
+    if c == "status":
+        v = gs.vehicle_status()
+        comp = gs.companion_state()
+        return json.dumps({"vehicle": v, "companion": comp}) if a.json else _fmt_status(v, comp)
+    if c in ("arm", "disarm"):
+        gs.arm(c == "arm")
+        return f"{c}ed" if c == "arm" else "disarmed"
+    if c == "takeoff":
+        gs.takeoff(a.alt)
+        return "taking off" + (f" to {a.alt:g} m" if a.alt is not None else "")
+    if c == "hold":
+        gs.hold()
+        return "holding (AUTO.LOITER)"
+    if c == "land":
+        gs.land()
+        return "landing"
+    if c in ("follow", "track", "stop"):
+        r = gs.companion(c)
+        return r.get("reason") or {"follow": "following", "track": "tracking",
+                                   "stop": "stopped; vehicle holds"}[c]
+    if c == "reference":
+        if a.action == "load":
+            args, blob = upload_reference_args(a.file, a.intrinsics)
+            r = gs.companion("reference.load", args, blob, timeout=max(gs.timeout, 60.0))
+            return f"reference loaded: {a.file} (d* = {r['d_star_m']:.2f} m)"
+        r = gs.companion("reference.capture")
+        return f"reference captured from frame {r['frame']} (d* = {r['d_star_m']:.2f} m)"
+    if c == "sequence":
+        from vtrack.companion.vision.sequence import SequenceError, load_sequence
+        try:
+            seq = load_sequence(a.path)  # checked here first, then by the companion
+        except SequenceError as e:
+            raise GcsError(f"sequence load: {e}") from None
+        # the companion measures every frame against the reference (~20 ms each)
+        r = gs.companion("sequence.load", {"path": str(Path(a.path).resolve())},
+                         timeout=max(gs.timeout, 30.0 + 0.05 * len(seq)))
+        return f"sequence loaded: {len(seq)} frames, {r['duration_s']:.1f} s"
+    if c == "record":
+        if a.action == "start":
+            r = gs.companion("record.start", {"dir": a.out} if a.out else {})
+            return f"recording to {r['dir']}"
+        r = gs.companion("record.stop")
+        return f"recording stopped: {r['dir']}"
+    raise GcsError(f"unknown command {c}")
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+    from vtrack.gcs.client import GcsError, GroundStation
+
+    try:
+        with GroundStation(a.connect, a.sysid, a.fleet, a.udp, a.timeout) as gs:
+            if a.cmd == "status" and a.watch:
+                try:
+                    while True:
+                        out = run_command(gs, a)
+                        print("\033[2J\033[H" + out if sys.stdout.isatty() else out, flush=True)
+                        time.sleep(1.0)
+                except KeyboardInterrupt:
+                    return 0
+            print(run_command(gs, a))
+            return 0
+    except GcsError as e:
+        print(f"gcs: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

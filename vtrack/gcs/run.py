@@ -1,0 +1,445 @@
+"""``sitl run [SCENARIO]``: the whole SITL with one command.
+
+It writes the effective scenario (``--seed``/``--duration`` applied) and the scenario's
+reference image into the run folder, starts ``sitl vehicle`` and ``sitl companion`` as
+separate OS processes over zenoh, and acts as the ground station: it asks the companion
+to record (``flight.mcap``, ``flight.tlog``) and issues the scenario's ``[[run.steps]]``
+(``gcs`` command lines) at their simulated times.  In lockstep (the default) it is a
+lockstep client itself: it holds the clock only at the steps it has scheduled (its acks
+carry ``"until"``, simulator/vehicle_process.py), so a run is reproducible and the
+commands land at the same simulated instant every time.  When the vehicle's
+``--duration`` is reached it stops the recording, stops the companion, and writes
+``summary.json`` (fields: docs/LOGS.md) and ``report.png``.
+
+Ctrl-C (or a child dying) stops every child, closes the logs and still writes the
+summary, marked ``"interrupted": true``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["build_parser", "main"]
+
+FOREVER = 2 ** 62
+
+
+def build_parser(prog="sitl run") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog=prog, description="Fly a scenario end to end: vehicle and companion as separate "
+        "processes over zenoh and MAVLink, the scenario's ground-station steps, and a run "
+        "folder with flight.mcap, flight.tlog, summary.json and report.png.")
+    ap.add_argument("scenario", nargs="?", default="leader-follow",
+                    help="a name from scenarios/ or a TOML path (default leader-follow)")
+    ap.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    ap.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    ap.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario>-<time>)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="run against the wall clock instead of lockstep")
+    ap.add_argument("--speed", type=float, default=1.0,
+                    help="with --realtime: simulated seconds per wall second (default 1)")
+    ap.add_argument("--lockstep-period", type=float, default=None,
+                    help="simulated seconds per lockstep tick = the companion's control "
+                         "period (default: 1 / the scenario's run.control_rate_hz)")
+    ap.add_argument("--port", type=int, default=0,
+                    help="zenoh port of the vehicle on 127.0.0.1 (default: a free one)")
+    ap.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+    ap.add_argument("--companion-args", default="", metavar="'ARGS'",
+                    help="extra `sitl companion` options, e.g. '--loss-hold 2'")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--no-report", action="store_true", help="skip report.png")
+    ap.add_argument("--sequence", metavar="RUN_DIR",
+                    help="track scenarios: the desired sequence (a record-circle run folder "
+                         "or any `gcs sequence load` path); default: fly record-circle first, "
+                         "into <run folder>/record")
+    return ap
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Progress:
+    def __init__(self, total: float, enabled: bool):
+        self.total, self.enabled = total, enabled
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        self.last_print, self.last_decile = 0.0, -1
+
+    def update(self, sim_t: float, final: bool = False):
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        wall = now - self.t0
+        rtf = sim_t / wall if wall > 0 else 0.0
+        frac = min(1.0, sim_t / self.total) if self.total > 0 else 1.0
+        if self.tty:
+            if not final and now - self.last_print < 0.25:
+                return
+            self.last_print = now
+            bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+            sys.stderr.write(f"\r[{bar}] {sim_t:6.1f}/{self.total:.1f} s simulated  "
+                             f"{rtf:4.1f}x real time")
+            if final:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+        else:
+            decile = int(10 * frac)
+            if decile > self.last_decile or final:
+                self.last_decile = decile
+                print(f"sitl run: {sim_t:.1f}/{self.total:.1f} s simulated, {rtf:.1f}x real "
+                      "time", file=sys.stderr, flush=True)
+
+
+def _write_atomic(path: Path, text: str):
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+    from vtrack import config as scn
+
+    try:
+        table, src = scn.load_table(a.scenario)
+        if a.seed is not None:
+            table["seed"] = a.seed
+        if a.duration is not None:
+            table["duration_s"] = a.duration
+        sc = scn.parse(table, str(src))
+    except scn.ScenarioError as e:
+        print(f"sitl run: {e}", file=sys.stderr)
+        return 2
+    run_dir = Path(a.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scen_path = run_dir / "scenario.toml"
+    _write_atomic(scen_path, f"# effective scenario of this run (from {src})\n" +
+                  scn.dumps(table))
+    if sc.mode == "track" and a.sequence is None:
+        # no desired sequence given: record one first, as long as this flight plus margin
+        rec = run_dir / "record"
+        print(f"sitl run: no --sequence: flying record-circle into {rec} first",
+              file=sys.stderr)
+        r = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "record-circle",
+                            "--duration", f"{sc.duration_s + 5:g}", "--out", str(rec),
+                            "--no-report"] + (["--no-progress"] if a.no_progress else []))
+        if r.returncode != 0:
+            print("sitl run: recording the desired sequence failed", file=sys.stderr)
+            return 1
+        a.sequence = str(rec)
+    return _fly(a, sc, scen_path, run_dir)
+
+
+def _reference(sc, run_dir: Path):
+    """The scenario's reference image F* and its intrinsics, rendered into the run folder:
+    the leader's pattern seen from the desired pose, or the survey of the marker field."""
+    import cv2
+
+    from vtrack.companion.vision.reference import save_intrinsics
+    from vtrack.vehicle.camera.reference import leader_reference_view, survey_reference_view
+
+    if sc.mode == "leader-follow":
+        img, K = leader_reference_view(sc)
+    else:
+        img, K, _x, _R = survey_reference_view(sc)
+    cv2.imwrite(str(run_dir / "reference.png"), img)
+    save_intrinsics(run_dir / "reference.yaml", K.A, (K.width, K.height))
+
+
+def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
+    import zenoh
+
+    from vtrack.gcs.cli import build_parser as gcs_parser
+    from vtrack.gcs.cli import run_command
+    from vtrack.gcs.client import GcsError, GroundStation
+    from vtrack.wire import keys
+    from vtrack.wire.session import open_session
+
+    if sc.mode in ("leader-follow", "track"):
+        _reference(sc, run_dir)
+    mission = _Mission(sc) if sc.mode == "record" else None
+    if a.lockstep_period is None:
+        a.lockstep_period = 1.0 / sc.run.control_rate_hz
+    port = a.port or _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    lockstep = not a.realtime
+    env = dict(os.environ)
+    py = [sys.executable, "-m", "vtrack.cli"]
+    vcmd = py + ["vehicle", "--scenario", str(scen_path), "--sysid", str(a.sysid),
+                 "--listen", endpoint, "--no-udp", "--start", sc.run.vehicle_start,
+                 "--duration", f"{sc.duration_s:g}", "--stats-out", str(run_dir / "vehicle.json")]
+    vcmd += (["--clock", "lockstep", "--lockstep-clients", "2", "--lockstep-period",
+              f"{a.lockstep_period:g}"] if lockstep else
+             ["--clock", "realtime", "--speed", f"{a.speed:g}"])
+    ccmd = py + ["companion", "--scenario", str(scen_path), "--sysid", str(a.sysid),
+                 "--connect", endpoint, "--stats-out", str(run_dir / "companion.json"),
+                 "--control-rate", f"{1.0 / a.lockstep_period:g}",
+                 "--telemetry-rate", f"{sc.run.telemetry_rate_hz:g}"]
+    if lockstep:
+        ccmd.append("--lockstep")
+    ccmd += shlex.split(a.companion_args)
+    steps = sorted(sc.run.steps, key=lambda s: s.at_s)
+    stop = {"flag": False, "why": None}
+
+    def on_signal(signum, frame):
+        stop["flag"], stop["why"] = True, signal.Signals(signum).name
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    logs = {n: open(run_dir / f"{n}.log", "w") for n in ("vehicle", "companion")}
+    children = {}
+    wall0 = time.perf_counter()
+    progress = _Progress(sc.duration_s, not a.no_progress)
+    events, error = [], None
+    sim_t = 0.0
+    session = gs = None
+    try:
+        # children ignore the terminal's Ctrl-C: this process stops them in order
+        children["vehicle"] = subprocess.Popen(vcmd, env=env, stdout=logs["vehicle"],
+                                               stderr=subprocess.STDOUT,
+                                               start_new_session=True)
+        children["companion"] = subprocess.Popen(ccmd, env=env, stdout=logs["companion"],
+                                                 stderr=subprocess.STDOUT,
+                                                 start_new_session=True)
+        session = open_session(connect=[endpoint])
+        gs = GroundStation(session=session, sysid=a.sysid, timeout=10.0)
+        clk = session.declare_subscriber(keys.key("clock", a.sysid),
+                                         zenoh.handlers.RingChannel(64))
+        ack = session.declare_publisher(keys.key("clock/ack", a.sysid), express=True,
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        # the companion answers once it is up (imports take a second or two)
+        deadline = time.monotonic() + 60
+        while gs.companion_state() is None:
+            if stop["flag"] or time.monotonic() > deadline or \
+                    any(p.poll() is not None for p in children.values()):
+                raise GcsError("the companion did not come up (see companion.log)")
+        gs.companion("record.start", {"dir": str(run_dir), "epoch_unix": time.time(),
+                                      "metadata": {"scenario": str(scen_path),
+                                                   "scenario_name": sc.name, "seed": sc.seed,
+                                                   "clock": "lockstep" if lockstep else
+                                                   "realtime"}})
+        parser = gcs_parser()
+        i = 0
+        last_tick = -1
+        while not stop["flag"]:
+            if children["vehicle"].poll() is not None:
+                break
+            if children["companion"].poll() is not None:
+                raise GcsError(f"the companion exited ({children['companion'].returncode}); "
+                               "see companion.log")
+            smp = clk.try_recv() if lockstep else None
+            if lockstep and smp is None:
+                time.sleep(0.002)
+                progress.update(sim_t)
+                continue
+            if lockstep:
+                tick = json.loads(smp.payload.to_bytes())
+                if tick["step"] < last_tick:
+                    continue
+                last_tick, sim_t = tick["step"], tick["t_ns"] * 1e-9
+            else:
+                st = gs.link.latest.get("ODOMETRY")
+                gs.link.pump()
+                sim_t = st.time_usec * 1e-6 if st is not None else 0.0
+                time.sleep(0.01)
+            if mission is not None:
+                mission.step(gs, sim_t, events)
+            while i < len(steps) and steps[i].at_s <= sim_t + 1e-9:
+                line = steps[i].gcs.replace("{run_dir}", str(run_dir)).replace(
+                    "{sequence}", str(Path(a.sequence).resolve()) if a.sequence else "")
+                out = run_command(gs, parser.parse_args(shlex.split(line)))
+                events.append([sim_t, f"gcs {line}: {out}"])
+                i += 1
+            if lockstep:
+                period = a.lockstep_period
+                nxt = FOREVER if i >= len(steps) else \
+                    max(last_tick + 1, int(steps[i].at_s / period))
+                if mission is not None:
+                    nxt = min(nxt, last_tick + mission.every_ticks(period))
+                ack.put(json.dumps({"step": last_tick, "client": "gcs", "until": nxt}))
+            progress.update(sim_t)
+    except GcsError as e:
+        error = str(e)
+    finally:
+        interrupted = stop["flag"] or error is not None
+        try:
+            if gs is not None:
+                try:
+                    gs.companion("record.stop", timeout=10.0)
+                except GcsError as e:
+                    events.append([sim_t, f"record stop: {e}"])
+        finally:
+            _stop_children(children)
+            if gs is not None:
+                gs.close()
+            if session is not None:
+                session.close()
+            for f in logs.values():
+                f.close()
+            for s, h in old.items():
+                signal.signal(s, h)
+    wall = time.perf_counter() - wall0
+    progress.update(sim_t, final=True)
+    summary = _summary(sc, run_dir, wall, events, interrupted, stop["why"] or error,
+                       children, a.sequence)
+    _write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if not a.no_report and (run_dir / "flight.mcap").is_file():
+        try:
+            from vtrack.ladder.report import draw_report, draw_track_report
+            t0 = (summary.get("tracking") or {}).get("engaged_at_s")
+            if sc.mode == "track" and a.sequence and t0 is not None:
+                draw_track_report(run_dir / "flight.mcap", a.sequence, t0,
+                                  run_dir / "report.png", f"SITL rung: {sc.name}, seed "
+                                  f"{sc.seed}, the seed's tracker (83)-(104) from vision")
+            else:
+                draw_report(run_dir / "flight.mcap", run_dir / "report.png", sc,
+                            f"SITL rung: {sc.name}, seed {sc.seed}")
+        except Exception as e:  # the summary and logs stand without the picture
+            print(f"sitl run: report not drawn: {type(e).__name__}: {e}", file=sys.stderr)
+    tr = summary.get("tracking") or {}
+    print(f"sitl run: {sc.name}: {summary['sim_time_s']:.1f} s simulated in {wall:.1f} s "
+          f"({summary['real_time_factor'] or 0:.1f}x real time)"
+          + (f"; position error RMS {tr['position_error_rms_m']:.3f} m, orientation RMS "
+             f"{tr['orientation_error_rms_rad']:.4f} rad over {tr['window_s']}"
+             if tr.get("position_error_rms_m") is not None else "")
+          + ("; DIVERGED" if summary.get("diverged") else ""))
+    if error:
+        print(f"sitl run: {error}", file=sys.stderr)
+    print(f"run folder: {run_dir}")
+    if (run_dir / "report.png").is_file():
+        print(f"report: {run_dir / 'report.png'}")
+    return 130 if stop["flag"] else (1 if error else 0)
+
+
+def _stop_children(children: dict, timeout: float = 15.0):
+    """SIGINT each child (companion first: it closes the logs), then wait, then kill."""
+    for name in ("companion", "vehicle"):
+        p = children.get(name)
+        if p is not None and p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout
+    for p in children.values():
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+class _Mission:
+    """record-circle: the ground station flies the vehicle's own position controller
+    along ``[trajectory]`` with SET_POSITION_TARGET_LOCAL_NED (position, velocity, yaw
+    along the path) at ``rate_hz``; after ``offboard_after`` s of setpoints it asks for
+    OFFBOARD, and the path's clock starts when OFFBOARD is granted."""
+
+    def __init__(self, sc, rate_hz: float = 20.0, offboard_after: float = 1.2):
+        from vtrack.ladder.model_tracking import desired_path
+        self.sc, self.path = sc, desired_path(sc)
+        self.rate_hz, self.offboard_after = rate_hz, offboard_after
+        self.t_first = self.t_path0 = None
+        self.next_t = 0.0
+
+    def every_ticks(self, period: float) -> int:
+        return max(1, int(round(1.0 / (self.rate_hz * period))))
+
+    def step(self, gs, sim_t: float, events: list):
+        import math
+
+        from vtrack.ladder.model_tracking import desired_pose
+        from vtrack.wire.mav import PX4, mavlink
+
+        if sim_t + 1e-9 < self.next_t:
+            return
+        self.next_t = sim_t + 1.0 / self.rate_hz
+        if self.t_first is None:
+            self.t_first = sim_t
+        tp = 0.0 if self.t_path0 is None else sim_t - self.t_path0
+        x, R, _p, _t, v = desired_pose(self.path, self.sc, tp)
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        if self.t_path0 is None:
+            v = 0.0 * v
+        gs.link.position_setpoint(float(x[0]), float(x[1]), float(x[2]), yaw, float(v[0]),
+                                  float(v[1]), float(v[2]))
+        if self.t_path0 is None and sim_t - self.t_first >= self.offboard_after:
+            gs.command("offboard", mavlink.MAV_CMD_DO_SET_MODE,
+                       mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4.MAIN_OFFBOARD)
+            self.t_path0 = sim_t
+            events.append([sim_t, "record: OFFBOARD, the path's clock starts"])
+
+
+def comp_lockstep(children) -> bool:
+    p = children.get("companion")
+    return p is not None and "--lockstep" in p.args
+
+
+def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
+             sequence=None) -> dict:
+    def read(name):
+        try:
+            return json.loads((run_dir / name).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    veh, comp = read("vehicle.json"), read("companion.json")
+    sim_t = float(veh.get("sim_time_s") or comp.get("t") or 0.0)
+    published, processed = int(veh.get("frames", 0)), int(comp.get("frames", 0))
+    received = int(comp.get("frames_in", processed))
+    tracking, diverged = {"window_s": None, "position_error_rms_m": None,
+                          "position_error_max_m": None, "orientation_error_rms_rad": None}, None
+    if (run_dir / "flight.mcap").is_file():
+        try:
+            from vtrack.logs.reader import load
+            from vtrack.ladder.summary import tracking as tracking_fn
+            truth = [o for _t, o in load(run_dir / "flight.mcap", ["/truth"]).get("/truth", [])]
+            if truth and sc.mode == "track" and sequence:
+                from vtrack.ladder.summary import tracking_track
+                seq = Path(sequence)
+                seq = seq / "flight.mcap" if seq.is_dir() else seq
+                des = [o for _t, o in load(seq, ["/truth"]).get("/truth", [])]
+                t0 = next((e[0] for e in comp.get("events", [])
+                           if "sequence time starts" in str(e[1])), None)
+                if des and t0 is not None:
+                    tracking = tracking_track(truth, des, t0)
+                    diverged = bool(tracking.pop("diverged", False))
+                else:
+                    tracking["note"] = "the tracker never engaged" if t0 is None else \
+                        "the sequence has no ground truth"
+                    diverged = t0 is None
+            elif truth:
+                tracking = tracking_fn(truth, sc)
+                diverged = bool(tracking.pop("diverged", False))
+        except Exception as e:
+            tracking["note"] = f"not computed: {type(e).__name__}: {e}"
+    failsafe = [e for e in veh.get("events", []) if any(
+        w in str(e[1]).lower() for w in ("failsafe", "lost", "land"))]
+    vis = comp.get("vision_ms") or {}
+    return {
+        "scenario": sc.name, "seed": sc.seed, "sim_time_s": sim_t, "wall_time_s": wall,
+        "real_time_factor": sim_t / wall if wall > 0 else None,
+        "clock": "lockstep" if comp_lockstep(children) else "realtime",
+        "diverged": diverged,
+        "frames": {"published": published, "processed": processed,
+                   "dropped": max(0, published - processed) if published and processed else
+                   max(0, published - received)},
+        "vision": {"ok": int(comp.get("vision_ok", 0)),
+                   "lost": int(comp.get("frames", 0)) - int(comp.get("vision_ok", 0)),
+                   "latency_ms": {k: vis.get(k) for k in ("p50", "p90", "p99")}},
+        "tracking": tracking,
+        "failsafe_events": failsafe,
+        "companion_events": comp.get("events", []),
+        "gcs_events": events,
+        "interrupted": bool(interrupted), "stop_reason": why,
+        "exit_codes": {n: p.returncode for n, p in children.items()},
+        "files": sorted(p.name for p in run_dir.iterdir() if p.is_file()),
+    }

@@ -1,0 +1,258 @@
+"""Single-process model flight: the first rung of the fidelity ladder (DESIGN.md).
+
+One process, ideal feature geometry (exact projections of the leader's eight features,
+no pixels), physics at the scenario's rate.  Until the seed's controller exists (the
+control issue), the follower is flown by the vehicle's own position hold: it climbs from
+its start to ``follow.desired_height_m`` above the leader's *starting* point, yaw
+aligned with the leader's starting heading, and holds there while the leader drives
+away.  The log carries the true error signals x̄_h and e_θ of (23), (30) and the ideal
+image coordinates of the features, so the plumbing from scenario file to figure exists
+for the controller to plug into.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vtrack.geometry.camera import camera_pose, project
+from vtrack.geometry.relative import leader_follow_errors, leader_in_camera
+from vtrack.geometry.so3 import R_to_rpy
+from vtrack.vehicle.camera.sensor import intrinsics_from_scenario
+from vtrack.vehicle.flight_control.control import RateController, position_control
+from vtrack.vehicle.physics.gimbal import gimbal_step
+from vtrack.vehicle.physics.from_scenario import gimbal_params, initial_state, quad_params
+from vtrack.vehicle.physics.quadrotor import saturate, step
+from vtrack.vehicle.world.leader import Leader
+
+__all__ = ["quad_params", "gimbal_params", "initial_state", "run_model_flight", "ModelLog",
+           "plot_model_flight"]  # the first three re-exported from vtrack.vehicle.physics
+
+
+@dataclass
+class ModelLog:
+    t: np.ndarray  # (N,) s, at camera rate
+    x_F: np.ndarray  # (N,3) follower position, I
+    rpy_F: np.ndarray  # (N,3) follower roll, pitch, yaw
+    x_L: np.ndarray  # (N,3) leader plate centre, I
+    u1: np.ndarray  # (N,) thrust applied (N)
+    tau: np.ndarray  # (N,3) torques applied (N·m)
+    gimbal: np.ndarray  # (N,2) pan, tilt (rad)
+    gimbal_rate: np.ndarray  # (N,2) pan, tilt rates (rad/s)
+    xbar_h: np.ndarray  # (N,3) true x̄_h (30)
+    e_theta: np.ndarray  # (N,3) true e_θ (23), rad
+    uv: np.ndarray  # (N,8,2) ideal image coordinates of the features (px)
+    in_view: np.ndarray  # (N,) all eight features inside the image and in front
+    scenario: str = ""
+    vision_ok: np.ndarray | None = None  # per frame, vision rung only
+    vision_reasons: list | None = None  # per frame: None if measured, else the reason
+    estimate_error: np.ndarray | None = None  # per logged step: (rotation rad, ‖x̄_h‖)
+
+    def save(self, path):
+        np.savez_compressed(path, **{k: np.asarray(v) for k, v in self.__dict__.items()
+                                     if v is not None and k != "vision_reasons"})
+
+
+def run_model_flight(sc, duration: float | None = None, controller: str = "hold") -> ModelLog:
+    """``controller``: "hold" (the vehicle's position hold over the leader's start),
+    "seed" (ladder rung 1: the seed's (23)-(58) exactly, at the physics rate, on ideal
+    features: R̄ and x̄_h from the true poses, v and ω from the true state) or
+    "seed-vision" (rung 2: the same controller, R̄ and x̄_h from rendered JPEG frames at
+    the camera rate through the companion's vision, applied 20 ms after exposure and
+    propagated between frames from 250 Hz telemetry by the estimator, whose frame
+    correction gain is 0.12: measured stable for 0.08-0.15 and divergent from 0.2 up,
+    from the seed's start, where even ideal features leave the view for ~0.4 s)."""
+    if controller == "seed":
+        return _run_seed(sc, duration)
+    if controller == "seed-vision":
+        return _run_seed(sc, duration, vision=True)
+    duration = sc.duration_s if duration is None else duration
+    p = quad_params(sc)
+    gp = gimbal_params(sc)
+    leader = Leader.from_scenario(sc)
+    q, g = initial_state(sc, leader)
+    K = intrinsics_from_scenario(sc.camera)
+    d_star = sc.follow.desired_height_m
+    L0 = leader.state(0.0)
+    x_sp = L0.x_IL_I + np.array([0.0, 0.0, -d_star])
+    yaw_sp = float(R_to_rpy(L0.R_I_L)[2])
+    x_CLs = np.array([0.0, 0.0, d_star])  # desired: leader d* below the camera, aligned
+    R_Ls = np.eye(3)
+    rate = RateController(p.inertia, sc.controller.k_eta, sc.controller.eps2,
+                          sc.controller.zeta2_v_gain, sc.controller.zeta2_w_gain)
+    dt = 1.0 / sc.vehicle.physics_rate_hz
+    n_steps = int(round(duration / dt))
+    log_every = max(1, int(round(sc.vehicle.physics_rate_hz / sc.camera.rate_hz)))
+    rows = []
+    feats = leader.pattern.features_L()
+    for k in range(n_steps + 1):
+        t = k * dt
+        v_I = q.R @ q.v
+        u1, w_n = position_control(q.x, v_I, q.R, x_sp, np.zeros(3), yaw_sp, p.mass,
+                                   p.gravity, p.thrust_max)
+        tau = rate.torque(w_n, q.w, q.v, dt)
+        if k % log_every == 0:
+            L = leader.state(t)
+            x_IC, R_I_C = camera_pose(q.x, q.R, g.R_F_C)
+            x_CL, R_LC = leader_in_camera(x_IC, R_I_C, L.x_IL_I, L.R_I_L)
+            _, xh, eth = leader_follow_errors(x_CL, R_LC, x_CLs, R_Ls, d_star)
+            uv, z = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
+            vis = bool(np.all(z > 0) and np.all((uv >= -0.5) & (uv <= [K.width - 0.5,
+                                                                     K.height - 0.5])))
+            u1s, taus = saturate(u1, tau, p)
+            rows.append((t, q.x.copy(), R_to_rpy(q.R), L.x_IL_I.copy(), u1s, taus,
+                         (g.pan, g.tilt), (g.pan_rate, g.tilt_rate), xh, eth, uv, vis))
+        if k == n_steps:
+            break
+        q = step(q, u1, tau, dt, p)
+        g = gimbal_step(g, 0.0, 0.0, dt, gp)  # gimbal held at its start angles
+    cols = list(zip(*rows))
+    return ModelLog(*(np.array(c) for c in cols), scenario=sc.name)
+
+
+def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
+              telemetry_hz: float = 250.0, estimator_gain: float = 0.12,
+              ideal_frames: bool = False, d_star_scale: float = 1.0):
+    """``d_star_scale``: the estimator's d* is the reference's times this (how wrong
+    d* may be, issue 5)."""
+    from vtrack.companion.control.leader_follower import (Gains, LFState, check_remark6,
+                                                   control_inputs, torque)
+    from vtrack.ladder.vision_rung import VisionRung
+
+    duration = sc.duration_s if duration is None else duration
+    p, gp = quad_params(sc), gimbal_params(sc)
+    g = Gains.from_scenario(sc)
+    check_remark6(g.delta, gp.pan_limit)
+    leader = Leader.from_scenario(sc)
+    q, gim = initial_state(sc, leader)
+    K = intrinsics_from_scenario(sc.camera)
+    d_star = sc.follow.desired_height_m
+    x_CLs, R_Ls = np.array([0.0, 0.0, d_star]), np.eye(3)
+    dt = 1.0 / sc.vehicle.physics_rate_hz
+    n_steps = int(round(duration / dt))
+    log_every = max(1, int(round(sc.vehicle.physics_rate_hz / sc.camera.rate_hz)))
+    feats = leader.pattern.features_L()
+    rows = []
+    if vision:
+        from vtrack.companion.vision.pipeline import LeaderVision
+        from vtrack.ladder.vision_rung import scenario_leader_reference
+        from vtrack.vehicle.camera.render import Scene
+        from vtrack.vehicle.camera.sensor import CameraSensor
+
+        scene = Scene.from_scenario(sc, with_leader=True)
+        cam = CameraSensor.from_scenario(sc, scene)
+        ref = scenario_leader_reference(sc, scene)
+        Lc = sc.leader
+        vision_pipe = LeaderVision(ref, inner_ratio=Lc.pattern_inner_m / Lc.pattern_outer_m)
+        rung = VisionRung(ref.d_star * d_star_scale, sc.camera.rate_hz, dt, latency,
+                          telemetry_hz, estimator_gain)
+    est_log = []
+    for k in range(n_steps + 1):
+        t = k * dt
+        L = leader.state(t)
+        x_IC, R_I_C = camera_pose(q.x, q.R, gim.R_F_C)
+        x_CL, R_LC = leader_in_camera(x_IC, R_I_C, L.x_IL_I, L.R_I_L)
+        Rb, xh, eth = leader_follow_errors(x_CL, R_LC, x_CLs, R_Ls, d_star)
+        if vision:
+            def measure():
+                if ideal_frames:  # diagnostic: the truth at the frame's exposure, no FOV
+                    from vtrack.companion.vision.result import VisionResult
+                    return VisionResult(True, R_bar=Rb.copy(), xbar_h=xh.copy(),
+                                        t_exposure_s=t)
+                fr = cam.capture(t, q.x, q.R, gim, L)
+                return vision_pipe.process(fr.jpeg, fr.meta)
+
+            rung.step(k, t, q, gim, measure)
+            # no frame yet: nothing to servo on, hold the start (zero errors)
+            Rb_c, xh_c = rung.estimate(t, (np.eye(3), np.zeros(3)))
+            st = LFState(Rb_c, xh_c, q.v, q.w, gim.pan, gim.tilt)
+            if k % log_every == 0:
+                est_log.append((log_rotation_error(Rb_c, Rb), float(np.linalg.norm(xh_c - xh))))
+        else:
+            st = LFState(Rb, xh, q.v, q.w, gim.pan, gim.tilt)
+        Un, U, r, Bbar = control_inputs(st, g)  # (50)
+        Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
+        u1s, taus = saturate(Un[0], Ft, p)
+        if k % log_every == 0:
+            uv, z = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
+            vis = bool(np.all(z > 0) and np.all((uv >= -0.5) & (uv <= [K.width - 0.5,
+                                                                     K.height - 0.5])))
+            rows.append((t, q.x.copy(), R_to_rpy(q.R), L.x_IL_I.copy(), u1s, taus,
+                         (gim.pan, gim.tilt), (Un[4], Un[5]), xh, eth, uv, vis))
+        if k == n_steps:
+            break
+        q = step(q, u1s, taus, dt, p)
+        gim = gimbal_step(gim, float(Un[4]), float(Un[5]), dt, gp)
+    cols = list(zip(*rows))
+    res = rung.results if vision else []
+    return ModelLog(*(np.array(c) for c in cols), scenario=sc.name,
+                    vision_ok=np.array([r.ok for r in res], dtype=bool),
+                    vision_reasons=[r.reason for r in res], estimate_error=np.array(est_log))
+
+
+def log_rotation_error(Ra, Rb) -> float:
+    from vtrack.geometry.so3 import log_so3
+    return float(np.linalg.norm(log_so3(Ra @ Rb.T)))
+
+
+def _series(ax, t, Y, labels, title, ylabel=None):
+    for i, lab in enumerate(labels):
+        ax.plot(t, Y[:, i], label=lab)
+    ax.set_xlabel("t (s)")
+    if ylabel:
+        ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def _trajectories(fig, curves, title):
+    """Panel 1 of the seed's figures: 3-D paths (NED positions drawn as altitude)."""
+    ax = fig.add_subplot(2, 3, 1, projection="3d")
+    for X, style, label in curves:
+        ax.plot(X[:, 0], X[:, 1], -X[:, 2], style, ms=2, markevery=30, label=label)
+    ax.set_xlabel("x north (m)")
+    ax.set_ylabel("y east (m)")
+    ax.set_zlabel("altitude (m)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+
+
+def _effort_and_rates(fig, log, effort_title, rates_title):
+    """Panels 4 and 5: u1 and the torques applied, the pan-tilt rate commands."""
+    _series(fig.add_subplot(2, 3, 4), log.t, np.column_stack((log.u1, log.tau)),
+            ["u1 (N)", "u2 (N·m)", "u3 (N·m)", "u4 (N·m)"], effort_title)
+    _series(fig.add_subplot(2, 3, 5), log.t, log.gimbal_rate, ["θ̇_p", "θ̇_t"], rates_title,
+            "rad/s")
+
+
+def plot_model_flight(log: ModelLog, path, title: str | None = None):
+    """Figures in the manner of the seed's Figs. 3-6 for a model flight; writes a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(14, 9))
+    _trajectories(fig, [(log.x_L, "s-", "leader (□)"), (log.x_F, "^-", "follower (△)")],
+                  "Trajectories (cf. seed Fig. 3)")
+    _series(fig.add_subplot(2, 3, 2), log.t, log.xbar_h, ["x̄_h,x", "x̄_h,y", "x̄_h,z"],
+            "True position error x̄_h (dimensionless, cf. Fig. 4)")
+    _series(fig.add_subplot(2, 3, 3), log.t, 1e3 * log.e_theta, ["e_θ,x", "e_θ,y", "e_θ,z"],
+            "True orientation error e_θ (cf. Fig. 4)", "mrad")
+    _effort_and_rates(fig, log, "Control effort (cf. Fig. 5)",
+                      "Pan-tilt rate commands θ̇_c (cf. Fig. 6)")
+    ax = fig.add_subplot(2, 3, 6)
+    vis = log.in_view
+    for i in range(8):
+        ax.plot(np.where(vis, log.uv[:, i, 0], np.nan), np.where(vis, log.uv[:, i, 1], np.nan),
+                lw=0.8)
+    ax.set_xlim(0, 640)
+    ax.set_ylim(480, 0)
+    ax.set_aspect("equal")
+    ax.set_title("Ideal feature tracks in the image (px)")
+    fig.suptitle(title or f"Model flight: {log.scenario} — position hold (controller pending)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

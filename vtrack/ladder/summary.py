@@ -1,0 +1,310 @@
+"""A run's ``summary.json``: the tracking figures from ground truth, the field list, a check.
+
+``tracking(truth, sc)`` scores a leader-follow flight from its ``/truth`` samples
+(``vtrack.logs.reader.load(path)["/truth"]``, the objects or ``(t, obj)`` pairs): over the
+window [start, end], start = ``window_start_s`` (20 s) of simulation time, or half the
+flight if it lasted less than twice that, end = the last sample, the position error
+‖x_CL^C − x_CL*^C‖ (m) and the orientation error ‖log R_L^C (R_L*^C)ᵀ‖ (rad), for the
+desired pose of the scenario: the leader d* = ``follow.desired_height_m`` straight below
+the camera, aligned (x_CL* = [0, 0, d*], R_L*^C = I).  The poses are those of
+``vtrack.geometry.camera.camera_pose``, ``vtrack.geometry.pantilt.R_F_C`` and
+``vtrack.geometry.relative.leader_in_camera`` (docs/CONVENTIONS.md).  A flight is ``diverged``
+when a sample in the window has a non-finite value or its position error exceeds 5 m.
+
+``FIELDS`` documents every key of ``summary.json`` (docs/LOGS.md lists them, keep the two
+in sync); ``validate(summary)`` returns its problems: missing required keys, wrong types.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["tracking", "error_series", "window", "FIELDS", "REQUIRED", "validate",
+           "DIVERGED_POSITION_ERROR_M"]
+
+DIVERGED_POSITION_ERROR_M = 5.0
+
+
+# --------------------------------------------------------------------------- errors
+
+def _samples(truth) -> list[dict]:
+    """Accept the objects themselves or the reader's ``(t_s, obj)`` pairs."""
+    return [d[1] if isinstance(d, (tuple, list)) else d for d in truth]
+
+
+def _finite(d: dict) -> bool:
+    for v in d.values():
+        if isinstance(v, bool) or v is None or isinstance(v, str):
+            continue
+        if isinstance(v, dict):
+            if not _finite(v):
+                return False
+            continue
+        try:
+            if not np.all(np.isfinite(np.asarray(v, dtype=float))):
+                return False
+        except (TypeError, ValueError):
+            return False
+    return True
+
+
+def _errors(d: dict, d_star: float) -> tuple[float, float]:
+    """(‖x_CL − x_CL*‖ m, ‖log R_L^C‖ rad) of one truth sample, as tests/test_companion.py
+    ``_true_errors``; NaN for a sample whose poses are not finite."""
+    from vtrack.geometry.camera import camera_pose
+    from vtrack.geometry.pantilt import R_F_C
+    from vtrack.geometry.relative import leader_in_camera
+    from vtrack.geometry.so3 import log_so3
+
+    try:
+        x_IF = np.asarray(d["x_IF_I"], dtype=float)
+        R_IF = np.asarray(d["R_I_F"], dtype=float).reshape(3, 3)
+        x_IL = np.asarray(d["x_IL_I"], dtype=float)
+        R_IL = np.asarray(d["R_I_L"], dtype=float).reshape(3, 3)
+        pan, tilt = float(d["pan"]), float(d["tilt"])
+    except KeyError as e:
+        raise ValueError(f"truth sample at t={d.get('t')} has no {e.args[0]!r} "
+                         "(a leader-follow /truth carries x_IL_I and R_I_L)") from None
+    if not (np.all(np.isfinite(x_IF)) and np.all(np.isfinite(R_IF)) and np.all(np.isfinite(x_IL))
+            and np.all(np.isfinite(R_IL)) and math.isfinite(pan) and math.isfinite(tilt)):
+        return math.nan, math.nan
+    x_IC, R_IC = camera_pose(x_IF, R_IF, R_F_C(pan, tilt))
+    x_CL, R_LC = leader_in_camera(x_IC, R_IC, x_IL, R_IL)
+    return (float(np.linalg.norm(x_CL - np.array([0.0, 0.0, d_star]))),
+            float(np.linalg.norm(log_so3(R_LC))))
+
+
+def error_series(truth, sc):
+    """``(t, pos_err, ori_err)`` arrays (s, m, rad) for every truth sample of a
+    leader-follow flight (NaN where a sample is not finite)."""
+    if sc.mode != "leader-follow":
+        raise ValueError(f"error_series: scenario mode {sc.mode!r}: only leader-follow "
+                         "has a leader to score against")
+    d_star = float(sc.follow.desired_height_m)
+    rows = _samples(truth)
+    t = np.array([float(d["t"]) for d in rows], dtype=float)
+    e = np.array([_errors(d, d_star) for d in rows], dtype=float).reshape(-1, 2)
+    return t, e[:, 0], e[:, 1]
+
+
+def window(t_end: float, window_start_s: float = 20.0) -> list[float]:
+    """[start, end]: start = ``window_start_s``, or half the flight when it lasted less
+    than twice that; end = the last sample."""
+    start = window_start_s if t_end >= 2.0 * window_start_s else 0.5 * t_end
+    return [float(start), float(t_end)]
+
+
+def _rms(x):
+    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else None
+
+
+def _max(x):
+    return float(np.max(x)) if len(x) else None
+
+
+def tracking(truth, sc, window_start_s: float = 20.0) -> dict:
+    """The ``tracking`` block of ``summary.json`` (see ``FIELDS``) from ground truth."""
+    rows = _samples(truth)
+    empty = {"window_s": None, "position_error_rms_m": None, "position_error_max_m": None,
+             "orientation_error_rms_rad": None, "orientation_error_max_rad": None,
+             "samples": 0, "nonfinite_samples": 0, "diverged": False}
+    if not rows:
+        return {**empty, "note": "no ground truth in the log"}
+    t_all = np.array([float(d["t"]) for d in rows])
+    t_end = float(np.nanmax(t_all)) if np.any(np.isfinite(t_all)) else 0.0
+    win = window(t_end, window_start_s)
+    sel = [d for d, t in zip(rows, t_all) if win[0] <= t <= win[1]]
+    if sc.mode != "leader-follow":
+        return {**empty, "window_s": win, "samples": len(sel),
+                "note": f"tracking figures for this mode ({sc.mode}): not implemented"}
+    t, pe, oe = error_series(sel, sc)
+    finite_rows = np.array([_finite(d) for d in sel], dtype=bool)
+    ok = finite_rows & np.isfinite(pe) & np.isfinite(oe)
+    diverged = bool((~ok).any() or (pe[ok] > DIVERGED_POSITION_ERROR_M).any())
+    return {"window_s": win,
+            "position_error_rms_m": _rms(pe[ok]), "position_error_max_m": _max(pe[ok]),
+            "orientation_error_rms_rad": _rms(oe[ok]), "orientation_error_max_rad": _max(oe[ok]),
+            "samples": len(sel), "nonfinite_samples": int((~ok).sum()), "diverged": diverged}
+
+
+def track_errors(truth, desired_truth, t0: float):
+    """Trajectory tracking (Appendix I) from ground truth: for each sample of ``truth``
+    at t ≥ t0, ‖x_IF − x_IF_d(t − t0)‖ (m) against the recording flight's truth
+    ``desired_truth`` (its time origin its first sample), and the camera's orientation
+    error ‖log(R_I^Cd R_C^I)‖ (rad) against the desired camera.  Returns (t, pos, ori)."""
+    from vtrack.geometry.pantilt import R_F_C
+    from vtrack.geometry.so3 import log_so3
+
+    des = _samples(desired_truth)
+    td = np.array([float(d["t"]) for d in des])
+    td = td - td[0]
+    xd = np.array([d["x_IF_I"] for d in des], dtype=float)
+    Rcd = [np.array(d["R_I_F"]).reshape(3, 3) @ R_F_C(d["pan"], d["tilt"]) for d in des]
+    out_t, pos, ori = [], [], []
+    for d in _samples(truth):
+        t = float(d["t"]) - t0
+        if t < 0 or t > td[-1]:
+            continue
+        k = int(min(max(np.searchsorted(td, t) - 1, 0), len(td) - 2))
+        a = (t - td[k]) / max(td[k + 1] - td[k], 1e-9)
+        x_d = (1 - a) * xd[k] + a * xd[k + 1]
+        Rc = np.array(d["R_I_F"]).reshape(3, 3) @ R_F_C(d["pan"], d["tilt"])
+        out_t.append(float(d["t"]))
+        pos.append(float(np.linalg.norm(np.array(d["x_IF_I"], dtype=float) - x_d)))
+        ori.append(float(np.linalg.norm(log_so3(Rcd[k if a < 0.5 else k + 1].T @ Rc))))
+    return np.array(out_t), np.array(pos), np.array(ori)
+
+
+def tracking_track(truth, desired_truth, t0: float, window_start_s: float = 20.0) -> dict:
+    """The ``tracking`` block for a trajectory-tracking run (see :func:`track_errors`);
+    the window starts ``window_start_s`` after the tracker engaged (or at half the
+    tracked time when that is shorter than twice it)."""
+    t, pe, oe = track_errors(truth, desired_truth, t0)
+    if not len(t):
+        return {"window_s": None, "position_error_rms_m": None, "position_error_max_m": None,
+                "orientation_error_rms_rad": None, "orientation_error_max_rad": None,
+                "samples": 0, "nonfinite_samples": 0, "diverged": False,
+                "note": "no tracked samples"}
+    w = window(float(t[-1] - t0), window_start_s)
+    sel = (t - t0 >= w[0]) & (t - t0 <= w[1])
+    ok = sel & np.isfinite(pe) & np.isfinite(oe)
+    return {"window_s": [w[0] + t0, w[1] + t0], "engaged_at_s": t0,
+            "position_error_rms_m": _rms(pe[ok]), "position_error_max_m": _max(pe[ok]),
+            "orientation_error_rms_rad": _rms(oe[ok]), "orientation_error_max_rad": _max(oe[ok]),
+            "samples": int(sel.sum()), "nonfinite_samples": int((sel & ~ok).sum()),
+            "diverged": bool((sel & ~ok).any() or (pe[ok] > 3 * DIVERGED_POSITION_ERROR_M).any())}
+
+
+# --------------------------------------------------------------------------- fields
+
+FIELDS: dict[str, str] = {
+    "scenario": "scenario name from scenarios/, or the TOML path the run was started with",
+    "seed": "random seed of the run (the scenario's seed unless overridden); null if unknown",
+    "sim_time_s": "simulated time flown (s): the last /truth sample's t",
+    "wall_time_s": "wall-clock duration of the flight (s)",
+    "real_time_factor": "sim_time_s / wall_time_s (> 1: faster than real time); null if wall_time_s is 0",
+    "diverged": "true if the flight diverged: tracking.diverged, or the run stopped on a non-finite state",
+    "frames": "camera frames (object)",
+    "frames.published": "frames the vehicle's camera published",
+    "frames.processed": "frames the companion's vision processed",
+    "frames.dropped": "frames published but never processed (late, skipped or lost on the way)",
+    "vision": "the companion's vision (object)",
+    "vision.ok": "processed frames that gave a measurement",
+    "vision.lost": "processed frames that did not (pattern not found, rejected, corrupt JPEG)",
+    "vision.latency_ms": "wall time the companion's vision took per frame, in ms (object); in lockstep a result is used --vision-latency (20 ms) of sim time after exposure regardless",
+    "vision.latency_ms.p50": "median (ms); null if no frame was processed",
+    "vision.latency_ms.p90": "90th percentile (ms); null if no frame was processed",
+    "vision.latency_ms.p99": "99th percentile (ms); null if no frame was processed",
+    "tracking": "tracking figures from ground truth (object): vtrack.ladder.summary.tracking() for leader-follow, tracking_track() for track (errors ‖x_IF − x_IF_d(t − engaged_at_s)‖ against the recording flight's truth, and the camera's orientation against the desired camera's)",
+    "tracking.engaged_at_s": "track mode: sim time the tracker engaged, the desired sequence's time origin",
+    "tracking.window_s": "[start, end] of the scoring window, sim time (s): start 20 s, or half the flight if shorter than 40 s; end the last sample",
+    "tracking.position_error_rms_m": "RMS over the window of ‖x_CL − x_CL*‖ (m), x_CL* = [0, 0, d*] in C; null if not computed",
+    "tracking.position_error_max_m": "maximum over the window of ‖x_CL − x_CL*‖ (m); null if not computed",
+    "tracking.orientation_error_rms_rad": "RMS over the window of ‖log R_L^C‖ (rad), R_L*^C = I; null if not computed",
+    "tracking.orientation_error_max_rad": "maximum over the window of ‖log R_L^C‖ (rad); null if not computed",
+    "tracking.samples": "/truth samples in the window",
+    "tracking.nonfinite_samples": "samples in the window with a non-finite value (left out of the figures)",
+    "tracking.diverged": "(moved to the top-level diverged) a non-finite sample, or a position error above 5 m (15 m in track mode), in the window",
+    "tracking.note": "present when the figures are not computed, and why (e.g. trajectory-tracking mode)",
+    "failsafe_events": "failsafe and mode events as [t_s, text] pairs, in time order",
+    "interrupted": "true if the run was stopped early (Ctrl-C, a process died, timeout)",
+    "files": "the files written in the run folder (names relative to it)",
+    "clock": "lockstep or realtime",
+    "companion_events": "the companion's events as [t_s, text] (follow requested, vision acquired, OFFBOARD requested, holding, stopped streaming, ...)",
+    "gcs_events": "the ground-station steps sitl run issued, as [t_s, 'gcs <command>: <answer>']",
+    "stop_reason": "why the run stopped early (the signal, or the error); null if it did not",
+    "exit_codes": "exit status of each child process ({vehicle, companion})",
+}
+
+REQUIRED = ("scenario", "seed", "sim_time_s", "wall_time_s", "real_time_factor", "diverged",
+            "frames.published", "frames.processed", "frames.dropped", "tracking.window_s",
+            "tracking.position_error_rms_m", "tracking.position_error_max_m",
+            "tracking.orientation_error_rms_rad")
+
+_NUM, _INT, _STR, _BOOL, _OBJ, _LIST, _NULL = "number", "int", "str", "bool", "obj", "list", "null"
+
+_TYPES = {
+    "scenario": (_STR,), "seed": (_INT, _NULL), "sim_time_s": (_NUM,),
+    "wall_time_s": (_NUM,), "real_time_factor": (_NUM, _NULL), "diverged": (_BOOL,),
+    "frames": (_OBJ,), "frames.published": (_INT,), "frames.processed": (_INT,),
+    "frames.dropped": (_INT,), "vision": (_OBJ,), "vision.ok": (_INT,), "vision.lost": (_INT,),
+    "vision.latency_ms": (_OBJ,), "vision.latency_ms.p50": (_NUM, _NULL),
+    "vision.latency_ms.p90": (_NUM, _NULL), "vision.latency_ms.p99": (_NUM, _NULL),
+    "tracking": (_OBJ,), "tracking.window_s": (_LIST, _NULL),
+    "tracking.position_error_rms_m": (_NUM, _NULL),
+    "tracking.position_error_max_m": (_NUM, _NULL),
+    "tracking.orientation_error_rms_rad": (_NUM, _NULL),
+    "tracking.orientation_error_max_rad": (_NUM, _NULL), "tracking.samples": (_INT,),
+    "tracking.nonfinite_samples": (_INT,), "tracking.diverged": (_BOOL,),
+    "tracking.note": (_STR,), "failsafe_events": (_LIST,), "interrupted": (_BOOL,),
+    "files": (_LIST,), "clock": (_STR,), "companion_events": (_LIST,),
+    "gcs_events": (_LIST,), "stop_reason": (_STR, _NULL), "exit_codes": (_OBJ,),
+    "tracking.engaged_at_s": (_NUM, _NULL),
+}
+assert set(_TYPES) == set(FIELDS)
+
+_NAMES = {_NUM: "a number", _INT: "an integer", _STR: "a string", _BOOL: "true or false",
+          _OBJ: "an object", _LIST: "a list", _NULL: "null"}
+
+
+def _is(v, kind) -> bool:
+    if kind == _NULL:
+        return v is None
+    if kind == _BOOL:
+        return isinstance(v, bool)
+    if kind == _INT:
+        return isinstance(v, int) and not isinstance(v, bool)
+    if kind == _NUM:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    if kind == _STR:
+        return isinstance(v, str)
+    if kind == _OBJ:
+        return isinstance(v, dict)
+    return isinstance(v, list)
+
+
+_MISSING = object()
+
+
+def _get(d, dotted):
+    for part in dotted.split("."):
+        if not isinstance(d, dict) or part not in d:
+            return _MISSING
+        d = d[part]
+    return d
+
+
+def validate(summary: dict) -> list[str]:
+    """Problems of a ``summary.json`` object, as ``"key: problem"`` strings (none: [])."""
+    if not isinstance(summary, dict):
+        return [f"summary: must be an object, got {type(summary).__name__}"]
+    problems = []
+    for key in REQUIRED:
+        if _get(summary, key) is _MISSING:
+            problems.append(f"{key}: missing")
+    for key, kinds in _TYPES.items():
+        v = _get(summary, key)
+        if v is _MISSING:
+            continue
+        if not any(_is(v, k) for k in kinds):
+            want = " or ".join(_NAMES[k] for k in kinds)
+            problems.append(f"{key}: must be {want}, got {type(v).__name__} {v!r:.60}")
+            continue
+        if _is(v, _INT) and key.startswith(("frames.", "vision.", "tracking.")) and v < 0:
+            problems.append(f"{key}: must be >= 0, got {v}")
+        if _is(v, _NUM) and not math.isfinite(v):
+            problems.append(f"{key}: must be finite, got {v}")
+    win = _get(summary, "tracking.window_s")
+    if isinstance(win, list) and not (len(win) == 2 and all(_is(x, _NUM) for x in win)):
+        problems.append(f"tracking.window_s: must be [start, end] in s, got {win!r:.60}")
+    ev = _get(summary, "failsafe_events")
+    if isinstance(ev, list):
+        for i, e in enumerate(ev):
+            if not (isinstance(e, list) and len(e) == 2 and _is(e[0], _NUM) and _is(e[1], _STR)):
+                problems.append(f"failsafe_events[{i}]: must be [t_s, text], got {e!r:.60}")
+    files = _get(summary, "files")
+    if isinstance(files, list) and not all(isinstance(f, str) for f in files):
+        problems.append("files: must be a list of strings")
+    return problems

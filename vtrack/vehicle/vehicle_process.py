@@ -1,0 +1,323 @@
+"""``sitl vehicle``: the vehicle process — a thin shell around :class:`VehicleSim`.
+
+It wires the simulation to
+- zenoh (key space in :mod:`vtrack.wire.keys`): MAVLink out/in, camera frames, ground truth,
+  and, in lockstep, the clock;
+- UDP MAVLink links carrying the same stream, by default as PX4 SITL: to 127.0.0.1:14550
+  (QGroundControl, MAVProxy) and 127.0.0.1:14540 (MAVSDK), both shifted by sysid − 1, each
+  link answering whoever last sent to it;
+- a clock: ``realtime`` (``--speed`` × wall time), ``lockstep`` (after each
+  ``--lockstep-period`` of sim time the vehicle publishes a tick on ``clock`` — with the
+  number of frames published so far, so clients can wait for them — and waits
+  until ``--lockstep-clients`` clients have acknowledged it on ``clock/ack``: a client
+  sends its MAVLink for the period first, then the ack, so the run is reproducible), or
+  ``free`` (as fast as possible).
+
+SIGINT and SIGTERM stop it cleanly: the loop ends, the zenoh session and sockets close,
+and a summary (counters of packets, rejections, frames) is printed on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import sys
+import time
+
+from vtrack.wire import keys
+from vtrack.wire.session import DEFAULT_ENDPOINT
+
+__all__ = ["main", "build_parser", "default_endpoint"]
+
+
+def default_endpoint(sysid: int) -> str:
+    """tcp/127.0.0.1:7447 for vehicle 1, shifted by sysid − 1 for the others."""
+    host, port = DEFAULT_ENDPOINT.rsplit(":", 1)
+    return f"{host}:{int(port) + sysid - 1}"
+
+
+def _hostport(s: str):
+    host, _, port = s.rpartition(":")
+    if not host or not port.isdigit():
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {s!r}")
+    return host, int(port)
+
+
+def _param(s: str):
+    name, eq, val = s.partition("=")
+    try:
+        return name, float(val)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {s!r}") from None
+
+
+class UdpLink:
+    """One UDP MAVLink link: sends to its remote, which becomes whoever last replied."""
+
+    def __init__(self, remote):
+        self.remote = remote
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("0.0.0.0", 0))
+        self.sock.setblocking(False)
+        self.sent = self.received = 0
+
+    def send(self, data: bytes):
+        try:
+            self.sock.sendto(data, self.remote)
+            self.sent += 1
+        except OSError:
+            pass  # nobody listening yet (ICMP port unreachable): keep flying
+
+    def recv_all(self):
+        out = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:
+                return out  # e.g. ECONNREFUSED reported late on Linux
+            self.remote = addr
+            self.received += 1
+            out.append(data)
+
+    def close(self):
+        self.sock.close()
+
+
+def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description="Run one simulated vehicle: physics, "
+                                 "pan-tilt camera, and a PX4-compatible flight controller "
+                                 "speaking MAVLink over zenoh and UDP.")
+    ap.add_argument("--scenario", default="leader-follow",
+                    help="scenario name from scenarios/ or a TOML path (default leader-follow)")
+    ap.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    ap.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="zenoh key prefix (default vtrack)")
+    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="zenoh endpoint to listen on (repeatable; default "
+                         "tcp/127.0.0.1:7447 shifted by sysid-1)")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh endpoint to connect to, e.g. a router (repeatable)")
+    ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
+    ap.add_argument("--clock", choices=("realtime", "lockstep", "free"), default="realtime",
+                    help="realtime (default), lockstep with the companion, or free-running")
+    ap.add_argument("--speed", type=float, default=1.0, help="real-time factor in realtime mode")
+    ap.add_argument("--lockstep-clients", type=int, default=1,
+                    help="clients that must acknowledge each lockstep tick (default 1)")
+    ap.add_argument("--lockstep-period", type=float, default=0.01,
+                    help="sim seconds between lockstep ticks (default 0.01)")
+    ap.add_argument("--lockstep-timeout", type=float, default=30.0,
+                    help="wall seconds to wait for a tick's acks before giving up and exiting "
+                         "(default 30)")
+    ap.add_argument("--mavlink-udp", action="append", type=_hostport, default=None,
+                    metavar="HOST:PORT", help="UDP MAVLink remote (repeatable); replaces the "
+                    "defaults 127.0.0.1:14550 and 127.0.0.1:14540 (each + sysid-1)")
+    ap.add_argument("--no-udp", action="store_true", help="no UDP MAVLink links")
+    ap.add_argument("--start", choices=("ground", "air"), default="ground",
+                    help="ground: disarmed below the scenario's start (default); air: armed, "
+                         "holding at the scenario's start pose")
+    ap.add_argument("--duration", type=float, default=0.0,
+                    help="stop after this many simulated seconds (default 0: run until stopped)")
+    ap.add_argument("--no-camera", action="store_true", help="do not render camera frames")
+    ap.add_argument("--camera-rate", type=float, help="frames per second (default: scenario's)")
+    ap.add_argument("--truth-rate", type=float, default=50.0,
+                    help="ground-truth samples per second on zenoh (default 50, 0 = off)")
+    ap.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE",
+                    help="set a flight-controller parameter at start (repeatable)")
+    ap.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
+                    help="home position (deg, deg, m AMSL of the ground)")
+    ap.add_argument("--stats-out", metavar="FILE", help="write the exit summary as JSON here")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from vtrack import config as scn
+    from .telemetry import Home
+    from .vehicle_sim import VehicleSim
+
+    try:
+        sc = scn.load(args.scenario)
+        lat, lon, alt = (float(v) for v in args.home.split(","))
+        sim = VehicleSim(sc, args.sysid, args.start, Home(lat, lon, alt), dict(args.param),
+                         camera=not args.no_camera, camera_rate=args.camera_rate)
+    except (scn.ScenarioError, ValueError) as e:
+        print(f"sitl vehicle: {e}", file=sys.stderr)
+        return 2
+
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+    import zenoh
+
+    from vtrack.wire.session import open_session
+
+    listen = args.listen if args.listen is not None else [default_endpoint(args.sysid)]
+    session = open_session(listen, args.connect, config_file=args.zenoh_config)
+    links = []
+    try:
+        if not args.no_udp:
+            remotes = args.mavlink_udp or [("127.0.0.1", 14550 + args.sysid - 1),
+                                           ("127.0.0.1", 14540 + args.sysid - 1)]
+            links = [UdpLink(r) for r in remotes]
+        k = lambda s: keys.key(s, args.sysid, args.fleet)  # noqa: E731
+        pub_out = session.declare_publisher(k("mavlink/out"), express=True,
+                                            priority=zenoh.Priority.INTERACTIVE_HIGH,
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+        pub_cam = session.declare_publisher(k("camera/jpeg"),
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+        pub_truth = session.declare_publisher(k("truth"))
+        pub_clock = session.declare_publisher(k("clock"), express=True,
+                                              priority=zenoh.Priority.INTERACTIVE_HIGH,
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        sub_in = session.declare_subscriber(k("mavlink/in"), zenoh.handlers.FifoChannel(100000))
+        sub_ack = session.declare_subscriber(k("clock/ack"), zenoh.handlers.FifoChannel(10000))
+        return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ack,
+                    links)
+    finally:
+        for link in links:
+            link.close()
+        session.close()
+
+
+def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ack, links):
+    stats = {"mavlink_in_zenoh": 0, "mavlink_in_udp": 0, "mavlink_out": 0, "frames": 0,
+             "lockstep_ticks": 0, "lockstep_timeouts": 0}
+
+    def drain_inputs() -> int:
+        n = 0
+        while True:
+            s = sub_in.try_recv()
+            if s is None:
+                break
+            stats["mavlink_in_zenoh"] += 1
+            sim.receive(s.payload.to_bytes())
+            n += 1
+        for link in links:
+            for data in link.recv_all():
+                stats["mavlink_in_udp"] += 1
+                sim.receive(data)
+                n += 1
+        return n
+
+    def publish(packets):
+        # one zenoh sample per physics step holding that step's packets (a put costs
+        # ~80 µs with a subscriber under load, whatever its size); one datagram per
+        # packet on UDP, as PX4 SITL sends
+        if packets:
+            pub_out.put(b"".join(packets))
+        for pkt in packets:
+            for link in links:
+                link.send(pkt)
+        stats["mavlink_out"] += len(packets)
+
+    steps_per_tick = max(1, int(round(args.lockstep_period / sim.dt)))
+    released: dict = {}  # lockstep client -> first step it must acknowledge again
+    truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
+    n_max = int(round(args.duration / sim.dt)) if args.duration > 0 else None
+    wall0 = time.perf_counter()
+    result = 0
+    while not stop["flag"] and (n_max is None or sim.k < n_max):
+        if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
+            step_id = sim.k // steps_per_tick
+            tick = json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9)),
+                               "frames": stats["frames"]})
+            pub_clock.put(tick)
+            def while_waiting():
+                # answer commands while the clock is held (a ground station that holds
+                # the clock waits for its acks), at the current sim time
+                if drain_inputs():
+                    publish(sim.replies())
+
+            t_wait = time.perf_counter()
+            ok = _await_acks(sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout,
+                             stop, while_waiting, lambda: pub_clock.put(tick), released)
+            sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
+            if not ok:
+                if not stop["flag"]:
+                    stats["lockstep_timeouts"] += 1
+                    print(f"sitl vehicle: lockstep: no ack for step {step_id} within "
+                          f"{args.lockstep_timeout:g} s; stopping", file=sys.stderr)
+                    result = 3
+                break
+            stats["lockstep_ticks"] += 1
+        t_in = time.perf_counter()
+        drain_inputs()
+        t_step = time.perf_counter()
+        sim.stages.add("mavlink in", t_step - t_in)
+        out, frames = sim.step()
+        t_pub = time.perf_counter()
+        publish(out)
+        for fr in frames:
+            pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
+            stats["frames"] += 1
+        if truth_every and sim.k % truth_every == 0:
+            pub_truth.put(sim.truth_json())
+        sim.stages.add("publish", time.perf_counter() - t_pub)
+        if args.clock == "realtime":
+            # Ahead of the wall clock: wait, but keep reading input and answer it at once
+            # (at the current sim time), so a command's round trip is not a sleep long.
+            while not stop["flag"]:
+                ahead = sim.t / args.speed - (time.perf_counter() - wall0)
+                if ahead <= 0.0:
+                    break
+                if drain_inputs():
+                    publish(sim.replies())
+                time.sleep(min(ahead, 0.0003))
+    wall = time.perf_counter() - wall0
+    summary = {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
+               "real_time_factor": sim.t / wall if wall > 0 else None, **stats,
+               "parser_bad": sim.parser.bad, "parser_unknown": sim.parser.unknown,
+               "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
+               "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
+               "events": sim.fc.events[-50:], "stages": sim.stages.as_dict()}
+    print("sitl vehicle: " + json.dumps(summary), file=sys.stderr)
+    if args.stats_out:
+        with open(args.stats_out, "w") as f:
+            json.dump(summary, f, indent=2)
+    return result
+
+
+def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
+                released=None, republish_every=0.25) -> bool:
+    """Wait for ``n_clients`` acks of ``step_id``.  The tick is re-published every
+    ``republish_every`` s meanwhile, so a client that joins late still sees it (clients
+    must ignore ticks they have already answered).  An ack may carry ``"until": S``: that
+    client need not acknowledge again before step S (a ground station that only holds the
+    clock at its scheduled steps, see gcs/run.py); ``released`` keeps those promises."""
+    released = {} if released is None else released
+    seen = {c for c, until in released.items() if until > step_id}
+    now = time.perf_counter()
+    deadline, next_pub = now + timeout, now + republish_every
+    while len(seen) < n_clients:
+        s = sub_ack.try_recv()
+        if s is None:
+            now = time.perf_counter()
+            if stop["flag"] or now > deadline:
+                return False
+            if now > next_pub:
+                republish()
+                next_pub = now + republish_every
+            while_waiting()
+            time.sleep(0.0002)
+            continue
+        try:
+            d = json.loads(s.payload.to_bytes())
+            if int(d["step"]) == step_id:
+                seen.add(str(d.get("client", "")))
+            if "until" in d:
+                released[str(d.get("client", ""))] = int(d["until"])
+        except (ValueError, KeyError, TypeError):
+            continue
+    return True
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""One simulated vehicle, no I/O: physics, gimbal, flight controller, telemetry, camera.
+
+``VehicleSim.receive(bytes)`` feeds raw MAVLink from any link; ``VehicleSim.step()``
+advances one physics step and returns what to send: ``(mavlink_bytes, frames)``.  The
+process shell (:mod:`vtrack.vehicle.vehicle_process`) wires it to zenoh, UDP and a clock.
+
+Start states: ``"ground"`` puts the vehicle on the ground below the scenario's start,
+disarmed, level, with the scenario's yaw (as PX4 SITL boots); ``"air"`` starts at the
+scenario's exact pose (the seed's initial conditions), armed and holding there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+
+import numpy as np
+
+from vtrack.geometry.so3 import R_to_rpy, rot_z
+from vtrack.wire.mav import Codec, Parser
+from vtrack.wire.timing import Stages
+from .camera.sensor import CameraSensor
+from .flight_control.px4 import COMP_AUTOPILOT, COMP_GIMBAL, FlightController, Params
+from .physics.from_scenario import gimbal_params, initial_state, quad_params
+from .telemetry import Home, Telemetry
+from .physics.gimbal import gimbal_step
+from .physics.ground_contact import apply_ground_contact
+from .physics.quadrotor import QuadState, saturate, step
+from .world.leader import Leader
+
+__all__ = ["VehicleSim"]
+
+
+class VehicleSim:
+    def __init__(self, sc, sysid: int = 1, start: str = "ground", home: Home = Home(),
+                 params: dict | None = None, camera: bool = True, camera_rate: float | None = None):
+        self.sc = sc
+        self.sysid = sysid
+        self.qp = quad_params(sc)
+        self.gp = gimbal_params(sc)
+        self.dt = 1.0 / sc.vehicle.physics_rate_hz
+        self.k = 0  # physics step index; t = k * dt
+        self.leader = Leader.from_scenario(sc) if sc.mode == "leader-follow" else None
+        q, g = initial_state(sc, self.leader)
+        self.fc = FlightController(sysid, self.qp, self.gp, Params(params))
+        if start == "ground":
+            yaw = float(R_to_rpy(q.R)[2])
+            q = QuadState(x=np.array([q.x[0], q.x[1], 0.0]), R=rot_z(yaw))
+        elif start == "air":
+            self.fc.armed = True
+            self.fc.hold_sp, self.fc.hold_yaw = q.x.copy(), float(R_to_rpy(q.R)[2])
+        else:
+            raise ValueError(f"start must be 'ground' or 'air', got {start!r}")
+        self.q, self.g = q, g
+        self.on_ground = start == "ground"
+        self.fc.home = np.array([q.x[0], q.x[1], 0.0])
+        self.fc.home_amsl = home.alt_m
+        self.telemetry = Telemetry(sysid, self.fc, home, self.qp)
+        self.telemetry.home_x = self.fc.home.copy()
+        self.codecs = {COMP_AUTOPILOT: Codec(sysid, COMP_AUTOPILOT),
+                       COMP_GIMBAL: Codec(sysid, COMP_GIMBAL)}
+        self.parser = Parser()
+        self.forward: list[bytes] = []  # other components' STATUSTEXT, routed to the links
+        self.camera = CameraSensor.from_scenario(sc) if camera else None
+        self.frame_period = 1.0 / (camera_rate or sc.camera.rate_hz)
+        self.next_frame_t = 0.0  # frames at their own rate, on the first step at or after
+        self.u1, self.tau = 0.0, np.zeros(3)
+        self.frames_published = 0
+        self.stages = Stages()  # wall time per part of step(), for the exit summary
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    def receive(self, data: bytes) -> int:
+        """Raw MAVLink bytes from any link; returns how many messages were accepted."""
+        msgs = self.parser.feed(data)
+        for m in msgs:
+            if m.get_type() == "STATUSTEXT" and m.get_srcComponent() != COMP_AUTOPILOT:
+                self.forward.append(bytes(m.get_msgbuf()))  # routed on, as PX4 does
+                continue
+            try:
+                self.fc.handle(m, self.t, self.q, self.g, self.on_ground)
+            except Exception as e:  # a malformed field must never stop the vehicle
+                self.fc.rejected += 1
+                self.fc.statustext(4, f"Rejected {m.get_type()[:24]}: {type(e).__name__}")
+        return len(msgs)
+
+    def _pack(self, pairs) -> list[bytes]:
+        return [self.codecs[c].pack(m) for c, m in pairs]
+
+    def replies(self) -> list[bytes]:
+        """Packets answering what was received since the last step (acks, values...)."""
+        out = self._pack(self.fc.outbox) + self.forward
+        self.fc.outbox.clear()
+        self.forward = []
+        return out
+
+    def step(self):
+        """Advance one physics step.  Returns (list of MAVLink packets, list of frames)."""
+        t = self.t
+        # Replies to what was received (acks first, as PX4), then scheduled telemetry
+        # (including messages those commands requested).
+        t0 = time.perf_counter()
+        out = self.replies()
+        out += self._pack(self.telemetry.due(t, self.q, self.g, self.on_ground))
+        t1 = time.perf_counter()
+        self.stages.add("telemetry", t1 - t0)
+        frames = []
+        if self.camera is not None and t + 1e-9 >= self.next_frame_t:
+            self.next_frame_t += self.frame_period
+            ls = self.leader.state(t) if self.leader else None
+            fault = int(self.fc.params.get("SIM_CAM_FAIL"))
+            if fault != 1:  # SIM_CAM_FAIL: 1 = the camera delivers nothing
+                fr = self.camera.capture(t, self.q.x, self.q.R, self.g, ls)
+                if fault == 2:  # 2 = corrupt frames: the JPEG cut short after its header
+                    fr = dataclasses.replace(fr, jpeg=fr.jpeg[:600])
+                frames.append(fr)
+                self.frames_published += 1
+            t2 = time.perf_counter()
+            self.stages.add("camera render+encode", t2 - t1)
+            t1 = t2
+        u1, tau, pr, tr = self.fc.control(t, self.dt, self.q, self.g, self.on_ground)
+        out += self._pack(self.fc.outbox)
+        self.fc.outbox.clear()
+        self.u1, self.tau = saturate(u1, tau, self.qp)
+        self.telemetry.last_u1 = self.u1
+        q = step(self.q, self.u1, self.tau, self.dt, self.qp)
+        self.q, self.on_ground = apply_ground_contact(q, self.u1, self.qp)
+        self.g = gimbal_step(self.g, pr, tr, self.dt, self.gp)
+        self.k += 1
+        self.stages.add("flight control+physics", time.perf_counter() - t1)
+        return out, frames
+
+    def truth(self) -> dict:
+        """Ground truth for logs and metrics (never read by the companion)."""
+        d = {"t": self.t, "x_IF_I": self.q.x.tolist(), "R_I_F": self.q.R.ravel().tolist(),
+             "v_IF_F": self.q.v.tolist(), "w_IF_F": self.q.w.tolist(),
+             "pan": self.g.pan, "tilt": self.g.tilt, "pan_rate": self.g.pan_rate,
+             "tilt_rate": self.g.tilt_rate, "u1": self.u1, "tau": self.tau.tolist(),
+             "armed": self.fc.armed, "mode": self.fc.mode_name(), "on_ground": self.on_ground}
+        if self.leader:
+            ls = self.leader.state(self.t)
+            d.update({"x_IL_I": ls.x_IL_I.tolist(), "R_I_L": ls.R_I_L.ravel().tolist(),
+                      "v_IL_I": ls.v_IL_I.tolist()})
+        return d
+
+    def truth_json(self) -> bytes:
+        return json.dumps(self.truth(), separators=(",", ":")).encode()
+
+    def __repr__(self):
+        return (f"VehicleSim(sysid={self.sysid}, t={self.t:.3f}, mode={self.fc.mode_name()}, "
+                f"armed={self.fc.armed})")
+
+
