@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test check lint test-under-load bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,8 +16,20 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/sitl run leader-follow --out runs/leader-follow
 
-test: $(STAMP)
+# everything (CI): the layer contracts, then the whole suite, multi-process flights included
+test: $(STAMP) lint
 	$(BIN)/python -m pytest -q
+
+# the fast set (no process started, under a minute): the layer contracts and unit tests
+check: $(STAMP) lint
+	$(BIN)/python -m pytest -q -m "not slow"
+
+lint: $(STAMP)
+	$(BIN)/lint-imports
+
+# the whole suite with a CPU hog on both cores (tests must not depend on the machine's speed)
+test-under-load: $(STAMP)
+	$(BIN)/python tests/under_load.py $(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	$(BIN)/python bench/physics_steps.py
