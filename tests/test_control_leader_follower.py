@@ -65,16 +65,56 @@ def _random_state(rng, big=False):
                    rng.uniform(-0.5, 0.5))
 
 
-def test_U_n_solves_B_bar_U_n_equals_U_and_U_dot_n1_matches_the_measurable_motion():
+def test_U_dot_n1_is_the_derivative_of_U_n_along_the_true_motion():
+    """U̇_n1 (Appendix II, (117)) against an independent derivative: fly the physics
+    (quadrotor (1)-(7), PTCU (8)-(10)) from states with v = 0 over a leader at rest, with
+    no gravity, no disturbances, u1 and θ̇_c as commanded.  Every term Appendix II calls
+    unmeasurable (leader motion, N1, R_F^C v/d* of (34)) then vanishes at t0, so the time
+    derivative of Ū_n(t) along the truth, by Richardson-extrapolated forward differences
+    of the true relative pose (14), (30), must equal U̇_n1 — all six components."""
+    from vtrack.geometry.pantilt import R_F_C
+    from vtrack.vehicle.physics.gimbal import GimbalParams, GimbalState, gimbal_step
+    from vtrack.vehicle.physics.quadrotor import QuadParams, QuadState, step
+
     g = Gains()
+    p = QuadParams(force_disturbance_gain=0, torque_disturbance_gain=0, thrust_max=1e6,
+                   torque_max=1e6, gravity=0.0)
+    gp = GimbalParams(rate_limit=1e6)
+    d_star = 10.0
     rng = np.random.default_rng(2)
-    for _ in range(20):
-        s = _random_state(rng)
-        Un, U, r, B = control_inputs(s, g)
-        np.testing.assert_allclose(B @ Un, U, atol=1e-9)  # (50)
-        # U̇_n1 as the directional derivative is linear in the step used
-        a, b = Un_dot_known(s, g, 1e-6), Un_dot_known(s, g, 1e-5)
-        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
+
+    def truth(q, gim):  # (14) with R_{L*}^C = I, (15), (30); leader frame = I at the origin
+        R_IC = q.R @ R_F_C(gim.pan, gim.tilt)
+        x_CL, Rb = R_IC.T @ (-q.x), R_IC.T
+        return LFState(Rb, (x_CL - Rb @ np.array([0, 0, d_star])) / d_star, q.v, q.w,
+                       gim.pan, gim.tilt)
+
+    tested = 0
+    while tested < 10:
+        q0 = QuadState(x=np.array([0, 0, -d_star]) + rng.normal(size=3) * 0.5,
+                       R=exp_so3(rng.normal(size=3) * 0.1), v=np.zeros(3),
+                       w=rng.normal(size=3) * 0.2)
+        g0 = GimbalState(rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2))
+        s0 = truth(q0, g0)
+        Un0, *_ = control_inputs(s0, g)
+        if Un0[0] > -0.5:  # the physics applies u1 in [−u_max, 0] (§5): stay inside it
+            continue
+        tested += 1
+
+        def Un_after(n, dt=2e-6):
+            q, gim = q0.copy(), g0.copy()
+            for _ in range(n):  # inputs held at their t0 values: the derivative at t0
+                q = step(q, Un0[0], np.zeros(3), dt, p)
+                gim = gimbal_step(gim, Un0[4], Un0[5], dt, gp)
+            return control_inputs(truth(q, gim), g)[0], n * dt
+
+        (U1, h1), (U2, h2) = Un_after(5), Un_after(10)
+        d1, d2 = (U1 - Un0) / h1, (U2 - Un0) / h2
+        independent = 2 * d1 - d2  # Richardson: O(h²)
+        known = Un_dot_known(s0, g)
+        scale = max(1.0, float(np.abs(known).max()))
+        np.testing.assert_allclose(known, independent, atol=2e-3 * scale)
+        assert np.abs(known).max() > 0.05  # it really moves
 
 
 def test_the_model_closed_loop_makes_V_of_61_decrease_outside_the_ultimate_bound():

@@ -36,16 +36,53 @@ def test_e_p_from_vision_signals_84_equals_its_definition_83():
         assert np.allclose(e_th, log_so3(R_e))
 
 
-def test_U_n_solves_B_bar_U_n_equals_U():
+def test_U_dot_n1_is_the_derivative_of_U_n_along_the_true_motion():
+    """U̇_n1 of (104) against an independent derivative: fly the physics (1)-(7), (8)-(10)
+    from states with v = 0 toward a static desired pose, with no gravity and no
+    disturbances, u1 and θ̇_c as commanded.  The terms (104) leaves out (v/d* and the
+    desired velocity in (90), ω_IC_d in (91), N1) vanish at t0, so the derivative of Ū_n
+    along the truth (78)-(81), by Richardson-extrapolated forward differences, must equal
+    U̇_n1 — all six components."""
+    from vtrack.companion.control.trajectory_tracker import Un_dot_known
+    from vtrack.vehicle.physics.gimbal import GimbalParams, GimbalState, gimbal_step
+    from vtrack.vehicle.physics.quadrotor import QuadParams, QuadState, step
+
     g = Gains(kp=20, kr=2, k_eta=20, delta=(0.5, 0.0, 0.5))
+    p = QuadParams(force_disturbance_gain=0, torque_disturbance_gain=0, thrust_max=1e6,
+                   torque_max=1e6, gravity=0.0)
+    gp = GimbalParams(rate_limit=1e6)
+    x_Cs, R_Cs, d_star = np.array([0.0, 25.0, -60.0]), rot_z(0.3), 60.0
     rng = np.random.default_rng(1)
-    for _ in range(20):
+    tested = 0
+    while tested < 10:
         x, R, pan, tilt, xd, Rd, pd, td = _poses(rng)
-        Rb, xh, Rbd, xdh = truth_signals(x, R, pan, tilt, xd, Rd, pd, td,
-                                         np.array([0, 0, -60.0]), np.eye(3), 60.0)
-        s = TTState(Rb, xh, Rbd, xdh, rng.normal(size=3), rng.normal(size=3) * 0.2, pan, tilt)
-        Un, U, r, B = control_inputs(s, g)
-        assert np.allclose(B @ Un, U)
+        q0 = QuadState(x=x, R=R, v=np.zeros(3), w=rng.normal(size=3) * 0.2)
+        g0 = GimbalState(pan, tilt)
+
+        def state(q, gim):
+            Rb, xh, Rbd, xdh = truth_signals(q.x, q.R, gim.pan, gim.tilt, xd, Rd, pd, td,
+                                             x_Cs, R_Cs, d_star)
+            return TTState(Rb, xh, Rbd, xdh, q.v, q.w, gim.pan, gim.tilt, q.R)
+
+        s0 = state(q0, g0)
+        Un0, *_ = control_inputs(s0, g)
+        if Un0[0] > -0.5:  # the physics applies u1 in [−u_max, 0] (§5): stay inside it
+            continue
+        tested += 1
+
+        def Un_after(n, dt=2e-6):
+            q, gim = q0.copy(), g0.copy()
+            for _ in range(n):  # inputs held at their t0 values: the derivative at t0
+                q = step(q, Un0[0], np.zeros(3), dt, p)
+                gim = gimbal_step(gim, Un0[4], Un0[5], dt, gp)
+            return control_inputs(state(q, gim), g)[0], n * dt
+
+        (U1, h1), (U2, h2) = Un_after(5), Un_after(10)
+        independent = 2 * (U1 - Un0) / h1 - (U2 - Un0) / h2  # Richardson: O(h²)
+        known = Un_dot_known(s0, g)
+        scale = max(1.0, float(np.abs(known).max()))
+        np.testing.assert_allclose(known, independent, atol=2e-3 * scale)
+        assert np.abs(known).max() > 0.05  # it really moves
 
 
 def _steady_lag(sc):
@@ -58,6 +95,7 @@ def _steady_lag(sc):
     return d_star * c.kr * np.linalg.norm(v + c.delta) / (c.kr * c.kp + 1.0)
 
 
+@pytest.mark.slow
 def test_model_rung_converges_to_the_laws_ultimate_bound():
     from vtrack.ladder.model_tracking import run_track_model
 
@@ -72,6 +110,7 @@ def test_model_rung_converges_to_the_laws_ultimate_bound():
     assert np.all(np.isfinite(log.u1))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ff,expect_below_m", [(False, 12.0)])
 def test_without_gravity_feedforward_the_seeds_tracker_settles_far_below_the_path(
         ff, expect_below_m):

@@ -103,6 +103,7 @@ def stop(proc, timeout=15):
     return proc.returncode
 
 
+@pytest.mark.slow
 def test_router_carries_vehicle_heartbeat_to_a_client_of_the_router_only():
     from vtrack.wire.client import VehicleLink
     from vtrack.wire.session import open_session

@@ -46,14 +46,20 @@ def test_propagation_matches_the_true_relative_pose_over_a_frame_interval():
     est = RelativePoseEstimator(D)
     est.on_telemetry(tel_of(*states[0]))
     est.on_measurement(0.0, R0, x0)
+    # telemetry falls on a 4 ms grid: check at the first sample after one 30 Hz frame
+    # interval (t = 0.036 s) and at the end (0.2 s, six intervals)
+    one_frame = next(t for t, _, _ in states if t >= 1 / 30)
+    checked = []
     for t, q, g in states[1:]:
         est.on_telemetry(tel_of(t, q, g))
-        if abs(t - 1 / 30) < 1e-9 or abs(t - 0.2) < 1e-9:
+        if t == one_frame or t == states[-1][0]:
             Rt, xt = truth(q, g)
             R, x = est.estimate(t)
             # one 30 Hz frame interval (and six) of dead reckoning at 250 Hz telemetry
             assert np.linalg.norm(log_so3(R @ Rt.T)) < (2e-3 if t < 0.1 else 1e-2)
             assert np.linalg.norm(x - xt) < (2e-3 if t < 0.1 else 1e-2)
+            checked.append(t)
+    assert checked == [one_frame, states[-1][0]] and one_frame < 0.04
     # and it really moved: the truth changed far more than the error
     assert np.linalg.norm(log_so3(truth(*states[-1][1:])[0] @ R0.T)) > 0.05
 

@@ -215,6 +215,7 @@ def test_draw_report_writes_a_png(run, tmp_path, sc):
     assert tr["samples"] > 0
 
 
+@pytest.mark.slow
 def test_sitl_report_command(run, tmp_path, capsys):
     from vtrack.ladder.report import main
 

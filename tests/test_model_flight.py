@@ -45,6 +45,7 @@ def test_position_hold_climbs_to_10_m_above_the_leaders_start_and_holds():
     assert np.all(np.isfinite(log.u1)) and np.all(log.u1 <= 0) and np.all(log.u1 >= -20)
 
 
+@pytest.mark.slow
 def test_sitl_model_command_writes_report_and_summary(tmp_path):
     out = tmp_path / "run"
     env = dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=str(ROOT))
@@ -60,6 +61,7 @@ def test_sitl_model_command_writes_report_and_summary(tmp_path):
     assert np.load(out / "model.npz")["x_F"].shape[1] == 3
 
 
+@pytest.mark.slow
 def test_sitl_model_rejects_a_bad_scenario_with_the_key(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('mode = "leader-follow"\n[vehicle]\nmass_kg = -2.0\n')

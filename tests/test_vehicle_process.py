@@ -228,6 +228,7 @@ def test_lockstep_runs_are_byte_identical(tmp_path):
     assert min(m.z for m in msgs if m.get_type() == "LOCAL_POSITION_NED") < -0.5
 
 
+@pytest.mark.slow
 def test_sigint_stops_cleanly_and_reports(tmp_path):
     stats = tmp_path / "stats.json"
     vp = VehicleProcess("--clock", "realtime", "--no-udp", stats=stats)
@@ -238,6 +239,7 @@ def test_sigint_stops_cleanly_and_reports(tmp_path):
     assert s["sim_time_s"] > 0 and s["mode"] == "AUTO.LOITER"
 
 
+@pytest.mark.slow
 def test_bad_command_line_is_a_clear_error():
     import subprocess
     import sys

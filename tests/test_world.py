@@ -98,6 +98,7 @@ def test_marker_layout_is_unique_and_non_overlapping():
             assert abs(a.center[0] - b.center[0]) >= lim or abs(a.center[1] - b.center[1]) >= lim
 
 
+@pytest.mark.slow
 def test_current_desired_and_reference_share_four_coplanar_features_along_the_flight():
     """The Appendix I design requirement, checked geometrically along the nominal flight:
     the climb from the seed's 1 m start to the circle's start, then the whole circle
