@@ -85,6 +85,42 @@ def test_U_dot_n1_is_the_derivative_of_U_n_along_the_true_motion():
         assert np.abs(known).max() > 0.05  # it really moves
 
 
+def test_the_closed_loop_makes_V_of_106_decrease_outside_the_ultimate_bound():
+    """Theorem 2: from random states with large errors toward a static desired pose (no
+    gravity, no disturbances, exact (104), no saturation), V of (106) decreases along the
+    closed loop (a 0.1 ms step keeps the discretisation out of it)."""
+    from vtrack.companion.control.trajectory_tracker import lyapunov, tracking_torque
+    from vtrack.vehicle.physics.gimbal import GimbalParams, GimbalState, gimbal_step
+    from vtrack.vehicle.physics.quadrotor import QuadParams, QuadState, step
+
+    g = Gains(kp=20, kr=2, k_eta=20, delta=(0.5, 0.0, 0.5))
+    p = QuadParams(force_disturbance_gain=0, torque_disturbance_gain=0, thrust_max=1e6,
+                   torque_max=1e6, gravity=0.0)
+    gp = GimbalParams(rate_limit=1e6)
+    x_Cs, R_Cs, d_star = np.array([0.0, 0.0, -10.0]), np.eye(3), 10.0
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        xd, Rd = np.array([0.0, 0.0, -10.0]), np.eye(3)
+        q = QuadState(x=xd + rng.normal(size=3) * 0.5, R=exp_so3(rng.normal(size=3) * 0.1),
+                      v=rng.normal(size=3) * 0.2, w=rng.normal(size=3) * 0.1)
+        gim = GimbalState(rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1))
+
+        def state(q, gim):
+            Rb, xh, Rbd, xdh = truth_signals(q.x, q.R, gim.pan, gim.tilt, xd, Rd, 0.0, 0.0,
+                                             x_Cs, R_Cs, d_star)
+            return TTState(Rb, xh, Rbd, xdh, q.v, q.w, gim.pan, gim.tilt, q.R)
+
+        V0 = lyapunov(state(q, gim), g, d_star)
+        for _ in range(200):
+            s = state(q, gim)
+            Un, U, r, B = control_inputs(s, g)
+            Ft, _ = tracking_torque(s, g, Un, B, r)
+            q = step(q, Un[0], Ft, 1e-4, p)
+            gim = gimbal_step(gim, Un[4], Un[5], 1e-4, gp)
+        V1 = lyapunov(state(q, gim), g, d_star)
+        assert V1 < V0, (V0, V1)
+
+
 def _steady_lag(sc):
     """UUB of the seed's law for a circle at constant speed (its equilibrium of (93),
     (103) with v = the path velocity in F and gravity fed forward):

@@ -33,16 +33,6 @@ class Intrinsics:
     def A_inv(self) -> np.ndarray:
         return np.linalg.inv(self.A)
 
-    def to_dict(self) -> dict:
-        return {
-            "width": self.width,
-            "height": self.height,
-            "fx": self.fx,
-            "fy": self.fy,
-            "cx": self.cx,
-            "cy": self.cy,
-        }
-
     @classmethod
     def from_dict(cls, d: dict) -> "Intrinsics":
         return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
