@@ -17,7 +17,7 @@ services:
     <<: *vtrack
     command: ["sitl", "router", "--listen", "tcp/0.0.0.0:7447"]
     ports:
-      - "7447:7447"     # other machines connect here: --connect tcp/<this host>:7447
+      - "${VTRACK_PUBLISH:-127.0.0.1}:7447:7447"  # loopback unless VTRACK_PUBLISH=0.0.0.0 (other machines: --connect tcp/<this host>:7447)
 
   vehicle:
     <<: *vtrack

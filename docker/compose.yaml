@@ -18,7 +18,7 @@ services:
     <<: *vtrack
     command: ["sitl", "vehicle", "--listen", "tcp/0.0.0.0:7447", "--start", "air", "--no-udp"]
     ports:
-      - "7447:7447"     # lets a host-side `gcs --connect tcp/127.0.0.1:7447` join
+      - "127.0.0.1:7447:7447"  # host loopback only (closed by default); lets a host-side `gcs --connect tcp/127.0.0.1:7447` join
 
   companion:
     <<: *vtrack
