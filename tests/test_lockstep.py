@@ -1,0 +1,79 @@
+"""The lockstep wire contract (vtrack.wire.lockstep): ticks and acks validated before use,
+and the ack logic (registered clients, holders' ``until``), in-process."""
+
+import json
+
+import pytest
+
+from vtrack.wire.lockstep import Ack, AckGate, BadSample, Tick, parse_ack, parse_tick
+
+
+def test_tick_round_trips_and_carries_the_frame_count():
+    t = Tick(step=12, t_ns=48_000_000, frames=3)
+    assert parse_tick(t.to_json().encode()) == t
+    assert parse_tick(b'{"step": 0, "t_ns": 0}') == Tick(0, 0, 0)
+    assert Tick(1, 4_000_000).t == pytest.approx(0.004)
+
+
+@pytest.mark.parametrize("payload,reason", [
+    (b'{"step":1e999,"t_ns":0}', "integer"),  # the OverflowError that killed the vehicle
+    (b"{}", "missing 'step'"),
+    (b'{"step":-1,"t_ns":0}', "outside"),
+    (b'{"step":1.5,"t_ns":0}', "integer"),
+    (b'{"step":true,"t_ns":0}', "integer"),
+    (b'{"step":"3","t_ns":0}', "integer"),
+    (b'[1,2]', "not an object"),
+    (b"\xff\xfe", "not UTF-8"),
+    (b"not json", "not JSON"),
+    (b"[" * 100000, "bytes"),
+    (b'{"step":1,"t_ns":0,"frames":-2}', "outside"),
+])
+def test_a_malformed_tick_is_a_bad_sample_with_its_reason(payload, reason):
+    with pytest.raises(BadSample, match=reason):
+        parse_tick(payload)
+
+
+@pytest.mark.parametrize("payload", [
+    b'{"step":1}', b'{"step":1,"client":""}', b'{"step":1,"client":5}',
+    b'{"step":1,"client":"' + b"x" * 65 + b'"}', b'{"step":1,"client":"gcs","until":-1}',
+])
+def test_a_malformed_ack_is_a_bad_sample(payload):
+    with pytest.raises(BadSample):
+        parse_ack(payload)
+
+
+def test_every_registered_client_must_answer_and_strangers_are_ignored():
+    g = AckGate({"companion": False})
+    assert not g.answered(0)
+    assert not g.offer(Ack(0, "stranger"))
+    assert not g.answered(0) and g.ignored == 1
+    assert g.offer(Ack(0, "companion"))
+    assert g.answered(0) and not g.answered(1)
+
+
+def test_a_holders_until_releases_it_up_to_that_step_and_no_further():
+    g = AckGate({"companion": False, "gcs": True})
+    g.offer(Ack(0, "gcs", until=3))
+    for s in range(3):
+        g.offer(Ack(s, "companion"))
+        assert g.answered(s), s
+    g.offer(Ack(3, "companion"))
+    assert not g.answered(3)  # the gcs promised up to, not including, step 3
+    g.offer(Ack(3, "gcs"))
+    assert g.answered(3)
+
+
+def test_a_non_holder_cannot_release_the_clock_with_until():
+    """A forged {"client": "companion", "until": N} no longer releases the clock."""
+    g = AckGate({"companion": False})
+    assert not g.offer(parse_ack(json.dumps({"step": 0, "client": "companion",
+                                             "until": 10 ** 12})))
+    assert g.ignored == 1 and not g.answered(0) and not g.answered(5)
+
+
+def test_bookkeeping_is_bounded():
+    g = AckGate({"companion": False})
+    for s in range(1000):
+        g.offer(Ack(s, "companion"))
+        g.forget_before(s - 2)
+    assert len(g._seen) <= 3
