@@ -7,6 +7,7 @@
     sitl run [SCENARIO]                              vehicle + companion + ground-station
                                                      steps, logs and report in a run folder
     sitl report LOG | sitl replay LOG                redraw a report / replay a log
+    sitl sweep SCENARIO --seeds K [--set k=v1,v2]    many runs at once, one table
     sitl router                                      a zenoh router (several machines)
 
 """
@@ -120,6 +121,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "replay":
         from vtrack.ladder.replay import main as replay_main
         return replay_main(argv[1:])
+    if argv and argv[0] == "sweep":
+        from vtrack.ladder.sweep import main as sweep_main
+        return sweep_main(argv[1:])
     if argv and argv[0] == "router":
         from vtrack.wire.router import main as router_main
         return router_main(argv[1:])
@@ -142,6 +146,9 @@ def main(argv=None) -> int:
     sub.add_parser("replay", add_help=False,
                    help="feed a log's frames and telemetry to a fresh companion and compare "
                         "its commands with the recorded ones (sitl replay --help)")
+    sub.add_parser("sweep", add_help=False,
+                   help="many `sitl run` flights at once, seeds × settings, scored into one "
+                        "table and figure (sitl sweep --help)")
     sub.add_parser("router", add_help=False,
                    help="run a zenoh router for multi-machine setups (sitl router --help)")
     m = sub.add_parser("model", help="fly a scenario in one process with ideal features and "
