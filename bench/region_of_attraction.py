@@ -1,0 +1,149 @@
+"""Region of attraction of the leader-follower law (issue 15): a sweep over starts and
+leader paths, each start one that sees the whole pattern, classified converged / lost /
+diverged.
+
+    python bench/region_of_attraction.py [--rung model|vision] [--duration 30] [--quick]
+                                         [--scenario leader-follow]
+
+Starts (relative to the leader's start, leader frame = its heading): height above the
+leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
+0 or 0.2 rad; a start is kept only if all eight features are inside the image at t = 0.
+Leader paths: the default circle (r 10 m, 0.5 m/s), a sharper circle (r 6 m, 1.0 m/s), a
+figure-eight (half-length 10 m, peak ≈ 0.9 m/s) and a line with stops (waypoints at
+0.8 m/s, 4 s stops).
+
+Classes, from ground truth (the model rung has ideal features, so "lost" means the
+pattern left the image at some time after the first second — at the vision rung that is
+where the companion would hold): **diverged** if the position error exceeds 5 m after
+20 s (or the run blew up); **lost** if the pattern left the view and the run did not
+converge; **converged** otherwise, with its position RMS after 20 s.
+"""
+
+import argparse
+import dataclasses
+import itertools
+import math
+import multiprocessing as mp
+import time
+
+import _common  # noqa: F401
+import numpy as np
+
+from vtrack import config as scenario
+from vtrack.geometry.camera import camera_pose, project
+from vtrack.geometry.pantilt import R_F_C
+from vtrack.geometry.so3 import exp_so3, rpy_to_R
+from vtrack.ladder.model_flight import run_model_flight
+from vtrack.vehicle.camera.sensor import intrinsics_from_scenario
+from vtrack.vehicle.world.leader import Leader
+
+PATHS = {
+    "circle 0.5": dict(kind="circle", radius_m=10.0, speed_m_s=0.5),
+    "circle 1.0 r6": dict(kind="circle", radius_m=6.0, speed_m_s=1.0),
+    "figure-eight": dict(kind="figure-eight", radius_m=10.0, period_s=70.0),
+    "line stops": dict(kind="waypoints", waypoints=[[0, 0, -10], [12, 0, -0.4], [16, 0, -0.4],
+                                                     [28, 9.6, -0.4], [32, 9.6, -0.4],
+                                                     [44, 9.6, 9.2]]),
+}
+
+
+def scenario_for(base, path_name, height, lateral, yaw_off, tilt):
+    sc = base
+    lp = dataclasses.replace(sc.leader.path, **PATHS[path_name])
+    sc = dataclasses.replace(sc, leader=dataclasses.replace(sc.leader, path=lp))
+    leader = Leader.from_scenario(sc)
+    L0 = leader.state(0.0)
+    yaw_L = math.atan2(L0.R_I_L[1, 0], L0.R_I_L[0, 0])
+    off = L0.R_I_L @ np.array([0.0, lateral, -height])  # relative to the leader, in I
+    rpy = [tilt, 0.0, yaw_L + yaw_off]
+    v = dataclasses.replace(sc.vehicle, initial_position_relative_to="leader",
+                            initial_position_m=[float(x) for x in off],
+                            initial_rpy_rad=[float(x) for x in rpy])
+    sc = dataclasses.replace(sc, vehicle=v)
+    # does the camera see the whole pattern at t = 0?
+    K = intrinsics_from_scenario(sc.camera)
+    x0 = L0.x_IL_I + off
+    x_IC, R_IC = camera_pose(x0, rpy_to_R(rpy), R_F_C(sc.gimbal.initial_pan_rad,
+                                                     sc.gimbal.initial_tilt_rad))
+    feats = L0.features_I(leader.pattern)
+    uv, z = project(K, x_IC, R_IC, feats)
+    visible = bool(np.all(z > 0) and uv.min() >= 0 and uv[:, 0].max() < K.width and
+                   uv[:, 1].max() < K.height)
+    return sc, visible
+
+
+def one(args):
+    rung, path_name, height, lateral, yaw_off, tilt, duration, seed = args
+    base = scenario.load(args_scenario[0])
+    base = dataclasses.replace(base, seed=seed)
+    sc, visible = scenario_for(base, path_name, height, lateral, yaw_off, tilt)
+    if not visible:
+        return args, "not in view", None, 0.0
+    t0 = time.perf_counter()
+    try:
+        log = run_model_flight(sc, duration, controller="seed" if rung == "model" else
+                               "seed-vision")
+    except (FloatingPointError, ValueError, np.linalg.LinAlgError):
+        return args, "diverged", None, time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    d = sc.follow.desired_height_m
+    x_s = np.array([0.0, 0.0, d])
+    pos = np.array([np.linalg.norm(d * xh + (exp_so3(e) - np.eye(3)) @ x_s)
+                    for xh, e in zip(log.xbar_h, log.e_theta)])
+    late = log.t >= min(20.0, 0.6 * duration)
+    lost = bool(np.any(~log.in_view[log.t >= 1.0]))
+    if not np.all(np.isfinite(pos)) or pos[late].max() > 5.0:
+        cls = "diverged"
+    elif lost and pos[late].max() > 2.0:
+        cls = "lost"
+    else:
+        cls = "converged"
+    rms = float(np.sqrt(np.mean(pos[late] ** 2))) if np.all(np.isfinite(pos)) else None
+    return args, cls, rms, wall
+
+
+args_scenario = ["leader-follow"]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rung", choices=("model", "vision"), default="model")
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--quick", action="store_true", help="a coarser grid (heights 5, 10, "
+                    "15; yaw 0, ±π/2, π; no lateral offset, no tilt)")
+    ap.add_argument("--scenario", default="leader-follow")
+    ap.add_argument("--jobs", type=int, default=2)
+    a = ap.parse_args()
+    args_scenario[0] = a.scenario
+    print(f"command: python bench/region_of_attraction.py --rung {a.rung} --duration "
+          f"{a.duration:g}{' --quick' if a.quick else ''} --scenario {a.scenario}")
+    heights = [5.0, 10.0, 15.0] if a.quick else [5.0, 7.5, 10.0, 12.5, 15.0]
+    laterals = [0.0] if a.quick else [0.0, 2.0]
+    yaws = [0.0, math.pi / 2, math.pi, -math.pi / 2] if a.quick else \
+        [0.0, math.pi / 4, math.pi / 2, 3 * math.pi / 4, math.pi, -3 * math.pi / 4,
+         -math.pi / 2, -math.pi / 4]
+    tilts = [0.0] if a.quick else [0.0, 0.2]
+    jobs = [(a.rung, p, h, lat, y, tl, a.duration, 1) for p in PATHS for h, lat, y, tl in
+            itertools.product(heights, laterals, yaws, tilts)]
+    with mp.Pool(a.jobs) as pool:
+        res = pool.map(one, jobs)
+    print(f"\n{len(jobs)} starts × paths, {a.rung} rung, {a.duration:g} s; position RMS "
+          "after 20 s for the converged")
+    print("| path | in view | converged | lost | diverged | position RMS median / max (m) |")
+    print("|---|---|---|---|---|---|")
+    for p in PATHS:
+        rows = [r for r in res if r[0][1] == p and r[1] != "not in view"]
+        c = [r for r in rows if r[1] == "converged"]
+        rms = [r[2] for r in c if r[2] is not None]
+        print(f"| {p} | {len(rows)} | {len(c)} | {sum(r[1] == 'lost' for r in rows)} | "
+              f"{sum(r[1] == 'diverged' for r in rows)} | "
+              + (f"{np.median(rms):.3f} / {np.max(rms):.3f}" if rms else "–") + " |")
+    print("\nnot converged (path, height m, lateral m, yaw offset rad, tilt rad → class):")
+    for r in res:
+        if r[1] in ("lost", "diverged"):
+            _, p, h, lat, y, tl, *_ = r[0]
+            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g} → {r[1]}")
+
+
+if __name__ == "__main__":
+    main()
