@@ -231,6 +231,22 @@ class Run:
 
 
 @dataclass(frozen=True)
+class Companion:
+    """The onboard companion's tuning (``sitl companion``'s flags override each key).
+    Times are simulated seconds."""
+
+    estimator_gain: float = _f(0.12, gt=0.0, le=1.0)  # share of a frame's innovation taken
+    vision_latency_s: float = _f(0.02, ge=0.0, le=1.0)  # lockstep: exposure → result used
+    offboard_after_s: float = _f(1.2, ge=0.0)  # setpoint stream before asking for OFFBOARD
+    offboard_timeout_s: float = _f(5.0, gt=0.0)  # asked, never granted: give up (preempted)
+    # Vision lost this long: hold.  1 s: the engagement transient from the seed's 5 m
+    # start can hide the pattern for ~0.5 s, and holding at 0.5 made 4 of 5 perturbed
+    # starts diverge.
+    loss_hold_s: float = _f(1.0, gt=0.0)
+    loss_stop_s: float = _f(3.0, gt=0.0)  # lost this long: stop streaming (vehicle failsafe)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = _f("unnamed")
     mode: str = _f("leader-follow", choices=("leader-follow", "track", "record"))
@@ -247,6 +263,7 @@ class Scenario:
     ground: Ground = _f(None)
     reference: ReferenceView = _f(None)
     run: Run = _f(None)
+    companion: Companion = _f(None)
 
 
 # --------------------------------------------------------------------------- parsing
@@ -370,6 +387,9 @@ def _cross_checks(obj, prefix):
         if obj.delta[2] == 0.0:
             raise ScenarioError(k("delta"), "B̄ of (41)-(43) is singular: Remark 6 needs "
                                 f"δ3 ≠ 0, got {obj.delta}")
+    if isinstance(obj, Companion) and obj.loss_stop_s < obj.loss_hold_s:
+        raise ScenarioError(k("loss_stop_s"), f"must be >= loss_hold_s ({obj.loss_hold_s:g}): "
+                            f"streaming stops after holding, got {obj.loss_stop_s:g}")
     if isinstance(obj, MarkerGrid) and obj.pitch_m <= obj.marker_size_m:
         raise ScenarioError(k("pitch_m"), f"must exceed marker_size_m ({obj.marker_size_m:g}) "
                             f"so markers do not touch, got {obj.pitch_m:g}")

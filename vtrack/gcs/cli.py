@@ -86,7 +86,8 @@ def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
     return ap
 
 
-def _fmt_status(v: dict, c: dict | None) -> str:
+def _fmt_status(v: dict, c) -> str:
+    """``v``: GroundStation.vehicle_status(); ``c``: a CompanionState or None."""
     lines = [f"vehicle {v['sysid']}: {v['mode']}, {'ARMED' if v['armed'] else 'disarmed'}"]
     if "position_ned_m" in v:
         lines.append(f"  position NED (m)   {v['position_ned_m']}   t = {v.get('time_s', 0):.2f} s")
@@ -98,21 +99,23 @@ def _fmt_status(v: dict, c: dict | None) -> str:
         lines.append(f"  last message       {v['last_statustext']}")
     if c is None:
         lines.append("companion: not answering")
-    else:
-        vis = c.get("vision") or {}
-        lines.append(f"companion: {c['mode']}{', streaming' if c.get('streaming') else ''}"
-                     f"{', recording to ' + c['recording'] if c.get('recording') else ''}")
-        ref = c.get("reference")
-        lines.append(f"  reference          {ref['source'] + ' (d* %.2f m)' % ref['d_star_m'] if ref else 'none'}")
-        if c.get("sequence"):
-            lines.append(f"  sequence           {c['sequence']['source']} "
-                         f"({c['sequence']['frames']} frames)")
-        lines.append(f"  vision             {'ok' if vis.get('ok') else vis.get('reason') or '-'}"
-                     f"   frames {c.get('frames', 0)}, ok {c.get('vision_ok', 0)}")
-        if c.get("xbar_h") is not None:
-            lines.append(f"  x̄_h {[round(x, 4) for x in c['xbar_h']]}   e_θ "
-                         f"{[round(x, 4) for x in c['e_theta']]} rad   estimator age "
-                         f"{c['estimator_age_s']:.3f} s")
+        return "\n".join(lines)
+    vis = c.vision or {}
+    lines.append(f"companion: {c.mode}{', streaming' if c.streaming else ''}"
+                 f"{', recording to ' + c.recording if c.recording else ''}")
+    if c.preempted:
+        lines.append(f"  preempted          {c.preempted} (a new follow/track resumes)")
+    ref = c.reference
+    lines.append(f"  reference          {ref['source'] + ' (d* %.2f m)' % ref['d_star_m'] if ref else 'none'}")
+    if c.sequence:
+        lines.append(f"  sequence           {c.sequence['source']} "
+                     f"({c.sequence['frames']} frames)")
+    lines.append(f"  vision             {'ok' if vis.get('ok') else vis.get('reason') or '-'}"
+                 f"   frames {c.frames}, ok {c.vision_ok}")
+    if c.xbar_h is not None:
+        lines.append(f"  x̄_h {[round(x, 4) for x in c.xbar_h]}   e_θ "
+                     f"{[round(x, 4) for x in c.e_theta]} rad   estimator age "
+                     f"{c.estimator_age_s:.3f} s")
     return "\n".join(lines)
 
 
@@ -124,7 +127,10 @@ def run_command(gs, a) -> str:
     if c == "status":
         v = gs.vehicle_status()
         comp = gs.companion_state()
-        return json.dumps({"vehicle": v, "companion": comp}) if a.json else _fmt_status(v, comp)
+        if a.json:
+            return json.dumps({"vehicle": v, "companion": None if comp is None else
+                               comp.to_dict()})
+        return _fmt_status(v, comp)
     if c in ("arm", "disarm"):
         gs.arm(c == "arm")
         return f"{c}ed" if c == "arm" else "disarmed"

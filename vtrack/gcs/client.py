@@ -2,8 +2,9 @@
 use.  Vehicle commands are MAVLink (COMMAND_LONG → COMMAND_ACK, as QGroundControl and
 MAVSDK send them); companion commands are zenoh queries on
 ``<fleet>/vehicle/<sysid>/companion/command`` (JSON request, uploaded file as the
-attachment, JSON reply ``{"ok", "reason", ...}``).  Every failure is a :class:`GcsError`
-whose message is the reason to show the user.
+attachment, JSON reply ``{"ok", "reason", ...}``: the records of
+:mod:`vtrack.wire.records`, which the companion uses too).  Every failure is a
+:class:`GcsError` whose message is the reason to show the user.
 """
 
 from __future__ import annotations
@@ -17,20 +18,12 @@ from pathlib import Path
 from vtrack.wire import keys
 from vtrack.wire.client import LinkTimeout, VehicleLink
 from vtrack.wire.mav import PX4, mavlink
+from vtrack.wire.records import (CommandError, CompanionCommand, CompanionReply, CompanionState,
+                                 px4_mode_name)
 
 __all__ = ["GcsError", "GroundStation", "upload_reference_args", "mode_name"]
 
-_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
-_AUTO = {1: "AUTO.READY", 2: "AUTO.TAKEOFF", 3: "AUTO.LOITER", 4: "AUTO.MISSION",
-         5: "AUTO.RTL", 6: "AUTO.LAND"}
-
-
-def mode_name(custom_mode: int) -> str:
-    """PX4's name of a HEARTBEAT custom_mode (main_mode bits 16-23, sub_mode 24-31)."""
-    main, sub = PX4.decode(custom_mode)
-    if main == PX4.MAIN_AUTO:
-        return _AUTO.get(sub, f"AUTO.{sub}")
-    return _MAIN.get(main, f"mode {main}.{sub}")
+mode_name = px4_mode_name  # PX4's name of a HEARTBEAT custom_mode
 
 
 class GcsError(Exception):
@@ -162,10 +155,14 @@ class GroundStation:
 
     # ------------------------------------------------------------------ companion
     def companion(self, cmd: str, args: dict | None = None, blob: bytes | None = None,
-                  timeout: float | None = None) -> dict:
+                  timeout: float | None = None) -> CompanionReply:
         """A companion command; returns its reply, raises GcsError unless ``ok``."""
         if self.session is None:
             raise GcsError(f"{cmd}: the companion is reached over zenoh (give --connect)")
+        try:
+            request = CompanionCommand(cmd, args or {}, blob)
+        except CommandError as e:
+            raise GcsError(str(e)) from None
         t = self.timeout if timeout is None else timeout
         key = keys.key("companion/command", self.sysid, self.fleet)
         deadline = time.monotonic() + t
@@ -174,15 +171,18 @@ class GroundStation:
             # ends at once with no reply, and is asked again until the timeout
             left = max(0.05, deadline - time.monotonic())
             t_ask = time.monotonic()
-            replies = list(self.session.get(key, payload=json.dumps(
-                {"cmd": cmd, "args": args or {}}), attachment=blob, timeout=left))
+            replies = list(self.session.get(key, payload=request.payload(),
+                                            attachment=blob, timeout=left))
             waited = time.monotonic() - t_ask
             for r in replies:
                 if r.ok is None:
                     raise GcsError(f"{cmd}: companion error: {r.err.payload.to_string()}")
-                rep = json.loads(r.ok.payload.to_bytes())
-                if not rep.get("ok"):
-                    raise GcsError(f"{cmd}: {rep.get('reason', 'refused')}")
+                try:
+                    rep = CompanionReply.from_json(r.ok.payload.to_bytes())
+                except CommandError as e:
+                    raise GcsError(f"{cmd}: {e}") from None
+                if not rep.ok:
+                    raise GcsError(f"{cmd}: {rep.reason or 'refused'}")
                 return rep
             if time.monotonic() >= deadline or waited > 0.5 * left:
                 # it waited: the query may have reached a busy companion, do not repeat it
@@ -190,10 +190,11 @@ class GroundStation:
                                f"within {t:g} s")
             time.sleep(0.1)
 
-    def companion_state(self) -> dict | None:
+    def companion_state(self) -> CompanionState | None:
         try:
-            return self.companion("state", timeout=min(self.timeout, 2.0))["state"]
-        except GcsError:
+            return CompanionState.from_dict(
+                self.companion("state", timeout=min(self.timeout, 2.0))["state"])
+        except (GcsError, KeyError, TypeError):
             return None
 
 

@@ -404,11 +404,12 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
             truth = [o for _t, o in load(run_dir / "flight.mcap", ["/truth"]).get("/truth", [])]
             if truth and sc.mode == "track" and sequence:
                 from vtrack.ladder.summary import tracking_track
+                from vtrack.wire.records import Event
                 seq = Path(sequence)
                 seq = seq / "flight.mcap" if seq.is_dir() else seq
                 des = [o for _t, o in load(seq, ["/truth"]).get("/truth", [])]
                 t0 = next((e[0] for e in comp.get("events", [])
-                           if "sequence time starts" in str(e[1])), None)
+                           if Event.of(e[1]) is Event.TRACKING_STARTS), None)
                 if des and t0 is not None:
                     tracking = tracking_track(truth, des, t0)
                     diverged = bool(tracking.pop("diverged", False))

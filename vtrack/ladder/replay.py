@@ -53,19 +53,15 @@ def _decode(parser, data: bytes):
 
 
 def replay(log) -> dict:
-    from vtrack.companion.companion import Companion, build_parser
+    from vtrack.companion.companion import Companion, CompanionConfig
     from vtrack.logs.reader import messages, metadata
     from vtrack.wire.frame_meta import FrameMeta
 
     path = _resolve(log)
     meta = metadata(path)
     sc = _scenario(meta, path)
-    recorded_args = json.loads(meta.get("companion_args", "{}"))
-    args = build_parser().parse_args([])
-    for k, v in recorded_args.items():
-        setattr(args, k, v)
-    args.follow, args.record, args.reference, args.intrinsics = False, None, None, None
-    comp = Companion(sc, None, int(meta.get("sysid", 1)), args)
+    cfg = CompanionConfig.from_record(sc, meta)
+    comp = Companion(sc, None, cfg)
     produced, expected = [], []
     pending_image = None
     n = {"mavlink": 0, "frames": 0, "ticks": 0, "commands": 0}
@@ -78,7 +74,7 @@ def replay(log) -> dict:
             pending_image = obj["raw"]
         elif topic == "/camera/meta":
             meta_json = json.dumps(obj, separators=(",", ":")).encode()
-            comp.feed_frame(pending_image, FrameMeta(**obj), meta_json, args.vision_latency)
+            comp.feed_frame(pending_image, FrameMeta(**obj), meta_json, cfg.vision_latency_s)
             n["frames"] += 1
         elif topic == "/clock":
             produced += comp.tick(obj)

@@ -1,0 +1,178 @@
+"""What differs between the companion's missions, one strategy per scenario ``mode``.
+
+=============  ==========================  ============================  =====================
+mission        reference F* and vision      d* fallback                   law
+=============  ==========================  ============================  =====================
+leader-follow  the leader's eight features  ``follow.desired_height_m``   (23)-(58), leader_follower
+track          ground ArUco markers         −``reference.position_m[2]``  (83)-(104), trajectory_tracker
+record         as leader-follow             as leader-follow              none: ``sitl run`` flies it
+=============  ==========================  ============================  =====================
+
+**d***, the one rule: the reference's own d* (from its intrinsics file) when it is
+positive, else the scenario's, as in the table — the height (m) of the camera above the
+feature plane when F* was taken.
+
+A strategy also holds the trajectory tracker's desired sequence and its time origin
+(``track_t0``: the sim time the law first ran), so the core stays mission-agnostic.
+"""
+
+from __future__ import annotations
+
+from vtrack.wire.records import Event
+
+__all__ = ["Mission", "LeaderFollow", "Track", "Record", "for_scenario"]
+
+
+class Mission:
+    """Base: leader following's vision and reference; no engagement (see subclasses)."""
+
+    engage_cmd: str | None = None  # the command that starts it: "follow" or "track"
+    acquired = Event.LEADER_ACQUIRED
+    wants_attitude = False  # the law needs R_I^F from ODOMETRY
+
+    def __init__(self, sc):
+        self.sc = sc
+        self.sequence = None  # a desired sequence (vision/sequence.py), any mission may hold
+        self.desired = None  # DesiredTrack: R̄_d(t), x̄_dh(t), the sequence measured against F*
+        self.track_t0 = None
+
+    # ------------------------------------------------------------ reference, vision, d*
+    def load_reference(self, image_path: str, intrinsics_path: str):
+        from vtrack.companion.vision.reference import load_leader_reference
+        L = self.sc.leader
+        return load_leader_reference(image_path, intrinsics_path, L.pattern_outer_m,
+                                     L.pattern_inner_m)
+
+    def reference_from_image(self, img, A, source: str):
+        from vtrack.companion.vision.reference import leader_reference
+        L = self.sc.leader
+        return leader_reference(img, A, None, L.pattern_outer_m, L.pattern_inner_m, source)
+
+    def make_vision(self, ref):
+        from vtrack.companion.vision.pipeline import LeaderVision
+        L = self.sc.leader
+        return LeaderVision(ref, inner_ratio=L.pattern_inner_m / L.pattern_outer_m)
+
+    def scenario_d_star(self) -> float:
+        return float(self.sc.follow.desired_height_m)
+
+    def d_star(self, ref) -> float:
+        """The one d* rule (module docstring)."""
+        return float(ref.d_star) if ref.d_star and ref.d_star > 0 else self.scenario_d_star()
+
+    @staticmethod
+    def features(ref) -> int:
+        return int(len(ref.points)) if hasattr(ref, "points") else 4 * len(ref.markers)
+
+    # ------------------------------------------------------------ sequence
+    def set_sequence(self, seq, vision):
+        """Hold a desired sequence (measured against F* when this mission tracks one)."""
+        self.sequence = seq
+
+    def on_reference(self, vision):
+        """F* changed: re-measure what depends on it."""
+
+    # ------------------------------------------------------------ engagement and law
+    def refusal(self, cmd: str, has_ref: bool) -> str | None:
+        """Why ``cmd`` (follow/track) cannot start now, or None."""
+        return f"scenario {self.sc.name!r} is a recording flight (the ground station flies " \
+               "it): nothing to follow"
+
+    def on_engage(self):
+        """A follow/track command was accepted: a fresh start."""
+        self.track_t0 = None
+
+    def reply_data(self) -> dict:
+        return {}
+
+    def law(self, g, t, Rb, xh, v, w, pan, tilt, att):
+        """Ū_n of the mission's law; returns (Ū_n, an event to log or None)."""
+        raise NotImplementedError
+
+
+class LeaderFollow(Mission):
+    engage_cmd = "follow"
+
+    def refusal(self, cmd, has_ref):
+        if cmd == "track":
+            if self.sequence is None:
+                return "no desired image sequence loaded (gcs sequence load PATH)"
+            return f"scenario {self.sc.name!r} is leader following: use follow"
+        if not has_ref:
+            return ("no reference image loaded (gcs reference load FILE --intrinsics FILE, "
+                    "or gcs reference capture)")
+        return None
+
+    def law(self, g, t, Rb, xh, v, w, pan, tilt, att):
+        from vtrack.companion.control.leader_follower import LFState, control_inputs
+        Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt), g)
+        return Un, None
+
+
+class Record(LeaderFollow):
+    """``record``: the ground station flies the vehicle's position controller (sitl run);
+    the companion records, and follows nothing."""
+
+    engage_cmd = None
+
+    def refusal(self, cmd, has_ref):
+        return Mission.refusal(self, cmd, has_ref)
+
+
+class Track(Mission):
+    engage_cmd = "track"
+    acquired = Event.MARKERS_ACQUIRED
+    wants_attitude = True
+
+    def load_reference(self, image_path, intrinsics_path):
+        from vtrack.companion.vision.markers import load_marker_reference
+        return load_marker_reference(image_path, intrinsics_path)
+
+    def reference_from_image(self, img, A, source):
+        from vtrack.companion.vision.markers import marker_reference
+        return marker_reference(img, A, source=source)
+
+    def make_vision(self, ref):
+        from vtrack.companion.vision.markers import GroundVision
+        return GroundVision(ref)
+
+    def scenario_d_star(self):
+        return -float(self.sc.reference.position_m[2])
+
+    def set_sequence(self, seq, vision):
+        """Measured first, so a sequence the vision cannot read changes nothing."""
+        if vision is not None:
+            from vtrack.companion.vision.sequence import desired_track
+            self.desired = desired_track(seq, vision)
+        self.sequence = seq
+
+    def on_reference(self, vision):
+        if self.sequence is not None:
+            from vtrack.companion.vision.sequence import desired_track
+            self.desired = desired_track(self.sequence, vision)
+
+    def refusal(self, cmd, has_ref):
+        if cmd == "follow":
+            return f"scenario {self.sc.name!r} is trajectory tracking: use track"
+        if self.sequence is None:
+            return "no desired image sequence loaded (gcs sequence load PATH)"
+        if not has_ref or self.desired is None:
+            return "no reference image loaded (gcs reference load FILE --intrinsics FILE)"
+        return None
+
+    def reply_data(self):
+        return {"frames": len(self.desired.t_s), "duration_s": self.desired.duration_s}
+
+    def law(self, g, t, Rb, xh, v, w, pan, tilt, att):
+        from vtrack.companion.control import trajectory_tracker as tt
+        ev = None
+        if self.track_t0 is None:
+            self.track_t0 = t
+            ev = Event.TRACKING_STARTS
+        Rd, xd = self.desired.at(t - self.track_t0)
+        Un, *_ = tt.control_inputs(tt.TTState(Rb, xh, Rd, xd, v, w, pan, tilt, att), g)
+        return Un, ev
+
+
+def for_scenario(sc) -> Mission:
+    return {"track": Track, "record": Record}.get(sc.mode, LeaderFollow)(sc)

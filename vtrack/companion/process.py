@@ -1,0 +1,365 @@
+"""``sitl companion``: the process shell around :class:`vtrack.companion.core.Companion`.
+
+It sees only what a real onboard computer would: camera frames (JPEG + FrameMeta) and the
+vehicle's MAVLink telemetry, over zenoh.  The core does the rest; this module opens the
+session (:class:`Links`), runs one loop per clock mode and writes the exit summary:
+
+- :func:`run_lockstep` — one control period per vehicle tick.  A tick's frames are
+  processed after its ack, while the vehicle steps on; each result is applied
+  ``vision_latency_s`` after exposure, by a later tick, so a run is reproducible.
+- :func:`run_realtime` — control periods at ``control_rate_hz`` of wall time; a worker
+  thread takes the newest frame (older ones are dropped), so a frame in progress never
+  delays a command.
+
+The companion's state goes out on ``<fleet>/vehicle/<sysid>/companion/state`` at 10 Hz
+(sim time); commands are served from ``companion/command`` (vtrack/companion/command_api).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+
+from vtrack.companion.config import CompanionConfig
+from vtrack.companion.core import Companion
+from vtrack.wire import keys
+from vtrack.wire.mav import split_packets
+from vtrack.wire.timing import Stages
+
+__all__ = ["main", "build_parser", "make_companion", "Links", "run_lockstep", "run_realtime"]
+
+
+def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description="Run the onboard companion: vision, "
+                                 "estimator and the seed's leader-follower controller, "
+                                 "commanding the vehicle over MAVLink on zenoh.  Tuning and "
+                                 "rates not given here come from the scenario's [companion] "
+                                 "and [run] tables.")
+    ap.add_argument("--scenario", default="leader-follow",
+                    help="scenario for gains, d*, rates, tuning and the pattern's shape "
+                         "(default leader-follow)")
+    ap.add_argument("--reference", metavar="IMAGE",
+                    help="reference image F* (PNG or JPEG) of the leader's pattern (else the "
+                         "ground station loads one: gcs reference load)")
+    ap.add_argument("--intrinsics", metavar="FILE",
+                    help="the reference's intrinsics (OpenCV calibration YAML/JSON)")
+    ap.add_argument("--follow", action="store_true",
+                    help="start following at once (needs --reference); else wait for the "
+                         "ground station's follow command")
+    ap.add_argument("--record", metavar="DIR",
+                    help="record flight.mcap and flight.tlog into DIR from the start")
+    ap.add_argument("--sysid", type=int, default=1, help="vehicle's MAVLink system id")
+    ap.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="zenoh key prefix")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh endpoint to connect to (repeatable; default: the vehicle's "
+                         "tcp/127.0.0.1:7447 + sysid-1)")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="answer the vehicle's lockstep ticks (run it with --clock lockstep)")
+    t = ap.add_argument_group("rates and tuning (default: the scenario's)")
+    t.add_argument("--control-rate", type=float, help="control periods per second in real "
+                   "time (lockstep: one per tick); default [run] control_rate_hz")
+    t.add_argument("--telemetry-rate", type=float, help="ODOMETRY and gimbal status rate "
+                   "asked of the vehicle (Hz); default [run] telemetry_rate_hz")
+    t.add_argument("--vision-latency", type=float, help="lockstep only: sim seconds from "
+                   "exposure to using a frame; default [companion] vision_latency_s")
+    t.add_argument("--estimator-gain", type=float, help="share of each frame's innovation "
+                   "taken by the estimator; default [companion] estimator_gain")
+    t.add_argument("--offboard-after", type=float, help="seconds of streaming before asking "
+                   "for OFFBOARD; default [companion] offboard_after_s")
+    t.add_argument("--offboard-timeout", type=float, help="seconds from the first OFFBOARD "
+                   "request without a grant before giving up; default [companion] "
+                   "offboard_timeout_s")
+    t.add_argument("--loss-hold", type=float, help="seconds without vision before holding; "
+                   "default [companion] loss_hold_s")
+    t.add_argument("--loss-stop", type=float, help="seconds without vision before streaming "
+                   "stops (vehicle failsafe); default [companion] loss_stop_s")
+    ap.add_argument("--duration", type=float, default=0.0,
+                    help="stop after this many sim seconds (0: until stopped)")
+    ap.add_argument("--stats-out", metavar="FILE", help="write the exit summary as JSON here")
+    return ap
+
+
+def make_companion(args) -> Companion:
+    """The core from parsed flags: scenario, config, reference.  Raises ScenarioError,
+    VisionError or ValueError with the reason to print."""
+    from vtrack import config as scn
+
+    sc = scn.load(args.scenario)
+    cfg = CompanionConfig.from_args(sc, args)
+    for name in ("control_rate_hz", "telemetry_rate_hz"):
+        if not getattr(cfg, name) > 0:
+            raise ValueError(f"--{name[:-3].replace('_', '-')} must be > 0")
+    if bool(args.reference) != bool(args.intrinsics):
+        raise ValueError("--reference and --intrinsics go together")
+    from vtrack.companion.missions import for_scenario
+    ref = for_scenario(sc).load_reference(args.reference, args.intrinsics) \
+        if args.reference else None
+    launch = {k: v for k, v in vars(args).items() if k not in ("reference", "intrinsics")}
+    return Companion(sc, ref, cfg, follow=args.follow, launch=launch)
+
+
+class Links:
+    """The companion's zenoh keys: subscribers, publishers, and the packets it sent (to
+    tell them from others' on ``mavlink/in``, which are logged only)."""
+
+    def __init__(self, session, sysid: int, fleet: str, lockstep: bool):
+        import zenoh
+
+        FIFO, P = zenoh.handlers.FifoChannel, zenoh.Priority.INTERACTIVE_HIGH
+        k = lambda s: keys.key(s, sysid, fleet)  # noqa: E731
+        self.tel = session.declare_subscriber(k("mavlink/out"), FIFO(100000))
+        self.cam = session.declare_subscriber(
+            k("camera/jpeg"), FIFO(1000) if lockstep else zenoh.handlers.RingChannel(1))
+        self.clk = session.declare_subscriber(k("clock"), FIFO(10000))
+        # logged only (never used for control): ground truth and others' MAVLink
+        self.truth = session.declare_subscriber(k("truth"), FIFO(100000))
+        self.others = session.declare_subscriber(k("mavlink/in"), FIFO(100000))
+        self.qbl = session.declare_queryable(k("companion/command"), FIFO(100))
+        block = zenoh.CongestionControl.BLOCK
+        self.pub_in = session.declare_publisher(k("mavlink/in"), express=True, priority=P,
+                                                congestion_control=block)
+        self.pub_ack = session.declare_publisher(k("clock/ack"), express=True, priority=P,
+                                                 congestion_control=block)
+        self.pub_state = session.declare_publisher(k("companion/state"))
+        self.own: set = set()
+        self.bad = 0  # inbound samples dropped as malformed
+
+    def drain_tel(self, comp, stages):
+        t0 = time.perf_counter()
+        while (smp := self.tel.try_recv()) is not None:
+            comp.feed_mavlink(smp.payload.to_bytes())
+        stages.add("telemetry in", time.perf_counter() - t0)
+
+    def drain_logged(self, comp):
+        rec = comp.recorder
+        while (smp := self.truth.try_recv()) is not None:
+            if rec is not None:
+                data = smp.payload.to_bytes()
+                try:
+                    rec.json("/truth", float(json.loads(data)["t"]), data)
+                except (ValueError, KeyError, TypeError):
+                    self.bad += 1
+        while (smp := self.others.try_recv()) is not None:
+            data = smp.payload.to_bytes()
+            if data in self.own:
+                self.own.discard(data)
+            elif rec is not None:
+                for pkt in split_packets(data):
+                    rec.mavlink("in", comp.t, pkt)
+
+    def serve_commands(self, comp):
+        """Answer queued commands.  Packets a command produced (a mode change, STATUSTEXT)
+        go out with the next control period, which logs them."""
+        from vtrack.companion.command_api import serve
+
+        while (q := self.qbl.try_recv()) is not None:
+            payload = q.payload.to_bytes() if q.payload is not None else None
+            blob = q.attachment.to_bytes() if q.attachment is not None else None
+            q.reply(q.key_expr, serve(comp, payload, blob))
+            q.drop()
+
+    def take_frames(self) -> list:
+        from vtrack.wire.frame_meta import FrameMeta
+
+        out = []
+        while (smp := self.cam.try_recv()) is not None:
+            try:
+                meta_json = smp.attachment.to_bytes()
+                out.append((smp.payload.to_bytes(), FrameMeta.from_json(meta_json), meta_json))
+            except (AttributeError, ValueError, TypeError, KeyError):
+                self.bad += 1  # a frame without (valid) metadata
+        return out
+
+    def send(self, packets):
+        for pkt in packets:
+            self.own.add(pkt)
+            self.pub_in.put(pkt)
+        if len(self.own) > 10000:
+            self.own.clear()
+
+    def ack(self, step: int):
+        self.pub_ack.put(json.dumps({"step": step, "client": "companion"}))
+
+
+def _tick_of(smp) -> dict | None:
+    try:
+        tick = json.loads(smp.payload.to_bytes())
+        return {**tick, "step": int(tick["step"]), "t_ns": int(tick["t_ns"])}
+    except (ValueError, KeyError, TypeError, OverflowError):
+        return None
+
+
+def run_lockstep(comp, links, args, stop, stages):
+    """One control period per tick, until ``stop`` or ``--duration``."""
+    frames_seen, last_tick, last_state = 0, -1, -1.0
+    while not stop.is_set():
+        links.serve_commands(comp)
+        smp = links.clk.try_recv()
+        if smp is None:
+            links.drain_tel(comp, stages)
+            links.drain_logged(comp)
+            t0 = time.perf_counter()
+            time.sleep(0.0002)
+            stages.add("waiting for the clock", time.perf_counter() - t0)
+            continue
+        tick = _tick_of(smp)
+        if tick is None:
+            links.bad += 1
+            continue
+        if tick["step"] <= last_tick:
+            links.ack(tick["step"])  # a re-published tick: its ack may have been lost
+            continue
+        last_tick = tick["step"]
+        links.drain_tel(comp, stages)
+        # every frame the vehicle has published before this tick, in order (the tick says
+        # how many), so that a lockstep run is reproducible
+        want = int(tick.get("frames", 0))
+        deadline = time.perf_counter() + 5.0
+        new_frames = []
+        while frames_seen < want and time.perf_counter() < deadline:
+            got = links.take_frames()
+            if not got:
+                time.sleep(0.0002)
+            frames_seen += len(got)
+            new_frames += got
+        with stages("control"):
+            links.send(comp.tick(tick))
+        links.ack(last_tick)
+        # vision after the ack, while the vehicle steps on (the log keeps this order)
+        for data, meta, meta_json in new_frames:
+            with stages("vision (after the ack)"):
+                comp.feed_frame(data, meta, meta_json, comp.cfg.vision_latency_s)
+        with stages("log truth + others' MAVLink"):
+            links.drain_logged(comp)
+        last_state = _publish_state(comp, links, last_state)
+        if args.duration and comp.t >= args.duration:
+            break
+
+
+def run_realtime(comp, links, args, stop, stages):
+    """Control periods at ``control_rate_hz`` of wall time, vision on a worker thread."""
+    results: queue.Queue = queue.Queue()
+    frames_in: queue.Queue = queue.Queue(maxsize=1)
+
+    def vision_loop():
+        while not stop.is_set():
+            try:
+                data, meta = frames_in.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            vis = comp.vision
+            if vis is not None:
+                t0 = time.perf_counter()
+                r = vis.process(data, meta)
+                comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
+                results.put(r)
+
+    worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
+    worker.start()
+    period = 1.0 / comp.cfg.control_rate_hz
+    next_t, last_state = time.perf_counter(), -1.0
+    try:
+        while not stop.is_set():
+            links.serve_commands(comp)
+            now = time.perf_counter()
+            if now < next_t:
+                time.sleep(min(next_t - now, 0.002))
+                continue
+            next_t += period
+            links.drain_tel(comp, stages)
+            links.drain_logged(comp)
+            got = links.take_frames()
+            comp.counts["frames_in"] += len(got)
+            for data, meta, meta_json in got[-1:]:
+                comp.last_frame = (data, meta)
+                if comp.recorder is not None:
+                    comp.recorder.frame(meta.t_exposure_s, data, meta_json)
+                try:
+                    frames_in.put_nowait((data, meta))
+                except queue.Full:
+                    pass  # the worker is busy: this frame is dropped
+            while not results.empty():
+                comp.on_vision(results.get())
+            links.send(comp.tick({"step": comp.counts["ticks"],
+                                  "t_ns": int(round(comp.t * 1e9))}))
+            last_state = _publish_state(comp, links, last_state)
+            if args.duration and comp.t >= args.duration:
+                break
+    finally:
+        stop.set()
+        worker.join(timeout=2)
+
+
+def _publish_state(comp, links, last_state: float) -> float:
+    """The state at 10 Hz of sim time (also logged); returns when it was last sent."""
+    if comp.t - last_state < 0.1:
+        return last_state
+    st = comp.state().to_dict()
+    links.pub_state.put(json.dumps(st))
+    if comp.recorder is not None:
+        comp.recorder.json("/companion/state", comp.t, st)
+    return comp.t
+
+
+def summary(comp, stages, links=None) -> dict:
+    if comp.recorder is not None:
+        stages.add("recorder (inside the above)", comp.recorder.busy_s)
+    stages.add("recorder (inside the above)", comp.recorder_busy_s)
+    s = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:],
+         "vision_ms": _percentiles(comp.vision_ms), "stages": stages.as_dict()}
+    if comp.preempted:
+        s["preempted"] = comp.preempted
+    if links is not None and links.bad:
+        s["bad_samples"] = links.bad
+    return s
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from vtrack import config as scn
+    from vtrack.companion.vision.result import VisionError
+
+    try:
+        comp = make_companion(args)
+    except (scn.ScenarioError, VisionError, ValueError) as e:
+        print(f"sitl companion: {e}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+
+    from vtrack.wire.session import open_session
+
+    session = open_session(connect=args.connect or [f"tcp/127.0.0.1:{7447 + args.sysid - 1}"])
+    try:
+        links = Links(session, args.sysid, args.fleet, args.lockstep)
+        stages = Stages()
+        if args.record:
+            comp.command("record.start", {"dir": args.record})
+        (run_lockstep if args.lockstep else run_realtime)(comp, links, args, stop, stages)
+        s = summary(comp, stages, links)
+        print("sitl companion: " + json.dumps(s), file=sys.stderr)
+        if args.stats_out:
+            with open(args.stats_out, "w") as f:
+                json.dump(s, f, indent=2)
+        return 0
+    finally:
+        stop.set()
+        if comp.recorder is not None:
+            comp.recorder.close()
+        session.close()
+
+
+def _percentiles(xs) -> dict | None:
+    if not xs:
+        return None
+    a = np.asarray(xs, dtype=float)
+    return {"n": int(a.size), "p50": float(np.percentile(a, 50)),
+            "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99))}
