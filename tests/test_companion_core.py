@@ -468,3 +468,16 @@ def test_companion_scenario_keys_are_validated(table, key):
     with pytest.raises(scenario.ScenarioError) as e:
         scenario.parse(t)
     assert e.value.key == key
+
+
+def test_docs_list_every_command():
+    """docs/MAVLINK.md's command table names exactly the commands the table serves."""
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "MAVLINK.md").read_text()
+    section = doc.split("## The companion's command API", 1)[1]
+    listed = re.findall(r"^\| `([a-z.]+)` \|", section, re.M)
+    assert sorted(listed) == sorted(COMMANDS)
+    for e in ("idle", "waiting", "engaging", "following", "holding", "stopped", "preempted"):
+        assert f"`{e}`" in section

@@ -119,3 +119,69 @@ def test_after_gcs_hold_or_land_the_vehicle_never_returns_to_offboard(tmp_path, 
     assert events.count("requested OFFBOARD") == 1
     texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191]
     assert any(t.startswith("Preempted:") for t in texts), texts
+
+
+@pytest.mark.slow
+def test_a_stopped_and_resumed_companion_never_reengages(tmp_path):
+    """SIGSTOP of a following companion for 3 s of sim time (a real-time vehicle, whose
+    offboard-loss failsafe holds after COM_OF_LOSS_T), then SIGCONT: for the next 5 sim s
+    the vehicle is never in OFFBOARD again and the companion says it was preempted."""
+    import zenoh
+
+    sc = scenario.load("leader-follow")
+    img, K = leader_reference_view(sc)
+    cv2.imwrite(str(tmp_path / "ref.png"), img)
+    save_intrinsics(tmp_path / "ref.yaml", K.A, (K.width, K.height))
+    with VehicleProcess("--clock", "realtime", "--start", "air", "--no-udp",
+                        stats=tmp_path / "veh.json") as vp:
+        s = open_session(connect=[vp.endpoint])
+        out = s.declare_subscriber(keys.key("mavlink/out", 1), zenoh.handlers.FifoChannel(10 ** 6))
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        # --loss-stop 10: the 3 s without vision must not end the follow before the
+        # preemption rule is what decides
+        comp = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "companion", "--reference",
+                                 str(tmp_path / "ref.png"), "--intrinsics",
+                                 str(tmp_path / "ref.yaml"), "--follow", "--connect",
+                                 vp.endpoint, "--control-rate", "100", "--telemetry-rate",
+                                 "250", "--loss-stop", "10", "--stats-out",
+                                 str(tmp_path / "comp.json")],
+                                env=env, stderr=subprocess.PIPE, text=True)
+        p = Parser()
+        t_sim, phase, marks, hb = 0.0, "engage", {}, []
+        wall0 = time.time()
+        try:
+            while phase != "done" and time.time() - wall0 < 600 and vp.proc.poll() is None:
+                smp = out.try_recv()
+                if smp is None:
+                    time.sleep(0.002)
+                    continue
+                for m in p.feed(smp.payload.to_bytes()):
+                    if m.get_type() == "ODOMETRY":
+                        t_sim = m.time_usec * 1e-6
+                    elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                        hb.append((t_sim, PX4.decode(m.custom_mode)[0]))
+                if phase == "engage" and hb and hb[-1][1] == PX4.MAIN_OFFBOARD:
+                    comp.send_signal(signal.SIGSTOP)
+                    phase, marks["stop"] = "stopped", t_sim
+                elif phase == "stopped" and t_sim - marks["stop"] >= 3.0:
+                    comp.send_signal(signal.SIGCONT)
+                    phase, marks["cont"] = "watch", t_sim
+                elif phase == "watch" and t_sim - marks["cont"] >= 5.0:
+                    phase = "done"
+        finally:
+            comp.send_signal(signal.SIGCONT)
+            comp.send_signal(signal.SIGINT)
+            comp.wait(60)
+            s.close()
+        assert phase == "done", (phase, t_sim, comp.stderr[-2000:] if comp.poll() else "")
+        assert vp.stop() == 0 and comp.returncode == 0, comp.stderr[-2000:]
+    veh = json.loads((tmp_path / "veh.json").read_text())
+    cst = json.loads((tmp_path / "comp.json").read_text())
+    modes = [(t, e) for t, e in veh["events"] if e.startswith("mode ")]
+    assert [e for _t, e in modes].count("mode OFFBOARD") == 1, modes
+    assert any("offboard lost" in e and marks["stop"] < t <= marks["cont"]
+               for t, e in modes), modes  # the vehicle's failsafe held it
+    after = [m for t, m in hb if t > marks["cont"]]
+    assert len(after) >= 4 and PX4.MAIN_OFFBOARD not in after, hb
+    assert cst["mode"] == "preempted" and "AUTO.LOITER" in cst["preempted"], cst
+    assert [e for _t, e in cst["events"]].count("requested OFFBOARD") == 1

@@ -9,7 +9,6 @@ attachment, JSON reply ``{"ok", "reason", ...}``: the records of
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
