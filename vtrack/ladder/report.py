@@ -53,23 +53,15 @@ def resolve_log(path) -> Path:
 def _salvage(mcap_path, topic: str):
     """Records of an unfinished log (a run that died before ``FlightRecorder.close``
     wrote the summary and footer), read front to back up to where it stops:
-    ``(messages of topic, vtrack metadata)``."""
-    from mcap.records import Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
+    ``(messages of topic, vtrack metadata)``.  The reader (``vtrack.logs.reader``) now
+    recovers such logs itself; what it refuses is empty here."""
+    from vtrack.logs.reader import load, metadata
 
-    channels, out, meta = set(), [], {}
-    with open(mcap_path, "rb") as f:
-        try:
-            for r in StreamReader(f).records:
-                if isinstance(r, Channel) and r.topic == topic:
-                    channels.add(r.id)
-                elif isinstance(r, Message) and r.channel_id in channels:
-                    out.append(json.loads(r.data))
-                elif isinstance(r, Metadata) and r.name == "vtrack":
-                    meta = dict(r.metadata)
-        except Exception:  # the end of what was written
-            pass
-    return out, meta
+    try:
+        return ([obj for _, obj in load(mcap_path, topics=[topic]).get(topic, [])],
+                metadata(mcap_path))
+    except Exception:  # not readable at all
+        return [], {}
 
 
 def read_truth(mcap_path) -> list[dict]:

@@ -16,6 +16,16 @@ MCAP channels (message encoding ``json``, schema encoding ``jsonschema``):
     /clock               vtrack.ClockTick           lockstep ticks as the companion took them
     /companion/command   vtrack.Command             ground-station commands and the replies
 
+**A killed recorder loses at most the last** :data:`CHUNK_PERIOD_S` **(0.5 s) of sim
+time.**  Messages go to disk a zstd chunk at a time; a chunk is closed, written and
+flushed to the OS when it reaches :data:`CHUNK_BYTES` (uncompressed) and, before any
+message whose time is more than :data:`CHUNK_PERIOD_S` past the newest message already
+on disk, so the open chunk (all a SIGKILL can take) never spans more than that.  Without
+the footer that :meth:`FlightRecorder.close` writes, :mod:`vtrack.logs.reader` still
+reads every closed chunk (with a warning).  The tlog is flushed with each chunk.  Files
+are flushed, not fsynced: a killed process loses nothing the OS has, a machine that
+loses power may.
+
 ``flight.tlog`` is the MAVLink stream both ways in the standard tlog layout (each packet
 prefixed by its time as a big-endian uint64 of microseconds since the Unix epoch: the
 run's wall-clock start plus simulation time), which pymavlink's ``mavlogdump.py`` and
@@ -32,7 +42,11 @@ from pathlib import Path
 
 from vtrack.wire.mav import packet_header
 
-__all__ = ["FlightRecorder", "SCHEMAS", "TOPICS"]
+__all__ = ["FlightRecorder", "SCHEMAS", "TOPICS", "CHUNK_PERIOD_S", "CHUNK_BYTES"]
+
+CHUNK_PERIOD_S = 0.5      # the most sim time a killed recorder may lose
+CHUNK_BYTES = 1 << 20     # a chunk is also closed at this size (uncompressed)
+_MESSAGE_RECORD = 31      # bytes of an MCAP Message record besides its data
 
 _PACKET = {"type": "object", "properties": {
     "msgid": {"type": "integer"}, "name": {"type": "string"},
@@ -75,9 +89,13 @@ TOPICS = {
 
 class FlightRecorder:
     """Writes one run's ``flight.mcap`` and ``flight.tlog``; :meth:`close` finishes both
-    (the MCAP summary and index are written then; a closed log is complete)."""
+    (the MCAP summary and index are written then; a closed log is complete).
 
-    def __init__(self, folder, epoch_unix: float | None = None, metadata: dict | None = None):
+    ``chunk_period_s`` bounds the sim time in the open chunk (None: chunks closed by size
+    only, as before issue 13; for the bench)."""
+
+    def __init__(self, folder, epoch_unix: float | None = None, metadata: dict | None = None,
+                 chunk_period_s: float | None = CHUNK_PERIOD_S, chunk_bytes: int = CHUNK_BYTES):
         from mcap.writer import CompressionType, Writer
 
         self.folder = Path(folder)
@@ -86,7 +104,15 @@ class FlightRecorder:
         self._mcap_f = open(self.folder / "flight.mcap", "wb")
         self._tlog = open(self.folder / "flight.tlog", "wb")
         # zstd chunks: 40 % smaller than uncompressed for +0.1 s per minute of flight
-        self.w = Writer(self._mcap_f, compression=CompressionType.ZSTD)
+        # chunks are closed here (_close_chunk), never by the Writer's own size test
+        self.w = Writer(self._mcap_f, compression=CompressionType.ZSTD, chunk_size=1 << 62)
+        self._period_ns = None if chunk_period_s is None else int(round(chunk_period_s * 1e9))
+        self._chunk_max = int(chunk_bytes)
+        self._open_bytes = 0         # uncompressed bytes of messages in the open chunk
+        self._open_n = 0             # messages in the open chunk
+        self._disk_t_ns = None       # newest log time on disk (or of the first message)
+        self._open_t_ns = None       # newest log time in the open chunk
+        self.chunks = 0              # chunks closed
         self.w.start(profile="", library="vtrack")
         schema_ids = {name: self.w.register_schema(name, "jsonschema",
                                                    json.dumps(s).encode())
@@ -94,6 +120,7 @@ class FlightRecorder:
         self.ch = {topic: self.w.register_channel(topic, "json", schema_ids[schema])
                    for topic, schema in TOPICS.items()}
         self.w.add_metadata("vtrack", {k: str(v) for k, v in (metadata or {}).items()})
+        self._mcap_f.flush()  # magic, header and metadata on disk before any message
         self.counts = {t: 0 for t in TOPICS}
         self.seq = 0
         self.closed = False
@@ -102,10 +129,29 @@ class FlightRecorder:
     def _put(self, topic: str, t_s: float, obj):
         data = obj if isinstance(obj, bytes) else json.dumps(obj, separators=(",", ":")).encode()
         ns = max(0, int(round(t_s * 1e9)))
+        if self._disk_t_ns is None:
+            self._disk_t_ns = ns
+        elif (self._open_n and self._period_ns is not None
+              and ns - self._disk_t_ns > self._period_ns):
+            self._close_chunk()  # this message would take the open chunk past the bound
         self.w.add_message(self.ch[topic], log_time=ns, data=data, publish_time=ns,
                            sequence=self.seq)
         self.seq += 1
         self.counts[topic] += 1
+        self._open_n += 1
+        self._open_bytes += len(data) + _MESSAGE_RECORD
+        self._open_t_ns = ns if self._open_t_ns is None else max(self._open_t_ns, ns)
+        if self._open_bytes >= self._chunk_max:
+            self._close_chunk()
+
+    def _close_chunk(self):
+        """Compress, write and flush the open chunk (and the tlog) to the OS."""
+        self.w.flush()  # mcap: finish the chunk, write it and its indexes, flush the file
+        self._tlog.flush()
+        self._disk_t_ns = max(self._disk_t_ns, self._open_t_ns)
+        self._open_n = self._open_bytes = 0
+        self._open_t_ns = None
+        self.chunks += 1
 
     # ----------------------------------------------------------------- streams
     def mavlink(self, direction: str, t_s: float, data: bytes):
@@ -143,6 +189,8 @@ class FlightRecorder:
             return
         self.closed = True
         try:
+            if self._open_n:
+                self.chunks += 1
             self.w.finish()
         finally:
             self._mcap_f.close()
