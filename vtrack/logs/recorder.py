@@ -126,7 +126,7 @@ class FlightRecorder:
         self.closed = False
         self.busy_s = 0.0  # wall time spent in the recorder
 
-    def _put(self, topic: str, t_s: float, obj):
+    def _put(self, topic: str, t_s: float, obj, may_close: bool = True):
         data = obj if isinstance(obj, bytes) else json.dumps(obj, separators=(",", ":")).encode()
         ns = max(0, int(round(t_s * 1e9)))
         if self._disk_t_ns is None:
@@ -141,8 +141,13 @@ class FlightRecorder:
         self._open_n += 1
         self._open_bytes += len(data) + _MESSAGE_RECORD
         self._open_t_ns = ns if self._open_t_ns is None else max(self._open_t_ns, ns)
-        if self._open_bytes >= self._chunk_max:
+        if may_close and self._open_bytes >= self._chunk_max:
             self._close_chunk()
+
+    @property
+    def messages_on_disk(self) -> int:
+        """Messages in closed chunks: what a reader recovers if the process dies now."""
+        return self.seq - self._open_n
 
     def _close_chunk(self):
         """Compress, write and flush the open chunk (and the tlog) to the OS."""
@@ -173,7 +178,8 @@ class FlightRecorder:
         sec = int(t_s)
         self._put("/camera/image", t_s, {
             "timestamp": {"sec": sec, "nsec": int(round((t_s - sec) * 1e9))},
-            "frame_id": "camera", "format": "jpeg", "data": base64.b64encode(jpeg).decode()})
+            "frame_id": "camera", "format": "jpeg", "data": base64.b64encode(jpeg).decode()},
+            may_close=False)  # an image and its metadata always land in the same chunk
         self._put("/camera/meta", t_s, bytes(meta_json))
         self.busy_s += time.perf_counter() - t0
 
