@@ -1,5 +1,5 @@
 """Recorder SIGKILL: how much of a killed recorder's flight.mcap the project's reader
-recovers (issue 13: ≥ 99 % of the messages, 20/20), and what the 0.5 s chunk bound costs.
+recovers (issue 13: ≥ 99 % of the messages, 20/20), and what the chunk-period bound costs.
 
     python bench/recorder_kill.py                      # 20 kills + the cost table
     python bench/recorder_kill.py --trials 5 --no-cost
@@ -13,13 +13,14 @@ sim time 2214 MAVLink packets out (real pymavlink packets with changing fields),
 10 companion-state samples, sim-time stamped, paced at ``--speed`` × real time.  After
 each recorder call the child writes (messages handed, newest log time) into a shared
 mmap'ed file, which survives its death.  The parent SIGKILLs it when sim time reaches a
-random moment in [--kill-min, --kill-max] s, then reads flight.mcap with
+random moment in [--kill-min, --kill-max] s (default the second half of a 60 s
+scenario flight), then reads flight.mcap with
 ``vtrack.logs.reader.messages`` and prints: messages handed / recovered, the fraction,
 and the sim time lost (newest log time handed − newest recovered).
 
-The cost table writes the same stream in-process (not paced) with each chunk period,
-and gives file size, chunks, and the recorder's own wall time (``busy_s``; median of
-``--cost-reps``).
+The cost table writes the same stream in-process (not paced) with each chunk period
+(``--cost-log`` re-records a real log's messages instead) and gives file size, chunks,
+the CPU time of the recorder calls and the recorder's own wall time (``busy_s``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import argparse
 import mmap
 import os
 import random
+import shutil
 import signal
 import statistics
 import struct
@@ -39,9 +41,11 @@ import warnings
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common  # noqa: E402,F401  (puts the repository on sys.path)
+import _common  # noqa: F401  (puts the repository on sys.path)
 
 os.environ.setdefault("MAVLINK20", "1")
+
+from vtrack.logs.recorder import CHUNK_PERIOD_S  # noqa: E402
 
 PHYSICS_HZ = 250
 OUT_PER_S, IN_PER_S, FPS, TRUTH_HZ, STATE_HZ = 2214, 500, 30, 50, 10
@@ -49,8 +53,9 @@ COUNTER = struct.Struct("<qq")  # messages handed, newest log time handed (ns)
 
 
 # ---------------------------------------------------------------- the stream
-def _packets(seed=1):
-    """One second of MAVLink, in the mix of the real log: ODOMETRY and the gimbal's
+def _packets(seed=1, seconds=4):
+    """``seconds`` of MAVLink (distinct packets: the pool must not repeat within a chunk,
+    or zstd would find the repeats), in the mix of the real log: ODOMETRY and the gimbal's
     attitude status at 1 kHz, ATTITUDE, ATTITUDE_QUATERNION, HIGHRES_IMU at 50 Hz,
     LOCAL_POSITION_NED at 30 Hz, heartbeats; in: SET_ATTITUDE_TARGET and
     GIMBAL_MANAGER_SET_ATTITUDE at 250 Hz each.  Fields change packet to packet."""
@@ -58,9 +63,12 @@ def _packets(seed=1):
 
     rng = random.Random(seed)
     veh, gim, comp = Codec(1, 1), Codec(1, 154), Codec(1, 191)
-    kinds = (["odo"] * 1000 + ["gim"] * 1000 + ["att"] * 50 + ["attq"] * 50 + ["imu"] * 50
-             + ["lpos"] * 30 + ["hb"] * (OUT_PER_S - 2180))
-    rng.shuffle(kinds)
+    kinds = []
+    for _ in range(seconds):
+        one = (["odo"] * 1000 + ["gim"] * 1000 + ["att"] * 50 + ["attq"] * 50 + ["imu"] * 50
+               + ["lpos"] * 30 + ["hb"] * (OUT_PER_S - 2180))
+        rng.shuffle(one)
+        kinds += one
     nan = float("nan")
     out, inn = [], []
     for k, kind in enumerate(kinds):
@@ -86,7 +94,7 @@ def _packets(seed=1):
                                                                            *r[:6])))
         else:
             out.append(veh.pack(mavlink.MAVLink_heartbeat_message(2, 12, 157, 393216, 4, 3)))
-    for k in range(IN_PER_S):
+    for k in range(IN_PER_S * seconds):
         r = [rng.uniform(-1, 1) for _ in range(4)]
         inn.append(comp.pack(
             mavlink.MAVLink_set_attitude_target_message(k * 4, 1, 1, 7, [1.0, 0, 0, 0],
@@ -111,7 +119,7 @@ def _jpegs(n=FPS, seed=2):
         img[cy - 60:cy + 60, cx - 80:cx + 80] = 230
         for j in range(8):
             cv2.circle(img, (cx - 60 + 17 * j, cy + (20 if j % 2 else -20)), 7, 20, -1)
-        ok, buf = cv2.imencode(".jpg", np.clip(img, 0, 255).astype(np.uint8),
+        _ok, buf = cv2.imencode(".jpg", np.clip(img, 0, 255).astype(np.uint8),
                                [cv2.IMWRITE_JPEG_QUALITY, 90])
         out.append(buf.tobytes())
     return out
@@ -247,44 +255,82 @@ def trial(i, root, args, rng):
                 if st.partial else "between records" if not st.zero_tail else "zero tail")}
 
 
+def _from_log(path):
+    """The messages of a real log as recorder calls: (kind, t_s, payload)."""
+    import json
+
+    from vtrack.logs.reader import messages
+
+    image = None
+    for topic, t, obj in messages(path):
+        if topic.startswith("/mavlink/"):
+            yield topic.rsplit("/", 1)[1], t, obj["raw"]
+        elif topic == "/camera/image":
+            image = obj["raw"]
+        elif topic == "/camera/meta":
+            yield "frame", t, (image, json.dumps(obj, separators=(",", ":")).encode())
+        else:
+            obj.pop("raw", None)
+            yield topic, t, obj
+
+
+def _feed_any(rec, kind, t, payload):
+    if kind.startswith("/"):
+        rec.json(kind, t, payload)
+        return 1
+    return feed(rec, kind, t, payload)
+
+
 def cost(args):
+    """File size and write cost of each chunk period on the same stream; CPU time
+    (process_time around each recorder call and close(): steadier than wall time on a
+    shared machine) and the recorder's own wall time (busy_s + close)."""
     from vtrack.logs.recorder import FlightRecorder
 
-    n_events = None
-    rows = []
     periods = [None, 0.5, 0.25, 0.1]
+    if args.cost_log:
+        events = list(_from_log(args.cost_log))
+        source = f"the messages of {args.cost_log}"
+    else:
+        gen, events = stream(args.profile), []
+        for ev in gen:
+            if ev[1] >= args.cost_s:
+                break
+            events.append(ev)
+        source = f"{args.cost_s:.0f} s of the synthetic {args.profile} stream"
     res = {p: [] for p in periods}
+    cpu = time.process_time
     with tempfile.TemporaryDirectory() as d:
         for rep in range(args.cost_reps):
             for per in periods:
-                gen = stream(args.profile)
                 folder = Path(d) / f"c{rep}_{per}"
                 rec = FlightRecorder(folder, metadata={"bench": "cost"}, chunk_period_s=per)
-                n = 0
-                for kind, t, payload in gen:
-                    if t >= args.cost_s:
-                        break
-                    n += feed(rec, kind, t, payload)
-                t0 = time.perf_counter()
+                n, c = 0, 0.0
+                for kind, t, payload in events:
+                    c0 = cpu()
+                    n += _feed_any(rec, kind, t, payload)
+                    c += cpu() - c0
+                c0, w0 = cpu(), time.perf_counter()
                 rec.close()
-                close_s = time.perf_counter() - t0
-                res[per].append((rec.busy_s + close_s, (folder / "flight.mcap").stat().st_size,
-                                 rec.chunks))
-                n_events = n
-    base_t = statistics.median(r[0] for r in res[None])
-    base_b = res[None][0][1]
-    print(f"\ncost: {args.cost_s:.0f} s of sim time, profile {args.profile}, {n_events} "
-          f"messages; recorder wall time = busy_s + close(), median of {args.cost_reps}")
+                c += cpu() - c0
+                wall = rec.busy_s + time.perf_counter() - w0
+                res[per].append((c, wall, (folder / "flight.mcap").stat().st_size, rec.chunks))
+                shutil.rmtree(folder, ignore_errors=True)
+    sim_s = max(ev[1] for ev in events) - min(ev[1] for ev in events)
+    base_c = statistics.median(r[0] for r in res[None])
+    base_b = res[None][0][2]
+    print(f"\ncost: {source} ({sim_s:.1f} s of sim time, {n} messages); medians of "
+          f"{args.cost_reps}")
     print(f"{'chunk period':>14} {'chunks':>7} {'s/chunk':>8} {'flight.mcap':>13} "
-          f"{'size':>8} {'write time':>11} {'time':>8}")
+          f"{'size':>8} {'CPU':>8} {'CPU':>7} {'wall':>8}")
     for per in periods:
-        tt = statistics.median(r[0] for r in res[per])
-        b, ch = res[per][0][1], res[per][0][2]
+        c = statistics.median(r[0] for r in res[per])
+        w = statistics.median(r[1] for r in res[per])
+        b, ch = res[per][0][2], res[per][0][3]
         name = "size only" if per is None else f"{per:g} s"
-        print(f"{name:>14} {ch:7d} {args.cost_s / ch:8.3f} {b / 1e6:10.2f} MB "
-              f"{100 * (b / base_b - 1):+7.2f}% {tt:9.3f} s {100 * (tt / base_t - 1):+7.1f}%")
-        rows.append((per, ch, b, tt))
-    return rows
+        print(f"{name:>14} {ch:7d} {sim_s / ch:8.3f} {b / 1e6:10.2f} MB "
+              f"{100 * (b / base_b - 1):+7.2f}% {c:7.3f}s {100 * (c / base_c - 1):+6.1f}% "
+              f"{w:7.3f}s")
 
 
 def main(argv=None):
@@ -293,49 +339,50 @@ def main(argv=None):
     ap.add_argument("--speed", type=float, default=10.0,
                     help="child pace, × real time (the child may be slower on a busy machine)")
     ap.add_argument("--kill-min", type=float, default=30.0, help="s of sim time")
-    ap.add_argument("--kill-max", type=float, default=120.0, help="s of sim time")
+    ap.add_argument("--kill-max", type=float, default=60.0, help="s of sim time")
     ap.add_argument("--profile", choices=["leader-follow", "telemetry"], default="leader-follow")
-    ap.add_argument("--chunk-period", default="0.5",
+    ap.add_argument("--chunk-period", default=str(CHUNK_PERIOD_S),
                     help="the recorder's chunk_period_s (s), or 'none' for size-only chunks")
     ap.add_argument("--seed", type=int, default=13)
     ap.add_argument("--target", type=float, default=0.99)
     ap.add_argument("--no-cost", action="store_true")
     ap.add_argument("--cost-s", type=float, default=60.0)
     ap.add_argument("--cost-reps", type=int, default=3)
+    ap.add_argument("--cost-log", help="measure the cost on a real flight.mcap's messages "
+                    "(re-recorded) instead of the synthetic stream")
     ap.add_argument("--keep", help="keep the trial folders here")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         child(args.child, args.speed, args.profile, _period(args.chunk_period))
         return 0
-    rng = random.Random(args.seed)
-    root = args.keep or tempfile.mkdtemp(prefix="recorder_kill.")
-    print(f"recorder SIGKILL: {args.trials} trials, profile {args.profile}, chunk period "
-          f"{args.chunk_period} s, child at {args.speed:g}x real time, killed at a random sim "
-          f"time in [{args.kill_min:g}, {args.kill_max:g}] s")
-    print(f"{'trial':>5} {'t_kill s':>9} {'handed':>8} {'recovered':>9} {'readable':>9} "
-          f"{'lost s':>7} {'MB':>6}  tail dropped")
-    rows = []
-    for i in range(args.trials):
-        r = trial(i, root, args, rng)
-        rows.append(r)
-        print(f"{r['i']:5d} {r['t_kill']:9.3f} {r['handed']:8d} {r['recovered']:9d} "
-              f"{100 * r['frac']:8.3f}% {r['lost_s']:7.3f} {r['size'] / 1e6:6.1f}  {r['tail']}"
-              + ("" if r["warned"] == 1 else f"  (warnings: {r['warned']})"))
-    ok = sum(r["frac"] >= args.target for r in rows)
-    lost = [r["lost_s"] for r in rows]
-    fr = [r["frac"] for r in rows]
-    print(f"readable ≥ {100 * args.target:g} %: {ok}/{len(rows)}; readable min "
-          f"{100 * min(fr):.3f} % median {100 * statistics.median(fr):.3f} %; sim time lost "
-          f"median {statistics.median(lost):.3f} s, max {max(lost):.3f} s; one warning each: "
-          f"{sum(r['warned'] == 1 for r in rows)}/{len(rows)}")
-    if not args.keep:
-        import shutil
-
-        shutil.rmtree(root, ignore_errors=True)
+    ok, rows = 0, []
+    if args.trials:
+        rng = random.Random(args.seed)
+        root = args.keep or tempfile.mkdtemp(prefix="recorder_kill.")
+        print(f"recorder SIGKILL: {args.trials} trials, profile {args.profile}, chunk period "
+              f"{args.chunk_period} s, child at {args.speed:g}x real time, killed at a random sim "
+              f"time in [{args.kill_min:g}, {args.kill_max:g}] s")
+        print(f"{'trial':>5} {'t_kill s':>9} {'handed':>8} {'recovered':>9} {'readable':>9} "
+              f"{'lost s':>7} {'MB':>6}  tail dropped")
+        for i in range(args.trials):
+            r = trial(i, root, args, rng)
+            rows.append(r)
+            print(f"{r['i']:5d} {r['t_kill']:9.3f} {r['handed']:8d} {r['recovered']:9d} "
+                  f"{100 * r['frac']:8.3f}% {r['lost_s']:7.3f} {r['size'] / 1e6:6.1f}  {r['tail']}"
+                  + ("" if r["warned"] == 1 else f"  (warnings: {r['warned']})"))
+        ok = sum(r["frac"] >= args.target for r in rows)
+        lost = [r["lost_s"] for r in rows]
+        fr = [r["frac"] for r in rows]
+        print(f"readable ≥ {100 * args.target:g} %: {ok}/{len(rows)}; readable min "
+              f"{100 * min(fr):.3f} % median {100 * statistics.median(fr):.3f} %; sim time lost "
+              f"median {statistics.median(lost):.3f} s, max {max(lost):.3f} s; one warning each: "
+              f"{sum(r['warned'] == 1 for r in rows)}/{len(rows)}")
+        if not args.keep:
+            shutil.rmtree(root, ignore_errors=True)
     if not args.no_cost:
         cost(args)
-    return 0 if ok == len(rows) else 1
+    return 0 if ok == len(rows) else 1  # no trials: 0
 
 
 if __name__ == "__main__":

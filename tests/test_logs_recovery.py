@@ -1,6 +1,6 @@
 """Logs that survive a crash (issue 13): the reader recovers a footerless or truncated
 flight.mcap with one warning saying what was lost, refuses garbage with a LogReadError
-naming the file, and the recorder keeps what a kill can take to ≤ 0.5 s of sim time.
+naming the file, and the recorder keeps what a kill can take to ≤ CHUNK_PERIOD_S (0.25 s; the issue asks ≤ 0.5 s) of sim time.
 No test here looks at a wall clock."""
 
 import mmap
@@ -98,7 +98,7 @@ def test_a_good_file_loads_without_a_warning(good):
                                    "before the first chunk", "in the summary"])
 def test_a_truncated_copy_loads_with_one_warning(good, tmp_path, where):
     ends = _chunk_ends(good)
-    assert len(ends) >= 8  # the 0.5 s bound makes ≥ 12 chunks of 6 s
+    assert len(ends) >= 8  # the time bound makes ≥ 24 chunks of 6 s
     full, _ = _read_all(good)
     size = good.stat().st_size
     cut, expect = {
@@ -175,7 +175,7 @@ def test_a_missing_file_or_a_folder(tmp_path):
 @pytest.mark.parametrize("frames", [True, False])
 def test_what_a_kill_can_take_is_at_most_the_chunk_period(tmp_path, frames):
     """Whatever the moment, what is on disk (flushed: what survives a SIGKILL; the
-    Python buffer and the open chunk do not) reads back to within 0.5 s of sim time of
+    Python buffer and the open chunk do not) reads back to within CHUNK_PERIOD_S of sim time of
     the newest message handed to the recorder, and holds every closed chunk."""
     snaps = []
 

@@ -16,7 +16,7 @@ MCAP channels (message encoding ``json``, schema encoding ``jsonschema``):
     /clock               vtrack.ClockTick           lockstep ticks as the companion took them
     /companion/command   vtrack.Command             ground-station commands and the replies
 
-**A killed recorder loses at most the last** :data:`CHUNK_PERIOD_S` **(0.5 s) of sim
+**A killed recorder loses at most the last** :data:`CHUNK_PERIOD_S` **(0.25 s) of sim
 time.**  Messages go to disk a zstd chunk at a time; a chunk is closed, written and
 flushed to the OS when it reaches :data:`CHUNK_BYTES` (uncompressed) and, before any
 message whose time is more than :data:`CHUNK_PERIOD_S` past the newest message already
@@ -44,7 +44,10 @@ from vtrack.wire.mav import packet_header
 
 __all__ = ["FlightRecorder", "SCHEMAS", "TOPICS", "CHUNK_PERIOD_S", "CHUNK_BYTES"]
 
-CHUNK_PERIOD_S = 0.5      # the most sim time a killed recorder may lose
+# the most sim time a killed recorder may lose (issue 13 asks ≤ 0.5 s; 0.25 s keeps a kill
+# after 25 s of a leader-follow flight under 1 % of its messages, for +0.5 % of file size:
+# bench/recorder_kill.py)
+CHUNK_PERIOD_S = 0.25
 CHUNK_BYTES = 1 << 20     # a chunk is also closed at this size (uncompressed)
 _MESSAGE_RECORD = 31      # bytes of an MCAP Message record besides its data
 
