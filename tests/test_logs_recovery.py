@@ -1,7 +1,7 @@
 """Logs that survive a crash (issue 13): the reader recovers a footerless or truncated
 flight.mcap with one warning saying what was lost, refuses garbage with a LogReadError
-naming the file, and the recorder keeps what a kill can take to ≤ CHUNK_PERIOD_S (0.25 s; the issue asks ≤ 0.5 s) of sim time.
-No test here looks at a wall clock."""
+naming the file, and the recorder keeps what a kill can take to ≤ CHUNK_PERIOD_S
+(0.25 s; the issue asks ≤ 0.5 s) of sim time.  No test here looks at a wall clock."""
 
 import mmap
 import os
