@@ -137,6 +137,8 @@ class VideoStreamer:
             raise ValueError(f"frame size {width}x{height} too small")
         if queue_size < 1:
             raise ValueError("queue_size must be >= 1")
+        if not 0 < int(dest[1]) < 65536:
+            raise ValueError(f"video destination port {dest[1]} out of range 1-65535")
         if not 100 <= mtu <= 65000:
             raise ValueError(f"mtu {mtu} out of range 100..65000")
         # yuv420p needs even sizes: an odd last row / column is cut off
@@ -162,6 +164,7 @@ class VideoStreamer:
         self._last_pts = None
         self._busy = False  # the thread holds a frame it has taken off the queue
         self.frames_in = self.encoded = self.dropped = self.undecodable = 0
+        self.discarded = 0  # still queued at stop()
         self.packets_sent = self.bytes_sent = self.send_errors = 0
         self.keyframes = 0
         self.t_first = self.t_last = None  # sim times of the first / last frame encoded
@@ -184,7 +187,8 @@ class VideoStreamer:
         return self
 
     def stop(self, timeout: float = 5.0):
-        """Stop the thread (frames still queued are dropped), flush the encoder, close."""
+        """Stop the thread (frames still queued are discarded, and counted so), flush the
+        encoder, close the socket."""
         th = self._thread
         if th is None:
             return
@@ -282,7 +286,7 @@ class VideoStreamer:
                 while not self._q and not self._stop:
                     self._cv.wait()
                 if self._stop:
-                    self.dropped += len(self._q)
+                    self.discarded += len(self._q)
                     self._q.clear()
                     break
                 kind, data, t = self._q.popleft()
@@ -369,7 +373,8 @@ class VideoStreamer:
 
     def stats(self) -> dict:
         return {"frames_in": self.frames_in, "encoded": self.encoded, "dropped": self.dropped,
-                "undecodable": self.undecodable, "keyframes": self.keyframes,
+                "undecodable": self.undecodable, "discarded": self.discarded,
+                "keyframes": self.keyframes,
                 "packets_sent": self.packets_sent, "bytes_sent": self.bytes_sent,
                 "send_errors": self.send_errors, "queued": len(self._q),
                 "bitrate_bps": self.bitrate(), "error": self.error}
