@@ -254,7 +254,8 @@ def test_heartbeat_at_1hz_of_sim_time(camera):
 
 
 def test_streamer_drops_the_oldest_and_never_blocks(monkeypatch):
-    st = VideoStreamer(64, 48, dest=("127.0.0.1", free_rtp_port()), queue_size=3)
+    st = VideoStreamer(64, 48, dest=("127.0.0.1", free_rtp_port()), queue_size=3,
+                       max_wall_fps=None)
     entered, release, seen = threading.Event(), threading.Event(), []
 
     def slow_encode(img, t):  # an encoder stuck on its frame until released
@@ -279,8 +280,27 @@ def test_streamer_drops_the_oldest_and_never_blocks(monkeypatch):
     assert not st.push(img, 5.0)  # stopped: ignored, not queued
 
 
+def test_streamer_caps_frames_per_wall_second(monkeypatch):
+    """Pushed faster than max_wall_fps (a sim running ahead of real time): skipped before
+    the queue.  A fake clock, no sleeping."""
+    import vtrack.vehicle.camera.stream as stream
+    now = [100.0]
+    monkeypatch.setattr(stream.time, "monotonic", lambda: now[0])
+    st = VideoStreamer(64, 48, fps=10, dest=("127.0.0.1", free_rtp_port()), queue_size=1000)
+    monkeypatch.setattr(st, "encode_send", lambda img, t: 0)
+    img = np.zeros((48, 64), np.uint8)
+    with st:
+        for k in range(100):  # 100 frames in 1 s of wall time: 10 fps (+25 % for jitter)
+            st.push(img, k * 0.01)
+            now[0] += 0.01
+        s = st.stats()
+    queued = s["frames_in"] - s["rate_limited"]
+    assert s["frames_in"] == 100 and 10 <= queued <= 13 and s["dropped"] == 0, s
+
+
 def test_streamer_counts_and_survives_bad_jpeg():
-    st = VideoStreamer(64, 48, dest=("127.0.0.1", free_rtp_port()), queue_size=50)
+    st = VideoStreamer(64, 48, dest=("127.0.0.1", free_rtp_port()), queue_size=50,
+                       max_wall_fps=None)
     img = np.full((48, 64), 100, np.uint8)
     jpeg = cv2.imencode(".jpg", img)[1].tobytes()
     with st:

@@ -12,6 +12,10 @@ destination, by default ``127.0.0.1:5600`` (where QGroundControl listens).
   frame is dropped and counted.  Encoding, packetizing and sending run in the streamer's
   own thread (FFmpeg releases the GIL while it encodes, and ``cv2.imdecode`` while it
   decodes a JPEG), so the vehicle's lockstep loop never waits for it.
+- **At most ``max_wall_fps`` frames per wall-clock second** (default: ``fps``) are
+  queued, the others skipped and counted (``rate_limited``): a simulation running faster
+  than real time (``--clock free`` or a fast lockstep) does not make the encoder take more
+  than a live view's share of a core.
 - **RTP clock from sim time**: the RTP timestamp is ``ts_base + round(t · 90000)`` (mod
   2³²), ``t`` the frame's sim time of exposure; a frame whose time does not advance is sent
   one tick later than the previous one.  Payload type 96, one random SSRC per streamer.
@@ -132,7 +136,8 @@ class VideoStreamer:
     def __init__(self, width: int, height: int, *, fps: float = 30.0,
                  dest: tuple[str, int] = DEFAULT_DEST, queue_size: int = 2, gop: int = 15,
                  crf: int = 23, max_bitrate: int = 4_000_000, threads: int = 1,
-                 mtu: int = 1400, ssrc: int | None = None, ts_base: int | None = None):
+                 mtu: int = 1400, ssrc: int | None = None, ts_base: int | None = None,
+                 max_wall_fps: float | None = -1.0):
         if width < 16 or height < 16:
             raise ValueError(f"frame size {width}x{height} too small")
         if queue_size < 1:
@@ -148,6 +153,12 @@ class VideoStreamer:
         self.gop, self.crf, self.max_bitrate, self.threads = int(gop), int(crf), \
             int(max_bitrate), int(threads)
         self.mtu = mtu
+        # at most this many frames per wall-clock second are queued (default: fps), so a
+        # sim running faster than real time does not make the encoder eat a core; None: all
+        if max_wall_fps is not None and max_wall_fps < 0:
+            max_wall_fps = self.fps
+        self._min_wall = 0.8 / max_wall_fps if max_wall_fps else 0.0
+        self._next_ok = 0.0
         rnd = struct.unpack("!II", os.urandom(8))
         self.ssrc = rnd[0] if ssrc is None else ssrc & 0xFFFFFFFF
         self.ts_base = rnd[1] if ts_base is None else ts_base & 0xFFFFFFFF
@@ -165,6 +176,7 @@ class VideoStreamer:
         self._busy = False  # the thread holds a frame it has taken off the queue
         self.frames_in = self.encoded = self.dropped = self.undecodable = 0
         self.discarded = 0  # still queued at stop()
+        self.rate_limited = 0  # pushed sooner than 1/max_wall_fps of wall time: not queued
         self.packets_sent = self.bytes_sent = self.send_errors = 0
         self.keyframes = 0
         self.t_first = self.t_last = None  # sim times of the first / last frame encoded
@@ -270,6 +282,14 @@ class VideoStreamer:
     def _put(self, item) -> bool:
         if self._thread is None:
             return False
+        if self._min_wall:
+            now = time.monotonic()
+            if now < self._next_ok:
+                with self._cv:
+                    self.frames_in += 1
+                    self.rate_limited += 1
+                return True
+            self._next_ok = now + self._min_wall
         with self._cv:
             self.frames_in += 1
             if len(self._q) >= self._qmax:
@@ -374,6 +394,7 @@ class VideoStreamer:
     def stats(self) -> dict:
         return {"frames_in": self.frames_in, "encoded": self.encoded, "dropped": self.dropped,
                 "undecodable": self.undecodable, "discarded": self.discarded,
+                "rate_limited": self.rate_limited,
                 "keyframes": self.keyframes,
                 "packets_sent": self.packets_sent, "bytes_sent": self.bytes_sent,
                 "send_errors": self.send_errors, "queued": len(self._q),
