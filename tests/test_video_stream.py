@@ -290,12 +290,12 @@ def test_streamer_caps_frames_per_wall_second(monkeypatch):
     monkeypatch.setattr(st, "encode_send", lambda img, t: 0)
     img = np.zeros((48, 64), np.uint8)
     with st:
-        for k in range(100):  # 100 frames in 1 s of wall time: 10 fps (+25 % for jitter)
+        for k in range(100):  # 100 frames in 1 s of wall time: 10 fps (+10 %, a burst of 4)
             st.push(img, k * 0.01)
             now[0] += 0.01
         s = st.stats()
     queued = s["frames_in"] - s["rate_limited"]
-    assert s["frames_in"] == 100 and 10 <= queued <= 13 and s["dropped"] == 0, s
+    assert s["frames_in"] == 100 and 10 <= queued <= 15 and s["dropped"] == 0, s
 
 
 def test_streamer_counts_and_survives_bad_jpeg():

@@ -12,8 +12,9 @@ destination, by default ``127.0.0.1:5600`` (where QGroundControl listens).
   frame is dropped and counted.  Encoding, packetizing and sending run in the streamer's
   own thread (FFmpeg releases the GIL while it encodes, and ``cv2.imdecode`` while it
   decodes a JPEG), so the vehicle's lockstep loop never waits for it.
-- **At most ``max_wall_fps`` frames per wall-clock second** (default: ``fps``) are
-  queued, the others skipped and counted (``rate_limited``): a simulation running faster
+- **About ``max_wall_fps`` frames per wall-clock second at most** (default: ``fps``;
+  a token bucket, 10 % headroom, bursts of 4) are queued, the others skipped and counted
+  (``rate_limited``): a simulation running faster
   than real time (``--clock free`` or a fast lockstep) does not make the encoder take more
   than a live view's share of a core.
 - **RTP clock from sim time**: the RTP timestamp is ``ts_base + round(t · 90000)`` (mod
@@ -26,11 +27,12 @@ destination, by default ``127.0.0.1:5600`` (where QGroundControl listens).
   it) for ffplay / VLC / GStreamer.
 - **Closed by default**: nothing is sent unless a streamer is started; the socket only
   sends (it is bound to 127.0.0.1 when the destination is a loopback address, and never
-  read).  An address that cannot be used raises :class:`VideoStreamError` with one line
+  read); the route to the destination is checked at ``start()``.  An address that cannot be used raises :class:`VideoStreamError` with one line
   naming it.
 - **Counters** (``stats()``): frames in, encoded, dropped (queue full), undecodable
   (a JPEG that does not decode, e.g. SIM_CAM_FAIL=2), packets and bytes sent, send
-  errors (e.g. nobody listening yet: the stream goes on, as a UDP camera's does).
+  errors (a route gone, no buffer space; nobody listening is no error: UDP, as a
+  network camera's stream, goes on regardless).
 
 PyAV is an optional dependency (``pip install 'vtrack[video]'``): it is imported when a
 streamer is created, never when this module is.
@@ -157,8 +159,11 @@ class VideoStreamer:
         # sim running faster than real time does not make the encoder eat a core; None: all
         if max_wall_fps is not None and max_wall_fps < 0:
             max_wall_fps = self.fps
-        self._min_wall = 0.8 / max_wall_fps if max_wall_fps else 0.0
-        self._next_ok = 0.0
+        # a token bucket: 10 % over the rate on average, bursts of 4 (a real-time loop that
+        # catches up after a stall is not decimated)
+        self._rate = 1.1 * max_wall_fps if max_wall_fps else 0.0
+        self._burst = 4.0
+        self._credit, self._t_credit = self._burst, None
         rnd = struct.unpack("!II", os.urandom(8))
         self.ssrc = rnd[0] if ssrc is None else ssrc & 0xFFFFFFFF
         self.ts_base = rnd[1] if ts_base is None else ts_base & 0xFFFFFFFF
@@ -232,15 +237,18 @@ class VideoStreamer:
         except (socket.gaierror, UnicodeError, OverflowError) as e:
             raise VideoStreamError(f"video: cannot send to {url}: {e}") from None
         family, _, _, _, addr = infos[0]
+        # sendto on an unconnected socket: a viewer that is not there yet (ICMP port
+        # unreachable) makes no error, and no packet is lost once it is there
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             if _is_loopback(addr[0]):
                 sock.bind(("::1" if family == socket.AF_INET6 else "127.0.0.1", 0))
-            sock.connect(addr)  # checks the route now; the socket is never read
+            with socket.socket(family, socket.SOCK_DGRAM) as probe:
+                probe.connect(addr)  # checks the route now, without sending anything
         except OSError as e:
             sock.close()
             raise VideoStreamError(f"video: cannot send to {url}: {e.strerror or e}") from None
-        self._sock = sock
+        self._sock, self._addr = sock, addr
 
     def _open_encoder(self):
         try:
@@ -282,14 +290,18 @@ class VideoStreamer:
     def _put(self, item) -> bool:
         if self._thread is None:
             return False
-        if self._min_wall:
+        if self._rate:
             now = time.monotonic()
-            if now < self._next_ok:
+            if self._t_credit is not None:
+                self._credit = min(self._burst,
+                                   self._credit + (now - self._t_credit) * self._rate)
+            self._t_credit = now
+            if self._credit < 1.0:
                 with self._cv:
                     self.frames_in += 1
                     self.rate_limited += 1
                 return True
-            self._next_ok = now + self._min_wall
+            self._credit -= 1.0
         with self._cv:
             self.frames_in += 1
             if len(self._q) >= self._qmax:
@@ -376,10 +388,10 @@ class VideoStreamer:
                                          self.mtu)
             for d in rtp:
                 try:
-                    self._sock.send(d)
+                    self._sock.sendto(d, self._addr)
                     self.packets_sent += 1
                     self.bytes_sent += len(d)
-                except OSError:  # ECONNREFUSED: nobody listening yet; keep streaming
+                except OSError:  # e.g. ENOBUFS, a route gone: count it and keep streaming
                     self.send_errors += 1
             n += len(rtp)
         return n
