@@ -82,12 +82,12 @@ def encode_cost(sc, color, n, port, warmup=5):
     print(f"{'':<44} p90 {p90(enc_cpu):7.3f} ms")
     mjc = _common.report(f"{name} JPEG q{q} encode (baseline), CPU", jpg_cpu)
     print(f"{'':<44} p90 {p90(jpg_cpu):7.3f} ms   ratio H.264 / JPEG = {mc / mjc:.2f}")
-    m = _common.report(f"{name} H.264 encode+RTP send, wall", enc)
+    _common.report(f"{name} H.264 encode+RTP send, wall", enc)
     print(f"{'':<44} p90 {p90(enc):7.3f} ms   "
           f"{st.bytes_sent * 8 / max(1, st.encoded) / 1000:.0f} kbit/frame "
           f"({st.bytes_sent * 8 * 30 / max(1, st.encoded) / 1e6:.2f} Mbit/s at 30 fps), "
           f"{st.packets_sent / max(1, st.encoded):.1f} RTP packets/frame")
-    mj = _common.report(f"{name} JPEG q{q} encode (baseline)", jpg)
+    _common.report(f"{name} JPEG q{q} encode (baseline), wall", jpg)
     ratio = float(np.median(np.array(enc) / np.array(jpg)))
     print(f"{'':<44} p90 {p90(jpg):7.3f} ms   ratio H.264 / JPEG = {ratio:.2f} "
           f"(median of per-frame ratios)")

@@ -27,8 +27,8 @@ destination, by default ``127.0.0.1:5600`` (where QGroundControl listens).
   it) for ffplay / VLC / GStreamer.
 - **Closed by default**: nothing is sent unless a streamer is started; the socket only
   sends (it is bound to 127.0.0.1 when the destination is a loopback address, and never
-  read); the route to the destination is checked at ``start()``.  An address that cannot be used raises :class:`VideoStreamError` with one line
-  naming it.
+  read); the route to the destination is checked at ``start()``: an address that cannot
+  be used raises :class:`VideoStreamError` with one line naming it.
 - **Counters** (``stats()``): frames in, encoded, dropped (queue full), undecodable
   (a JPEG that does not decode, e.g. SIM_CAM_FAIL=2), packets and bytes sent, send
   errors (a route gone, no buffer space; nobody listening is no error: UDP, as a
