@@ -26,19 +26,29 @@ for other components get no answer here (``answer`` returns ``[]``).
 The message builders are pure functions (``build_*``) returning pymavlink message
 objects; :class:`CameraComponent` packs them as (sysid, 100) with its own sequence numbers.
 
-Wiring into the vehicle (done by the lead; this module touches neither file):
+Wiring into the vehicle (done by the lead; this module touches neither file; tried in a
+scratch copy, end to end with a MAVLink request over UDP and FFmpeg receiving the video):
 
-``vtrack/vehicle/vehicle_sim.py`` / ``vehicle_process.py``::
+``vtrack/vehicle/vehicle_sim.py``::
 
     from .camera.camera_protocol import CameraComponent, for_camera
-    self.camera_mav = CameraComponent.from_scenario(sc, sysid, streaming=video is not None,
-                                                    bitrate=video.bitrate if video else None)
-    # in receive(), for each parsed message m, before/alongside fc.handle(m, ...):
-    if for_camera(m, sysid):
-        self.forward += self.camera_mav.answer(m, self.t)   # acks + messages, packed
+    # __init__:
+    self.camera_mav = CameraComponent.from_scenario(sc, sysid, fps=camera_rate) \
+        if camera else None
+    # receive(), for each parsed message m, before fc.handle(m, ...):
+    if self.camera_mav is not None and for_camera(m, self.sysid):
+        self.forward += self.camera_mav.answer(m, self.t)  # ack + message, from 100
         continue
-    # in step(), with the scheduled telemetry:
-    out += self.camera_mav.due(t)                           # its 1 Hz HEARTBEAT
+    # step(), after the scheduled telemetry:
+    if self.camera_mav is not None:
+        out += self.camera_mav.due(t)  # its 1 Hz HEARTBEAT
+
+``vtrack/vehicle/vehicle_process.py``: ``--video udp://HOST:PORT`` (default off) and
+``--video-sdp FILE``; when given, a :class:`~vtrack.vehicle.camera.stream.VideoStreamer`
+for the camera's size and rate, ``sim.camera_mav.streaming = True`` and
+``sim.camera_mav.bitrate_source = video.bitrate``; after each ``pub_cam.put(fr.jpeg,
+...)`` a ``video.push_jpeg(fr.jpeg, fr.meta.t_exposure_s)`` (a queue put); its
+``stats()`` in the exit summary; ``video.stop()`` in the ``finally``.
 
 ``vtrack/vehicle/flight_control/px4.py``: nothing.  Commands for component 100 never
 reach it (``for_camera`` routes them here first, and its ``_command`` already ignores a
@@ -185,7 +195,7 @@ class CameraComponent:
         self.sysid = sysid
         self.K, self.fps, self.uri = K, float(fps), uri
         self.streaming = streaming
-        self._bitrate = bitrate
+        self.bitrate_source = bitrate
         self.version = version
         self.codec = Codec(sysid, COMP_CAMERA)
         self.next_heartbeat = 0.0
@@ -197,7 +207,7 @@ class CameraComponent:
         return cls(sysid, intrinsics_from_scenario(sc.camera), fps or sc.camera.rate_hz, **kw)
 
     def bitrate(self) -> int:
-        b = self._bitrate() if callable(self._bitrate) else self._bitrate
+        b = self.bitrate_source() if callable(self.bitrate_source) else self.bitrate_source
         return int(b or 0)
 
     def message(self, msg_id: int, t: float = 0.0):
