@@ -201,6 +201,9 @@ def test_every_summary_field_is_in_docs_logs_md():
     text = (ROOT / "docs" / "LOGS.md").read_text()
     missing = [k for k in FIELDS if f"`{k}`" not in text]
     assert not missing, missing
+    from vtrack.ladder.summary import fields_table
+    # the table as generated (python -m vtrack.ladder.summary), not hand-edited
+    assert fields_table() in text
 
 
 # --------------------------------------------------------------------------- report

@@ -21,10 +21,11 @@ import math
 
 import numpy as np
 
-__all__ = ["tracking", "error_series", "window", "FIELDS", "REQUIRED", "validate",
-           "DIVERGED_POSITION_ERROR_M"]
+__all__ = ["tracking", "error_series", "window", "effort", "effort_from_series", "FIELDS", "REQUIRED", "validate",
+           "DIVERGED_POSITION_ERROR_M", "AT_LIMIT_TOLERANCE", "fields_table"]
 
 DIVERGED_POSITION_ERROR_M = 5.0
+AT_LIMIT_TOLERANCE = 1e-3  # a command within this fraction of its limit counts as at it
 
 
 # --------------------------------------------------------------------------- errors
@@ -129,6 +130,66 @@ def tracking(truth, sc, window_start_s: float = 20.0) -> dict:
             "samples": len(sel), "nonfinite_samples": int((~ok).sum()), "diverged": diverged}
 
 
+def effort(truth, sc, window_start_s: float = 20.0, t_from: float | None = None) -> dict:
+    """The ``effort`` block of ``summary.json`` (see ``FIELDS``): what the actuators were
+    asked for, from the applied (saturated) ``u1`` (N, ≤ 0 lifts) and ``tau`` (N·m, body
+    FRD) of the ``/truth`` samples in the scoring window of :func:`tracking` (or from
+    ``t_from`` to the end).  See :func:`effort_from_series`."""
+    rows = [d for d in _samples(truth) if "u1" in d and "tau" in d]
+    if not rows:
+        return {**_EFFORT_EMPTY, "note": "no u1/tau in the ground truth"}
+    t = np.array([float(d["t"]) for d in rows])
+    u1 = np.array([float(d["u1"]) for d in rows], dtype=float)
+    tau = np.array([d["tau"] for d in rows], dtype=float).reshape(-1, 3)
+    return effort_from_series(t, u1, tau, sc, window_start_s, t_from)
+
+
+_EFFORT_EMPTY = {"window_s": None, "samples": 0, "at_limit_fraction": None,
+                 "any_torque_at_limit_fraction": None, "torque_rms_n_m": None,
+                 "torque_max_abs_n_m": None, "u1_mean_n": None, "u1_rms_dev_n": None,
+                 "torque_sign_changes_per_s": None}
+
+
+def effort_from_series(t, u1, tau, sc, window_start_s: float = 20.0,
+                       t_from: float | None = None) -> dict:
+    """Effort figures of applied inputs sampled at times ``t`` (s): ``u1`` (N,),
+    ``tau`` (N, 3) N·m.  Limits are the scenario's: u1 in [−thrust_max, 0], each torque
+    ±torque_max (seed section 5); a sample is at a limit within ``AT_LIMIT_TOLERANCE`` of
+    it.  Sign changes are counted between successive samples, per second of the window:
+    at 50 Hz truth a period-2 oscillation at the 250 Hz control rate shows as a sign
+    change at every sample, 50/s, so compare rungs at the same sampling rate."""
+    t = np.asarray(t, dtype=float)
+    u1 = np.asarray(u1, dtype=float)
+    tau = np.asarray(tau, dtype=float).reshape(-1, 3)
+    if not len(t):
+        return {**_EFFORT_EMPTY, "note": "no samples"}
+    t_end = float(np.nanmax(t))
+    win = window(t_end, window_start_s) if t_from is None else [float(t_from), t_end]
+    sel = (t >= win[0]) & (t <= win[1]) & np.isfinite(u1) & np.all(np.isfinite(tau), axis=1)
+    u1, tau, ts = u1[sel], tau[sel], t[sel]
+    if not len(ts):
+        return {**_EFFORT_EMPTY, "window_s": win, "note": "no finite samples in the window"}
+    v = sc.vehicle
+    f_max, t_max = float(v.thrust_max_n), float(v.torque_max_n_m)
+    u1_lim = (u1 <= -f_max * (1 - AT_LIMIT_TOLERANCE)) | (u1 >= -f_max * AT_LIMIT_TOLERANCE)
+    tau_lim = np.abs(tau) >= t_max * (1 - AT_LIMIT_TOLERANCE)
+    span = float(ts[-1] - ts[0]) if len(ts) > 1 else 0.0
+    changes = (tau[1:] * tau[:-1] < 0).sum(axis=0)
+    hover = float(v.mass_kg) * float(v.gravity_m_s2)
+    return {"window_s": win, "samples": int(len(ts)),
+            "at_limit_fraction": {"u1": float(u1_lim.mean()),
+                                  "tau_x": float(tau_lim[:, 0].mean()),
+                                  "tau_y": float(tau_lim[:, 1].mean()),
+                                  "tau_z": float(tau_lim[:, 2].mean())},
+            "any_torque_at_limit_fraction": float(tau_lim.any(axis=1).mean()),
+            "torque_rms_n_m": [float(x) for x in np.sqrt(np.mean(tau ** 2, axis=0))],
+            "torque_max_abs_n_m": [float(x) for x in np.max(np.abs(tau), axis=0)],
+            "u1_mean_n": float(np.mean(u1)),
+            "u1_rms_dev_n": float(np.sqrt(np.mean((u1 + hover) ** 2))),
+            "torque_sign_changes_per_s": ([float(c / span) for c in changes] if span > 0
+                                          else None)}
+
+
 def track_errors(truth, desired_truth, t0: float):
     """Trajectory tracking (Appendix I) from ground truth: for each sample of ``truth``
     at t ≥ t0, ‖x_IF − x_IF_d(t − t0)‖ (m) against the recording flight's truth
@@ -208,6 +269,17 @@ FIELDS: dict[str, str] = {
     "tracking.nonfinite_samples": "samples in the window with a non-finite value (left out of the figures)",
     "tracking.diverged": "(moved to the top-level diverged) a non-finite sample, or a position error above 5 m (15 m in track mode), in the window",
     "tracking.note": "present when the figures are not computed, and why (e.g. trajectory-tracking mode)",
+    "effort": "what the actuators were asked for, from /truth's applied u1 and tau in the scoring window (object): vtrack.ladder.summary.effort()",
+    "effort.window_s": "[start, end] of the window, sim time (s): the tracking window",
+    "effort.samples": "/truth samples in the window with finite u1 and tau",
+    "effort.at_limit_fraction": "fraction of the samples at a limit, per input (object: u1, tau_x, tau_y, tau_z); u1 is at a limit at −thrust_max or 0 N, a torque at ±torque_max (within 0.1 %)",
+    "effort.any_torque_at_limit_fraction": "fraction of the samples with at least one torque at ±torque_max",
+    "effort.torque_rms_n_m": "RMS of τ_x, τ_y, τ_z over the window (N·m), body FRD",
+    "effort.torque_max_abs_n_m": "largest |τ_x|, |τ_y|, |τ_z| over the window (N·m)",
+    "effort.u1_mean_n": "mean u1 over the window (N, ≤ 0 lifts)",
+    "effort.u1_rms_dev_n": "RMS of u1 + m g (N): the thrust's deviation from hover",
+    "effort.torque_sign_changes_per_s": "sign changes of τ_x, τ_y, τ_z between successive samples, per second of the window; null if the window holds one sample",
+    "effort.note": "present when the figures are not computed, and why",
     "failsafe_events": "failsafe and mode events as [t_s, text] pairs, in time order",
     "interrupted": "true if the run was stopped early (Ctrl-C, a process died, timeout)",
     "files": "the files written in the run folder (names relative to it)",
@@ -242,6 +314,11 @@ _TYPES = {
     "files": (_LIST,), "clock": (_STR,), "companion_events": (_LIST,),
     "gcs_events": (_LIST,), "stop_reason": (_STR, _NULL), "exit_codes": (_OBJ,),
     "tracking.engaged_at_s": (_NUM, _NULL),
+    "effort": (_OBJ,), "effort.window_s": (_LIST, _NULL), "effort.samples": (_INT,),
+    "effort.at_limit_fraction": (_OBJ, _NULL), "effort.any_torque_at_limit_fraction": (_NUM, _NULL),
+    "effort.torque_rms_n_m": (_LIST, _NULL), "effort.torque_max_abs_n_m": (_LIST, _NULL),
+    "effort.u1_mean_n": (_NUM, _NULL), "effort.u1_rms_dev_n": (_NUM, _NULL),
+    "effort.torque_sign_changes_per_s": (_LIST, _NULL), "effort.note": (_STR,),
 }
 assert set(_TYPES) == set(FIELDS)
 
@@ -276,6 +353,17 @@ def _get(d, dotted):
     return d
 
 
+def fields_table() -> str:
+    """The Markdown table of docs/LOGS.md's summary.json section, from ``FIELDS``,
+    the types and ``REQUIRED`` (regenerate it with ``python -m vtrack.ladder.summary``;
+    tests/test_flightlog.py checks the file holds it)."""
+    rows = ["| key | type | required | what |", "|---|---|---|---|"]
+    for key, what in FIELDS.items():
+        kinds = " or ".join(_NAMES[k] for k in _TYPES[key])
+        rows.append(f"| `{key}` | {kinds} | {'yes' if key in REQUIRED else ''} | {what} |")
+    return "\n".join(rows) + "\n"
+
+
 def validate(summary: dict) -> list[str]:
     """Problems of a ``summary.json`` object, as ``"key: problem"`` strings (none: [])."""
     if not isinstance(summary, dict):
@@ -292,7 +380,7 @@ def validate(summary: dict) -> list[str]:
             want = " or ".join(_NAMES[k] for k in kinds)
             problems.append(f"{key}: must be {want}, got {type(v).__name__} {v!r:.60}")
             continue
-        if _is(v, _INT) and key.startswith(("frames.", "vision.", "tracking.")) and v < 0:
+        if _is(v, _INT) and key.startswith(("frames.", "vision.", "tracking.", "effort.")) and v < 0:
             problems.append(f"{key}: must be >= 0, got {v}")
         if _is(v, _NUM) and not math.isfinite(v):
             problems.append(f"{key}: must be finite, got {v}")
@@ -308,3 +396,7 @@ def validate(summary: dict) -> list[str]:
     if isinstance(files, list) and not all(isinstance(f, str) for f in files):
         problems.append("files: must be a list of strings")
     return problems
+
+
+if __name__ == "__main__":  # print the docs/LOGS.md table
+    print(fields_table(), end="")
