@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["draw_report", "main", "LogError", "resolve_log", "read_truth"]
+__all__ = ["draw_report", "effort_panel", "main", "LogError", "resolve_log", "read_truth"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -171,6 +171,36 @@ def _series(ax, t, Y, labels, title, ylabel=None):
     ax.grid(alpha=0.3)
 
 
+def effort_panel(ax, t, u1, tau, sc, eff: dict | None = None):
+    """Control effort applied (cf. seed Fig. 5), readable at both scales: τ_x, τ_y, τ_z
+    (N·m, body FRD) on the left axis with the ±torque_max limits dashed, u1 (N, ≤ 0
+    lifts) on its own right axis (twinx); ``eff`` (:func:`vtrack.ladder.summary.effort`)
+    puts the share of samples at a limit and the torque RMS in the title."""
+    tau = np.asarray(tau, dtype=float).reshape(-1, 3)
+    lim = float(sc.vehicle.torque_max_n_m)
+    for i, lab in enumerate(("τ_x (u2)", "τ_y (u3)", "τ_z (u4)")):
+        ax.plot(t, tau[:, i], lw=0.8, label=lab)
+    for y in (-lim, lim):
+        ax.axhline(y, color="r", lw=0.6, ls="--")
+    ax.set_ylim(-1.15 * lim, 1.15 * lim)
+    ax.set_ylabel("torque (N·m)")
+    ax.set_xlabel("t (s)")
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.plot(t, u1, color="k", lw=1.0, label="u1 (N)")
+    ax2.axhline(-float(sc.vehicle.thrust_max_n), color="k", lw=0.6, ls=":")
+    ax2.set_ylabel("u1 (N)")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="lower right", ncol=2)
+    title = "Control effort applied (cf. Fig. 5)"
+    if eff and eff.get("torque_rms_n_m") is not None:
+        title += (f"\nin window: any τ at ±{lim:g} N·m {100 * eff['any_torque_at_limit_fraction']:.1f} %"
+                  f", τ rms {' / '.join(f'{v:.3g}' for v in eff['torque_rms_n_m'])} N·m")
+    ax.set_title(title, fontsize=9)
+    return ax2
+
+
 def _shade(ax, win):
     if win:
         ax.axvspan(win[0], win[1], color="0.85", alpha=0.4, lw=0, zorder=0)
@@ -194,7 +224,7 @@ def draw_report(mcap_path, png_path, sc=None, title=None) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vtrack.ladder.summary import tracking
+    from vtrack.ladder.summary import effort, tracking
 
     truth = read_truth(mcap_path)
     if sc is None:
@@ -233,8 +263,8 @@ def draw_report(mcap_path, png_path, sc=None, title=None) -> dict:
         ax = fig.add_subplot(2, 3, 3)
         _series(ax, t, -a["x_F"][:, 2:3], ["altitude"], "Follower altitude", "m")
     ax = fig.add_subplot(2, 3, 4)
-    _series(ax, t, np.column_stack((a["u1"], a["tau"])),
-            ["u1 (N)", "u2 (N·m)", "u3 (N·m)", "u4 (N·m)"], "Control effort applied (cf. Fig. 5)")
+    effort_panel(ax, t, a["u1"], a["tau"], sc, effort(truth, sc, t_from=win[0] if win else None))
+    _shade(ax, win)
     _mode_changes(ax, t, a["mode"])
     _series(fig.add_subplot(2, 3, 5), t, a["rates"], ["θ̇_p", "θ̇_t"],
             "Pan-tilt rates (cf. Fig. 6)", "rad/s")
