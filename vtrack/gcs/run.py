@@ -13,6 +13,10 @@ commands land at the same simulated instant every time.  When the vehicle's
 
 Ctrl-C (or a child dying) stops every child, closes the logs and still writes the
 summary, marked ``"interrupted": true``.
+
+Exit status: 0 a flight that did not diverge, 1 an error, 3 (``EXIT_DIVERGED``) when
+``summary.json`` says ``"diverged": true`` (the last line of the output then says
+``DIVERGED`` and why), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -319,7 +323,28 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     print(f"run folder: {run_dir}")
     if (run_dir / "report.png").is_file():
         print(f"report: {run_dir / 'report.png'}")
-    return 130 if stop["flag"] else (1 if error else 0)
+    if stop["flag"]:
+        return 130
+    if error:
+        return 1
+    if summary.get("diverged"):
+        # the last line says so: a script reading only the tail, or only $?, cannot miss it
+        print(f"sitl run: DIVERGED ({_diverged_why(summary)}); exit {EXIT_DIVERGED}")
+        return EXIT_DIVERGED
+    return 0
+
+
+EXIT_DIVERGED = 3  # summary.json says "diverged": true (1: an error, 130: interrupted)
+
+
+def _diverged_why(summary: dict) -> str:
+    tr = summary.get("tracking") or {}
+    if tr.get("nonfinite_samples"):
+        return f"{tr['nonfinite_samples']} non-finite samples in the scoring window"
+    if tr.get("position_error_max_m") is not None:
+        return (f"position error up to {tr['position_error_max_m']:.2f} m in the scoring "
+                f"window {tr.get('window_s')}")
+    return tr.get("note") or "see summary.json"
 
 
 def _stop_children(children: dict, timeout: float = 15.0):
@@ -397,6 +422,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
     received = int(comp.get("frames_in", processed))
     tracking, diverged = {"window_s": None, "position_error_rms_m": None,
                           "position_error_max_m": None, "orientation_error_rms_rad": None}, None
+    effort = {"window_s": None, "samples": 0, "note": "no ground truth in the log"}
     if (run_dir / "flight.mcap").is_file():
         try:
             from vtrack.logs.reader import load
@@ -419,8 +445,13 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
             elif truth:
                 tracking = tracking_fn(truth, sc)
                 diverged = bool(tracking.pop("diverged", False))
+            if truth:
+                from vtrack.ladder.summary import effort as effort_fn
+                win = tracking.get("window_s")
+                effort = effort_fn(truth, sc, t_from=win[0] if win else None)
         except Exception as e:
             tracking["note"] = f"not computed: {type(e).__name__}: {e}"
+            effort["note"] = tracking["note"]
     failsafe = [e for e in veh.get("events", []) if any(
         w in str(e[1]).lower() for w in ("failsafe", "lost", "land"))]
     vis = comp.get("vision_ms") or {}
@@ -436,6 +467,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
                    "lost": int(comp.get("frames", 0)) - int(comp.get("vision_ok", 0)),
                    "latency_ms": {k: vis.get(k) for k in ("p50", "p90", "p99")}},
         "tracking": tracking,
+        "effort": effort,
         "failsafe_events": failsafe,
         "companion_events": comp.get("events", []),
         "gcs_events": events,
