@@ -6,10 +6,20 @@ model) wire them to the physics.  Frames: I is NED, F is FRD (docs/CONVENTIONS.m
 Rate loop — the seed's torque law (58) less the cross term −Π B̄ᵀ r that only the
 companion could compute (DESIGN.md, "why the split falls where it does"):
 
-    τ = M ω̇_n  +  S(ω) M ω  +  k_η η  +  η ζ2² / ε2,      η = ω_n − ω   (47), (58)
+    τ = M ω̇_r  +  S(ω) M ω  +  k_η η  +  η ζ2² / ε2,      η = ω_r − ω   (47), (58)
     ζ2 = g_v ‖v‖ + g_ω ‖ω‖                                                 (76)
 
-with ω̇_n a finite difference of the setpoint (the feed-forward M Π U̇_n1 of (58)).
+where ω_r is the setpoint ω_n through a first-order reference filter,
+ω̇_r = (ω_n − ω_r) / τ_r, and ω̇_r its exact derivative (the feed-forward M Π U̇_n1 of
+(58)).  Why a filter: an offboard setpoint arrives as a staircase (250 Hz here), and the
+seed's law wants a continuous ω_n with a known derivative.  Fed the raw staircase, a step
+Δ makes η jump by Δ, i.e. a k_η Δ torque kick (5 N·m for Δ = 0.05 rad/s at k_η = 100),
+and any slope estimated from the steps is a pulse train of height M Δ / T on top.  The
+filter is what PX4's rate loop does in spirit (its D-term and setpoint paths are
+low-passed, it never differentiates a raw setpoint step): ω_r is continuous, its
+derivative is known exactly, and a step Δ asks at most M Δ / τ_r of the feed-forward
+while η stays small, at the cost of τ_r of lag (5.3 ms at the default 30 Hz).  τ_r ≤ 0
+passes the setpoint through unfiltered with no feed-forward (the law without M ω̇_n).
 
 Position loop (hold, takeoff, land, position setpoints): a PD law on position gives the
 desired acceleration in I; the thrust vector m(a − g e3) fixes the desired body z axis
@@ -92,41 +102,40 @@ def _cross(a, b):
 
 
 class RateController:
-    """Body-rate loop, (58) less the cross term; see the module docstring."""
+    """Body-rate loop, (58) less the cross term; see the module docstring.
+
+    ``inertia``: diag M (kg·m²), body FRD; ``k_eta`` (N·m·s/rad), ``eps2``, ζ2 gains of
+    (58), (76); ``ref_tau``: τ_r of the reference filter (s)."""
 
     def __init__(self, inertia, k_eta: float = 100.0, eps2: float = 0.1,
-                 zeta2_v_gain: float = 0.1, zeta2_w_gain: float = 0.1):
+                 zeta2_v_gain: float = 0.1, zeta2_w_gain: float = 0.1,
+                 ref_tau: float = 1.0 / (2.0 * math.pi * 30.0)):
         self.M = np.asarray(inertia, dtype=float)  # diagonal
         self.k_eta = k_eta
         self.eps2 = eps2
         self.gv, self.gw = zeta2_v_gain, zeta2_w_gain
+        self.ref_tau = ref_tau
         self.reset()
 
     def reset(self):
-        self._prev = None  # the last distinct setpoint ...
-        self._since = 0.0  # ... and the time since it came
-        self._wdot = np.zeros(3)
+        self._ref = None  # ω_r (rad/s, F); None: start from the next setpoint
 
     def torque(self, w_n, w, v, dt: float) -> np.ndarray:
-        """``w_n`` is sampled every step; an offboard setpoint changes only when a new one
-        arrives (every 10 ms at 100 Hz) and is held in between.  The feed-forward M ω̇_n
-        of (58) is therefore the slope between successive *distinct* setpoints over the
-        time between them, held until the next one: a first-order hold.  (Differencing
-        the held samples every step instead turns each 10 ms update into a one-step
-        torque spike: measured, ±5 N·m chatter on every axis in the SITL rung.)"""
+        """Torque (N·m, F) for the setpoint ``w_n`` (rad/s, F, sampled every step and held
+        between offboard updates), the body rate ``w`` (rad/s, F) and velocity ``v``
+        (m/s, F), over a step of ``dt`` s."""
         w_n = np.asarray(w_n, dtype=float)
-        self._since += dt
-        if self._prev is None:
-            self._prev, self._since = w_n.copy(), 0.0
-        elif np.any(w_n != self._prev):
-            self._wdot = (w_n - self._prev) / self._since
-            self._prev, self._since = w_n.copy(), 0.0
-        elif self._since > 0.1:  # no new setpoint for 0.1 s: nothing to feed forward
-            self._wdot = np.zeros(3)
-        wdot_n = self._wdot
-        eta = w_n - w  # (47)
+        if self._ref is None or self.ref_tau <= 0.0:
+            self._ref = w_n.copy()
+            wdot_r = np.zeros(3)
+            eta = w_n - w  # (47)
+        else:
+            eta = self._ref - w  # (47): ω_r and ω both at the start of the step
+            a = 1.0 - math.exp(-dt / self.ref_tau)  # exact for w_n held over the step
+            wdot_r = (w_n - self._ref) * (a / dt)  # mean ω̇_r over the step
+            self._ref = self._ref + (w_n - self._ref) * a
         zeta2 = self.gv * float(np.linalg.norm(v)) + self.gw * float(np.linalg.norm(w))  # (76)
         Mw = self.M * w
         SwMw = np.array([w[1] * Mw[2] - w[2] * Mw[1], w[2] * Mw[0] - w[0] * Mw[2],
                          w[0] * Mw[1] - w[1] * Mw[0]])
-        return self.M * wdot_n + SwMw + self.k_eta * eta + eta * (zeta2 ** 2 / self.eps2)  # (58)
+        return self.M * wdot_r + SwMw + self.k_eta * eta + eta * (zeta2 ** 2 / self.eps2)  # (58)
