@@ -123,12 +123,15 @@ class Telemetry:
             return True
         return False
 
-    def due(self, t: float, q, g, on_ground: bool):
-        """Messages due at sim time ``t``: a list of (compid, message)."""
+    def due(self, t: float, q, g, on_ground: bool, scheduled: bool = True):
+        """Messages due at sim time ``t``: a list of (compid, message).  ``scheduled``
+        False: only the one-off requests (the schedule was already served at ``t``)."""
         out = []
         for msg_id, compid in self.pending:
             out += self._build(msg_id, t, q, g, on_ground, compid)
         self.pending.clear()
+        if not scheduled:
+            return out
         for msg_id, iv in self.interval.items():
             if t + 1e-9 >= self.next_t.get(msg_id, 0.0):
                 self.next_t[msg_id] = max(self.next_t.get(msg_id, 0.0) + iv, t)

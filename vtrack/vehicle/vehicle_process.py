@@ -227,6 +227,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
             step_id = sim.k // steps_per_tick
+            publish(sim.emit())  # the state at the tick's time, before the tick
             tick = json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9)),
                                "frames": stats["frames"]})
             pub_clock.put(tick)

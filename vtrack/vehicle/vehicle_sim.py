@@ -21,7 +21,8 @@ from vtrack.geometry.so3 import R_to_rpy, rot_z
 from vtrack.wire.mav import Codec, Parser
 from vtrack.wire.timing import Stages
 from .camera.sensor import CameraSensor
-from .flight_control.px4 import COMP_AUTOPILOT, COMP_GIMBAL, FlightController, Params
+from .flight_control.px4 import (COMP_AUTOPILOT, COMP_GIMBAL, FlightController, Params,
+                                 scenario_params)
 from .physics.from_scenario import gimbal_params, initial_state, quad_params
 from .telemetry import Home, Telemetry
 from .physics.gimbal import gimbal_step
@@ -43,7 +44,9 @@ class VehicleSim:
         self.k = 0  # physics step index; t = k * dt
         self.leader = Leader.from_scenario(sc) if sc.mode == "leader-follow" else None
         q, g = initial_state(sc, self.leader)
-        self.fc = FlightController(sysid, self.qp, self.gp, Params(params))
+        # the scenario's rate-loop gains, then explicit parameters (--param) over them
+        self.fc = FlightController(sysid, self.qp, self.gp,
+                                   Params({**scenario_params(sc), **(params or {})}))
         if start == "ground":
             yaw = float(R_to_rpy(q.R)[2])
             q = QuadState(x=np.array([q.x[0], q.x[1], 0.0]), R=rot_z(yaw))
@@ -68,6 +71,7 @@ class VehicleSim:
         self.u1, self.tau = 0.0, np.zeros(3)
         self.frames_published = 0
         self.stages = Stages()  # wall time per part of step(), for the exit summary
+        self._emitted_k = -1  # the step whose telemetry emit() has sent
 
     @property
     def t(self) -> float:
@@ -97,16 +101,25 @@ class VehicleSim:
         self.forward = []
         return out
 
+    def emit(self) -> list[bytes]:
+        """Replies to what was received (acks first, as PX4), then the telemetry due at the
+        current time t, sampled from the state *at* t (including messages those commands
+        requested).  The lockstep shell calls it before publishing a tick, so a client
+        computing the period that starts at t sees the state at t, not one sampled a
+        telemetry interval earlier; :meth:`step` calls it if nobody did."""
+        t0 = time.perf_counter()
+        out = self.replies()
+        scheduled = self._emitted_k != self.k
+        self._emitted_k = self.k
+        out += self._pack(self.telemetry.due(self.t, self.q, self.g, self.on_ground, scheduled))
+        self.stages.add("telemetry", time.perf_counter() - t0)
+        return out
+
     def step(self):
         """Advance one physics step.  Returns (list of MAVLink packets, list of frames)."""
         t = self.t
-        # Replies to what was received (acks first, as PX4), then scheduled telemetry
-        # (including messages those commands requested).
-        t0 = time.perf_counter()
-        out = self.replies()
-        out += self._pack(self.telemetry.due(t, self.q, self.g, self.on_ground))
+        out = self.emit()
         t1 = time.perf_counter()
-        self.stages.add("telemetry", t1 - t0)
         frames = []
         if self.camera is not None and t + 1e-9 >= self.next_frame_t:
             self.next_frame_t += self.frame_period
