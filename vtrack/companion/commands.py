@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from vtrack.config.schema import OFFBOARD_MAX_BODY_RATE_RAD_S
 from vtrack.geometry.mavlink_gimbal import pan_tilt_from_quaternion
 from vtrack.geometry.pantilt import J_c
 from vtrack.wire.mav import mavlink
@@ -23,8 +24,12 @@ __all__ = ["rates_and_thrust", "hold_setpoint", "attitude_target_msg", "gimbal_r
 NAN = math.nan
 
 
-def rates_and_thrust(Un: np.ndarray, thrust_max: float, max_rate: float = 6.0):
-    """(ω_n clipped to ±max_rate, thrust 0..1) from Ū_n (u1 ≤ 0 lifts)."""
+def rates_and_thrust(Un: np.ndarray, thrust_max: float,
+                     max_rate: float = OFFBOARD_MAX_BODY_RATE_RAD_S):
+    """(ω_n clipped to ±max_rate, thrust 0..1) from Ū_n (u1 ≤ 0 lifts).  The clip is the
+    vehicle's acceptance limit (VT_OF_MAX_RATE's default, one constant for both sides),
+    so a setpoint is never refused; the law's own limit, controller.body_rate_limit_rad_s,
+    is applied before, in the law (command_limits)."""
     thrust = min(1.0, max(0.0, -float(Un[0]) / thrust_max))
     rates = np.clip(np.asarray(Un[1:4], dtype=float), -max_rate, max_rate)
     return rates, thrust

@@ -17,7 +17,13 @@ import math
 import typing
 from dataclasses import dataclass, field
 
-__all__ = ["ScenarioError", "Scenario", "parse"]
+__all__ = ["ScenarioError", "Scenario", "parse", "OFFBOARD_MAX_BODY_RATE_RAD_S"]
+
+# The largest body rate (rad/s, each axis) the vehicle accepts in an offboard
+# SET_ATTITUDE_TARGET: the default of its parameter VT_OF_MAX_RATE, and the clip the
+# companion applies before sending (vtrack.companion.commands.rates_and_thrust), one number
+# for both sides.  The control law's own, tighter limit is controller.body_rate_limit_rad_s.
+OFFBOARD_MAX_BODY_RATE_RAD_S = 6.0
 
 
 class ScenarioError(ValueError):

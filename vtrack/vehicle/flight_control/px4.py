@@ -24,13 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vtrack.config.schema import OFFBOARD_MAX_BODY_RATE_RAD_S
 from vtrack.geometry.so3 import R_to_rpy, vee
 from vtrack.wire.mav import PX4, mavlink
 from .control import PositionGains, RateController, position_control
 from .gimbal_manager import (GimbalCommand, R_from_quat, pan_tilt_from_pitch_yaw,
                              pan_tilt_rates_from_mavlink)
 
-__all__ = ["Params", "FlightController", "COMP_AUTOPILOT", "COMP_GIMBAL", "Mode"]
+__all__ = ["Params", "scenario_params", "FlightController", "COMP_AUTOPILOT", "COMP_GIMBAL", "Mode"]
 
 COMP_AUTOPILOT = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
 COMP_GIMBAL = mavlink.MAV_COMP_ID_GIMBAL  # 154
@@ -61,7 +62,11 @@ PARAM_SPEC = {
     "VT_RATE_ZETA2_V": (0.1, 0.0, 10.0, "zeta2 velocity gain of (76)"),
     "VT_RATE_ZETA2_W": (0.1, 0.0, 10.0, "zeta2 rate gain of (76)"),
     "VT_RATE_EPS2": (0.1, 1e-3, 100.0, "epsilon2 of (58)"),
-    "VT_OF_MAX_RATE": (6.0, 0.1, 20.0, "largest accepted offboard body rate (rad/s)"),
+    "VT_RATE_SP_CUTOFF": (30.0, 0.0, 500.0, "rate loop: cutoff of the setpoint's reference "
+                          "filter, whose derivative is the feed-forward of (58) (Hz; 0 = no "
+                          "filter and no feed-forward)"),
+    "VT_OF_MAX_RATE": (OFFBOARD_MAX_BODY_RATE_RAD_S, 0.1, 20.0,
+                       "largest accepted offboard body rate (rad/s)"),
     "SIM_CAM_FAIL": (0.0, 0.0, 2.0, "camera fault injection: 0 none, 1 no frames, 2 corrupt "
                      "JPEG (as PX4 SITL's SIM_* parameters)"),
 }
@@ -71,6 +76,7 @@ class Params:
     """Parameter store with PX4-style names, ranges checked on set."""
 
     def __init__(self, overrides: dict | None = None):
+        """``overrides``: {name: value}, e.g. :func:`scenario_params` then ``--param``."""
         self.values = {k: float(v[0]) for k, v in PARAM_SPEC.items()}
         for k, v in (overrides or {}).items():
             if not self.set(k, v):
@@ -90,6 +96,15 @@ class Params:
             return False
         self.values[name] = float(value)
         return True
+
+
+def scenario_params(sc) -> dict:
+    """The rate loop's parameters from a scenario's ``[controller]``: the k_η, ε2 and ζ2
+    gains of (58), (76) that the model rung flies, so the SITL vehicle's rate loop runs the
+    scenario's law (track-circle: k_η = 20) unless a ``--param`` says otherwise."""
+    c = sc.controller
+    return {"VT_RATE_K_ETA": float(c.k_eta), "VT_RATE_EPS2": float(c.eps2),
+            "VT_RATE_ZETA2_V": float(c.zeta2_v_gain), "VT_RATE_ZETA2_W": float(c.zeta2_w_gain)}
 
 
 @dataclass
@@ -149,6 +164,8 @@ class FlightController:
         self.rate.k_eta = P.get("VT_RATE_K_ETA")
         self.rate.gv, self.rate.gw = P.get("VT_RATE_ZETA2_V"), P.get("VT_RATE_ZETA2_W")
         self.rate.eps2 = P.get("VT_RATE_EPS2")
+        fc = P.get("VT_RATE_SP_CUTOFF")
+        self.rate.ref_tau = 1.0 / (2.0 * math.pi * fc) if fc > 0 else 0.0
 
     def statustext(self, severity: int, text: str, t: float | None = None):
         self.outbox.append((COMP_AUTOPILOT, A.MAVLink_statustext_message(
