@@ -12,7 +12,8 @@ leader's eight features (``vtrack.geometry.camera.project``).  For a scenario th
 leader-follow the error and feature panels give the follower's position instead.
 
 The scenario comes from the log's metadata ("scenario") unless given.  ``main`` also
-rewrites the ``tracking`` block of a ``summary.json`` next to the log (other keys kept).
+rewrites the ``tracking`` and ``effort`` blocks of a ``summary.json`` next to the log
+(other keys kept).
 """
 
 from __future__ import annotations
@@ -300,8 +301,8 @@ def draw_report(mcap_path, png_path, sc=None, title=None) -> dict:
     return tr
 
 
-def _update_summary(path: Path, tr: dict) -> str | None:
-    """Rewrite the tracking block of ``path``; returns a warning, or None."""
+def _update_summary(path: Path, tr: dict, eff: dict | None = None) -> str | None:
+    """Rewrite the tracking (and effort) block of ``path``; returns a warning, or None."""
     try:
         summary = json.loads(path.read_text())
     except (OSError, ValueError) as e:
@@ -309,6 +310,8 @@ def _update_summary(path: Path, tr: dict) -> str | None:
     if not isinstance(summary, dict):
         return f"{path}: not rewritten, not a JSON object"
     summary["tracking"] = tr
+    if eff is not None:
+        summary["effort"] = eff
     path.write_text(json.dumps(summary, indent=2) + "\n")
     return None
 
@@ -336,6 +339,10 @@ def main(argv=None) -> int:
         out = Path(args.out) if args.out else mcap_path.parent / "report.png"
         out.parent.mkdir(parents=True, exist_ok=True)
         tr = draw_report(mcap_path, out, sc=sc, title=args.title)
+        from vtrack.ladder.summary import effort
+        win = tr.get("window_s")
+        eff = effort(read_truth(mcap_path), sc or scenario_of(mcap_path),
+                     t_from=win[0] if win else None)
     except LogError as e:
         print(f"sitl report: {e}", file=sys.stderr)
         return 2
@@ -345,11 +352,11 @@ def main(argv=None) -> int:
     print(f"report: {out}")
     summary = mcap_path.parent / "summary.json"
     if summary.is_file():
-        warn = _update_summary(summary, tr)
+        warn = _update_summary(summary, tr, eff)
         if warn:
             print(f"sitl report: warning: {warn}", file=sys.stderr)
         else:
-            print(f"summary: {summary} (tracking rewritten)")
+            print(f"summary: {summary} (tracking and effort rewritten)")
     return 0
 
 
