@@ -32,7 +32,7 @@ import numpy as np
 
 from .result import Reason, VisionError
 
-__all__ = ["PatternDetection", "detect_pattern", "signed_area", "refine_quad"]
+__all__ = ["PatternDetection", "detect_pattern", "signed_area", "refine_quad", "refine_quads"]
 
 SMOOTH = True
 
@@ -64,8 +64,8 @@ def _quad(contour, eps_frac=0.04):
 
 def _bilinear(img, xs, ys):
     """Sample ``img`` at float coordinates (arrays of the same shape)."""
-    mx = xs.astype(np.float32)
-    my = ys.astype(np.float32)
+    mx = xs.astype(np.float32, copy=False)
+    my = ys.astype(np.float32, copy=False)
     return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
                      ).astype(np.float64)
 
@@ -77,23 +77,62 @@ def refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5)
     lighter (the inner white square inside the black ring).  All four sides are
     sampled in one ``remap``; each side's edge points get a total-least-squares line
     (closed-form 2×2 eigenvector), refitted once without points beyond 2.5σ.
-    Returns (corners 4×2, RMS of edge points about their lines in px).
+    Returns (corners 4×2, RMS of edge points about their lines in px).  One quad of
+    :func:`refine_quads`, raising its reason.
     """
-    a = quad
-    b = np.roll(quad, -1, axis=0)
-    d = b - a  # 4×2
-    L = np.hypot(d[:, 0], d[:, 1])
-    if L.min() < 8:
-        raise VisionError(Reason.TOO_SMALL, f"side of {L.min():.1f} px")
-    t_hat = d / L[:, None]
-    n_in = np.column_stack((-t_hat[:, 1], t_hat[:, 0]))  # positive orientation: inside
-    half = float(np.clip(0.05 * L.min(), 2.5, 10.0))
-    fr = np.linspace(band, 1.0 - band, n_samples)
-    offs = np.arange(-half, half + 1e-9, step)
-    base = a[:, None, :] + fr[None, :, None] * d[:, None, :]  # 4×S×2
-    P = base[:, :, None, :] + offs[None, None, :, None] * n_in[:, None, None, :]  # 4×S×K×2
-    S, K = n_samples, len(offs)
-    prof = _bilinear(img, P[..., 0].reshape(4 * S, K), P[..., 1].reshape(4 * S, K))
+    c, rms, why = refine_quads(img, np.asarray(quad, np.float64)[None], dark_inside,
+                               n_samples, band, step)
+    if why[0] is not None:
+        raise VisionError(*why[0])
+    return c[0], float(rms[0])
+
+
+def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.5):
+    """:func:`refine_quad` for N quads at once (image coordinates, px, u right / v down;
+    each quad's corners in positive orientation, N×4×2).
+
+    Quads whose search half-width (5 % of the shortest side, 2.5-10 px) spans the same
+    number of samples share one ``remap`` and one vectorised line fit, so the result for
+    each quad is exactly :func:`refine_quad`'s.  Returns (corners N×4×2, edge RMS (N,) px,
+    reasons: a list with None for a refined quad or (Reason, detail) for a refused one,
+    whose corners are the input's)."""
+    quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
+    n = len(quads)
+    out, rms = quads.copy(), np.full(n, np.inf)
+    why: list = [None] * n
+    if n == 0:
+        return out, rms, why
+    d = np.roll(quads, -1, axis=1) - quads  # N×4×2, side i from corner i to i+1
+    L = np.hypot(d[..., 0], d[..., 1])
+    Lmin = L.min(axis=1)
+    half = np.clip(0.05 * Lmin, 2.5, 10.0)
+    K = np.ceil((2 * half + 1e-9) / step).astype(int)  # len(arange(-h, h + 1e-9, step))
+    for i in np.flatnonzero(Lmin < 8):
+        why[i] = (Reason.TOO_SMALL, f"side of {Lmin[i]:.1f} px")
+    for k in np.unique(K[Lmin >= 8]):
+        idx = np.flatnonzero((K == k) & (Lmin >= 8))
+        c, r, w = _refine_group(img, quads[idx], d[idx], L[idx], half[idx], int(k),
+                                dark_inside, n_samples, band, step)
+        out[idx], rms[idx] = c, r
+        for j in np.flatnonzero(w):
+            why[idx[j]] = (Reason.OCCLUDED, "an edge of the pattern is not visible") \
+                if w[j] == 1 else (Reason.COLLINEAR, "neighbouring sides are parallel")
+    return out, rms, why
+
+
+def _refine_group(img, a, d, L, half, K, dark_inside, n_samples, band, step):
+    """The body of :func:`refine_quads` for M quads with K samples across each edge.
+    Returns (corners M×4×2, edge RMS (M,), code (M,): 0 refined, 1 occluded, 2 parallel)."""
+    M, S = len(a), n_samples
+    t_hat = d / L[..., None]
+    n_in = np.stack((-t_hat[..., 1], t_hat[..., 0]), axis=-1)  # positive orientation: inside
+    fr = np.linspace(band, 1.0 - band, S)
+    offs = -half[:, None] + step * np.arange(K)[None, :]  # M×K, as arange(-half, half, step)
+    base = a[:, :, None, :] + fr[None, None, :, None] * d[:, :, None, :]  # M×4×S×2
+    o = offs[:, None, None, :]
+    mx = (base[..., 0, None] + o * n_in[:, :, None, None, 0]).astype(np.float32)  # M×4×S×K
+    my = (base[..., 1, None] + o * n_in[:, :, None, None, 1]).astype(np.float32)
+    prof = _bilinear(img, mx.reshape(M * 4 * S, K), my.reshape(M * 4 * S, K))
     g = np.diff(prof, axis=1)
     if dark_inside:
         g = -g  # white → black going inward: make the edge a positive peak
@@ -106,53 +145,51 @@ def refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5)
     den = g0 - 2 * g1 + g2
     delta = np.clip(np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / np.where(den == 0, 1, den),
                              0.0), -0.5, 0.5)
-    off_e = (offs[0] + 0.5 * step + step * (k + delta)).reshape(4, S)
-    strong = (g1.reshape(4, S) > 0.25 * g1.reshape(4, S).max(axis=1, keepdims=True))
-    pts = base + off_e[..., None] * n_in[:, None, :]  # 4×S×2
-    if np.any(strong.sum(axis=1) < 6):
-        raise VisionError(Reason.OCCLUDED, "an edge of the pattern is not visible")
+    off0 = np.repeat(offs[:, 0], 4 * S)
+    off_e = (off0 + 0.5 * step + step * (k + delta)).reshape(M, 4, S)
+    g1 = g1.reshape(M, 4, S)
+    strong = g1 > 0.25 * g1.max(axis=2, keepdims=True)
+    pts = base + off_e[..., None] * n_in[:, :, None, :]  # M×4×S×2
     w = strong.astype(np.float64)
-    c, dirn, r = _tls4(pts, w)
-    # refit once without edge points beyond 2.5σ of their side's line
-    sig = np.maximum(np.sqrt((w * r * r).sum(axis=1) / w.sum(axis=1)), 0.05)
-    w2 = w * (np.abs(r) < 2.5 * sig[:, None])
-    if np.all(w2.sum(axis=1) >= 4):
-        w = w2
-        c, dirn, r = _tls4(pts, w)
-    lines = [(c[i], dirn[i]) for i in range(4)]
-    corners = []
-    for i in range(4):
-        p = _intersect(lines[(i - 1) % 4], lines[i])
-        if p is None:
-            raise VisionError(Reason.COLLINEAR, "neighbouring sides are parallel")
-        corners.append(p)
-    rms = float(np.sqrt((w * r * r).sum() / w.sum()))
-    return np.array(corners), rms
+    occluded = np.any(strong.sum(axis=2) < 6, axis=1)  # M: a side with < 6 edge points
+    w_safe = np.where(w.sum(axis=2, keepdims=True) > 0, w, 1.0)  # refused quads: no NaN
+    c, dirn, r = _tls(pts, w_safe)
+    # refit once without edge points beyond 2.5σ of their side's line (per quad)
+    sig = np.maximum(np.sqrt((w_safe * r * r).sum(axis=2) / w_safe.sum(axis=2)), 0.05)
+    w2 = w_safe * (np.abs(r) < 2.5 * sig[..., None])
+    refit = np.all(w2.sum(axis=2) >= 4, axis=1)  # M
+    w_fin = np.where(refit[:, None, None], w2, w_safe)
+    if refit.any():
+        c2, dirn2, r2 = _tls(pts, np.where(w_fin.sum(axis=2, keepdims=True) > 0, w_fin, 1.0))
+        sel = refit[:, None, None]
+        c, dirn, r = np.where(sel, c2, c), np.where(sel, dirn2, dirn), np.where(sel, r2, r)
+    # corner i is where side i-1 meets side i
+    p1, d1 = np.roll(c, 1, axis=1), np.roll(dirn, 1, axis=1)
+    det = d1[..., 0] * (-dirn[..., 1]) + dirn[..., 0] * d1[..., 1]  # M×4
+    rr = c - p1
+    parallel = np.abs(det) < 1e-6
+    s = (rr[..., 0] * (-dirn[..., 1]) + dirn[..., 0] * rr[..., 1]) / np.where(parallel, 1.0, det)
+    corners = p1 + s[..., None] * d1
+    rms = np.sqrt((w_fin * r * r).sum(axis=(1, 2)) / np.maximum(w_fin.sum(axis=(1, 2)), 1e-12))
+    why = np.where(occluded, 1, np.where(parallel.any(axis=1), 2, 0))  # 0 refined
+    corners = np.where((why == 0)[:, None, None], corners, a)
+    return corners, np.where(why == 0, rms, np.inf), why
 
 
-def _tls4(pts, w):
-    """Weighted total-least-squares lines for 4 sides at once (closed form, 2×2).
-    Returns centres (4×2), unit directions (4×2), signed residuals (4×S)."""
-    sw = w.sum(axis=1)
-    c = (w[..., None] * pts).sum(axis=1) / sw[:, None]
-    d = pts - c[:, None, :]
-    sxx = (w * d[..., 0] ** 2).sum(axis=1)
-    syy = (w * d[..., 1] ** 2).sum(axis=1)
-    sxy = (w * d[..., 0] * d[..., 1]).sum(axis=1)
+def _tls(pts, w):
+    """Weighted total-least-squares lines for each side at once (closed form, 2×2):
+    ``pts`` (...×S×2), weights (...×S).  Returns centres (...×2), unit directions
+    (...×2), signed residuals (...×S)."""
+    sw = w.sum(axis=-1)
+    c = (w[..., None] * pts).sum(axis=-2) / sw[..., None]
+    d = pts - c[..., None, :]
+    sxx = (w * d[..., 0] ** 2).sum(axis=-1)
+    syy = (w * d[..., 1] ** 2).sum(axis=-1)
+    sxy = (w * d[..., 0] * d[..., 1]).sum(axis=-1)
     ang = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of largest spread
-    dirn = np.column_stack((np.cos(ang), np.sin(ang)))
-    r = d[..., 0] * (-dirn[:, 1:2]) + d[..., 1] * dirn[:, 0:1]
+    dirn = np.stack((np.cos(ang), np.sin(ang)), axis=-1)
+    r = d[..., 0] * (-dirn[..., 1:2]) + d[..., 1] * dirn[..., 0:1]
     return c, dirn, r
-
-
-def _intersect(l1, l2):
-    (p1, d1), (p2, d2) = l1, l2
-    det = d1[0] * (-d2[1]) + d2[0] * d1[1]
-    if abs(det) < 1e-6:
-        return None
-    r = p2 - p1
-    s = (r[0] * (-d2[1]) + d2[0] * r[1]) / det
-    return p1 + s * d1
 
 
 def _regions(mask, offset):

@@ -24,7 +24,9 @@ import numpy as np
 
 from .frames import check_exposure, decode_grey
 from .homography import choose_solution, decompose, estimate_collineation, euclidean_homography
-from .leader_pattern import refine_quad
+from .leader_pattern import refine_quads
+from .marker_track import (marker_codes, predict_collineation, project_quads, quads_in_view,
+                           verify_codes)
 from .reference import planar_pose, read_reference_image
 from .result import Reason, VisionError, VisionResult
 
@@ -34,34 +36,32 @@ _FRAME_FAULTS = (Reason.EMPTY, Reason.DECODE, Reason.TRUNCATED, Reason.SIZE, Rea
 
 
 class MarkerDetector:
+    """Full ArUco detection of the whole image, corners refined by the markers' edges."""
+
     def __init__(self, dictionary: str = "DICT_4X4_250", min_side_px: float = 30.0,
                  min_perimeter_rate: float = 0.03):
-        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+        self.dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
         p = cv2.aruco.DetectorParameters()
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         p.minMarkerPerimeterRate = min_perimeter_rate
-        self.det = cv2.aruco.ArucoDetector(d, p)
+        self.det = cv2.aruco.ArucoDetector(self.dictionary, p)
         self.min_side = min_side_px
 
     def detect(self, img: np.ndarray) -> dict:
-        """{id: 4×2 corners (px, ArUco order)} of markers at least ``min_side_px`` wide."""
+        """{id: 4×2 corners (px, u right / v down, ArUco order)} of markers at least
+        ``min_side_px`` wide."""
         corners, ids, _ = self.det.detectMarkers(img)
-        out = {}
         if ids is None:
-            return out
-        for c, i in zip(corners, ids.ravel()):
-            c = c.reshape(4, 2).astype(np.float64)
-            side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-            if side < self.min_side:
-                continue
-            # ArUco's SUBPIX refinement was off by 0.66 px on 21 px markers (its window
-            # reaches the inner bits); fit the black border's four edges instead.
-            try:
-                c, _ = refine_quad(img, c, dark_inside=True)
-            except VisionError:
-                pass
-            out[int(i)] = c
-        return out
+            return {}
+        c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+        side = np.mean(np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2), axis=1)
+        keep = side >= self.min_side
+        c, ids = c[keep], ids.ravel()[keep]
+        # ArUco's SUBPIX refinement was off by 0.66 px on 21 px markers (its window
+        # reaches the inner bits); fit the black border's four edges instead (a marker
+        # whose edges cannot be fitted keeps ArUco's corners).
+        refined, _rms, _why = refine_quads(img, c, dark_inside=True)
+        return {int(i): q for i, q in zip(ids, refined)}
 
 
 class MarkerReference:
@@ -109,50 +109,147 @@ def load_marker_reference(image_path, intrinsics_path, **kw) -> MarkerReference:
 
 
 class GroundVision:
-    """Per-frame R̄, x̄/d* against a marker reference; never raises."""
+    """Per-frame R̄, x̄/d* against a marker reference; ``process`` never raises.
+
+    Between full detections the markers are tracked (:mod:`.marker_track`): the last
+    frame's corners followed by LK give the predicted collineation G⁻ (19), every
+    reference marker it puts wholly in view is measured by its edges where predicted and
+    kept if its bits read as its id.  A full detection runs instead on the first frame,
+    after any refusal, every ``redetect_every`` frames (0: never while tracking holds),
+    and whenever the tracked measurement is doubtful: fewer than ``min_markers``
+    markers, less than ``min_verified`` of the predicted ones confirmed by their code, or
+    the collineation's reprojection RMS above ``track_max_rms_px``.  ``track=False``:
+    full detection in every frame (the path before issue 12).
+
+    The result's ``path`` says which ran: "track" or "detect".  State is kept between
+    calls: frames must come in flight order; :meth:`reset` forgets it (e.g. before a
+    different sequence)."""
 
     def __init__(self, reference: MarkerReference, dictionary="DICT_4X4_250",
-                 min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0):
+                 min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0,
+                 track: bool = True, redetect_every: int = 60, track_max_rms_px: float = 1.0,
+                 min_verified: float = 0.6):
         self.ref = reference
         self.det = MarkerDetector(dictionary, min_side_px)
+        self.min_side = min_side_px
         self.min_markers = min_markers
         self.max_rms = max_rms_px
+        self.track = track
+        self.redetect_every = redetect_every
+        self.track_max_rms = track_max_rms_px
+        self.min_verified = min_verified
+        self._ids = np.array(sorted(reference.markers), dtype=int)
+        self._ref_quads = np.array([reference.markers[i] for i in self._ids]).reshape(-1, 4, 2)
+        self._codes = marker_codes(self.det.dictionary, self._ids)
+        self._m_ref = np.linalg.solve(
+            reference.A, np.column_stack((self._ref_quads.reshape(-1, 2),
+                                          np.ones(4 * len(self._ids)))).T).T.reshape(-1, 4, 3)
+        self.reset()
+
+    def reset(self):
+        """Forget the last frame: the next one is searched by a full detection."""
+        self._prev_img = None  # last grey image (LK's first frame)
+        self._prev_pts = None  # its inlier corners, M×2 px
+        self._prev_ref = None  # their reference corners p_i*, M×2 px in F*
+        self._since_detect = 0
 
     def process(self, data: bytes, meta=None) -> VisionResult:
         from .pipeline import _meta_get
 
         t0 = time.perf_counter()
+        timing = {}
         try:
             img = decode_grey(data, _meta_get(meta, "width"), _meta_get(meta, "height"),
                               _meta_get(meta, "channels"))
+            timing["decode"] = (time.perf_counter() - t0) * 1e3
             A = self.ref.A if _meta_get(meta, "fx") is None else np.array(
                 [[_meta_get(meta, "fx"), 0, _meta_get(meta, "cx")],
                  [0, _meta_get(meta, "fy"), _meta_get(meta, "cy")], [0, 0, 1.0]])
-            r = self.process_image(img, A)
+            r = self.process_image(img, A, timing)
         except VisionError as e:
             r = VisionResult.lost(e.reason, e.detail)
         except Exception as e:  # never raises
+            self.reset()
             r = VisionResult.lost(Reason.INTERNAL, f"{type(e).__name__}: {e}")
         r.t_exposure_s = float(_meta_get(meta, "t_exposure_s", 0.0))
         r.seq = int(_meta_get(meta, "seq", -1))
-        r.timing_ms = {"total": (time.perf_counter() - t0) * 1e3}
+        timing["total"] = (time.perf_counter() - t0) * 1e3
+        r.timing_ms = timing
         return r
 
-    def process_image(self, img: np.ndarray, A: np.ndarray) -> VisionResult:
+    def process_image(self, img: np.ndarray, A: np.ndarray, timing=None) -> VisionResult:
+        """R̄, x̄/d* of a grey image (intrinsics ``A``), tracked from the last frame when
+        possible.  Raises VisionError (and forgets the last frame) when neither tracking
+        nor a full detection gives a measurement; a blank or saturated image is refused
+        before anything else and leaves the tracking state alone."""
+        timing = {} if timing is None else timing
         check_exposure(img)
-        found = self.det.detect(img)
-        shared = sorted(set(found) & set(self.ref.markers))
-        if len(shared) < self.min_markers:
-            raise VisionError(Reason.TOO_FEW_MARKERS, f"{len(shared)} shared with the reference "
-                              f"({len(found)} seen)")
-        p_ref = np.vstack([self.ref.markers[i] for i in shared])
-        p_cur = np.vstack([found[i] for i in shared])
-        G, inl, rms, cond = estimate_collineation(p_ref, p_cur, robust=len(shared) > 2,
+        if self.track and self._prev_img is not None and img.shape == self._prev_img.shape \
+                and (self.redetect_every <= 0 or self._since_detect < self.redetect_every):
+            try:
+                r = self._tracked(img, A, timing)
+                self._since_detect += 1
+                return r
+            except VisionError:
+                pass  # doubtful or lost: a full detection decides
+        t = time.perf_counter()
+        try:
+            found = self.det.detect(img)
+            timing["features"] = (time.perf_counter() - t) * 1e3
+            ids = np.array(sorted(set(found) & set(self.ref.markers)), dtype=int)
+            if len(ids) < self.min_markers:
+                raise VisionError(Reason.TOO_FEW_MARKERS, f"{len(ids)} shared with the "
+                                  f"reference ({len(found)} seen)")
+            quads = np.array([found[i] for i in ids]).reshape(-1, 4, 2)
+            r = self._measure(img, A, ids, quads, "detect", timing)
+        except VisionError:
+            self.reset()
+            raise
+        self._since_detect = 0
+        return r
+
+    def _tracked(self, img, A, timing) -> VisionResult:
+        """The tracked path (module docstring of :mod:`.marker_track`, steps 1-4)."""
+        t = time.perf_counter()
+        G = predict_collineation(self._prev_img, img, self._prev_pts, self._prev_ref)
+        quads, w = project_quads(G, self._ref_quads)
+        cand = np.flatnonzero(quads_in_view(quads, w, (img.shape[1], img.shape[0]),
+                                            0.9 * self.min_side))
+        refined, _rms, why = refine_quads(img, quads[cand], dark_inside=True)
+        ok = np.array([y is None for y in why], bool)
+        side = np.mean(np.linalg.norm(refined - np.roll(refined, -1, axis=1), axis=2), axis=1) \
+            if len(cand) else np.zeros(0)
+        ok &= side >= self.min_side
+        ok[ok] = verify_codes(img, refined[ok], self._codes[cand[ok]])
+        n_ok = int(ok.sum())
+        timing["features"] = (time.perf_counter() - t) * 1e3
+        n_pred = int(np.sum(side >= self.min_side))
+        if n_ok < max(self.min_markers, 1) or n_ok < self.min_verified * n_pred:
+            raise VisionError(Reason.TOO_FEW_MARKERS, f"{n_ok} of {n_pred} predicted markers "
+                              "confirmed")
+        r = self._measure(img, A, self._ids[cand[ok]], refined[ok], "track", timing,
+                          ref_index=cand[ok])
+        if not r.reproj_rms_px <= self.track_max_rms:
+            raise VisionError(Reason.REPROJECTION, f"tracked: {r.reproj_rms_px:.2f} px RMS")
+        return r
+
+    def _measure(self, img, A, ids, quads, path, timing, ref_index=None) -> VisionResult:
+        """R̄, x̄/d*, n* from the markers ``ids`` seen at ``quads`` (N×4×2 px): G of (19)
+        against their reference corners, H = A⁻¹ G A* of (17), its decomposition (82);
+        and the state the next frame is tracked from."""
+        t = time.perf_counter()
+        if ref_index is None:
+            ref_index = np.searchsorted(self._ids, ids)
+        p_ref = self._ref_quads[ref_index].reshape(-1, 2)
+        p_cur = quads.reshape(-1, 2)
+        G, inl, rms, cond = estimate_collineation(p_ref, p_cur, robust=len(ids) > 2,
                                                   max_rms_px=self.max_rms)
-        m_ref = np.linalg.solve(self.ref.A, np.column_stack((p_ref, np.ones(len(p_ref)))).T).T
+        m_ref = self._m_ref[ref_index].reshape(-1, 3)
         m_cur = np.linalg.solve(A, np.column_stack((p_cur, np.ones(len(p_cur)))).T).T
-        H = euclidean_homography(G, A, self.ref.A, m_ref[inl])
-        sols = decompose(H, m_ref[inl], m_cur[inl])
+        H = euclidean_homography(G, A, self.ref.A, m_ref[inl])  # (17)
+        sols = decompose(H, m_ref[inl], m_cur[inl])  # (82)
         R, xh, n = choose_solution(sols, self.ref.n_star, H)
+        timing["geometry"] = (time.perf_counter() - t) * 1e3
+        self._prev_img, self._prev_pts, self._prev_ref = img, p_cur[inl], p_ref[inl]
         return VisionResult(True, R_bar=R, xbar_h=xh, n_star=n, features_used=int(inl.sum()),
-                            reproj_rms_px=rms, condition=cond, path="detect", points=p_cur[inl])
+                            reproj_rms_px=rms, condition=cond, path=path, points=p_cur[inl])

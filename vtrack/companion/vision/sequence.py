@@ -171,24 +171,36 @@ class DesiredTrack:
 
 def desired_track(seq: DesiredSequence, vision) -> DesiredTrack:
     """Measure every frame of ``seq`` with ``vision`` (a GroundVision on the reference F*);
-    frames it cannot measure are left out.  Raises SequenceError if fewer than 2 remain."""
+    frames it cannot measure are left out.  Raises SequenceError if fewer than 2 remain.
+
+    The frames are measured in time order, so a tracking GroundVision follows the markers
+    from one desired frame to the next (a recorded sequence is one continuous flight) and
+    runs a full detection only where tracking fails: about 1/5 of the cost of detecting in
+    every frame (bench/ground_vision.py --sequence).  Its tracking state is cleared
+    before and after, so the live frames that follow start from a full detection."""
     import cv2
 
+    reset = getattr(vision, "reset", lambda: None)
+    reset()
     ts, Rs, xs = [], [], []
     A = seq.A
-    for t, im in zip(seq.t_s, seq.images):
-        if isinstance(im, (bytes, bytearray)):
-            img = cv2.imdecode(np.frombuffer(im, np.uint8), cv2.IMREAD_GRAYSCALE)
-        else:
-            img = cv2.imread(str(im), cv2.IMREAD_GRAYSCALE)
-        try:
-            r = vision.process_image(img, A)
-        except Exception:  # VisionError and friends: this frame is left out
-            continue
-        if r.ok:
-            ts.append(float(t))
-            Rs.append(r.R_bar)
-            xs.append(r.xbar_h)
+    try:
+        for t, im in zip(seq.t_s, seq.images):
+            if isinstance(im, (bytes, bytearray)):
+                img = cv2.imdecode(np.frombuffer(im, np.uint8), cv2.IMREAD_GRAYSCALE)
+            else:
+                img = cv2.imread(str(im), cv2.IMREAD_GRAYSCALE)
+            try:
+                r = vision.process_image(img, A)
+            except Exception:  # VisionError and friends: this frame is left out
+                reset()
+                continue
+            if r.ok:
+                ts.append(float(t))
+                Rs.append(r.R_bar)
+                xs.append(r.xbar_h)
+    finally:
+        reset()
     if len(ts) < 2:
         raise SequenceError(f"{seq.source}: only {len(ts)} of {len(seq)} frames share markers "
                             "with the reference image")
