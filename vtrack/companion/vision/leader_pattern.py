@@ -87,13 +87,16 @@ def refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5)
     return c[0], float(rms[0])
 
 
-def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.5):
+def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.5,
+                 half_px: float | None = None):
     """:func:`refine_quad` for N quads at once (image coordinates, px, u right / v down;
     each quad's corners in positive orientation, N×4×2).
 
     Quads whose search half-width (5 % of the shortest side, 2.5-10 px) spans the same
     number of samples share one ``remap`` and one vectorised line fit, so the result for
-    each quad is exactly :func:`refine_quad`'s.  Returns (corners N×4×2, edge RMS (N,) px,
+    each quad is exactly :func:`refine_quad`'s.  ``half_px`` fixes the search half-width
+    instead (for quads already known to within a pixel or two: fewer samples, one
+    group).  Returns (corners N×4×2, edge RMS (N,) px,
     reasons: a list with None for a refined quad or (Reason, detail) for a refused one,
     whose corners are the input's)."""
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
@@ -105,7 +108,7 @@ def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.
     d = np.roll(quads, -1, axis=1) - quads  # N×4×2, side i from corner i to i+1
     L = np.hypot(d[..., 0], d[..., 1])
     Lmin = L.min(axis=1)
-    half = np.clip(0.05 * Lmin, 2.5, 10.0)
+    half = np.clip(0.05 * Lmin, 2.5, 10.0) if half_px is None else np.full(n, float(half_px))
     K = np.ceil((2 * half + 1e-9) / step).astype(int)  # len(arange(-h, h + 1e-9, step))
     for i in np.flatnonzero(Lmin < 8):
         why[i] = (Reason.TOO_SMALL, f"side of {Lmin[i]:.1f} px")
@@ -132,16 +135,22 @@ def _refine_group(img, a, d, L, half, K, dark_inside, n_samples, band, step):
     o = offs[:, None, None, :]
     mx = (base[..., 0, None] + o * n_in[:, :, None, None, 0]).astype(np.float32)  # M×4×S×K
     my = (base[..., 1, None] + o * n_in[:, :, None, None, 1]).astype(np.float32)
-    prof = _bilinear(img, mx.reshape(M * 4 * S, K), my.reshape(M * 4 * S, K))
-    g = np.diff(prof, axis=1)
-    if dark_inside:
-        g = -g  # white → black going inward: make the edge a positive peak
-    if SMOOTH:
-        g = np.concatenate((g[:, :1], 0.25 * g[:, :-2] + 0.5 * g[:, 1:-1] + 0.25 * g[:, 2:],
-                            g[:, -1:]), axis=1)  # [1 2 1]/4: JPEG ringing is finer than an edge
+    # The profiles are whole grey levels (remap of a uint8 image), so the gradient and
+    # its [1 2 1] smoothing are computed exactly in integers, scaled by 4: every use
+    # below (peak position, parabolic offset, the 25 % threshold) is scale-free.
+    prof = cv2.remap(img, mx.reshape(M * 4 * S, K), my.reshape(M * 4 * S, K), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.int16)
+    g = prof[:, :-1] - prof[:, 1:] if dark_inside else prof[:, 1:] - prof[:, :-1]
+    # (dark inside: white → black going inward, made a positive peak)
+    if SMOOTH:  # [1 2 1]/4: JPEG ringing is finer than an edge
+        g = np.concatenate((4 * g[:, :1], g[:, :-2] + 2 * g[:, 1:-1] + g[:, 2:], 4 * g[:, -1:]),
+                           axis=1)
+    else:
+        g = 4 * g
     k = np.clip(np.argmax(g, axis=1), 1, g.shape[1] - 2)
     rows = np.arange(len(k))
-    g0, g1, g2 = g[rows, k - 1], g[rows, k], g[rows, k + 1]
+    g0, g1, g2 = (g[rows, k - 1].astype(np.float64), g[rows, k].astype(np.float64),
+                  g[rows, k + 1].astype(np.float64))
     den = g0 - 2 * g1 + g2
     delta = np.clip(np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / np.where(den == 0, 1, den),
                              0.0), -0.5, 0.5)

@@ -32,15 +32,17 @@ positive orientation seen from above.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 
 from .result import Reason, VisionError
 
 __all__ = ["marker_codes", "project_quads", "quads_in_view", "predict_collineation",
-           "read_codes", "verify_codes", "LK_PARAMS"]
+           "read_codes", "verify_codes", "half_size", "LK_PARAMS"]
 
-LK_PARAMS = dict(winSize=(21, 21), maxLevel=3,
+LK_PARAMS = dict(winSize=(15, 15), maxLevel=2,  # at half resolution: ≈50 px of motion
                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
 
 
@@ -82,23 +84,32 @@ def quads_in_view(quads: np.ndarray, w: np.ndarray, size, min_side_px: float,
     return ok & (area > 0) & (side >= min_side_px)
 
 
-def predict_collineation(prev_img, img, prev_pts: np.ndarray, ref_pts: np.ndarray,
+def half_size(img: np.ndarray) -> np.ndarray:
+    """The image at half resolution (one Gaussian pyramid level): pixel (u, v) here is
+    pixel (2u, 2v) of the full-resolution image."""
+    return cv2.pyrDown(img)
+
+
+def predict_collineation(prev_small, small, prev_pts: np.ndarray, ref_pts: np.ndarray,
                          max_points: int = 24, ransac_px: float = 3.0):
     """G⁻ of (19) for this frame: the previous frame's corners ``prev_pts`` (M×2 px)
-    followed into ``img`` by pyramidal LK, against their reference corners ``ref_pts``
-    (M×2 px in F*), by RANSAC.  At most ``max_points`` evenly spaced corners are followed
-    (LK's cost is per point).  Raises VisionError when the motion cannot be followed."""
+    followed by pyramidal LK into this frame, against their reference corners
+    ``ref_pts`` (M×2 px in F*), by RANSAC.  LK runs on the half-resolution images
+    (:func:`half_size`; u_half = u / 2): a quarter of the pixels, and G⁻ needs to be
+    good to a pixel or two only, the corners themselves being measured afterwards at
+    full resolution.  At most ``max_points`` evenly spaced corners are followed (LK's
+    cost is per point).  Raises VisionError when the motion cannot be followed."""
     m = len(prev_pts)
     if m > max_points:
         sel = np.linspace(0, m - 1, max_points).round().astype(int)
         prev_pts, ref_pts = prev_pts[sel], ref_pts[sel]
-    p0 = prev_pts.astype(np.float32).reshape(-1, 1, 2)
-    p1, st, _err = cv2.calcOpticalFlowPyrLK(prev_img, img, p0, None, **LK_PARAMS)
+    p0 = (0.5 * prev_pts).astype(np.float32).reshape(-1, 1, 2)
+    p1, st, _err = cv2.calcOpticalFlowPyrLK(prev_small, small, p0, None, **LK_PARAMS)
     good = st.ravel() == 1
     if good.sum() < 8:
         raise VisionError(Reason.TOO_FEW_MARKERS, f"{int(good.sum())} corners followed")
     G, mask = cv2.findHomography(ref_pts[good].astype(np.float64).reshape(-1, 1, 2),
-                                 p1[good].astype(np.float64).reshape(-1, 1, 2),
+                                 2.0 * p1[good].astype(np.float64).reshape(-1, 1, 2),
                                  cv2.RANSAC, ransac_px)
     if G is None or mask is None or int(mask.sum()) < 8 or not np.all(np.isfinite(G)):
         raise VisionError(Reason.HOMOGRAPHY, "the followed corners fit no collineation")
@@ -110,6 +121,7 @@ def predict_collineation(prev_img, img, prev_pts: np.ndarray, ref_pts: np.ndarra
 
 # Module centres of an n×n-bit marker with its black border and white quiet zone, in
 # marker units (0..1 across the black square, corner 0 at (0, 0), u along its top edge):
+@lru_cache(maxsize=4)
 def _grid(n: int):
     m = n + 2  # modules across the black square
     c = (np.arange(m) + 0.5) / m

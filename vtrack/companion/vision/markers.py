@@ -25,8 +25,8 @@ import numpy as np
 from .frames import check_exposure, decode_grey
 from .homography import choose_solution, decompose, estimate_collineation, euclidean_homography
 from .leader_pattern import refine_quads
-from .marker_track import (marker_codes, predict_collineation, project_quads, quads_in_view,
-                           verify_codes)
+from .marker_track import (half_size, marker_codes, predict_collineation, project_quads,
+                           quads_in_view, verify_codes)
 from .reference import planar_pose, read_reference_image
 from .result import Reason, VisionError, VisionResult
 
@@ -128,7 +128,7 @@ class GroundVision:
     def __init__(self, reference: MarkerReference, dictionary="DICT_4X4_250",
                  min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0,
                  track: bool = True, redetect_every: int = 60, track_max_rms_px: float = 1.0,
-                 min_verified: float = 0.6):
+                 min_verified: float = 0.6, track_search_px: float = 3.0):
         self.ref = reference
         self.det = MarkerDetector(dictionary, min_side_px)
         self.min_side = min_side_px
@@ -138,6 +138,7 @@ class GroundVision:
         self.redetect_every = redetect_every
         self.track_max_rms = track_max_rms_px
         self.min_verified = min_verified
+        self.track_search = track_search_px
         self._ids = np.array(sorted(reference.markers), dtype=int)
         self._ref_quads = np.array([reference.markers[i] for i in self._ids]).reshape(-1, 4, 2)
         self._codes = marker_codes(self.det.dictionary, self._ids)
@@ -148,7 +149,7 @@ class GroundVision:
 
     def reset(self):
         """Forget the last frame: the next one is searched by a full detection."""
-        self._prev_img = None  # last grey image (LK's first frame)
+        self._prev_small = None  # last grey image at half resolution (LK's first frame)
         self._prev_pts = None  # its inlier corners, M×2 px
         self._prev_ref = None  # their reference corners p_i*, M×2 px in F*
         self._since_detect = 0
@@ -184,10 +185,11 @@ class GroundVision:
         before anything else and leaves the tracking state alone."""
         timing = {} if timing is None else timing
         check_exposure(img)
-        if self.track and self._prev_img is not None and img.shape == self._prev_img.shape \
+        small = half_size(img) if self.track else None
+        if self.track and self._prev_small is not None and small.shape == self._prev_small.shape \
                 and (self.redetect_every <= 0 or self._since_detect < self.redetect_every):
             try:
-                r = self._tracked(img, A, timing)
+                r = self._tracked(img, small, A, timing)
                 self._since_detect += 1
                 return r
             except VisionError:
@@ -201,21 +203,23 @@ class GroundVision:
                 raise VisionError(Reason.TOO_FEW_MARKERS, f"{len(ids)} shared with the "
                                   f"reference ({len(found)} seen)")
             quads = np.array([found[i] for i in ids]).reshape(-1, 4, 2)
-            r = self._measure(img, A, ids, quads, "detect", timing)
+            r = self._measure(small, A, ids, quads, "detect", timing)
         except VisionError:
             self.reset()
             raise
         self._since_detect = 0
         return r
 
-    def _tracked(self, img, A, timing) -> VisionResult:
-        """The tracked path (module docstring of :mod:`.marker_track`, steps 1-4)."""
+    def _tracked(self, img, small, A, timing) -> VisionResult:
+        """The tracked path (module docstring of :mod:`.marker_track`, steps 1-4);
+        ``small``: ``img`` at half resolution, for LK."""
         t = time.perf_counter()
-        G = predict_collineation(self._prev_img, img, self._prev_pts, self._prev_ref)
+        G = predict_collineation(self._prev_small, small, self._prev_pts, self._prev_ref)
         quads, w = project_quads(G, self._ref_quads)
         cand = np.flatnonzero(quads_in_view(quads, w, (img.shape[1], img.shape[0]),
                                             0.9 * self.min_side))
-        refined, _rms, why = refine_quads(img, quads[cand], dark_inside=True)
+        refined, _rms, why = refine_quads(img, quads[cand], dark_inside=True,
+                                          half_px=self.track_search)
         ok = np.array([y is None for y in why], bool)
         side = np.mean(np.linalg.norm(refined - np.roll(refined, -1, axis=1), axis=2), axis=1) \
             if len(cand) else np.zeros(0)
@@ -227,16 +231,17 @@ class GroundVision:
         if n_ok < max(self.min_markers, 1) or n_ok < self.min_verified * n_pred:
             raise VisionError(Reason.TOO_FEW_MARKERS, f"{n_ok} of {n_pred} predicted markers "
                               "confirmed")
-        r = self._measure(img, A, self._ids[cand[ok]], refined[ok], "track", timing,
+        r = self._measure(small, A, self._ids[cand[ok]], refined[ok], "track", timing,
                           ref_index=cand[ok])
         if not r.reproj_rms_px <= self.track_max_rms:
             raise VisionError(Reason.REPROJECTION, f"tracked: {r.reproj_rms_px:.2f} px RMS")
         return r
 
-    def _measure(self, img, A, ids, quads, path, timing, ref_index=None) -> VisionResult:
+    def _measure(self, small, A, ids, quads, path, timing, ref_index=None) -> VisionResult:
         """R̄, x̄/d*, n* from the markers ``ids`` seen at ``quads`` (N×4×2 px): G of (19)
         against their reference corners, H = A⁻¹ G A* of (17), its decomposition (82);
-        and the state the next frame is tracked from."""
+        and the state the next frame is tracked from (``small``: the image at half
+        resolution, or None when not tracking)."""
         t = time.perf_counter()
         if ref_index is None:
             ref_index = np.searchsorted(self._ids, ids)
@@ -250,6 +255,6 @@ class GroundVision:
         sols = decompose(H, m_ref[inl], m_cur[inl])  # (82)
         R, xh, n = choose_solution(sols, self.ref.n_star, H)
         timing["geometry"] = (time.perf_counter() - t) * 1e3
-        self._prev_img, self._prev_pts, self._prev_ref = img, p_cur[inl], p_ref[inl]
+        self._prev_small, self._prev_pts, self._prev_ref = small, p_cur[inl], p_ref[inl]
         return VisionResult(True, R_bar=R, xbar_h=xh, n_star=n, features_used=int(inl.sum()),
                             reproj_rms_px=rms, condition=cond, path=path, points=p_cur[inl])
