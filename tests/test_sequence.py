@@ -104,3 +104,54 @@ def test_record_a_short_sequence_then_track_it_from_vision(tmp_path):
     assert pos[0] > 8.5 and pos[-1] < 6.5 and pos.min() < 5.0, (pos[0], pos.min(), pos[-1])
     assert ori[-1] < 0.1
     assert s["vision"]["ok"] > 0.9 * s["frames"]["processed"]
+
+
+def test_measuring_a_desired_sequence_tracks_the_markers_from_frame_to_frame():
+    """desired_track() measures a continuous desired flight with a tracking GroundVision:
+    the same R̄_d, x̄_dh as a full detection in every frame (to the frames' noise), most
+    frames tracked, an unmeasurable frame left out and the one after it detected afresh,
+    and no tracking state left behind for the live frames."""
+    import math
+
+    from vtrack import config as scenario
+    from vtrack.companion.vision.markers import GroundVision, marker_reference
+    from vtrack.companion.vision.sequence import DesiredSequence, desired_track
+    from vtrack.geometry.so3 import rot_z
+    from vtrack.vehicle.camera.reference import survey_reference_view
+    from vtrack.vehicle.camera.render import Scene
+    from vtrack.vehicle.camera.sensor import CameraSensor, encode_jpeg
+    from vtrack.vehicle.physics.gimbal import GimbalState
+
+    sc = scenario.load("track-circle")
+    scene = Scene.from_scenario(sc)
+    img, Kr, _xs, _Rs = survey_reference_view(sc, scene)
+    ref = marker_reference(img, Kr.A)
+    cam = CameraSensor.from_scenario(sc, scene)
+    tr = sc.trajectory
+    ts = np.arange(25) / 30.0
+    frames = []
+    for t in ts:
+        ang = tr.start_angle_rad + (2.0 + t) / tr.radius_m
+        x = np.array([tr.center_m[0] + tr.radius_m * math.cos(ang),
+                      tr.center_m[1] + tr.radius_m * math.sin(ang), -10.0])
+        frames.append(cam.capture(t, x, rot_z(ang + math.pi / 2), GimbalState()).jpeg)
+    frames[12] = encode_jpeg(np.full((480, 640), 128, np.uint8), 90)  # a blank frame
+    seq = DesiredSequence("rendered", ts, cam.K.A, (640, 480), frames)
+
+    class Counting(GroundVision):
+        def process_image(self, img, A, timing=None):
+            r = super().process_image(img, A, timing)
+            self.paths.append(r.path)
+            return r
+
+    vis = Counting(ref)
+    vis.paths = []
+    tracked = desired_track(seq, vis)
+    full = desired_track(seq, GroundVision(ref, track=False))
+    assert tracked.dropped == full.dropped == 1 and len(tracked.t_s) == 24
+    assert np.array_equal(tracked.t_s, full.t_s)
+    dR = [np.linalg.norm(log_so3(a @ b.T)) for a, b in zip(tracked.R_bar_d, full.R_bar_d)]
+    assert max(dR) < 3e-3 and np.max(np.abs(tracked.xbar_dh - full.xbar_dh)) < 2e-3
+    assert vis.paths[0] == "detect" and vis.paths[12] == "detect"  # after the blank frame
+    assert vis.paths.count("track") >= 20
+    assert vis._prev_small is None  # the live frames start from a full detection

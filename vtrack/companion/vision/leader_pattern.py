@@ -88,7 +88,7 @@ def refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5)
 
 
 def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.5,
-                 half_px: float | None = None):
+                 half_px: float | None = None, dither: bool = False):
     """:func:`refine_quad` for N quads at once (image coordinates, px, u right / v down;
     each quad's corners in positive orientation, N×4×2).
 
@@ -96,7 +96,12 @@ def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.
     number of samples share one ``remap`` and one vectorised line fit, so the result for
     each quad is exactly :func:`refine_quad`'s.  ``half_px`` fixes the search half-width
     instead (for quads already known to within a pixel or two: fewer samples, one
-    group).  Returns (corners N×4×2, edge RMS (N,) px,
+    group).  ``dither``: the samples across each edge start at a phase that runs through
+    one sample step along the side, so that the sub-pixel peak's bias, which depends on
+    where the edge falls between two samples (peak locking), averages out in the line
+    fit instead of repeating when the starting quad is already on the edges (tracking:
+    with the same phase everywhere the corners were 13 % worse, 0.075 against 0.066 px
+    median, bench/ground_vision.py).  Returns (corners N×4×2, edge RMS (N,) px,
     reasons: a list with None for a refined quad or (Reason, detail) for a refused one,
     whose corners are the input's)."""
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
@@ -115,7 +120,7 @@ def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.
     for k in np.unique(K[Lmin >= 8]):
         idx = np.flatnonzero((K == k) & (Lmin >= 8))
         c, r, w = _refine_group(img, quads[idx], d[idx], L[idx], half[idx], int(k),
-                                dark_inside, n_samples, band, step)
+                                dark_inside, n_samples, band, step, dither)
         out[idx], rms[idx] = c, r
         for j in np.flatnonzero(w):
             why[idx[j]] = (Reason.OCCLUDED, "an edge of the pattern is not visible") \
@@ -123,7 +128,7 @@ def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.
     return out, rms, why
 
 
-def _refine_group(img, a, d, L, half, K, dark_inside, n_samples, band, step):
+def _refine_group(img, a, d, L, half, K, dark_inside, n_samples, band, step, dither=False):
     """The body of :func:`refine_quads` for M quads with K samples across each edge.
     Returns (corners M×4×2, edge RMS (M,), code (M,): 0 refined, 1 occluded, 2 parallel)."""
     M, S = len(a), n_samples
@@ -133,6 +138,9 @@ def _refine_group(img, a, d, L, half, K, dark_inside, n_samples, band, step):
     offs = -half[:, None] + step * np.arange(K)[None, :]  # M×K, as arange(-half, half, step)
     base = a[:, :, None, :] + fr[None, None, :, None] * d[:, :, None, :]  # M×4×S×2
     o = offs[:, None, None, :]
+    if dither:  # sample s of a side starts (s + 0.5)/S − 0.5 of a step further in
+        phase = step * ((np.arange(S) + 0.5) / S - 0.5)
+        o = o + phase[None, None, :, None]  # M×1×S×K
     mx = (base[..., 0, None] + o * n_in[:, :, None, None, 0]).astype(np.float32)  # M×4×S×K
     my = (base[..., 1, None] + o * n_in[:, :, None, None, 1]).astype(np.float32)
     # The profiles are whole grey levels (remap of a uint8 image), so the gradient and
@@ -155,6 +163,8 @@ def _refine_group(img, a, d, L, half, K, dark_inside, n_samples, band, step):
     delta = np.clip(np.where(np.abs(den) > 1e-9, 0.5 * (g0 - g2) / np.where(den == 0, 1, den),
                              0.0), -0.5, 0.5)
     off0 = np.repeat(offs[:, 0], 4 * S)
+    if dither:
+        off0 = off0 + np.tile(phase, 4 * M)
     off_e = (off0 + 0.5 * step + step * (k + delta)).reshape(M, 4, S)
     g1 = g1.reshape(M, 4, S)
     strong = g1 > 0.25 * g1.max(axis=2, keepdims=True)

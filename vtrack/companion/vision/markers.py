@@ -13,6 +13,13 @@ R̄_d and x̄_d/d* of (79), (81) against the same reference.
 The reference's plane normal n* comes from the markers' own square shape (each marker's
 planar pose, averaged), so no map of the field is needed; d* (metric) is known only if
 all markers share a given side, otherwise it comes from the scenario.
+
+Finding the markers: a full ArUco detection of the whole image (:class:`MarkerDetector`)
+on the first frame and whenever tracking fails; in between, :class:`GroundVision` tracks
+them (:mod:`.marker_track`): the last frame's corners followed by LK predict G (19), every
+reference marker is searched only where G puts it, measured by the same edge fit, and
+kept only if its bits read as its id.  Both give the same R̄, x̄/d* to the frame's noise
+(tests/test_ground_vision.py; bench/ground_vision.py measures time and accuracy).
 """
 
 from __future__ import annotations
@@ -128,7 +135,7 @@ class GroundVision:
     def __init__(self, reference: MarkerReference, dictionary="DICT_4X4_250",
                  min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0,
                  track: bool = True, redetect_every: int = 60, track_max_rms_px: float = 1.0,
-                 min_verified: float = 0.6, track_search_px: float = 3.0):
+                 min_verified: float = 0.6, track_search_px: float | None = 3.0):
         self.ref = reference
         self.det = MarkerDetector(dictionary, min_side_px)
         self.min_side = min_side_px
@@ -219,7 +226,7 @@ class GroundVision:
         cand = np.flatnonzero(quads_in_view(quads, w, (img.shape[1], img.shape[0]),
                                             0.9 * self.min_side))
         refined, _rms, why = refine_quads(img, quads[cand], dark_inside=True,
-                                          half_px=self.track_search)
+                                          half_px=self.track_search, dither=True)
         ok = np.array([y is None for y in why], bool)
         side = np.mean(np.linalg.norm(refined - np.roll(refined, -1, axis=1), axis=2), axis=1) \
             if len(cand) else np.zeros(0)
