@@ -175,8 +175,8 @@ def desired_track(seq: DesiredSequence, vision) -> DesiredTrack:
 
     The frames are measured in time order, so a tracking GroundVision follows the markers
     from one desired frame to the next (a recorded sequence is one continuous flight) and
-    runs a full detection only where tracking fails: about 1/5 of the cost of detecting in
-    every frame (bench/ground_vision.py --sequence).  Its tracking state is cleared
+    runs a full detection only where tracking fails: 3.4x less time than detecting in
+    every frame on a 900-frame recording (bench/ground_vision.py --sequence).  Its tracking state is cleared
     before and after, so the live frames that follow start from a full detection."""
     import cv2
 
