@@ -99,9 +99,10 @@ def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.
     group).  ``dither``: the samples across each edge start at a phase that runs through
     one sample step along the side, so that the sub-pixel peak's bias, which depends on
     where the edge falls between two samples (peak locking), averages out in the line
-    fit instead of repeating when the starting quad is already on the edges (tracking:
-    with the same phase everywhere the corners were 13 % worse, 0.075 against 0.066 px
-    median, bench/ground_vision.py).  Returns (corners N×4×2, edge RMS (N,) px,
+    fit instead of repeating when the starting quad is already on the edges (measured on
+    the model-rung track-circle flight of bench/ground_vision.py, corner error against
+    the true projection: 0.075 px median with one phase, 0.071 px dithered, 0.066 px when
+    starting from ArUco's corners).  Returns (corners N×4×2, edge RMS (N,) px,
     reasons: a list with None for a refined quad or (Reason, detail) for a refused one,
     whose corners are the input's)."""
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
