@@ -437,8 +437,11 @@ def test_config_scenario_then_flags(sc, tmp_path):
     cfg = CompanionConfig.from_args(sc, build_parser().parse_args([]))
     assert cfg.control_rate_hz == sc.run.control_rate_hz == 250.0
     assert cfg.telemetry_rate_hz == sc.run.telemetry_rate_hz == 1000.0
-    assert (cfg.estimator_gain, cfg.vision_latency_s, cfg.offboard_after_s, cfg.loss_hold_s,
-            cfg.loss_stop_s, cfg.offboard_timeout_s) == (0.12, 0.02, 1.2, 1.0, 3.0, 5.0)
+    c = sc.companion  # leader-follow.toml's [companion] table
+    assert (cfg.estimator_gain, cfg.estimator_drift_gain, cfg.estimator_spread_frames) == \
+        (c.estimator_gain, c.estimator_drift_gain, c.estimator_spread_frames) == (0.04, 0.005, 2)
+    assert (cfg.vision_latency_s, cfg.offboard_after_s, cfg.loss_hold_s,
+            cfg.loss_stop_s, cfg.offboard_timeout_s) == (0.02, 1.2, 1.0, 3.0, 5.0)
     cfg = CompanionConfig.from_args(sc, build_parser().parse_args(
         ["--control-rate", "100", "--loss-hold", "2", "--estimator-gain", "0.3", "--sysid", "2"]))
     assert (cfg.control_rate_hz, cfg.loss_hold_s, cfg.estimator_gain, cfg.sysid) == \

@@ -76,11 +76,6 @@ def test_a_setpoint_step_is_followed_without_a_bang_bang_kick():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the companion's estimator propagates x̄_h and R̄ "
-                   "without the leader's motion and corrects each 30 Hz frame in one step: "
-                   "its ω_n is a sawtooth that needs 22 rad/s² in pitch, more than "
-                   "5 N·m / 0.4 kg·m²; fixed in vtrack/companion/estimator (issue 12 "
-                   "report), then remove this mark")
 def test_a_short_sitl_flight_saturates_no_more_than_the_model(tmp_path):
     from vtrack.ladder.model_flight import run_model_flight
     from vtrack.logs.reader import load

@@ -23,6 +23,8 @@ FLAG_FIELDS = {
     "telemetry_rate": "telemetry_rate_hz",
     "vision_latency": "vision_latency_s",
     "estimator_gain": "estimator_gain",
+    "estimator_drift_gain": "estimator_drift_gain",
+    "estimator_spread_frames": "estimator_spread_frames",
     "offboard_after": "offboard_after_s",
     "offboard_timeout": "offboard_timeout_s",
     "loss_hold": "loss_hold_s",
@@ -37,6 +39,8 @@ class CompanionConfig:
     telemetry_rate_hz: float = 250.0  # ODOMETRY + gimbal status asked of the vehicle
     vision_latency_s: float = 0.02  # lockstep: exposure → the frame's result is used
     estimator_gain: float = 0.12  # share of each frame's innovation the estimator takes
+    estimator_drift_gain: float = 0.0  # leader-motion drift rates (0: leader terms zero)
+    estimator_spread_frames: float = 0.0  # a frame's correction spread over N frame periods
     offboard_after_s: float = 1.2  # setpoints streamed before asking for OFFBOARD
     offboard_retry_s: float = 1.0  # between OFFBOARD requests while not granted
     offboard_timeout_s: float = 5.0  # first request → never granted: preempted
@@ -51,6 +55,8 @@ class CompanionConfig:
         base = dict(sysid=sysid, control_rate_hz=r.control_rate_hz,
                     telemetry_rate_hz=r.telemetry_rate_hz,
                     vision_latency_s=c.vision_latency_s, estimator_gain=c.estimator_gain,
+                    estimator_drift_gain=c.estimator_drift_gain,
+                    estimator_spread_frames=c.estimator_spread_frames,
                     offboard_after_s=c.offboard_after_s, offboard_timeout_s=c.offboard_timeout_s,
                     loss_hold_s=c.loss_hold_s, loss_stop_s=c.loss_stop_s)
         base.update({k: v for k, v in overrides.items() if v is not None})

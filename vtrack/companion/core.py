@@ -178,7 +178,10 @@ class Companion:
 
         self.ref = ref
         self.vision = self.mission.make_vision(ref)
-        self.est = RelativePoseEstimator(self.mission.d_star(ref), gain=self.cfg.estimator_gain)
+        self.est = RelativePoseEstimator(
+            self.mission.d_star(ref), gain=self.cfg.estimator_gain,
+            drift_gain=self.cfg.estimator_drift_gain,
+            spread_s=self.cfg.estimator_spread_frames / self.sc.camera.rate_hz)
         self.last_ok = None
         self.pending = []
         self.mission.on_reference(self.vision)

@@ -71,6 +71,11 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
                    "exposure to using a frame; default [companion] vision_latency_s")
     t.add_argument("--estimator-gain", type=float, help="share of each frame's innovation "
                    "taken by the estimator; default [companion] estimator_gain")
+    t.add_argument("--estimator-drift-gain", type=float, help="gain of the estimator's "
+                   "leader-motion drift rates (0: none); default [companion] estimator_drift_gain")
+    t.add_argument("--estimator-spread-frames", type=float, help="spread each frame's "
+                   "correction over this many frame periods (0: a step); default [companion] "
+                   "estimator_spread_frames")
     t.add_argument("--offboard-after", type=float, help="seconds of streaming before asking "
                    "for OFFBOARD; default [companion] offboard_after_s")
     t.add_argument("--offboard-timeout", type=float, help="seconds from the first OFFBOARD "

@@ -242,6 +242,11 @@ class Companion:
     Times are simulated seconds."""
 
     estimator_gain: float = _f(0.12, gt=0.0, le=1.0)  # share of a frame's innovation taken
+    # Not in the seed (docs/ERRATA.md, options): the estimator's leader-motion drift rates
+    # (gain per frame; 0 = the leader's terms set to zero between frames) and each frame's
+    # correction spread over this many frame periods (0 = applied as a step).
+    estimator_drift_gain: float = _f(0.0, ge=0.0, le=1.0)
+    estimator_spread_frames: float = _f(0.0, ge=0.0, le=10.0)
     vision_latency_s: float = _f(0.02, ge=0.0, le=1.0)  # lockstep: exposure → result used
     offboard_after_s: float = _f(1.2, ge=0.0)  # setpoint stream before asking for OFFBOARD
     offboard_timeout_s: float = _f(5.0, gt=0.0)  # asked, never granted: give up (preempted)

@@ -112,7 +112,7 @@ def run_model_flight(sc, duration: float | None = None, controller: str = "hold"
 
 
 def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
-              telemetry_hz: float = 250.0, estimator_gain: float = 0.12,
+              telemetry_hz: float = 250.0, estimator_gain: float | None = None,
               ideal_frames: bool = False, d_star_scale: float = 1.0):
     """``d_star_scale``: the estimator's d* is the reference's times this (how wrong
     d* may be, issue 5)."""
@@ -145,8 +145,10 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
         ref = scenario_leader_reference(sc, scene)
         Lc = sc.leader
         vision_pipe = LeaderVision(ref, inner_ratio=Lc.pattern_inner_m / Lc.pattern_outer_m)
+        c = sc.companion  # the companion's own tuning, as the SITL companion reads it
         rung = VisionRung(ref.d_star * d_star_scale, sc.camera.rate_hz, dt, latency,
-                          telemetry_hz, estimator_gain)
+                          telemetry_hz, c.estimator_gain if estimator_gain is None else
+                          estimator_gain, c.estimator_drift_gain, c.estimator_spread_frames)
     est_log = []
     for k in range(n_steps + 1):
         t = k * dt

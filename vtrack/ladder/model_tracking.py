@@ -81,7 +81,7 @@ def _vision_rung_setup(sc, duration, path):
 
 def run_track_model(sc, duration: float | None = None, vision: bool = False,
                     latency: float = 0.02, telemetry_hz: float = 250.0,
-                    estimator_gain: float = 0.12) -> TrackLog:
+                    estimator_gain: float | None = None) -> TrackLog:
     """``vision=False``: the model rung (ideal features).  ``vision=True``: the vision
     rung: R̄, x̄_h from rendered JPEG frames at the camera rate through GroundVision,
     applied ``latency`` s after exposure and propagated between frames from telemetry by
@@ -108,8 +108,10 @@ def run_track_model(sc, duration: float | None = None, vision: bool = False,
     rows = []
     if vision:
         cam, vis, desired = _vision_rung_setup(sc, duration, path)
+        c = sc.companion  # the companion's own tuning, as the SITL companion reads it
         rung = VisionRung(d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
-                          estimator_gain)
+                          c.estimator_gain if estimator_gain is None else estimator_gain,
+                          c.estimator_drift_gain, c.estimator_spread_frames)
     for k in range(n + 1):
         t = k * dt
         xd, Rd, pd, td, _vd = desired_pose(path, sc, t)

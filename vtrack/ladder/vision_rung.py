@@ -15,8 +15,10 @@ __all__ = ["VisionRung", "scenario_leader_reference"]
 
 class VisionRung:
     def __init__(self, d_star: float, camera_rate_hz: float, dt: float, latency: float = 0.02,
-                 telemetry_hz: float = 250.0, estimator_gain: float = 0.12):
-        self.est = RelativePoseEstimator(d_star, gain=estimator_gain)
+                 telemetry_hz: float = 250.0, estimator_gain: float = 0.12,
+                 drift_gain: float = 0.0, spread_frames: float = 0.0):
+        self.est = RelativePoseEstimator(d_star, gain=estimator_gain, drift_gain=drift_gain,
+                                         spread_s=spread_frames / camera_rate_hz)
         self.frame_period, self.next_frame = 1.0 / camera_rate_hz, 0.0
         self.tel_every = max(1, int(round(1.0 / (telemetry_hz * dt))))
         self.latency = latency

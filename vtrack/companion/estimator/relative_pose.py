@@ -81,14 +81,38 @@ class RelativePoseEstimator:
     Why it matters: each frame's correction is a step in R̄, which the seed's torque law
     (58) (k_η = 100, 5 N·m limits) turns into a torque kick; measured, from the seed's
     start the vision rung holds for α = 0.08-0.15 and diverges for α ≥ 0.2.
+
+    ``drift_gain`` β ≥ 0 estimates the leader's terms that the propagation leaves out
+    (ω_IL^C of (25), R_I^C v_L / d* of (34)) as two drift rates in C, each frame adding β
+    times its innovation per second since the previous frame.  Without them, a leader
+    driving at 0.5 m/s makes the propagated x̄_h run away at v_L / d* = 0.05 /s between
+    frames; k_p k_r / δ3 turns that into a 20 rad/s² ramp of ω_n in pitch (more than
+    5 N·m / 0.4 kg·m² can follow) that each frame snaps back: a 30 Hz sawtooth that kept
+    the SITL and vision rungs' τ_y at its limit 80 % of the time (issue 12).
+    ``spread_s`` > 0 applies each frame's correction as a rate over the next ``spread_s``
+    instead of as a step (a step of R̄ or x̄_h is a step of ω_n, which the rate loop turns
+    into a torque kick).  Measured (issue 12, bench/effort.py, leader-follow 60 s, after
+    20 s): with α = 0.04, β = 0.005, spread_s = two frame periods, the SITL rung has no
+    torque sample at a limit (80 % before), torque RMS 0.13 / 0.13 / 0.026 N·m (1.96 /
+    4.65 / 1.13 before; the model rung 0.001 / 0.00003 / 0.025) and the position error
+    1.01× the model rung's; one frame period gives 0.18 / 0.17; α = 0.12 with the drift
+    states alone still 17 % at a limit.  The vision rung (one frame period), 5 perturbed
+    starts: none diverged, position 1.01× the model's, orientation 0.0057 rad.
     """
 
-    def __init__(self, d_star: float, history_s: float = 2.0, gain: float = 1.0):
+    def __init__(self, d_star: float, history_s: float = 2.0, gain: float = 1.0,
+                 drift_gain: float = 0.0, spread_s: float = 0.0):
         if not 0.0 < gain <= 1.0:
             raise ValueError("gain must be in (0, 1]")
         self.d_star = float(d_star)
         self.history_s = history_s
         self.gain = float(gain)
+        self.drift_gain = float(drift_gain)
+        self.spread_s = float(spread_s)
+        self.w_drift = np.zeros(3)  # leader term of (25)/(27), ω_IL^C estimate (rad/s, C)
+        self.x_drift = np.zeros(3)  # leader term of (34), R_I^C v_L / d* estimate (1/s, C)
+        self._spread = None  # (t_end, rotation rate, x̄_h rate) of the correction in flight
+        self._t_prev_meas = None
         self.tel: list[Telemetry] = []  # time-ordered
         self._t: list[float] = []
         self.R_bar = None
@@ -126,8 +150,8 @@ class RelativePoseEstimator:
             seg_end = self._t[i + 1] if i + 1 < len(self._t) else t_to
             seg_end = min(seg_end, t_to)
             if seg_end > t:
-                self.R_bar, self.xbar_h = propagate(self.R_bar, self.xbar_h, self.tel[i],
-                                                    seg_end - t, self.d_star)
+                self.R_bar, self.xbar_h = self._prop(self.R_bar, self.xbar_h, self.tel[i],
+                                                     seg_end - t, t)
                 t = seg_end
                 self._hist.append((t, self.R_bar, self.xbar_h))
             i += 1
@@ -153,8 +177,20 @@ class RelativePoseEstimator:
                 self._advance(now)
             return
         Rp, xp = past
-        dr = self.gain * log_so3(R_m @ Rp.T)
-        dx = self.gain * (x_m - xp)
+        ir, ix = log_so3(R_m @ Rp.T), x_m - xp  # innovations at the exposure time
+        if self.drift_gain > 0 and self._t_prev_meas is not None and \
+                t_exposure > self._t_prev_meas:
+            T = t_exposure - self._t_prev_meas
+            self.w_drift = self.w_drift + self.drift_gain * ir / T
+            self.x_drift = self.x_drift + self.drift_gain * ix / T
+        self._t_prev_meas = t_exposure
+        dr, dx = self.gain * ir, self.gain * ix
+        if self.spread_s > 0:
+            if self._spread is not None and self._spread[0] > now:  # carry what is left
+                left = self._spread[0] - now
+                dr, dx = dr + self._spread[1] * left, dx + self._spread[2] * left
+            self._spread = (now + self.spread_s, dr / self.spread_s, dx / self.spread_s)
+            return
         self.R_bar = exp_so3(dr) @ self.R_bar
         self.xbar_h = self.xbar_h + dx
 
@@ -165,4 +201,17 @@ class RelativePoseEstimator:
             return None
         if t <= self.t or not self.tel:
             return self.R_bar, self.xbar_h
-        return propagate(self.R_bar, self.xbar_h, self.tel[-1], t - self.t, self.d_star)
+        return self._prop(self.R_bar, self.xbar_h, self.tel[-1], t - self.t, self.t)
+
+    def _prop(self, R_bar, xbar_h, tel, dt, t0):
+        """:func:`propagate` over [t0, t0 + dt], plus the drift rates and the share of
+        the correction in flight that falls in the interval."""
+        R, x = propagate(R_bar, xbar_h, tel, dt, self.d_star)
+        wd, xd = self.w_drift * dt, self.x_drift * dt
+        if self._spread is not None:
+            t_end, wr, xr = self._spread
+            f = max(0.0, min(t0 + dt, t_end) - t0)
+            wd, xd = wd + wr * f, xd + xr * f
+        if not (wd.any() or xd.any()):
+            return R, x
+        return exp_so3(wd) @ R, x + xd
