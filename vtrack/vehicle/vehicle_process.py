@@ -219,6 +219,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         stats["mavlink_out"] += len(packets)
 
     steps_per_tick = max(1, int(round(args.lockstep_period / sim.dt)))
+    lockstep = args.clock == "lockstep"
+    held: list = []  # lockstep: packets of the period's physics steps, sent with the tick
     released: dict = {}  # lockstep client -> first step it must acknowledge again
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
     n_max = int(round(args.duration / sim.dt)) if args.duration > 0 else None
@@ -227,7 +229,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
             step_id = sim.k // steps_per_tick
-            publish(sim.emit())  # the state at the tick's time, before the tick
+            # the period's packets in one sample (a put costs ~80 µs, whatever its size),
+            # then the state at the tick's time, before the tick
+            publish(held + sim.emit())
+            held.clear()
             tick = json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9)),
                                "frames": stats["frames"]})
             pub_clock.put(tick)
@@ -255,7 +260,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         sim.stages.add("mavlink in", t_step - t_in)
         out, frames = sim.step()
         t_pub = time.perf_counter()
-        publish(out)
+        if lockstep:
+            held.extend(out)
+        else:
+            publish(out)
         for fr in frames:
             pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
             stats["frames"] += 1
@@ -272,6 +280,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 if drain_inputs():
                     publish(sim.replies())
                 time.sleep(min(ahead, 0.0003))
+    if held:
+        publish(held)
     wall = time.perf_counter() - wall0
     summary = {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
                "real_time_factor": sim.t / wall if wall > 0 else None, **stats,
