@@ -118,10 +118,13 @@ class Engagement:
 class Companion:
     """The companion's logic; ``vtrack.companion.process`` wires it to zenoh."""
 
-    def __init__(self, sc, ref, cfg: CompanionConfig, follow: bool = False, launch=None):
+    def __init__(self, sc, ref, cfg: CompanionConfig, follow: bool = False, launch=None,
+                 data_dir=None):
         from vtrack.companion.control.leader_follower import Gains, check_remark6
 
         self.sc, self.cfg, self.sysid = sc, cfg, cfg.sysid
+        # record.start / sequence.load paths are confined to it (None: not confined)
+        self.data_dir = data_dir
         self.launch = dict(launch or {})  # the process's own options, for the log only
         self.mission = missions.for_scenario(sc)
         self.g = Gains.from_scenario(sc)
@@ -173,15 +176,37 @@ class Companion:
     def desired(self):
         return self.mission.desired
 
-    def set_reference(self, ref):
+    def prepare_reference(self, ref):
+        """What a new F* brings — its vision and the held sequence measured against it —
+        computed without changing anything (may run off the control thread)."""
+        vision = self.mission.make_vision(ref)
+        measurer = self.mission.make_vision(ref) if self.mission.sequence is not None \
+            else None
+        return vision, self.mission.measure(self.mission.sequence, measurer)
+
+    def vision_for_measuring(self):
+        """A fresh vision on the current F* (None without one), for measuring a sequence
+        off the control thread (the live one keeps its tracking state to itself)."""
+        return None if self.ref is None else self.mission.make_vision(self.ref)
+
+    def set_reference(self, ref, vision=None, desired=None):
         from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
 
         self.ref = ref
-        self.vision = self.mission.make_vision(ref)
+        self.vision = vision if vision is not None else self.mission.make_vision(ref)
         self.est = RelativePoseEstimator(self.mission.d_star(ref), gain=self.cfg.estimator_gain)
         self.last_ok = None
         self.pending = []
-        self.mission.on_reference(self.vision)
+        self.mission.on_reference(self.vision, desired)
+
+    def vehicle_lost(self, why: str) -> list[bytes]:
+        """The vehicle fell silent (no telemetry, no tick: the process shell decides):
+        streaming stops; a new follow/track is needed once it is back."""
+        if self.follow_requested:
+            self.end_following("stopped")
+        self.streaming = False
+        self.events.append((self.t, f"vehicle lost: {why}"))
+        return [self.statustext("Vehicle lost: stopping setpoints")]
 
     def start_following(self):
         """A follow/track session starts: a fresh engagement (and preemption)."""
@@ -214,7 +239,14 @@ class Companion:
 
     def feed_frame(self, data: bytes, meta, meta_json: bytes | None = None,
                    latency: float = 0.0):
-        """A camera frame, processed now (lockstep) and used ``latency`` s after exposure."""
+        """A camera frame, processed now (lockstep) and used ``latency`` s after exposure.
+        Its header is checked first (vtrack/wire/images.py): an oversized one is dropped."""
+        from vtrack.wire import images
+        try:
+            images.check(data)
+        except images.ImageRejected:
+            self.counts["frames_in"] += 1
+            return
         if self.recorder is not None:
             self.recorder.frame(meta.t_exposure_s, data, meta_json or meta.to_json())
         self.last_frame = (data, meta)

@@ -65,12 +65,18 @@ class Mission:
         return int(len(ref.points)) if hasattr(ref, "points") else 4 * len(ref.markers)
 
     # ------------------------------------------------------------ sequence
-    def set_sequence(self, seq, vision):
-        """Hold a desired sequence (measured against F* when this mission tracks one)."""
+    def measure(self, seq, vision):
+        """The desired track of ``seq`` measured with ``vision`` (None: not tracked, or no
+        F* yet); raises SequenceError.  Pure: may run off the control thread."""
+        return None
+
+    def set_sequence(self, seq, vision, desired=None):
+        """Hold a desired sequence (measured against F* when this mission tracks one;
+        ``desired``: already measured, by :meth:`measure`)."""
         self.sequence = seq
 
-    def on_reference(self, vision):
-        """F* changed: re-measure what depends on it."""
+    def on_reference(self, vision, desired=None):
+        """F* changed: re-measure what depends on it (``desired``: already measured)."""
 
     # ------------------------------------------------------------ engagement and law
     def refusal(self, cmd: str, has_ref: bool) -> str | None:
@@ -139,17 +145,24 @@ class Track(Mission):
     def scenario_d_star(self):
         return -float(self.sc.reference.position_m[2])
 
-    def set_sequence(self, seq, vision):
+    def measure(self, seq, vision):
+        if vision is None or seq is None:
+            return None
+        from vtrack.companion.vision.sequence import desired_track
+        return desired_track(seq, vision)
+
+    def set_sequence(self, seq, vision, desired=None):
         """Measured first, so a sequence the vision cannot read changes nothing."""
-        if vision is not None:
-            from vtrack.companion.vision.sequence import desired_track
-            self.desired = desired_track(seq, vision)
+        if desired is None:
+            desired = self.measure(seq, vision)
+        if desired is not None:
+            self.desired = desired
         self.sequence = seq
 
-    def on_reference(self, vision):
+    def on_reference(self, vision, desired=None):
         if self.sequence is not None:
-            from vtrack.companion.vision.sequence import desired_track
-            self.desired = desired_track(self.sequence, vision)
+            self.desired = desired if desired is not None else \
+                self.measure(self.sequence, vision)
 
     def refusal(self, cmd, has_ref):
         if cmd == "follow":

@@ -13,6 +13,24 @@ session (:class:`Links`), runs one loop per clock mode and writes the exit summa
 
 The companion's state goes out on ``<fleet>/vehicle/<sysid>/companion/state`` at 10 Hz
 (sim time); commands are served from ``companion/command`` (vtrack/companion/command_api).
+
+**No command delays a setpoint** in real time: the heavy ones (reference and sequence
+load: decoding, measuring) are prepared by a :class:`CommandWorker` thread, and their
+result is applied on the control thread at the next control period.  In lockstep a
+command is still served synchronously between two ticks (so a run is reproducible), and a
+background thread keeps the vehicle's clock alive meanwhile: a keep-alive on
+``clock/ack`` every 0.5 s (vtrack/wire/lockstep.py), so the vehicle's ack timeout bounds
+silence, not work.
+
+**Liveness** (:class:`Liveness`): once the vehicle has been heard, the companion expects
+a telemetry sample or a clock tick (a waiting vehicle re-publishes its tick every 0.25 s)
+at least every ``--vehicle-timeout`` wall seconds (default 3), time it spends serving a
+command itself not counted.  A silent vehicle (killed, stopped, unplugged): streaming
+stops, and by default the log is closed and the process exits with status 3 and one line;
+``--on-vehicle-loss idle`` keeps it running, idle, until a new follow/track.
+
+Paths of ``record.start`` and ``sequence.load`` are confined to ``--data-dir`` (default
+``./companion-data``; vtrack/companion/command_api.py).
 """
 
 from __future__ import annotations
@@ -60,8 +78,20 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="zenoh endpoint to connect to (repeatable; default: the vehicle's "
                          "tcp/127.0.0.1:7447 + sysid-1)")
+    ap.add_argument("--zenoh-config", metavar="FILE",
+                    help="zenoh JSON5/YAML config file (TLS, access control, ...: "
+                         "docs/DEPLOY.md); --connect endpoints are added to it")
+    ap.add_argument("--data-dir", metavar="DIR", default="companion-data",
+                    help="the only folder record and sequence paths may name (relative "
+                         "paths are taken from it; default ./companion-data)")
     ap.add_argument("--lockstep", action="store_true",
                     help="answer the vehicle's lockstep ticks (run it with --clock lockstep)")
+    ap.add_argument("--vehicle-timeout", type=float, default=3.0, metavar="S",
+                    help="wall seconds without telemetry or a clock tick after which the "
+                         "vehicle is lost (default 3)")
+    ap.add_argument("--on-vehicle-loss", choices=("exit", "idle"), default="exit",
+                    help="a lost vehicle: stop streaming, close the log and exit 3 "
+                         "(default), or stop streaming and idle until it is back")
     t = ap.add_argument_group("rates and tuning (default: the scenario's)")
     t.add_argument("--control-rate", type=float, help="control periods per second in real "
                    "time (lockstep: one per tick); default [run] control_rate_hz")
@@ -91,25 +121,124 @@ def make_companion(args) -> Companion:
     VisionError or ValueError with the reason to print."""
     from vtrack import config as scn
 
+    import math
+
+    if not 1 <= args.sysid <= 255:
+        raise ValueError(f"--sysid {args.sysid}: a MAVLink system id is 1..255")
+    for flag in ("duration", "vehicle_timeout"):
+        v = getattr(args, flag)
+        if not (math.isfinite(v) and (v > 0 or (flag == "duration" and v == 0))):
+            raise ValueError(f"--{flag.replace('_', '-')} {v:g}: must be a finite number "
+                             + (">= 0" if flag == "duration" else "> 0"))
     sc = scn.load(args.scenario)
     cfg = CompanionConfig.from_args(sc, args)
     for name in ("control_rate_hz", "telemetry_rate_hz"):
-        if not getattr(cfg, name) > 0:
-            raise ValueError(f"--{name[:-3].replace('_', '-')} must be > 0")
+        v = getattr(cfg, name)
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"--{name[:-3].replace('_', '-')} {v:g}: must be a finite "
+                             "number > 0")
     if bool(args.reference) != bool(args.intrinsics):
         raise ValueError("--reference and --intrinsics go together")
     from vtrack.companion.missions import for_scenario
     ref = for_scenario(sc).load_reference(args.reference, args.intrinsics) \
         if args.reference else None
     launch = {k: v for k, v in vars(args).items() if k not in ("reference", "intrinsics")}
-    return Companion(sc, ref, cfg, follow=args.follow, launch=launch)
+    return Companion(sc, ref, cfg, follow=args.follow, launch=launch,
+                     data_dir=_data_dir(args.data_dir))
+
+
+def _data_dir(path: str):
+    from pathlib import Path
+
+    d = Path(path).resolve()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--data-dir {path}: {e.strerror or e}") from None
+    return d
+
+
+class Liveness:
+    """Is the vehicle still there?  ``heard()`` on every telemetry sample or clock tick,
+    ``busy_until(now)`` after work of our own (a synchronous command); ``lost(now)`` once
+    it has been heard and then silent for ``bound`` wall seconds."""
+
+    def __init__(self, bound: float):
+        self.bound, self.last = bound, None
+
+    def heard(self, now: float | None = None):
+        self.last = time.perf_counter() if now is None else now
+
+    def busy_until(self, now: float):
+        if self.last is not None:
+            self.last = max(self.last, now)
+
+    def lost(self, now: float) -> bool:
+        return self.last is not None and now - self.last > self.bound
+
+
+class CommandWorker:
+    """Heavy commands prepared on a thread of their own (command_api.prepare), applied on
+    the control thread (:meth:`apply_done`, once a period).  One job at a time: the next
+    is prepared only once the previous one's result is applied, so each sees the core as
+    its predecessor left it."""
+
+    def __init__(self, comp):
+        from vtrack.companion.command_api import prepare
+
+        self.comp, self._prepare = comp, prepare
+        self.jobs: queue.Queue = queue.Queue()
+        self.done: queue.Queue = queue.Queue()
+        self.applied = threading.Event()
+        self.closed = False
+        self.thread = threading.Thread(target=self._loop, name="commands", daemon=True)
+        self.thread.start()
+
+    def submit(self, query, cmd):
+        self.jobs.put((query, cmd))
+
+    def _loop(self):
+        while True:
+            item = self.jobs.get()
+            if item is None or self.closed:
+                return
+            query, cmd = item
+            prepared = self._prepare(self.comp, cmd)
+            self.applied.clear()
+            self.done.put((query, cmd, prepared))
+            self.applied.wait()
+
+    def apply_done(self):
+        """Control thread: apply what is prepared and reply; returns how many."""
+        from vtrack.companion.command_api import dispatch
+
+        n = 0
+        while True:
+            try:
+                query, cmd, prepared = self.done.get_nowait()
+            except queue.Empty:
+                return n
+            try:
+                query.reply(query.key_expr, dispatch(self.comp, cmd, prepared=prepared)
+                            .to_json())
+            finally:
+                query.drop()
+                self.applied.set()
+            n += 1
+
+    def close(self):
+        self.closed = True
+        self.jobs.put(None)
+        self.applied.set()
+        self.thread.join(timeout=2)
 
 
 class Links:
     """The companion's zenoh keys: subscribers, publishers, and the packets it sent (to
     tell them from others' on ``mavlink/in``, which are logged only)."""
 
-    def __init__(self, session, sysid: int, fleet: str, lockstep: bool):
+    def __init__(self, session, sysid: int, fleet: str, lockstep: bool,
+                 vehicle_timeout: float = 3.0):
         import zenoh
 
         FIFO, P = zenoh.handlers.FifoChannel, zenoh.Priority.INTERACTIVE_HIGH
@@ -130,11 +259,44 @@ class Links:
         self.pub_state = session.declare_publisher(k("companion/state"))
         self.own: set = set()
         self.bad = 0  # inbound samples dropped as malformed
+        self.rejected_frames = 0  # camera frames refused by their header (size bounds)
+        self.lost: str | None = None  # why the vehicle was lost, once it was
+        self.taken = 0  # camera samples received, valid or not (lockstep's frame count)
+        self.alive = Liveness(vehicle_timeout)
+        self.worker: CommandWorker | None = None  # real time: heavy commands off-thread
+        self._keepalive_stop = threading.Event()
+        self._keepalive = None
+        if lockstep:
+            self._keepalive = threading.Thread(target=self._keep_alive, name="keep-alive",
+                                               daemon=True)
+            self._keepalive.start()
+
+    def _keep_alive(self):
+        """Lockstep: the vehicle's ack timeout measures our silence, not our work."""
+        from vtrack.wire.lockstep import KEEPALIVE_S, keepalive_json
+
+        msg = keepalive_json("companion")
+        while not self._keepalive_stop.wait(KEEPALIVE_S):
+            try:
+                self.pub_ack.put(msg)
+            except Exception:  # the session is closing
+                return
+
+    def close(self):
+        self._keepalive_stop.set()
+        if self._keepalive is not None:
+            self._keepalive.join(timeout=2)
+        if self.worker is not None:
+            self.worker.close()
 
     def drain_tel(self, comp, stages):
         t0 = time.perf_counter()
+        n = 0
         while (smp := self.tel.try_recv()) is not None:
             comp.feed_mavlink(smp.payload.to_bytes())
+            n += 1
+        if n:
+            self.alive.heard()
         stages.add("telemetry in", time.perf_counter() - t0)
 
     def drain_logged(self, comp):
@@ -154,27 +316,50 @@ class Links:
                 for pkt in split_packets(data):
                     rec.mavlink("in", comp.t, pkt)
 
-    def serve_commands(self, comp):
-        """Answer queued commands.  Packets a command produced (a mode change, STATUSTEXT)
-        go out with the next control period, which logs them."""
-        from vtrack.companion.command_api import serve
+    def serve_commands(self, comp) -> int:
+        """Answer queued commands; returns how many were served here.  Packets a command
+        produced (a mode change, STATUSTEXT) go out with the next control period, which
+        logs them.  With a worker (real time), heavy commands go to it and their results
+        are applied here, at the next call."""
+        from vtrack.companion.command_api import HEAVY, dispatch, parse
 
+        n = self.worker.apply_done() if self.worker is not None else 0
         while (q := self.qbl.try_recv()) is not None:
             payload = q.payload.to_bytes() if q.payload is not None else None
             blob = q.attachment.to_bytes() if q.attachment is not None else None
-            q.reply(q.key_expr, serve(comp, payload, blob))
-            q.drop()
+            cmd = parse(payload, blob)
+            if not isinstance(cmd, str) and cmd.cmd in HEAVY and self.worker is not None:
+                self.worker.submit(q, cmd)  # replied once applied
+                continue
+            try:
+                q.reply(q.key_expr, cmd if isinstance(cmd, str) else
+                        dispatch(comp, cmd).to_json())
+            finally:
+                q.drop()
+            n += 1
+        return n
 
     def take_frames(self) -> list:
         from vtrack.wire.frame_meta import FrameMeta
 
+        from vtrack.wire import images
+
         out = []
         while (smp := self.cam.try_recv()) is not None:
+            self.taken += 1
             try:
                 meta_json = smp.attachment.to_bytes()
-                out.append((smp.payload.to_bytes(), FrameMeta.from_json(meta_json), meta_json))
+                meta = FrameMeta.from_json(meta_json)
+                data = smp.payload.to_bytes()
             except (AttributeError, ValueError, TypeError, KeyError):
                 self.bad += 1  # a frame without (valid) metadata
+                continue
+            try:
+                images.check(data)  # before anything decodes it
+            except images.ImageRejected:
+                self.rejected_frames += 1
+                continue
+            out.append((data, meta, meta_json))
         return out
 
     def send(self, packets):
@@ -200,11 +385,15 @@ def run_lockstep(comp, links, args, stop, stages):
     """One control period per tick, until ``stop`` or ``--duration``."""
     frames_seen, last_tick, last_state = 0, -1, -1.0
     while not stop.is_set():
-        links.serve_commands(comp)
+        if links.serve_commands(comp):
+            links.alive.busy_until(time.perf_counter())  # our own work is not silence
         smp = links.clk.try_recv()
         if smp is None:
             links.drain_tel(comp, stages)
             links.drain_logged(comp)
+            if links.alive.lost(time.perf_counter()):
+                if not _vehicle_lost(comp, links, args):
+                    return
             t0 = time.perf_counter()
             time.sleep(0.0002)
             stages.add("waiting for the clock", time.perf_counter() - t0)
@@ -213,6 +402,7 @@ def run_lockstep(comp, links, args, stop, stages):
         if tick is None:
             links.bad += 1
             continue
+        links.alive.heard()
         if tick["step"] <= last_tick:
             links.ack(tick["step"])  # a re-published tick: its ack may have been lost
             continue
@@ -224,10 +414,11 @@ def run_lockstep(comp, links, args, stop, stages):
         deadline = time.perf_counter() + 5.0
         new_frames = []
         while frames_seen < want and time.perf_counter() < deadline:
+            before = links.taken
             got = links.take_frames()
-            if not got:
+            if links.taken == before:
                 time.sleep(0.0002)
-            frames_seen += len(got)
+            frames_seen += links.taken - before
             new_frames += got
         with stages("control"):
             links.send(comp.tick(tick))
@@ -263,6 +454,8 @@ def run_realtime(comp, links, args, stop, stages):
 
     worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
     worker.start()
+    if links.worker is None:
+        links.worker = CommandWorker(comp)
     period = 1.0 / comp.cfg.control_rate_hz
     next_t, last_state = time.perf_counter(), -1.0
     try:
@@ -274,6 +467,9 @@ def run_realtime(comp, links, args, stop, stages):
                 continue
             next_t += period
             links.drain_tel(comp, stages)
+            if links.alive.lost(time.perf_counter()):
+                if not _vehicle_lost(comp, links, args):
+                    return
             links.drain_logged(comp)
             got = links.take_frames()
             comp.counts["frames_in"] += len(got)
@@ -297,6 +493,19 @@ def run_realtime(comp, links, args, stop, stages):
         worker.join(timeout=2)
 
 
+def _vehicle_lost(comp, links, args) -> bool:
+    """The vehicle fell silent: stop streaming; True to go on (idle), False to exit."""
+    why = (f"no telemetry or clock tick for {links.alive.bound:g} s (wall)")
+    links.send(comp.vehicle_lost(why))
+    links.lost = why
+    _publish_state(comp, links, -1e9)
+    if args.on_vehicle_loss == "idle":
+        links.alive.last = None  # wait for it to come back, say it again if it goes again
+        print(f"sitl companion: vehicle lost: {why}; idle", file=sys.stderr, flush=True)
+        return True
+    return False
+
+
 def _publish_state(comp, links, last_state: float) -> float:
     """The state at 10 Hz of sim time (also logged); returns when it was last sent."""
     if comp.t - last_state < 0.1:
@@ -318,6 +527,10 @@ def summary(comp, stages, links=None) -> dict:
         s["preempted"] = comp.preempted
     if links is not None and links.bad:
         s["bad_samples"] = links.bad
+    if links is not None and links.rejected_frames:
+        s["rejected_frames"] = links.rejected_frames
+    if links is not None and getattr(links, "lost", None):
+        s["vehicle_lost"] = links.lost
     return s
 
 
@@ -325,33 +538,51 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from vtrack import config as scn
     from vtrack.companion.vision.result import VisionError
+    from vtrack.wire.session import SessionError, check_config_file, open_session
 
     try:
+        if args.zenoh_config:
+            check_config_file(args.zenoh_config)
         comp = make_companion(args)
-    except (scn.ScenarioError, VisionError, ValueError) as e:
+    except (scn.ScenarioError, VisionError, ValueError) as e:  # SessionError included
         print(f"sitl companion: {e}", file=sys.stderr)
         return 2
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
 
-    from vtrack.wire.session import open_session
-
-    session = open_session(connect=args.connect or [f"tcp/127.0.0.1:{7447 + args.sysid - 1}"])
     try:
-        links = Links(session, args.sysid, args.fleet, args.lockstep)
+        session = open_session(connect=args.connect or [
+            f"tcp/127.0.0.1:{7447 + args.sysid - 1}"], config_file=args.zenoh_config)
+    except SessionError as e:
+        print(f"sitl companion: {e}", file=sys.stderr)
+        return 2
+    links = None
+    try:
+        links = Links(session, args.sysid, args.fleet, args.lockstep, args.vehicle_timeout)
         stages = Stages()
         if args.record:
-            comp.command("record.start", {"dir": args.record})
+            r = comp.command("record.start", {"dir": args.record})
+            if not r.ok:
+                print(f"sitl companion: --record: {r.reason}", file=sys.stderr)
+                return 2
         (run_lockstep if args.lockstep else run_realtime)(comp, links, args, stop, stages)
+        if comp.recorder is not None and links.lost and args.on_vehicle_loss == "exit":
+            comp.command("record.stop")  # closed cleanly, its last command logged
         s = summary(comp, stages, links)
         print("sitl companion: " + json.dumps(s), file=sys.stderr)
         if args.stats_out:
             with open(args.stats_out, "w") as f:
                 json.dump(s, f, indent=2)
+        if links.lost and args.on_vehicle_loss == "exit":
+            print(f"sitl companion: vehicle lost: {links.lost}; stopped streaming, log "
+                  "closed, exiting", file=sys.stderr)
+            return 3
         return 0
     finally:
         stop.set()
+        if links is not None:
+            links.close()
         if comp.recorder is not None:
             comp.recorder.close()
         session.close()

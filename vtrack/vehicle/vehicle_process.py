@@ -291,16 +291,27 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
     ``republish_every`` s meanwhile, so a client that joins late still sees it (clients
     must ignore ticks they have already answered).  An ack may carry ``"until": S``: that
     client need not acknowledge again before step S (a ground station that only holds the
-    clock at its scheduled steps, see gcs/run.py); ``released`` keeps those promises."""
-    released = {} if released is None else released
-    seen = {c for c, until in released.items() if until > step_id}
+    clock at its scheduled steps, see gcs/run.py).
+
+    The acks go through :class:`vtrack.wire.lockstep.AckGate` (validated, a bad one
+    dropped; the first ``n_clients`` names heard are the clients, others ignored), kept in
+    ``released`` between calls.  ``timeout`` is a *silence* bound: it fails only when a
+    client it waits for has sent neither an ack nor a keep-alive
+    (``{"client": ..., "alive": true}``, which a client busy with a long command
+    publishes) for ``timeout`` s of this wait."""
+    from vtrack.wire.lockstep import AckGate, BadSample, parse_ack
+
+    state = {} if released is None else released
+    gate = state.get("gate")
+    if gate is None:
+        gate = state["gate"] = AckGate({}, admit=n_clients, started=time.perf_counter())
     now = time.perf_counter()
-    deadline, next_pub = now + timeout, now + republish_every
-    while len(seen) < n_clients:
+    wait0, next_pub = now, now + republish_every
+    while not gate.answered(step_id):
         s = sub_ack.try_recv()
         if s is None:
             now = time.perf_counter()
-            if stop["flag"] or now > deadline:
+            if stop["flag"] or gate.silent_for(step_id, now, since=wait0) > timeout:
                 return False
             if now > next_pub:
                 republish()
@@ -309,13 +320,10 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
             time.sleep(0.0002)
             continue
         try:
-            d = json.loads(s.payload.to_bytes())
-            if int(d["step"]) == step_id:
-                seen.add(str(d.get("client", "")))
-            if "until" in d:
-                released[str(d.get("client", ""))] = int(d["until"])
-        except (ValueError, KeyError, TypeError):
-            continue
+            gate.offer(parse_ack(s.payload.to_bytes()), time.perf_counter())
+        except BadSample:
+            gate.ignored += 1
+    gate.forget_before(step_id - 1)
     return True
 
 

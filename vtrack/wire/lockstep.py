@@ -11,6 +11,12 @@ An ack (JSON): ``{"step": int, "client": str, "until": int (optional)}``.  ``unt
 (a *holder*'s promise, e.g. the ground station of ``sitl run`` that only holds the clock
 at its scheduled steps): that client need not acknowledge again before step ``until``.
 
+A keep-alive (JSON, on the same key): ``{"client": str, "alive": true}`` — no step.  A
+client busy between two acks (a long command served synchronously in lockstep) publishes
+one from a background thread every :data:`KEEPALIVE_S`; the vehicle then times out only
+when a client it waits for has been *silent* (no ack, no keep-alive) for its timeout
+(:meth:`AckGate.silent_for`), not merely slow.  A keep-alive never answers a tick.
+
 Inbound bytes are validated before use: :func:`parse_tick` / :func:`parse_ack` raise
 :class:`BadSample` (a ``ValueError``) with the reason, never anything else, so a shell can
 count and drop a bad sample.  :class:`AckGate` answers only to the clients it was told
@@ -23,7 +29,10 @@ import json
 import math
 from dataclasses import dataclass, field
 
-__all__ = ["Tick", "Ack", "BadSample", "parse_tick", "parse_ack", "AckGate", "MAX_STEP"]
+__all__ = ["Tick", "Ack", "BadSample", "parse_tick", "parse_ack", "AckGate", "MAX_STEP",
+           "KEEPALIVE_S", "keepalive_json"]
+
+KEEPALIVE_S = 0.5  # wall seconds between a client's keep-alives
 
 MAX_STEP = 2 ** 53  # JSON-safe integers; a step count no run reaches (≈ 285 years at 1 kHz)
 MAX_T_NS = 2 ** 63 - 1
@@ -88,15 +97,22 @@ class Tick:
 
 @dataclass(frozen=True)
 class Ack:
-    step: int
+    step: int | None  # None for a keep-alive
     client: str
     until: int | None = None
+    alive: bool = False  # a keep-alive: the client lives, it answers nothing
 
     def to_json(self) -> str:
+        if self.alive:
+            return keepalive_json(self.client)
         d = {"step": self.step, "client": self.client}
         if self.until is not None:
             d["until"] = self.until
         return json.dumps(d)
+
+
+def keepalive_json(client: str) -> str:
+    return json.dumps({"client": client, "alive": True})
 
 
 def parse_tick(payload: bytes | str) -> Tick:
@@ -112,6 +128,16 @@ def parse_ack(payload: bytes | str) -> Ack:
     if not isinstance(client, str) or not 0 < len(client) <= MAX_CLIENT_LEN:
         raise BadSample(f"clock ack: 'client' must be a non-empty string of at most "
                         f"{MAX_CLIENT_LEN} characters")
+    alive = d.get("alive", False)
+    if not isinstance(alive, bool):
+        raise BadSample(f"clock ack: 'alive' must be true or false, got "
+                        f"{type(alive).__name__}")
+    if alive:
+        extra = set(d) - {"client", "alive"}
+        if extra:
+            raise BadSample(f"clock ack: a keep-alive carries only 'client' and 'alive' "
+                            f"(got {sorted(extra)})")
+        return Ack(None, client, None, True)
     until = _int(d, "until", "clock ack", 0, MAX_STEP) if "until" in d else None
     return Ack(_int(d, "step", "clock ack", 0, MAX_STEP), client, until)
 
@@ -121,20 +147,36 @@ class AckGate:
     """When is a tick answered?  ``clients`` maps each registered client's name to whether
     it is a *holder* (may promise ``until``).  Pure: no clock, no I/O.
 
-    ``offer(ack)`` takes one parsed ack; ``answered(step)`` is true once every registered
-    client has acknowledged ``step`` or promised past it."""
+    ``offer(ack, now)`` takes one parsed ack or keep-alive; ``answered(step)`` is true once
+    every registered client has acknowledged ``step`` or promised past it;
+    ``silent_for(step, now)`` is how long the quietest client that ``step`` still waits
+    for has been silent (``last_alive``: the time of its last ack or keep-alive).
+
+    ``admit`` > 0: a vehicle told only *how many* clients (``--lockstep-clients N``)
+    registers the first ``admit`` distinct names it hears, as holders; others are then
+    ignored.  ``started`` (the time the gate was made) stands for the last word of a
+    client not heard yet."""
 
     clients: dict[str, bool]
     released: dict[str, int] = field(default_factory=dict)  # client -> first step to ack again
     ignored: int = 0  # acks from unregistered clients, or `until` from a non-holder
+    admit: int = 0
+    started: float = 0.0
+    last_alive: dict[str, float] = field(default_factory=dict)  # client -> time last heard
     _seen: dict[int, set] = field(default_factory=dict)
 
-    def offer(self, ack: Ack) -> bool:
-        """Take an ack; False (and counted) when it is ignored."""
+    def offer(self, ack: Ack, now: float | None = None) -> bool:
+        """Take an ack or keep-alive; False (and counted) when it is ignored."""
         holder = self.clients.get(ack.client)
+        if holder is None and len(self.clients) < self.admit:
+            holder = self.clients[ack.client] = True
         if holder is None:
             self.ignored += 1
             return False
+        if now is not None:
+            self.last_alive[ack.client] = now
+        if ack.alive:
+            return True
         if ack.until is not None:
             if not holder:
                 self.ignored += 1
@@ -143,12 +185,24 @@ class AckGate:
         self._seen.setdefault(ack.step, set()).add(ack.client)
         return True
 
-    def answered(self, step: int) -> bool:
+    def waiting_for(self, step: int) -> list[str]:
+        """The registered clients that have neither acknowledged ``step`` nor promised past
+        it (an unfilled ``admit`` slot is named ``"?"``)."""
         seen = self._seen.get(step, set())
-        for c in self.clients:
-            if c not in seen and self.released.get(c, -1) <= step:
-                return False
-        return True
+        out = [c for c in self.clients if c not in seen and self.released.get(c, -1) <= step]
+        return out + ["?"] * max(0, self.admit - len(self.clients))
+
+    def answered(self, step: int) -> bool:
+        return not self.waiting_for(step)
+
+    def silent_for(self, step: int, now: float, since: float | None = None) -> float:
+        """Seconds the quietest client ``step`` waits for has been silent (0 when none
+        is awaited), counted from ``since`` at the earliest (the start of this wait;
+        default ``started``): a holder released for minutes is not silent the moment the
+        clock reaches its step."""
+        base = self.started if since is None else since
+        return max((now - max(self.last_alive.get(c, base), base)
+                    for c in self.waiting_for(step)), default=0.0)
 
     def forget_before(self, step: int) -> None:
         """Drop the bookkeeping of steps before ``step`` (bounded memory)."""

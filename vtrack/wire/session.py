@@ -17,10 +17,39 @@ It still listens on loopback because peers on one machine connect to each other 
 from __future__ import annotations
 
 import json
+import os
+import re
 
 import zenoh
 
-__all__ = ["DEFAULT_ENDPOINT", "LOOPBACK_LISTEN", "make_config", "open_session"]
+__all__ = ["DEFAULT_ENDPOINT", "LOOPBACK_LISTEN", "SessionError", "make_config",
+           "open_session", "check_config_file"]
+
+
+class SessionError(ValueError):
+    """A session that cannot be opened: a missing or invalid config file, a malformed
+    endpoint, a port in use.  The message is one line for the user (zenoh's source
+    locations stripped)."""
+
+
+def _clean(e: Exception) -> str:
+    text = str(e)
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", text)
+    m = re.search(r'msg: "(.*?)"', text)
+    if m:
+        text = m.group(1)
+    text = text.replace("[", "").replace("]", "").strip()
+    return " ".join(text.split())[:300]
+
+
+def check_config_file(path: str) -> None:
+    """A zenoh config file that exists, is readable and parses; else SessionError."""
+    if not os.path.isfile(path):
+        raise SessionError(f"zenoh config {path}: no such file")
+    try:
+        zenoh.Config.from_file(path)
+    except Exception as e:  # zenoh.ZError: not JSON5/YAML, unknown keys, bad extension
+        raise SessionError(f"zenoh config {path}: {_clean(e)}") from None
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"  # any free port, loopback only
@@ -28,18 +57,29 @@ LOOPBACK_LISTEN = "tcp/127.0.0.1:0"  # any free port, loopback only
 
 def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = False,
                 config_file: str | None = None) -> "zenoh.Config":
+    """Raises SessionError for a bad config file or endpoint."""
+    if config_file:
+        check_config_file(config_file)
     c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
-    if listen:
-        c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    elif not config_file:
-        c.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    try:
+        c.insert_json5("mode", json.dumps(mode))
+        c.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+        if listen:
+            c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        elif not config_file:
+            c.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
+        if connect:
+            c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    except Exception as e:  # zenoh.ZError: a malformed endpoint
+        raise SessionError(f"zenoh endpoint: {_clean(e)}") from None
     return c
 
 
 def open_session(listen=(), connect=(), mode: str = "peer", multicast: bool = False,
                  config_file: str | None = None) -> "zenoh.Session":
-    return zenoh.open(make_config(listen, connect, mode, multicast, config_file))
+    """A zenoh session; SessionError (one line) when it cannot be opened."""
+    c = make_config(listen, connect, mode, multicast, config_file)
+    try:
+        return zenoh.open(c)
+    except Exception as e:  # zenoh.ZError: a port in use, an unusable endpoint
+        raise SessionError(f"zenoh session: {_clean(e)}") from None
