@@ -100,8 +100,40 @@ def _model_track(sc, args) -> int:
     return 0
 
 
+#: set by ``sitl run`` in its children's environment: the pid they must not outlive
+PARENT_ENV = "VTRACK_PARENT_PID"
+
+
+def _watch_parent():
+    """A child of ``sitl run`` ends when it dies, however it dies: the kernel's
+    PR_SET_PDEATHSIG (set by the parent before exec, vtrack/gcs/run.py) and, as a
+    fallback (another OS, a parent thread that exits), this thread: once the parent pid
+    is gone (we are re-parented), SIGTERM to ourselves — a clean stop, logs closed —
+    and, if that has not ended us within 10 s, exit."""
+    import os
+    import signal
+    import threading
+
+    try:
+        parent = int(os.environ.get(PARENT_ENV, ""))
+    except ValueError:
+        return
+    if os.getppid() != parent:
+        sys.exit(1)  # orphaned before we even started
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(10.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    _watch_parent()
     if argv and argv[0] == "--version":
         from vtrack import __version__
         print(f"sitl (vtrack) {__version__}")

@@ -39,6 +39,11 @@ def load_table(name_or_path: str | Path) -> tuple[dict, Path]:
             return tomllib.load(f), path
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError("", f"not valid TOML: {e}", str(path)) from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError("", f"not UTF-8 text (byte {e.start}: {e.reason}); a scenario "
+                            "is a UTF-8 TOML file", str(path)) from None
+    except OSError as e:
+        raise ScenarioError("", f"cannot be read: {e.strerror or e}", str(path)) from None
 
 
 def load(name_or_path: str | Path) -> Scenario:

@@ -32,6 +32,39 @@ def _hostport(s: str):
     return host, int(port)
 
 
+def _sysid(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+    if not 1 <= v <= 255:
+        raise argparse.ArgumentTypeError(f"{v}: a MAVLink system id is 1..255")
+    return v
+
+
+def _altitude(s: str) -> float:
+    import math
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres, got {s!r}") from None
+    if not math.isfinite(v) or not 0.0 < v <= 10000.0:
+        raise argparse.ArgumentTypeError(f"{s}: an altitude is a finite number of metres "
+                                         "in (0, 10000]")
+    return v
+
+
+def _seconds(s: str) -> float:
+    import math
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {s!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{s}: must be a finite number of seconds > 0")
+    return v
+
+
 def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog=prog, description="vtrack ground station: command a vehicle and its companion. "
@@ -42,13 +75,16 @@ def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="zenoh endpoint of the vehicle or a router (repeatable; default "
                          "tcp/127.0.0.1:7447 + sysid-1, where `sitl vehicle` listens)")
-    ap.add_argument("--sysid", type=int, default=1, help="vehicle's MAVLink system id (default 1)")
+    ap.add_argument("--zenoh-config", metavar="FILE",
+                    help="zenoh JSON5/YAML config file (TLS, access control: docs/DEPLOY.md)")
+    ap.add_argument("--sysid", type=_sysid, default=1,
+                    help="vehicle's MAVLink system id (1..255, default 1)")
     ap.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="zenoh key prefix (default vtrack)")
     ap.add_argument("--udp", type=_hostport, metavar="HOST:PORT",
                     help="send vehicle commands over UDP MAVLink instead, listening on "
                          "HOST:PORT as QGroundControl does (e.g. 127.0.0.1:14550); the "
                          "companion is still reached over zenoh")
-    ap.add_argument("--timeout", type=float, default=5.0,
+    ap.add_argument("--timeout", type=_seconds, default=5.0,
                     help="seconds to wait for each acknowledgement (default 5)")
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     st = sub.add_parser("status", help="mode, armed, position, attitude, gimbal, companion "
@@ -58,7 +94,8 @@ def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
     sub.add_parser("arm", help="arm the vehicle (pre-arm checks may refuse: reason printed)")
     sub.add_parser("disarm", help="disarm the vehicle")
     to = sub.add_parser("takeoff", help="take off to ALT metres above home (MIS_TAKEOFF_ALT)")
-    to.add_argument("alt", nargs="?", type=float, help="altitude (m); default the vehicle's")
+    to.add_argument("alt", nargs="?", type=_altitude,
+                    help="altitude (m, finite, in (0, 10000]); default the vehicle's")
     sub.add_parser("hold", help="hold position (AUTO.LOITER)")
     sub.add_parser("land", help="land where it is (AUTO.LAND)")
     sub.add_parser("follow", help="start leader-following (refused without a reference)")
@@ -162,7 +199,7 @@ def run_command(gs, a) -> str:
             raise GcsError(f"sequence load: {e}") from None
         # the companion measures every frame against the reference (~20 ms each)
         r = gs.companion("sequence.load", {"path": str(Path(a.path).resolve())},
-                         timeout=max(gs.timeout, 30.0 + 0.05 * len(seq)))
+                         timeout=max(gs.timeout, 60.0 + 0.25 * len(seq)))
         return f"sequence loaded: {len(seq)} frames, {r['duration_s']:.1f} s"
     if c == "record":
         if a.action == "start":
@@ -177,8 +214,11 @@ def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
     from vtrack.gcs.client import GcsError, GroundStation
 
+    from vtrack.wire.session import SessionError
+
     try:
-        with GroundStation(a.connect, a.sysid, a.fleet, a.udp, a.timeout) as gs:
+        with GroundStation(a.connect, a.sysid, a.fleet, a.udp, a.timeout,
+                           zenoh_config=a.zenoh_config) as gs:
             if a.cmd == "status" and a.watch:
                 try:
                     while True:
@@ -192,6 +232,9 @@ def main(argv=None) -> int:
     except GcsError as e:
         print(f"gcs: {e}", file=sys.stderr)
         return 1
+    except SessionError as e:  # a bad --zenoh-config or --connect: a usage error
+        print(f"gcs: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

@@ -31,7 +31,10 @@ class GcsError(Exception):
 
 class GroundStation:
     def __init__(self, connect=(), sysid: int = 1, fleet: str = keys.DEFAULT_FLEET,
-                 udp: tuple | None = None, timeout: float = 5.0, session=None):
+                 udp: tuple | None = None, timeout: float = 5.0, session=None,
+                 zenoh_config: str | None = None):
+        """Raises SessionError (a bad config file, endpoint) or GcsError (a UDP port in
+        use)."""
         from vtrack.wire.session import open_session
 
         self.sysid, self.fleet, self.timeout = sysid, fleet, timeout
@@ -39,9 +42,14 @@ class GroundStation:
         self.session = session
         if self._own_session:
             self.session = open_session(connect=list(connect) or [
-                f"tcp/127.0.0.1:{7447 + sysid - 1}"])
+                f"tcp/127.0.0.1:{7447 + sysid - 1}"], config_file=zenoh_config)
         if udp is not None:
-            self.link = VehicleLink.udp(sysid, bind=udp)
+            try:
+                self.link = VehicleLink.udp(sysid, bind=udp)
+            except OSError as e:
+                if self._own_session:
+                    self.session.close()
+                raise GcsError(f"--udp {udp[0]}:{udp[1]}: {e.strerror or e}") from None
         else:
             self.link = VehicleLink.zenoh(sysid, session=self.session, fleet=fleet)
         self.statustexts: list = []
@@ -105,6 +113,9 @@ class GroundStation:
                             1.0 if arm else 0.0)
 
     def takeoff(self, alt: float | None = None):
+        if alt is not None and not (math.isfinite(alt) and 0.0 < alt <= 10000.0):
+            raise GcsError(f"takeoff: altitude {alt!r} refused (a finite number of metres "
+                           "in (0, 10000])")
         if alt is not None:
             self.wait_vehicle()
             try:
@@ -215,6 +226,11 @@ def upload_reference_args(image: str, intrinsics: str | None):
     blob = p.read_bytes()
     if not (blob[:8] == b"\x89PNG\r\n\x1a\n" or blob[:2] == b"\xff\xd8"):
         raise GcsError(f"reference load: {image}: not a PNG or JPEG file")
+    from vtrack.wire import images
+    try:  # before anything decodes it: a small file may decode to gigabytes
+        images.check(blob, what=image)
+    except images.ImageRejected as e:
+        raise GcsError(f"reference load: {e}") from None
     if intrinsics is None:
         for cand in (p.with_suffix(".yaml"), p.with_suffix(".yml"), p.with_suffix(".json"),
                      p.parent / "intrinsics.yaml"):
@@ -234,6 +250,10 @@ def upload_reference_args(image: str, intrinsics: str | None):
     if (img.shape[1], img.shape[0]) != (w, h):
         raise GcsError(f"reference load: {image} is {img.shape[1]}×{img.shape[0]}, its "
                        f"intrinsics say {w}×{h}")
-    text = Path(intrinsics).read_text()
+    try:
+        text = Path(intrinsics).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise GcsError(f"reference load: {intrinsics}: unreadable ({type(e).__name__})") \
+            from None
     return {"image_name": os.path.basename(image), "intrinsics": text,
             "intrinsics_name": os.path.basename(intrinsics)}, blob

@@ -12,7 +12,15 @@ commands land at the same simulated instant every time.  When the vehicle's
 ``summary.json`` (fields: docs/LOGS.md) and ``report.png``.
 
 Ctrl-C (or a child dying) stops every child, closes the logs and still writes the
-summary, marked ``"interrupted": true``.
+summary, marked ``"interrupted": true``; a second Ctrl-C hurries the children (killed
+rather than waited for) and still writes it.  The exit status is 0 only for a flight that
+ran: a child that failed, or a flight with no simulated time, is an error (1) and says so.
+
+The children end when this process dies, however it dies (SIGKILL included):
+``PR_SET_PDEATHSIG`` (Linux, set before exec) and a parent-pid watchdog in each child
+(vtrack/cli.py).  The companion's data directory (``--data-dir``) is the run folder, so
+its record and sequence paths stay inside it: a ``--sequence`` from elsewhere is copied
+into ``<run folder>/sequence`` first (the run folder is then self-contained).
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from pathlib import Path
 
 __all__ = ["build_parser", "main"]
 
-FOREVER = 2 ** 62
+FOREVER = 2 ** 53  # vtrack.wire.lockstep.MAX_STEP: a valid "until"
 
 
 def build_parser(prog="sitl run") -> argparse.ArgumentParser:
@@ -51,7 +59,10 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                          "period (default: 1 / the scenario's run.control_rate_hz)")
     ap.add_argument("--port", type=int, default=0,
                     help="zenoh port of the vehicle on 127.0.0.1 (default: a free one)")
-    ap.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+    ap.add_argument("--sysid", type=int, default=1, help="vehicle system id (1..255, default 1)")
+    ap.add_argument("--zenoh-config", metavar="FILE",
+                    help="zenoh JSON5/YAML config file for this process and its children "
+                         "(TLS, access control: docs/DEPLOY.md)")
     ap.add_argument("--companion-args", default="", metavar="'ARGS'",
                     help="extra `sitl companion` options, e.g. '--loss-hold 2'")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -102,6 +113,83 @@ class _Progress:
                       "time", file=sys.stderr, flush=True)
 
 
+def _check_args(a) -> str | None:
+    """Why the options cannot fly (one line), or None."""
+    import math
+    import socket
+
+    if not 1 <= a.sysid <= 255:
+        return f"--sysid {a.sysid}: a MAVLink system id is 1..255"
+    for flag in ("speed", "lockstep_period", "duration"):
+        v = getattr(a, flag)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            return f"--{flag.replace('_', '-')} {v:g}: must be a finite number > 0"
+    if a.out and Path(a.out).exists() and not Path(a.out).is_dir():
+        return f"--out {a.out}: exists and is not a folder"
+    if not 0 <= a.port <= 65535:
+        return f"--port {a.port}: not a TCP port"
+    if a.port:
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", a.port))
+            except OSError as e:
+                return f"--port {a.port}: {e.strerror or e}"
+    if a.zenoh_config:
+        from vtrack.wire.session import SessionError, check_config_file
+        try:
+            check_config_file(a.zenoh_config)
+        except SessionError as e:
+            return str(e)
+        a.zenoh_config = str(Path(a.zenoh_config).resolve())
+    try:
+        shlex.split(a.companion_args)
+    except ValueError as e:
+        return f"--companion-args: {e}"
+    if a.sequence is not None and not Path(a.sequence).exists():
+        return f"--sequence {a.sequence}: no such file or folder"
+    return None
+
+
+def _die_with_parent():
+    """preexec_fn of a child: SIGTERM when this process dies (Linux prctl); elsewhere the
+    child's watchdog thread (vtrack/cli.py) does it."""
+    import ctypes
+
+    parent = int(os.environ.get("VTRACK_PARENT_PID", "0"))
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if parent and os.getppid() != parent:
+        os._exit(1)  # the parent died before prctl took effect
+
+
+def _child_env() -> dict:
+    return dict(os.environ, VTRACK_PARENT_PID=str(os.getpid()))
+
+
+def _copy_sequence(seq: str, run_dir: Path) -> str:
+    """A --sequence outside the run folder (the companion's data directory), copied in."""
+    import shutil
+
+    src = Path(seq).resolve()
+    if src == run_dir or run_dir in src.parents:
+        return str(src)
+    dst = run_dir / "sequence"
+    if dst.exists():
+        shutil.rmtree(dst) if dst.is_dir() else dst.unlink()
+    if src.is_file():
+        dst.mkdir()
+        shutil.copy2(src, dst / "flight.mcap")
+    elif (src / "flight.mcap").is_file():
+        dst.mkdir()
+        shutil.copy2(src / "flight.mcap", dst / "flight.mcap")
+    else:  # a folder with index.csv: its files, links resolved
+        shutil.copytree(src, dst, symlinks=False)
+    return str(dst)
+
+
 def _write_atomic(path: Path, text: str):
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(text)
@@ -112,6 +200,10 @@ def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
     from vtrack import config as scn
 
+    why = _check_args(a)
+    if why:
+        print(f"sitl run: {why}", file=sys.stderr)
+        return 2
     try:
         table, src = scn.load_table(a.scenario)
         if a.seed is not None:
@@ -123,7 +215,11 @@ def main(argv=None) -> int:
         print(f"sitl run: {e}", file=sys.stderr)
         return 2
     run_dir = Path(a.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"sitl run: --out {run_dir}: {e.strerror or e}", file=sys.stderr)
+        return 2
     scen_path = run_dir / "scenario.toml"
     _write_atomic(scen_path, f"# effective scenario of this run (from {src})\n" +
                   scn.dumps(table))
@@ -134,11 +230,15 @@ def main(argv=None) -> int:
               file=sys.stderr)
         r = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "record-circle",
                             "--duration", f"{sc.duration_s + 5:g}", "--out", str(rec),
-                            "--no-report"] + (["--no-progress"] if a.no_progress else []))
+                            "--no-report"] + (["--no-progress"] if a.no_progress else [])
+                           + (["--zenoh-config", a.zenoh_config] if a.zenoh_config else []),
+                           env=_child_env(), preexec_fn=_die_with_parent)
         if r.returncode != 0:
             print("sitl run: recording the desired sequence failed", file=sys.stderr)
             return 1
         a.sequence = str(rec)
+    elif a.sequence is not None:
+        a.sequence = _copy_sequence(a.sequence, run_dir)
     return _fly(a, sc, scen_path, run_dir)
 
 
@@ -165,7 +265,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     from vtrack.gcs.cli import run_command
     from vtrack.gcs.client import GcsError, GroundStation
     from vtrack.wire import keys
-    from vtrack.wire.session import open_session
+    from vtrack.wire.session import SessionError, open_session
 
     if sc.mode in ("leader-follow", "track"):
         _reference(sc, run_dir)
@@ -175,26 +275,33 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     port = a.port or _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     lockstep = not a.realtime
-    env = dict(os.environ)
+    env = _child_env()
+    zc = ["--zenoh-config", a.zenoh_config] if a.zenoh_config else []
     py = [sys.executable, "-m", "vtrack.cli"]
     vcmd = py + ["vehicle", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--listen", endpoint, "--no-udp", "--start", sc.run.vehicle_start,
-                 "--duration", f"{sc.duration_s:g}", "--stats-out", str(run_dir / "vehicle.json")]
+                 "--duration", f"{sc.duration_s:g}", "--stats-out", str(run_dir / "vehicle.json")
+                 ] + zc
     vcmd += (["--clock", "lockstep", "--lockstep-clients", "2", "--lockstep-period",
               f"{a.lockstep_period:g}"] if lockstep else
              ["--clock", "realtime", "--speed", f"{a.speed:g}"])
     ccmd = py + ["companion", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--connect", endpoint, "--stats-out", str(run_dir / "companion.json"),
                  "--control-rate", f"{1.0 / a.lockstep_period:g}",
-                 "--telemetry-rate", f"{sc.run.telemetry_rate_hz:g}"]
+                 "--telemetry-rate", f"{sc.run.telemetry_rate_hz:g}",
+                 "--data-dir", str(run_dir)] + zc
     if lockstep:
         ccmd.append("--lockstep")
     ccmd += shlex.split(a.companion_args)
     steps = sorted(sc.run.steps, key=lambda s: s.at_s)
-    stop = {"flag": False, "why": None}
+    stop = {"flag": False, "why": None, "count": 0}
 
     def on_signal(signum, frame):
-        stop["flag"], stop["why"] = True, signal.Signals(signum).name
+        # kept until summary.json is written: a second Ctrl-C hurries the shutdown
+        # (children killed rather than waited for) but never interrupts it
+        stop["count"] += 1
+        stop["flag"] = True
+        stop["why"] = stop["why"] or signal.Signals(signum).name
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     logs = {n: open(run_dir / f"{n}.log", "w") for n in ("vehicle", "companion")}
@@ -203,21 +310,25 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     progress = _Progress(sc.duration_s, not a.no_progress)
     events, error = [], None
     sim_t = 0.0
-    session = gs = None
+    session = gs = keepalive = None
     try:
         # children ignore the terminal's Ctrl-C: this process stops them in order
         children["vehicle"] = subprocess.Popen(vcmd, env=env, stdout=logs["vehicle"],
                                                stderr=subprocess.STDOUT,
-                                               start_new_session=True)
+                                               start_new_session=True,
+                                               preexec_fn=_die_with_parent)
         children["companion"] = subprocess.Popen(ccmd, env=env, stdout=logs["companion"],
                                                  stderr=subprocess.STDOUT,
-                                                 start_new_session=True)
-        session = open_session(connect=[endpoint])
+                                                 start_new_session=True,
+                                                 preexec_fn=_die_with_parent)
+        session = open_session(connect=[endpoint], config_file=a.zenoh_config)
         gs = GroundStation(session=session, sysid=a.sysid, timeout=10.0)
         clk = session.declare_subscriber(keys.key("clock", a.sysid),
                                          zenoh.handlers.RingChannel(64))
         ack = session.declare_publisher(keys.key("clock/ack", a.sysid), express=True,
                                         congestion_control=zenoh.CongestionControl.BLOCK)
+        if lockstep:  # a step's command may take long: the clock must not time out on it
+            keepalive = _KeepAlive(ack, "gcs")
         # the companion answers once it is up (imports take a second or two)
         deadline = time.monotonic() + 60
         while gs.companion_state() is None:
@@ -271,7 +382,11 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
             progress.update(sim_t)
     except GcsError as e:
         error = str(e)
+    except SessionError as e:
+        error = str(e)
     finally:
+        if keepalive is not None:
+            keepalive.close()
         interrupted = stop["flag"] or error is not None
         try:
             if gs is not None:
@@ -280,15 +395,24 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 except GcsError as e:
                     events.append([sim_t, f"record stop: {e}"])
         finally:
-            _stop_children(children)
+            _stop_children(children, hurry=lambda: stop["count"] >= 2)
             if gs is not None:
                 gs.close()
             if session is not None:
                 session.close()
             for f in logs.values():
                 f.close()
-            for s, h in old.items():
-                signal.signal(s, h)
+    try:
+        return _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop,
+                       error, children)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, error,
+            children) -> int:
+    """The summary, the report and the exit status (the signal handlers still ours)."""
     wall = time.perf_counter() - wall0
     progress.update(sim_t, final=True)
     summary = _summary(sc, run_dir, wall, events, interrupted, stop["why"] or error,
@@ -307,6 +431,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                             f"SITL rung: {sc.name}, seed {sc.seed}")
         except Exception as e:  # the summary and logs stand without the picture
             print(f"sitl run: report not drawn: {type(e).__name__}: {e}", file=sys.stderr)
+    failed = _failure(summary, children)
     tr = summary.get("tracking") or {}
     print(f"sitl run: {sc.name}: {summary['sim_time_s']:.1f} s simulated in {wall:.1f} s "
           f"({summary['real_time_factor'] or 0:.1f}x real time)"
@@ -316,25 +441,67 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
           + ("; DIVERGED" if summary.get("diverged") else ""))
     if error:
         print(f"sitl run: {error}", file=sys.stderr)
+    if failed and not stop["flag"]:
+        print(f"sitl run: FAILED: {failed}", file=sys.stderr)
     print(f"run folder: {run_dir}")
     if (run_dir / "report.png").is_file():
         print(f"report: {run_dir / 'report.png'}")
-    return 130 if stop["flag"] else (1 if error else 0)
+    return 130 if stop["flag"] else (1 if error or failed else 0)
 
 
-def _stop_children(children: dict, timeout: float = 15.0):
-    """SIGINT each child (companion first: it closes the logs), then wait, then kill."""
+def _failure(summary: dict, children: dict) -> str | None:
+    """Why the flight failed (a child's exit status, no simulated time), or None.  The
+    companion's 3 ("vehicle lost") after the vehicle ended cleanly is its normal end."""
+    codes = {n: p.returncode for n, p in children.items()}
+    if codes.get("vehicle") not in (0, None, -signal.SIGINT):
+        return f"the vehicle exited with status {codes['vehicle']} (see vehicle.log)"
+    if codes.get("companion") not in (0, None, 3, -signal.SIGINT):
+        return f"the companion exited with status {codes['companion']} (see companion.log)"
+    if not summary.get("sim_time_s"):
+        return "the flight did not run (no simulated time; see vehicle.log)"
+    return None
+
+
+class _KeepAlive:
+    """Lockstep: ``{"client": ..., "alive": true}`` on clock/ack every 0.5 s from a thread,
+    so a step's long command does not trip the vehicle's ack timeout (wire/lockstep.py)."""
+
+    def __init__(self, pub, client: str):
+        import threading
+
+        from vtrack.wire.lockstep import KEEPALIVE_S, keepalive_json
+        self.pub, self.msg, self.every = pub, keepalive_json(client), KEEPALIVE_S
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="keep-alive", daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self.stop.wait(self.every):
+            try:
+                self.pub.put(self.msg)
+            except Exception:  # the session is closing
+                return
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(timeout=2)
+
+
+def _stop_children(children: dict, timeout: float = 15.0, hurry=lambda: False):
+    """SIGINT each child (companion first: it closes the logs), then wait, then kill
+    (at once when ``hurry()`` turns true: a second Ctrl-C)."""
     for name in ("companion", "vehicle"):
         p = children.get(name)
         if p is not None and p.poll() is None:
             p.send_signal(signal.SIGINT)
     deadline = time.monotonic() + timeout
     for p in children.values():
-        try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+        while p.poll() is None:
+            if hurry() or time.monotonic() > deadline:
+                p.kill()
+                p.wait()
+                break
+            time.sleep(0.02)
 
 
 class _Mission:
