@@ -35,7 +35,7 @@ def stack(tmp_path_factory):
     save_intrinsics(tmp / "ref.yaml", K.A, (K.width, K.height))
     with VehicleProcess("--clock", "realtime", "--start", "ground", "--no-udp") as vp:
         comp = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "companion",
-                                 "--connect", vp.endpoint], env=ENV,
+                                 "--connect", vp.endpoint, "--data-dir", str(tmp)], env=ENV,
                                 stderr=subprocess.PIPE, text=True)
         try:
             deadline = time.time() + 60

@@ -130,6 +130,8 @@ def _reference_load(c, cmd):
 def _reference_from_upload(c, blob, args):
     import tempfile
 
+    import cv2
+
     from vtrack.companion.vision.result import Reason, VisionError
 
     intr = args.get("intrinsics")
@@ -148,6 +150,9 @@ def _reference_from_upload(c, blob, args):
             ref = c.mission.load_reference(img_p, intr_p)
         except VisionError as e:  # the temporary folder is nobody's business
             raise VisionError(e.reason, e.detail.replace(d + "/", "")) from None
+        except (SystemError, cv2.error):  # OpenCV's parser on garbage intrinsics
+            raise VisionError(Reason.INTRINSICS, "not an OpenCV calibration file "
+                              "(YAML/JSON)") from None
     ref.source = str(args.get("image_name", "upload"))[:200]
     return ref
 

@@ -140,8 +140,12 @@ def make_companion(args) -> Companion:
     if bool(args.reference) != bool(args.intrinsics):
         raise ValueError("--reference and --intrinsics go together")
     from vtrack.companion.missions import for_scenario
-    ref = for_scenario(sc).load_reference(args.reference, args.intrinsics) \
-        if args.reference else None
+    try:
+        ref = for_scenario(sc).load_reference(args.reference, args.intrinsics) \
+            if args.reference else None
+    except SystemError:  # OpenCV's parser on a garbage file (cv2.error is caught below)
+        raise ValueError(f"{args.intrinsics}: not an OpenCV calibration file (YAML/JSON)") \
+            from None
     launch = {k: v for k, v in vars(args).items() if k not in ("reference", "intrinsics")}
     return Companion(sc, ref, cfg, follow=args.follow, launch=launch,
                      data_dir=_data_dir(args.data_dir))
@@ -150,11 +154,9 @@ def make_companion(args) -> Companion:
 def _data_dir(path: str):
     from pathlib import Path
 
-    d = Path(path).resolve()
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"--data-dir {path}: {e.strerror or e}") from None
+    d = Path(path).resolve()  # created by the first record.start that needs it
+    if d.exists() and not d.is_dir():
+        raise ValueError(f"--data-dir {path}: exists and is not a folder")
     return d
 
 
@@ -546,6 +548,10 @@ def main(argv=None) -> int:
         comp = make_companion(args)
     except (scn.ScenarioError, VisionError, ValueError) as e:  # SessionError included
         print(f"sitl companion: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # cv2.error on a garbage reference: still one line
+        print(f"sitl companion: {type(e).__name__}: {str(e).strip().splitlines()[-1][:200]}",
+              file=sys.stderr)
         return 2
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *a: stop.set())

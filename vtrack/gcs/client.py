@@ -244,6 +244,9 @@ def upload_reference_args(image: str, intrinsics: str | None):
         _A, _d, (w, h) = load_intrinsics(intrinsics)
     except VisionError as e:
         raise GcsError(f"reference load: {e}") from None
+    except (SystemError, cv2.error):  # OpenCV's parser on a garbage file
+        raise GcsError(f"reference load: {intrinsics}: not an OpenCV calibration file "
+                       "(YAML/JSON)") from None
     img = cv2.imdecode(__import__("numpy").frombuffer(blob, "uint8"), cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise GcsError(f"reference load: {image}: the image cannot be decoded")
