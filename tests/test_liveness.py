@@ -1,0 +1,165 @@
+"""Liveness both ways (issue 13, point 7), with real processes: a companion whose vehicle
+is SIGKILLed mid-follow leaves "following" within its stated bound, closes its log
+(readable) and exits; ``sitl run``'s children end when it is SIGKILLed; a long command in
+lockstep does not trip the vehicle's ack timeout (keep-alive).  Deadlines are generous
+and polled; no wall time is asserted."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import pytest
+
+from vtrack import config as scenario
+from vtrack.companion.vision.reference import save_intrinsics
+from vtrack.vehicle.camera.reference import leader_reference_view
+from vtrack.wire import keys
+from vtrack.wire.lockstep import Ack, AckGate, BadSample, parse_ack
+from vtrack.wire.session import open_session
+from vehicle_helpers import ROOT, VehicleProcess
+
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+# ------------------------------------------------------------------ the contract, in-process
+
+
+def test_keepalive_parses_and_never_answers_a_tick():
+    a = parse_ack(b'{"client": "companion", "alive": true}')
+    assert a == Ack(None, "companion", None, True) and parse_ack(a.to_json()) == a
+    for bad in (b'{"client": "c", "alive": 1}', b'{"client": "c", "alive": true, "step": 3}',
+                b'{"client": "c", "alive": true, "until": 9}'):
+        with pytest.raises(BadSample):
+            parse_ack(bad)
+    g = AckGate({"companion": False})
+    assert g.offer(a, now=5.0) and not g.answered(0) and g.last_alive["companion"] == 5.0
+
+
+def test_the_gate_times_out_on_silence_not_on_work():
+    g = AckGate({}, admit=2, started=0.0)
+    assert g.waiting_for(0) == ["?", "?"] and g.silent_for(0, 10.0) == 10.0
+    g.offer(Ack(0, "companion"), now=1.0)
+    g.offer(Ack(0, "gcs", until=100), now=1.0)
+    assert g.answered(0) and g.clients == {"companion": True, "gcs": True}
+    assert not g.offer(Ack(0, "stranger"), now=1.0)  # the slots are taken
+    # step 1: the companion is busy for 100 s but alive every 0.5 s: never silent > 0.5 s
+    t = 1.0
+    while t < 101.0:
+        t += 0.5
+        g.offer(parse_ack('{"client": "companion", "alive": true}'), now=t)
+        assert g.silent_for(1, t + 0.4, since=1.0) < 1.0
+    assert g.silent_for(1, t + 30.0, since=1.0) == pytest.approx(30.0)
+    # the holder released for 99 steps is not silent the moment the clock reaches it
+    g.offer(Ack(99, "companion"), now=200.0)
+    assert g.waiting_for(100) == ["companion", "gcs"]
+    assert g.silent_for(100, 201.0, since=200.0) == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------ real processes
+
+
+def _reference(tmp):
+    sc = scenario.load("leader-follow")
+    img, K = leader_reference_view(sc)
+    cv2.imwrite(str(tmp / "ref.png"), img)
+    save_intrinsics(tmp / "ref.yaml", K.A, (K.width, K.height))
+
+
+def _proc_gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(d))
+            except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
+                pass
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_killed_vehicle_is_noticed_the_follow_ends_and_the_log_is_readable(tmp_path, clock):
+    import zenoh
+
+    _reference(tmp_path)
+    bound = 3.0
+    vargs = ["--clock", clock, "--start", "air", "--no-udp"]
+    with VehicleProcess(*vargs) as vp:
+        s = open_session(connect=[vp.endpoint])
+        st = s.declare_subscriber(keys.key("companion/state", 1),
+                                  zenoh.handlers.FifoChannel(10 ** 5))
+        comp = subprocess.Popen(
+            [sys.executable, "-m", "vtrack.cli", "companion", "--reference",
+             str(tmp_path / "ref.png"), "--intrinsics", str(tmp_path / "ref.yaml"), "--follow",
+             "--connect", vp.endpoint, "--data-dir", str(tmp_path), "--record", "log",
+             "--vehicle-timeout", f"{bound:g}", "--stats-out", str(tmp_path / "comp.json")]
+            + (["--lockstep"] if clock == "lockstep" else []),
+            env=ENV, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 240
+            following = False
+            while not following:
+                assert comp.poll() is None and time.monotonic() < deadline, "never followed"
+                smp = st.try_recv()
+                if smp is None:
+                    time.sleep(0.01)
+                    continue
+                following = json.loads(smp.payload.to_bytes())["mode"] == "following"
+            vp.proc.kill()  # SIGKILL mid-follow
+            t_kill = time.monotonic()
+            vp.proc.wait()
+            _, err = comp.communicate(timeout=120)
+            t_exit = time.monotonic() - t_kill
+        finally:
+            if comp.poll() is None:
+                comp.kill()
+            s.close()
+    print(f"{clock}: companion out after the vehicle's SIGKILL in {t_exit:.2f} s wall "
+          f"(bound {bound:g} s + its loop)")
+    assert comp.returncode == 3, err[-2000:]
+    assert "vehicle lost" in err.strip().splitlines()[-1], err[-2000:]
+    summ = json.loads((tmp_path / "comp.json").read_text())
+    assert summ["mode"] == "stopped" and "vehicle_lost" in summ
+    from vtrack.logs.reader import load
+    log = load(tmp_path / "log" / "flight.mcap", ["/companion/state"])
+    modes = [o["mode"] for _t, o in log["/companion/state"]]
+    assert "following" in modes and modes[-1] == "stopped"
+
+
+@pytest.mark.slow
+def test_the_children_of_a_killed_sitl_run_end(tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "run", "leader-follow",
+                          "--duration", "600", "--out", str(out), "--no-report",
+                          "--no-progress"], env=ENV, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 180
+        while not (out / "flight.mcap").is_file():
+            assert p.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        kids = _children_of(p.pid)
+        assert len(kids) == 2, kids
+        p.kill()
+        p.wait()
+        t0 = time.monotonic()
+        while not all(_proc_gone(k) for k in kids):
+            assert time.monotonic() - t0 < 60, [k for k in kids if not _proc_gone(k)]
+            time.sleep(0.05)
+        print(f"sitl run SIGKILL: both children gone after {time.monotonic() - t0:.2f} s")
+    finally:
+        if p.poll() is None:
+            p.kill()
