@@ -163,3 +163,51 @@ def test_the_children_of_a_killed_sitl_run_end(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+class _FakeAcks:
+    """A clock/ack subscriber: keep-alives from a busy companion for ``busy_s`` of
+    (fake) wall time, then its ack; the time moves only as the vehicle polls."""
+
+    def __init__(self, clock, busy_s, step, alive_every=0.5):
+        self.clock, self.busy_s, self.step, self.every = clock, busy_s, step, alive_every
+        self.next_alive = alive_every
+
+    def try_recv(self):
+        t = self.clock["t"]
+        if t >= self.busy_s:
+            self.busy_s = float("inf")
+            return _Sample(Ack(self.step, "companion").to_json())
+        if t >= self.next_alive:
+            self.next_alive += self.every
+            return _Sample('{"client": "companion", "alive": true}')
+        return None
+
+
+class _Sample:
+    def __init__(self, text):
+        self.payload = type("P", (), {"to_bytes": lambda _s: text.encode()})()
+
+
+@pytest.mark.parametrize("alive_every,ok", [(0.5, True), (None, False)])
+def test_the_vehicle_waits_for_a_busy_client_that_keeps_alive(monkeypatch, alive_every, ok):
+    """vehicle_process._await_acks with a fake clock: a companion busy 100 s with a 2 s
+    timeout holds the clock as long as it keeps alive, and is timed out when silent."""
+    from vtrack.vehicle import vehicle_process as vpm
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(vpm.time, "perf_counter", lambda: clock["t"])
+
+    def tick_time(_s):
+        clock["t"] += 0.01
+    monkeypatch.setattr(vpm.time, "sleep", tick_time)
+    sub = _FakeAcks(clock, 100.0, 0, alive_every if alive_every else float("inf"))
+    if alive_every is None:
+        sub.next_alive = float("inf")
+    state = {}
+    got = vpm._await_acks(sub, 0, 1, 2.0, {"flag": False}, lambda: None, lambda: None, state)
+    assert got is ok and (clock["t"] >= 100.0) is ok
+    if ok:  # the next step: answered by the next ack only
+        sub.busy_s, sub.step = clock["t"] + 1.0, 1
+        assert vpm._await_acks(sub, 1, 1, 2.0, {"flag": False}, lambda: None, lambda: None,
+                               state)
