@@ -77,7 +77,7 @@ def test_refusals_name_their_reason(stack):
     (tmp / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n" + os.urandom(500))
     rc, _, err = gcs(ep, "reference", "load", str(tmp / "corrupt.png"), "--intrinsics",
                      str(tmp / "ref.yaml"))
-    assert rc == 1 and "cannot be decoded" in err
+    assert rc == 1 and "PNG without an IHDR chunk" in err  # its header, before any decode
     (tmp / "notimage.png").write_text("hello")
     rc, _, err = gcs(ep, "reference", "load", str(tmp / "notimage.png"), "--intrinsics",
                      str(tmp / "ref.yaml"))

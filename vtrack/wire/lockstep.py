@@ -138,7 +138,9 @@ def parse_ack(payload: bytes | str) -> Ack:
             raise BadSample(f"clock ack: a keep-alive carries only 'client' and 'alive' "
                             f"(got {sorted(extra)})")
         return Ack(None, client, None, True)
-    until = _int(d, "until", "clock ack", 0, MAX_STEP) if "until" in d else None
+    # a promise past MAX_STEP ("forever", e.g. 2**62 from older ground stations) is
+    # MAX_STEP; still a finite integer, never a float's inf or nan
+    until = min(_int(d, "until", "clock ack", 0, 2 ** 63), MAX_STEP) if "until" in d else None
     return Ack(_int(d, "step", "clock ack", 0, MAX_STEP), client, until)
 
 
