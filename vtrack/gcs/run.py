@@ -150,12 +150,12 @@ def _check_args(a) -> str | None:
     return None
 
 
-def _die_with_parent():
+def _die_with_parent(parent: int | None = None):
     """preexec_fn of a child: SIGTERM when this process dies (Linux prctl); elsewhere the
-    child's watchdog thread (vtrack/cli.py) does it."""
+    child's watchdog thread (vtrack/cli.py) does it.  ``parent``: this process's pid,
+    taken before the fork (see :func:`_preexec`)."""
     import ctypes
 
-    parent = int(os.environ.get("VTRACK_PARENT_PID", "0"))
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
@@ -163,6 +163,13 @@ def _die_with_parent():
         pass
     if parent and os.getppid() != parent:
         os._exit(1)  # the parent died before prctl took effect
+
+
+def _preexec():
+    """The preexec_fn for a child of this process (its pid bound before the fork: the
+    environment seen in preexec_fn is ours, not the child's)."""
+    import functools
+    return functools.partial(_die_with_parent, os.getpid())
 
 
 def _child_env() -> dict:
@@ -232,7 +239,7 @@ def main(argv=None) -> int:
                             "--duration", f"{sc.duration_s + 5:g}", "--out", str(rec),
                             "--no-report"] + (["--no-progress"] if a.no_progress else [])
                            + (["--zenoh-config", a.zenoh_config] if a.zenoh_config else []),
-                           env=_child_env(), preexec_fn=_die_with_parent)
+                           env=_child_env(), preexec_fn=_preexec())
         if r.returncode != 0:
             print("sitl run: recording the desired sequence failed", file=sys.stderr)
             return 1
@@ -316,11 +323,11 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         children["vehicle"] = subprocess.Popen(vcmd, env=env, stdout=logs["vehicle"],
                                                stderr=subprocess.STDOUT,
                                                start_new_session=True,
-                                               preexec_fn=_die_with_parent)
+                                               preexec_fn=_preexec())
         children["companion"] = subprocess.Popen(ccmd, env=env, stdout=logs["companion"],
                                                  stderr=subprocess.STDOUT,
                                                  start_new_session=True,
-                                                 preexec_fn=_die_with_parent)
+                                                 preexec_fn=_preexec())
         session = open_session(connect=[endpoint], config_file=a.zenoh_config)
         gs = GroundStation(session=session, sysid=a.sysid, timeout=10.0)
         clk = session.declare_subscriber(keys.key("clock", a.sysid),
