@@ -211,3 +211,57 @@ def test_the_vehicle_waits_for_a_busy_client_that_keeps_alive(monkeypatch, alive
         sub.busy_s, sub.step = clock["t"] + 1.0, 1
         assert vpm._await_acks(sub, 1, 1, 2.0, {"flag": False}, lambda: None, lambda: None,
                                state)
+
+
+def test_heavy_commands_are_prepared_off_the_control_thread_and_applied_on_it():
+    """CommandWorker: the control thread never waits for a reference load; its result is
+    applied (and replied) by the control thread at a later period."""
+    import threading
+
+    from vtrack import config as scn
+    from vtrack.companion.config import CompanionConfig
+    from vtrack.companion.core import Companion
+    from vtrack.companion.process import CommandWorker
+    from vtrack.wire.records import CompanionCommand
+
+    sc = scn.load("leader-follow")
+    c = Companion(sc, None, CompanionConfig.from_scenario(sc))
+    gate, where = threading.Event(), {}
+
+    def slow_prepare(comp, cmd):
+        where["prepare"] = threading.current_thread().name
+        gate.wait(30)
+
+        def apply(comp):
+            where["apply"] = threading.current_thread().name
+            from vtrack.wire.records import CompanionReply
+            return CompanionReply.accept(done=True)
+        return apply
+
+    class Query:
+        key_expr, replies, dropped = "k", [], False
+
+        def reply(self, k, text):
+            self.replies.append(text)
+
+        def drop(self):
+            self.dropped = True
+
+    w = CommandWorker(c)
+    w._prepare = slow_prepare
+    q = Query()
+    w.submit(q, CompanionCommand("sequence.load", {"path": "x"}))
+    periods = 0
+    while "prepare" not in where:
+        assert w.apply_done() == 0
+        periods += 1
+    for _ in range(100):  # the control thread runs on while the command works
+        assert w.apply_done() == 0 and not q.replies
+    gate.set()
+    deadline = time.monotonic() + 30
+    while not q.replies:
+        w.apply_done()
+        assert time.monotonic() < deadline
+    w.close()
+    assert where == {"prepare": "commands", "apply": threading.current_thread().name}
+    assert json.loads(q.replies[0])["ok"] and q.dropped and c.counts["commands"] == 1
