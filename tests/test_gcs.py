@@ -35,7 +35,7 @@ def stack(tmp_path_factory):
     save_intrinsics(tmp / "ref.yaml", K.A, (K.width, K.height))
     with VehicleProcess("--clock", "realtime", "--start", "ground", "--no-udp") as vp:
         comp = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "companion",
-                                 "--connect", vp.endpoint], env=ENV,
+                                 "--connect", vp.endpoint, "--data-dir", str(tmp)], env=ENV,
                                 stderr=subprocess.PIPE, text=True)
         try:
             deadline = time.time() + 60
@@ -77,7 +77,7 @@ def test_refusals_name_their_reason(stack):
     (tmp / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n" + os.urandom(500))
     rc, _, err = gcs(ep, "reference", "load", str(tmp / "corrupt.png"), "--intrinsics",
                      str(tmp / "ref.yaml"))
-    assert rc == 1 and "cannot be decoded" in err
+    assert rc == 1 and "PNG without an IHDR chunk" in err  # its header, before any decode
     (tmp / "notimage.png").write_text("hello")
     rc, _, err = gcs(ep, "reference", "load", str(tmp / "notimage.png"), "--intrinsics",
                      str(tmp / "ref.yaml"))
