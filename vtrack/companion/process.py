@@ -253,7 +253,10 @@ class Links:
         self.tel = session.declare_subscriber(k("mavlink/out"), FIFO(100000))
         self.cam = session.declare_subscriber(
             k("camera/jpeg"), FIFO(1000) if lockstep else zenoh.handlers.RingChannel(1))
-        self.clk = session.declare_subscriber(k("clock"), FIFO(10000))
+        from vtrack.wire.wake import WakeChannel
+
+        self.clk = WakeChannel()  # a tick wakes the lockstep loop at once
+        self._clk_sub = session.declare_subscriber(k("clock"), self.clk.callback)
         # logged only (never used for control): ground truth and others' MAVLink
         self.truth = session.declare_subscriber(k("truth"), FIFO(100000))
         self.others = session.declare_subscriber(k("mavlink/in"), FIFO(100000))
@@ -376,15 +379,23 @@ class Links:
         if len(self.own) > 10000:
             self.own.clear()
 
-    def ack(self, step: int):
-        self.pub_ack.put(json.dumps({"step": step, "client": "companion"}))
+    def ack(self, step: int, attach: bytes | None = None):
+        """Answer tick ``step``; in pipelined lockstep the period's MAVLink rides on the ack
+        (``attach``) so the vehicle applies exactly it, one period later."""
+        msg = json.dumps({"step": step, "client": "companion"})
+        if attach:
+            self.pub_ack.put(msg, attachment=attach)
+        else:
+            self.pub_ack.put(msg)
 
 
 def _tick_of(smp) -> dict | None:
+    """A validated tick (vtrack.wire.lockstep), as the dict Companion.tick takes."""
+    from vtrack.wire.lockstep import BadSample, parse_tick
+
     try:
-        tick = json.loads(smp.payload.to_bytes())
-        return {**tick, "step": int(tick["step"]), "t_ns": int(tick["t_ns"])}
-    except (ValueError, KeyError, TypeError, OverflowError):
+        return parse_tick(smp.payload.to_bytes()).as_dict()
+    except BadSample:
         return None
 
 
@@ -402,7 +413,7 @@ def run_lockstep(comp, links, args, stop, stages):
                 if not _vehicle_lost(comp, links, args):
                     return
             t0 = time.perf_counter()
-            time.sleep(0.0002)
+            links.clk.wait(0.001)  # woken by the tick; telemetry and logs every 1 ms
             stages.add("waiting for the clock", time.perf_counter() - t0)
             continue
         tick = _tick_of(smp)
@@ -428,8 +439,12 @@ def run_lockstep(comp, links, args, stop, stages):
             frames_seen += links.taken - before
             new_frames += got
         with stages("control"):
-            links.send(comp.tick(tick))
-        links.ack(last_tick)
+            packets = comp.tick(tick)
+        if tick.get("pipelined"):
+            links.ack(last_tick, b"".join(packets))
+        else:
+            links.send(packets)
+            links.ack(last_tick)
         # vision after the ack, while the vehicle steps on (the log keeps this order)
         for data, meta, meta_json in new_frames:
             with stages("vision (after the ack)"):

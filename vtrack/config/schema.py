@@ -234,6 +234,9 @@ class Run:
     steps: list[RunStep] = _f([])
     control_rate_hz: float = _f(100.0, gt=0.0, le=1000.0)  # companion control periods / s
     telemetry_rate_hz: float = _f(250.0, gt=0.0, le=1000.0)  # ODOMETRY, gimbal status
+    # lockstep: the vehicle integrates a period while the companion computes the next
+    # command, which then applies one period later (docs/MAVLINK.md, "Lockstep")
+    lockstep_pipeline: bool = _f(False)
 
 
 @dataclass(frozen=True)

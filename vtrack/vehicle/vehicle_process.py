@@ -27,6 +27,7 @@ import sys
 import time
 
 from vtrack.wire import keys
+from vtrack.wire.lockstep import Tick
 from vtrack.wire.session import DEFAULT_ENDPOINT
 
 __all__ = ["main", "build_parser", "default_endpoint"]
@@ -108,6 +109,10 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
                     help="clients that must acknowledge each lockstep tick (default 1)")
     ap.add_argument("--lockstep-period", type=float, default=0.01,
                     help="sim seconds between lockstep ticks (default 0.01)")
+    ap.add_argument("--lockstep-pipeline", action=argparse.BooleanOptionalAction, default=None,
+                    help="pipelined lockstep: integrate a period while the clients compute; "
+                         "their commands, attached to their acks, apply one period later "
+                         "(default: the scenario's run.lockstep_pipeline)")
     ap.add_argument("--lockstep-timeout", type=float, default=30.0,
                     help="wall seconds to wait for a tick's acks before giving up and exiting "
                          "(default 30)")
@@ -147,6 +152,8 @@ def main(argv=None) -> int:
         print(f"sitl vehicle: {e}", file=sys.stderr)
         return 2
 
+    if args.lockstep_pipeline is None:
+        args.lockstep_pipeline = bool(sc.run.lockstep_pipeline)
     stop = {"flag": False}
 
     def on_signal(signum, frame):
@@ -178,8 +185,11 @@ def main(argv=None) -> int:
                                               priority=zenoh.Priority.INTERACTIVE_HIGH,
                                               congestion_control=zenoh.CongestionControl.BLOCK)
         sub_in = session.declare_subscriber(k("mavlink/in"), zenoh.handlers.FifoChannel(100000))
-        sub_ack = session.declare_subscriber(k("clock/ack"), zenoh.handlers.FifoChannel(10000))
-        return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ack,
+        from vtrack.wire.wake import WakeChannel
+
+        acks = WakeChannel()  # woken at once by an ack: the lockstep hand-off
+        ack_sub = session.declare_subscriber(k("clock/ack"), acks.callback)  # noqa: F841 (kept: declared)
+        return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
                     links)
     finally:
         for link in links:
@@ -220,6 +230,9 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
     steps_per_tick = max(1, int(round(args.lockstep_period / sim.dt)))
     lockstep = args.clock == "lockstep"
+    pipeline = lockstep and bool(getattr(args, "lockstep_pipeline", False))
+    attached: dict = {}  # pipelined: step -> MAVLink blobs attached to its acks
+    stats["mavlink_in_attached"] = 0
     held: list = []  # lockstep: packets of the period's physics steps, sent with the tick
     released: dict = {}  # lockstep client -> first step it must acknowledge again
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
@@ -233,8 +246,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             # then the state at the tick's time, before the tick
             publish(held + sim.emit())
             held.clear()
-            tick = json.dumps({"step": step_id, "t_ns": int(round(sim.t * 1e9)),
-                               "frames": stats["frames"]})
+            tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"],
+                        pipeline).to_json()
             pub_clock.put(tick)
             def while_waiting():
                 # answer commands while the clock is held (a ground station that holds
@@ -243,8 +256,17 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                     publish(sim.replies())
 
             t_wait = time.perf_counter()
-            ok = _await_acks(sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout,
-                             stop, while_waiting, lambda: pub_clock.put(tick), released)
+            # pipelined: wait for the previous tick's acks (their commands apply now),
+            # while the clients compute this one's; the first tick is waited for (the
+            # clients join there), so its commands apply at once
+            wait_for = step_id - 1 if pipeline and step_id > 0 else step_id
+            ok = _await_acks(
+                sub_ack, wait_for, args.lockstep_clients, args.lockstep_timeout, stop,
+                while_waiting, lambda: pub_clock.put(tick), released, attached=attached)
+            if ok and pipeline and wait_for >= 0:
+                for blob in attached.pop(wait_for, []):
+                    stats["mavlink_in_attached"] += 1
+                    sim.receive(blob)
             sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
             if not ok:
                 if not stop["flag"]:
@@ -297,7 +319,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
 
 def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
-                released=None, republish_every=0.25) -> bool:
+                released=None, republish_every=0.25, attached=None) -> bool:
     """Wait for ``n_clients`` acks of ``step_id``.  The tick is re-published every
     ``republish_every`` s meanwhile, so a client that joins late still sees it (clients
     must ignore ticks they have already answered).  An ack may carry ``"until": S``: that
@@ -328,10 +350,17 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
                 republish()
                 next_pub = now + republish_every
             while_waiting()
-            time.sleep(0.0002)
+            if hasattr(sub_ack, "wait"):
+                sub_ack.wait(0.001)  # an ack wakes it at once; inputs every 1 ms
+            else:
+                time.sleep(0.0002)
             continue
         try:
-            gate.offer(parse_ack(s.payload.to_bytes()), time.perf_counter())
+            ack = parse_ack(s.payload.to_bytes())
+            if gate.offer(ack, time.perf_counter()) and attached is not None and \
+                    ack.step is not None and s.attachment is not None:
+                # pipelined lockstep: the client's commands for that step ride on its ack
+                attached.setdefault(ack.step, []).append(s.attachment.to_bytes())
         except BadSample:
             gate.ignored += 1
     gate.forget_before(step_id - 1)

@@ -82,6 +82,10 @@ class Tick:
     step: int
     t_ns: int
     frames: int = 0
+    # pipelined lockstep: the vehicle integrates period ``step`` while the client computes,
+    # and applies the commands the client attaches to its ack of ``step`` at the *next*
+    # tick (one period later); otherwise it waits for the ack before integrating
+    pipelined: bool = False
 
     @property
     def t(self) -> float:
@@ -89,10 +93,13 @@ class Tick:
         return self.t_ns * 1e-9
 
     def to_json(self) -> str:
-        return json.dumps({"step": self.step, "t_ns": self.t_ns, "frames": self.frames})
+        return json.dumps(self.as_dict())
 
     def as_dict(self) -> dict:
-        return {"step": self.step, "t_ns": self.t_ns, "frames": self.frames}
+        d = {"step": self.step, "t_ns": self.t_ns, "frames": self.frames}
+        if self.pipelined:
+            d["pipelined"] = True
+        return d
 
 
 @dataclass(frozen=True)
@@ -117,9 +124,12 @@ def keepalive_json(client: str) -> str:
 
 def parse_tick(payload: bytes | str) -> Tick:
     d = _json_object(payload, "clock tick")
+    pipelined = d.get("pipelined", False)
+    if not isinstance(pipelined, bool):
+        raise BadSample("clock tick: 'pipelined' must be true or false")
     return Tick(_int(d, "step", "clock tick", 0, MAX_STEP),
                 _int(d, "t_ns", "clock tick", 0, MAX_T_NS),
-                _int(d, "frames", "clock tick", 0, MAX_STEP, default=0))
+                _int(d, "frames", "clock tick", 0, MAX_STEP, default=0), pipelined)
 
 
 def parse_ack(payload: bytes | str) -> Ack:
