@@ -40,8 +40,8 @@ class Link:
 
 
 def wp(seq, n, e, alt, hold=0.0, radius=0.0, cmd=A.MAV_CMD_NAV_WAYPOINT):
-    lat = HOME.lat_deg + math.degrees(n / 6371000.0)
-    lon = HOME.lon_deg + math.degrees(e / (6371000.0 * math.cos(math.radians(HOME.lat_deg))))
+    lat = HOME.lat_deg + math.degrees(n / 6378137.0)
+    lon = HOME.lon_deg + math.degrees(e / (6378137.0 * math.cos(math.radians(HOME.lat_deg))))
     return A.MAVLink_mission_item_int_message(1, 1, seq, A.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
                                               cmd, 0, 1, hold, radius, 0, float("nan"),
                                               int(round(lat * 1e7)), int(round(lon * 1e7)),

@@ -8,6 +8,8 @@ as PX4), documented in docs/MAVLINK.md:
     GLOBAL_POSITION_INT 10               GPS_RAW_INT 5           HOME_POSITION 0.5
     ATTITUDE_TARGET 10                   HIGHRES_IMU 50          ODOMETRY 250
     GIMBAL_DEVICE_ATTITUDE_STATUS 50 (gimbal)                    SYSTEM_TIME 1
+    VFR_HUD 4    BATTERY_STATUS 0.5    ESTIMATOR_STATUS 0.5    MISSION_CURRENT 1
+    GIMBAL_MANAGER_STATUS 5
 
 ODOMETRY carries v_IF^F and ω_IF^F in the body frame (child frame BODY_FRD) at 250 Hz for
 the companion (seed Assumption 1).  Times are simulated: time_boot_ms / time_usec count
@@ -46,6 +48,15 @@ DEFAULT_RATES_HZ = {
     A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: 50.0,
     A.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
 }
+# Added for issue 14 (PX4's rates on a normal link; MISSION_CURRENT also on each change,
+# GIMBAL_MANAGER_STATUS also on each change of control).
+DEFAULT_RATES_HZ.update({
+    A.MAVLINK_MSG_ID_VFR_HUD: 4.0,
+    A.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+    A.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 0.5,
+    A.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    A.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS: 5.0,
+})
 # Messages sent only on request (MAV_CMD_REQUEST_MESSAGE) unless an interval is set.
 ON_REQUEST = (A.MAVLINK_MSG_ID_AUTOPILOT_VERSION, A.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION,
               A.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION)
@@ -140,6 +151,9 @@ class Telemetry:
         fc = self.fc
         ms = int(t * 1000)
         us = int(t * 1e6)
+        extra = self._build_issue14(msg_id, t, q, g, on_ground, compid)
+        if extra is not None:
+            return extra
         if msg_id == A.MAVLINK_MSG_ID_HEARTBEAT:
             main, sub = fc.mode
             base = A.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | A.MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -156,8 +170,10 @@ class Telemetry:
                                              A.MAV_STATE_ACTIVE, 3)
             return [(COMP_AUTOPILOT, hb), (COMP_GIMBAL, gb)]
         if msg_id == A.MAVLINK_MSG_ID_SYS_STATUS:
+            b = fc.battery
             return [(COMP_AUTOPILOT, A.MAVLink_sys_status_message(
-                SENSORS, SENSORS, SENSORS, 250, 16200, -1, 100, 0, 0, 0, 0, 0, 0))]
+                SENSORS, SENSORS, SENSORS, 250, int(b.voltage * 1000), int(b.current * 100),
+                int(round(b.remaining * 100)), 0, 0, 0, 0, 0, 0))]
         if msg_id == A.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             if on_ground:
                 ls = A.MAV_LANDED_STATE_ON_GROUND
@@ -239,7 +255,7 @@ class Telemetry:
             # Reported as pitch/yaw ranges of the optical axis (docs/MAVLINK.md).
             cap = (A.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_AXIS |
                    A.GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_AXIS |
-                   A.GIMBAL_MANAGER_CAP_FLAGS_CAN_POINT_LOCATION_LOCAL)
+                   A.GIMBAL_MANAGER_CAP_FLAGS_CAN_POINT_LOCATION_GLOBAL)
             if msg_id == A.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION:
                 m = A.MAVLink_gimbal_manager_information_message(
                     ms, cap, COMP_GIMBAL, -gp.pan_limit, gp.pan_limit, -math.pi / 2 - gp.tilt_limit,
@@ -251,6 +267,44 @@ class Telemetry:
                 -math.pi / 2 + gp.tilt_limit, -math.pi, math.pi)
             return [(COMP_GIMBAL, m)]
         return []
+
+
+    def _build_issue14(self, msg_id, t, q, g, on_ground, compid):
+        """VFR_HUD, BATTERY_STATUS, ESTIMATOR_STATUS, MISSION_CURRENT,
+        GIMBAL_MANAGER_STATUS; None for any other message."""
+        fc = self.fc
+        if msg_id == A.MAVLINK_MSG_ID_VFR_HUD:
+            v_I = q.R @ q.v
+            gs = math.hypot(v_I[0], v_I[1])  # no wind: airspeed = ground speed
+            hdg = int(round(math.degrees(_rpy(q.R)[2]))) % 360
+            alt = self.home.to_global(q.x)[2]
+            thr = int(round(100 * min(1.0, max(0.0, -self.last_u1 / self.qp.thrust_max))))
+            return [(COMP_AUTOPILOT, A.MAVLink_vfr_hud_message(gs, gs, hdg, thr, alt,
+                                                              -float(v_I[2])))]
+        if msg_id == A.MAVLINK_MSG_ID_BATTERY_STATUS:
+            b = fc.battery
+            n = b.p.n_cells
+            cell = int(round(b.voltage / n * 1000))
+            volts = [cell] * min(n, 10) + [65535] * (10 - min(n, 10))
+            ext = [0, 0, 0, 0] if n <= 10 else [cell] * min(4, n - 10) + [0] * (4 - min(4, n - 10))
+            return [(COMP_AUTOPILOT, A.MAVLink_battery_status_message(
+                0, A.MAV_BATTERY_FUNCTION_ALL, A.MAV_BATTERY_TYPE_LIPO, 32767, volts,
+                int(b.current * 100), int(b.consumed_mah), int(b.energy_j / 100),
+                int(round(b.remaining * 100)), int(b.time_remaining_s()),
+                fc.battery_charge_state(), ext, 0, 0))]
+        if msg_id == A.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
+            flags = (A.ESTIMATOR_ATTITUDE | A.ESTIMATOR_VELOCITY_HORIZ |
+                     A.ESTIMATOR_VELOCITY_VERT | A.ESTIMATOR_POS_HORIZ_REL |
+                     A.ESTIMATOR_POS_HORIZ_ABS | A.ESTIMATOR_POS_VERT_ABS |
+                     A.ESTIMATOR_PRED_POS_HORIZ_REL | A.ESTIMATOR_PRED_POS_HORIZ_ABS)
+            # the truth, so every innovation test ratio is small; accuracies as GPS_RAW_INT's
+            return [(COMP_AUTOPILOT, A.MAVLink_estimator_status_message(
+                int(t * 1e6), flags, 0.05, 0.05, 0.05, 0.05, 0.0, 0.0, 0.8, 1.2))]
+        if msg_id == A.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return [(COMP_AUTOPILOT, fc.mission_current_msg())]
+        if msg_id == A.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS:
+            return [(COMP_AUTOPILOT, fc.gimbal_manager_status_msg(t))]
+        return None
 
 
 def _rpy(R):

@@ -129,7 +129,70 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
     ap.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
                     help="home position (deg, deg, m AMSL of the ground)")
     ap.add_argument("--stats-out", metavar="FILE", help="write the exit summary as JSON here")
+    ap.add_argument("--video", metavar="udp://HOST:PORT", type=_video_url, default=None,
+                    help="stream the camera live as H.264 over RTP to HOST:PORT (the viewer's "
+                         "address; QGroundControl listens on udp://127.0.0.1:5600); default off")
+    ap.add_argument("--video-sdp", metavar="FILE",
+                    help="with --video: write the stream's SDP here (for ffplay, VLC)")
     return ap
+
+
+def _video_url(s: str):
+    rest = s[len("udp://"):] if s.startswith("udp://") else None
+    host, _, port = (rest or "").rpartition(":")
+    if rest is None or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected udp://HOST:PORT, got {s!r}")
+    return host, int(port)
+
+
+def _start_video(args, sim):
+    """The live RTP stream of --video, wired to the camera protocol; None without it.
+    Raises SystemExit(2) with one line when it cannot run."""
+    if args.video is None:
+        return None
+    if sim.camera_mav is None:
+        print("sitl vehicle: --video needs the camera (drop --no-camera)", file=sys.stderr)
+        raise SystemExit(2)
+    try:
+        from .camera.stream import VideoStreamer
+        K = sim.camera_mav.K
+        video = VideoStreamer(K.width, K.height, fps=sim.camera_mav.fps, dest=args.video)
+        video.start()
+    except ImportError as e:
+        print(f"sitl vehicle: --video needs PyAV (pip install 'vtrack[video]'): {e}",
+              file=sys.stderr)
+        raise SystemExit(2) from None
+    except (OSError, ValueError) as e:
+        print(f"sitl vehicle: video: cannot send to udp://{args.video[0]}:{args.video[1]}: "
+              f"{e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    sim.camera_mav.streaming = True
+    sim.camera_mav.bitrate_source = video.bitrate
+    sim.video = video
+    if args.video_sdp:
+        video.write_sdp(args.video_sdp)
+    return video
+
+
+def _zenoh_error(e, listen) -> str:
+    """One line for a zenoh session that would not open (a port in use above all)."""
+    import re
+    text = str(e)
+    m = re.search(r"bound to (\S+?):? ?\[", text) or re.search(r"(tcp/[0-9.:\[\]a-f]+)", text)
+    ep = m.group(1).rstrip(":") if m else ", ".join(listen)
+    if "in use" in text.lower():
+        return (f"zenoh endpoint {ep} is already in use (another vehicle running?); choose "
+                f"another with --listen ENDPOINT, or give a second vehicle --sysid N")
+    return f"cannot open the zenoh session on {ep}: {text.splitlines()[0][:200]}"
+
+
+def endpoints_line(listen, remotes, video=None) -> str:
+    """``zenoh on tcp/127.0.0.1:7447, MAVLink UDP → 127.0.0.1:14550, 127.0.0.1:14540``."""
+    udp = ", ".join(f"{h}:{p}" for h, p in remotes) if remotes else "off"
+    line = f"zenoh on {', '.join(listen)}, MAVLink UDP → {udp}"
+    if video is not None:
+        line += f", video RTP → udp://{video[0]}:{video[1]}"
+    return line
 
 
 def main(argv=None) -> int:
@@ -160,13 +223,30 @@ def main(argv=None) -> int:
     from vtrack.wire.session import open_session
 
     listen = args.listen if args.listen is not None else [default_endpoint(args.sysid)]
-    session = open_session(listen, args.connect, config_file=args.zenoh_config)
+    try:
+        session = open_session(listen, args.connect, config_file=args.zenoh_config)
+    except Exception as e:  # zenoh.ZError: a port in use, a bad endpoint
+        print(f"sitl vehicle: {_zenoh_error(e, listen)}", file=sys.stderr)
+        return 2
     links = []
+    video = None
     try:
         if not args.no_udp:
             remotes = args.mavlink_udp or [("127.0.0.1", 14550 + args.sysid - 1),
                                            ("127.0.0.1", 14540 + args.sysid - 1)]
-            links = [UdpLink(r) for r in remotes]
+            try:
+                links = [UdpLink(r) for r in remotes]
+            except OSError as e:
+                print(f"sitl vehicle: MAVLink UDP: cannot open a socket ({e.strerror}); "
+                      f"change the remotes with --mavlink-udp HOST:PORT or use --no-udp",
+                      file=sys.stderr)
+                return 2
+        try:
+            video = _start_video(args, sim)
+        except SystemExit as e:
+            return int(e.code)
+        print("sitl vehicle: " + endpoints_line(listen, [ln.remote for ln in links],
+                                                args.video), file=sys.stderr, flush=True)
         k = lambda s: keys.key(s, args.sysid, args.fleet)  # noqa: E731
         pub_out = session.declare_publisher(k("mavlink/out"), express=True,
                                             priority=zenoh.Priority.INTERACTIVE_HIGH,
@@ -184,6 +264,8 @@ def main(argv=None) -> int:
     finally:
         for link in links:
             link.close()
+        if video is not None:
+            video.stop()
         session.close()
 
 
@@ -258,6 +340,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         for fr in frames:
             pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
             stats["frames"] += 1
+            if sim.video is not None:
+                sim.video.push_jpeg(fr.jpeg, fr.meta.t_exposure_s)  # a queue put
         if truth_every and sim.k % truth_every == 0:
             pub_truth.put(sim.truth_json())
         sim.stages.add("publish", time.perf_counter() - t_pub)
@@ -278,6 +362,11 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
                "events": sim.fc.events[-50:], "stages": sim.stages.as_dict()}
+    if sim.video is not None:
+        summary["video"] = sim.video.stats()
+    if sim.camera_mav is not None:
+        summary["camera_protocol"] = {"answered": sim.camera_mav.answered,
+                                      "unsupported": sim.camera_mav.unsupported}
     print("sitl vehicle: " + json.dumps(summary), file=sys.stderr)
     if args.stats_out:
         with open(args.stats_out, "w") as f:

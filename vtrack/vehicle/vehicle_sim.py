@@ -20,7 +20,9 @@ import numpy as np
 from vtrack.geometry.so3 import R_to_rpy, rot_z
 from vtrack.wire.mav import Codec, Parser
 from vtrack.wire.timing import Stages
+from .camera.camera_protocol import CameraComponent, for_camera
 from .camera.sensor import CameraSensor
+from .flight_control.mission import Geo
 from .flight_control.px4 import COMP_AUTOPILOT, COMP_GIMBAL, FlightController, Params
 from .physics.from_scenario import gimbal_params, initial_state, quad_params
 from .telemetry import Home, Telemetry
@@ -56,6 +58,7 @@ class VehicleSim:
         self.on_ground = start == "ground"
         self.fc.home = np.array([q.x[0], q.x[1], 0.0])
         self.fc.home_amsl = home.alt_m
+        self.fc.home_global = Geo(home.lat_deg, home.lon_deg, home.alt_m)
         self.telemetry = Telemetry(sysid, self.fc, home, self.qp)
         self.telemetry.home_x = self.fc.home.copy()
         self.codecs = {COMP_AUTOPILOT: Codec(sysid, COMP_AUTOPILOT),
@@ -63,6 +66,11 @@ class VehicleSim:
         self.parser = Parser()
         self.forward: list[bytes] = []  # other components' STATUSTEXT, routed to the links
         self.camera = CameraSensor.from_scenario(sc) if camera else None
+        # the MAVLink camera protocol, component 100 (camera_protocol.py); the shell sets
+        # camera_mav.streaming and .bitrate_source when it runs a VideoStreamer (video)
+        self.camera_mav = CameraComponent.from_scenario(sc, sysid, fps=camera_rate) \
+            if camera else None
+        self.video = None
         self.frame_period = 1.0 / (camera_rate or sc.camera.rate_hz)
         self.next_frame_t = 0.0  # frames at their own rate, on the first step at or after
         self.u1, self.tau = 0.0, np.zeros(3)
@@ -79,6 +87,9 @@ class VehicleSim:
         for m in msgs:
             if m.get_type() == "STATUSTEXT" and m.get_srcComponent() != COMP_AUTOPILOT:
                 self.forward.append(bytes(m.get_msgbuf()))  # routed on, as PX4 does
+                continue
+            if self.camera_mav is not None and for_camera(m, self.sysid):
+                self.forward += self.camera_mav.answer(m, self.t)  # ack + message, from 100
                 continue
             try:
                 self.fc.handle(m, self.t, self.q, self.g, self.on_ground)
@@ -105,6 +116,8 @@ class VehicleSim:
         t0 = time.perf_counter()
         out = self.replies()
         out += self._pack(self.telemetry.due(t, self.q, self.g, self.on_ground))
+        if self.camera_mav is not None:
+            out += self.camera_mav.due(t)  # its 1 Hz HEARTBEAT
         t1 = time.perf_counter()
         self.stages.add("telemetry", t1 - t0)
         frames = []
@@ -126,6 +139,7 @@ class VehicleSim:
         self.fc.outbox.clear()
         self.u1, self.tau = saturate(u1, tau, self.qp)
         self.telemetry.last_u1 = self.u1
+        self.fc.battery_update(self.dt, self.u1, self.on_ground, t)  # the thrust applied
         q = step(self.q, self.u1, self.tau, self.dt, self.qp)
         self.q, self.on_ground = apply_ground_contact(q, self.u1, self.qp)
         self.g = gimbal_step(self.g, pr, tr, self.dt, self.gp)

@@ -40,7 +40,7 @@ from vtrack.wire.mav import mavlink as A
 __all__ = ["MissionItem", "MissionProtocol", "MissionRunner", "Guidance", "Geo", "fence_breached",
            "SUPPORTED_COMMANDS", "RETRY_S", "TIMEOUT_S", "EARTH_R"]
 
-EARTH_R = 6371000.0  # m, as vtrack/vehicle/telemetry.py
+EARTH_R = 6378137.0  # m, as vtrack/vehicle/telemetry.py (its Home.to_global)
 RETRY_S = 0.25  # PX4 MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT
 TIMEOUT_S = 5.0  # PX4 MAVLINK_MISSION_PROTOCOL_TIMEOUT_DEFAULT
 MAX_ITEMS = 500  # per list; a count above it is refused (MISSION_ACK NO_SPACE)
