@@ -13,8 +13,9 @@ Model, per step of ``dt`` s with the applied collective thrust ``F`` (N, ≥ 0):
   of R I² − V_ocv I + P = 0);
 - the charge drains by I dt (coulomb counting); remaining = charge / capacity.
 
-For the default 0.6 kg, 20 N vehicle (3 cells, 1500 mAh) hover draws ≈ 3.8 A and the
-pack lasts ≈ 20 min; full thrust sags the voltage by ≈ 0.5 V.  PX4's thresholds
+For the default 0.6 kg, 20 N vehicle (3 cells, 1500 mAh, 30 mΩ) hover draws ≈ 4.8 A and
+the pack lasts ≈ 19 min; full thrust (20 N) draws ≈ 29 A and sags the voltage by ≈ 0.9 V;
+disarmed, 0.25 A.  PX4's thresholds
 (BAT_LOW_THR, BAT_CRIT_THR, BAT_EMERGEN_THR) are applied by :func:`warning_level`.
 """
 
@@ -82,8 +83,8 @@ class Battery:
             i = 0.0  # flat: nothing more to give (the vehicle has long been warned)
         self.current = i
         self.voltage = max(0.0, v0 - i * R)
-        d_mah = i * dt / 3.6
-        self.charge_mah = max(0.0, self.charge_mah - d_mah)
+        d_mah = min(i * dt / 3.6, self.charge_mah)
+        self.charge_mah -= d_mah
         self.consumed_mah += d_mah
         self.energy_j += self.voltage * i * dt
 
