@@ -260,7 +260,7 @@ class Telemetry:
                 m = A.MAVLink_gimbal_manager_information_message(
                     ms, cap, COMP_GIMBAL, -gp.pan_limit, gp.pan_limit, -math.pi / 2 - gp.tilt_limit,
                     -math.pi / 2 + gp.tilt_limit, -math.pi, math.pi)
-                return [(compid or COMP_AUTOPILOT, m)]
+                return [(COMP_AUTOPILOT, m)]  # from the manager, whoever was asked
             m = A.MAVLink_gimbal_device_information_message(
                 ms, b"vtrack", b"pan-tilt", b"seed-ptcu", 1, 1, 0, cap & 0xFFFF,
                 0, -gp.pan_limit, gp.pan_limit, -math.pi / 2 - gp.tilt_limit,
