@@ -86,6 +86,14 @@ def dist_m(lat1, lon1, lat2, lon2):
     return math.hypot(n, e)
 
 
+async def home_of(tel):
+    """The home position, once MAVSDK has one (before HOME_POSITION it reads NaN)."""
+    async def f():
+        h = await tel.home()
+        return h if math.isfinite(h.latitude_deg) and math.isfinite(h.longitude_deg) else None
+    return await until(f, 60, "home position")
+
+
 async def takeoff(act, tel, alt=3.0):
     await act.set_takeoff_altitude(alt)
     await act.arm()
@@ -196,7 +204,7 @@ def test_mavsdk_mission_uploaded_flown_and_finished_then_rtl():
 
     async def body(system):
         tel, act, mis = TelemetryAsync(system), ActionAsync(system), MissionAsync(system)
-        home = await until(tel.home, 60, "home position")
+        home = await home_of(tel)
         lat0, lon0 = home.latitude_deg, home.longitude_deg
 
         def item(n, e, alt):
@@ -229,7 +237,7 @@ def test_mavsdk_goto_then_rtl():
     async def body(system):
         tel, act = TelemetryAsync(system), ActionAsync(system)
         await takeoff(act, tel, 3.0)
-        home = await tel.home()
+        home = await home_of(tel)
         lat, lon = offset(home.latitude_deg, home.longitude_deg, 10.0, 5.0)
         amsl = home.absolute_altitude_m + 4.0
         await act.goto_location(lat, lon, amsl, float("nan"))  # DO_REPOSITION
@@ -262,7 +270,7 @@ def test_mavsdk_geofence_breach_returns():
     async def body(system):
         tel, act = TelemetryAsync(system), ActionAsync(system)
         geo, par = GeofenceAsync(system), ParamAsync(system)
-        home = await until(tel.home, 60, "home position")
+        home = await home_of(tel)
         circle = Circle(Point(home.latitude_deg, home.longitude_deg), 8.0, FenceType.INCLUSION)
         await geo.upload_geofence(GeofenceData([], [circle]))
         await takeoff(act, tel, 3.0)

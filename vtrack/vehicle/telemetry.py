@@ -168,7 +168,9 @@ class Telemetry:
                                              PX4.custom_mode(main, sub), status, 3)
             gb = A.MAVLink_heartbeat_message(A.MAV_TYPE_GIMBAL, A.MAV_AUTOPILOT_INVALID, 0, 0,
                                              A.MAV_STATE_ACTIVE, 3)
-            return [(COMP_AUTOPILOT, hb), (COMP_GIMBAL, gb)]
+            # the autopilot's last: pymavlink's set_mode (MAVProxy's `mode NAME`) reads
+            # the autopilot type from the system's latest HEARTBEAT, whichever component
+            return [(COMP_GIMBAL, gb), (COMP_AUTOPILOT, hb)]
         if msg_id == A.MAVLINK_MSG_ID_SYS_STATUS:
             b = fc.battery
             return [(COMP_AUTOPILOT, A.MAVLink_sys_status_message(
@@ -245,7 +247,10 @@ class Telemetry:
             caps = (A.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | A.MAV_PROTOCOL_CAPABILITY_COMMAND_INT |
                     A.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT |
                     A.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET |
-                    A.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+                    A.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED |
+                    A.MAV_PROTOCOL_CAPABILITY_MISSION_INT |
+                    A.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE |
+                    A.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
             return [(COMP_AUTOPILOT, A.MAVLink_autopilot_version_message(
                 caps, PX4_VERSION, 0, 0, 0, b"vtrack\x00\x00", b"\x00" * 8, b"\x00" * 8, 0x26AC,
                 0x0011, 1000 + self.sysid, [0] * 18))]
