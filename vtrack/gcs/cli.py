@@ -6,7 +6,10 @@ Vehicle commands (MAVLink, acknowledged by COMMAND_ACK): ``arm``, ``disarm``,
 ``takeoff [ALT]``, ``hold``, ``land``.  Companion commands (zenoh query, acknowledged by
 the companion's reply): ``follow``, ``track``, ``stop``, ``reference load FILE
 [--intrinsics FILE]``, ``reference capture``, ``sequence load PATH``, ``record start
-[--out DIR]``, ``record stop``.  ``status [--watch] [--json]`` shows both.
+[--out DIR]``, ``record stop``.  ``status [--watch] [--json]`` shows both.  PX4 commands
+(MAVLink): ``mission upload FILE`` (a QGroundControl .plan), ``mission start``,
+``mission download``, ``rtl``, ``goto LAT LON ALT`` (m above home), ``mode NAME``,
+``param get NAME``, ``param set NAME VALUE``, ``param list``.
 
 Each command waits for its acknowledgement and exits 0, or prints the vehicle's or the
 companion's reason and exits 1 (denied, timeout, no such vehicle); 2 is a usage error.
@@ -83,7 +86,148 @@ def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
     rs.add_argument("--out", metavar="DIR", help="folder on the companion's machine "
                     "(default logs/flight-<time>)")
     rcs.add_parser("stop", help="stop recording and close the files")
+    _add_px4_commands(sub)
     return ap
+
+
+# ---------------------------------------------------------------------- PX4 commands
+# `mission upload FILE`, `mission start`, `rtl`, `goto LAT LON ALT`, `mode NAME`,
+# `param get|set|list` (issue 14): plain MAVLink, as QGroundControl sends them.
+MODES = {"HOLD": (4, 3), "LOITER": (4, 3), "AUTO.LOITER": (4, 3), "MISSION": (4, 4),
+         "AUTO.MISSION": (4, 4), "RTL": (4, 5), "RETURN": (4, 5), "AUTO.RTL": (4, 5),
+         "LAND": (4, 6), "AUTO.LAND": (4, 6), "TAKEOFF": (4, 2), "AUTO.TAKEOFF": (4, 2),
+         "OFFBOARD": (6, 0), "POSCTL": (3, 0), "POSITION": (3, 0)}
+PX4_COMMANDS = ("mission", "rtl", "goto", "mode", "param")
+
+
+def _add_px4_commands(sub):
+    ms = sub.add_parser("mission", help="the vehicle's mission (MAVLink mission protocol)")
+    mss = ms.add_subparsers(dest="action", required=True, metavar="ACTION")
+    mu = mss.add_parser("upload", help="upload a QGroundControl .plan (mission, geofence "
+                        "circles, rally points)")
+    mu.add_argument("file")
+    mss.add_parser("start", help="fly the uploaded mission (MAV_CMD_MISSION_START)")
+    mss.add_parser("download", help="print the vehicle's mission items")
+    sub.add_parser("rtl", help="return to launch (AUTO.RTL: climb to RTL_RETURN_ALT, return, "
+                   "land)")
+    go = sub.add_parser("goto", help="fly to a point and hold there (DO_REPOSITION)")
+    go.add_argument("lat", type=float, help="latitude (deg)")
+    go.add_argument("lon", type=float, help="longitude (deg)")
+    go.add_argument("alt", type=float, help="altitude above home (m)")
+    mo = sub.add_parser("mode", help="set a flight mode: " + ", ".join(
+        sorted({k for k in MODES if "." not in k})))
+    mo.add_argument("name")
+    pa = sub.add_parser("param", help="the vehicle's parameters")
+    pas = pa.add_subparsers(dest="action", required=True, metavar="ACTION")
+    pg = pas.add_parser("get", help="print one parameter")
+    pg.add_argument("name")
+    ps = pas.add_parser("set", help="set one parameter (the vehicle's echo is printed)")
+    ps.add_argument("name")
+    ps.add_argument("value", type=float)
+    pas.add_parser("list", help="print all parameters")
+
+
+def _run_px4_command(gs, a) -> str:
+    from vtrack.gcs.client import GcsError
+    from vtrack.wire.client import LinkTimeout
+    from vtrack.wire.mav import mavlink as A
+
+    c = a.cmd
+    if c == "mode":
+        name = a.name.upper()
+        if name not in MODES:
+            raise GcsError(f"mode: unknown mode {a.name!r} (one of "
+                           f"{', '.join(sorted(k for k in MODES if '.' not in k))})")
+        main, sub_ = MODES[name]
+        gs.command(f"mode {name}", A.MAV_CMD_DO_SET_MODE, A.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                   main, sub_)
+        return f"mode {name}"
+    if c == "rtl":
+        gs.command("rtl", A.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        return "returning to launch (AUTO.RTL)"
+    if c == "goto":
+        if not (-90 <= a.lat <= 90 and -180 <= a.lon <= 180):
+            raise GcsError("goto: latitude/longitude out of range")
+        gs.wait_vehicle()
+        try:
+            home = gs.link.recv("HOME_POSITION", max(gs.timeout, 3.0))
+        except LinkTimeout:
+            raise GcsError("goto: no HOME_POSITION from the vehicle") from None
+        amsl = home.altitude * 1e-3 + a.alt
+        gs.command("goto", A.MAV_CMD_DO_REPOSITION, -1, A.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE,
+                   0, float("nan"), a.lat, a.lon, amsl)
+        return f"going to {a.lat:.7f}, {a.lon:.7f} at {a.alt:g} m above home"
+    if c == "param":
+        return _param_command(gs, a)
+    if c == "mission":
+        from vtrack.gcs import plan as P
+        gs.wait_vehicle()
+        if a.action == "start":
+            gs.command("mission start", A.MAV_CMD_MISSION_START, 0, 0)
+            return "mission started (AUTO.MISSION)"
+        if a.action == "download":
+            try:
+                items = P.download(gs.link, timeout=max(gs.timeout, 5.0))
+            except TimeoutError as e:
+                raise GcsError(f"mission download: {e}") from None
+            return "\n".join(f"{m.seq:3d} cmd {m.command:5d} frame {m.frame} "
+                             f"{m.x * 1e-7:.7f} {m.y * 1e-7:.7f} {m.z:g}  params "
+                             f"{m.param1:g} {m.param2:g} {m.param3:g} {m.param4:g}"
+                             for m in items) or "no mission"
+        try:
+            lists = P.load_plan(a.file)
+        except P.PlanError as e:
+            raise GcsError(f"mission upload: {e}") from None
+        names = {A.MAV_MISSION_TYPE_MISSION: "mission", A.MAV_MISSION_TYPE_FENCE: "fence",
+                 A.MAV_MISSION_TYPE_RALLY: "rally"}
+        done = []
+        for mt, items in lists.items():
+            if not items and mt != A.MAV_MISSION_TYPE_MISSION:
+                continue
+            gs.link.drain()
+            try:
+                res = P.upload(gs.link, items, mt, timeout=max(gs.timeout, 5.0))
+            except TimeoutError as e:
+                raise GcsError(f"mission upload ({names[mt]}): {e}") from None
+            if res != A.MAV_MISSION_ACCEPTED:
+                r = A.enums["MAV_MISSION_RESULT"][res].name if res in \
+                    A.enums["MAV_MISSION_RESULT"] else str(res)
+                raise GcsError(f"mission upload ({names[mt]}): refused: {r}")
+            done.append(f"{len(items)} {names[mt]} item{'s' if len(items) != 1 else ''}")
+        return "uploaded " + ", ".join(done)
+    raise GcsError(f"unknown command {c}")
+
+
+def _param_command(gs, a) -> str:
+    from vtrack.gcs.client import GcsError
+    from vtrack.wire.client import LinkTimeout
+    from vtrack.wire.mav import mavlink as A
+
+    gs.wait_vehicle()
+    link, t = gs.link, max(gs.timeout, 3.0)
+    link.drain()
+    try:
+        if a.action == "get":
+            link.send(A.MAVLink_param_request_read_message(gs.sysid, 1, a.name.encode(), -1))
+            m = link.recv("PARAM_VALUE", t, cond=lambda m: m.param_id == a.name)
+            return f"{m.param_id} = {m.param_value:g}"
+        if a.action == "set":
+            v = link.set_param(a.name, a.value, t)
+            if abs(v - a.value) > 1e-6 * max(1.0, abs(a.value)):
+                raise GcsError(f"param set: {a.name} refused (stays {v:g}; out of range?)")
+            return f"{a.name} = {v:g}"
+        link.send(A.MAVLink_param_request_list_message(gs.sysid, 1))
+        got, count = {}, None
+        deadline = time.monotonic() + t
+        while count is None or len(got) < count:
+            m = link.recv("PARAM_VALUE", max(0.01, deadline - time.monotonic()))
+            got[m.param_id] = m.param_value
+            count = m.param_count
+        return "\n".join(f"{k} = {v:g}" for k, v in got.items())
+    except LinkTimeout:
+        raise GcsError(f"param {a.action}: no answer from vehicle {gs.sysid}" +
+                       (f" (unknown parameter {a.name}?)" if a.action == "get" else "")) \
+            from None
 
 
 def _fmt_status(v: dict, c) -> str:
@@ -124,6 +268,8 @@ def run_command(gs, a) -> str:
     from vtrack.gcs.client import GcsError, upload_reference_args
 
     c = a.cmd
+    if c in PX4_COMMANDS:
+        return _run_px4_command(gs, a)
     if c == "status":
         v = gs.vehicle_status()
         comp = gs.companion_state()
