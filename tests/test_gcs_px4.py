@@ -2,11 +2,9 @@
 ``sitl vehicle``: mission upload of a QGroundControl .plan and download, param
 get/set/list, mode by name, goto, mission start, rtl."""
 
-import math
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 

@@ -156,6 +156,7 @@ def test_legacy_set_mode_message_is_honoured_and_acknowledged():
                                               (PX4.MAIN_AUTO, PX4.AUTO_LOITER))
 
 
+@pytest.mark.slow  # flies for tens of simulated seconds
 def test_posctl_holds_position():
     s = Sim()
     s.arm_takeoff()
@@ -174,6 +175,7 @@ def test_unsupported_mode_still_refused():
 
 
 # ---------------------------------------------------------------------- reposition, RTL
+@pytest.mark.slow  # flies for tens of simulated seconds
 def test_reposition_flies_there_in_hold():
     s = Sim()
     s.arm_takeoff()
@@ -186,6 +188,7 @@ def test_reposition_flies_there_in_hold():
     assert s.v.fc.mode_name() == "AUTO.LOITER"
 
 
+@pytest.mark.slow  # flies for tens of simulated seconds
 def test_rtl_climbs_returns_and_lands():
     s = Sim(params={"RTL_RETURN_ALT": 6.0, "COM_DISARM_LAND": 0.5})
     s.arm_takeoff()
@@ -210,6 +213,7 @@ def test_rtl_climbs_returns_and_lands():
 
 
 # ---------------------------------------------------------------------- missions
+@pytest.mark.slow  # flies for tens of simulated seconds
 def test_mission_uploaded_flown_and_finished():
     s = Sim(params={"COM_DISARM_LAND": 0.5})
     items = [wp(s, 0, 0.0, 0.0, 3.0), wp(s, 1, 5.0, 0.0, 3.0, p1=0.5),
@@ -238,6 +242,7 @@ def test_mission_mode_refused_without_a_mission():
     assert s.acks(A.MAV_CMD_DO_SET_MODE) == [A.MAV_RESULT_TEMPORARILY_REJECTED]
 
 
+@pytest.mark.slow  # flies for tens of simulated seconds
 def test_mission_rtl_item_hands_over_to_rtl():
     s = Sim(params={"RTL_RETURN_ALT": 4.0})
     items = [wp(s, 0, 3.0, 0.0, 3.0), wp(s, 1, 0, 0, 0, cmd=A.MAV_CMD_NAV_RETURN_TO_LAUNCH)]
@@ -403,6 +408,7 @@ def test_gimbal_status_interval_accepted():
     assert 9 <= len(s.of("GIMBAL_MANAGER_STATUS")) <= 12
 
 
+@pytest.mark.slow  # flies for tens of simulated seconds
 def test_roi_location_points_the_gimbal_and_roi_none_stops():
     s = Sim()
     s.arm_takeoff(4.0)
@@ -411,7 +417,6 @@ def test_roi_location_points_the_gimbal_and_roi_none_stops():
     s.cmd(A.MAV_CMD_DO_SET_ROI_LOCATION, 0, 0, 0, 0, lat, lon, HOME_AMSL)
     s.run(3.0)
     assert s.acks(A.MAV_CMD_DO_SET_ROI_LOCATION) == [A.MAV_RESULT_ACCEPTED]
-    from vtrack.vehicle.flight_control.gimbal_manager import R_C_G  # noqa: F401
     from vtrack.vehicle.flight_control.gimbal_manager import pitch_yaw_from_pan_tilt
     d = s.v.q.R.T @ (np.array([x[0] + 4.0, x[1], 0.0]) - s.v.q.x)
     want_pitch = math.atan2(-d[2], math.hypot(d[0], d[1]))

@@ -264,12 +264,11 @@ def test_mavsdk_goto_then_rtl():
 
 def test_mavsdk_geofence_breach_returns():
     from mavsdk.asyncio.plugins.geofence import GeofenceAsync
-    from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point
 
     async def body(system):
         tel, act = TelemetryAsync(system), ActionAsync(system)
-        geo, par = GeofenceAsync(system), ParamAsync(system)
+        geo = GeofenceAsync(system)
         home = await home_of(tel)
         circle = Circle(Point(home.latitude_deg, home.longitude_deg), 8.0, FenceType.INCLUSION)
         await geo.upload_geofence(GeofenceData([], [circle]))
