@@ -1113,6 +1113,30 @@ class FlightController:
         self._set_gimbal_angles(t, *pan_tilt_from_pitch_yaw(pitch, yaw))
         self._roi_t = self.gimbal_cmd.t_cmd
 
+    # ------------------------------------------------------------------ MAVLink FTP
+    def _on_file_transfer_protocol(self, msg, t, q, g, on_ground):
+        """No file system here: every MAVLink FTP request is answered at once (ACK for
+        the session resets, NAK FileNotFound for opens, NAK UnknownCommand otherwise), so a
+        client (MAVProxy's parameter download over FTP, QGroundControl's component
+        metadata) falls back without waiting for its timeouts."""
+        if getattr(msg, "target_component", 0) not in (0, COMP_AUTOPILOT):
+            return
+        pl = bytes(msg.payload)
+        if len(pl) < 12:
+            return self._reject("ftp: short payload")
+        seq = (pl[0] | pl[1] << 8) + 1
+        session, opcode = pl[2], pl[3]
+        if opcode in (1, 2):  # TerminateSession, ResetSessions
+            reply, data = 128, b""  # ACK
+        elif opcode in (3, 4, 6, 11, 14):  # ListDirectory, OpenFileRO/WO, CreateFile, ...
+            reply, data = 129, bytes([10])  # NAK FileNotFound
+        else:
+            reply, data = 129, bytes([7])  # NAK UnknownCommand
+        out = bytes([seq & 0xFF, (seq >> 8) & 0xFF, session, reply, len(data), opcode, 0, 0,
+                     0, 0, 0, 0]) + data
+        self.outbox.append((COMP_AUTOPILOT, A.MAVLink_file_transfer_protocol_message(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), list(out.ljust(251, b"\x00")))))
+
     def gimbal_manager_status_msg(self, t):
         flags = A.GIMBAL_MANAGER_FLAGS_ROLL_LOCK | A.GIMBAL_MANAGER_FLAGS_PITCH_LOCK
         return A.MAVLink_gimbal_manager_status_message(
