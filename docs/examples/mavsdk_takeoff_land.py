@@ -11,6 +11,7 @@ import asyncio
 from mavsdk.asyncio import Mavsdk, Configuration, ComponentType
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.telemetry import FlightMode  # flight_mode() gives its int value
 async def first(gen):
     async for x in gen:
         return x
@@ -28,7 +29,7 @@ async def main():
         await act.takeoff()
         for _ in range(200):
             p = await tel.position(); mode = await tel.flight_mode()
-            if p.relative_altitude_m > 3.85 and str(mode).endswith('HOLD'): break
+            if p.relative_altitude_m > 3.85 and FlightMode(mode) == FlightMode.HOLD: break
             await asyncio.sleep(0.1)
         print("after takeoff: alt", round(p.relative_altitude_m, 2), "mode", mode, "in_air", await tel.in_air())
         await act.land()
