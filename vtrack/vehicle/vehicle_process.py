@@ -13,6 +13,13 @@ It wires the simulation to
   sends its MAVLink for the period first, then the ack, so the run is reproducible), or
   ``free`` (as fast as possible).
 
+- the camera's MAVLink protocol (component 100, in VehicleSim) and, with ``--video
+  udp://HOST:PORT``, a live H.264 RTP stream of its frames (camera/stream.py).
+
+On start it prints its endpoints on stderr (``zenoh on tcp/127.0.0.1:7447, MAVLink UDP →
+127.0.0.1:14550, 127.0.0.1:14540``); a zenoh port already in use is one line naming it
+and the flag to change it (exit status 2).
+
 SIGINT and SIGTERM stop it cleanly: the loop ends, the zenoh session and sockets close,
 and a summary (counters of packets, rejections, frames) is printed on stderr.
 """
