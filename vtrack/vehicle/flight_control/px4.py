@@ -912,6 +912,7 @@ class FlightController:
         if g.land and self.auto_land is None and g.target is not None:
             self.auto_land = (float(g.target[0]), float(g.target[1]),
                               g.yaw if g.yaw is not None else float(R_to_rpy(q.R)[2]))
+            self.t_touchdown = None
         if g.finished and self._mission_state == A.MISSION_STATE_ACTIVE:
             self._mission_state = A.MISSION_STATE_COMPLETE
             self._mission_finished = True
@@ -965,6 +966,7 @@ class FlightController:
             if on_ground:
                 r["phase"] = "land"
                 self.auto_land = (float(q.x[0]), float(q.x[1]), float(R_to_rpy(q.R)[2]))
+                self.t_touchdown = None
                 return
             self.statustext(A.MAV_SEVERITY_INFO, f"RTL: climbing to "
                             f"{float(home[2]) - r['z']:.1f} m, then return", t)
