@@ -429,3 +429,39 @@ def test_roi_location_points_the_gimbal_and_roi_none_stops():
     s.run(0.05)
     assert s.v.fc.roi is None
     assert s.acks(A.MAV_CMD_DO_SET_ROI_NONE) == [A.MAV_RESULT_ACCEPTED]
+
+
+def test_fence_zones_polygons_and_exclusions():
+    from vtrack.vehicle.flight_control.mission import Geo, MissionItem, fence_breached
+    geo = Geo(47.397742, 8.545594, 488.0)
+
+    def item(cmd, n, e, p1):
+        lat = geo.lat_deg + math.degrees(n / 6378137.0)
+        lon = geo.lon_deg + math.degrees(e / (6378137.0 * math.cos(math.radians(geo.lat_deg))))
+        return MissionItem(0, A.MAV_FRAME_GLOBAL, cmd, p1, x=int(lat * 1e7), y=int(lon * 1e7),
+                           mission_type=A.MAV_MISSION_TYPE_FENCE)
+    V = A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+    square = [item(V, -10, -10, 4), item(V, -10, 10, 4), item(V, 10, 10, 4), item(V, 10, -10, 4)]
+    hole = [item(A.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION, 5, 5, 2.0)]
+    f = square + hole
+    assert fence_breached(f, geo, np.array([0.0, 0.0, -3.0])) is None
+    assert fence_breached(f, geo, np.array([12.0, 0.0, -3.0])) == "outside the inclusion zone"
+    assert fence_breached(f, geo, np.array([5.5, 5.0, -3.0])) == "inside an exclusion zone"
+    assert fence_breached(f, geo, np.array([0.0, 0.0, -30.0]), 20.0).startswith("above")
+
+
+def test_plan_with_polygon_fence_uploads(tmp_path):
+    import json
+    from vtrack.gcs.plan import load_plan
+    plan = {"fileType": "Plan", "version": 1, "mission": {"items": []},
+            "geoFence": {"circles": [], "polygons": [
+                {"inclusion": True, "polygon": [[47.3977, 8.5455], [47.3978, 8.5455],
+                                                [47.3978, 8.5457]], "version": 1}]},
+            "rallyPoints": {"points": []}}
+    path = tmp_path / "f.plan"
+    path.write_text(json.dumps(plan))
+    fence = load_plan(path)[A.MAV_MISSION_TYPE_FENCE]
+    assert [m.command for m in fence] == [A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION] * 3
+    assert all(m.param1 == 3 for m in fence)
+    s = Sim()
+    assert upload(s, fence, A.MAV_MISSION_TYPE_FENCE) == A.MAV_MISSION_ACCEPTED

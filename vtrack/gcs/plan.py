@@ -4,7 +4,8 @@ protocol (upload, download), as ``gcs mission upload FILE`` uses them.
 A .plan is JSON (QGC's format, ``fileType: "Plan"``): ``mission.items`` (``SimpleItem``:
 ``command``, ``frame``, ``params`` — seven values, lat/lon in degrees at 4 and 5 —,
 ``autoContinue``), ``geoFence.circles`` (``circle: {center: [lat, lon], radius}``,
-``inclusion``) and ``rallyPoints.points`` (``[lat, lon, alt]``).  QGC's complex items
+``inclusion``), ``geoFence.polygons`` (``polygon: [[lat, lon], ...]``, ``inclusion``: each
+vertex one item, param1 the vertex count) and ``rallyPoints.points`` (``[lat, lon, alt]``).  QGC's complex items
 (surveys, corridor scans) are refused with a message: QGC expands them to simple items
 when it uploads, and so must whoever writes the file.  ``mission.plannedHomePosition``
 is ignored (the vehicle's home is where it is).
@@ -94,8 +95,21 @@ def load_plan(path: str | Path) -> dict[int, list]:
         out[A.MAV_MISSION_TYPE_FENCE].append(
             _item(i, cmd, A.MAV_FRAME_GLOBAL, [radius, 0, 0, 0, lat, lon, 0], True,
                   A.MAV_MISSION_TYPE_FENCE))
-    if fence.get("polygons"):
-        raise PlanError(f"{path.name}: geoFence.polygons: only circle fences are supported")
+    for i, pg in enumerate(fence.get("polygons") or []):
+        try:
+            verts = [(float(a), float(b)) for a, b in pg["polygon"]]
+            cmd = A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION if pg.get("inclusion", True) \
+                else A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
+        except (KeyError, TypeError, ValueError):
+            raise PlanError(f"{path.name}: geoFence.polygons[{i}]: needs polygon "
+                            "[[lat, lon], ...]") from None
+        if len(verts) < 3:
+            raise PlanError(f"{path.name}: geoFence.polygons[{i}]: needs 3 vertices or more")
+        for lat, lon in verts:
+            items = out[A.MAV_MISSION_TYPE_FENCE]
+            items.append(_item(len(items), cmd, A.MAV_FRAME_GLOBAL,
+                               [len(verts), 0, 0, 0, lat, lon, 0], True,
+                               A.MAV_MISSION_TYPE_FENCE))
     for i, p in enumerate((plan.get("rallyPoints") or {}).get("points") or []):
         try:
             lat, lon, alt = p

@@ -38,6 +38,7 @@ import numpy as np
 from vtrack.wire.mav import mavlink as A
 
 __all__ = ["MissionItem", "MissionProtocol", "MissionRunner", "Guidance", "Geo", "fence_breached",
+           "fence_zones",
            "SUPPORTED_COMMANDS", "RETRY_S", "TIMEOUT_S", "EARTH_R"]
 
 EARTH_R = 6378137.0  # m, as vtrack/vehicle/telemetry.py (its Home.to_global)
@@ -49,7 +50,11 @@ NAV_COMMANDS = {A.MAV_CMD_NAV_WAYPOINT, A.MAV_CMD_NAV_LOITER_TIME,
                 A.MAV_CMD_NAV_RETURN_TO_LAUNCH, A.MAV_CMD_NAV_LAND, A.MAV_CMD_NAV_TAKEOFF}
 DO_COMMANDS = {A.MAV_CMD_DO_CHANGE_SPEED, A.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
                A.MAV_CMD_DO_SET_ROI_LOCATION, A.MAV_CMD_DO_SET_ROI_NONE}
-FENCE_COMMANDS = {A.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, A.MAV_CMD_NAV_FENCE_RETURN_POINT}
+FENCE_COMMANDS = {A.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, A.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION,
+                  A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                  A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION, A.MAV_CMD_NAV_FENCE_RETURN_POINT}
+_VERTEX = (A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+           A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION)
 SUPPORTED_COMMANDS = {A.MAV_MISSION_TYPE_MISSION: NAV_COMMANDS | DO_COMMANDS,
                       A.MAV_MISSION_TYPE_FENCE: FENCE_COMMANDS,
                       A.MAV_MISSION_TYPE_RALLY: {A.MAV_CMD_NAV_RALLY_POINT}}
@@ -412,22 +417,53 @@ class MissionRunner:
             self.seq = len(self.items) - 1 if self.items else 0
 
 
+def _inside_polygon(n, e, pts) -> bool:
+    """Even-odd rule on the local (north, east) plane."""
+    inside = False
+    for (n1, e1), (n2, e2) in zip(pts, pts[1:] + pts[:1]):
+        if (e1 > e) != (e2 > e) and n < n1 + (n2 - n1) * (e - e1) / (e2 - e1):
+            inside = not inside
+    return inside
+
+
+def fence_zones(fence: list[MissionItem], geo: Geo) -> list:
+    """(inclusion, contains(n, e)) for each zone of a fence list: circles (param1 radius m,
+    centre lat/lon) and polygons (consecutive vertex items, param1 their count)."""
+    zones, i = [], 0
+    while i < len(fence):
+        it = fence[i]
+        if it.command in (A.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION,
+                          A.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION):
+            cn, ce = geo.to_local(it.lat_deg, it.lon_deg)
+            zones.append((it.command == A.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION,
+                          lambda n, e, cn=cn, ce=ce, r=it.param1: math.hypot(n - cn, e - ce) <= r))
+            i += 1
+        elif it.command in _VERTEX:
+            k = max(1, int(it.param1)) if math.isfinite(it.param1) else 1
+            verts = [v for v in fence[i:i + k] if v.command == it.command]
+            pts = [geo.to_local(v.lat_deg, v.lon_deg) for v in verts]
+            if len(pts) >= 3:
+                zones.append((it.command == A.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                              lambda n, e, pts=pts: _inside_polygon(n, e, pts)))
+            i += max(1, len(verts))
+        else:
+            i += 1
+    return zones
+
+
 def fence_breached(fence: list[MissionItem], geo: Geo, x_ned: np.ndarray,
                    max_alt_m: float = 0.0) -> str | None:
-    """Why the vehicle at ``x_ned`` (NED, m) is outside the fence, or None.  Circle
-    inclusion zones (MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION: param1 radius m, centre lat/lon)
-    — the vehicle must be inside at least one of them when any is set — and, when
-    ``max_alt_m`` > 0 (PX4's GF_MAX_VER_DIST), a ceiling above home."""
-    circles = [it for it in fence if it.command == A.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION]
-    if circles:
-        inside = False
-        for c in circles:
-            n, e = geo.to_local(c.lat_deg, c.lon_deg)
-            if math.hypot(x_ned[0] - n, x_ned[1] - e) <= c.param1:
-                inside = True
-                break
-        if not inside:
-            return "outside the inclusion circle"
+    """Why the vehicle at ``x_ned`` (NED, m) is outside the fence, or None.  As PX4's
+    geofence: inside at least one inclusion zone (circle or polygon) when any is set, and
+    outside every exclusion zone; and, when ``max_alt_m`` > 0 (PX4's GF_MAX_VER_DIST),
+    below a ceiling above home."""
+    zones = fence_zones(fence, geo)
+    n, e = float(x_ned[0]), float(x_ned[1])
+    incl = [z for inc, z in zones if inc]
+    if incl and not any(z(n, e) for z in incl):
+        return "outside the inclusion zone"
+    if any(z(n, e) for inc, z in zones if not inc):
+        return "inside an exclusion zone"
     if max_alt_m > 0 and -x_ned[2] > max_alt_m:
         return f"above the {max_alt_m:g} m ceiling"
     return None
