@@ -144,3 +144,27 @@ def test_mavproxy_mode_arm_takeoff_wp_rtl(tmp_path):
     events = [e[1] for e in json.loads(stats.read_text())["events"]]
     assert "mode POSCTL" in events and "mode AUTO.RTL" in events
     assert any(e.startswith("disarmed (auto disarm") for e in events)
+
+
+def test_pymavlink_set_mode_by_name():
+    """pymavlink's own `wait_heartbeat(); set_mode("POSCTL")` (what scripts do): it picks
+    PX4's encoding by the system's latest HEARTBEAT, whatever component sent it, and
+    wait_heartbeat() stops at the first of a burst — so the autopilot's comes first."""
+    from pymavlink import mavutil
+    port = free_port(socket.SOCK_DGRAM)
+    with VehicleProcess("--no-camera", "--mavlink-udp", f"127.0.0.1:{port}"):
+        m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+        try:
+            for name in ("POSCTL", "LOITER", "RTL"):
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    m.wait_heartbeat(timeout=5)
+                    m.set_mode(name)  # raises if pymavlink took the ArduPilot path
+                    ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+                    if ack is not None and ack.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE:
+                        assert ack.result == 0, (name, ack)
+                        break
+                else:
+                    raise AssertionError(f"set_mode({name!r}) never acknowledged")
+        finally:
+            m.close()

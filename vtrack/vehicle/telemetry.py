@@ -168,9 +168,10 @@ class Telemetry:
                                              PX4.custom_mode(main, sub), status, 3)
             gb = A.MAVLink_heartbeat_message(A.MAV_TYPE_GIMBAL, A.MAV_AUTOPILOT_INVALID, 0, 0,
                                              A.MAV_STATE_ACTIVE, 3)
-            # the autopilot's last: pymavlink's set_mode (MAVProxy's `mode NAME`) reads
-            # the autopilot type from the system's latest HEARTBEAT, whichever component
-            return [(COMP_GIMBAL, gb), (COMP_AUTOPILOT, hb)]
+            # the autopilot's first: pymavlink's mavutil.set_mode("POSCTL") picks PX4's or
+            # ArduPilot's encoding by the system's latest HEARTBEAT, whichever component
+            # sent it, and wait_heartbeat() stops at the first of the burst
+            return [(COMP_AUTOPILOT, hb), (COMP_GIMBAL, gb)]
         if msg_id == A.MAVLINK_MSG_ID_SYS_STATUS:
             b = fc.battery
             return [(COMP_AUTOPILOT, A.MAVLink_sys_status_message(

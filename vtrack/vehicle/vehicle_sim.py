@@ -115,9 +115,9 @@ class VehicleSim:
         # (including messages those commands requested).
         t0 = time.perf_counter()
         out = self.replies()
-        if self.camera_mav is not None:
-            out += self.camera_mav.due(t)  # its 1 Hz HEARTBEAT (before the autopilot's)
         out += self._pack(self.telemetry.due(t, self.q, self.g, self.on_ground))
+        if self.camera_mav is not None:
+            out += self.camera_mav.due(t)  # its 1 Hz HEARTBEAT (after the autopilot's)
         t1 = time.perf_counter()
         self.stages.add("telemetry", t1 - t0)
         frames = []
