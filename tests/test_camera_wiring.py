@@ -88,7 +88,7 @@ def test_sitl_vehicle_video_is_received_by_ffmpeg_and_announced(tmp_path):
     assert not errors, errors
     assert len(got) >= 8, v.stderr[-2000:]
     assert vsi is not None and vsi.flags & A.VIDEO_STREAM_STATUS_FLAGS_RUNNING
-    assert vsi.get_srcComponent() == 100 and vsi.uri
+    assert vsi.get_srcComponent() == 100 and vsi.uri == f"udp://0.0.0.0:{rtp}"
     h, w = got[-1].shape
     assert (w, h) == (vsi.resolution_h, vsi.resolution_v)
     assert float(np.std(got[-1])) > 5.0  # a rendered view, not a blank frame

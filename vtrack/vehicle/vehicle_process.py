@@ -175,6 +175,7 @@ def _start_video(args, sim):
         raise SystemExit(2) from None
     sim.camera_mav.streaming = True
     sim.camera_mav.bitrate_source = video.bitrate
+    sim.camera_mav.uri = f"udp://0.0.0.0:{args.video[1]}"  # where the viewer listens
     sim.video = video
     if args.video_sdp:
         video.write_sdp(args.video_sdp)
