@@ -129,7 +129,7 @@ def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
 
 # ---------------------------------------------------------------------- PX4 commands
 # `mission upload FILE`, `mission start`, `rtl`, `goto LAT LON ALT`, `mode NAME`,
-# `param get|set|list` (issue 14): plain MAVLink, as QGroundControl sends them.
+# `param get|set|list`: plain MAVLink, as QGroundControl sends them.
 MODES = {"HOLD": (4, 3), "LOITER": (4, 3), "AUTO.LOITER": (4, 3), "MISSION": (4, 4),
          "AUTO.MISSION": (4, 4), "RTL": (4, 5), "RETURN": (4, 5), "AUTO.RTL": (4, 5),
          "LAND": (4, 6), "AUTO.LAND": (4, 6), "TAKEOFF": (4, 2), "AUTO.TAKEOFF": (4, 2),

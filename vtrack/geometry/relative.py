@@ -1,7 +1,7 @@
 """Relative pose errors of the seed, computed from known poses (ground truth or a model).
 
 Leader-following, eqs. (13)-(15), (23), (30):
-    R̄ = R_L^C (R_{L*}^C)ᵀ          (14, erratum in DESIGN.md)
+    R̄ = R_L^C (R_{L*}^C)ᵀ          (14, docs/ERRATA.md E1)
     x̄ = x_CL^C − R̄ x_{CL*}^C        (15)
     x̄_h = x̄ / d*,  e_θ = μ φ = log(R̄)   (30), (23)
 where x_CL^C = R_C^I (x_IL^I − x_IC^I) is the leader (plate centre) in the camera frame.

@@ -1,4 +1,4 @@
-"""Single-process model flight: the first rung of the fidelity ladder (DESIGN.md).
+"""Single-process model flight: the first rung of the fidelity ladder (docs/DESIGN.md).
 
 One process, ideal feature geometry (exact projections of the leader's eight features,
 no pixels), physics at the scenario's rate.  Until the seed's controller exists (the
@@ -115,7 +115,7 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
               telemetry_hz: float = 250.0, estimator_gain: float | None = None,
               ideal_frames: bool = False, d_star_scale: float = 1.0):
     """``d_star_scale``: the estimator's d* is the reference's times this (how wrong
-    d* may be, issue 5)."""
+    d* may be: the bench's --d-star-scale)."""
     from vtrack.companion.control.leader_follower import (Gains, LFState, check_remark6,
                                                    control_inputs, torque)
     from vtrack.ladder.vision_rung import VisionRung

@@ -44,7 +44,7 @@ from vtrack.wire.mav import packet_header
 
 __all__ = ["FlightRecorder", "SCHEMAS", "TOPICS", "CHUNK_PERIOD_S", "CHUNK_BYTES"]
 
-# the most sim time a killed recorder may lose (issue 13 asks ≤ 0.5 s; 0.25 s keeps a kill
+# the most sim time a killed recorder may lose (the bound is ≤ 0.5 s; 0.25 s keeps a kill
 # after 25 s of a leader-follow flight under 1 % of its messages, for +0.5 % of file size:
 # bench/recorder_kill.py)
 CHUNK_PERIOD_S = 0.25
@@ -95,7 +95,7 @@ class FlightRecorder:
     (the MCAP summary and index are written then; a closed log is complete).
 
     ``chunk_period_s`` bounds the sim time in the open chunk (None: chunks closed by size
-    only, as before issue 13; for the bench)."""
+    only, as before the time bound; for the bench)."""
 
     def __init__(self, folder, epoch_unix: float | None = None, metadata: dict | None = None,
                  chunk_period_s: float | None = CHUNK_PERIOD_S, chunk_bytes: int = CHUNK_BYTES):

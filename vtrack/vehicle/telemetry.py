@@ -48,7 +48,7 @@ DEFAULT_RATES_HZ = {
     A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: 50.0,
     A.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
 }
-# Added for issue 14 (PX4's rates on a normal link; MISSION_CURRENT also on each change,
+# For standard tools (PX4's rates on a normal link; MISSION_CURRENT also on each change,
 # GIMBAL_MANAGER_STATUS also on each change of control).
 DEFAULT_RATES_HZ.update({
     A.MAVLINK_MSG_ID_VFR_HUD: 4.0,

@@ -1,6 +1,6 @@
 """``sitl router``: a zenoh router for running the processes on several machines.
 
-A Python zenoh session opened in router mode is a real zenoh router (DESIGN.md): every
+A Python zenoh session opened in router mode is a real zenoh router (docs/DESIGN.md): every
 process ``--connect``s to it and it forwards their traffic, so the vehicle, companion and
 ground station need only know the router's address. Like every session here it uses
 explicit endpoints and no multicast scouting (``transport/session.py``).

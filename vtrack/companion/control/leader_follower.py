@@ -13,7 +13,7 @@ x̄/d* (30), v = v_IF^F and ω = ω_IF^F in the body frame F, R_F^C = (R_C^F)ᵀ
     F_t = M Π U̇_n1 + S(ω) M ω + k_η η − Π B̄ᵀ r + η ζ2²/ε2,   η = ω_n − ω      (58), (47)
     ζ2 = g_v ‖v‖ + g_ω ‖ω‖                                                           (76)
 
-Erratum (DESIGN.md): (51) prints + B̄ Πᵀ η; from (48) it is − B̄ Πᵀ η, and only then does
+Erratum (docs/ERRATA.md E2): (51) prints + B̄ Πᵀ η; from (48) it is − B̄ Πᵀ η, and only then does
 −Π B̄ᵀ r in (58) cancel the cross term of V̇ (61).  U̇_n1 is the measurable part of dŪ_n/dt
 (Appendix II): here it is computed as the directional derivative of Ū_n along the
 measurable part of the state's motion — (27) without ω_IL^C, (34) without the leader's
@@ -170,7 +170,7 @@ def control_inputs(s: LFState, g: Gains):
 def command_limits(Un: np.ndarray, g: Gains) -> np.ndarray:
     """Clip ω_n and θ̇_c of Ū_n (50) per axis to what the actuators can follow.
 
-    Not in the seed.  Why (measured, DESIGN.md ladder, issue 5): with k_p = 20, k_r = 10
+    Not in the seed.  Why (measured on the ladder, bench/ladder_leader_follow.py --body-rate-limit): with k_p = 20, k_r = 10
     and B2's lateral rows dividing by δ3 = 0.5, a lateral x̄_h error of 0.01 (0.1 m at
     d* = 10 m) asks Δω_n ≈ 4 rad/s at once, while 5 N·m on M = 0.4 kg·m² gives 12.5 rad/s²;
     the rate loop's η then saturates, the backstepping premise (η small) fails and whether

@@ -1,6 +1,6 @@
 """The seed's trajectory tracker, Appendix I eqs. (83)-(104), as pure functions.
 
-Signals (docs/CONVENTIONS.md; frames read with DESIGN.md's erratum for (78)-(81)):
+Signals (docs/CONVENTIONS.md; frames read with docs/ERRATA.md E3 for (78)-(81)):
 R̄ = R_F^C R_I^F R_{F*}^I R_{C*}^{F*} (current camera C against the reference camera C*),
 R̄_d the same for the desired camera C_d, x̄_h = x̄/d* (87), x̄_dh = x̄_d/d* (86) with
 x̄ = R_F^C R_I^F (x_IF* − x_IF) and x̄_d = R_{F_d}^{C_d} R_I^{F_d} (x_IF* − x_IF_d) (80)-(81),
@@ -83,7 +83,7 @@ def control_inputs(s: TTState, g: Gains):
         # not in the seed: cancel the known part of N1/m in (100), gravity g R_I^F e3 in F
         # (B1's upper block is I, so it enters U directly).  Without it the tracker
         # settles where (k_r k_p + 1) e_p,z = g − k_r δ3: 0.215, i.e. 12.9 m below the
-        # path for the survey reference's d* = 60 m (measured 13.6 m, issue 7).
+        # path for the survey reference's d* = 60 m (measured 13.6 m: tests/test_control_trajectory.py).
         U = U - np.concatenate((g.gravity * np.asarray(s.R_I_F)[2], np.zeros(3)))
     Un = command_limits(np.linalg.solve(Bbar, U), g)
     return Un, U, r, Bbar
@@ -135,7 +135,7 @@ def lyapunov(s: TTState, g: Gains, d_star: float) -> float:
 def truth_signals(x_IF, R_I_F, pan, tilt, x_IFd, R_I_Fd, pan_d, tilt_d, x_ICs, R_I_Cs,
                   d_star):
     """(R̄, x̄_h, R̄_d, x̄_dh) from poses in I (ideal features: the model rung), by (78)-(81)
-    with DESIGN.md's erratum.  ``R_I_F`` etc. map body → inertial (code convention)."""
+    with docs/ERRATA.md E3.  ``R_I_F`` etc. map body → inertial (code convention)."""
     R_I_C = R_I_F @ R_F_C(pan, tilt)
     R_I_Cd = R_I_Fd @ R_F_C(pan_d, tilt_d)
     R_bar = R_I_C.T @ R_I_Cs  # R_I^C R_{C*}^I

@@ -1,6 +1,6 @@
 """Propagate R̄ and x̄_h between frames; correct at each frame's exposure time.
 
-DESIGN.md measured that the seed's gains diverge with a 30 Hz camera when commands are
+docs/DESIGN.md records that the seed's gains diverge with a 30 Hz camera when commands are
 held between frames, and hold when the controller runs at telemetry rate on a
 propagated estimate.  Open-loop dynamics, leader terms set to zero (the follower cannot
 know them, Assumption 6):
@@ -88,10 +88,10 @@ class RelativePoseEstimator:
     driving at 0.5 m/s makes the propagated x̄_h run away at v_L / d* = 0.05 /s between
     frames; k_p k_r / δ3 turns that into a 20 rad/s² ramp of ω_n in pitch (more than
     5 N·m / 0.4 kg·m² can follow) that each frame snaps back: a 30 Hz sawtooth that kept
-    the SITL and vision rungs' τ_y at its limit 80 % of the time (issue 12).
+    the SITL and vision rungs' τ_y at its limit 80 % of the time (docs/ERRATA.md, options).
     ``spread_s`` > 0 applies each frame's correction as a rate over the next ``spread_s``
     instead of as a step (a step of R̄ or x̄_h is a step of ω_n, which the rate loop turns
-    into a torque kick).  Measured (issue 12, bench/effort.py, leader-follow 60 s, after
+    into a torque kick).  Measured (bench/effort.py, leader-follow 60 s, after
     20 s): with α = 0.04, β = 0.005, spread_s = two frame periods, the SITL rung has no
     torque sample at a limit (80 % before), torque RMS 0.13 / 0.13 / 0.026 N·m (1.96 /
     4.65 / 1.13 before; the model rung 0.001 / 0.00003 / 0.025) and the position error

@@ -2,7 +2,7 @@
 
 ArUco's detection searches the whole image (thresholds at several window sizes, every
 contour, every candidate's bits): 20-27 ms for the ~60 markers of a track-circle view
-(issue 12).  Between consecutive frames of a continuous flight the markers barely move,
+(bench/ground_vision.py).  Between consecutive frames of a continuous flight the markers barely move,
 and the reference F* already holds every marker's corners p_i*, so the search can be
 restricted to where each marker is predicted:
 

@@ -126,7 +126,7 @@ class GroundVision:
     and whenever the tracked measurement is doubtful: fewer than ``min_markers``
     markers, less than ``min_verified`` of the predicted ones confirmed by their code, or
     the collineation's reprojection RMS above ``track_max_rms_px``.  ``track=False``:
-    full detection in every frame (the path before issue 12).
+    full detection in every frame (the path before tracking).
 
     The result's ``path`` says which ran: "track" or "detect".  State is kept between
     calls: frames must come in flight order; :meth:`reset` forgets it (e.g. before a

@@ -4,7 +4,7 @@ Pure functions and one small stateful class; the vehicle process (and the single
 model) wire them to the physics.  Frames: I is NED, F is FRD (docs/CONVENTIONS.md).
 
 Rate loop — the seed's torque law (58) less the cross term −Π B̄ᵀ r that only the
-companion could compute (DESIGN.md, "why the split falls where it does"):
+companion could compute (docs/DESIGN.md, "why the split falls where it does"):
 
     τ = M ω̇_r  +  S(ω) M ω  +  k_η η  +  η ζ2² / ε2,      η = ω_r − ω   (47), (58)
     ζ2 = g_v ‖v‖ + g_ω ‖ω‖                                                 (76)

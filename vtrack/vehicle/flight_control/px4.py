@@ -4,7 +4,7 @@ pymavlink message, :meth:`FlightController.control` runs once per physics step a
 returns actuator commands; replies and events go to ``self.outbox`` as
 ``(component_id, message)`` for the process shell to send.
 
-Modes (PX4's custom_mode layout, DESIGN.md): AUTO.LOITER (hold), AUTO.TAKEOFF (to
+Modes (PX4's custom_mode layout, docs/DESIGN.md): AUTO.LOITER (hold), AUTO.TAKEOFF (to
 MIS_TAKEOFF_ALT, then hold), AUTO.LAND (auto-disarm COM_DISARM_LAND s after touchdown),
 OFFBOARD (SET_ATTITUDE_TARGET body rates + thrust, or SET_POSITION_TARGET_LOCAL_NED).
 Offboard is accepted as soon as a setpoint arrived within COM_OF_LOSS_T s (PX4's
@@ -13,7 +13,7 @@ falls back to hold, and after a further VT_OBL_LAND_T s to land; each fallback i
 reported in STATUSTEXT.  Also AUTO.MISSION (the mission protocol of
 :mod:`.mission`), AUTO.RTL, POSCTL (position hold), DO_REPOSITION, a geofence, a
 simulated battery with PX4's low-battery failsafe, and the gimbal manager's control
-(DO_GIMBAL_MANAGER_CONFIGURE, ROI): the methods after "issue 14" below.
+(DO_GIMBAL_MANAGER_CONFIGURE, ROI): the methods after "PX4 behaviours tools rely on" below.
 
 Bad input never changes state: messages for another system are ignored, non-finite or
 out-of-range setpoints and commands are refused (COMMAND_ACK or STATUSTEXT) and counted
@@ -611,7 +611,7 @@ class FlightController:
         elif self.failsafe is not None:
             self.failsafe = None
 
-    # ================================================================== issue 14
+    # ================================ PX4 behaviours tools rely on (docs/MAVLINK.md)
     # PX4 behaviours standard tools rely on (docs/MAVLINK.md, "Compatibility with PX4"):
     # battery, thrust convention, missions, AUTO.RTL, POSCTL, DO_REPOSITION, geofence,
     # legacy SET_MODE, gimbal manager control and ROI.
@@ -763,7 +763,7 @@ class FlightController:
                            on_ground)
 
     def _command_more(self, msg, cmd, p, t, q, g, on_ground) -> bool:
-        """Commands added for issue 14; True if answered."""
+        """Commands of missions, RTL, reposition, gimbal manager, ROI; True if answered."""
         if cmd == A.MAV_CMD_MISSION_START:
             items = self.mission.lists[A.MAV_MISSION_TYPE_MISSION]
             if not items:
@@ -1165,7 +1165,7 @@ class FlightController:
 GIMBAL_MANAGER_COMMANDS = (A.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, A.MAV_CMD_DO_SET_ROI_LOCATION,
                            A.MAV_CMD_DO_SET_ROI_NONE)
 
-# Parameters added for issue 14 (PX4's names and defaults unless noted).
+# Parameters of missions, RTL, geofence, battery, thrust (PX4's names and defaults unless noted).
 PARAM_SPEC.update({
     "MPC_THR_HOVER": (0.0, 0.05, 0.95, "offboard thrust that hovers; default this airframe's "
                       "m g / thrust_max (the linear map)"),

@@ -16,7 +16,7 @@ Printed on the plate: a white border, a black square of side 2a, a white square 
 2b inside it.  The eight features are the corners of the black square and of the white
 one.  The asymmetric cue is a white disc in the black ring on the front side, centred at
 (+(a+b)/2, 0) with radius (a−b)/4: the pattern looks different after any turn that is
-not a multiple of 360°, so correspondence is unique at any yaw (DESIGN.md, errata).
+not a multiple of 360°, so correspondence is unique at any yaw (docs/ERRATA.md E7).
 
 At the desired pose (camera 10 m above the plate, level and aligned, R_{L*}^C = I) the
 outer square spans 2a·f/10 px: 200 px for the default a = 2 m, f = 500 px.
