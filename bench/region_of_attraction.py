@@ -73,6 +73,13 @@ def scenario_for(base, path_name, height, lateral, yaw_off, tilt):
 
 
 def one(args):
+    try:
+        return _one(args)
+    except Exception as e:  # reported as a row (an exception may not pickle back)
+        return args, f"error: {type(e).__name__}: {e}", None, 0.0
+
+
+def _one(args):
     rung, path_name, height, lateral, yaw_off, tilt, duration, seed = args
     base = scenario.load(args_scenario[0])
     base = dataclasses.replace(base, seed=seed)
@@ -140,7 +147,7 @@ def main():
               + (f"{np.median(rms):.3f} / {np.max(rms):.3f}" if rms else "–") + " |")
     print("\nnot converged (path, height m, lateral m, yaw offset rad, tilt rad → class):")
     for r in res:
-        if r[1] in ("lost", "diverged"):
+        if r[1] in ("lost", "diverged") or r[1].startswith("error"):
             _, p, h, lat, y, tl, *_ = r[0]
             print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g} → {r[1]}")
 
