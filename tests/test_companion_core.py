@@ -436,7 +436,7 @@ def test_config_scenario_then_flags(sc, tmp_path):
 
     cfg = CompanionConfig.from_args(sc, build_parser().parse_args([]))
     assert cfg.control_rate_hz == sc.run.control_rate_hz == 250.0
-    assert cfg.telemetry_rate_hz == sc.run.telemetry_rate_hz == 1000.0
+    assert cfg.telemetry_rate_hz == sc.run.telemetry_rate_hz == 250.0
     c = sc.companion  # leader-follow.toml's [companion] table
     assert (cfg.estimator_gain, cfg.estimator_drift_gain, cfg.estimator_spread_frames) == \
         (c.estimator_gain, c.estimator_drift_gain, c.estimator_spread_frames) == (0.04, 0.005, 2)

@@ -417,8 +417,9 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         return _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop,
                        error, children)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        if not stop["flag"]:  # interrupted: a late Ctrl-C while exiting stays harmless
+            for s, h in old.items():
+                signal.signal(s, h)
 
 
 def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, error,
