@@ -60,6 +60,8 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
                                  "commanding the vehicle over MAVLink on zenoh.  Tuning and "
                                  "rates not given here come from the scenario's [companion] "
                                  "and [run] tables.")
+    from vtrack.wire.mav import add_signing_argument
+    add_signing_argument(ap)
     ap.add_argument("--scenario", default="leader-follow",
                     help="scenario for gains, d*, rates, tuning and the pattern's shape "
                          "(default leader-follow)")
@@ -559,6 +561,12 @@ def summary(comp, stages, links=None) -> dict:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from vtrack import config as scn
+    from vtrack.wire.mav import apply_signing_argument
+
+    why = apply_signing_argument(args.signing_key)
+    if why:
+        print(f"sitl companion: {why}", file=sys.stderr)
+        return 2
     from vtrack.companion.vision.result import VisionError
     from vtrack.wire.session import SessionError, check_config_file, open_session
 

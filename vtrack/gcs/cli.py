@@ -74,6 +74,8 @@ def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
         "Each command waits for its acknowledgement; exit status 0 = done, 1 = refused or "
         "no answer (the reason is printed), 2 = usage error.")
     from vtrack import __version__
+    from vtrack.wire.mav import add_signing_argument
+    add_signing_argument(ap)
     ap.add_argument("--version", action="version", version=f"gcs (vtrack) {__version__}")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="zenoh endpoint of the vehicle or a router (repeatable; default "
@@ -359,6 +361,12 @@ def run_command(gs, a) -> str:
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
     from vtrack.gcs.client import GcsError, GroundStation
+    from vtrack.wire.mav import apply_signing_argument
+
+    why = apply_signing_argument(a.signing_key)
+    if why:
+        print(f"gcs: {why}", file=sys.stderr)
+        return 2
 
     from vtrack.wire.session import SessionError
 

@@ -67,6 +67,11 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-config", metavar="FILE",
                     help="zenoh JSON5/YAML config file for this process and its children "
                          "(TLS, access control: docs/DEPLOY.md)")
+    from vtrack.wire.mav import add_signing_argument
+    add_signing_argument(ap)
+    ap.add_argument("--signing", action="store_true",
+                    help="MAVLink 2 signing with a key made for this run (<run folder>/"
+                         "signing.key, 64 hex characters, mode 0600), handed to the children")
     ap.add_argument("--companion-args", default="", metavar="'ARGS'",
                     help="extra `sitl companion` options, e.g. '--loss-hold 2'")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -231,6 +236,20 @@ def main(argv=None) -> int:
     except OSError as e:
         print(f"sitl run: --out {run_dir}: {e.strerror or e}", file=sys.stderr)
         return 2
+    if a.signing and not a.signing_key:
+        key_file = run_dir / "signing.key"
+        fd = os.open(key_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(os.urandom(32).hex() + "\n")
+        a.signing_key = str(key_file)
+    if a.signing_key:
+        from vtrack.wire.mav import apply_signing_argument
+
+        a.signing_key = str(Path(a.signing_key).resolve())
+        why = apply_signing_argument(a.signing_key)  # this process's own links too
+        if why:
+            print(f"sitl run: {why}", file=sys.stderr)
+            return 2
     scen_path = run_dir / "scenario.toml"
     _write_atomic(scen_path, f"# effective scenario of this run (from {src})\n" +
                   scn.dumps(table))
@@ -242,7 +261,8 @@ def main(argv=None) -> int:
         r = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "record-circle",
                             "--duration", f"{sc.duration_s + 5:g}", "--out", str(rec),
                             "--no-report"] + (["--no-progress"] if a.no_progress else [])
-                           + (["--zenoh-config", a.zenoh_config] if a.zenoh_config else []),
+                           + (["--zenoh-config", a.zenoh_config] if a.zenoh_config else [])
+                           + (["--signing-key", a.signing_key] if a.signing_key else []),
                            env=_child_env(), preexec_fn=_preexec())
         if r.returncode != 0:
             print("sitl run: recording the desired sequence failed", file=sys.stderr)
@@ -288,6 +308,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     lockstep = not a.realtime
     env = _child_env()
     zc = ["--zenoh-config", a.zenoh_config] if a.zenoh_config else []
+    zc += ["--signing-key", a.signing_key] if a.signing_key else []
     py = [sys.executable, "-m", "vtrack.cli"]
     vcmd = py + ["vehicle", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--listen", endpoint, "--no-udp", "--start", sc.run.vehicle_start,

@@ -99,6 +99,8 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=prog, description="Run one simulated vehicle: physics, "
                                  "pan-tilt camera, and a PX4-compatible flight controller "
                                  "speaking MAVLink over zenoh and UDP.")
+    from vtrack.wire.mav import add_signing_argument
+    add_signing_argument(ap)
     ap.add_argument("--scenario", default="leader-follow",
                     help="scenario name from scenarios/ or a TOML path (default leader-follow)")
     ap.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
@@ -211,7 +213,13 @@ def endpoints_line(listen, remotes, video=None) -> str:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from vtrack import config as scn
+    from vtrack.wire.mav import apply_signing_argument
     from .telemetry import Home
+
+    why = apply_signing_argument(args.signing_key)
+    if why:
+        print(f"sitl vehicle: {why}", file=sys.stderr)
+        return 2
     from .vehicle_sim import VehicleSim
 
     try:

@@ -95,12 +95,41 @@ class VehicleSim:
             if self.camera_mav is not None and for_camera(m, self.sysid):
                 self.forward += self.camera_mav.answer(m, self.t)  # ack + message, from 100
                 continue
+            if m.get_type() == "SETUP_SIGNING":
+                self._setup_signing(m)
+                continue
             try:
                 self.fc.handle(m, self.t, self.q, self.g, self.on_ground)
             except Exception as e:  # a malformed field must never stop the vehicle
                 self.fc.rejected += 1
                 self.fc.statustext(4, f"Rejected {m.get_type()[:24]}: {type(e).__name__}")
         return len(msgs)
+
+    def _setup_signing(self, m):
+        """SETUP_SIGNING (MAVLink 2 signing): refused while armed, as PX4 does; otherwise
+        the key signs everything from now on and unsigned input is refused."""
+        if m.target_system not in (0, self.sysid):
+            return
+        if self.fc.armed:
+            self.fc.statustext(4, "SETUP_SIGNING refused: vehicle armed", self.t)
+            return
+        from vtrack.wire.mav import UNSIGNED_ALLOWED, _now_10us, set_signing
+
+        key = bytes(m.secret_key)
+        if len(key) != 32 or not any(key):  # all zeros: signing off, as the spec says
+            set_signing(None)
+            for mav in [self.parser.mav] + [c.mav for c in self.codecs.values()]:
+                mav.signing.secret_key, mav.signing.sign_outgoing = None, False
+            self.fc.statustext(6, "Signing disabled", self.t)
+            return
+        set_signing(key)
+        for c in self.codecs.values():
+            c.mav.signing.secret_key, c.mav.signing.sign_outgoing = key, True
+            c.mav.signing.timestamp = max(int(m.initial_timestamp), _now_10us())
+        sig = self.parser.mav.signing
+        sig.secret_key, sig.timestamp = key, max(int(m.initial_timestamp), _now_10us())
+        sig.allow_unsigned_callback = lambda _mav, msg_id: msg_id in UNSIGNED_ALLOWED
+        self.fc.statustext(6, "Signing enabled", self.t)
 
     def _pack(self, pairs) -> list[bytes]:
         return [self.codecs[c].pack(m) for c, m in pairs]

@@ -16,7 +16,56 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-__all__ = ["mavlink", "Codec", "Parser", "PX4", "split_packets", "packet_header"]
+__all__ = ["mavlink", "Codec", "Parser", "PX4", "split_packets", "packet_header",
+           "SigningError", "load_signing_key", "set_signing", "signing_key",
+           "UNSIGNED_ALLOWED"]
+
+# MAVLink 2 signing (https://mavlink.io/en/guide/message_signing.html), as PX4 does it:
+# with a key set, unsigned messages are refused on every link except these.
+UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS,
+                              mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE, mavlink.MAVLINK_MSG_ID_COLLISION})
+_SIGNING: dict = {"key": None}
+
+
+class SigningError(ValueError):
+    pass
+
+
+def load_signing_key(path) -> bytes:
+    """A 32-byte signing key from a file holding the raw 32 bytes or 64 hex characters."""
+    from pathlib import Path
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise SigningError(f"--signing-key {path}: cannot read it ({e.strerror})") from None
+    if len(data) == 32:
+        return data
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (ValueError, UnicodeDecodeError):
+            pass
+    raise SigningError(f"--signing-key {path}: not a key (32 raw bytes or 64 hex characters)")
+
+
+def set_signing(key: bytes | None) -> None:
+    """Sign everything this process packs from now on and refuse unsigned input (but
+    :data:`UNSIGNED_ALLOWED`) in every :class:`Parser` created after this call."""
+    if key is not None and len(key) != 32:
+        raise SigningError("a MAVLink signing key has 32 bytes")
+    _SIGNING["key"] = key
+
+
+def signing_key() -> bytes | None:
+    return _SIGNING["key"]
+
+
+def _now_10us() -> int:
+    import time
+
+    return int((time.time() - 1420070400) * 100000)  # 10 µs since 2015-01-01, as the spec
 
 
 class Codec:
@@ -24,6 +73,11 @@ class Codec:
 
     def __init__(self, sysid: int, compid: int):
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        key = _SIGNING["key"]
+        if key is not None:
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = _now_10us()
 
     def pack(self, msg) -> bytes:
         return msg.pack(self.mav)
@@ -39,6 +93,17 @@ class Parser:
         self.bad = 0  # frames dropped: bad CRC, bad length, garbage, truncation
         self.unknown = 0  # frames with a message id this dialect does not know (dropped:
         #                   without its CRC_EXTRA the CRC cannot be checked)
+        key = _SIGNING["key"]
+        if key is not None:
+            self.mav.signing.secret_key = key
+            self.mav.signing.timestamp = _now_10us()
+            self.mav.signing.allow_unsigned_callback = \
+                lambda _mav, msg_id: msg_id in UNSIGNED_ALLOWED
+
+    @property
+    def rejected_unsigned(self) -> int:
+        """Frames refused for a missing or bad signature (counted in ``bad`` too)."""
+        return self.mav.signing.reject_count
 
     def feed(self, data: bytes) -> list:
         """Parse one datagram (a zenoh sample or a UDP packet): whole frames only, so the
@@ -112,3 +177,22 @@ def split_packets(data: bytes) -> list[bytes]:
         out.append(bytes(data[i:i + size]))
         i += size
     return out
+
+
+def add_signing_argument(ap) -> None:
+    """``--signing-key FILE`` on a command line (every vtrack process takes it)."""
+    ap.add_argument("--signing-key", metavar="FILE",
+                    help="MAVLink 2 signing: sign what this process sends and refuse unsigned "
+                         "input but HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION (a file "
+                         "of 32 raw bytes or 64 hex characters)")
+
+
+def apply_signing_argument(path) -> str | None:
+    """Turn signing on from ``--signing-key``; the error line, or None."""
+    if not path:
+        return None
+    try:
+        set_signing(load_signing_key(path))
+    except SigningError as e:
+        return str(e)
+    return None
