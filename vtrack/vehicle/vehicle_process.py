@@ -62,23 +62,46 @@ def _param(s: str):
 
 
 class UdpLink:
-    """One UDP MAVLink link: sends to its remote, which becomes whoever last replied."""
+    """One UDP MAVLink link, as PX4 SITL's: it always sends to its configured remote
+    (QGroundControl's 14550, MAVSDK's 14540) and also answers up to ``MAX_PARTNERS`` peers
+    that sent it valid MAVLink within ``PARTNER_S`` s (a tool on another port).  A stranger
+    can add itself as a partner but never takes the telemetry away from the configured
+    remote.  Closed by default: bound to loopback when the remote is on loopback."""
+
+    MAX_PARTNERS = 4
+    PARTNER_S = 10.0
 
     def __init__(self, remote):
-        self.remote = remote
+        self.remote = tuple(remote)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("0.0.0.0", 0))
+        loop = self.remote[0].startswith("127.") or self.remote[0] == "localhost"
+        self.sock.bind(("127.0.0.1" if loop else "0.0.0.0", 0))
         self.sock.setblocking(False)
         self.sent = self.received = 0
+        self.partners: dict = {}  # (host, port) -> wall time last heard with valid MAVLink
+
+    def destinations(self, now: float | None = None) -> list:
+        now = time.monotonic() if now is None else now
+        for a in [a for a, t in self.partners.items() if now - t > self.PARTNER_S]:
+            del self.partners[a]
+        return [self.remote] + [a for a in self.partners if a != self.remote]
+
+    def heard(self, addr, now: float | None = None):
+        """``addr`` sent valid MAVLink: answer it too (bounded, oldest forgotten)."""
+        self.partners[tuple(addr)] = time.monotonic() if now is None else now
+        while len(self.partners) > self.MAX_PARTNERS:
+            del self.partners[min(self.partners, key=self.partners.get)]
 
     def send(self, data: bytes):
-        try:
-            self.sock.sendto(data, self.remote)
-            self.sent += 1
-        except OSError:
-            pass  # nobody listening yet (ICMP port unreachable): keep flying
+        for dest in self.destinations():
+            try:
+                self.sock.sendto(data, dest)
+                self.sent += 1
+            except OSError:
+                pass  # nobody listening yet (ICMP port unreachable): keep flying
 
     def recv_all(self):
+        """[(datagram, sender address)] waiting on the socket."""
         out = []
         while True:
             try:
@@ -87,9 +110,8 @@ class UdpLink:
                 return out
             except OSError:
                 return out  # e.g. ECONNREFUSED reported late on Linux
-            self.remote = addr
             self.received += 1
-            out.append(data)
+            out.append((data, addr))
 
     def close(self):
         self.sock.close()
@@ -309,9 +331,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             sim.receive(s.payload.to_bytes())
             n += 1
         for link in links:
-            for data in link.recv_all():
+            for data, addr in link.recv_all():
                 stats["mavlink_in_udp"] += 1
-                sim.receive(data)
+                if sim.receive(data):  # valid MAVLink (signed, with a key): answer it too
+                    link.heard(addr)
                 n += 1
         return n
 
