@@ -156,3 +156,29 @@ def test_landing_on_the_ground_is_detected_and_rests():
     hb = [m for m in s.msgs if m.get_type() == "EXTENDED_SYS_STATE"]
     assert hb[-1].landed_state == A.MAV_LANDED_STATE_ON_GROUND
     assert any(m.landed_state == A.MAV_LANDED_STATE_LANDING for m in hb)
+
+
+def test_throttle_ignore_keeps_the_thrust_and_the_velocity_feed_forward_is_clamped():
+    """SET_ATTITUDE_TARGET with THROTTLE_IGNORE (type_mask 64) keeps the previous thrust
+    (hover without one): it dropped the vehicle 1.5 m in 0.4 s when read as thrust 0.  And
+    SET_POSITION_TARGET_LOCAL_NED's velocity feed-forward is clamped to MPC_XY_VEL_MAX."""
+    s = Sim()
+    s.take_off()
+    z0 = s.v.q.x[2]
+    mask = A.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE | A.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+
+    def rates():
+        if s.v.k % 20 == 0:
+            s.send(A.MAVLink_set_attitude_target_message(0, 1, 1, mask, [1, 0, 0, 0], 0, 0, 0,
+                                                         0.0))
+
+    s.run(0.3, rates)
+    s.cmd(A.MAV_CMD_DO_SET_MODE, 1, PX4.MAIN_OFFBOARD)
+    s.run(0.4, rates)
+    assert s.acks(A.MAV_CMD_DO_SET_MODE) == [A.MAV_RESULT_ACCEPTED]
+    assert s.v.fc.mode_name() == "OFFBOARD"
+    assert abs(s.v.q.x[2] - z0) < 0.3, (z0, s.v.q.x[2])  # hover thrust, not a fall
+    s.send(A.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, A.MAV_FRAME_LOCAL_NED, 0b110111000000, *s.v.q.x, 50.0, 0.0, 0.0, 0, 0, 0, 0, 0))
+    pos, vel, _ = s.v.fc._position_target(s.v.q, s.v.q.v_I)
+    assert np.hypot(vel[0], vel[1]) <= s.v.fc.params.get("MPC_XY_VEL_MAX") + 1e-9

@@ -401,21 +401,28 @@ class FlightController:
     def _on_set_attitude_target(self, msg, t, q, g, on_ground):
         m = msg.type_mask
         rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate])
-        if not _finite(msg.thrust) or not 0.0 <= msg.thrust <= 1.0:
-            return self._reject("thrust")
+        if m & A.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
+            # thrust not given: keep the last setpoint's, else hover (never "0 thrust")
+            prev = self.setpoint if self.setpoint is not None and \
+                self.setpoint.kind in ("rates", "attitude") else None
+            thrust = prev.thrust if prev is not None else \
+                self.thrust_linear(self.params.get("MPC_THR_HOVER"))
+        else:
+            if not _finite(msg.thrust) or not 0.0 <= msg.thrust <= 1.0:
+                return self._reject("thrust")
+            thrust = self.thrust_linear(msg.thrust)
         if m & A.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
             if m & 0b111 or not np.all(np.isfinite(rates)):
                 return self._reject("rates")
             if np.max(np.abs(rates)) > self.params.get("VT_OF_MAX_RATE"):
                 return self._reject("rates out of range")
-            self._note_setpoint(Setpoint("rates", t, rates=rates,
-                                         thrust=self.thrust_linear(msg.thrust)), t)
+            self._note_setpoint(Setpoint("rates", t, rates=rates, thrust=thrust), t)
         else:
             qd = np.array(msg.q, dtype=float)
             if not np.all(np.isfinite(qd)) or abs(np.linalg.norm(qd) - 1.0) > 0.05:
                 return self._reject("quaternion")
             self._note_setpoint(Setpoint("attitude", t, q=qd / np.linalg.norm(qd),
-                                         thrust=self.thrust_linear(msg.thrust)), t)
+                                         thrust=thrust), t)
 
     def _on_set_position_target_local_ned(self, msg, t, q, g, on_ground):
         if msg.coordinate_frame != A.MAV_FRAME_LOCAL_NED:
@@ -571,6 +578,10 @@ class FlightController:
             sp = self.setpoint
             pos = sp.pos if sp.pos is not None else q.x + 0.0
             vel = sp.vel if sp.vel is not None else np.zeros(3)
+            vmax = self.params.get("MPC_XY_VEL_MAX")  # PX4 clamps the feed-forward too
+            hn = math.hypot(vel[0], vel[1])
+            if hn > vmax:
+                vel = np.array([vel[0] * vmax / hn, vel[1] * vmax / hn, vel[2]])
             if sp.pos is None:  # velocity only: track it, no position error
                 pos = q.x + 0.0
             return pos, vel, sp.yaw if sp.yaw is not None else yaw_now
