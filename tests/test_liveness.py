@@ -6,7 +6,6 @@ and polled; no wall time is asserted."""
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
