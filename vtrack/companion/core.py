@@ -155,6 +155,10 @@ class Companion:
         self._recorder_closing = None
         self.recorder_busy_s = 0.0  # wall time spent writing logs (closed recorders)
         self.vision_ms: list = []  # per processed frame
+        # exposure → command (ms of the vehicle's clock): from a frame's exposure to the
+        # first setpoint computed with it (in real time at --speed 1, wall ms)
+        self.exposure_to_command_ms: list = []
+        self._fresh_exposure: float | None = None
         self.outbox: list = []
         if ref is not None:
             self.set_reference(ref)
@@ -314,6 +318,7 @@ class Companion:
         if r.ok and self.est is not None:
             self.counts["vision_ok"] += 1
             self.est.on_measurement(r.t_exposure_s, r.R_bar, r.xbar_h)
+            self._fresh_exposure = r.t_exposure_s
             if self.last_ok is None or self.t - self.last_ok > self.cfg.loss_hold_s:
                 self.event(self.mission.acquired.value)
             self.last_ok = r.t_exposure_s
@@ -402,6 +407,9 @@ class Companion:
             rates, thrust = rates_and_thrust(Un, self.thrust_max)
             pr, tr = float(Un[4]), float(Un[5])
             self.mode = "following"
+            if self._fresh_exposure is not None:
+                self.exposure_to_command_ms.append(1e3 * (t - self._fresh_exposure))
+                self._fresh_exposure = None
         else:
             rates, thrust = hold_setpoint(self.sc.vehicle.mass_kg, self.sc.vehicle.gravity_m_s2,
                                           self.thrust_max)
