@@ -101,10 +101,11 @@ class Job:
     scenario_toml: str  # the effective scenario, TOML text
     out: str  # its run folder
     duration: float | None
+    realtime: bool = False  # sitl run --realtime instead of lockstep
 
 
 def grid(table: dict, seeds: int, sets: list[tuple[str, list]], out: Path,
-         duration: float | None) -> list[Job]:
+         duration: float | None, realtime: bool = False) -> list[Job]:
     """Every setting × seed, each with its effective scenario (validated here, so a bad
     ``--set`` fails before any flight)."""
     from vtrack import config
@@ -121,7 +122,7 @@ def grid(table: dict, seeds: int, sets: list[tuple[str, list]], out: Path,
             t = perturbed_table(t, seed)
             config.parse(t, f"--set {setting}")
             jobs.append(Job(setting, seed, config.dumps(t), str(out / folder / f"seed{seed}"),
-                            duration))
+                            duration, realtime))
     return jobs
 
 
@@ -134,6 +135,8 @@ def run_one(job: Job) -> dict:
            "--no-progress", "--no-report"]
     if job.duration is not None:
         cmd += ["--duration", f"{job.duration:g}"]
+    if job.realtime:
+        cmd.append("--realtime")
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -145,14 +148,16 @@ def run_one(job: Job) -> dict:
         row["error"] = (r.stderr.strip().splitlines() or ["no summary.json"])[-1][:200]
         return row
     tr = s.get("tracking") or {}
+    lat = (s.get("vision") or {}).get("exposure_to_command_ms") or {}
+    row.update({"latency_p50_ms": lat.get("p50"), "latency_p99_ms": lat.get("p99")})
     row.update({"sim_time_s": s.get("sim_time_s"), "rtf": s.get("real_time_factor"),
                 "diverged": bool(s.get("diverged")),
                 "position_rms_m": tr.get("position_error_rms_m"),
                 "position_max_m": tr.get("position_error_max_m"),
                 "orientation_rms_rad": tr.get("orientation_error_rms_rad")})
     eff = s.get("effort") or {}
-    if "any_at_limit_fraction" in eff:
-        row["effort_at_limit"] = eff["any_at_limit_fraction"]
+    if eff.get("any_torque_at_limit_fraction") is not None:
+        row["effort_at_limit"] = eff["any_torque_at_limit_fraction"]
     return row
 
 
@@ -172,7 +177,8 @@ def _run_dask(jobs, address):
 
 
 COLUMNS = ["setting", "seed", "exit", "diverged", "position_rms_m", "position_max_m",
-           "orientation_rms_rad", "effort_at_limit", "rtf", "sim_time_s", "wall_s", "run",
+           "orientation_rms_rad", "effort_at_limit", "latency_p50_ms", "latency_p99_ms", "rtf",
+           "sim_time_s", "wall_s", "run",
            "error"]
 
 
@@ -230,6 +236,9 @@ def build_parser(prog="sitl sweep") -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, help="simulated seconds per run (default: "
                     "the scenario's)")
     ap.add_argument("--out", metavar="DIR", help="sweep folder (default runs/sweep-<scenario>-<time>)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="fly each run against the wall clock (sitl run --realtime); run "
+                         "them one at a time (--jobs 1) so they keep up")
     ap.add_argument("--scheduler", metavar="ADDRESS",
                     help="a Dask scheduler (tcp://host:8786) to run on instead of locally")
     return ap
@@ -247,7 +256,7 @@ def main(argv=None) -> int:
         sets = parse_sets(a.set)
         sc = config.parse(table, str(src))
         out = Path(a.out or f"runs/sweep-{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
-        jobs = grid(table, a.seeds, sets, out, a.duration)
+        jobs = grid(table, a.seeds, sets, out, a.duration, a.realtime)
     except (config.ScenarioError, ValueError) as e:
         print(f"sitl sweep: {e}", file=sys.stderr)
         return 2
