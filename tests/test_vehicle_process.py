@@ -83,7 +83,18 @@ def test_fly_over_zenoh_arm_takeoff_hold_offboard_failsafe_land():
             att = v.recv("ATTITUDE")
             assert att.yawspeed == pytest.approx(0.5, abs=0.08)
             assert math.remainder(att.yaw - yaw0, 2 * math.pi) > 0.4
-            assert v.mode_of(heartbeat(v)) == (PX4.MAIN_OFFBOARD, 0)
+            # the heartbeat says OFFBOARD while we stream (queued older ones may not: keep
+            # streaming so the loss failsafe cannot fire while we wait, however slow)
+            seen, t_end = None, sim_time(v) + 5.0
+            while seen is None and sim_time(v) < t_end:
+                v.rates_setpoint(0.0, 0.0, 0.5, hover)
+                try:
+                    hb = v.recv("HEARTBEAT", 0.05, cond=lambda m: m.get_srcComponent() == 1)
+                    if v.mode_of(hb) == (PX4.MAIN_OFFBOARD, 0):
+                        seen = hb
+                except TimeoutError:
+                    pass
+            assert seen is not None, "no OFFBOARD heartbeat within 5 s of sim time"
             # stop streaming: hold within 1.5 s of sim time, with a STATUSTEXT
             t_stop = sim_time(v)
             st = v.recv("STATUSTEXT", 10, cond=lambda m: "offboard lost" in m.text)
