@@ -2,7 +2,8 @@
 
 It sees only what a real onboard computer would: camera frames (JPEG + FrameMeta) and the
 vehicle's MAVLink telemetry, over zenoh.  The core does the rest; this module opens the
-session (:class:`Links`), runs one loop per clock mode and writes the exit summary:
+session (:class:`.links.Links`), runs one loop per clock mode and writes the exit
+summary:
 
 - :func:`run_lockstep` — one control period per vehicle tick.  A tick's frames are
   processed after its ack, while the vehicle steps on; each result is applied
@@ -15,17 +16,17 @@ The companion's state goes out on ``<fleet>/vehicle/<sysid>/companion/state`` at
 (sim time); commands are served from ``companion/command`` (vtrack/companion/command_api).
 
 **No command delays a setpoint** in real time: the heavy ones (reference and sequence
-load: decoding, measuring) are prepared by a :class:`CommandWorker` thread, and their
-result is applied on the control thread at the next control period.  In lockstep a
+load: decoding, measuring) are prepared by a :class:`.links.CommandWorker` thread, and
+their result is applied on the control thread at the next control period.  In lockstep a
 command is still served synchronously between two ticks (so a run is reproducible), and a
 background thread keeps the vehicle's clock alive meanwhile: a keep-alive on
 ``clock/ack`` every 0.5 s (vtrack/wire/lockstep.py), so the vehicle's ack timeout bounds
 silence, not work.
 
-**Liveness** (:class:`Liveness`): once the vehicle has been heard, the companion expects
-a telemetry sample or a clock tick (a waiting vehicle re-publishes its tick every 0.25 s)
-at least every ``--vehicle-timeout`` wall seconds (default 3), time it spends serving a
-command itself not counted.  A silent vehicle (killed, stopped, unplugged): streaming
+**Liveness** (:class:`.links.Liveness`): once the vehicle has been heard, the companion
+expects a telemetry sample or a clock tick (a waiting vehicle re-publishes its tick every
+0.25 s) at least every ``--vehicle-timeout`` wall seconds (default 3), time it spends
+serving a command itself not counted.  A silent vehicle (killed, stopped, unplugged): streaming
 stops, and by default the log is closed and the process exits with status 3 and one line;
 ``--on-vehicle-loss idle`` keeps it running, idle, until a new follow/track.
 
@@ -48,11 +49,11 @@ import numpy as np
 from vtrack.companion.config import CompanionConfig
 from vtrack.companion.core import Companion
 from vtrack.wire import keys
-from vtrack.wire.mav import split_packets
+from vtrack.companion.links import CommandWorker, Links, Liveness
 from vtrack.wire.timing import Stages
 
-__all__ = ["main", "build_parser", "make_companion", "Links", "run_lockstep", "run_realtime"]
-
+__all__ = ["main", "build_parser", "make_companion", "Links", "run_lockstep", "run_realtime",
+           "CommandWorker", "Liveness"]
 
 def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=prog, description="Run the onboard companion: vision, "
@@ -165,230 +166,6 @@ def _data_dir(path: str):
     if d.exists() and not d.is_dir():
         raise ValueError(f"--data-dir {path}: exists and is not a folder")
     return d
-
-
-class Liveness:
-    """Is the vehicle still there?  ``heard()`` on every telemetry sample or clock tick,
-    ``busy_until(now)`` after work of our own (a synchronous command); ``lost(now)`` once
-    it has been heard and then silent for ``bound`` wall seconds."""
-
-    def __init__(self, bound: float):
-        self.bound, self.last = bound, None
-
-    def heard(self, now: float | None = None):
-        self.last = time.perf_counter() if now is None else now
-
-    def busy_until(self, now: float):
-        if self.last is not None:
-            self.last = max(self.last, now)
-
-    def lost(self, now: float) -> bool:
-        return self.last is not None and now - self.last > self.bound
-
-
-class CommandWorker:
-    """Heavy commands prepared on a thread of their own (command_api.prepare), applied on
-    the control thread (:meth:`apply_done`, once a period).  One job at a time: the next
-    is prepared only once the previous one's result is applied, so each sees the core as
-    its predecessor left it."""
-
-    def __init__(self, comp):
-        from vtrack.companion.command_api import prepare
-
-        self.comp, self._prepare = comp, prepare
-        self.jobs: queue.Queue = queue.Queue()
-        self.done: queue.Queue = queue.Queue()
-        self.applied = threading.Event()
-        self.closed = False
-        self.thread = threading.Thread(target=self._loop, name="commands", daemon=True)
-        self.thread.start()
-
-    def submit(self, query, cmd):
-        self.jobs.put((query, cmd))
-
-    def _loop(self):
-        while True:
-            item = self.jobs.get()
-            if item is None or self.closed:
-                return
-            query, cmd = item
-            prepared = self._prepare(self.comp, cmd)
-            self.applied.clear()
-            self.done.put((query, cmd, prepared))
-            self.applied.wait()
-
-    def apply_done(self):
-        """Control thread: apply what is prepared and reply; returns how many."""
-        from vtrack.companion.command_api import dispatch
-
-        n = 0
-        while True:
-            try:
-                query, cmd, prepared = self.done.get_nowait()
-            except queue.Empty:
-                return n
-            try:
-                query.reply(query.key_expr, dispatch(self.comp, cmd, prepared=prepared)
-                            .to_json())
-            finally:
-                query.drop()
-                self.applied.set()
-            n += 1
-
-    def close(self):
-        self.closed = True
-        self.jobs.put(None)
-        self.applied.set()
-        self.thread.join(timeout=2)
-
-
-class Links:
-    """The companion's zenoh keys: subscribers, publishers, and the packets it sent (to
-    tell them from others' on ``mavlink/in``, which are logged only)."""
-
-    def __init__(self, session, sysid: int, fleet: str, lockstep: bool,
-                 vehicle_timeout: float = 3.0):
-        import zenoh
-
-        FIFO, P = zenoh.handlers.FifoChannel, zenoh.Priority.INTERACTIVE_HIGH
-        k = lambda s: keys.key(s, sysid, fleet)  # noqa: E731
-        self.tel = session.declare_subscriber(k("mavlink/out"), FIFO(100000))
-        self.cam = session.declare_subscriber(
-            k("camera/jpeg"), FIFO(1000) if lockstep else zenoh.handlers.RingChannel(1))
-        from vtrack.wire.wake import WakeChannel
-
-        self.clk = WakeChannel()  # a tick wakes the lockstep loop at once
-        self._clk_sub = session.declare_subscriber(k("clock"), self.clk.callback)
-        # logged only (never used for control): ground truth and others' MAVLink
-        self.truth = session.declare_subscriber(k("truth"), FIFO(100000))
-        self.others = session.declare_subscriber(k("mavlink/in"), FIFO(100000))
-        self.qbl = session.declare_queryable(k("companion/command"), FIFO(100))
-        block = zenoh.CongestionControl.BLOCK
-        self.pub_in = session.declare_publisher(k("mavlink/in"), express=True, priority=P,
-                                                congestion_control=block)
-        self.pub_ack = session.declare_publisher(k("clock/ack"), express=True, priority=P,
-                                                 congestion_control=block)
-        self.pub_state = session.declare_publisher(k("companion/state"))
-        self.own: set = set()
-        self.bad = 0  # inbound samples dropped as malformed
-        self.rejected_frames = 0  # camera frames refused by their header (size bounds)
-        self.lost: str | None = None  # why the vehicle was lost, once it was
-        self.taken = 0  # camera samples received, valid or not (lockstep's frame count)
-        self.alive = Liveness(vehicle_timeout)
-        self.worker: CommandWorker | None = None  # real time: heavy commands off-thread
-        self._keepalive_stop = threading.Event()
-        self._keepalive = None
-        if lockstep:
-            self._keepalive = threading.Thread(target=self._keep_alive, name="keep-alive",
-                                               daemon=True)
-            self._keepalive.start()
-
-    def _keep_alive(self):
-        """Lockstep: the vehicle's ack timeout measures our silence, not our work."""
-        from vtrack.wire.lockstep import KEEPALIVE_S, keepalive_json
-
-        msg = keepalive_json("companion")
-        while not self._keepalive_stop.wait(KEEPALIVE_S):
-            try:
-                self.pub_ack.put(msg)
-            except Exception:  # the session is closing
-                return
-
-    def close(self):
-        self._keepalive_stop.set()
-        if self._keepalive is not None:
-            self._keepalive.join(timeout=2)
-        if self.worker is not None:
-            self.worker.close()
-
-    def drain_tel(self, comp, stages):
-        t0 = time.perf_counter()
-        n = 0
-        while (smp := self.tel.try_recv()) is not None:
-            comp.feed_mavlink(smp.payload.to_bytes())
-            n += 1
-        if n:
-            self.alive.heard()
-        stages.add("telemetry in", time.perf_counter() - t0)
-
-    def drain_logged(self, comp):
-        rec = comp.recorder
-        while (smp := self.truth.try_recv()) is not None:
-            if rec is not None:
-                data = smp.payload.to_bytes()
-                try:
-                    rec.json("/truth", float(json.loads(data)["t"]), data)
-                except (ValueError, KeyError, TypeError):
-                    self.bad += 1
-        while (smp := self.others.try_recv()) is not None:
-            data = smp.payload.to_bytes()
-            if data in self.own:
-                self.own.discard(data)
-            elif rec is not None:
-                for pkt in split_packets(data):
-                    rec.mavlink("in", comp.t, pkt)
-
-    def serve_commands(self, comp) -> int:
-        """Answer queued commands; returns how many were served here.  Packets a command
-        produced (a mode change, STATUSTEXT) go out with the next control period, which
-        logs them.  With a worker (real time), heavy commands go to it and their results
-        are applied here, at the next call."""
-        from vtrack.companion.command_api import HEAVY, dispatch, parse
-
-        n = self.worker.apply_done() if self.worker is not None else 0
-        while (q := self.qbl.try_recv()) is not None:
-            payload = q.payload.to_bytes() if q.payload is not None else None
-            blob = q.attachment.to_bytes() if q.attachment is not None else None
-            cmd = parse(payload, blob)
-            if not isinstance(cmd, str) and cmd.cmd in HEAVY and self.worker is not None:
-                self.worker.submit(q, cmd)  # replied once applied
-                continue
-            try:
-                q.reply(q.key_expr, cmd if isinstance(cmd, str) else
-                        dispatch(comp, cmd).to_json())
-            finally:
-                q.drop()
-            n += 1
-        return n
-
-    def take_frames(self) -> list:
-        from vtrack.wire.frame_meta import FrameMeta
-
-        from vtrack.wire import images
-
-        out = []
-        while (smp := self.cam.try_recv()) is not None:
-            self.taken += 1
-            try:
-                meta_json = smp.attachment.to_bytes()
-                meta = FrameMeta.from_json(meta_json)
-                data = smp.payload.to_bytes()
-            except (AttributeError, ValueError, TypeError, KeyError):
-                self.bad += 1  # a frame without (valid) metadata
-                continue
-            try:
-                images.check(data)  # before anything decodes it
-            except images.ImageRejected:
-                self.rejected_frames += 1
-                continue
-            out.append((data, meta, meta_json))
-        return out
-
-    def send(self, packets):
-        for pkt in packets:
-            self.own.add(pkt)
-            self.pub_in.put(pkt)
-        if len(self.own) > 10000:
-            self.own.clear()
-
-    def ack(self, step: int, attach: bytes | None = None):
-        """Answer tick ``step``; in pipelined lockstep the period's MAVLink rides on the ack
-        (``attach``) so the vehicle applies exactly it, one period later."""
-        msg = json.dumps({"step": step, "client": "companion"})
-        if attach:
-            self.pub_ack.put(msg, attachment=attach)
-        else:
-            self.pub_ack.put(msg)
 
 
 def _tick_of(smp) -> dict | None:
