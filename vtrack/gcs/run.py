@@ -39,7 +39,10 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["build_parser", "main"]
+from vtrack.gcs.run_support import (EXIT_DIVERGED, _child_env, _finish, _KeepAlive, _preexec,
+                                    _stop_children, _write_atomic)
+
+__all__ = ["build_parser", "main", "EXIT_DIVERGED"]
 
 FOREVER = 2 ** 53  # vtrack.wire.lockstep.MAX_STEP: a valid "until"
 
@@ -159,32 +162,6 @@ def _check_args(a) -> str | None:
     return None
 
 
-def _die_with_parent(parent: int | None = None):
-    """preexec_fn of a child: SIGTERM when this process dies (Linux prctl); elsewhere the
-    child's watchdog thread (vtrack/cli.py) does it.  ``parent``: this process's pid,
-    taken before the fork (see :func:`_preexec`)."""
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-    if parent and os.getppid() != parent:
-        os._exit(1)  # the parent died before prctl took effect
-
-
-def _preexec():
-    """The preexec_fn for a child of this process (its pid bound before the fork: the
-    environment seen in preexec_fn is ours, not the child's)."""
-    import functools
-    return functools.partial(_die_with_parent, os.getpid())
-
-
-def _child_env() -> dict:
-    return dict(os.environ, VTRACK_PARENT_PID=str(os.getpid()))
-
-
 def _copy_sequence(seq: str, run_dir: Path) -> str:
     """A --sequence outside the run folder (the companion's data directory), copied in."""
     import shutil
@@ -204,12 +181,6 @@ def _copy_sequence(seq: str, run_dir: Path) -> str:
     else:  # a folder with index.csv: its files, links resolved
         shutil.copytree(src, dst, symlinks=False)
     return str(dst)
-
-
-def _write_atomic(path: Path, text: str):
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
@@ -443,121 +414,6 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 signal.signal(s, h)
 
 
-def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, error,
-            children) -> int:
-    """The summary, the report and the exit status (the signal handlers still ours)."""
-    wall = time.perf_counter() - wall0
-    progress.update(sim_t, final=True)
-    summary = _summary(sc, run_dir, wall, events, interrupted, stop["why"] or error,
-                       children, a.sequence)
-    _write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
-    if not a.no_report and (run_dir / "flight.mcap").is_file():
-        try:
-            from vtrack.ladder.report import draw_report, draw_track_report
-            t0 = (summary.get("tracking") or {}).get("engaged_at_s")
-            if sc.mode == "track" and a.sequence and t0 is not None:
-                draw_track_report(run_dir / "flight.mcap", a.sequence, t0,
-                                  run_dir / "report.png", f"SITL rung: {sc.name}, seed "
-                                  f"{sc.seed}, the seed's tracker (83)-(104) from vision")
-            else:
-                draw_report(run_dir / "flight.mcap", run_dir / "report.png", sc,
-                            f"SITL rung: {sc.name}, seed {sc.seed}")
-        except Exception as e:  # the summary and logs stand without the picture
-            print(f"sitl run: report not drawn: {type(e).__name__}: {e}", file=sys.stderr)
-    failed = _failure(summary, children)
-    tr = summary.get("tracking") or {}
-    print(f"sitl run: {sc.name}: {summary['sim_time_s']:.1f} s simulated in {wall:.1f} s "
-          f"({summary['real_time_factor'] or 0:.1f}x real time)"
-          + (f"; position error RMS {tr['position_error_rms_m']:.3f} m, orientation RMS "
-             f"{tr['orientation_error_rms_rad']:.4f} rad over {tr['window_s']}"
-             if tr.get("position_error_rms_m") is not None else "")
-          + ("; DIVERGED" if summary.get("diverged") else ""))
-    if error:
-        print(f"sitl run: {error}", file=sys.stderr)
-    if failed and not stop["flag"]:
-        print(f"sitl run: FAILED: {failed}", file=sys.stderr)
-    print(f"run folder: {run_dir}")
-    if (run_dir / "report.png").is_file():
-        print(f"report: {run_dir / 'report.png'}")
-    if stop["flag"]:
-        return 130
-    if error or failed:
-        return 1
-    if summary.get("diverged"):
-        # the last line says so: a script reading only the tail, or only $?, cannot miss it
-        print(f"sitl run: DIVERGED ({_diverged_why(summary)}); exit {EXIT_DIVERGED}")
-        return EXIT_DIVERGED
-    return 0
-
-
-EXIT_DIVERGED = 3  # summary.json says "diverged": true (1: an error, 130: interrupted)
-
-
-def _diverged_why(summary: dict) -> str:
-    tr = summary.get("tracking") or {}
-    if tr.get("nonfinite_samples"):
-        return f"{tr['nonfinite_samples']} non-finite samples in the scoring window"
-    if tr.get("position_error_max_m") is not None:
-        return (f"position error up to {tr['position_error_max_m']:.2f} m in the scoring "
-                f"window {tr.get('window_s')}")
-    return tr.get("note") or "see summary.json"
-
-
-def _failure(summary: dict, children: dict) -> str | None:
-    """Why the flight failed (a child's exit status, no simulated time), or None.  The
-    companion's 3 ("vehicle lost") after the vehicle ended cleanly is its normal end."""
-    codes = {n: p.returncode for n, p in children.items()}
-    if codes.get("vehicle") not in (0, None, -signal.SIGINT):
-        return f"the vehicle exited with status {codes['vehicle']} (see vehicle.log)"
-    if codes.get("companion") not in (0, None, 3, -signal.SIGINT):
-        return f"the companion exited with status {codes['companion']} (see companion.log)"
-    if not summary.get("sim_time_s"):
-        return "the flight did not run (no simulated time; see vehicle.log)"
-    return None
-
-
-class _KeepAlive:
-    """Lockstep: ``{"client": ..., "alive": true}`` on clock/ack every 0.5 s from a thread,
-    so a step's long command does not trip the vehicle's ack timeout (wire/lockstep.py)."""
-
-    def __init__(self, pub, client: str):
-        import threading
-
-        from vtrack.wire.lockstep import KEEPALIVE_S, keepalive_json
-        self.pub, self.msg, self.every = pub, keepalive_json(client), KEEPALIVE_S
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="keep-alive", daemon=True)
-        self.thread.start()
-
-    def _run(self):
-        while not self.stop.wait(self.every):
-            try:
-                self.pub.put(self.msg)
-            except Exception:  # the session is closing
-                return
-
-    def close(self):
-        self.stop.set()
-        self.thread.join(timeout=2)
-
-
-def _stop_children(children: dict, timeout: float = 15.0, hurry=lambda: False):
-    """SIGINT each child (companion first: it closes the logs), then wait, then kill
-    (at once when ``hurry()`` turns true: a second Ctrl-C)."""
-    for name in ("companion", "vehicle"):
-        p = children.get(name)
-        if p is not None and p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    deadline = time.monotonic() + timeout
-    for p in children.values():
-        while p.poll() is None:
-            if hurry() or time.monotonic() > deadline:
-                p.kill()
-                p.wait()
-                break
-            time.sleep(0.02)
-
-
 class _Mission:
     """record-circle: the ground station flies the vehicle's own position controller
     along ``[trajectory]`` with SET_POSITION_TARGET_LOCAL_NED (position, velocity, yaw
@@ -597,78 +453,3 @@ class _Mission:
                        mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4.MAIN_OFFBOARD)
             self.t_path0 = sim_t
             events.append([sim_t, "record: OFFBOARD, the path's clock starts"])
-
-
-def comp_lockstep(children) -> bool:
-    p = children.get("companion")
-    return p is not None and "--lockstep" in p.args
-
-
-def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
-             sequence=None) -> dict:
-    def read(name):
-        try:
-            return json.loads((run_dir / name).read_text())
-        except (OSError, ValueError):
-            return {}
-
-    veh, comp = read("vehicle.json"), read("companion.json")
-    sim_t = float(veh.get("sim_time_s") or comp.get("t") or 0.0)
-    published, processed = int(veh.get("frames", 0)), int(comp.get("frames", 0))
-    received = int(comp.get("frames_in", processed))
-    tracking, diverged = {"window_s": None, "position_error_rms_m": None,
-                          "position_error_max_m": None, "orientation_error_rms_rad": None}, None
-    effort = {"window_s": None, "samples": 0, "note": "no ground truth in the log"}
-    if (run_dir / "flight.mcap").is_file():
-        try:
-            from vtrack.logs.reader import load
-            from vtrack.ladder.summary import tracking as tracking_fn
-            truth = [o for _t, o in load(run_dir / "flight.mcap", ["/truth"]).get("/truth", [])]
-            if truth and sc.mode == "track" and sequence:
-                from vtrack.ladder.summary import tracking_track
-                from vtrack.wire.records import Event
-                seq = Path(sequence)
-                seq = seq / "flight.mcap" if seq.is_dir() else seq
-                des = [o for _t, o in load(seq, ["/truth"]).get("/truth", [])]
-                t0 = next((e[0] for e in comp.get("events", [])
-                           if Event.of(e[1]) is Event.TRACKING_STARTS), None)
-                if des and t0 is not None:
-                    tracking = tracking_track(truth, des, t0)
-                    diverged = bool(tracking.pop("diverged", False))
-                else:
-                    tracking["note"] = "the tracker never engaged" if t0 is None else \
-                        "the sequence has no ground truth"
-                    diverged = t0 is None
-            elif truth:
-                tracking = tracking_fn(truth, sc)
-                diverged = bool(tracking.pop("diverged", False))
-            if truth:
-                from vtrack.ladder.summary import effort as effort_fn
-                win = tracking.get("window_s")
-                effort = effort_fn(truth, sc, t_from=win[0] if win else None)
-        except Exception as e:
-            tracking["note"] = f"not computed: {type(e).__name__}: {e}"
-            effort["note"] = tracking["note"]
-    failsafe = [e for e in veh.get("events", []) if any(
-        w in str(e[1]).lower() for w in ("failsafe", "lost", "land"))]
-    vis = comp.get("vision_ms") or {}
-    return {
-        "scenario": sc.name, "seed": sc.seed, "sim_time_s": sim_t, "wall_time_s": wall,
-        "real_time_factor": sim_t / wall if wall > 0 else None,
-        "clock": "lockstep" if comp_lockstep(children) else "realtime",
-        "diverged": diverged,
-        "frames": {"published": published, "processed": processed,
-                   "dropped": max(0, published - processed) if published and processed else
-                   max(0, published - received)},
-        "vision": {"ok": int(comp.get("vision_ok", 0)),
-                   "lost": int(comp.get("frames", 0)) - int(comp.get("vision_ok", 0)),
-                   "latency_ms": {k: vis.get(k) for k in ("p50", "p90", "p99")}},
-        "tracking": tracking,
-        "effort": effort,
-        "failsafe_events": failsafe,
-        "companion_events": comp.get("events", []),
-        "gcs_events": events,
-        "interrupted": bool(interrupted), "stop_reason": why,
-        "exit_codes": {n: p.returncode for n, p in children.items()},
-        "files": sorted(p.name for p in run_dir.iterdir() if p.is_file()),
-    }
