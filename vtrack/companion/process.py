@@ -323,7 +323,9 @@ def summary(comp, stages, links=None) -> dict:
         stages.add("recorder (inside the above)", comp.recorder.busy_s)
     stages.add("recorder (inside the above)", comp.recorder_busy_s)
     s = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:],
-         "vision_ms": _percentiles(comp.vision_ms), "stages": stages.as_dict()}
+         "vision_ms": _percentiles(comp.vision_ms),
+         "exposure_to_command_ms": _percentiles(comp.exposure_to_command_ms),
+         "stages": stages.as_dict()}
     if comp.preempted:
         s["preempted"] = comp.preempted
     if links is not None and links.bad:

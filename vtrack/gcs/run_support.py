@@ -215,6 +215,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
     failsafe = [e for e in veh.get("events", []) if any(
         w in str(e[1]).lower() for w in ("failsafe", "lost", "land"))]
     vis = comp.get("vision_ms") or {}
+    e2c = comp.get("exposure_to_command_ms") or {}
     return {
         "scenario": sc.name, "seed": sc.seed, "sim_time_s": sim_t, "wall_time_s": wall,
         "real_time_factor": sim_t / wall if wall > 0 else None,
@@ -225,7 +226,8 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
                    max(0, published - received)},
         "vision": {"ok": int(comp.get("vision_ok", 0)),
                    "lost": int(comp.get("frames", 0)) - int(comp.get("vision_ok", 0)),
-                   "latency_ms": {k: vis.get(k) for k in ("p50", "p90", "p99")}},
+                   "latency_ms": {k: vis.get(k) for k in ("p50", "p90", "p99")},
+                   "exposure_to_command_ms": {k: e2c.get(k) for k in ("p50", "p90", "p99")}},
         "tracking": tracking,
         "effort": effort,
         "failsafe_events": failsafe,

@@ -241,7 +241,7 @@ def tracking_track(truth, desired_truth, t0: float, window_start_s: float = 20.0
 # --------------------------------------------------------------------------- fields
 
 FIELDS: dict[str, str] = {
-    "scenario": "scenario name from scenarios/, or the TOML path the run was started with",
+    "scenario": "a shipped scenario's name, or the TOML path the run was started with",
     "seed": "random seed of the run (the scenario's seed unless overridden); null if unknown",
     "sim_time_s": "simulated time flown (s): the last /truth sample's t",
     "wall_time_s": "wall-clock duration of the flight (s)",
@@ -258,6 +258,10 @@ FIELDS: dict[str, str] = {
     "vision.latency_ms.p50": "median (ms); null if no frame was processed",
     "vision.latency_ms.p90": "90th percentile (ms); null if no frame was processed",
     "vision.latency_ms.p99": "99th percentile (ms); null if no frame was processed",
+    "vision.exposure_to_command_ms": "from a frame's exposure to the first setpoint computed with it, in ms of the vehicle's clock (object; in real time at --speed 1, wall ms; in lockstep --vision-latency plus the wait for the next tick)",
+    "vision.exposure_to_command_ms.p50": "median (ms); null if no setpoint used a frame",
+    "vision.exposure_to_command_ms.p90": "90th percentile (ms); null if no setpoint used a frame",
+    "vision.exposure_to_command_ms.p99": "99th percentile (ms); null if no setpoint used a frame",
     "tracking": "tracking figures from ground truth (object): vtrack.ladder.summary.tracking() for leader-follow, tracking_track() for track (errors ‖x_IF − x_IF_d(t − engaged_at_s)‖ against the recording flight's truth, and the camera's orientation against the desired camera's)",
     "tracking.engaged_at_s": "track mode: sim time the tracker engaged, the desired sequence's time origin",
     "tracking.window_s": "[start, end] of the scoring window, sim time (s): start 20 s, or half the flight if shorter than 40 s; end the last sample",
@@ -304,6 +308,10 @@ _TYPES = {
     "frames.dropped": (_INT,), "vision": (_OBJ,), "vision.ok": (_INT,), "vision.lost": (_INT,),
     "vision.latency_ms": (_OBJ,), "vision.latency_ms.p50": (_NUM, _NULL),
     "vision.latency_ms.p90": (_NUM, _NULL), "vision.latency_ms.p99": (_NUM, _NULL),
+    "vision.exposure_to_command_ms": (_OBJ,),
+    "vision.exposure_to_command_ms.p50": (_NUM, _NULL),
+    "vision.exposure_to_command_ms.p90": (_NUM, _NULL),
+    "vision.exposure_to_command_ms.p99": (_NUM, _NULL),
     "tracking": (_OBJ,), "tracking.window_s": (_LIST, _NULL),
     "tracking.position_error_rms_m": (_NUM, _NULL),
     "tracking.position_error_max_m": (_NUM, _NULL),
