@@ -9,7 +9,10 @@ session's process alive at exit.
 Closed by default: a session given no ``listen`` endpoint (and no config file) listens on
 ``tcp/127.0.0.1:0`` only — zenoh's own default is every interface, IPv4 and IPv6 — so a
 peer on another host cannot reach it unless the user says so (``--listen``, or
-``--zenoh-config FILE`` for TLS, access control and the rest of zenoh's configuration).
+``--zenoh-config FILE`` for TLS, access control and the rest of zenoh's configuration;
+a file that sets no ``listen/endpoints`` gets the same loopback default, and a file's
+``mode`` — ``"client"`` for a session that listens nowhere and talks only to its
+router — is kept).
 It still listens on loopback because peers on one machine connect to each other directly
 (the ground station reaches the companion's command API that way).
 """
@@ -22,8 +25,14 @@ import re
 
 import zenoh
 
-__all__ = ["DEFAULT_ENDPOINT", "LOOPBACK_LISTEN", "SessionError", "make_config",
-           "open_session", "check_config_file"]
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "LOOPBACK_LISTEN",
+    "SessionError",
+    "check_config_file",
+    "make_config",
+    "open_session",
+]
 
 
 class SessionError(ValueError):
@@ -56,18 +65,26 @@ LOOPBACK_LISTEN = "tcp/127.0.0.1:0"  # any free port, loopback only
 
 
 def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = False,
-                config_file: str | None = None) -> "zenoh.Config":
+                config_file: str | None = None) -> zenoh.Config:
     """Raises SessionError for a bad config file or endpoint."""
     if config_file:
         check_config_file(config_file)
     c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    default = zenoh.Config()
     try:
-        c.insert_json5("mode", json.dumps(mode))
+        # A file's own "mode" (e.g. "client": no listener, everything through the router)
+        # wins over the default peer mode; a router stays a router.
+        if not (mode == "peer" and config_file and c.get_json("mode") not in ("null", "")):
+            c.insert_json5("mode", json.dumps(mode))
         c.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
         if listen:
             c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        elif not config_file:
-            c.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
+        elif (c.get_json("listen/endpoints") == default.get_json("listen/endpoints")
+              and c.get_json("mode") != '"client"'):
+            # no listen endpoint anywhere (a file that leaves it out included): loopback
+            # only, never zenoh's own every-interface default
+            c.insert_json5("listen/endpoints", json.dumps(
+                [LOOPBACK_LISTEN] if mode != "router" else ["tcp/127.0.0.1:7447"]))
         if connect:
             c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     except Exception as e:  # zenoh.ZError: a malformed endpoint
@@ -76,7 +93,7 @@ def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = Fal
 
 
 def open_session(listen=(), connect=(), mode: str = "peer", multicast: bool = False,
-                 config_file: str | None = None) -> "zenoh.Session":
+                 config_file: str | None = None) -> zenoh.Session:
     """A zenoh session; SessionError (one line) when it cannot be opened."""
     c = make_config(listen, connect, mode, multicast, config_file)
     try:
