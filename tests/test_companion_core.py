@@ -391,6 +391,7 @@ def test_every_command_has_a_handler_and_a_reply(sc, reference, tmp_path):
     (b'{"cmd": "record.start", "args": {"epoch_unix": "now"}}', "'epoch_unix' must be a number"),
     (b'{"cmd": "follow", "extra": 1}', "unknown field"),
     (None, "'cmd' must be a command name"),
+    (b"[" * 100000, "not JSON"),  # deeper than the JSON parser's stack (bench/zenoh_fuzz.py)
 ])
 def test_malformed_commands_get_a_clear_refusal(sc, payload, words):
     c = make(sc)
@@ -484,3 +485,13 @@ def test_docs_list_every_command():
     assert sorted(listed) == sorted(COMMANDS)
     for e in ("idle", "waiting", "engaging", "following", "holding", "stopped", "preempted"):
         assert f"`{e}`" in section
+
+
+def test_frame_metadata_nested_too_deeply_or_not_an_object_is_a_value_error():
+    """bench/zenoh_fuzz.py: a camera sample whose attachment was "[[[[..." killed the
+    companion with a RecursionError (take_frames counts ValueError as a bad frame)."""
+    from vtrack.wire.frame_meta import FrameMeta
+
+    for bad in (b"[" * 100000, b"[]", b"null", b'"x"'):
+        with pytest.raises(ValueError):
+            FrameMeta.from_json(bad)

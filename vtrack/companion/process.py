@@ -318,7 +318,7 @@ class Links:
                 data = smp.payload.to_bytes()
                 try:
                     rec.json("/truth", float(json.loads(data)["t"]), data)
-                except (ValueError, KeyError, TypeError):
+                except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
                     self.bad += 1
         while (smp := self.others.try_recv()) is not None:
             data = smp.payload.to_bytes()
@@ -615,11 +615,13 @@ def main(argv=None) -> int:
         return 0
     finally:
         stop.set()
-        if links is not None:
-            links.close()
-        if comp.recorder is not None:
-            comp.recorder.close()
-        session.close()
+        try:
+            if links is not None:
+                links.close()
+            if comp.recorder is not None:
+                comp.recorder.close()
+        finally:
+            session.close()  # always: an unclosed session keeps a crashed process alive
 
 
 def _percentiles(xs) -> dict | None:

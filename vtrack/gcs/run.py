@@ -297,6 +297,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     from vtrack.gcs.client import GcsError, GroundStation
     from vtrack.wire import keys
     from vtrack.wire.session import SessionError, open_session
+    from vtrack.wire.lockstep import BadSample, parse_tick
 
     if sc.mode in ("leader-follow", "track"):
         _reference(sc, run_dir)
@@ -387,10 +388,13 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 progress.update(sim_t)
                 continue
             if lockstep:
-                tick = json.loads(smp.payload.to_bytes())
-                if tick["step"] < last_tick:
+                try:
+                    tick = parse_tick(smp.payload.to_bytes())
+                except BadSample:
+                    continue  # not a tick: a stranger's sample on the clock key
+                if tick.step < last_tick:
                     continue
-                last_tick, sim_t = tick["step"], tick["t_ns"] * 1e-9
+                last_tick, sim_t = tick.step, tick.t_ns * 1e-9
             else:
                 st = gs.link.latest.get("ODOMETRY")
                 gs.link.pump()

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import struct
 import time
 from pathlib import Path
@@ -50,6 +51,7 @@ __all__ = ["FlightRecorder", "SCHEMAS", "TOPICS", "CHUNK_PERIOD_S", "CHUNK_BYTES
 CHUNK_PERIOD_S = 0.25
 CHUNK_BYTES = 1 << 20     # a chunk is also closed at this size (uncompressed)
 _MESSAGE_RECORD = 31      # bytes of an MCAP Message record besides its data
+_MAX_T_S = 9.2e9           # log times below 2**63 ns (292 years)
 
 _PACKET = {"type": "object", "properties": {
     "msgid": {"type": "integer"}, "name": {"type": "string"},
@@ -131,6 +133,11 @@ class FlightRecorder:
 
     def _put(self, topic: str, t_s: float, obj, may_close: bool = True):
         data = obj if isinstance(obj, bytes) else json.dumps(obj, separators=(",", ":")).encode()
+        t = float(t_s)  # numpy scalars too
+        if not (math.isfinite(t) and t < _MAX_T_S):
+            # before the writer: a time mcap cannot store (a stranger's truth sample's
+            # "t": 1e308) would leave its chunk half-written and the log unclosable
+            raise ValueError(f"log time {t_s!r} s out of range")
         ns = max(0, int(round(t_s * 1e9)))
         if self._disk_t_ns is None:
             self._disk_t_ns = ns

@@ -36,5 +36,10 @@ class FrameMeta:
 
     @classmethod
     def from_json(cls, data: bytes | str) -> "FrameMeta":
-        d = json.loads(data)
+        try:
+            d = json.loads(data)
+        except RecursionError:  # "[[[[..." nested deeper than the parser's stack
+            raise ValueError("frame metadata: JSON nested too deeply") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"frame metadata: a JSON {type(d).__name__}, not an object")
         return cls(**d)

@@ -102,7 +102,7 @@ class CompanionCommand:
         """Parse and validate a query's payload; raises :class:`CommandError`."""
         try:
             req = json.loads(payload) if payload else {}
-        except (ValueError, UnicodeDecodeError) as e:
+        except (ValueError, UnicodeDecodeError, RecursionError) as e:
             raise CommandError(f"malformed command: not JSON ({e})") from None
         if not isinstance(req, dict):
             raise CommandError("malformed command: expected a JSON object "
@@ -174,7 +174,7 @@ class CompanionReply:
     def from_json(cls, data: bytes | str) -> "CompanionReply":
         try:
             d = json.loads(data)
-        except ValueError as e:
+        except (ValueError, RecursionError) as e:
             raise CommandError(f"malformed reply: not JSON ({e})") from None
         return cls.from_dict(d)
 
