@@ -273,3 +273,16 @@ def test_a_recorder_killed_mid_write_leaves_a_readable_log(tmp_path, kill_at):
         data = reader.load(folder / "flight.mcap", topics=["/camera/image", "/camera/meta"])
     assert len(data["/camera/image"]) == len(data["/camera/meta"]) > 10
     shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.mark.parametrize("t", [1e308, float("inf"), float("nan"), 1e10])
+def test_a_log_time_mcap_cannot_store_is_refused_and_the_log_still_closes(tmp_path, t):
+    """bench/zenoh_fuzz.py: a stranger's truth sample {"t": 1e308} reached the recorder;
+    mcap's writer failed half-way through the chunk and the log could not be closed."""
+    rec = FlightRecorder(tmp_path / "rec")
+    rec.json("/truth", 1.0, {"t": 1.0})
+    with pytest.raises(ValueError):
+        rec.json("/truth", t, {"t": t})
+    rec.json("/truth", 2.0, {"t": 2.0})
+    rec.close()
+    assert reader.scan(tmp_path / "rec" / "flight.mcap").messages == 2
