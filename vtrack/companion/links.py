@@ -168,7 +168,7 @@ class Links:
                 data = smp.payload.to_bytes()
                 try:
                     rec.json("/truth", float(json.loads(data)["t"]), data)
-                except (ValueError, KeyError, TypeError):
+                except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
                     self.bad += 1
         while (smp := self.others.try_recv()) is not None:
             data = smp.payload.to_bytes()

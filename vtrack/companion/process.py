@@ -394,11 +394,13 @@ def main(argv=None) -> int:
         return 0
     finally:
         stop.set()
-        if links is not None:
-            links.close()
-        if comp.recorder is not None:
-            comp.recorder.close()
-        session.close()
+        try:
+            if links is not None:
+                links.close()
+            if comp.recorder is not None:
+                comp.recorder.close()
+        finally:
+            session.close()  # always: an unclosed session keeps a crashed process alive
 
 
 def _percentiles(xs) -> dict | None:
