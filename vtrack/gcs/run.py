@@ -413,7 +413,13 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         return _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop,
                        error, children)
     finally:
-        if not stop["flag"]:  # interrupted: a late Ctrl-C while exiting stays harmless
+        if stop["flag"]:
+            # interrupted: a late Ctrl-C while exiting stays harmless.  Ignored, not a
+            # Python handler: the interpreter resets Python handlers to the default at
+            # shutdown, and a signal then would kill the process (exit -2, no summary line)
+            for s in old:
+                signal.signal(s, signal.SIG_IGN)
+        else:
             for s, h in old.items():
                 signal.signal(s, h)
 
