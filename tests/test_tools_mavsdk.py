@@ -174,13 +174,13 @@ def test_mavsdk_gimbal_take_control_angles_and_rates():
         async def primary():
             st = await gim.get_control_status(gid)
             return st.control_mode == ControlMode.PRIMARY
-        await until(primary, 30, "primary control in GIMBAL_MANAGER_STATUS")
+        assert await until(primary, 30, "primary control in GIMBAL_MANAGER_STATUS")
         await gim.set_angles(gid, 0.0, -45.0, 0.0, GimbalMode.YAW_FOLLOW, SendMode.ONCE)
 
         async def at_minus_45():
             a = await gim.get_attitude(gid)
             return abs(a.euler_angle_forward.pitch_deg + 45.0) < 3.0
-        await until(at_minus_45, 30, "gimbal pitch -45 deg")
+        assert await until(at_minus_45, 30, "gimbal pitch -45 deg")
         p0 = (await gim.get_attitude(gid)).euler_angle_forward.pitch_deg
 
         async def rate_moves():
@@ -188,13 +188,13 @@ def test_mavsdk_gimbal_take_control_angles_and_rates():
                                         SendMode.ONCE)
             a = await gim.get_attitude(gid)
             return a.euler_angle_forward.pitch_deg > p0 + 5.0
-        await until(rate_moves, 30, "gimbal pitching up at 10 deg/s")
+        assert await until(rate_moves, 30, "gimbal pitching up at 10 deg/s")
         await gim.release_control(gid)
 
         async def released():
             st = await gim.get_control_status(gid)
             return st.control_mode == ControlMode.NONE
-        await until(released, 30, "control released")
+        assert await until(released, 30, "control released")
     run_with_drone(body)
 
 

@@ -429,6 +429,18 @@ class FlightController(AutoModes, GimbalManager, Services):
             self.hold_sp, self.hold_yaw = q.x.copy(), yaw_now
         return self.hold_sp, np.zeros(3), self.hold_yaw
 
+    def _touchdown(self, t, on_ground):
+        """Landing: note the touchdown, then disarm COM_DISARM_LAND s later (AUTO.LAND, and
+        the landings of missions and RTL)."""
+        if on_ground:
+            if self.t_touchdown is None:
+                self.t_touchdown = t
+                self.statustext(A.MAV_SEVERITY_INFO, "Landing detected", t)
+            elif t - self.t_touchdown >= self.params.get("COM_DISARM_LAND"):
+                self._disarm(t, "auto disarm on land")
+        else:
+            self.t_touchdown = None
+
     def _mode_logic(self, t, q, on_ground):
         self.landed = on_ground
         self._auto_logic(t, q, on_ground)
@@ -438,14 +450,7 @@ class FlightController(AutoModes, GimbalManager, Services):
             self.hold_sp = self.takeoff_sp.copy()
             self.statustext(A.MAV_SEVERITY_INFO, "Takeoff complete, holding")
         if self.mode == Mode.LAND and self.armed:
-            if on_ground:
-                if self.t_touchdown is None:
-                    self.t_touchdown = t
-                    self.statustext(A.MAV_SEVERITY_INFO, "Landing detected", t)
-                elif t - self.t_touchdown >= self.params.get("COM_DISARM_LAND"):
-                    self._disarm(t, "auto disarm on land")
-            else:
-                self.t_touchdown = None
+            self._touchdown(t, on_ground)
         if self.mode == Mode.OFFBOARD:
             last = self._sp_times[-1] if self._sp_times else -math.inf
             if t - last > self.params.get("COM_OF_LOSS_T"):

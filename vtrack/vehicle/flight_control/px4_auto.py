@@ -274,14 +274,7 @@ class AutoModes:
         if self.mode == Mode.RTL:
             self._rtl_step(t, q, on_ground)
         if self.auto_land is not None and self.mode in (Mode.MISSION, Mode.RTL) and self.armed:
-            if on_ground:
-                if self.t_touchdown is None:
-                    self.t_touchdown = t
-                    self.statustext(A.MAV_SEVERITY_INFO, "Landing detected", t)
-                elif t - self.t_touchdown >= self.params.get("COM_DISARM_LAND"):
-                    self._disarm(t, "auto disarm on land")
-            else:
-                self.t_touchdown = None
+            self._touchdown(t, on_ground)
         cur = (self.mission.current, len(self.mission.lists[A.MAV_MISSION_TYPE_MISSION]),
                self._mission_state)
         if cur != self._last_current:
