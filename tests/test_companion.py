@@ -97,9 +97,14 @@ def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_fails
     assert "mode OFFBOARD" in modes
     # converged before the fault: 5 m and 90° of yaw away at the start; the standing
     # offset of δ (DESIGN.md) and the leader's motion leave ≈ 0.8 m
-    start = _true_errors(truth[0])
+    # the start, from the vehicle's own initial state (the first truth samples can be
+    # dropped by zenoh's congestion control while a loaded CI box catches up)
+    from vtrack.vehicle.vehicle_sim import VehicleSim
+
+    start = _true_errors(VehicleSim(sc, start="air", camera=False).truth())
     late = [_true_errors(d) for d in truth if fail_at - 1.0 <= d["t"] < fail_at]
     assert start[0] > 4.5 and start[1] > 1.5
+    assert truth and truth[0]["t"] < fail_at - 1.0, "no ground truth before the fault"
     assert late and max(e[0] for e in late) < 1.5 and max(e[1] for e in late) < 0.1, late[-1]
     assert any(x["mode"] == "following" for x in states if x["t"] < fail_at)
     # the companion's events reach MAVLink users (STATUSTEXT routed by the vehicle)
