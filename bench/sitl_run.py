@@ -52,6 +52,10 @@ def main():
             print(f"  {k:36s} {v['s']:7.2f} s  {100 * v['s'] / s['wall_time_s']:5.1f} %  "
                   f"{1e3 * v['s'] / max(1, v['n']):8.3f} ms x {v['n']}")
         print(f"  {'(sum)':36s} {total:7.2f} s")
+        if "cpu_s" in d:
+            print(f"  process CPU (all threads, user+sys): {d['cpu_s']:.2f} s = "
+                  f"{d['cpu_s'] / s['sim_time_s'] * 1e3:.0f} ms per simulated second "
+                  "(less sensitive to the machine's load than the wall time)")
     sizes = {f.name: f.stat().st_size for f in out.iterdir() if f.is_file()}
     print(f"\nrun folder {out}: flight.mcap {sizes.get('flight.mcap', 0) / 1e6:.1f} MB, "
           f"flight.tlog {sizes.get('flight.tlog', 0) / 1e6:.1f} MB")

@@ -150,7 +150,12 @@ class Companion:
         self.counts = {k: 0 for k in COUNTERS}
         self.last_result = None
         self.last_frame = None  # (jpeg, FrameMeta) of the newest frame
-        self.pending: list = []  # lockstep: (t_available, VisionResult)
+        self.pending: list = []  # lockstep: (t_available, VisionResult or its Future)
+        # lockstep: a single worker thread that runs the vision of each frame while the
+        # control thread goes on (set by the process shell; None = vision inline).  The
+        # result is joined at the tick it is due at, so a run stays reproducible.
+        self.vision_pool = None
+        self.vision_wait_s = 0.0  # wall time the control thread waited for those results
         self.recorder = None
         self._recorder_closing = None
         self.recorder_busy_s = 0.0  # wall time spent writing logs (closed recorders)
@@ -259,10 +264,19 @@ class Companion:
         self.last_frame = (data, meta)
         self.counts["frames_in"] += 1
         if self.vision is not None:
-            t0 = time.perf_counter()
-            r = self.vision.process(data, meta)
-            self.vision_ms.append(1e3 * (time.perf_counter() - t0))
+            if self.vision_pool is not None:
+                r = self.vision_pool.submit(self._run_vision, self.vision, data, meta)
+            else:
+                r = self._run_vision(self.vision, data, meta)
             self.pending.append((meta.t_exposure_s + latency, r))
+
+    def _run_vision(self, vision, data: bytes, meta):
+        """One frame's vision (on the worker thread when there is one: it touches only
+        ``vision``'s own tracking state and appends to ``vision_ms``)."""
+        t0 = time.perf_counter()
+        r = vision.process(data, meta)
+        self.vision_ms.append(1e3 * (time.perf_counter() - t0))
+        return r
 
     def tick(self, tick: dict) -> list[bytes]:
         """A lockstep tick: time moves on, due vision results apply, one control period."""
@@ -270,7 +284,12 @@ class Companion:
             self.recorder.json("/clock", tick["t_ns"] * 1e-9, tick)
         self.t = max(self.t, tick["t_ns"] * 1e-9)
         while self.pending and self.pending[0][0] <= self.t + 1e-9:
-            self.on_vision(self.pending.pop(0)[1])
+            r = self.pending.pop(0)[1]
+            if hasattr(r, "result"):  # a Future: joined (waited for only if not done)
+                t0 = time.perf_counter()
+                r = r.result()
+                self.vision_wait_s += time.perf_counter() - t0
+            self.on_vision(r)
         self.counts["ticks"] += 1
         return self.control()
 

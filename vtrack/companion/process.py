@@ -6,8 +6,10 @@ session (:class:`.links.Links`), runs one loop per clock mode and writes the exi
 summary:
 
 - :func:`run_lockstep` — one control period per vehicle tick.  A tick's frames are
-  processed after its ack, while the vehicle steps on; each result is applied
-  ``vision_latency_s`` after exposure, by a later tick, so a run is reproducible.
+  handed after its ack to a vision worker thread (``--vision-thread``, the default; OpenCV
+  releases the GIL, so vision overlaps the control thread and the vehicle's stepping);
+  each result is joined and applied ``vision_latency_s`` after exposure, by a later tick,
+  so a run is reproducible (the same results at the same ticks, thread or not).
 - :func:`run_realtime` — control periods at ``control_rate_hz`` of wall time; a worker
   thread takes the newest frame (older ones are dropped), so a frame in progress never
   delays a command.
@@ -89,6 +91,9 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
                          "paths are taken from it; default ./companion-data)")
     ap.add_argument("--lockstep", action="store_true",
                     help="answer the vehicle's lockstep ticks (run it with --clock lockstep)")
+    ap.add_argument("--vision-thread", action=argparse.BooleanOptionalAction, default=True,
+                    help="lockstep: run each frame's vision on a worker thread, joined at the "
+                         "tick its result is due at (default on; the results are the same)")
     ap.add_argument("--vehicle-timeout", type=float, default=3.0, metavar="S",
                     help="wall seconds without telemetry or a clock tick after which the "
                          "vehicle is lost (default 3)")
@@ -181,6 +186,19 @@ def _tick_of(smp) -> dict | None:
 def run_lockstep(comp, links, args, stop, stages):
     """One control period per tick, until ``stop`` or ``--duration``."""
     frames_seen, last_tick, last_state = 0, -1, -1.0
+    if getattr(args, "vision_thread", False):
+        from concurrent.futures import ThreadPoolExecutor
+
+        comp.vision_pool = ThreadPoolExecutor(1, thread_name_prefix="vision")
+    try:
+        _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last_state)
+    finally:
+        if comp.vision_pool is not None:
+            comp.vision_pool.shutdown(wait=True, cancel_futures=True)
+            comp.vision_pool = None
+
+
+def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last_state):
     while not stop.is_set():
         if links.serve_commands(comp):
             links.alive.busy_until(time.perf_counter())  # our own work is not silence
@@ -219,14 +237,14 @@ def run_lockstep(comp, links, args, stop, stages):
             new_frames += got
         with stages("control"):
             packets = comp.tick(tick)
-        if tick.get("pipelined"):
-            links.ack(last_tick, b"".join(packets))
-        else:
-            links.send(packets)
-            links.ack(last_tick)
-        # vision after the ack, while the vehicle steps on (the log keeps this order)
+        # the period's packets ride on the ack: one zenoh sample a tick (a put costs
+        # 20-200 µs here), applied by the vehicle as it takes the ack
+        links.ack(last_tick, b"".join(packets))
+        # vision after the ack, while the vehicle steps on (the log keeps this order): on
+        # the worker thread, or here
         for data, meta, meta_json in new_frames:
-            with stages("vision (after the ack)"):
+            with stages("vision (after the ack)" if comp.vision_pool is None else
+                        "frames handed to vision"):
                 comp.feed_frame(data, meta, meta_json, comp.cfg.vision_latency_s)
         with stages("log truth + others' MAVLink"):
             links.drain_logged(comp)
@@ -322,10 +340,13 @@ def summary(comp, stages, links=None) -> dict:
     if comp.recorder is not None:
         stages.add("recorder (inside the above)", comp.recorder.busy_s)
     stages.add("recorder (inside the above)", comp.recorder_busy_s)
+    if comp.vision_wait_s:
+        stages.add("waiting for vision (inside control)", comp.vision_wait_s)
     s = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:],
          "vision_ms": _percentiles(comp.vision_ms),
          "exposure_to_command_ms": _percentiles(comp.exposure_to_command_ms),
-         "stages": stages.as_dict()}
+         "stages": stages.as_dict(),
+         "cpu_s": time.process_time()}  # this process, all threads, user + sys
     if comp.preempted:
         s["preempted"] = comp.preempted
     if links is not None and links.bad:

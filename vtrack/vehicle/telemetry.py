@@ -94,6 +94,7 @@ class Telemetry:
         self.qp = quad_params
         self.interval = {k: 1.0 / v for k, v in DEFAULT_RATES_HZ.items()}
         self.next_t = {k: 0.0 for k in self.interval}
+        self._next_any = 0.0  # the earliest next_t of the schedule (a fast path in due)
         self.pending: list = []  # one-off requests: (msg_id, compid)
         fc.on_set_interval = self.set_interval
         fc.get_interval = self.get_interval_us
@@ -120,6 +121,7 @@ class Telemetry:
         else:
             return False
         self.next_t.setdefault(msg_id, 0.0)
+        self._next_any = 0.0  # the schedule changed: look again at the next step
         return True
 
     def get_interval_us(self, msg_id: int):
@@ -141,12 +143,16 @@ class Telemetry:
         for msg_id, compid in self.pending:
             out += self._build(msg_id, t, q, g, on_ground, compid)
         self.pending.clear()
-        if not scheduled:
-            return out
+        if not scheduled or t + 1e-9 < self._next_any:
+            return out  # nothing scheduled is due (most physics steps): no loop
+        nxt = math.inf
         for msg_id, iv in self.interval.items():
-            if t + 1e-9 >= self.next_t.get(msg_id, 0.0):
-                self.next_t[msg_id] = max(self.next_t.get(msg_id, 0.0) + iv, t)
+            due_t = self.next_t.get(msg_id, 0.0)
+            if t + 1e-9 >= due_t:
+                due_t = self.next_t[msg_id] = max(due_t + iv, t)
                 out += self._build(msg_id, t, q, g, on_ground, None)
+            nxt = min(nxt, due_t)
+        self._next_any = nxt
         return out
 
     # ------------------------------------------------------------------ builders

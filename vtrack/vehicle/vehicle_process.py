@@ -9,8 +9,9 @@ It wires the simulation to
 - a clock: ``realtime`` (``--speed`` × wall time), ``lockstep`` (after each
   ``--lockstep-period`` of sim time the vehicle publishes a tick on ``clock`` — with the
   number of frames published so far, so clients can wait for them — and waits
-  until ``--lockstep-clients`` clients have acknowledged it on ``clock/ack``: a client
-  sends its MAVLink for the period first, then the ack, so the run is reproducible), or
+  until ``--lockstep-clients`` clients have acknowledged it on ``clock/ack``: a client's
+  MAVLink for the period rides on its ack as the sample's attachment, applied as the ack
+  is taken, so the run is reproducible; MAVLink on ``mavlink/in`` is applied too), or
   ``free`` (as fast as possible).
 
 - the camera's MAVLink protocol (component 100, in VehicleSim) and, with ``--video
@@ -151,6 +152,10 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
                     metavar="HOST:PORT", help="UDP MAVLink remote (repeatable); replaces the "
                     "defaults 127.0.0.1:14550 and 127.0.0.1:14540 (each + sysid-1)")
     ap.add_argument("--no-udp", action="store_true", help="no UDP MAVLink links")
+    ap.add_argument("--render-thread", action=argparse.BooleanOptionalAction, default=True,
+                    help="render and encode camera frames on a worker thread while the "
+                         "physics steps on (default on; in lockstep a frame is published "
+                         "one tick later than inline, before the tick that counts it)")
     ap.add_argument("--start", choices=("ground", "air"), default="ground",
                     help="ground: disarmed below the scenario's start (default); air: armed, "
                          "holding at the scenario's start pose")
@@ -338,6 +343,13 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 n += 1
         return n
 
+    def publish_frames(frames):
+        for fr in frames:
+            pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
+            stats["frames"] += 1
+            if sim.video is not None:
+                sim.video.push_jpeg(fr.jpeg, fr.meta.t_exposure_s)  # a queue put
+
     def publish(packets):
         # one zenoh sample per physics step holding that step's packets (a put costs
         # ~80 µs with a subscriber under load, whatever its size); one datagram per
@@ -351,8 +363,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
     steps_per_tick = max(1, int(round(args.lockstep_period / sim.dt)))
     lockstep = args.clock == "lockstep"
+    if getattr(args, "render_thread", False) and sim.camera is not None:
+        sim.start_render_thread(hold=lockstep)  # lockstep: frames published at ticks (below)
     pipeline = lockstep and bool(getattr(args, "lockstep_pipeline", False))
-    attached: dict = {}  # pipelined: step -> MAVLink blobs attached to its acks
+    attached: dict = {}  # step -> MAVLink blobs attached to its acks
     stats["mavlink_in_attached"] = 0
     held: list = []  # lockstep: packets of the period's physics steps, sent with the tick
     released: dict = {}  # lockstep client -> first step it must acknowledge again
@@ -363,6 +377,11 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
             step_id = sim.k // steps_per_tick
+            if sim.render_pool is not None:
+                # render thread: the frames exposed in the period before last (their
+                # renders overlapped a whole period of physics), before this tick counts
+                # them; a frame reaches the companion one period later than inline
+                publish_frames(sim.take_frames(before_t=sim.t - args.lockstep_period + 1e-9))
             # the period's packets in one sample (a put costs ~80 µs, whatever its size),
             # then the state at the tick's time, before the tick
             publish(held + sim.emit())
@@ -384,7 +403,9 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             ok = _await_acks(
                 sub_ack, wait_for, args.lockstep_clients, args.lockstep_timeout, stop,
                 while_waiting, lambda: pub_clock.put(tick), released, attached=attached)
-            if ok and pipeline and wait_for >= 0:
+            if ok and wait_for >= 0:
+                # the period's MAVLink of each client rides on its ack (one sample a tick):
+                # applied now, at the tick's time (pipelined: one period late)
                 for blob in attached.pop(wait_for, []):
                     stats["mavlink_in_attached"] += 1
                     sim.receive(blob)
@@ -407,11 +428,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             held.extend(out)
         else:
             publish(out)
-        for fr in frames:
-            pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
-            stats["frames"] += 1
-            if sim.video is not None:
-                sim.video.push_jpeg(fr.jpeg, fr.meta.t_exposure_s)  # a queue put
+        publish_frames(frames)
         if truth_every and sim.k % truth_every == 0:
             pub_truth.put(sim.truth_json())
         sim.stages.add("publish", time.perf_counter() - t_pub)
@@ -427,13 +444,16 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 time.sleep(min(ahead, 0.0003))
     if held:
         publish(held)
+    publish_frames(sim.take_frames())  # renders still in flight
+    sim.stop_render_thread()
     wall = time.perf_counter() - wall0
     summary = {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
                "real_time_factor": sim.t / wall if wall > 0 else None, **stats,
                "parser_bad": sim.parser.bad, "parser_unknown": sim.parser.unknown,
                "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
-               "events": sim.fc.events[-50:], "stages": sim.stages.as_dict()}
+               "events": sim.fc.events[-50:], "stages": sim.stages.as_dict(),
+               "cpu_s": time.process_time()}  # this process, all threads, user + sys
     if sim.video is not None:
         summary["video"] = sim.video.stats()
     if sim.camera_mav is not None:
@@ -444,6 +464,9 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         with open(args.stats_out, "w") as f:
             json.dump(summary, f, indent=2)
     return result
+
+
+MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: ~100)
 
 
 def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
@@ -486,9 +509,15 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
         try:
             ack = parse_ack(s.payload.to_bytes())
             if gate.offer(ack, time.perf_counter()) and attached is not None and \
-                    ack.step is not None and s.attachment is not None:
-                # pipelined lockstep: the client's commands for that step ride on its ack
-                attached.setdefault(ack.step, []).append(s.attachment.to_bytes())
+                    ack.step is not None and s.attachment is not None and \
+                    step_id <= ack.step <= step_id + 1:
+                # the client's MAVLink for that step rides on its ack (bounded: only for
+                # the step waited for or the next, at most MAX_ATTACHED bytes)
+                blob = s.attachment.to_bytes()
+                if len(blob) <= MAX_ATTACHED:
+                    attached.setdefault(ack.step, []).append(blob)
+                else:
+                    gate.ignored += 1
         except BadSample:
             gate.ignored += 1
     gate.forget_before(step_id - 1)

@@ -80,6 +80,50 @@ class VehicleSim:
         self.frames_published = 0
         self.stages = Stages()  # wall time per part of step(), for the exit summary
         self._emitted_k = -1  # the step whose telemetry emit() has sent
+        # a worker thread that renders and encodes frames while the physics steps on
+        # (OpenCV releases the GIL); set by the shell (start_render_thread), else inline
+        self.render_pool = None
+        self._in_flight: list = []  # (t_exposure, Future of a Frame or None), in order
+        self._hold_frames = False  # lockstep: the shell takes them (take_frames) at ticks
+
+    def start_render_thread(self, hold: bool = False):
+        """Render frames on a worker thread: :meth:`step` then returns only the frames
+        already finished (none with ``hold``), and :meth:`take_frames` the ones exposed
+        before a time (the lockstep shell publishes a period's frames before the next
+        period's tick)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._hold_frames = hold
+        self.render_pool = ThreadPoolExecutor(1, thread_name_prefix="render")
+
+    def stop_render_thread(self):
+        if self.render_pool is not None:
+            self.render_pool.shutdown(wait=True)
+            self.render_pool = None
+
+    def take_frames(self, before_t: float | None = None, wait: bool = True) -> list:
+        """The rendered frames exposed before ``before_t`` (all if None), in order; with
+        ``wait`` it joins their renders, else it stops at the first unfinished one."""
+        out = []
+        while self._in_flight and (before_t is None or self._in_flight[0][0] < before_t):
+            fut = self._in_flight[0][1]
+            if not wait and not fut.done():
+                break
+            self._in_flight.pop(0)
+            t0 = time.perf_counter()
+            fr = fut.result()
+            self.stages.add("waiting for the render", time.perf_counter() - t0)
+            if fr is not None:
+                out.append(fr)
+        return out
+
+    def _capture(self, t, x, R, g, ls, fault):
+        t0 = time.perf_counter()
+        fr = self.camera.capture(t, x, R, g, ls)
+        if fault == 2:  # 2 = corrupt frames: the JPEG cut short after its header
+            fr = dataclasses.replace(fr, jpeg=fr.jpeg[:600])
+        self.stages.add("camera render+encode", time.perf_counter() - t0)
+        return fr
 
     @property
     def t(self) -> float:
@@ -168,14 +212,15 @@ class VehicleSim:
             ls = self.leader.state(t) if self.leader else None
             fault = int(self.fc.params.get("SIM_CAM_FAIL"))
             if fault != 1:  # SIM_CAM_FAIL: 1 = the camera delivers nothing
-                fr = self.camera.capture(t, self.q.x, self.q.R, self.g, ls)
-                if fault == 2:  # 2 = corrupt frames: the JPEG cut short after its header
-                    fr = dataclasses.replace(fr, jpeg=fr.jpeg[:600])
-                frames.append(fr)
                 self.frames_published += 1
-            t2 = time.perf_counter()
-            self.stages.add("camera render+encode", t2 - t1)
-            t1 = t2
+                if self.render_pool is None:
+                    frames.append(self._capture(t, self.q.x, self.q.R, self.g, ls, fault))
+                else:  # the state is immutable (each step makes new arrays): no copies
+                    self._in_flight.append((t, self.render_pool.submit(
+                        self._capture, t, self.q.x, self.q.R, self.g, ls, fault)))
+            t1 = time.perf_counter()
+        if self._in_flight and not self._hold_frames:
+            frames += self.take_frames(wait=False)
         u1, tau, pr, tr = self.fc.control(t, self.dt, self.q, self.g, self.on_ground)
         out += self._pack(self.fc.outbox)
         self.fc.outbox.clear()
