@@ -11,6 +11,7 @@ sim time / (vehicle work + companion work not overlapped).
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -32,6 +33,8 @@ def main():
                         f"{a.duration:g}", "--out", str(out), "--no-progress", "--no-report"],
                        capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_all = ru.ru_utime + ru.ru_stime
     if p.returncode != 0:
         print(p.stdout, p.stderr, sep="\n")
         sys.exit(1)
@@ -43,6 +46,9 @@ def main():
     print(f"tracking after {tr['window_s'][0]:g} s: position RMS {tr['position_error_rms_m']:.3f} "
           f"m, orientation RMS {tr['orientation_error_rms_rad']:.4f} rad; frames "
           f"{s['frames']}; vision latency ms {s['vision']['latency_ms']}")
+    print(f"CPU of the whole command, every process (user+sys): {cpu_all:.1f} s = "
+          f"{cpu_all / s['sim_time_s'] * 1e3:.0f} ms per simulated second; 2 cores bound the "
+          f"real-time factor by {2 * s['sim_time_s'] / cpu_all:.2f}")
     for name in ("vehicle", "companion"):
         d = json.loads((out / f"{name}.json").read_text())
         st = d.get("stages", {})

@@ -355,6 +355,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                                "see companion.log")
             smp = clk.try_recv() if lockstep else None
             if lockstep and smp is None:
+                if mission is None:
+                    gs.link.discard()  # telemetry only matters to a command's acks
                 time.sleep(0.002)
                 progress.update(sim_t)
                 continue

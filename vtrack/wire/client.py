@@ -118,6 +118,11 @@ class VehicleLink:
         self.sent_raw.append((time.time(), data))
         self._send(data)
 
+    def discard(self) -> int:
+        """Drop what has arrived, unparsed (a client that only needs the acks of the
+        commands it sends later: keeps the queue from growing); returns how many."""
+        return len(self._poll())
+
     def pump(self):
         for data in self._poll():
             for m in self.parser.feed(data):
