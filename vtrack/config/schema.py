@@ -159,6 +159,10 @@ class Follow:
     """Leader-following objective: the desired relative pose (seed section 5)."""
 
     desired_height_m: float = _f(10.0, gt=0.0)  # above the leader's feature plane
+    # [dx, dy] in the leader's frame (m, forward and right of the plate centre): the body
+    # there, level and aligned with the leader, the gimbal aimed at the plate centre
+    # (vtrack.geometry.formation.desired_view).  [0, 0]: the seed's pose straight above.
+    desired_offset_m: list[float] = _f([0.0, 0.0], length=2)
 
 
 @dataclass(frozen=True)
@@ -261,6 +265,28 @@ class Companion:
 
 
 @dataclass(frozen=True)
+class Follower:
+    """One follower of a fleet (``[[followers]]``, vtrack/config/fleet.py): its identity and
+    what differs from the scenario's single follower.  Keys left out take the scenario's
+    values; ``camera``, ``controller``, ``gimbal``, ``companion`` and ``vehicle`` tables are
+    merged key by key over the scenario's.  The gimbal starts at the desired view's pan
+    and tilt unless ``gimbal.initial_pan_rad`` / ``initial_tilt_rad`` say otherwise."""
+
+    sysid: int = _f(1, ge=1, le=255)  # MAVLink system id = PX4 instance + 1
+    # start, relative to the leader's start (as vehicle.initial_position_relative_to =
+    # "leader"), m, axes of I; default: the desired position, as high as the scenario's start
+    initial_position_m: list[float] = _f([], length=3)
+    initial_rpy_rad: list[float] = _f([], length=3)  # default: the scenario's
+    desired_offset_m: list[float] = _f([0.0, 0.0], length=2)  # follow.desired_offset_m
+    desired_height_m: float = _f(0.0, ge=0.0)  # follow.desired_height_m (0: the scenario's)
+    vehicle: Vehicle = _f(None)
+    camera: Camera = _f(None)
+    controller: Controller = _f(None)
+    gimbal: Gimbal = _f(None)
+    companion: Companion = _f(None)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = _f("unnamed")
     mode: str = _f("leader-follow", choices=("leader-follow", "track", "record"))
@@ -278,6 +304,11 @@ class Scenario:
     reference: ReferenceView = _f(None)
     run: Run = _f(None)
     companion: Companion = _f(None)
+    # a fleet: several followers of one leader in one world (vtrack/config/fleet.py);
+    # empty: the one follower the sections above describe
+    followers: list[Follower] = _f([])
+    # fleet: any two followers closer than this (m) is an event of the run (0: not checked)
+    min_separation_m: float = _f(0.0, ge=0.0)
 
 
 # --------------------------------------------------------------------------- parsing
@@ -401,6 +432,16 @@ def _cross_checks(obj, prefix):
         if obj.delta[2] == 0.0:
             raise ScenarioError(k("delta"), "B̄ of (41)-(43) is singular: Remark 6 needs "
                                 f"δ3 ≠ 0, got {obj.delta}")
+    if isinstance(obj, Scenario) and obj.followers:
+        if obj.mode != "leader-follow":
+            raise ScenarioError("followers", f"a fleet follows a leader: mode must be "
+                                f"'leader-follow', got {obj.mode!r}")
+        seen = {}
+        for i, f in enumerate(obj.followers):
+            if f.sysid in seen:
+                raise ScenarioError(f"followers[{i}].sysid", f"{f.sysid} is also "
+                                    f"followers[{seen[f.sysid]}]'s: each follower its own id")
+            seen[f.sysid] = i
     if isinstance(obj, Companion) and obj.loss_stop_s < obj.loss_hold_s:
         raise ScenarioError(k("loss_stop_s"), f"must be >= loss_hold_s ({obj.loss_hold_s:g}): "
                             f"streaming stops after holding, got {obj.loss_stop_s:g}")

@@ -123,8 +123,8 @@ def _arrays(truth: list[dict], sc) -> dict:
 
     K = intrinsics_from_scenario(sc.camera)
     feats = Leader.from_scenario(sc).pattern.features_L()
-    d_star = float(sc.follow.desired_height_m)
-    x_CLs, R_Ls = np.array([0.0, 0.0, d_star]), np.eye(3)
+    from vtrack.ladder.summary import desired_pose
+    x_CLs, R_Ls, d_star = desired_pose(sc)
     n = len(truth)
     xh, eth = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
     uv, vis = np.full((n, len(feats), 2), np.nan), np.zeros(n, dtype=bool)

@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-__all__ = ["tracking", "error_series", "window", "effort", "effort_from_series", "FIELDS", "REQUIRED", "validate",
+__all__ = ["tracking", "desired_pose", "error_series", "window", "effort", "effort_from_series", "FIELDS", "REQUIRED", "validate",
            "DIVERGED_POSITION_ERROR_M", "AT_LIMIT_TOLERANCE", "fields_table"]
 
 DIVERGED_POSITION_ERROR_M = 5.0
@@ -51,9 +51,21 @@ def _finite(d: dict) -> bool:
     return True
 
 
-def _errors(d: dict, d_star: float) -> tuple[float, float]:
-    """(‖x_CL − x_CL*‖ m, ‖log R_L^C‖ rad) of one truth sample, as tests/test_companion.py
-    ``_true_errors``; NaN for a sample whose poses are not finite."""
+def desired_pose(sc):
+    """``(x_CL*^C, R_L*^C, d*)`` of a leader-follow scenario: [0, 0, d*] and I for the
+    seed's pose, the aimed view of ``follow.desired_offset_m`` otherwise
+    (vtrack/geometry/formation.py)."""
+    from vtrack.geometry.formation import desired_view
+
+    d_star = float(sc.follow.desired_height_m)
+    _p, _pan, _tilt, x, R = desired_view(sc.follow.desired_offset_m, d_star)
+    return x, R, d_star
+
+
+def _errors(d: dict, d_star: float, x_CLs=None, R_Ls=None) -> tuple[float, float]:
+    """(‖x_CL − x_CL*‖ m, ‖log R_L^C (R_L*^C)ᵀ‖ rad) of one truth sample, as
+    tests/test_companion.py ``_true_errors``; NaN for a sample whose poses are not finite.
+    Default desired pose: x_CL* = [0, 0, d*], R_L*^C = I."""
     from vtrack.geometry.camera import camera_pose
     from vtrack.geometry.pantilt import R_F_C
     from vtrack.geometry.relative import leader_in_camera
@@ -73,8 +85,9 @@ def _errors(d: dict, d_star: float) -> tuple[float, float]:
         return math.nan, math.nan
     x_IC, R_IC = camera_pose(x_IF, R_IF, R_F_C(pan, tilt))
     x_CL, R_LC = leader_in_camera(x_IC, R_IC, x_IL, R_IL)
-    return (float(np.linalg.norm(x_CL - np.array([0.0, 0.0, d_star]))),
-            float(np.linalg.norm(log_so3(R_LC))))
+    x_s = np.array([0.0, 0.0, d_star]) if x_CLs is None else x_CLs
+    R_s = np.eye(3) if R_Ls is None else R_Ls
+    return (float(np.linalg.norm(x_CL - x_s)), float(np.linalg.norm(log_so3(R_LC @ R_s.T))))
 
 
 def error_series(truth, sc):
@@ -83,10 +96,10 @@ def error_series(truth, sc):
     if sc.mode != "leader-follow":
         raise ValueError(f"error_series: scenario mode {sc.mode!r}: only leader-follow "
                          "has a leader to score against")
-    d_star = float(sc.follow.desired_height_m)
+    x_s, R_s, d_star = desired_pose(sc)
     rows = _samples(truth)
     t = np.array([float(d["t"]) for d in rows], dtype=float)
-    e = np.array([_errors(d, d_star) for d in rows], dtype=float).reshape(-1, 2)
+    e = np.array([_errors(d, d_star, x_s, R_s) for d in rows], dtype=float).reshape(-1, 2)
     return t, e[:, 0], e[:, 1]
 
 
