@@ -3,6 +3,7 @@
     sitl model SCENARIO [--duration S] [--out DIR]   single-process model flight + plot
     sitl vehicle [options]                           one simulated vehicle (MAVLink over
                                                      zenoh and UDP); ``sitl vehicle --help``
+    sitl fleet [--scenario formation]                several vehicles in one world, one clock
     sitl companion [--reference IMG --intrinsics YAML] the onboard companion
     sitl run [SCENARIO]                              vehicle + companion + ground-station
                                                      steps, logs and report in a run folder
@@ -141,6 +142,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "vehicle":
         from vtrack.vehicle.vehicle_process import main as vehicle_main
         return vehicle_main(argv[1:])
+    if argv and argv[0] == "fleet":
+        from vtrack.vehicle.fleet import main as fleet_main
+        return fleet_main(argv[1:])
     if argv and argv[0] == "companion":
         from vtrack.companion.companion import main as companion_main
         return companion_main(argv[1:])
@@ -166,6 +170,9 @@ def main(argv=None) -> int:
                    help="run one simulated vehicle: physics, pan-tilt camera and a "
                         "PX4-compatible flight controller on zenoh and UDP MAVLink "
                         "(sitl vehicle --help)")
+    sub.add_parser("fleet", add_help=False,
+                   help="several simulated vehicles in one world (one leader, one clock), "
+                        "each its own sysid, zenoh keys and UDP ports (sitl fleet --help)")
     sub.add_parser("companion", add_help=False,
                    help="run the onboard companion: vision, estimator and the seed's "
                         "controller, commanding a vehicle over zenoh (sitl companion --help)")

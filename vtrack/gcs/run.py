@@ -77,6 +77,10 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                          "signing.key, 64 hex characters, mode 0600), handed to the children")
     ap.add_argument("--companion-args", default="", metavar="'ARGS'",
                     help="extra `sitl companion` options, e.g. '--loss-hold 2'")
+    ap.add_argument("--udp", action="store_true",
+                    help="open the vehicles' UDP MAVLink links as PX4 SITL does (instance "
+                         "i = sysid − 1: 127.0.0.1:14550 + i for QGroundControl/MAVProxy, "
+                         "14540 + i for MAVSDK); default off")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-report", action="store_true", help="skip report.png")
     ap.add_argument("--sequence", metavar="RUN_DIR",
@@ -241,6 +245,13 @@ def main(argv=None) -> int:
         a.sequence = str(rec)
     elif a.sequence is not None:
         a.sequence = _copy_sequence(a.sequence, run_dir)
+    if sc.followers:  # a fleet: one world, one vehicle process, a companion per follower
+        from vtrack.gcs.fleet_run import fly_fleet
+        if a.sysid != 1:
+            print("sitl run: --sysid: a fleet's sysids are its [[followers]]", file=sys.stderr)
+            return 2
+        return fly_fleet(a, table, sc, scen_path, run_dir,
+                         _Progress(sc.duration_s, not a.no_progress))
     return _fly(a, sc, scen_path, run_dir)
 
 
@@ -283,9 +294,9 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     zc += ["--signing-key", a.signing_key] if a.signing_key else []
     py = [sys.executable, "-m", "vtrack.cli"]
     vcmd = py + ["vehicle", "--scenario", str(scen_path), "--sysid", str(a.sysid),
-                 "--listen", endpoint, "--no-udp", "--start", sc.run.vehicle_start,
+                 "--listen", endpoint, "--start", sc.run.vehicle_start,
                  "--duration", f"{sc.duration_s:g}", "--stats-out", str(run_dir / "vehicle.json")
-                 ] + zc
+                 ] + zc + ([] if a.udp else ["--no-udp"])
     vcmd += (["--clock", "lockstep", "--lockstep-clients", "2", "--lockstep-period",
               f"{a.lockstep_period:g}"] if lockstep else
              ["--clock", "realtime", "--speed", f"{a.speed:g}"])

@@ -1,0 +1,439 @@
+"""``sitl fleet``: several vehicles in one world — one process, one leader, one clock.
+
+Where the physics runs (issue 16): one process steps every airframe (a
+:class:`~vtrack.vehicle.vehicle_sim.VehicleSim` each, sharing one
+:class:`~vtrack.vehicle.world.leader.Leader`) with one clock.  Lockstep is then
+deterministic by construction — each airframe sees exactly what a single vehicle process
+would, at the same simulated instants — and the world's state (the leader, every
+follower's position for the separation check) lives in one place; a vehicle process per
+airframe would need its own world copy and a cross-process barrier per tick.  The cost:
+one core for all airframes (bench/fleet.py measures both layouts).
+
+Each airframe keeps its own identity, exactly as N ``sitl vehicle --sysid N`` would:
+- zenoh key space ``<fleet>/vehicle/<sysid>/…`` (vtrack/wire/keys.py), all on one session
+  (default endpoint tcp/127.0.0.1:7447 shifted by the first sysid − 1);
+- UDP MAVLink links, PX4 SITL's multi-instance convention: instance i = sysid − 1 sends to
+  127.0.0.1:14550 + i (QGroundControl, MAVProxy) and 127.0.0.1:14540 + i (MAVSDK);
+- its own lockstep clock keys: each period the process publishes a tick on every
+  vehicle's ``clock`` (with that vehicle's frame count) and waits until
+  ``--lockstep-clients`` clients of *each* vehicle have acknowledged on its ``clock/ack``
+  (its companion, and ``sitl run``'s ground station); then every airframe integrates the
+  period.  Pipelined lockstep is not offered here.
+
+Vehicles come from a fleet scenario's ``[[followers]]`` (vtrack/config/fleet.py) or, with
+``--count N``, from N copies of a scenario's one follower (sysid ``--first-sysid`` + i,
+each ``--spacing`` m further east): the camera-less benches.
+
+In real time (``--clock realtime``) the exit summary reports how late the loop fell behind
+the wall clock (``late_max_ms``, and the steps later than 5 ms).  Per-vehicle summaries (as
+``sitl vehicle --stats-out``) go to ``--stats-dir``/vehicle-<sysid>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+from vtrack.wire import keys
+from vtrack.wire.lockstep import Tick
+
+from .vehicle_process import (UdpLink, _await_acks, _hostport, _param, _zenoh_error,
+                              default_endpoint, endpoints_line)
+
+__all__ = ["FleetSim", "build_parser", "main", "LATE_MS"]
+
+LATE_MS = 5.0  # real time: a step later than this behind the wall clock is counted
+
+
+class FleetSim:
+    """N airframes in one world: one leader, one clock (``dt`` and step index shared).
+    ``vehicles``: ``[(sysid, scenario)]``; the other arguments are VehicleSim's."""
+
+    def __init__(self, vehicles, start="ground", home=None, params=None, camera=True,
+                 camera_rate=None):
+        from .telemetry import Home
+        from .vehicle_sim import VehicleSim
+
+        if not vehicles:
+            raise ValueError("a fleet needs at least one vehicle")
+        ids = [s for s, _ in vehicles]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"sysids must differ, got {ids}")
+        self.sims = [VehicleSim(sc, sysid, start, home or Home(), params, camera=camera,
+                                camera_rate=camera_rate) for sysid, sc in vehicles]
+        dts = {s.dt for s in self.sims}
+        if len(dts) != 1:
+            raise ValueError("every airframe of a fleet steps at one physics rate "
+                             f"(vehicle.physics_rate_hz), got {sorted(1 / d for d in dts)}")
+        leader = self.sims[0].leader
+        for s in self.sims[1:]:
+            s.leader = leader  # one world: the same leader object for every camera and truth
+        self.dt = self.sims[0].dt
+
+    @property
+    def k(self) -> int:
+        return self.sims[0].k
+
+    @property
+    def t(self) -> float:
+        return self.sims[0].t
+
+    def positions(self):
+        """{sysid: x_IF_I} (m, NED) of every airframe now."""
+        return {s.sysid: s.q.x.copy() for s in self.sims}
+
+
+class SeparationMonitor:
+    """Distances between every pair of airframes (m, between body origins in I), checked
+    at simulated times: the closest pair seen, and an event ``[t_s, text]`` when a pair
+    comes closer than ``min_m`` and when it is apart again (0: only the closest kept)."""
+
+    def __init__(self, min_m: float = 0.0):
+        self.min_m = float(min_m)
+        self.closest = (float("inf"), None, None)  # (m, (a, b), t_s)
+        self.below: set = set()
+        self.events: list = []
+
+    def check(self, t: float, positions: dict) -> list:
+        import numpy as np
+
+        ids = sorted(positions)
+        new = []
+        for i, a in enumerate(ids):
+            for b in ids[i + 1:]:
+                d = float(np.linalg.norm(positions[a] - positions[b]))
+                if d < self.closest[0]:
+                    self.closest = (d, (a, b), t)
+                if self.min_m <= 0:
+                    continue
+                if d < self.min_m and (a, b) not in self.below:
+                    self.below.add((a, b))
+                    new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart, "
+                                   f"closer than {self.min_m:g} m"])
+                elif d >= self.min_m and (a, b) in self.below:
+                    self.below.discard((a, b))
+                    new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart again"])
+        self.events += new
+        return new
+
+    def as_dict(self) -> dict:
+        d, pair, t = self.closest
+        return {"min_separation_m": self.min_m,
+                "closest_m": d if pair else None, "closest_pair": list(pair) if pair else None,
+                "closest_at_s": t, "events": self.events[-200:]}
+
+
+def clones(sc, n: int, first_sysid: int = 1, spacing_m: float = 5.0):
+    """``[(sysid, scenario)]``: ``n`` copies of ``sc``'s follower, each ``spacing_m``
+    further east (I's y axis) than the one before."""
+    out = []
+    for i in range(n):
+        x = list(sc.vehicle.initial_position_m)
+        x[1] += i * spacing_m
+        out.append((first_sysid + i, dataclasses.replace(
+            sc, vehicle=dataclasses.replace(sc.vehicle, initial_position_m=x))))
+    return out
+
+
+def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description="Several simulated vehicles in one "
+                                 "world (one leader, one clock), each its own MAVLink "
+                                 "identity on zenoh and UDP.")
+    from vtrack.wire.mav import add_signing_argument
+    add_signing_argument(ap)
+    ap.add_argument("--scenario", default="formation",
+                    help="a fleet scenario ([[followers]]) or, with --count, any scenario "
+                         "(default formation)")
+    ap.add_argument("--count", type=int, default=0,
+                    help="N copies of the scenario's follower instead of its [[followers]]")
+    ap.add_argument("--first-sysid", type=int, default=1, help="with --count: the first sysid")
+    ap.add_argument("--spacing", type=float, default=5.0,
+                    help="with --count: metres east between copies (default 5)")
+    ap.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="zenoh key prefix (default vtrack)")
+    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="zenoh endpoint to listen on (repeatable; default "
+                         "tcp/127.0.0.1:7447 shifted by the first sysid − 1)")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh endpoint to connect to, e.g. a router (repeatable)")
+    ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
+    ap.add_argument("--clock", choices=("realtime", "lockstep", "free"), default="realtime")
+    ap.add_argument("--speed", type=float, default=1.0, help="real-time factor in realtime mode")
+    ap.add_argument("--lockstep-clients", type=int, default=1,
+                    help="clients of *each* vehicle that acknowledge its ticks (default 1)")
+    ap.add_argument("--lockstep-period", type=float, default=0.01,
+                    help="sim seconds between lockstep ticks (default 0.01)")
+    ap.add_argument("--lockstep-timeout", type=float, default=30.0,
+                    help="silence (wall s) of a vehicle's client before giving up (default 30)")
+    ap.add_argument("--no-udp", action="store_true", help="no UDP MAVLink links")
+    ap.add_argument("--start", choices=("ground", "air"), default="ground")
+    ap.add_argument("--duration", type=float, default=0.0,
+                    help="stop after this many simulated seconds (default 0: until stopped)")
+    ap.add_argument("--no-camera", action="store_true", help="do not render camera frames")
+    ap.add_argument("--camera-rate", type=float, help="frames per second (default: scenario's)")
+    ap.add_argument("--truth-rate", type=float, default=50.0,
+                    help="ground-truth samples per second per vehicle (default 50, 0 = off)")
+    ap.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE",
+                    help="a flight-controller parameter for every vehicle (repeatable)")
+    ap.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT")
+    ap.add_argument("--min-separation", type=float, default=0.0, metavar="M",
+                    help="any two vehicles closer than M metres is an event (default: the "
+                         "scenario's min_separation_m)")
+    ap.add_argument("--stats-out", metavar="FILE", help="the fleet's exit summary as JSON")
+    ap.add_argument("--stats-dir", metavar="DIR",
+                    help="each vehicle's exit summary as DIR/vehicle-<sysid>.json")
+    return ap
+
+
+def _check(a) -> str | None:
+    import math
+    for flag in ("speed", "lockstep_period", "lockstep_timeout", "spacing"):
+        v = getattr(a, flag)
+        if not math.isfinite(v) or v <= 0:
+            return f"--{flag.replace('_', '-')} {v:g}: must be a finite number > 0"
+    if a.count < 0 or (a.count and not 1 <= a.first_sysid <= 256 - a.count):
+        return f"--count {a.count} from --first-sysid {a.first_sysid}: sysids are 1..255"
+    if a.lockstep_clients < 1:
+        return f"--lockstep-clients {a.lockstep_clients}: at least 1"
+    return None
+
+
+def load_vehicles(a):
+    """``[(sysid, scenario)]`` of the command line; raises ScenarioError or ValueError."""
+    from vtrack import config as scn
+    from vtrack.config.fleet import follower_scenarios
+
+    table, path = scn.load_table(a.scenario)
+    sc = scn.parse(table, str(path))
+    if a.count:
+        return clones(sc, a.count, a.first_sysid, a.spacing)
+    if not sc.followers:
+        raise ValueError(f"{path}: no [[followers]]: a fleet scenario lists them (or give "
+                         "--count N for copies of its one follower)")
+    return follower_scenarios(table, str(path))
+
+
+class _Port:
+    """One vehicle's zenoh keys, UDP links and counters."""
+
+    def __init__(self, session, sim, fleet: str, links):
+        import zenoh
+
+        from vtrack.wire.wake import WakeChannel
+
+        k = lambda s: keys.key(s, sim.sysid, fleet)  # noqa: E731
+        self.sim, self.links = sim, links
+        self.pub_out = session.declare_publisher(
+            k("mavlink/out"), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH,
+            congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pub_cam = session.declare_publisher(
+            k("camera/jpeg"), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pub_truth = session.declare_publisher(k("truth"))
+        self.pub_clock = session.declare_publisher(
+            k("clock"), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH,
+            congestion_control=zenoh.CongestionControl.BLOCK)
+        self.sub_in = session.declare_subscriber(k("mavlink/in"),
+                                                 zenoh.handlers.FifoChannel(100000))
+        self.acks = WakeChannel()
+        self.ack_sub = session.declare_subscriber(k("clock/ack"), self.acks.callback)
+        self.stats = {"mavlink_in_zenoh": 0, "mavlink_in_udp": 0, "mavlink_out": 0,
+                      "frames": 0, "lockstep_ticks": 0, "lockstep_timeouts": 0}
+        self.held: list = []
+        self.released: dict = {}
+        self.tick = None
+
+    def drain(self) -> int:
+        n = 0
+        while True:
+            s = self.sub_in.try_recv()
+            if s is None:
+                break
+            self.stats["mavlink_in_zenoh"] += 1
+            self.sim.receive(s.payload.to_bytes())
+            n += 1
+        for link in self.links:
+            for data, addr in link.recv_all():
+                self.stats["mavlink_in_udp"] += 1
+                if self.sim.receive(data):
+                    link.heard(addr)
+                n += 1
+        return n
+
+    def publish(self, packets):
+        if packets:
+            self.pub_out.put(b"".join(packets))
+        for pkt in packets:
+            for link in self.links:
+                link.send(pkt)
+        self.stats["mavlink_out"] += len(packets)
+
+    def summary(self, wall: float) -> dict:
+        sim = self.sim
+        return {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
+                "real_time_factor": sim.t / wall if wall > 0 else None, **self.stats,
+                "parser_bad": sim.parser.bad, "parser_unknown": sim.parser.unknown,
+                "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
+                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
+                "events": sim.fc.events[-50:], "stages": sim.stages.as_dict(),
+                "udp": [list(ln.remote) for ln in self.links]}
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+    from vtrack import config as scn
+    from vtrack.wire.mav import apply_signing_argument
+
+    from .telemetry import Home
+
+    why = _check(a) or apply_signing_argument(a.signing_key)
+    if why:
+        print(f"sitl fleet: {why}", file=sys.stderr)
+        return 2
+    try:
+        vehicles = load_vehicles(a)
+        if not a.min_separation:
+            a.min_separation = float(scn.load(a.scenario).min_separation_m)
+        lat, lon, alt = (float(v) for v in a.home.split(","))
+        fleet = FleetSim(vehicles, a.start, Home(lat, lon, alt), dict(a.param),
+                         camera=not a.no_camera, camera_rate=a.camera_rate)
+    except (scn.ScenarioError, ValueError) as e:
+        print(f"sitl fleet: {e}", file=sys.stderr)
+        return 2
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    from vtrack.wire.session import open_session
+
+    first = fleet.sims[0].sysid
+    listen = a.listen if a.listen is not None else [default_endpoint(first)]
+    try:
+        session = open_session(listen, a.connect, config_file=a.zenoh_config)
+    except Exception as e:  # zenoh.ZError: a port in use, a bad endpoint
+        print(f"sitl fleet: {_zenoh_error(e, listen)}", file=sys.stderr)
+        return 2
+    ports: list[_Port] = []
+    try:
+        for sim in fleet.sims:
+            i = sim.sysid - 1  # PX4 SITL instance
+            try:
+                links = [] if a.no_udp else [UdpLink(("127.0.0.1", 14550 + i)),
+                                             UdpLink(("127.0.0.1", 14540 + i))]
+            except OSError as e:
+                print(f"sitl fleet: MAVLink UDP: cannot open a socket ({e.strerror}); use "
+                      "--no-udp", file=sys.stderr)
+                return 2
+            ports.append(_Port(session, sim, a.fleet, links))
+            print(f"sitl fleet: vehicle {sim.sysid}: " + endpoints_line(
+                listen, [ln.remote for ln in links]), file=sys.stderr, flush=True)
+        return _run(a, fleet, ports, stop)
+    finally:
+        for p in ports:
+            for link in p.links:
+                link.close()
+        session.close()
+
+
+def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
+    spt = max(1, int(round(a.lockstep_period / fleet.dt)))
+    lockstep = a.clock == "lockstep"
+    truth_every = int(round(1.0 / (a.truth_rate * fleet.dt))) if a.truth_rate > 0 else 0
+    n_max = int(round(a.duration / fleet.dt)) if a.duration > 0 else None
+    sep = SeparationMonitor(a.min_separation)
+    sep_every = max(1, int(round(0.02 / fleet.dt)))  # 50 Hz of simulated time
+    late = {"max_ms": 0.0, "steps_over": 0, "at_s": None}
+    wall0 = time.perf_counter()
+    result = 0
+
+    def while_waiting():
+        for p in ports:
+            if p.drain():
+                p.publish(p.sim.replies())
+
+    while not stop["flag"] and (n_max is None or fleet.k < n_max):
+        if lockstep and fleet.k % spt == 0:
+            step_id = fleet.k // spt
+            t_ns = int(round(fleet.t * 1e9))
+            for p in ports:
+                p.publish(p.held + p.sim.emit())
+                p.held.clear()
+                p.tick = Tick(step_id, t_ns, p.stats["frames"]).to_json()
+                p.pub_clock.put(p.tick)
+            ok = True
+            for p in ports:  # every vehicle's clients: the slowest sets the pace
+                t_wait = time.perf_counter()
+                ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
+                                 stop, while_waiting, lambda p=p: p.pub_clock.put(p.tick),
+                                 p.released)
+                p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
+                if not ok:
+                    if not stop["flag"]:
+                        p.stats["lockstep_timeouts"] += 1
+                        print(f"sitl fleet: lockstep: vehicle {p.sim.sysid}: no ack for step "
+                              f"{step_id} within {a.lockstep_timeout:g} s; stopping",
+                              file=sys.stderr)
+                        result = 3
+                    break
+                p.stats["lockstep_ticks"] += 1
+            if not ok:
+                break
+        for p in ports:
+            p.drain()
+            out, frames = p.sim.step()
+            if lockstep:
+                p.held.extend(out)
+            else:
+                p.publish(out)
+            for fr in frames:
+                p.pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
+                p.stats["frames"] += 1
+            if truth_every and p.sim.k % truth_every == 0:
+                p.pub_truth.put(p.sim.truth_json())
+        if len(ports) > 1 and fleet.k % sep_every == 0:
+            for ev in sep.check(fleet.t, fleet.positions()):
+                print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
+        if a.clock == "realtime":
+            behind = (time.perf_counter() - wall0) - fleet.t / a.speed
+            if behind * 1e3 > late["max_ms"]:
+                late["max_ms"], late["at_s"] = behind * 1e3, fleet.t
+            if behind * 1e3 > LATE_MS:
+                late["steps_over"] += 1
+            while not stop["flag"]:
+                ahead = fleet.t / a.speed - (time.perf_counter() - wall0)
+                if ahead <= 0.0:
+                    break
+                while_waiting()
+                time.sleep(min(ahead, 0.0003))
+    for p in ports:
+        if p.held:
+            p.publish(p.held)
+    wall = time.perf_counter() - wall0
+    per = [p.summary(wall) for p in ports]
+    summary = {"vehicles": len(ports), "sysids": [p.sim.sysid for p in ports],
+               "clock": a.clock, "sim_time_s": fleet.t, "wall_time_s": wall,
+               "real_time_factor": fleet.t / wall if wall > 0 else None,
+               "camera": not a.no_camera, "separation": sep.as_dict()}
+    if a.clock == "realtime":
+        summary.update({"late_max_ms": late["max_ms"], "late_max_at_s": late["at_s"],
+                        f"steps_late_over_{LATE_MS:g}ms":
+                        late["steps_over"], "steps": fleet.k})
+    print("sitl fleet: " + json.dumps(summary), file=sys.stderr)
+    if a.stats_out:
+        Path(a.stats_out).write_text(json.dumps({**summary, "per_vehicle": per}, indent=2))
+    if a.stats_dir:
+        d = Path(a.stats_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        for s in per:
+            (d / f"vehicle-{s['sysid']}.json").write_text(json.dumps(s, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main())
