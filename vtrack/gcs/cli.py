@@ -3,7 +3,8 @@
     gcs [--connect ENDPOINT] [--sysid N] COMMAND ...
 
 Vehicle commands (MAVLink, acknowledged by COMMAND_ACK): ``arm``, ``disarm``,
-``takeoff [ALT]``, ``hold``, ``land``.  Companion commands (zenoh query, acknowledged by
+``takeoff [ALT]``, ``hold``, ``land``.  ``status --all``: every vehicle of a fleet, one
+table (vtrack/gcs/fleet_status.py).  Companion commands (zenoh query, acknowledged by
 the companion's reply): ``follow``, ``track``, ``stop``, ``reference load FILE
 [--intrinsics FILE]``, ``reference capture``, ``sequence load PATH``, ``record start
 [--out DIR]``, ``record stop``.  ``status [--watch] [--json]`` shows both.  PX4 commands
@@ -96,6 +97,10 @@ def build_parser(prog: str = "gcs") -> argparse.ArgumentParser:
                         "and vision state")
     st.add_argument("--watch", action="store_true", help="refresh every second until Ctrl-C")
     st.add_argument("--json", action="store_true", help="print JSON")
+    st.add_argument("--all", action="store_true",
+                    help="every vehicle heard on the network (a fleet), one row each: mode, "
+                         "armed, position, companion state (default connect "
+                         "tcp/127.0.0.1:7447)")
     sub.add_parser("arm", help="arm the vehicle (pre-arm checks may refuse: reason printed)")
     sub.add_parser("disarm", help="disarm the vehicle")
     to = sub.add_parser("takeoff", help="take off to ALT metres above home (MIS_TAKEOFF_ALT)")
@@ -370,6 +375,12 @@ def main(argv=None) -> int:
 
     from vtrack.wire.session import SessionError
 
+    if a.cmd == "status" and a.all:
+        if a.udp:
+            print("gcs: status --all: over zenoh only (drop --udp)", file=sys.stderr)
+            return 2
+        from vtrack.gcs.fleet_status import main_all
+        return main_all(a)
     try:
         with GroundStation(a.connect, a.sysid, a.fleet, a.udp, a.timeout,
                            zenoh_config=a.zenoh_config) as gs:

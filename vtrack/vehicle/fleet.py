@@ -11,7 +11,7 @@ one core for all airframes (bench/fleet.py measures both layouts).
 
 Each airframe keeps its own identity, exactly as N ``sitl vehicle --sysid N`` would:
 - zenoh key space ``<fleet>/vehicle/<sysid>/…`` (vtrack/wire/keys.py), all on one session
-  (default endpoint tcp/127.0.0.1:7447 shifted by the first sysid − 1);
+  listening by default on every vehicle's own endpoint (tcp/127.0.0.1:7447 + sysid − 1);
 - UDP MAVLink links, PX4 SITL's multi-instance convention: instance i = sysid − 1 sends to
   127.0.0.1:14550 + i (QGroundControl, MAVProxy) and 127.0.0.1:14540 + i (MAVSDK);
 - its own lockstep clock keys: each period the process publishes a tick on every
@@ -156,8 +156,8 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
                     help="with --count: metres east between copies (default 5)")
     ap.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="zenoh key prefix (default vtrack)")
     ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                    help="zenoh endpoint to listen on (repeatable; default "
-                         "tcp/127.0.0.1:7447 shifted by the first sysid − 1)")
+                    help="zenoh endpoint to listen on (repeatable; default every "
+                         "vehicle's own, tcp/127.0.0.1:7447 shifted by its sysid − 1)")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="zenoh endpoint to connect to, e.g. a router (repeatable)")
     ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
@@ -312,8 +312,10 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     from vtrack.wire.session import open_session
 
-    first = fleet.sims[0].sysid
-    listen = a.listen if a.listen is not None else [default_endpoint(first)]
+    # by default every vehicle's own endpoint (7447 + sysid − 1), as N `sitl vehicle`s:
+    # `gcs --sysid N` and `sitl companion --sysid N` find theirs without --connect
+    listen = a.listen if a.listen is not None else \
+        [default_endpoint(s.sysid) for s in fleet.sims]
     try:
         session = open_session(listen, a.connect, config_file=a.zenoh_config)
     except Exception as e:  # zenoh.ZError: a port in use, a bad endpoint
