@@ -1,0 +1,301 @@
+"""A fleet: several followers of one leader in one world (issue 16).
+
+Fast: the ``[[followers]]`` schema and each follower's own scenario, the aimed desired view
+and its reference image, the separation monitor, one leader for every airframe.  Slow:
+``sitl fleet`` in lockstep with two vehicles, each reachable on its own key space with its
+own sysid, and the same bytes on a second run; ``sitl run`` of a two-follower fleet."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from vehicle_helpers import ROOT, free_port, wait_until
+
+ENV = dict(os.environ, PYTHONPATH=str(ROOT), MAVLINK20="1")
+
+
+def _formation_table(n=None, **top):
+    from vtrack import config as scn
+    table, _ = scn.load_table("formation")
+    if n is not None:
+        table["followers"] = table["followers"][:n]
+    table.update(top)
+    return table
+
+
+# --------------------------------------------------------------------------- fast
+
+def test_formation_gives_each_follower_its_own_complete_scenario():
+    from vtrack import config as scn
+    from vtrack.config.fleet import follower_scenarios, instance
+
+    table = _formation_table()
+    sc = scn.parse(table)
+    assert [f.sysid for f in sc.followers] == [1, 2, 3] and sc.min_separation_m == 3.0
+    fs = dict(follower_scenarios(table))
+    assert sorted(fs) == [1, 2, 3] and [instance(s) for s in fs] == [0, 1, 2]
+    assert fs[1].follow.desired_offset_m == [0.0, 0.0] and fs[1].gimbal.initial_pan_rad == 0.0
+    for s, dy in ((2, 6.0), (3, -6.0)):
+        assert fs[s].follow.desired_offset_m == [0.0, dy]
+        assert fs[s].follow.desired_height_m == 10.0
+        # the gimbal starts aimed at the leader from the desired offset: atan(6/10)
+        assert fs[s].gimbal.initial_pan_rad == pytest.approx(np.sign(dy) * np.arctan(0.6))
+        assert fs[s].vehicle.initial_position_m == [0.0, dy, -8.0]
+        assert not fs[s].followers  # a follower's scenario is a one-follower scenario
+    assert fs[2].leader == fs[3].leader == sc.leader  # one world
+
+
+def test_a_follower_key_overrides_only_that_follower():
+    from vtrack.config.fleet import follower_scenarios
+
+    table = _formation_table()
+    table["followers"][1]["camera"] = {"focal_px": 400.0}
+    table["followers"][2]["controller"] = {"kp": 15.0}
+    fs = dict(follower_scenarios(table))
+    assert fs[2].camera.focal_px == 400.0 and fs[1].camera.focal_px == fs[3].camera.focal_px == 500.0
+    assert fs[3].controller.kp == 15.0 and fs[2].controller.kp == 20.0
+    assert fs[2].camera.width_px == 640  # merged key by key, the rest the scenario's
+
+
+@pytest.mark.parametrize("edit, key", [
+    (lambda t: t["followers"][1].update(sysid=1), "followers[1].sysid"),
+    (lambda t: t["followers"][0].update(desired_offset_m=[1.0]), "followers[0].desired_offset_m"),
+    (lambda t: t["followers"][2].update(camera={"focal_px": -1.0}), "followers[2].camera.focal_px"),
+    (lambda t: t["followers"][0].update(wings=2), "followers[0].wings"),
+    (lambda t: t.update(mode="track"), "followers"),
+    (lambda t: t.update(min_separation_m=-1.0), "min_separation_m"),
+])
+def test_a_bad_fleet_scenario_names_the_key(edit, key):
+    from vtrack import config as scn
+
+    table = _formation_table()
+    edit(table)
+    with pytest.raises(scn.ScenarioError) as e:
+        scn.parse(table)
+    assert e.value.key == key, str(e.value)
+
+
+def test_the_desired_view_looks_at_the_leader_and_its_reference_image_says_so():
+    """Rendered at the follower's own desired pose, the reference image shows the pattern
+    at the image centre, d* = the desired height, and the plane normal of R_L*^C."""
+    from vtrack.companion.vision.reference import leader_reference
+    from vtrack.config.fleet import follower_scenarios
+    from vtrack.ladder.summary import desired_pose
+    from vtrack.vehicle.camera.reference import leader_reference_view
+
+    fs = dict(follower_scenarios(_formation_table()))
+    for s in (1, 2):
+        x_s, R_s, d_star = desired_pose(fs[s])
+        assert x_s[:2] == pytest.approx([0.0, 0.0], abs=1e-12)  # on the optical axis
+        img, K = leader_reference_view(fs[s])
+        ref = leader_reference(img, K.A)
+        assert ref.d_star == pytest.approx(d_star, rel=0.01)
+        assert ref.n_star @ (R_s @ [0.0, 0.0, 1.0]) == pytest.approx(1.0, abs=0.01)
+        centre = ref.points.mean(axis=0)
+        assert np.linalg.norm(centre - [K.cx, K.cy]) < 15.0, centre
+    assert desired_pose(fs[2])[0][2] == pytest.approx(np.hypot(6.0, 10.0))
+
+
+def test_a_follower_at_its_desired_pose_scores_zero_error():
+    from vtrack.config.fleet import follower_scenarios
+    from vtrack.geometry.formation import desired_view
+    from vtrack.ladder.summary import error_series
+    from vtrack.vehicle.world.leader import Leader
+
+    sc = dict(follower_scenarios(_formation_table()))[3]
+    L = Leader.from_scenario(sc).state(7.0)
+    p, pan, tilt, _x, _R = desired_view(sc.follow.desired_offset_m, 10.0)
+    d = {"t": 7.0, "x_IF_I": (L.x_IL_I + L.R_I_L @ p).tolist(), "R_I_F": L.R_I_L.ravel().tolist(),
+         "x_IL_I": L.x_IL_I.tolist(), "R_I_L": L.R_I_L.ravel().tolist(), "pan": pan, "tilt": tilt}
+    _t, pe, oe = error_series([d], sc)
+    assert pe[0] == pytest.approx(0.0, abs=1e-9) and oe[0] == pytest.approx(0.0, abs=1e-9)
+    d["pan"] = 0.0  # camera straight down: the 0.54 rad of the aim is the error
+    _t, pe, oe = error_series([d], sc)
+    assert oe[0] == pytest.approx(np.arctan(0.6), abs=1e-6) and pe[0] > 5.0
+
+
+def test_separation_events_when_a_pair_closes_in_and_when_it_opens_again():
+    from vtrack.vehicle.fleet import SeparationMonitor
+
+    m = SeparationMonitor(3.0)
+    a = np.zeros(3)
+    assert m.check(0.0, {1: a, 2: a + [0, 6, 0], 3: a + [0, -6, 0]}) == []
+    ev = m.check(1.0, {1: a, 2: a + [0, 2.5, 0], 3: a + [0, -6, 0]})
+    assert len(ev) == 1 and ev[0][0] == 1.0 and "vehicles 1 and 2 2.50 m" in ev[0][1]
+    assert m.check(1.5, {1: a, 2: a + [0, 2.0, 0], 3: a + [0, -6, 0]}) == []  # still close
+    ev = m.check(2.0, {1: a, 2: a + [0, 4.0, 0], 3: a + [0, -6, 0]})
+    assert len(ev) == 1 and "apart again" in ev[0][1]
+    d = m.as_dict()
+    assert d["closest_m"] == pytest.approx(2.0) and d["closest_pair"] == [1, 2]
+    assert d["closest_at_s"] == 1.5 and len(d["events"]) == 2
+
+
+def test_one_leader_for_every_airframe_and_each_its_own_identity():
+    from vtrack.config.fleet import follower_scenarios
+    from vtrack.vehicle.fleet import FleetSim
+
+    fl = FleetSim(follower_scenarios(_formation_table()), start="air", camera=False)
+    assert fl.sims[0].leader is fl.sims[1].leader is fl.sims[2].leader
+    assert [s.sysid for s in fl.sims] == [1, 2, 3]
+    assert [s.codecs[1].mav.srcSystem for s in fl.sims] == [1, 2, 3]
+    pos = fl.positions()
+    assert pos[2][1] - pos[1][1] == pytest.approx(6.0) and pos[3][1] - pos[1][1] == pytest.approx(-6.0)
+    with pytest.raises(ValueError, match="sysids must differ"):
+        FleetSim([(1, fl.sims[0].sc), (1, fl.sims[1].sc)], camera=False)
+
+
+def test_status_table_has_one_row_per_vehicle():
+    from vtrack.gcs.fleet_status import format_table
+
+    rows = [{"sysid": 1, "vehicle": {"mode": "OFFBOARD", "armed": True,
+                                     "position_ned_m": [0.0, -10.0, -10.5], "time_s": 3.0},
+             "companion": {"mode": "following", "streaming": True, "vision": {"ok": True},
+                           "frames": 90, "vision_ok": 88}},
+            {"sysid": 2, "vehicle": None, "companion": None}]
+    out = format_table(rows).splitlines()
+    assert out[0].split()[:3] == ["sysid", "mode", "armed"] and len(out) == 4
+    assert out[2].split()[:3] == ["1", "OFFBOARD", "ARMED"] and "following" in out[2]
+    assert out[3].split()[:2] == ["2", "no"] and "not answering" in out[3]
+    assert format_table([]) == "no vehicle heard"
+
+
+# --------------------------------------------------------------------------- slow
+
+def _fly_fleet_lockstep(scen, ticks=150):
+    """Run ``sitl fleet`` (2 camera-less vehicles, lockstep, this test its only client);
+    at tick 20 ask vehicle 2 (over its own key) for AUTOPILOT_VERSION.  Returns
+    ({key: [payload bytes]}, {sysid: set of source sysids heard on its key}, acks seen)."""
+    import zenoh
+
+    from vtrack.wire import keys
+    from vtrack.wire.lockstep import parse_tick
+    from vtrack.wire.mav import Codec, Parser, mavlink
+    from vtrack.wire.session import open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "fleet", "--scenario", str(scen),
+                          "--no-camera", "--clock", "lockstep", "--lockstep-clients", "1",
+                          "--lockstep-period", "0.01", "--start", "air", "--no-udp",
+                          "--listen", ep, "--duration", f"{ticks * 0.01:g}"],
+                         env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got = {k: [] for k in ("1/truth", "2/truth", "1/out", "2/out")}
+    try:
+        s = open_session(connect=[ep])
+        clocks = {i: s.declare_subscriber(keys.key("clock", i), zenoh.handlers.FifoChannel(10000))
+                  for i in (1, 2)}
+        outs = {i: s.declare_subscriber(keys.key("mavlink/out", i),
+                                        zenoh.handlers.FifoChannel(100000)) for i in (1, 2)}
+        truths = {i: s.declare_subscriber(keys.key("truth", i),
+                                          zenoh.handlers.FifoChannel(100000)) for i in (1, 2)}
+        acks = {i: s.declare_publisher(keys.key("clock/ack", i)) for i in (1, 2)}
+        cmd_in = s.declare_publisher(keys.key("mavlink/in", 2))
+        gcs = Codec(255, 190)
+        done = {1: -1, 2: -1}
+        asked = False
+
+        def drain():
+            for i in (1, 2):
+                while (m := outs[i].try_recv()) is not None:
+                    got[f"{i}/out"].append(m.payload.to_bytes())
+                while (m := truths[i].try_recv()) is not None:
+                    got[f"{i}/truth"].append(m.payload.to_bytes())
+
+        while p.poll() is None:
+            drain()
+            for i in (1, 2):
+                m = clocks[i].try_recv()
+                if m is None:
+                    continue
+                tick = parse_tick(m.payload.to_bytes())
+                if tick.step <= done[i]:
+                    continue  # a republished tick already answered
+                if i == 2 and tick.step == 20 and not asked:
+                    cmd_in.put(gcs.pack(mavlink.MAVLink_command_long_message(
+                        2, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                        mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)))
+                    asked = True
+                acks[i].put(json.dumps({"step": tick.step, "client": "test"}))
+                done[i] = tick.step
+            time.sleep(0.0005)
+        time.sleep(0.2)
+        drain()
+        s.close()
+    finally:
+        if p.poll() is None:
+            p.kill()
+        _out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err[-3000:]
+    src = {}
+    for i in (1, 2):
+        parser = Parser()
+        msgs = [m for b in got[f"{i}/out"] for m in parser.feed(b)]
+        src[i] = {m.get_srcSystem() for m in msgs}
+        got[f"{i}/types"] = [m.get_type() for m in msgs]
+    return got, src, done
+
+
+@pytest.mark.slow
+def test_fleet_lockstep_two_vehicles_own_sysids_same_bytes(tmp_path):
+    from vtrack import config as scn
+
+    scen = tmp_path / "pair.toml"
+    scen.write_text(scn.dumps(_formation_table(2)))
+    a, src, done = _fly_fleet_lockstep(scen)
+    assert done == {1: 149, 2: 149}  # every tick of both vehicles answered
+    assert src == {1: {1}, 2: {2}}  # each key space carries only its own vehicle
+    assert "HEARTBEAT" in a["1/types"] and "HEARTBEAT" in a["2/types"]
+    # the request went to vehicle 2 only, and vehicle 2 answered it
+    assert "AUTOPILOT_VERSION" in a["2/types"] and "AUTOPILOT_VERSION" not in a["1/types"]
+    assert "COMMAND_ACK" in a["2/types"]
+    t1 = [json.loads(b) for b in a["1/truth"]]
+    t2 = [json.loads(b) for b in a["2/truth"]]
+    assert len(t1) == len(t2) >= 70 and t1[-1]["t"] == pytest.approx(1.5)
+    assert t1[-1]["x_IL_I"] == t2[-1]["x_IL_I"]  # one leader
+    b, _src, _done = _fly_fleet_lockstep(scen)
+    assert a["1/truth"] == b["1/truth"] and a["2/truth"] == b["2/truth"]  # same bytes
+
+
+@pytest.mark.slow
+def test_sitl_run_flies_and_scores_a_two_follower_fleet(tmp_path):
+    from vtrack import config as scn
+
+    scen = tmp_path / "pair.toml"
+    # followers 1 and 2 are 6 m apart: a min_separation_m of 7 m makes that an event
+    scen.write_text(scn.dumps(_formation_table(2, min_separation_m=7.0, name="pair")))
+    run = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", str(scen), "--duration",
+                        "3", "--out", str(run), "--no-progress"], env=ENV,
+                       capture_output=True, text=True, timeout=400)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    summ = json.loads((run / "summary.json").read_text())
+    assert sorted(summ["vehicles"]) == ["1", "2"] and summ["clock"] == "lockstep"
+    assert summ["sim_time_s"] == pytest.approx(3.0, abs=0.05)
+    from vtrack.ladder.summary import validate
+    rms = {}
+    for s in ("1", "2"):
+        v = summ["vehicles"][s]
+        assert validate(v) == [], validate(v)
+        assert v["sysid"] == int(s) and v["frames"]["processed"] > 60
+        rms[s] = v["tracking"]["position_error_rms_m"]
+        assert rms[s] is not None and rms[s] < 3.0, v["tracking"]
+        # its own MAVLink, recorded by its own companion: only its own sysid
+        from pymavlink import mavutil
+        mlog = mavutil.mavlink_connection(str(run / f"vehicle-{s}" / "flight.tlog"))
+        srcs = set()
+        while (m := mlog.recv_match(type="HEARTBEAT")) is not None:
+            if m.get_srcComponent() == 1:
+                srcs.add(m.get_srcSystem())
+        assert srcs == {int(s)}
+    w = summ["fleet"]["worst"]
+    assert w["position_error_rms_m"] == max(rms.values())
+    assert str(w["position_error_rms_sysid"]) == max(rms, key=rms.get)
+    sep = summ["separation"]
+    assert sep["closest_pair"] == [1, 2] and 5.0 < sep["closest_m"] < 7.0
+    assert sep["events"] and "closer than 7 m" in sep["events"][0][1]
+    assert (run / "report.png").stat().st_size > 10000
+    assert "2 followers" in p.stdout
