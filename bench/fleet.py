@@ -1,0 +1,199 @@
+"""A fleet in one world (issue 16): the figures of its targets.
+
+    python bench/fleet.py formation [--duration 60]   3 followers with vision, lockstep:
+        RTF, each follower's position RMS against the same follower flown alone
+    python bench/fleet.py cost [--duration 10] [--max 4]   wall time per simulated second
+        for N = 1..4 followers with vision, lockstep, and how busy the fleet process was
+    python bench/fleet.py realtime [--duration 10] [--counts 1,2,4,8,12,16]   camera-less
+        vehicles holding position at 1x in one `sitl fleet` process (and split over two):
+        how late the loop fell behind the wall clock (late_max_ms, steps late > 5 ms)
+    python bench/fleet.py layout [--count 4] [--duration 5]   the physics' layout: N
+        airframes in one `sitl fleet --clock free` against N `sitl vehicle --clock free`
+        processes, simulated seconds per wall second
+
+Every part prints its command line and `uptime` (the machine is shared)."""
+
+import argparse
+import copy
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import _common  # noqa: F401
+
+from vtrack import config as scn
+
+EXTRA = {"sysid": 4, "desired_offset_m": [-6.0, 0.0], "initial_position_m": [-6.0, 0.0, -8.0],
+         "initial_rpy_rad": [0.01, 0.01, 0.0]}  # a 4th follower, 6 m behind the leader
+
+
+def uptime() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
+def fleet_table(followers):
+    table, _ = scn.load_table("formation")
+    table["followers"] = [copy.deepcopy(f) for f in followers]
+    return table
+
+
+def followers(n):
+    table, _ = scn.load_table("formation")
+    return (table["followers"] + [EXTRA])[:n]
+
+
+def run(table, out: Path, duration: float) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    scen = out / "fleet.toml"
+    scen.write_text(scn.dumps(table))
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", str(scen), "--duration",
+                        f"{duration:g}", "--out", str(out / "run"), "--no-progress",
+                        "--no-report"], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode not in (0, 3):
+        raise SystemExit(f"sitl run failed ({p.returncode}): {p.stderr[-1500:]}")
+    s = json.loads((out / "run" / "summary.json").read_text())
+    s["bench_wall_s"] = wall
+    try:
+        s["fleet_process"] = json.loads((out / "run" / "fleet.json").read_text())
+    except (OSError, ValueError):
+        s["fleet_process"] = {}
+    return s
+
+
+def rms(s, sysid):
+    return s["vehicles"][str(sysid)]["tracking"]["position_error_rms_m"]
+
+
+def busy_fraction(fp: dict) -> float | None:
+    """Share of the fleet process's wall time not spent waiting for lockstep acks."""
+    per, wall = fp.get("per_vehicle") or [], fp.get("wall_time_s")
+    if not per or not wall:
+        return None
+    wait = sum(v["stages"].get("lockstep wait", {}).get("s", 0.0) for v in per)
+    return max(0.0, 1.0 - wait / wall)
+
+
+def part_formation(a):
+    fl = followers(3)
+    with tempfile.TemporaryDirectory() as d:
+        print(f"load before: {uptime()}")
+        s = run(fleet_table(fl), Path(d) / "fleet", a.duration)
+        print(f"formation, 3 followers, lockstep, {a.duration:g} s: RTF "
+              f"{s['real_time_factor']:.2f} (wall {s['wall_time_s']:.1f} s); fleet diverged: "
+              f"{s['fleet']['diverged']}; closest pair {s['separation']['closest_pair']} at "
+              f"{s['separation']['closest_m']:.2f} m")
+        for f in fl:
+            alone = run(fleet_table([f]), Path(d) / f"alone-{f['sysid']}", a.duration)
+            r_f, r_1 = rms(s, f["sysid"]), rms(alone, f["sysid"])
+            print(f"  vehicle {f['sysid']} (offset {f['desired_offset_m']}): position RMS "
+                  f"{r_f:.3f} m in the fleet, {r_1:.3f} m alone (ratio {r_f / r_1:.3f}); "
+                  f"orientation RMS "
+                  f"{s['vehicles'][str(f['sysid'])]['tracking']['orientation_error_rms_rad']:.4f}"
+                  f" rad; alone RTF {alone['real_time_factor']:.2f}")
+        print(f"load after: {uptime()}")
+
+
+def part_cost(a):
+    with tempfile.TemporaryDirectory() as d:
+        base = None
+        for n in range(1, a.max + 1):
+            load = uptime()
+            s = run(fleet_table(followers(n)), Path(d) / f"n{n}", a.duration)
+            per = s["wall_time_s"] / s["sim_time_s"]
+            base = base or per
+            b = busy_fraction(s["fleet_process"])
+            print(f"N = {n}: {per:.2f} wall s per simulated s ({per / base:.2f}x N = 1), RTF "
+                  f"{s['real_time_factor']:.2f}, worst position RMS "
+                  f"{s['fleet']['worst']['position_error_rms_m']:.3f} m, fleet process busy "
+                  f"{100 * b:.0f} % of its wall time   [{load}]")
+
+
+def _fleet_rt(count, duration, first=1, free=False, extra=()):
+    cmd = [sys.executable, "-m", "vtrack.cli", "fleet", "--scenario", "leader-follow",
+           "--count", str(count), "--first-sysid", str(first), "--no-camera", "--start",
+           "air", "--no-udp", "--duration", f"{duration:g}", "--listen",
+           f"tcp/127.0.0.1:{_common_port()}", "--clock", "free" if free else "realtime",
+           *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _common_port():
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _last_json(err: str, prefix: str) -> dict:
+    for line in reversed(err.splitlines()):
+        if line.startswith(prefix):
+            return json.loads(line[len(prefix):])
+    raise SystemExit(f"no summary line: {err[-1500:]}")
+
+
+def part_realtime(a):
+    for split in (1, 2):
+        for n in [int(x) for x in a.counts.split(",")]:
+            if n < split:
+                continue
+            load = uptime()
+            shares = [n // split + (1 if i < n % split else 0) for i in range(split)]
+            procs, first = [], 1
+            for c in shares:
+                procs.append(_fleet_rt(c, a.duration, first))
+                first += c
+            res = [_last_json(p.communicate()[1], "sitl fleet: ") for p in procs]
+            late = max(r["late_max_ms"] for r in res)
+            over = sum(r["steps_late_over_5ms"] for r in res)
+            print(f"{n:2d} vehicles in {split} process{'es' if split > 1 else ''}: late max "
+                  f"{late:7.1f} ms, steps late > 5 ms {over} of {res[0]['steps']}, RTF "
+                  f"{min(r['real_time_factor'] for r in res):.3f}   [{load}]")
+
+
+def part_layout(a):
+    load = uptime()
+    t0 = time.perf_counter()
+    p = _fleet_rt(a.count, a.duration, free=True)
+    r = _last_json(p.communicate()[1], "sitl fleet: ")
+    one = a.duration / (time.perf_counter() - t0)
+    print(f"{a.count} airframes in one `sitl fleet --clock free`: {r['real_time_factor']:.2f} "
+          f"simulated s per wall s (loop), {one:.2f} with start-up   [{load}]")
+    load = uptime()
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, "-m", "vtrack.cli", "vehicle", "--scenario",
+                               "leader-follow", "--sysid", str(i + 1), "--no-camera", "--start",
+                               "air", "--no-udp", "--duration", f"{a.duration:g}", "--listen",
+                               f"tcp/127.0.0.1:{_common_port()}", "--clock", "free"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for i in range(a.count)]
+    res = [_last_json(p.communicate()[1], "sitl vehicle: ") for p in procs]
+    sep = a.duration / (time.perf_counter() - t0)
+    print(f"{a.count} `sitl vehicle --clock free` processes: slowest "
+          f"{min(x['real_time_factor'] for x in res):.2f} simulated s per wall s (loop), "
+          f"{sep:.2f} with start-up; no shared world or clock between them   [{load}]")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout"))
+    ap.add_argument("--duration", type=float)
+    ap.add_argument("--max", type=int, default=4)
+    ap.add_argument("--counts", default="1,2,4,6,8,12,16")
+    ap.add_argument("--count", type=int, default=4)
+    a = ap.parse_args()
+    a.duration = a.duration or {"formation": 60.0, "cost": 10.0, "realtime": 10.0,
+                                "layout": 5.0}[a.part]
+    print("command: python bench/fleet.py " + " ".join(sys.argv[1:]))
+    os.environ.setdefault("MAVLINK20", "1")
+    {"formation": part_formation, "cost": part_cost, "realtime": part_realtime,
+     "layout": part_layout}[a.part](a)
+
+
+if __name__ == "__main__":
+    main()
