@@ -11,7 +11,7 @@ import pytest
 import yaml
 from vehicle_helpers import ROOT, VehicleProcess, free_port
 
-COMPOSE_FILES = ["docker/compose.yaml", "docker/compose.router.yaml"]
+COMPOSE_FILES = ["docker/compose.yaml", "docker/compose.router.yaml", "docker/compose.fleet.yaml"]
 
 
 def load_compose(name):
@@ -36,6 +36,8 @@ def parser_for(command):
         from vtrack.companion.companion import build_parser
     elif sub == "router":
         from vtrack.wire.router import build_parser
+    elif sub == "fleet":
+        from vtrack.vehicle.fleet import build_parser
     else:
         raise AssertionError(f"unknown sitl subcommand {sub!r} in {command}")
     return build_parser(), args
