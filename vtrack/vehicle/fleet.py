@@ -169,6 +169,11 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
                     help="sim seconds between lockstep ticks (default 0.01)")
     ap.add_argument("--lockstep-timeout", type=float, default=30.0,
                     help="silence (wall s) of a vehicle's client before giving up (default 30)")
+    ap.add_argument("--lockstep-lead", type=int, default=1, metavar="P",
+                    help="lockstep: a vehicle whose clients have answered integrates its "
+                         "period and ticks again while the others still compute, at most P "
+                         "periods ahead of the slowest (default 1; 0: every vehicle waits "
+                         "for all); the bytes of each vehicle are the same either way")
     ap.add_argument("--no-udp", action="store_true", help="no UDP MAVLink links")
     ap.add_argument("--start", choices=("ground", "air"), default="ground")
     ap.add_argument("--duration", type=float, default=0.0,
@@ -217,10 +222,37 @@ def load_vehicles(a):
     return follower_scenarios(table, str(path))
 
 
+class _SharedWake:
+    """A WakeChannel whose event is shared by every vehicle's ack channel, so one wait
+    wakes on any vehicle's ack (vtrack/wire/wake.py)."""
+
+    def __init__(self, event):
+        import collections
+        self._q: collections.deque = collections.deque(maxlen=100000)
+        self._ev = event
+
+    def callback(self, sample) -> None:
+        self._q.append(sample)
+        self._ev.set()
+
+    def try_recv(self):
+        try:
+            return self._q.popleft()
+        except IndexError:
+            return None
+
+    def wait(self, timeout: float) -> bool:
+        if self._q:
+            return True
+        got = self._ev.wait(timeout)
+        self._ev.clear()  # cleared after waking; the caller polls every channel next
+        return got
+
+
 class _Port:
     """One vehicle's zenoh keys, UDP links and counters."""
 
-    def __init__(self, session, sim, fleet: str, links):
+    def __init__(self, session, sim, fleet: str, links, wake=None):
         import zenoh
 
         from vtrack.wire.wake import WakeChannel
@@ -238,13 +270,17 @@ class _Port:
             congestion_control=zenoh.CongestionControl.BLOCK)
         self.sub_in = session.declare_subscriber(k("mavlink/in"),
                                                  zenoh.handlers.FifoChannel(100000))
-        self.acks = WakeChannel()
+        self.acks = _SharedWake(wake) if wake is not None else WakeChannel()
         self.ack_sub = session.declare_subscriber(k("clock/ack"), self.acks.callback)
         self.stats = {"mavlink_in_zenoh": 0, "mavlink_in_udp": 0, "mavlink_out": 0,
                       "frames": 0, "lockstep_ticks": 0, "lockstep_timeouts": 0}
         self.held: list = []
         self.released: dict = {}
         self.tick = None
+        self.gate = None  # overlapped lockstep: this vehicle's AckGate
+        self.step_id = 0
+        self.wait0 = self.next_pub = 0.0
+        self.done = False
 
     def drain(self) -> int:
         n = 0
@@ -270,6 +306,54 @@ class _Port:
             for link in self.links:
                 link.send(pkt)
         self.stats["mavlink_out"] += len(packets)
+
+    def step_once(self, lockstep: bool, truth_every: int):
+        """Inputs, one physics step, its outputs (held until the tick in lockstep)."""
+        self.drain()
+        out, frames = self.sim.step()
+        if lockstep:
+            self.held.extend(out)
+        else:
+            self.publish(out)
+        for fr in frames:
+            self.pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
+            self.stats["frames"] += 1
+        if truth_every and self.sim.k % truth_every == 0:
+            self.pub_truth.put(self.sim.truth_json())
+
+    def open_tick(self, step_id: int, now: float):
+        """Lockstep: the period's packets and the state at the tick, then the tick."""
+        self.publish(self.held + self.sim.emit())
+        self.held.clear()
+        self.tick = Tick(step_id, int(round(self.sim.t * 1e9)), self.stats["frames"]).to_json()
+        self.pub_clock.put(self.tick)
+        self.step_id, self.wait0, self.next_pub = step_id, now, now + 0.25
+
+    def poll_acks(self, n_clients: int, timeout: float):
+        """Lockstep, without blocking: True once this vehicle's tick ``step_id`` is
+        answered, False while waiting (the tick re-published every 0.25 s), None when a
+        client it waits for has been silent for ``timeout`` s (as
+        vehicle_process._await_acks, whose gate rules these are)."""
+        from vtrack.wire.lockstep import AckGate, BadSample, parse_ack
+
+        now = time.perf_counter()
+        if self.gate is None:
+            self.gate = AckGate({}, admit=n_clients, started=now)
+        while (smp := self.acks.try_recv()) is not None:
+            try:
+                self.gate.offer(parse_ack(smp.payload.to_bytes()), now)
+            except BadSample:
+                self.gate.ignored += 1
+        if self.gate.answered(self.step_id):
+            self.gate.forget_before(self.step_id - 1)
+            self.sim.stages.add("lockstep wait", now - self.wait0)
+            return True
+        if self.gate.silent_for(self.step_id, now, since=self.wait0) > timeout:
+            return None
+        if now > self.next_pub:
+            self.pub_clock.put(self.tick)
+            self.next_pub = now + 0.25
+        return False
 
     def summary(self, wall: float) -> dict:
         sim = self.sim
@@ -322,6 +406,8 @@ def main(argv=None) -> int:
         print(f"sitl fleet: {_zenoh_error(e, listen)}", file=sys.stderr)
         return 2
     ports: list[_Port] = []
+    import threading
+    wake = threading.Event()
     try:
         for sim in fleet.sims:
             i = sim.sysid - 1  # PX4 SITL instance
@@ -332,7 +418,7 @@ def main(argv=None) -> int:
                 print(f"sitl fleet: MAVLink UDP: cannot open a socket ({e.strerror}); use "
                       "--no-udp", file=sys.stderr)
                 return 2
-            ports.append(_Port(session, sim, a.fleet, links))
+            ports.append(_Port(session, sim, a.fleet, links, wake))
             print(f"sitl fleet: vehicle {sim.sysid}: " + endpoints_line(
                 listen, [ln.remote for ln in links]), file=sys.stderr, flush=True)
         return _run(a, fleet, ports, stop)
@@ -341,6 +427,61 @@ def main(argv=None) -> int:
             for link in p.links:
                 link.close()
         session.close()
+
+
+def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, sep_every,
+                         while_waiting) -> int:
+    """Lockstep where each vehicle moves on as soon as *its* clients have answered: it
+    integrates its period and publishes its next tick while the others' companions still
+    compute (their CPU overlaps its physics).  A vehicle runs at most ``--lockstep-lead``
+    periods ahead of the slowest.  Each vehicle's inputs and outputs, and so its bytes, are
+    those of the synchronous schedule; the separation check runs on the positions every
+    vehicle had at the same step, once all have passed it."""
+    now = time.perf_counter()
+    for p in ports:
+        p.open_tick(0, now)
+    boundary_pos: dict = {}  # step k (a multiple of sep_every) -> {sysid: x}
+    lead = int(a.lockstep_lead)
+    while not stop["flag"]:
+        live = [p for p in ports if not p.done]
+        if not live:
+            return 0
+        slowest = min(p.step_id for p in live)
+        moved = False
+        for p in live:
+            if p.step_id > slowest + lead:
+                continue
+            st = p.poll_acks(a.lockstep_clients, a.lockstep_timeout)
+            if st is None:
+                p.stats["lockstep_timeouts"] += 1
+                print(f"sitl fleet: lockstep: vehicle {p.sim.sysid}: no ack for step "
+                      f"{p.step_id} within {a.lockstep_timeout:g} s; stopping", file=sys.stderr)
+                return 3
+            if not st:
+                continue
+            p.stats["lockstep_ticks"] += 1
+            moved = True
+            for _ in range(spt):
+                if n_max is not None and p.sim.k >= n_max:
+                    break
+                p.step_once(True, truth_every)
+                if len(ports) > 1 and p.sim.k % sep_every == 0:
+                    boundary_pos.setdefault(p.sim.k, {})[p.sim.sysid] = p.sim.q.x.copy()
+            if n_max is not None and p.sim.k >= n_max:
+                p.done = True
+                p.publish(p.held)
+                p.held.clear()
+            else:
+                p.open_tick(p.step_id + 1, time.perf_counter())
+        for k in sorted(boundary_pos):
+            if len(boundary_pos[k]) < len(ports):
+                break
+            for ev in sep.check(k * fleet.dt, boundary_pos.pop(k)):
+                print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
+        if not moved:
+            while_waiting()
+            ports[0].acks.wait(0.001)
+    return 0
 
 
 def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
@@ -359,7 +500,11 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
             if p.drain():
                 p.publish(p.sim.replies())
 
-    while not stop["flag"] and (n_max is None or fleet.k < n_max):
+    if lockstep and a.lockstep_lead > 0:
+        result = _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep,
+                                      sep_every, while_waiting)
+    while not (lockstep and a.lockstep_lead > 0) and not stop["flag"] and \
+            (n_max is None or fleet.k < n_max):
         if lockstep and fleet.k % spt == 0:
             step_id = fleet.k // spt
             t_ns = int(round(fleet.t * 1e9))
@@ -387,17 +532,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
             if not ok:
                 break
         for p in ports:
-            p.drain()
-            out, frames = p.sim.step()
-            if lockstep:
-                p.held.extend(out)
-            else:
-                p.publish(out)
-            for fr in frames:
-                p.pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
-                p.stats["frames"] += 1
-            if truth_every and p.sim.k % truth_every == 0:
-                p.pub_truth.put(p.sim.truth_json())
+            p.step_once(lockstep, truth_every)
         if len(ports) > 1 and fleet.k % sep_every == 0:
             for ev in sep.check(fleet.t, fleet.positions()):
                 print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
