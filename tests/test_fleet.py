@@ -293,9 +293,58 @@ def test_sitl_run_flies_and_scores_a_two_follower_fleet(tmp_path):
         assert srcs == {int(s)}
     w = summ["fleet"]["worst"]
     assert w["position_error_rms_m"] == max(rms.values())
+    # the one-follower keys hold the fleet's worst: sitl sweep and validate() read them
+    assert validate(summ) == [] and summ["tracking"]["position_error_rms_m"] == max(rms.values())
+    assert summ["frames"]["processed"] == sum(summ["vehicles"][s]["frames"]["processed"]
+                                              for s in ("1", "2"))
     assert str(w["position_error_rms_sysid"]) == max(rms, key=rms.get)
     sep = summ["separation"]
     assert sep["closest_pair"] == [1, 2] and 5.0 < sep["closest_m"] < 7.0
     assert sep["events"] and "closer than 7 m" in sep["events"][0][1]
     assert (run / "report.png").stat().st_size > 10000
     assert "2 followers" in p.stdout
+
+
+@pytest.mark.slow
+def test_each_vehicle_on_its_own_udp_ports_and_in_one_status_table():
+    """PX4's multi-instance ports (instance i = sysid − 1 → 14550 + i and 14540 + i, as
+    MAVProxy and MAVSDK expect) and ``gcs status --all`` / ``gcs --sysid N`` on a fleet.
+    Sysids 201-202 keep the ports clear of other vehicles on this machine."""
+    import signal
+
+    from pymavlink import mavutil
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "fleet", "--scenario",
+                          "leader-follow", "--count", "2", "--first-sysid", "201", "--no-camera",
+                          "--start", "air", "--clock", "realtime", "--duration", "120",
+                          "--listen", ep], env=ENV, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        for sysid in (201, 202):
+            for base in (14550, 14540):
+                m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{base + sysid - 1}")
+                try:
+                    hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+                finally:
+                    m.close()
+                assert hb is not None and hb.get_srcSystem() == sysid, (sysid, base)
+        gcs = [sys.executable, "-m", "vtrack.gcs.cli", "--connect", ep]
+        r = subprocess.run(gcs + ["status", "--all", "--json"], env=ENV, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        rows = json.loads(r.stdout)
+        assert [x["sysid"] for x in rows] == [201, 202]
+        assert all(x["vehicle"]["armed"] and x["vehicle"]["sysid"] == x["sysid"] for x in rows)
+        r = subprocess.run(gcs + ["status", "--all"], env=ENV, capture_output=True, text=True,
+                           timeout=60)
+        lines = r.stdout.splitlines()
+        assert r.returncode == 0 and lines[0].startswith("sysid") and len(lines) == 4, r.stdout
+        r = subprocess.run(gcs + ["--sysid", "202", "status", "--json"], env=ENV,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and json.loads(r.stdout)["vehicle"]["sysid"] == 202, r.stderr
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+        _out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err[-2000:]

@@ -289,10 +289,25 @@ def _finish_fleet(a, sc, vscen, vdirs, run_dir, wall0, progress, sim_t, events, 
         fstats = {}
     fsum = fleet_summary(per, fstats, float(sc.min_separation_m))
     sim_time = max([v["sim_time_s"] for v in per.values()] or [0.0])
+    w = fsum["fleet"]["worst"]
+    wins = [v["tracking"].get("window_s") for v in per.values()
+            if (v.get("tracking") or {}).get("window_s")]
+    # the one-follower keys (docs/LOGS.md), so tools reading a run's summary.json (sitl
+    # sweep, validate) read a fleet's too: its worst follower per figure, frames summed
+    tracking = {"window_s": wins[0] if wins else None,
+                "position_error_rms_m": w["position_error_rms_m"],
+                "position_error_max_m": w["position_error_max_m"],
+                "orientation_error_rms_rad": w["orientation_error_rms_rad"],
+                "samples": sum(int((v.get("tracking") or {}).get("samples") or 0)
+                               for v in per.values()),
+                "note": "a fleet: each figure is its worst follower's (fleet.worst names it)"}
+    frames = {k: sum(int(v["frames"][k]) for v in per.values())
+              for k in ("published", "processed", "dropped")}
     summary = {"scenario": sc.name, "seed": sc.seed, "sim_time_s": sim_time,
                "wall_time_s": wall, "real_time_factor": sim_time / wall if wall > 0 else None,
                "clock": "realtime" if a.realtime else "lockstep",
-               "diverged": fsum["fleet"]["diverged"], **fsum,
+               "diverged": fsum["fleet"]["diverged"], "frames": frames, "tracking": tracking,
+               **fsum,
                "vehicles": {str(s): v for s, v in per.items()},
                "interrupted": bool(interrupted), "stop_reason": stop["why"] or error,
                "exit_codes": {str(n): p.returncode for n, p in children.items()},
@@ -316,7 +331,6 @@ def _finish_fleet(a, sc, vscen, vdirs, run_dir, wall0, progress, sim_t, events, 
                       f"(see vehicle-{s}/companion.log)")
     if not failed and not sim_time:
         failed = "the flight did not run (no simulated time; see fleet.log)"
-    w = fsum["fleet"]["worst"]
     sep = fsum["separation"]
     for s, v in per.items():
         tr = v.get("tracking") or {}
