@@ -2,8 +2,9 @@
 
     python bench/fleet.py formation [--duration 60]   3 followers with vision, lockstep:
         RTF, each follower's position RMS against the same follower flown alone
-    python bench/fleet.py cost [--duration 10] [--max 4]   wall time per simulated second
-        for N = 1..4 followers with vision, lockstep, and how busy the fleet process was
+    python bench/fleet.py cost [--duration 10] [--max 4] [--lead 1]   wall time per
+        simulated second for N = 1..4 followers with vision, lockstep, and how busy the
+        fleet process was (--lead 0: every vehicle waits for all, no overlap)
     python bench/fleet.py realtime [--duration 10] [--counts 1,2,4,8,12,16]   camera-less
         vehicles holding position at 1x in one `sitl fleet` process (and split over two):
         how late the loop fell behind the wall clock (late_max_ms, steps late > 5 ms)
@@ -46,14 +47,15 @@ def followers(n):
     return (table["followers"] + [EXTRA])[:n]
 
 
-def run(table, out: Path, duration: float) -> dict:
+def run(table, out: Path, duration: float, fleet_args: str = "") -> dict:
     out.mkdir(parents=True, exist_ok=True)
     scen = out / "fleet.toml"
     scen.write_text(scn.dumps(table))
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", str(scen), "--duration",
                         f"{duration:g}", "--out", str(out / "run"), "--no-progress",
-                        "--no-report"], capture_output=True, text=True)
+                        "--no-report", "--fleet-args", fleet_args], capture_output=True,
+                       text=True)
     wall = time.perf_counter() - t0
     if p.returncode not in (0, 3):
         raise SystemExit(f"sitl run failed ({p.returncode}): {p.stderr[-1500:]}")
@@ -100,11 +102,13 @@ def part_formation(a):
 
 
 def part_cost(a):
+    print(f"sitl fleet --lockstep-lead {a.lead}")
     with tempfile.TemporaryDirectory() as d:
         base = None
         for n in range(1, a.max + 1):
             load = uptime()
-            s = run(fleet_table(followers(n)), Path(d) / f"n{n}", a.duration)
+            s = run(fleet_table(followers(n)), Path(d) / f"n{n}", a.duration,
+                    f"--lockstep-lead {a.lead}")
             per = s["wall_time_s"] / s["sim_time_s"]
             base = base or per
             b = busy_fraction(s["fleet_process"])
@@ -184,6 +188,7 @@ def main():
     ap.add_argument("part", choices=("formation", "cost", "realtime", "layout"))
     ap.add_argument("--duration", type=float)
     ap.add_argument("--max", type=int, default=4)
+    ap.add_argument("--lead", type=int, default=1, help="cost: sitl fleet --lockstep-lead")
     ap.add_argument("--counts", default="1,2,4,6,8,12,16")
     ap.add_argument("--count", type=int, default=4)
     a = ap.parse_args()

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from vehicle_helpers import ROOT, free_port, wait_until
+from vehicle_helpers import ROOT, free_port
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT), MAVLINK20="1")
 

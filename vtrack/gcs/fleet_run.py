@@ -96,6 +96,7 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                  "--stats-dir", str(run_dir), "--stats-out", str(run_dir / "fleet.json"),
                  "--min-separation", f"{sc.min_separation_m:g}"] + zc
     fcmd += ["--no-udp"] if not a.udp else []
+    fcmd += shlex.split(a.fleet_args)
     fcmd += (["--clock", "lockstep", "--lockstep-clients", "2", "--lockstep-period",
               f"{a.lockstep_period:g}"] if lockstep else
              ["--clock", "realtime", "--speed", f"{a.speed:g}"])

@@ -81,6 +81,9 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                     help="open the vehicles' UDP MAVLink links as PX4 SITL does (instance "
                          "i = sysid − 1: 127.0.0.1:14550 + i for QGroundControl/MAVProxy, "
                          "14540 + i for MAVSDK); default off")
+    ap.add_argument("--fleet-args", default="", metavar="'ARGS'",
+                    help="a fleet scenario: extra `sitl fleet` options, e.g. "
+                         "'--lockstep-lead 0'")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-report", action="store_true", help="skip report.png")
     ap.add_argument("--sequence", metavar="RUN_DIR",
@@ -157,10 +160,11 @@ def _check_args(a) -> str | None:
         except SessionError as e:
             return str(e)
         a.zenoh_config = str(Path(a.zenoh_config).resolve())
-    try:
-        shlex.split(a.companion_args)
-    except ValueError as e:
-        return f"--companion-args: {e}"
+    for flag in ("companion_args", "fleet_args"):
+        try:
+            shlex.split(getattr(a, flag))
+        except ValueError as e:
+            return f"--{flag.replace('_', '-')}: {e}"
     if a.sequence is not None and not Path(a.sequence).exists():
         return f"--sequence {a.sequence}: no such file or folder"
     return None

@@ -42,7 +42,7 @@ from pathlib import Path
 from vtrack.wire import keys
 from vtrack.wire.lockstep import Tick
 
-from .vehicle_process import (UdpLink, _await_acks, _hostport, _param, _zenoh_error,
+from .vehicle_process import (UdpLink, _await_acks, _param, _zenoh_error,
                               default_endpoint, endpoints_line)
 
 __all__ = ["FleetSim", "build_parser", "main", "LATE_MS"]
