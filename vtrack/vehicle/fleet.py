@@ -282,7 +282,10 @@ class _Port:
         self.wait0 = self.next_pub = 0.0
         self.done = False
 
-    def drain(self) -> int:
+    def drain(self, readable=None) -> int:
+        """Inputs from zenoh and UDP; ``readable``: the UDP sockets a select() found ready
+        (one syscall for every link of the fleet instead of a failing recvfrom on each,
+        ≈ 20 µs apiece), None to try every link."""
         n = 0
         while True:
             s = self.sub_in.try_recv()
@@ -292,6 +295,8 @@ class _Port:
             self.sim.receive(s.payload.to_bytes())
             n += 1
         for link in self.links:
+            if readable is not None and link.sock not in readable:
+                continue
             for data, addr in link.recv_all():
                 self.stats["mavlink_in_udp"] += 1
                 if self.sim.receive(data):
@@ -307,9 +312,9 @@ class _Port:
                 link.send(pkt)
         self.stats["mavlink_out"] += len(packets)
 
-    def step_once(self, lockstep: bool, truth_every: int):
+    def step_once(self, lockstep: bool, truth_every: int, readable=None):
         """Inputs, one physics step, its outputs (held until the tick in lockstep)."""
-        self.drain()
+        self.drain(readable)
         out, frames = self.sim.step()
         if lockstep:
             self.held.extend(out)
@@ -429,6 +434,17 @@ def main(argv=None) -> int:
         session.close()
 
 
+def _readable(socks) -> set | None:
+    """The sockets with a datagram waiting (None when there are none to watch)."""
+    import select
+    if not socks:
+        return None
+    try:
+        return set(select.select(socks, [], [], 0)[0])
+    except (OSError, ValueError):
+        return None  # a closed socket: try them all
+
+
 def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, sep_every,
                          while_waiting) -> int:
     """Lockstep where each vehicle moves on as soon as *its* clients have answered: it
@@ -492,12 +508,15 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
     sep = SeparationMonitor(a.min_separation)
     sep_every = max(1, int(round(0.02 / fleet.dt)))  # 50 Hz of simulated time
     late = {"max_ms": 0.0, "steps_over": 0, "at_s": None}
-    wall0 = time.perf_counter()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     result = 0
 
+    socks = [ln.sock for p in ports for ln in p.links]
+
     def while_waiting():
+        ready = _readable(socks)
         for p in ports:
-            if p.drain():
+            if p.drain(ready):
                 p.publish(p.sim.replies())
 
     if lockstep and a.lockstep_lead > 0:
@@ -531,8 +550,9 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
                 p.stats["lockstep_ticks"] += 1
             if not ok:
                 break
+        ready = _readable(socks)
         for p in ports:
-            p.step_once(lockstep, truth_every)
+            p.step_once(lockstep, truth_every, ready)
         if len(ports) > 1 and fleet.k % sep_every == 0:
             for ev in sep.check(fleet.t, fleet.positions()):
                 print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
@@ -556,7 +576,9 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
     summary = {"vehicles": len(ports), "sysids": [p.sim.sysid for p in ports],
                "clock": a.clock, "sim_time_s": fleet.t, "wall_time_s": wall,
                "real_time_factor": fleet.t / wall if wall > 0 else None,
-               "camera": not a.no_camera, "separation": sep.as_dict()}
+               "camera": not a.no_camera, "separation": sep.as_dict(),
+               # CPU seconds of this process (all threads): the cost, whatever the load
+               "cpu_time_s": time.process_time() - cpu0}
     if a.clock == "realtime":
         summary.update({"late_max_ms": late["max_ms"], "late_max_at_s": late["at_s"],
                         f"steps_late_over_{LATE_MS:g}ms":
