@@ -155,9 +155,11 @@ def part_realtime(a):
             res = [_last_json(p.communicate()[1], "sitl fleet: ") for p in procs]
             late = max(r["late_max_ms"] for r in res)
             over = sum(r["steps_late_over_5ms"] for r in res)
+            cpu = sum(r["cpu_time_s"] for r in res) / (n * a.duration)
             print(f"{n:2d} vehicles in {split} process{'es' if split > 1 else ''}: late max "
                   f"{late:7.1f} ms, steps late > 5 ms {over} of {res[0]['steps']}, RTF "
-                  f"{min(r['real_time_factor'] for r in res):.3f}   [{load}]")
+                  f"{min(r['real_time_factor'] for r in res):.3f}, CPU {cpu:.3f} s per "
+                  f"vehicle per simulated s   [{load}]")
 
 
 def part_layout(a):
@@ -167,7 +169,9 @@ def part_layout(a):
     r = _last_json(p.communicate()[1], "sitl fleet: ")
     one = a.duration / (time.perf_counter() - t0)
     print(f"{a.count} airframes in one `sitl fleet --clock free`: {r['real_time_factor']:.2f} "
-          f"simulated s per wall s (loop), {one:.2f} with start-up   [{load}]")
+          f"simulated s per wall s (loop), {one:.2f} with start-up; CPU "
+          f"{r['cpu_time_s'] / (a.count * r['sim_time_s']):.3f} s per airframe per simulated s"
+          f"   [{load}]")
     load = uptime()
     t0 = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, "-m", "vtrack.cli", "vehicle", "--scenario",
