@@ -18,6 +18,7 @@ import argparse
 import copy
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -52,15 +53,20 @@ def run(table, out: Path, duration: float, fleet_args: str = "") -> dict:
     scen = out / "fleet.toml"
     scen.write_text(scn.dumps(table))
     t0 = time.perf_counter()
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", str(scen), "--duration",
                         f"{duration:g}", "--out", str(out / "run"), "--no-progress",
                         "--no-report", "--fleet-args", fleet_args], capture_output=True,
                        text=True)
     wall = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode not in (0, 3):
         raise SystemExit(f"sitl run failed ({p.returncode}): {p.stderr[-1500:]}")
     s = json.loads((out / "run" / "summary.json").read_text())
     s["bench_wall_s"] = wall
+    # CPU of every process of the run (sitl run, fleet, companions: all reaped
+    # descendants), the cost whatever else the machine runs
+    s["cpu_s"] = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     try:
         s["fleet_process"] = json.loads((out / "run" / "fleet.json").read_text())
     except (OSError, ValueError):
@@ -73,12 +79,10 @@ def rms(s, sysid):
 
 
 def busy_fraction(fp: dict) -> float | None:
-    """Share of the fleet process's wall time not spent waiting for lockstep acks."""
-    per, wall = fp.get("per_vehicle") or [], fp.get("wall_time_s")
-    if not per or not wall:
+    """The fleet process's CPU time over its wall time."""
+    if not fp.get("wall_time_s") or fp.get("cpu_time_s") is None:
         return None
-    wait = sum(v["stages"].get("lockstep wait", {}).get("s", 0.0) for v in per)
-    return max(0.0, 1.0 - wait / wall)
+    return fp["cpu_time_s"] / fp["wall_time_s"]
 
 
 def part_formation(a):
@@ -87,7 +91,8 @@ def part_formation(a):
         print(f"load before: {uptime()}")
         s = run(fleet_table(fl), Path(d) / "fleet", a.duration)
         print(f"formation, 3 followers, lockstep, {a.duration:g} s: RTF "
-              f"{s['real_time_factor']:.2f} (wall {s['wall_time_s']:.1f} s); fleet diverged: "
+              f"{s['real_time_factor']:.2f} (wall {s['wall_time_s']:.1f} s, CPU "
+              f"{s['cpu_s'] / s['sim_time_s']:.2f} s per simulated s); fleet diverged: "
               f"{s['fleet']['diverged']}; closest pair {s['separation']['closest_pair']} at "
               f"{s['separation']['closest_m']:.2f} m")
         for f in fl:
@@ -97,7 +102,8 @@ def part_formation(a):
                   f"{r_f:.3f} m in the fleet, {r_1:.3f} m alone (ratio {r_f / r_1:.3f}); "
                   f"orientation RMS "
                   f"{s['vehicles'][str(f['sysid'])]['tracking']['orientation_error_rms_rad']:.4f}"
-                  f" rad; alone RTF {alone['real_time_factor']:.2f}")
+                  f" rad; alone RTF {alone['real_time_factor']:.2f}, CPU "
+                  f"{alone['cpu_s'] / alone['sim_time_s']:.2f} s per simulated s")
         print(f"load after: {uptime()}")
 
 
@@ -110,12 +116,15 @@ def part_cost(a):
             s = run(fleet_table(followers(n)), Path(d) / f"n{n}", a.duration,
                     f"--lockstep-lead {a.lead}")
             per = s["wall_time_s"] / s["sim_time_s"]
-            base = base or per
+            cpu = s["cpu_s"] / s["sim_time_s"]
+            base = base or (per, cpu)
             b = busy_fraction(s["fleet_process"])
-            print(f"N = {n}: {per:.2f} wall s per simulated s ({per / base:.2f}x N = 1), RTF "
-                  f"{s['real_time_factor']:.2f}, worst position RMS "
-                  f"{s['fleet']['worst']['position_error_rms_m']:.3f} m, fleet process busy "
-                  f"{100 * b:.0f} % of its wall time   [{load}]")
+            fcpu = s["fleet_process"].get("cpu_time_s", 0.0) / s["sim_time_s"]
+            print(f"N = {n}: {per:.2f} wall s per simulated s ({per / base[0]:.2f}x N = 1), "
+                  f"CPU {cpu:.2f} s per simulated s, all processes ({cpu / base[1]:.2f}x), of "
+                  f"which the fleet process {fcpu:.2f} (busy {100 * b:.0f} % of its wall "
+                  f"time); RTF {s['real_time_factor']:.2f}, worst position RMS "
+                  f"{s['fleet']['worst']['position_error_rms_m']:.3f} m   [{load}]")
 
 
 def _fleet_rt(count, duration, first=1, free=False, extra=()):
