@@ -348,3 +348,17 @@ def test_each_vehicle_on_its_own_udp_ports_and_in_one_status_table():
             p.send_signal(signal.SIGINT)
         _out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err[-2000:]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--scenario", "leader-follow"], "no [[followers]]"),
+    (["--count", "300"], "sysids are 1..255"),
+    (["--scenario", "nonesuch"], "no scenario named"),
+    (["--lockstep-period", "0"], "--lockstep-period 0"),
+])
+def test_sitl_fleet_bad_input_is_one_line_and_exit_2(argv, words, capsys):
+    from vtrack.vehicle.fleet import main
+
+    assert main(argv + ["--no-udp"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("sitl fleet: ") and words in err[0], err
