@@ -145,6 +145,9 @@ def test_one_leader_for_every_airframe_and_each_its_own_identity():
     assert [s.codecs[1].mav.srcSystem for s in fl.sims] == [1, 2, 3]
     pos = fl.positions()
     assert pos[2][1] - pos[1][1] == pytest.approx(6.0) and pos[3][1] - pos[1][1] == pytest.approx(-6.0)
+    cams = FleetSim(follower_scenarios(_formation_table()), start="air")
+    assert cams.scenes == 1 and cams.sims[0].camera.scene is cams.sims[2].camera.scene
+    assert cams.sims[1].camera_mav is not None and cams.sims[1].camera_mav.sysid == 2
     with pytest.raises(ValueError, match="sysids must differ"):
         FleetSim([(1, fl.sims[0].sc), (1, fl.sims[1].sc)], camera=False)
 

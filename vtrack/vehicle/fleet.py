@@ -64,8 +64,27 @@ class FleetSim:
         ids = [s for s, _ in vehicles]
         if len(set(ids)) != len(ids):
             raise ValueError(f"sysids must differ, got {ids}")
-        self.sims = [VehicleSim(sc, sysid, start, home or Home(), params, camera=camera,
-                                camera_rate=camera_rate) for sysid, sc in vehicles]
+        # one world: the followers' cameras draw one Scene (ground, markers, the leader's
+        # plate; ≈ 0.9 s and its textures each), built once per distinct look; each
+        # camera's own sensor noise (seed + sysid − 1: vehicle 1 draws as it would alone)
+        from .camera.camera_protocol import CameraComponent
+        from .camera.render import Scene
+        from .camera.sensor import CameraSensor
+
+        scenes: dict = {}
+        self.sims = []
+        for sysid, sc in vehicles:
+            sim = VehicleSim(sc, sysid, start, home or Home(), params, camera=False,
+                             camera_rate=camera_rate)
+            if camera:
+                look = repr((sc.camera.color, sc.seed, sc.ground, sc.leader, sc.mode))
+                if look not in scenes:
+                    scenes[look] = Scene.from_scenario(sc)
+                sim.camera = CameraSensor.from_scenario(
+                    dataclasses.replace(sc, seed=sc.seed + sysid - 1), scenes[look])
+                sim.camera_mav = CameraComponent.from_scenario(sc, sysid, fps=camera_rate)
+            self.sims.append(sim)
+        self.scenes = len(scenes)
         dts = {s.dt for s in self.sims}
         if len(dts) != 1:
             raise ValueError("every airframe of a fleet steps at one physics rate "
