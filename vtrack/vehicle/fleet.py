@@ -242,8 +242,10 @@ def load_vehicles(a):
 
 
 class _SharedWake:
-    """A WakeChannel whose event is shared by every vehicle's ack channel, so one wait
-    wakes on any vehicle's ack (vtrack/wire/wake.py)."""
+    """A WakeChannel whose event is shared by every vehicle's ack channel, so one wait on
+    that event wakes on any vehicle's ack (vtrack/wire/wake.py).  The reader waits on the
+    event itself, clears it, then polls every channel: a channel holding an ack it may
+    not take yet (its vehicle is ahead) must not keep waking it."""
 
     def __init__(self, event):
         import collections
@@ -261,11 +263,14 @@ class _SharedWake:
             return None
 
     def wait(self, timeout: float) -> bool:
+        """For a reader of this one channel (vehicle_process._await_acks, which empties it
+        before each wait): a queued sample, or the next one from any vehicle."""
         if self._q:
             return True
         got = self._ev.wait(timeout)
-        self._ev.clear()  # cleared after waking; the caller polls every channel next
+        self._ev.clear()
         return got
+
 
 
 class _Port:
@@ -445,7 +450,7 @@ def main(argv=None) -> int:
             ports.append(_Port(session, sim, a.fleet, links, wake))
             print(f"sitl fleet: vehicle {sim.sysid}: " + endpoints_line(
                 listen, [ln.remote for ln in links]), file=sys.stderr, flush=True)
-        return _run(a, fleet, ports, stop)
+        return _run(a, fleet, ports, stop, wake)
     finally:
         for p in ports:
             for link in p.links:
@@ -465,7 +470,7 @@ def _readable(socks) -> set | None:
 
 
 def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, sep_every,
-                         while_waiting) -> int:
+                         while_waiting, wake) -> int:
     """Lockstep where each vehicle moves on as soon as *its* clients have answered: it
     integrates its period and publishes its next tick while the others' companions still
     compute (their CPU overlaps its physics).  A vehicle runs at most ``--lockstep-lead``
@@ -515,11 +520,15 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
                 print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
         if not moved:
             while_waiting()
-            ports[0].acks.wait(0.001)
+            if wake is not None:
+                wake.wait(0.001)  # any vehicle's ack wakes it at once; inputs every 1 ms
+                wake.clear()
+            else:
+                time.sleep(0.0002)
     return 0
 
 
-def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
+def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     spt = max(1, int(round(a.lockstep_period / fleet.dt)))
     lockstep = a.clock == "lockstep"
     truth_every = int(round(1.0 / (a.truth_rate * fleet.dt))) if a.truth_rate > 0 else 0
@@ -540,7 +549,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop) -> int:
 
     if lockstep and a.lockstep_lead > 0:
         result = _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep,
-                                      sep_every, while_waiting)
+                                      sep_every, while_waiting, wake)
     while not (lockstep and a.lockstep_lead > 0) and not stop["flag"] and \
             (n_max is None or fleet.k < n_max):
         if lockstep and fleet.k % spt == 0:
