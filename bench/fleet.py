@@ -166,7 +166,7 @@ def part_realtime(a):
             over = sum(r["steps_late_over_5ms"] for r in res)
             cpu = sum(r["cpu_time_s"] for r in res) / (n * a.duration)
             print(f"{n:2d} vehicles in {split} process{'es' if split > 1 else ''}: late max "
-                  f"{late:7.1f} ms, steps late > 5 ms {over} of {res[0]['steps']}, RTF "
+                  f"{late:7.1f} ms, steps late > 5 ms {over} of {sum(r['steps'] for r in res)}, RTF "
                   f"{min(r['real_time_factor'] for r in res):.3f}, CPU {cpu:.3f} s per "
                   f"vehicle per simulated s   [{load}]")
 
