@@ -293,6 +293,7 @@ def test_sitl_run_flies_and_scores_a_two_follower_fleet(tmp_path):
         while (m := mlog.recv_match(type="HEARTBEAT")) is not None:
             if m.get_srcComponent() == 1:
                 srcs.add(m.get_srcSystem())
+        mlog.close()
         assert srcs == {int(s)}
     w = summ["fleet"]["worst"]
     assert w["position_error_rms_m"] == max(rms.values())
