@@ -42,7 +42,7 @@ from pathlib import Path
 from vtrack.wire import keys
 from vtrack.wire.lockstep import Tick
 
-from .vehicle_process import (UdpLink, _await_acks, _param, _zenoh_error,
+from .vehicle_process import (MAX_ATTACHED, UdpLink, _await_acks, _param, _zenoh_error,
                               default_endpoint, endpoints_line)
 
 __all__ = ["FleetSim", "build_parser", "main", "LATE_MS"]
@@ -302,6 +302,7 @@ class _Port:
         self.released: dict = {}
         self.tick = None
         self.gate = None  # overlapped lockstep: this vehicle's AckGate
+        self.attached: dict = {}  # step -> its clients' MAVLink, riding on their acks
         self.step_id = 0
         self.wait0 = self.next_pub = 0.0
         self.done = False
@@ -358,6 +359,12 @@ class _Port:
         self.pub_clock.put(self.tick)
         self.step_id, self.wait0, self.next_pub = step_id, now, now + 0.25
 
+    def apply_attached(self, step_id: int):
+        """The clients' MAVLink for ``step_id`` (on their acks), applied now."""
+        for blob in self.attached.pop(step_id, []):
+            self.stats["mavlink_in_attached"] = self.stats.get("mavlink_in_attached", 0) + 1
+            self.sim.receive(blob)
+
     def poll_acks(self, n_clients: int, timeout: float):
         """Lockstep, without blocking: True once this vehicle's tick ``step_id`` is
         answered, False while waiting (the tick re-published every 0.25 s), None when a
@@ -370,11 +377,18 @@ class _Port:
             self.gate = AckGate({}, admit=n_clients, started=now)
         while (smp := self.acks.try_recv()) is not None:
             try:
-                self.gate.offer(parse_ack(smp.payload.to_bytes()), now)
+                ack = parse_ack(smp.payload.to_bytes())
+                if self.gate.offer(ack, now) and ack.step is not None and \
+                        smp.attachment is not None and \
+                        self.step_id <= ack.step <= self.step_id + 1:
+                    blob = smp.attachment.to_bytes()  # as vehicle_process._await_acks
+                    if len(blob) <= MAX_ATTACHED:
+                        self.attached.setdefault(ack.step, []).append(blob)
             except BadSample:
                 self.gate.ignored += 1
         if self.gate.answered(self.step_id):
             self.gate.forget_before(self.step_id - 1)
+            self.apply_attached(self.step_id)
             self.sim.stages.add("lockstep wait", now - self.wait0)
             return True
         if self.gate.silent_for(self.step_id, now, since=self.wait0) > timeout:
@@ -565,7 +579,9 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                 t_wait = time.perf_counter()
                 ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
                                  stop, while_waiting, lambda p=p: p.pub_clock.put(p.tick),
-                                 p.released)
+                                 p.released, attached=p.attached)
+                if ok:
+                    p.apply_attached(step_id)
                 p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
                 if not ok:
                     if not stop["flag"]:
