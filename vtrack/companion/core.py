@@ -132,6 +132,11 @@ class Companion:
         self.codec = Codec(self.sysid, COMP_COMPANION)
         self.parser = Parser()
         self.thrust_max = sc.vehicle.thrust_max_n
+        # u1 (N, ≤ 0 lifts) → the autopilot's normalised thrust; None: the linear
+        # |u1| / thrust_max (vtrack's vehicle); the standard link sets PX4's (standard.py)
+        self.thrust_of = None
+        # the engagement of a follow/track session (the standard link's dry run swaps it)
+        self.engagement_factory = Engagement
         self.ref = self.vision = self.est = None
         self.odo = None  # (t, v_IF^F, ω_IF^F)
         self.att = None  # R_I^F (body → inertial) from ODOMETRY, for gravity feed-forward
@@ -217,7 +222,7 @@ class Companion:
 
     def start_following(self):
         """A follow/track session starts: a fresh engagement (and preemption)."""
-        self.eng = Engagement(self.cfg)
+        self.eng = self.engagement_factory(self.cfg)
         self.preempted = None
         self.follow_requested = True
         self.follow_since = self.t
@@ -405,6 +410,8 @@ class Companion:
             if ev is not None:
                 self.events.append((t, ev.value))
             rates, thrust = rates_and_thrust(Un, self.thrust_max)
+            if self.thrust_of is not None:
+                thrust = self.thrust_of(float(Un[0]))
             pr, tr = float(Un[4]), float(Un[5])
             self.mode = "following"
             if self._fresh_exposure is not None:
@@ -413,6 +420,8 @@ class Companion:
         else:
             rates, thrust = hold_setpoint(self.sc.vehicle.mass_kg, self.sc.vehicle.gravity_m_s2,
                                           self.thrust_max)
+            if self.thrust_of is not None:
+                thrust = self.thrust_of(-self.sc.vehicle.mass_kg * self.sc.vehicle.gravity_m_s2)
             pr = tr = 0.0
             if self.mode == "following":
                 out.append(self.statustext("Vision lost: holding"))

@@ -121,6 +121,28 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=0.0,
                     help="stop after this many sim seconds (0: until stopped)")
     ap.add_argument("--stats-out", metavar="FILE", help="write the exit summary as JSON here")
+    s = ap.add_argument_group(
+        "standard link (a real drone: no zenoh; vtrack/companion/standard_link.py)")
+    s.add_argument("--mavlink", metavar="URL",
+                   help="fly over this pymavlink connection instead of zenoh: "
+                        "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyX[,BAUD]; "
+                        "real time only, needs --follow (no command API)")
+    s.add_argument("--video", metavar="URL",
+                   help="with --mavlink: frames from a video source decoded by FFmpeg "
+                        "(PyAV): an SDP file (RTP/H.264), rtsp://, udp:// (MPEG-TS), "
+                        "/dev/videoN or a file")
+    s.add_argument("--calibration", metavar="FILE",
+                   help="with --video: the camera's OpenCV calibration YAML (camera_matrix, "
+                        "distortion_coefficients, image_width, image_height)")
+    s.add_argument("--video-delay", type=float, default=0.0, metavar="S",
+                   help="the video pipeline's least exposure → decoded delay, subtracted "
+                        "from the mapped exposure times (default 0)")
+    s.add_argument("--hover-thrust", type=float, metavar="T",
+                   help="PX4's normalised hover thrust (default: MPC_THR_HOVER read from "
+                        "the autopilot, else the airframe's m g / thrust_max)")
+    s.add_argument("--dry-run", action="store_true",
+                   help="compute and log every command but send no setpoint, mode change "
+                        "or gimbal command (ground checks, props off)")
     return ap
 
 
@@ -339,6 +361,8 @@ def summary(comp, stages, links=None) -> dict:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.mavlink or args.video or args.calibration or args.dry_run:
+        return main_standard(args)  # no zenoh at all on this path
     from vtrack import config as scn
     from vtrack.wire.mav import apply_signing_argument
 
@@ -409,3 +433,86 @@ def _percentiles(xs) -> dict | None:
     a = np.asarray(xs, dtype=float)
     return {"n": int(a.size), "p50": float(np.percentile(a, 50)),
             "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99))}
+
+
+def main_standard(args) -> int:
+    """``--mavlink URL [--video URL --calibration FILE] [--dry-run]``: the companion on
+    standard interfaces only (vtrack/companion/standard_link.py); no zenoh is imported."""
+    from vtrack import config as scn
+    from vtrack.companion.standard import CalibrationError, load_calibration
+    from vtrack.companion.standard_link import (LinkError, MavlinkLink, StandardLink,
+                                                VideoSource, check_mavlink_url, run_standard)
+    from vtrack.companion.vision.result import VisionError
+
+    def fail(why: str, code: int = 2) -> int:
+        print(f"sitl companion: {why}", file=sys.stderr)
+        return code
+
+    if not args.mavlink:
+        return fail("--video, --calibration and --dry-run go with --mavlink URL")
+    if args.lockstep:
+        return fail("--lockstep needs vtrack's zenoh clock: not with --mavlink")
+    if args.connect or args.zenoh_config:
+        return fail("--connect/--zenoh-config are zenoh options: not with --mavlink")
+    if args.video and not args.calibration:
+        return fail("--video needs --calibration FILE (the camera's OpenCV calibration)")
+    if args.calibration and not args.video:
+        return fail("--calibration goes with --video URL")
+    if not args.follow:
+        return fail("--mavlink has no command API: give --follow (with --reference and "
+                    "--intrinsics)")
+    if args.hover_thrust is not None and not 0.0 < args.hover_thrust < 1.0:
+        return fail(f"--hover-thrust {args.hover_thrust:g}: must be in (0, 1)")
+    try:
+        check_mavlink_url(args.mavlink)
+        calib = load_calibration(args.calibration) if args.calibration else None
+        comp = make_companion(args)
+    except (scn.ScenarioError, VisionError, ValueError) as e:  # CalibrationError included
+        return fail(str(e))
+    except Exception as e:  # cv2.error on a garbage reference: still one line
+        return fail(f"{type(e).__name__}: {str(e).strip().splitlines()[-1][:200]}")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    link = None
+    try:
+        try:
+            mav = MavlinkLink(args.mavlink, args.sysid)
+            video = VideoSource(args.video).start() if args.video else None
+            link = StandardLink(comp, mav, video, calib, dry_run=args.dry_run,
+                                video_delay_s=args.video_delay, hover=args.hover_thrust,
+                                vehicle_timeout=args.vehicle_timeout)
+        except (LinkError, ValueError) as e:
+            return fail(str(e))
+        print(f"sitl companion: MAVLink {args.mavlink}, video {args.video or 'none'}"
+              + (", DRY RUN (no setpoint, mode or gimbal command is sent)"
+                 if args.dry_run else ""), file=sys.stderr, flush=True)
+        if args.record:
+            r = comp.command("record.start", {"dir": args.record})
+            if not r.ok:
+                return fail(f"--record: {r.reason}")
+        stages = Stages()
+        try:
+            run_standard(comp, link, args, stop, stages)
+        except LinkError as e:
+            return fail(str(e))
+        if comp.recorder is not None:
+            comp.command("record.stop")
+        s = summary(comp, stages)
+        s["standard_link"] = link.stats()
+        s["zenoh_loaded"] = "zenoh" in sys.modules
+        if link.lost:
+            s["vehicle_lost"] = link.lost
+        print("sitl companion: " + json.dumps(s), file=sys.stderr)
+        if args.stats_out:
+            with open(args.stats_out, "w") as f:
+                json.dump(s, f, indent=2)
+        if link.lost and args.on_vehicle_loss == "exit":
+            return fail(f"vehicle lost: {link.lost}; stopped streaming, exiting", 3)
+        return 0
+    finally:
+        stop.set()
+        if link is not None:
+            link.close()
+        if comp.recorder is not None:
+            comp.recorder.close()

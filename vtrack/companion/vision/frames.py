@@ -19,21 +19,29 @@ _SOI, _EOI = b"\xff\xd8", b"\xff\xd9"
 def decode_grey(data: bytes, width: int | None = None, height: int | None = None,
                 channels: int | None = None) -> np.ndarray:
     """Decode JPEG (or PNG) bytes to a grey uint8 image, checking size and channels
-    against the frame's metadata when given.  Raises :class:`VisionError`."""
-    if not data:
+    against the frame's metadata when given.  Raises :class:`VisionError`.  An already
+    decoded grey uint8 array (a video stream's frame: vtrack/companion/standard_link.py)
+    is checked for its size and passed through."""
+    if isinstance(data, np.ndarray):
+        if data.ndim != 2 or data.dtype != np.uint8:
+            raise VisionError(Reason.CHANNELS, f"array {data.shape} {data.dtype}, not grey uint8")
+        img = data
+    elif not data:
         raise VisionError(Reason.EMPTY)
-    buf = np.frombuffer(data, np.uint8)
-    if data[:2] == _SOI:
-        if len(data) < 4 or data.rstrip(b"\x00")[-2:] != _EOI:
-            raise VisionError(Reason.TRUNCATED, f"{len(data)} bytes, no end-of-image marker")
-        if channels is not None:
-            nc = _jpeg_components(data)
-            if nc is not None and nc != channels:
-                raise VisionError(Reason.CHANNELS, f"JPEG has {nc} components, metadata "
-                                                   f"says {channels}")
-    img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise VisionError(Reason.DECODE, f"{len(data)} bytes")
+    else:
+        buf = np.frombuffer(data, np.uint8)
+        if data[:2] == _SOI:
+            if len(data) < 4 or data.rstrip(b"\x00")[-2:] != _EOI:
+                raise VisionError(Reason.TRUNCATED, f"{len(data)} bytes, no end-of-image "
+                                  "marker")
+            if channels is not None:
+                nc = _jpeg_components(data)
+                if nc is not None and nc != channels:
+                    raise VisionError(Reason.CHANNELS, f"JPEG has {nc} components, "
+                                      f"metadata says {channels}")
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise VisionError(Reason.DECODE, f"{len(data)} bytes")
     if (width is not None and img.shape[1] != width) or \
             (height is not None and img.shape[0] != height):
         raise VisionError(Reason.SIZE, f"{img.shape[1]}×{img.shape[0]}, expected "

@@ -410,7 +410,8 @@ class VideoStreamer:
                 "keyframes": self.keyframes,
                 "packets_sent": self.packets_sent, "bytes_sent": self.bytes_sent,
                 "send_errors": self.send_errors, "queued": len(self._q),
-                "bitrate_bps": self.bitrate(), "error": self.error}
+                "bitrate_bps": self.bitrate(), "error": self.error,
+                "t_first": self.t_first, "t_last": self.t_last}
 
     def url(self) -> str:
         return f"udp://{self.dest[0]}:{self.dest[1]}"

@@ -1,0 +1,249 @@
+"""The pure parts of the companion's standard link (``sitl companion --mavlink URL --video
+URL``, :mod:`vtrack.companion.standard_link`): clock mapping, calibration, thrust.
+
+No sockets, no threads, no wall clock read here: times come in as arguments.
+
+**Clocks.**  Three clocks meet on a real drone: the companion's own monotonic clock
+(``local``), the autopilot's boot clock (``ap``: ODOMETRY.time_usec, what the companion's
+core runs on) and the camera's stream clock (``pts``: the RTP timestamp at 90 kHz, as
+FFmpeg's RTP demuxer unwraps it, relative to the first packet received).
+
+- local → ap: MAVLink's TIMESYNC protocol (https://mavlink.io/en/services/timesync.html).
+  The companion sends ``tc1 = 0, ts1 = local ns``; the autopilot answers ``tc1 = its ns,
+  ts1`` echoed.  With the answer received at local ``now``, the offset (ap − local) lies
+  in [tc1 − now, tc1 − ts1]: its midpoint ``tc1 − (ts1 + now)/2`` is the estimate and half
+  the round trip ``(now − ts1)/2`` a hard bound on its error (:func:`timesync_sample`).
+  :class:`TimeSync` keeps the sample of least round trip among the recent ones (as NTP's
+  clock filter), so a late answer never spoils the estimate, and re-locks on a jump.
+- pts → local: the stream has no sender report with a wall clock (a camera's RTCP SR
+  would give one in *its* clock), so the map is learnt from arrivals: each decoded frame
+  gives ``d = arrival − pts``, the exposure-to-arrival delay plus a constant; the least
+  ``d`` over a sliding window (:class:`StreamClock`) is the frame that came through
+  fastest.  Exposure is then ``pts + d_min − fixed_delay_s``, where ``fixed_delay_s`` is
+  the pipeline's least exposure → decoded delay (sensor readout, encoder, network,
+  decoder), which arrivals alone cannot see: a bias the caller states (``--video-delay``;
+  0 by default: exposure times are then late by that least delay, and measured exposure →
+  command latencies short by it).  The *uncertainty* of the map is measured: the spread of
+  ``d`` above its least value (p90 − min over the window, the arrival jitter) plus the
+  TIMESYNC bound.
+
+**Thrust.**  PX4's offboard thrust is normalised, 0..1, with the hover value a property of
+the airframe that PX4 reports as MPC_THR_HOVER; its own position controller maps a
+collective acceleration to thrust linearly through (0, 0) and (g, MPC_THR_HOVER)
+(``PositionControl``: ``thr = a · hover / g``).  :func:`px4_thrust` does the same with the
+seed's u1 (N, ≤ 0 lifts): ``thrust = hover · |u1| / (m g)``, clipped to 0..1.
+
+**Calibration.**  :func:`load_calibration`: OpenCV's calibration file
+(``camera_matrix``, ``distortion_coefficients``, ``image_width``, ``image_height``, as
+``calibrateCamera``'s sample writes it with ``cv::FileStorage``) → :class:`Intrinsics` +
+distortion; :func:`scale_intrinsics` for a stream at another resolution of the same aspect.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from vtrack.geometry.camera import Intrinsics
+
+__all__ = ["timesync_sample", "TimeSync", "StreamClock", "px4_thrust", "hover_from_airframe",
+           "load_calibration", "scale_intrinsics", "CalibrationError", "percentile"]
+
+
+# ------------------------------------------------------------------------ TIMESYNC
+def timesync_sample(ts1_local_ns: int, tc1_remote_ns: int, now_local_ns: int):
+    """One TIMESYNC round trip → (offset_ns = remote − local, half_rtt_ns).  The true
+    offset lies within ``offset ± half_rtt`` (the answer was stamped between sending and
+    receiving).  Raises ValueError for an answer received before it was asked."""
+    rtt = int(now_local_ns) - int(ts1_local_ns)
+    if rtt < 0:
+        raise ValueError(f"TIMESYNC answer {-rtt} ns before its request")
+    offset = int(tc1_remote_ns) - (int(ts1_local_ns) + int(now_local_ns)) // 2
+    return offset, rtt // 2
+
+
+class TimeSync:
+    """local → autopilot time from TIMESYNC samples (module docstring).
+
+    ``add(ts1, tc1, now)`` per answer; ``offset_ns`` (ap − local) is the offset of the
+    sample with the least round trip among those of the last ``window_s``; ``bound_ns``
+    its half round trip.  A sample whose interval ``offset ± half_rtt`` does not overlap
+    the current one by more than ``jump_s`` (the autopilot rebooted, the sim restarted)
+    starts over (``resets`` counts it)."""
+
+    def __init__(self, window_s: float = 3.0, jump_s: float = 0.05):
+        self.window_ns = int(window_s * 1e9)
+        self.jump_ns = int(jump_s * 1e9)
+        self.samples: deque = deque()  # (local now ns, offset ns, half rtt ns)
+        self.n = 0
+        self.resets = 0
+        self.rtts_ns: deque = deque(maxlen=1000)  # for the summary
+
+    @property
+    def locked(self) -> bool:
+        return bool(self.samples)
+
+    def add(self, ts1_local_ns: int, tc1_remote_ns: int, now_local_ns: int) -> bool:
+        """An answer; False if refused (negative round trip)."""
+        try:
+            off, half = timesync_sample(ts1_local_ns, tc1_remote_ns, now_local_ns)
+        except ValueError:
+            return False
+        if self.samples:
+            best = self._best()
+            if abs(off - best[1]) > half + best[2] + self.jump_ns:
+                self.samples.clear()
+                self.resets += 1
+        self.samples.append((int(now_local_ns), off, half))
+        while self.samples and now_local_ns - self.samples[0][0] > self.window_ns and \
+                len(self.samples) > 1:
+            self.samples.popleft()
+        self.n += 1
+        self.rtts_ns.append(2 * half)
+        return True
+
+    def _best(self):
+        return min(self.samples, key=lambda s: s[2])
+
+    @property
+    def offset_ns(self) -> int | None:
+        return self._best()[1] if self.samples else None
+
+    @property
+    def bound_ns(self) -> int | None:
+        return self._best()[2] if self.samples else None
+
+    def to_ap(self, local_s: float) -> float | None:
+        """Local monotonic seconds → autopilot seconds (None before the first answer)."""
+        off = self.offset_ns
+        return None if off is None else local_s + off * 1e-9
+
+    def stats(self) -> dict:
+        r = np.asarray(self.rtts_ns, dtype=float) * 1e-6
+        return {"samples": self.n, "resets": self.resets,
+                "offset_s": None if self.offset_ns is None else self.offset_ns * 1e-9,
+                "bound_ms": None if self.bound_ns is None else self.bound_ns * 1e-6,
+                "rtt_ms": None if r.size == 0 else {"p50": percentile(r, 50),
+                                                     "p99": percentile(r, 99)}}
+
+
+# ------------------------------------------------------------------------ stream clock
+class StreamClock:
+    """Stream time (pts, s) → local time of exposure, learnt from arrivals (module
+    docstring).  ``add(pts_s, arrival_s)`` per decoded frame returns that frame's local
+    exposure time; ``jitter_s`` is p90 − min of ``arrival − pts`` over the window.  A pts
+    that jumps (a new stream, the sender restarted: ``d`` off its least by more than
+    ``jump_s``) starts over."""
+
+    def __init__(self, window_s: float = 2.0, fixed_delay_s: float = 0.0, jump_s: float = 1.0):
+        if not (math.isfinite(fixed_delay_s) and 0.0 <= fixed_delay_s < 1.0):
+            raise ValueError(f"video delay {fixed_delay_s!r}: must be 0 ≤ s < 1")
+        self.window_s, self.fixed_delay_s, self.jump_s = window_s, fixed_delay_s, jump_s
+        self.d: deque = deque()  # (arrival s, d = arrival − pts)
+        self.resets = 0
+        self.n = 0
+
+    def add(self, pts_s: float, arrival_s: float) -> float:
+        d = float(arrival_s) - float(pts_s)
+        if self.d and abs(d - self.d_min) > self.jump_s:
+            self.d.clear()
+            self.resets += 1
+        self.d.append((float(arrival_s), d))
+        while len(self.d) > 2 and arrival_s - self.d[0][0] > self.window_s:
+            self.d.popleft()
+        self.n += 1
+        return self.exposure(pts_s)
+
+    @property
+    def d_min(self) -> float:
+        return min(x[1] for x in self.d)
+
+    def exposure(self, pts_s: float) -> float:
+        """Local time of exposure of a frame stamped ``pts_s``."""
+        return float(pts_s) + self.d_min - self.fixed_delay_s
+
+    @property
+    def jitter_s(self) -> float:
+        if not self.d:
+            return 0.0
+        a = np.fromiter((x[1] for x in self.d), float)
+        return float(np.percentile(a, 90) - a.min())
+
+
+# ------------------------------------------------------------------------ thrust
+def px4_thrust(u1_n: float, mass_kg: float, gravity: float, hover: float) -> float:
+    """PX4's normalised collective thrust (0..1) for the seed's u1 (N, ≤ 0 lifts):
+    ``hover · |u1| / (m g)``, linear through (0, 0) and (m g, MPC_THR_HOVER) as PX4's
+    position controller assumes; clipped to 0..1 (u1 > 0, a downward force, is 0)."""
+    if not (0.0 < hover < 1.0):
+        raise ValueError(f"hover thrust {hover!r}: must be in (0, 1)")
+    f = max(0.0, -float(u1_n))
+    return min(1.0, hover * f / (mass_kg * gravity))
+
+
+def hover_from_airframe(mass_kg: float, gravity: float, thrust_max_n: float) -> float:
+    """The hover thrust a linear 0..thrust_max actuator gives (no MPC_THR_HOVER read)."""
+    return mass_kg * gravity / thrust_max_n
+
+
+# ------------------------------------------------------------------------ calibration
+class CalibrationError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Calibration:
+    K: Intrinsics
+    dist: np.ndarray | None  # OpenCV's (k1, k2, p1, p2[, k3...]); None: no distortion
+    source: str
+
+    @property
+    def distorted(self) -> bool:
+        return self.dist is not None and bool(np.any(self.dist != 0))
+
+
+def load_calibration(path) -> Calibration:
+    """OpenCV calibration YAML/JSON → :class:`Calibration`.  Raises CalibrationError with
+    one line."""
+    from vtrack.companion.vision.result import VisionError
+    from vtrack.companion.vision.reference import load_intrinsics
+
+    try:
+        A, dist, (w, h) = load_intrinsics(str(path))
+    except VisionError as e:
+        raise CalibrationError(f"--calibration {path}: {e}") from None
+    except SystemError:  # OpenCV's parser on garbage
+        raise CalibrationError(f"--calibration {path}: not an OpenCV calibration file") \
+            from None
+    if dist is not None:
+        dist = np.asarray(dist, dtype=np.float64).ravel()
+        if dist.size not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
+            raise CalibrationError(f"--calibration {path}: distortion_coefficients has "
+                                   f"{dist.size} values (OpenCV takes 4, 5, 8, 12 or 14)")
+    if A[0, 1] != 0:
+        raise CalibrationError(f"--calibration {path}: skewed camera_matrix (A[0,1] = "
+                               f"{A[0, 1]:g}) is not supported")
+    return Calibration(Intrinsics(w, h, float(A[0, 0]), float(A[1, 1]), float(A[0, 2]),
+                                  float(A[1, 2])), dist, str(path))
+
+
+def scale_intrinsics(K: Intrinsics, width: int, height: int) -> Intrinsics:
+    """The same camera at another resolution of the same aspect (a stream scaled by the
+    encoder).  Pixel centres at integer coordinates (OpenCV): u' = (u + ½) s − ½.
+    Raises CalibrationError if the aspect differs (cropped, not scaled)."""
+    if (width, height) == (K.width, K.height):
+        return K
+    sx, sy = width / K.width, height / K.height
+    if abs(sx - sy) > 0.01 * max(sx, sy):
+        raise CalibrationError(f"the stream is {width}x{height}, the calibration "
+                               f"{K.width}x{K.height}: not the same aspect (calibrate at "
+                               "the stream's resolution)")
+    return Intrinsics(width, height, K.fx * sx, K.fy * sy, (K.cx + 0.5) * sx - 0.5,
+                      (K.cy + 0.5) * sy - 0.5)
+
+
+def percentile(a, q: float) -> float:
+    return float(np.percentile(np.asarray(a, dtype=float), q))

@@ -1,0 +1,558 @@
+"""The companion on standard interfaces only: ``sitl companion --mavlink URL --video URL
+--calibration FILE`` — as it would fly a real PX4 drone, no zenoh.
+
+- **MAVLink** (:class:`MavlinkLink`): any pymavlink connection string — ``udpin:HOST:PORT``
+  (listen, answer whoever sent: PX4 SITL's 14540, a flight controller's UDP bridge),
+  ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, a serial device ``/dev/ttyX[,BAUD]`` (default
+  57600, PX4's TELEM2).  The companion is component 191 (MAV_COMP_ID_ONBOARD_COMPUTER) of
+  the vehicle's system ``--sysid``, and sends only what PX4 accepts: SET_ATTITUDE_TARGET
+  (body rates, PX4's normalised thrust from MPC_THR_HOVER, read with PARAM_REQUEST_READ),
+  GIMBAL_MANAGER_SET_ATTITUDE after taking primary control with
+  DO_GIMBAL_MANAGER_CONFIGURE (released when streaming stops), COMMAND_LONG DO_SET_MODE
+  for OFFBOARD, SET_MESSAGE_INTERVAL, TIMESYNC, PARAM_REQUEST_READ, STATUSTEXT, a 1 Hz
+  HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER).
+- **Video** (:class:`VideoSource`): decoded by FFmpeg through PyAV on a thread of its own:
+  an SDP file (RTP/H.264, e.g. ``sitl vehicle --video-sdp``), ``rtsp://``, ``udp://``
+  (MPEG-TS, as FFmpeg opens it), a V4L2 device ``/dev/videoN`` or a file (played at its
+  own rate).  Only the newest frame is kept (a slow vision drops frames, never lags).
+  Intrinsics and distortion from ``--calibration`` (OpenCV's YAML); a distorted lens is
+  undistorted (``cv2.remap``, the same camera matrix) before the vision.
+- **Timestamps**: the stream clock mapped to the autopilot's with TIMESYNC at 10 Hz
+  (:mod:`vtrack.companion.standard`); the mapping's uncertainty (TIMESYNC bound + arrival
+  jitter) is in the exit summary (``standard_link.clock``) and the logged state.
+- **Gimbal angles** from GIMBAL_DEVICE_ATTITUDE_STATUS (the core reads it; the frame's
+  pan/tilt at exposure are the nearest status before it).
+- **--dry-run**: everything is computed and logged (the law runs as if OFFBOARD had been
+  granted), but no setpoint, mode change or gimbal command leaves: only HEARTBEAT,
+  TIMESYNC, PARAM_REQUEST_READ, SET_MESSAGE_INTERVAL and STATUSTEXT do (counted in the
+  summary, ``standard_link.sent`` / ``withheld``).
+
+No command API (zenoh ``companion/command``) on this path: ``--follow`` with
+``--reference`` and ``--intrinsics`` starts following at once.  The loop is
+:func:`run_standard` (real time only; lockstep needs vtrack's clock).
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from collections import Counter, deque
+
+import numpy as np
+
+from vtrack.companion.core import COMP_COMPANION, Engagement
+from vtrack.companion.standard import (StreamClock, TimeSync, hover_from_airframe,
+                                       percentile, px4_thrust, scale_intrinsics)
+from vtrack.wire.frame_meta import FrameMeta
+from vtrack.wire.mav import Codec, mavlink, packet_header
+
+__all__ = ["MavlinkLink", "VideoSource", "StandardLink", "DryRunEngagement", "run_standard",
+           "LinkError", "check_mavlink_url", "SENT_IN_DRY_RUN"]
+
+A = mavlink
+#: what a dry run still sends (no setpoint, no mode change, no gimbal command)
+SENT_IN_DRY_RUN = frozenset({A.MAVLINK_MSG_ID_HEARTBEAT, A.MAVLINK_MSG_ID_TIMESYNC,
+                             A.MAVLINK_MSG_ID_PARAM_REQUEST_READ, A.MAVLINK_MSG_ID_STATUSTEXT})
+_DRY_RUN_COMMANDS = frozenset({A.MAV_CMD_SET_MESSAGE_INTERVAL})
+
+
+class LinkError(RuntimeError):
+    """A link cannot be opened: one line naming it."""
+
+
+def check_mavlink_url(url: str) -> str:
+    """A pymavlink connection string we accept, or ValueError with the reason."""
+    ok = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:", "/dev/", "COM")
+    if not url.startswith(ok):
+        raise ValueError(f"--mavlink {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, "
+                         "tcp:HOST:PORT, tcpin:HOST:PORT or a serial device /dev/ttyX[,BAUD]")
+    if url.startswith("/dev/") or url.startswith("COM"):
+        dev, _, baud = url.partition(",")
+        if baud and not (baud.isdigit() and int(baud) > 0):
+            raise ValueError(f"--mavlink {url!r}: the baud rate after ',' must be a number")
+        return url
+    _, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--mavlink {url!r}: expected HOST:PORT with a port 1-65535")
+    return url
+
+
+class MavlinkLink:
+    """A pymavlink connection: raw packets out (already packed by the core's codec),
+    parsed messages in.  Counts what it sent by message name."""
+
+    def __init__(self, url: str, sysid: int):
+        from pymavlink import mavutil
+
+        check_mavlink_url(url)
+        dev, _, baud = url.partition(",") if url.startswith(("/dev/", "COM")) else (url, "", "")
+        try:
+            self.conn = mavutil.mavlink_connection(
+                dev, baud=int(baud or 57600), source_system=sysid,
+                source_component=COMP_COMPANION, dialect="common", autoreconnect=True)
+        except Exception as e:  # OSError (port in use, no device), serial.SerialException
+            raise LinkError(f"--mavlink {url}: {getattr(e, 'strerror', None) or e}") from None
+        self.conn.mav.robust_parsing = True
+        self.url = url
+        self.sent: Counter = Counter()
+        self.received = 0
+        self.bad = 0
+
+    def recv_all(self, limit: int = 5000) -> list:
+        out = []
+        for _ in range(limit):
+            try:
+                m = self.conn.recv_msg()
+            except Exception:  # a serial hiccup, garbage pymavlink could not skip
+                self.bad += 1
+                break
+            if m is None:
+                break
+            if m.get_type() == "BAD_DATA":
+                self.bad += 1
+                continue
+            self.received += 1
+            out.append(m)
+        return out
+
+    def write(self, pkt: bytes, name: str):
+        try:
+            self.conn.write(pkt)
+            self.sent[name] += 1
+        except OSError:
+            self.sent["(send error)"] += 1  # udpin before the autopilot was heard, etc.
+
+    def close(self):
+        try:
+            self.conn.close()
+        except Exception:
+            pass
+
+
+class VideoSource:
+    """Frames from a video source that is not ours, decoded by FFmpeg (PyAV) on a thread.
+    ``latest(after_seq)`` → (seq, grey image, pts_s, arrival_s) of the newest frame, or
+    None.  ``error`` says why the thread stopped, if it did."""
+
+    LOW_DELAY = {"fflags": "nobuffer", "flags": "low_delay", "reorder_queue_size": "0",
+                 "max_delay": "0", "probesize": "32", "analyzeduration": "0"}
+
+    def __init__(self, url: str, open_timeout: float = 10.0):
+        self.url = url
+        self.open_timeout = open_timeout
+        self.frames = self.errors = 0
+        self.error: str | None = None
+        self.opened = threading.Event()
+        self.eof = False
+        self._slot = None
+        self._cv = threading.Condition()
+        self._stop = False
+        self._container = None
+        self.decode_ms: deque = deque(maxlen=5000)
+        self._thread = threading.Thread(target=self._run, name="video-in", daemon=True)
+
+    def _open(self):
+        try:
+            import av
+        except ImportError:
+            raise LinkError("--video needs PyAV (pip install 'vtrack[video]')") from None
+        url, fmt, opts = self.url, None, dict(self.LOW_DELAY)
+        self.live = True
+        if url.endswith(".sdp"):
+            fmt = "sdp"
+            opts["protocol_whitelist"] = "file,udp,rtp"
+        elif url.startswith("rtsp://"):
+            opts["rtsp_transport"] = "udp"
+        elif url.startswith("/dev/video"):
+            fmt = "v4l2"
+        elif not url.startswith(("udp://", "rtp://", "tcp://", "srt://", "http://")):
+            self.live = False  # a file: played at its own rate
+            opts = {}
+        try:
+            return av.open(url, format=fmt, options=opts, timeout=self.open_timeout)
+        except (av.FFmpegError, OSError) as e:
+            raise LinkError(f"--video {url}: {str(e).strip()[:200]}") from None
+
+    def start(self) -> "VideoSource":
+        self._thread.start()
+        return self
+
+    def _run(self):
+        try:
+            self._container = c = self._open()
+            st = c.streams.video[0]
+            st.thread_type = "NONE"  # frame threading adds a frame of delay per thread
+        except (LinkError, IndexError) as e:
+            self.error = str(e) if isinstance(e, LinkError) else f"--video {self.url}: no video"
+            self.opened.set()
+            return
+        self.opened.set()
+        t0_wall = t0_pts = None
+        try:
+            for pkt in c.demux(st):
+                if self._stop:
+                    break
+                t = time.perf_counter()
+                try:
+                    frames = pkt.decode()
+                except Exception:  # a corrupt packet (lost RTP fragment): the next IDR heals
+                    self.errors += 1
+                    continue
+                for fr in frames:
+                    if fr.pts is None:
+                        continue
+                    pts = float(fr.pts * fr.time_base)
+                    img = fr.to_ndarray(format="gray")
+                    if not self.live:  # a file plays at its own rate, as a camera would
+                        if t0_wall is None:
+                            t0_wall, t0_pts = time.perf_counter(), pts
+                        ahead = t0_wall + (pts - t0_pts) - time.perf_counter()
+                        if ahead > 0:
+                            time.sleep(ahead)
+                    arrival = time.perf_counter()
+                    self.decode_ms.append(1e3 * (arrival - t))
+                    with self._cv:
+                        self.frames += 1
+                        self._slot = (self.frames, img, pts, arrival)
+                        self._cv.notify_all()
+            self.eof = True
+        except Exception as e:  # the source went away: the companion's vision loss handles it
+            self.error = f"--video {self.url}: {type(e).__name__}: {str(e)[:160]}"
+        finally:
+            try:
+                c.close()
+            except Exception:
+                pass
+
+    def latest(self, after_seq: int = 0, timeout: float = 0.0):
+        with self._cv:
+            if (self._slot is None or self._slot[0] <= after_seq) and timeout > 0:
+                self._cv.wait(timeout)
+            if self._slot is None or self._slot[0] <= after_seq:
+                return None
+            return self._slot
+
+    def close(self):
+        self._stop = True
+        with self._cv:
+            self._cv.notify_all()
+        self._thread.join(timeout=1.0)  # a blocked read ends with the process (daemon)
+
+
+class DryRunEngagement(Engagement):
+    """--dry-run: OFFBOARD is "granted" at the first request (which is never sent), the
+    vehicle's real mode never preempts, so the law runs and its commands are logged."""
+
+    def on_heartbeat(self, t, custom_mode):
+        pass
+
+    def on_ack(self, t):
+        pass
+
+    def should_request(self, t, stream_since):
+        if self.granted_at is None and t - stream_since >= self.cfg.offboard_after_s:
+            self.first_request = self.granted_at = t
+            return True
+        return False
+
+
+class StandardLink:
+    """The companion's side of a standard link: MAVLink + video + the clocks, the param
+    read of MPC_THR_HOVER, the gimbal manager's control, the dry-run filter."""
+
+    def __init__(self, comp, mav: MavlinkLink, video: VideoSource | None, calib, *,
+                 dry_run: bool = False, video_delay_s: float = 0.0, hover: float | None = None,
+                 param_timeout_s: float = 3.0, vehicle_timeout: float = 3.0):
+        from vtrack.companion.links import Liveness
+
+        self.comp, self.mav, self.video, self.calib = comp, mav, video, calib
+        self.dry_run = dry_run
+        self.codec = Codec(comp.sysid, COMP_COMPANION)
+        self.tsync = TimeSync()
+        self.sclock = StreamClock(fixed_delay_s=video_delay_s)
+        self.alive = Liveness(vehicle_timeout)
+        self.lost: str | None = None
+        self.bad = self.rejected_frames = 0
+        self.worker = None
+        self.withheld: Counter = Counter()
+        self.hover = hover
+        self.hover_source = "--hover-thrust" if hover is not None else None
+        self._param_timeout = param_timeout_s
+        self._param_t0 = None
+        self._next_param = self._next_ts = self._next_hb = 0.0
+        self._ts_pending: dict = {}
+        self.gimbal_hist: deque = deque(maxlen=200)  # (t_ap, pan, tilt)
+        self._gimbal_primary = False
+        self.frame_seq = 0
+        self._undistort = None
+        self._K = None
+        self.uncertainty_ms: deque = deque(maxlen=20000)
+        self.latest_clock: dict = {}
+        if dry_run:
+            comp.engagement_factory = DryRunEngagement
+        if hover is not None:
+            self._set_hover(hover, "--hover-thrust")
+
+    # ------------------------------------------------------------ thrust
+    def _set_hover(self, h: float, source: str):
+        sc = self.comp.sc.vehicle
+        self.hover, self.hover_source = float(h), source
+        self.comp.thrust_of = lambda u1: px4_thrust(u1, sc.mass_kg, sc.gravity_m_s2, self.hover)
+        self.comp.events.append((self.comp.t, f"hover thrust {h:.3f} ({source})"))
+
+    @property
+    def ready(self) -> bool:
+        """Setpoints may flow: the hover thrust is known (read, given or defaulted)."""
+        return self.hover is not None
+
+    # ------------------------------------------------------------ MAVLink in
+    def pump(self, stages=None):
+        """Drain MAVLink: the core's messages, TIMESYNC answers, MPC_THR_HOVER."""
+        t0 = time.perf_counter()
+        comp = self.comp
+        for m in self.mav.recv_all():
+            if m.get_srcSystem() != comp.sysid:
+                continue
+            self.alive.heard()
+            typ = m.get_type()
+            if typ == "TIMESYNC":
+                self._on_timesync(m)
+                continue
+            if typ == "PARAM_VALUE":
+                name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else ""
+                if name == "MPC_THR_HOVER" and self.hover_source in (None, "airframe"):
+                    if 0.0 < m.param_value < 1.0:
+                        self._set_hover(m.param_value, "MPC_THR_HOVER")
+                continue
+            if typ == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+                from vtrack.companion.commands import pan_tilt_from_status
+                p, tl, _, _ = pan_tilt_from_status(m)
+                self.gimbal_hist.append((m.time_boot_ms * 1e-3, p, tl))
+            comp.feed_mavlink(bytes(m.get_msgbuf()))
+        if stages is not None:
+            stages.add("telemetry in", time.perf_counter() - t0)
+
+    def _on_timesync(self, m):
+        now = time.monotonic_ns()
+        if m.tc1 == 0:  # the autopilot asks us (PX4 does, to companions): answer
+            self._out(self.codec.pack(A.MAVLink_timesync_message(now, m.ts1)))
+            return
+        if self._ts_pending.pop(m.ts1, None) is not None:
+            self.tsync.add(m.ts1, m.tc1, now)
+
+    def housekeeping(self):
+        """Periodic requests (wall clock): HEARTBEAT 1 Hz, TIMESYNC 10 Hz, the hover
+        thrust parameter until answered (then the airframe's, said so)."""
+        now = time.monotonic()
+        out = []
+        if now >= self._next_hb:
+            self._next_hb = now + 1.0
+            out.append(self.codec.pack(A.MAVLink_heartbeat_message(
+                A.MAV_TYPE_ONBOARD_CONTROLLER, A.MAV_AUTOPILOT_INVALID, 0, 0,
+                A.MAV_STATE_ACTIVE, 3)))
+        if now >= self._next_ts:
+            self._next_ts = now + 0.1
+            ts1 = time.monotonic_ns()
+            self._ts_pending[ts1] = now
+            for k in [k for k, v in self._ts_pending.items() if now - v > 2.0]:
+                del self._ts_pending[k]
+            out.append(self.codec.pack(A.MAVLink_timesync_message(0, ts1)))
+        if self.hover_source in (None,) and now >= self._next_param:
+            if self._param_t0 is None:
+                self._param_t0 = now
+            if now - self._param_t0 > self._param_timeout:
+                sc = self.comp.sc.vehicle
+                self._set_hover(hover_from_airframe(sc.mass_kg, sc.gravity_m_s2,
+                                                    sc.thrust_max_n), "airframe")
+                self.comp.event("MPC_THR_HOVER unread: airframe hover")
+            else:
+                self._next_param = now + 0.5
+                out.append(self.codec.pack(A.MAVLink_param_request_read_message(
+                    self.comp.sysid, 1, b"MPC_THR_HOVER", -1)))
+        for pkt in out:
+            self._out(pkt)
+
+    # ------------------------------------------------------------ MAVLink out
+    def send(self, packets):
+        """The core's packets, with the gimbal manager's control around streaming; in a
+        dry run only the harmless ones leave."""
+        comp = self.comp
+        if comp.streaming and not self._gimbal_primary:
+            self._gimbal_primary = True
+            self._out(self._configure(comp.sysid, COMP_COMPANION))
+        elif not comp.streaming and self._gimbal_primary:
+            self._gimbal_primary = False
+            self._out(self._configure(-3, -3))  # release control if we have it
+        for pkt in packets:
+            self._out(pkt)
+
+    def _configure(self, sysid, compid) -> bytes:
+        """DO_GIMBAL_MANAGER_CONFIGURE: primary control to (sysid, compid); −1 leaves the
+        secondary unchanged; −3 releases (gimbal protocol v2)."""
+        return self.codec.pack(A.MAVLink_command_long_message(
+            self.comp.sysid, 1, A.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, 0, sysid, compid,
+            -1, -1, 0, 0, 0))
+
+    def _out(self, pkt: bytes):
+        mid = packet_header(pkt)[0]
+        name = A.mavlink_map[mid].msgname if mid in A.mavlink_map else str(mid)
+        if mid == A.MAVLINK_MSG_ID_COMMAND_LONG:
+            cmd = int.from_bytes(pkt[10 + 28:10 + 30], "little")  # after param1..7 (MAVLink 2)
+            e = A.enums["MAV_CMD"]
+            name = f"COMMAND_LONG/{e[cmd].name if cmd in e else cmd}"
+            allowed = cmd in _DRY_RUN_COMMANDS
+        else:
+            allowed = mid in SENT_IN_DRY_RUN
+        if self.dry_run and not allowed:
+            self.withheld[name] += 1
+            return
+        self.mav.write(pkt, name)
+
+    # ------------------------------------------------------------ frames
+    def take_frame(self, after_seq: int, timeout: float = 0.05):
+        """The newest decoded frame after ``after_seq`` as (seq, image, FrameMeta), its
+        exposure in autopilot time; None if none (or the clocks are not locked yet)."""
+        got = self.video.latest(after_seq, timeout) if self.video is not None else None
+        if got is None:
+            return None
+        seq, img, pts, arrival = got
+        t_local = self.sclock.add(pts, arrival)
+        if not self.tsync.locked:
+            return seq, None, None  # no autopilot time yet: the frame cannot be placed
+        t_exp = self.tsync.to_ap(t_local)
+        if self._K is None or (self._K.width, self._K.height) != (img.shape[1], img.shape[0]):
+            self._K = scale_intrinsics(self.calib.K, img.shape[1], img.shape[0])
+            self._undistort = None
+            if self.calib.distorted:
+                import cv2
+                self._undistort = cv2.initUndistortRectifyMap(
+                    self._K.A, self.calib.dist, None, self._K.A, (self._K.width,
+                                                                  self._K.height),
+                    cv2.CV_16SC2)
+        if self._undistort is not None:
+            import cv2
+            img = cv2.remap(img, *self._undistort, cv2.INTER_LINEAR)
+        pan, tilt = self._gimbal_at(t_exp)
+        unc = 1e3 * (self.tsync.bound_ns * 1e-9 + self.sclock.jitter_s)
+        self.uncertainty_ms.append(unc)
+        self.latest_clock = {"uncertainty_ms": unc, "timesync_bound_ms":
+                             self.tsync.bound_ns * 1e-6, "jitter_ms": 1e3 * self.sclock.jitter_s}
+        K = self._K
+        meta = FrameMeta(seq, t_exp, K.width, K.height, K.fx, K.fy, K.cx, K.cy, pan, tilt,
+                         encoding="raw", channels=1, jpeg_quality=0)
+        return seq, np.ascontiguousarray(img), meta
+
+    def _gimbal_at(self, t: float):
+        best = None
+        for tg, p, tl in reversed(self.gimbal_hist):
+            best = (p, tl)
+            if tg <= t:
+                break
+        return best if best is not None else (self.comp.gim[0], self.comp.gim[1])
+
+    def stats(self) -> dict:
+        u = list(self.uncertainty_ms)
+        off = self.tsync.offset_ns
+        return {"mavlink": self.mav.url, "video": None if self.video is None else self.video.url,
+                "dry_run": self.dry_run, "sent": dict(self.mav.sent),
+                "withheld": dict(self.withheld), "received": self.mav.received,
+                "bad": self.mav.bad,
+                "hover_thrust": self.hover, "hover_source": self.hover_source,
+                "clock": {"timesync": self.tsync.stats(),
+                          "stream": {"frames": self.sclock.n, "resets": self.sclock.resets,
+                                     "jitter_ms": 1e3 * self.sclock.jitter_s,
+                                     "fixed_delay_s": self.sclock.fixed_delay_s,
+                                     # autopilot time of pts 0 (a bench compares it with
+                                     # the vehicle's own record of the stream's start)
+                                     "pts0_ap_s": None if off is None or not self.sclock.d
+                                     else self.sclock.exposure(0.0) + off * 1e-9},
+                          "uncertainty_ms": None if not u else {
+                              "p50": percentile(u, 50), "p99": percentile(u, 99)}},
+                "video_in": None if self.video is None else {
+                    "frames": self.video.frames, "decode_errors": self.video.errors,
+                    "error": self.video.error, "eof": self.video.eof,
+                    "decode_ms": None if not self.video.decode_ms else {
+                        "p50": percentile(self.video.decode_ms, 50),
+                        "p99": percentile(self.video.decode_ms, 99)}}}
+
+    def close(self):
+        if self._gimbal_primary:
+            self._gimbal_primary = False
+            self._out(self._configure(-3, -3))
+        if self.video is not None:
+            self.video.close()
+        self.mav.close()
+
+
+def run_standard(comp, link: StandardLink, args, stop, stages):
+    """Control periods at ``control_rate_hz`` of wall time; vision on a worker thread
+    taking the newest decoded frame (as :func:`vtrack.companion.process.run_realtime`)."""
+    results: queue.Queue = queue.Queue()
+
+    def vision_loop():
+        seq = 0
+        while not stop.is_set():
+            got = link.take_frame(seq, timeout=0.1)
+            if got is None:
+                continue
+            seq, img, meta = got
+            comp.counts["frames_in"] += 1
+            if img is None:
+                continue
+            comp.last_frame = (img, meta)
+            if comp.recorder is not None:
+                import cv2
+                ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+                if ok:
+                    comp.recorder.frame(meta.t_exposure_s, jpg.tobytes(), meta.to_json())
+            vis = comp.vision
+            if vis is not None:
+                t0 = time.perf_counter()
+                r = vis.process(img, meta)
+                comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
+                results.put(r)
+
+    worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
+    worker.start()
+    period = 1.0 / comp.cfg.control_rate_hz
+    next_t, last_state = time.perf_counter(), -1.0
+    try:
+        while not stop.is_set():
+            now = time.perf_counter()
+            if now < next_t:
+                time.sleep(min(next_t - now, 0.002))
+                continue
+            next_t = max(next_t + period, now - period)
+            link.pump(stages)
+            link.housekeeping()
+            if link.video is not None and link.video.error and link.video.frames == 0:
+                raise LinkError(link.video.error)
+            if link.alive.lost(time.perf_counter()):
+                why = f"no MAVLink from the autopilot for {link.alive.bound:g} s (wall)"
+                link.send(comp.vehicle_lost(why))
+                link.lost = why
+                if args.on_vehicle_loss != "idle":
+                    return
+                link.alive.last = None
+                print(f"sitl companion: vehicle lost: {why}; idle", file=sys.stderr, flush=True)
+            while not results.empty():
+                comp.on_vision(results.get())
+            if not link.ready or comp.odo is None:
+                continue
+            with stages("control"):
+                pkts = comp.tick({"step": comp.counts["ticks"], "t_ns": int(round(comp.t * 1e9))})
+            link.send(pkts)
+            if comp.t - last_state >= 0.1:
+                last_state = comp.t
+                if comp.recorder is not None:
+                    st = comp.state().to_dict()
+                    st["clock"] = link.latest_clock
+                    comp.recorder.json("/companion/state", comp.t, st)
+            if args.duration and comp.t >= args.duration:
+                break
+    finally:
+        stop.set()
+        worker.join(timeout=2)
