@@ -484,6 +484,10 @@ def main_standard(args) -> int:
                                 vehicle_timeout=args.vehicle_timeout)
         except (LinkError, ValueError) as e:
             return fail(str(e))
+        if video is not None:
+            video.opened.wait(15.0)  # FFmpeg has bound its sockets (or failed)
+            if video.error:
+                return fail(video.error)
         print(f"sitl companion: MAVLink {args.mavlink}, video {args.video or 'none'}"
               + (", DRY RUN (no setpoint, mode or gimbal command is sent)"
                  if args.dry_run else ""), file=sys.stderr, flush=True)

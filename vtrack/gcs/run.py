@@ -79,6 +79,11 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                     help="extra `sitl companion` options, e.g. '--loss-hold 2'")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-report", action="store_true", help="skip report.png")
+    ap.add_argument("--companion-link", choices=("zenoh", "standard"), default="zenoh",
+                    help="how vehicle and companion talk: vtrack's zenoh keys (default), or "
+                         "standard interfaces only, as on a real drone: MAVLink over UDP and "
+                         "the camera as RTP/H.264, no zenoh between them (real time only; "
+                         "implies --realtime; leader-follow)")
     ap.add_argument("--sequence", metavar="RUN_DIR",
                     help="track scenarios: the desired sequence (a record-circle run folder "
                          "or any `gcs sequence load` path); default: fly record-circle first, "
@@ -86,11 +91,61 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
     return ap
 
 
-def _free_port() -> int:
+def _free_port(kind=None) -> int:
     import socket
-    with socket.socket() as s:
+    with socket.socket(type=kind or socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+#: ground-station commands served by the companion's zenoh command API: on the standard
+#: link the companion has none (it is launched with --follow and its reference instead)
+_COMPANION_STEPS = ("reference", "follow", "track", "stop", "sequence", "record")
+
+
+def _standard_link(a, sc, run_dir: Path, vcmd: list, ccmd: list) -> tuple[list, list]:
+    """``--companion-link standard``: the vehicle sends MAVLink to a UDP port the
+    companion listens on (``udpin:``, as MAVSDK on PX4 SITL's 14540) and its camera as
+    RTP/H.264 to another; the companion gets the stream's SDP (written here, so that it
+    can listen before the vehicle starts), the reference, its calibration and --follow,
+    and records its own log into ``<run>/companion``; no zenoh option reaches it."""
+    import socket
+
+    from vtrack.vehicle.camera.stream import VideoStreamer
+
+    mport, vport = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_DGRAM)
+    sdp = run_dir / "stream.sdp"
+    VideoStreamer(sc.camera.width_px, sc.camera.height_px, fps=sc.camera.rate_hz,
+                  dest=("127.0.0.1", vport)).write_sdp(sdp)
+    vcmd = [x for x in vcmd if x != "--no-udp"] + [
+        "--mavlink-udp", f"127.0.0.1:{mport}", "--video", f"udp://127.0.0.1:{vport}",
+        "--video-sdp", str(run_dir / "vehicle-stream.sdp")]
+    i = ccmd.index("--connect")
+    ccmd = ccmd[:i] + ccmd[i + 2:]
+    while "--zenoh-config" in ccmd:
+        i = ccmd.index("--zenoh-config")
+        ccmd = ccmd[:i] + ccmd[i + 2:]
+    ccmd += ["--mavlink", f"udpin:127.0.0.1:{mport}", "--video", str(sdp),
+             "--calibration", str(run_dir / "reference.yaml"),
+             "--reference", str(run_dir / "reference.png"),
+             "--intrinsics", str(run_dir / "reference.yaml"), "--follow",
+             "--record", str(run_dir / "companion"), "--duration", f"{sc.duration_s:g}"]
+    return vcmd, ccmd
+
+
+def _wait_line(path: Path, text: str, proc, timeout: float = 60.0) -> bool:
+    """Wait until a child's log holds ``text`` (it is listening); False if it exited."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return False
+        try:
+            if text in path.read_text(errors="replace"):
+                return True
+        except OSError:
+            pass
+        time.sleep(0.05)
+    return False
 
 
 class _Progress:
@@ -159,6 +214,10 @@ def _check_args(a) -> str | None:
         return f"--companion-args: {e}"
     if a.sequence is not None and not Path(a.sequence).exists():
         return f"--sequence {a.sequence}: no such file or folder"
+    if a.companion_link == "standard":
+        if a.signing or a.signing_key:
+            return "--companion-link standard: MAVLink signing is not wired on that link"
+        a.realtime = True  # no lockstep over standard interfaces
     return None
 
 
@@ -297,7 +356,16 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     if lockstep:
         ccmd.append("--lockstep")
     ccmd += shlex.split(a.companion_args)
-    steps = sorted(sc.run.steps, key=lambda s: s.at_s)
+    standard = a.companion_link == "standard"
+    if standard:
+        if sc.mode != "leader-follow":
+            print(f"sitl run: --companion-link standard flies leader-follow scenarios, not "
+                  f"{sc.mode}", file=sys.stderr)
+            return 2
+        vcmd, ccmd = _standard_link(a, sc, run_dir, vcmd, ccmd)
+    steps = sorted((s for s in sc.run.steps if not (
+        standard and s.gcs.split()[:1] and s.gcs.split()[0] in _COMPANION_STEPS)),
+        key=lambda s: s.at_s)
     stop = {"flag": False, "why": None, "count": 0}
 
     def on_signal(signum, frame):
@@ -314,17 +382,23 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     progress = _Progress(sc.duration_s, not a.no_progress)
     events, error = [], None
     sim_t = 0.0
-    session = gs = keepalive = None
+    session = gs = keepalive = truth_rec = None
     try:
         # children ignore the terminal's Ctrl-C: this process stops them in order
-        children["vehicle"] = subprocess.Popen(vcmd, env=env, stdout=logs["vehicle"],
-                                               stderr=subprocess.STDOUT,
-                                               start_new_session=True,
-                                               preexec_fn=_preexec())
-        children["companion"] = subprocess.Popen(ccmd, env=env, stdout=logs["companion"],
-                                                 stderr=subprocess.STDOUT,
-                                                 start_new_session=True,
-                                                 preexec_fn=_preexec())
+        def start(name, cmd):
+            children[name] = subprocess.Popen(cmd, env=env, stdout=logs[name],
+                                              stderr=subprocess.STDOUT,
+                                              start_new_session=True, preexec_fn=_preexec())
+
+        if standard:  # the companion listens first: it sees the stream from its start
+            start("companion", ccmd)
+            if not _wait_line(run_dir / "companion.log", "sitl companion: MAVLink",
+                              children["companion"]):
+                raise GcsError("the companion did not come up (see companion.log)")
+            start("vehicle", vcmd)
+        else:
+            start("vehicle", vcmd)
+            start("companion", ccmd)
         session = open_session(connect=[endpoint], config_file=a.zenoh_config)
         gs = GroundStation(session=session, sysid=a.sysid, timeout=10.0)
         clk = session.declare_subscriber(keys.key("clock", a.sysid),
@@ -333,26 +407,43 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         if lockstep:  # a step's command may take long: the clock must not time out on it
             keepalive = _KeepAlive(ack, "gcs")
+        meta = {"scenario": str(scen_path), "scenario_name": sc.name, "seed": sc.seed,
+                "clock": "lockstep" if lockstep else "realtime"}
+        if standard:
+            # the companion has no zenoh: this ground station logs the vehicle's ground
+            # truth itself (flight.mcap: /truth only; the companion's log is companion/)
+            from vtrack.logs.recorder import FlightRecorder
+            truth_rec = FlightRecorder(run_dir, time.time(), dict(
+                meta, companion_link="standard", note="ground truth logged by sitl run; "
+                "the companion's own log is companion/flight.mcap"))
+            truth_sub = session.declare_subscriber(keys.key("truth", a.sysid),
+                                                   zenoh.handlers.FifoChannel(100000))
         # the companion answers once it is up (imports take a second or two)
         deadline = time.monotonic() + 60
-        while gs.companion_state() is None:
+        while not standard and gs.companion_state() is None:
             if stop["flag"] or time.monotonic() > deadline or \
                     any(p.poll() is not None for p in children.values()):
                 raise GcsError("the companion did not come up (see companion.log)")
-        gs.companion("record.start", {"dir": str(run_dir), "epoch_unix": time.time(),
-                                      "metadata": {"scenario": str(scen_path),
-                                                   "scenario_name": sc.name, "seed": sc.seed,
-                                                   "clock": "lockstep" if lockstep else
-                                                   "realtime"}})
+        if not standard:
+            gs.companion("record.start", {"dir": str(run_dir), "epoch_unix": time.time(),
+                                          "metadata": meta})
         parser = gcs_parser()
         i = 0
         last_tick = -1
         while not stop["flag"]:
             if children["vehicle"].poll() is not None:
                 break
-            if children["companion"].poll() is not None:
+            if children["companion"].poll() is not None and not (
+                    standard and children["companion"].returncode == 0):
                 raise GcsError(f"the companion exited ({children['companion'].returncode}); "
                                "see companion.log")
+            if truth_rec is not None:
+                while (ts := truth_sub.try_recv()) is not None:
+                    data = ts.payload.to_bytes()
+                    try:
+                        truth_rec.json("/truth", float(json.loads(data)["t"]), data)
+                    except (ValueError, KeyError, TypeError):
+                        pass
             smp = clk.try_recv() if lockstep else None
             if lockstep and smp is None:
                 time.sleep(0.002)
@@ -396,7 +487,9 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
             keepalive.close()
         interrupted = stop["flag"] or error is not None
         try:
-            if gs is not None:
+            if truth_rec is not None:
+                truth_rec.close()
+            if gs is not None and not standard:
                 try:
                     gs.companion("record.stop", timeout=10.0)
                 except GcsError as e:
