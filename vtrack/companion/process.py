@@ -450,6 +450,10 @@ def main_standard(args) -> int:
 
     if not args.mavlink:
         return fail("--video, --calibration and --dry-run go with --mavlink URL")
+    try:
+        check_mavlink_url(args.mavlink)
+    except ValueError as e:
+        return fail(str(e))
     if args.lockstep:
         return fail("--lockstep needs vtrack's zenoh clock: not with --mavlink")
     if args.connect or args.zenoh_config:

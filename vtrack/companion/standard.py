@@ -70,16 +70,20 @@ class TimeSync:
 
     ``add(ts1, tc1, now)`` per answer; ``offset_ns`` (ap − local) is the offset of the
     sample with the least round trip among those of the last ``window_s``; ``bound_ns``
-    its half round trip.  A sample whose interval ``offset ± half_rtt`` does not overlap
-    the current one by more than ``jump_s`` (the autopilot rebooted, the sim restarted)
-    starts over (``resets`` counts it)."""
+    its half round trip.  A sample whose interval ``offset ± half_rtt`` misses the current
+    one by more than ``jump_s`` is an outlier (an autopilot stamping late under load: its
+    answer is no clock) and is set aside (``outliers``); ``confirm`` outliers in a row
+    that agree with each other are a jump (the autopilot rebooted, the sim restarted):
+    the filter starts over from them (``resets``)."""
 
-    def __init__(self, window_s: float = 3.0, jump_s: float = 0.05):
+    def __init__(self, window_s: float = 3.0, jump_s: float = 0.05, confirm: int = 3):
         self.window_ns = int(window_s * 1e9)
         self.jump_ns = int(jump_s * 1e9)
         self.samples: deque = deque()  # (local now ns, offset ns, half rtt ns)
         self.n = 0
-        self.resets = 0
+        self.resets = self.outliers = 0
+        self.confirm = confirm
+        self._odd: list = []  # consecutive outliers
         self.rtts_ns: deque = deque(maxlen=1000)  # for the summary
 
     @property
@@ -92,17 +96,29 @@ class TimeSync:
             off, half = timesync_sample(ts1_local_ns, tc1_remote_ns, now_local_ns)
         except ValueError:
             return False
+        self.n += 1
+        self.rtts_ns.append(2 * half)
+        smp = (int(now_local_ns), off, half)
         if self.samples:
             best = self._best()
             if abs(off - best[1]) > half + best[2] + self.jump_ns:
+                self.outliers += 1
+                if self._odd and abs(off - self._odd[-1][1]) > half + self._odd[-1][2] + \
+                        self.jump_ns:
+                    self._odd = []
+                self._odd.append(smp)
+                if len(self._odd) < self.confirm:
+                    return True
                 self.samples.clear()
                 self.resets += 1
-        self.samples.append((int(now_local_ns), off, half))
+                self.samples.extend(self._odd)
+                self._odd = []
+                return True
+        self._odd = []
+        self.samples.append(smp)
         while self.samples and now_local_ns - self.samples[0][0] > self.window_ns and \
                 len(self.samples) > 1:
             self.samples.popleft()
-        self.n += 1
-        self.rtts_ns.append(2 * half)
         return True
 
     def _best(self):
@@ -123,7 +139,7 @@ class TimeSync:
 
     def stats(self) -> dict:
         r = np.asarray(self.rtts_ns, dtype=float) * 1e-6
-        return {"samples": self.n, "resets": self.resets,
+        return {"samples": self.n, "resets": self.resets, "outliers": self.outliers,
                 "offset_s": None if self.offset_ns is None else self.offset_ns * 1e-9,
                 "bound_ms": None if self.bound_ns is None else self.bound_ns * 1e-6,
                 "rtt_ms": None if r.size == 0 else {"p50": percentile(r, 50),

@@ -46,7 +46,7 @@ from vtrack.companion.core import COMP_COMPANION, Engagement
 from vtrack.companion.standard import (StreamClock, TimeSync, hover_from_airframe,
                                        percentile, px4_thrust, scale_intrinsics)
 from vtrack.wire.frame_meta import FrameMeta
-from vtrack.wire.mav import Codec, mavlink, packet_header
+from vtrack.wire.mav import Codec, Parser, mavlink, packet_header, split_packets
 
 __all__ = ["MavlinkLink", "VideoSource", "StandardLink", "DryRunEngagement", "run_standard",
            "LinkError", "check_mavlink_url", "SENT_IN_DRY_RUN"]
@@ -56,6 +56,9 @@ A = mavlink
 SENT_IN_DRY_RUN = frozenset({A.MAVLINK_MSG_ID_HEARTBEAT, A.MAVLINK_MSG_ID_TIMESYNC,
                              A.MAVLINK_MSG_ID_PARAM_REQUEST_READ, A.MAVLINK_MSG_ID_STATUSTEXT})
 _DRY_RUN_COMMANDS = frozenset({A.MAV_CMD_SET_MESSAGE_INTERVAL})
+#: parsed by the link itself (the core parses its own: ODOMETRY, HEARTBEAT, ...)
+_LINK_IDS = frozenset({A.MAVLINK_MSG_ID_TIMESYNC, A.MAVLINK_MSG_ID_PARAM_VALUE,
+                       A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS})
 
 
 class LinkError(RuntimeError):
@@ -101,10 +104,22 @@ class MavlinkLink:
         self.received = 0
         self.bad = 0
 
-    def recv_all(self, limit: int = 5000) -> list:
+    def recv_raw(self, limit: int = 5000) -> list[bytes]:
+        """What arrived, as raw MAVLink bytes: UDP datagrams as they are (parsed later,
+        only the messages the companion uses: most of a PX4 stream is not), other links'
+        messages re-framed by pymavlink's parser (a serial stream has no datagrams)."""
+        from pymavlink import mavutil
+
         out = []
+        udp = isinstance(self.conn, mavutil.mavudp)
         for _ in range(limit):
             try:
+                if udp:
+                    data = self.conn.recv()
+                    if not data:
+                        break
+                    out.append(bytes(data))
+                    continue
                 m = self.conn.recv_msg()
             except Exception:  # a serial hiccup, garbage pymavlink could not skip
                 self.bad += 1
@@ -114,8 +129,8 @@ class MavlinkLink:
             if m.get_type() == "BAD_DATA":
                 self.bad += 1
                 continue
-            self.received += 1
-            out.append(m)
+            out.append(bytes(m.get_msgbuf()))
+        self.received += len(out)
         return out
 
     def write(self, pkt: bytes, name: str):
@@ -271,6 +286,7 @@ class StandardLink:
         self.comp, self.mav, self.video, self.calib = comp, mav, video, calib
         self.dry_run = dry_run
         self.codec = Codec(comp.sysid, COMP_COMPANION)
+        self.parser = Parser()
         self.tsync = TimeSync()
         self.sclock = StreamClock(fixed_delay_s=video_delay_s)
         self.alive = Liveness(vehicle_timeout)
@@ -293,6 +309,8 @@ class StandardLink:
         self.latest_clock: dict = {}
         if dry_run:
             comp.engagement_factory = DryRunEngagement
+            if comp.eng is not None:  # --follow: the session started with the core
+                comp.eng = DryRunEngagement(comp.cfg)
         if hover is not None:
             self._set_hover(hover, "--hover-thrust")
 
@@ -310,30 +328,39 @@ class StandardLink:
 
     # ------------------------------------------------------------ MAVLink in
     def pump(self, stages=None):
-        """Drain MAVLink: the core's messages, TIMESYNC answers, MPC_THR_HOVER."""
+        """Drain MAVLink: the core's messages (it parses only those it uses), TIMESYNC
+        answers, MPC_THR_HOVER, the gimbal's attitude history."""
         t0 = time.perf_counter()
         comp = self.comp
-        for m in self.mav.recv_all():
-            if m.get_srcSystem() != comp.sysid:
-                continue
-            self.alive.heard()
-            typ = m.get_type()
-            if typ == "TIMESYNC":
-                self._on_timesync(m)
-                continue
-            if typ == "PARAM_VALUE":
-                name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else ""
-                if name == "MPC_THR_HOVER" and self.hover_source in (None, "airframe"):
-                    if 0.0 < m.param_value < 1.0:
-                        self._set_hover(m.param_value, "MPC_THR_HOVER")
-                continue
-            if typ == "GIMBAL_DEVICE_ATTITUDE_STATUS":
-                from vtrack.companion.commands import pan_tilt_from_status
-                p, tl, _, _ = pan_tilt_from_status(m)
-                self.gimbal_hist.append((m.time_boot_ms * 1e-3, p, tl))
-            comp.feed_mavlink(bytes(m.get_msgbuf()))
+        for chunk in self.mav.recv_raw():
+            mine = False
+            for pkt in split_packets(chunk):
+                mid, sid, _ = packet_header(pkt)
+                if sid != comp.sysid:
+                    continue
+                mine = True
+                if mid in _LINK_IDS:
+                    for m in self.parser.feed(pkt):
+                        self._on_link_message(m)
+            if mine:
+                self.alive.heard()
+            comp.feed_mavlink(chunk)
         if stages is not None:
             stages.add("telemetry in", time.perf_counter() - t0)
+
+    def _on_link_message(self, m):
+        typ = m.get_type()
+        if typ == "TIMESYNC":
+            self._on_timesync(m)
+        elif typ == "PARAM_VALUE":
+            name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else ""
+            if name == "MPC_THR_HOVER" and self.hover_source is None and \
+                    0.0 < m.param_value < 1.0:
+                self._set_hover(m.param_value, "MPC_THR_HOVER")
+        elif typ == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+            from vtrack.companion.commands import pan_tilt_from_status
+            p, tl, _, _ = pan_tilt_from_status(m)
+            self.gimbal_hist.append((m.time_boot_ms * 1e-3, p, tl))
 
     def _on_timesync(self, m):
         now = time.monotonic_ns()
@@ -360,7 +387,8 @@ class StandardLink:
             for k in [k for k, v in self._ts_pending.items() if now - v > 2.0]:
                 del self._ts_pending[k]
             out.append(self.codec.pack(A.MAVLink_timesync_message(0, ts1)))
-        if self.hover_source in (None,) and now >= self._next_param:
+        if self.hover_source is None and self.alive.last is not None and \
+                now >= self._next_param:  # (udpin: nowhere to send before it is heard)
             if self._param_t0 is None:
                 self._param_t0 = now
             if now - self._param_t0 > self._param_timeout:

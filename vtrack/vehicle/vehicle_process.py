@@ -433,7 +433,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                "parser_bad": sim.parser.bad, "parser_unknown": sim.parser.unknown,
                "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
-               "events": sim.fc.events[-50:], "stages": sim.stages.as_dict()}
+               "events": sim.fc.events[-50:], "stages": sim.stages.as_dict(),
+               "mavlink_in_types": dict(sorted(sim.received_types.items()))}
     if sim.video is not None:
         summary["video"] = sim.video.stats()
     if sim.camera_mav is not None:

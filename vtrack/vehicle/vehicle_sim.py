@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from vtrack.geometry.so3 import R_to_rpy, rot_z
-from vtrack.wire.mav import Codec, Parser
+from vtrack.wire.mav import Codec, Parser, mavlink
 from vtrack.wire.timing import Stages
 from .camera.camera_protocol import CameraComponent, for_camera
 from .camera.sensor import CameraSensor
@@ -74,6 +74,7 @@ class VehicleSim:
         self.camera_mav = CameraComponent.from_scenario(sc, sysid, fps=camera_rate) \
             if camera else None
         self.video = None
+        self.received_types: dict = {}  # message name → count (_count_in)
         self.frame_period = 1.0 / (camera_rate or sc.camera.rate_hz)
         self.next_frame_t = 0.0  # frames at their own rate, on the first step at or after
         self.u1, self.tau = 0.0, np.zeros(3)
@@ -89,6 +90,7 @@ class VehicleSim:
         """Raw MAVLink bytes from any link; returns how many messages were accepted."""
         msgs = self.parser.feed(data)
         for m in msgs:
+            self._count_in(m)
             if m.get_type() == "STATUSTEXT" and m.get_srcComponent() != COMP_AUTOPILOT:
                 self.forward.append(bytes(m.get_msgbuf()))  # routed on, as PX4 does
                 continue
@@ -104,6 +106,15 @@ class VehicleSim:
                 self.fc.rejected += 1
                 self.fc.statustext(4, f"Rejected {m.get_type()[:24]}: {type(e).__name__}")
         return len(msgs)
+
+    def _count_in(self, m):
+        """What reached the vehicle, by message (COMMAND_LONG/INT by command): the exit
+        summary's ``mavlink_in_types`` (a dry-run companion is tested against it)."""
+        name = m.get_type()
+        if name in ("COMMAND_LONG", "COMMAND_INT"):
+            e = mavlink.enums["MAV_CMD"]
+            name = f"{name}/{e[m.command].name if m.command in e else m.command}"
+        self.received_types[name] = self.received_types.get(name, 0) + 1
 
     def _setup_signing(self, m):
         """SETUP_SIGNING (MAVLink 2 signing): refused while armed, as PX4 does; otherwise

@@ -1,0 +1,135 @@
+"""The companion on standard interfaces only against a real vehicle process: MAVLink over
+real UDP (pymavlink ``udpin:``), the camera as RTP/H.264 decoded by FFmpeg (PyAV), no
+zenoh in the companion.  Real time (the standard link has no lockstep): the assertions
+are on counts and on the flight's ground truth, never on wall-clock times."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vehicle_helpers import ROOT, free_port, wait_until
+
+pytest.importorskip("av")
+
+PY = [sys.executable, "-m", "vtrack.cli"]
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+FORBIDDEN = ("SET_ATTITUDE_TARGET", "GIMBAL_MANAGER_SET_ATTITUDE", "GIMBAL_MANAGER_SET_PITCHYAW",
+             "SET_POSITION_TARGET_LOCAL_NED", "SET_MODE", "COMMAND_LONG/MAV_CMD_DO_SET_MODE",
+             "COMMAND_LONG/MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE",
+             "COMMAND_LONG/MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW",
+             "COMMAND_LONG/MAV_CMD_COMPONENT_ARM_DISARM")
+
+
+def _reference(tmp: Path):
+    from vtrack import config as scn
+    from vtrack.gcs.run import _reference as render
+
+    render(scn.load("leader-follow"), tmp)
+
+
+@pytest.mark.slow
+def test_dry_run_sends_no_setpoint_mode_or_gimbal_command(tmp_path):
+    """--dry-run: the law runs on real frames and telemetry (setpoints computed, logged,
+    counted as withheld) while the vehicle, counting every message that reaches it, gets
+    only HEARTBEAT, TIMESYNC, PARAM_REQUEST_READ, SET_MESSAGE_INTERVAL and STATUSTEXT."""
+    _reference(tmp_path)
+    mport, vport = free_port(__import__("socket").SOCK_DGRAM), \
+        free_port(__import__("socket").SOCK_DGRAM)
+    from vtrack.vehicle.camera.stream import VideoStreamer
+    VideoStreamer(640, 480, dest=("127.0.0.1", vport)).write_sdp(tmp_path / "s.sdp")
+    ccmd = PY + ["companion", "--scenario", "leader-follow", "--mavlink",
+                 f"udpin:127.0.0.1:{mport}", "--video", str(tmp_path / "s.sdp"),
+                 "--calibration", str(tmp_path / "reference.yaml"),
+                 "--reference", str(tmp_path / "reference.png"),
+                 "--intrinsics", str(tmp_path / "reference.yaml"), "--follow", "--dry-run",
+                 "--duration", "5", "--stats-out", str(tmp_path / "c.json")]
+    clog = open(tmp_path / "c.log", "w")
+    comp = subprocess.Popen(ccmd, stdout=clog, stderr=subprocess.STDOUT, env=ENV)
+    veh = None
+    try:
+        wait_until(lambda: "sitl companion: MAVLink" in (tmp_path / "c.log").read_text()
+                   or comp.poll() is not None, 90, "the companion listening")
+        assert "DRY RUN" in (tmp_path / "c.log").read_text()
+        veh = subprocess.Popen(PY + [
+            "vehicle", "--scenario", "leader-follow", "--listen",
+            f"tcp/127.0.0.1:{free_port()}", "--mavlink-udp", f"127.0.0.1:{mport}",
+            "--video", f"udp://127.0.0.1:{vport}", "--start", "air", "--duration", "8",
+            "--stats-out", str(tmp_path / "v.json")], stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE, env=ENV, text=True)
+        assert comp.wait(timeout=120) == 0, (tmp_path / "c.log").read_text()[-2000:]
+        assert veh.wait(timeout=120) == 0, veh.stderr.read()[-2000:]
+    finally:
+        for p in (comp, veh):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+        clog.close()
+    c = json.loads((tmp_path / "c.json").read_text())
+    v = json.loads((tmp_path / "v.json").read_text())
+    got = v["mavlink_in_types"]
+    # what reached the vehicle: the link works both ways, nothing commands it
+    assert got.get("TIMESYNC", 0) > 0 and got.get("HEARTBEAT", 0) > 0
+    assert got.get("PARAM_REQUEST_READ", 0) >= 1
+    assert got.get("COMMAND_LONG/MAV_CMD_SET_MESSAGE_INTERVAL", 0) >= 2
+    for name in FORBIDDEN:
+        assert got.get(name, 0) == 0, (name, got)
+    assert set(got) <= {"TIMESYNC", "HEARTBEAT", "PARAM_REQUEST_READ", "STATUSTEXT",
+                        "COMMAND_LONG/MAV_CMD_SET_MESSAGE_INTERVAL"}, got
+    assert v["mode"] != "OFFBOARD" and not any("OFFBOARD" in str(e[1]) for e in v["events"])
+    assert v["mavlink_in_zenoh"] == 0
+    # ... while the companion computed and withheld them
+    s = c["standard_link"]
+    # (the vehicle holds, its gimbal is not turned: the leader drives out of view, and the
+    # companion ends holding, as it would in the hand of someone walking it on the ground)
+    assert c["vision_ok"] > 0 and c["setpoints"] > 0 and c["mode"] in ("following", "holding")
+    assert s["withheld"]["SET_ATTITUDE_TARGET"] == c["setpoints"]
+    assert s["withheld"]["GIMBAL_MANAGER_SET_ATTITUDE"] == c["setpoints"]
+    assert s["withheld"]["COMMAND_LONG/MAV_CMD_DO_SET_MODE"] >= 1
+    assert c["exposure_to_command_ms"]["n"] > 0  # the law ran on mapped exposure times
+    assert s["hover_source"] == "MPC_THR_HOVER"
+    assert c["zenoh_loaded"] is False
+
+
+@pytest.mark.slow
+def test_standard_link_leader_follow_converges(tmp_path):
+    """``sitl run --companion-link standard``, 12 s of sim in real time: on MAVLink/UDP +
+    RTP alone the follower takes over, the leader drives off at 2 s and is followed, the
+    orientation error closes and the position error stays at the seed law's level; the
+    companion never loaded zenoh and everything the vehicle received came over UDP."""
+    from vtrack import config as scn
+    from vtrack.ladder.summary import error_series
+    from vtrack.logs.reader import load
+
+    out = tmp_path / "run"
+    r = subprocess.run(PY + ["run", "leader-follow", "--companion-link", "standard",
+                             "--duration", "12", "--out", str(out), "--no-progress",
+                             "--no-report"], env=ENV, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:] + (out / "companion.log").read_text()[-2000:]
+    summ = json.loads((out / "summary.json").read_text())
+    comp = json.loads((out / "companion.json").read_text())
+    veh = json.loads((out / "vehicle.json").read_text())
+    assert summ["clock"] == "realtime" and summ["diverged"] is False
+    assert comp["zenoh_loaded"] is False and "--connect" not in \
+        (out / "companion.log").read_text()
+    assert veh["mavlink_in_zenoh"] == 0 and veh["mavlink_in_types"]["SET_ATTITUDE_TARGET"] > 0
+    assert comp["standard_link"]["hover_source"] == "MPC_THR_HOVER"
+    assert any("OFFBOARD" in str(e[1]) for e in veh["events"])
+    truth = [o for _t, o in load(out / "flight.mcap", ["/truth"])["/truth"]]
+    t, pe, _oe = error_series(truth, scn.load(str(out / "scenario.toml")))
+    t, pe = np.asarray(t), np.asarray(pe)
+    early, late = t < t[0] + 1.0, t > t[-1] - 4.0
+    assert np.all(np.isfinite(pe)) and pe[late].max() < 1.5, pe[late].max()
+    assert np.sqrt(np.mean(pe[late] ** 2)) < 1.2
+    assert _oe[late].mean() < 0.5 * _oe[early].mean(), (_oe[early].mean(), _oe[late].mean())
+    # the clock mapping was measured and reported
+    clk = comp["standard_link"]["clock"]
+    assert clk["timesync"]["samples"] > 50 and clk["uncertainty_ms"]["p50"] > 0
+    assert comp["exposure_to_command_ms"]["n"] > 100
