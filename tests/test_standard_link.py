@@ -258,3 +258,49 @@ def test_companion_bad_calibration_one_line(tmp_path, capsys):
                  "--calibration", str(tmp_path / "c.yaml")]) == 2
     err = capsys.readouterr().err.strip()
     assert "--calibration" in err and len(err.splitlines()) == 1
+
+
+# ------------------------------------------------------------------ RTP depacketizing
+def test_sdp_of_the_vehicle_stream_parsed():
+    from vtrack.companion.standard import parse_sdp
+    from vtrack.vehicle.camera.stream import VideoStreamer
+
+    d = parse_sdp(VideoStreamer(640, 480, dest=("127.0.0.1", 5933)).sdp())
+    assert d == {"host": "127.0.0.1", "port": 5933, "proto": "RTP/AVP", "pt": 96,
+                 "encoding": "H264", "clock_hz": 90000}
+    with pytest.raises(ValueError):
+        parse_sdp("v=0\r\ns=audio only\r\nm=audio 5004 RTP/AVP 0\r\n")
+
+
+def test_depacketizer_inverts_the_vehicle_packetizer():
+    """RFC 6184 both ways: the vehicle's rtp_packets (single NAL units, FU-A fragments,
+    marker on each access unit's last packet) → H264Depacketizer → the same NAL units,
+    each access unit at its marker with its timestamp; a lost fragment drops only its
+    access unit."""
+    from vtrack.companion.standard import H264Depacketizer
+    from vtrack.vehicle.camera.stream import rtp_packets
+
+    rng = np.random.default_rng(11)
+    aus = []
+    for k in range(6):  # SPS, PPS, a big IDR slice; then P slices of varied size
+        nals = ([b"\x67" + rng.bytes(12), b"\x68" + rng.bytes(4)] if k % 3 == 0 else []) + \
+            [bytes([0x65 if k % 3 == 0 else 0x41]) + rng.bytes(int(rng.integers(50, 5000)))]
+        aus.append((1000 + 3000 * k, nals))
+    dp = H264Depacketizer(pt=96)
+    seq, pkts = 7, []
+    for ts, nals in aus:
+        p, seq = rtp_packets(nals, seq, ts, 0xABCD, mtu=1200)
+        pkts.append(p)
+    out = []
+    for k, p in enumerate(pkts):
+        for j, pkt in enumerate(p):
+            if k == 4 and j == 1 and len(p) > 2:
+                continue  # one fragment of frame 4 lost
+            out += dp.push(pkt)
+    got = {ts: au for ts, au in out}
+    lost_frame = 1000 + 3000 * 4
+    assert len(pkts[4]) > 2 and lost_frame not in got and dp.lost == 1
+    for ts, nals in aus:
+        if ts != lost_frame:
+            assert got[ts] == b"".join(b"\x00\x00\x00\x01" + n for n in nals)
+    assert dp.push(b"\x00" * 20) == [] and dp.foreign == 1

@@ -134,6 +134,9 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     s.add_argument("--calibration", metavar="FILE",
                    help="with --video: the camera's OpenCV calibration YAML (camera_matrix, "
                         "distortion_coefficients, image_width, image_height)")
+    s.add_argument("--video-demux", choices=("auto", "ffmpeg"), default="auto",
+                   help="an SDP of RTP/H.264: depacketize on the RTP marker bit, a frame "
+                        "less latency (auto, default) or with FFmpeg's RTP demuxer (ffmpeg)")
     s.add_argument("--video-delay", type=float, default=0.0, metavar="S",
                    help="the video pipeline's least exposure → decoded delay, subtracted "
                         "from the mapped exposure times (default 0)")
@@ -441,7 +444,7 @@ def main_standard(args) -> int:
     from vtrack import config as scn
     from vtrack.companion.standard import CalibrationError, load_calibration
     from vtrack.companion.standard_link import (LinkError, MavlinkLink, StandardLink,
-                                                VideoSource, check_mavlink_url, run_standard)
+                                                check_mavlink_url, open_video, run_standard)
     from vtrack.companion.vision.result import VisionError
 
     def fail(why: str, code: int = 2) -> int:
@@ -482,7 +485,7 @@ def main_standard(args) -> int:
     try:
         try:
             mav = MavlinkLink(args.mavlink, args.sysid)
-            video = VideoSource(args.video).start() if args.video else None
+            video = open_video(args.video, args.video_demux).start() if args.video else None
             link = StandardLink(comp, mav, video, calib, dry_run=args.dry_run,
                                 video_delay_s=args.video_delay, hover=args.hover_thrust,
                                 vehicle_timeout=args.vehicle_timeout)

@@ -50,7 +50,8 @@ import numpy as np
 from vtrack.geometry.camera import Intrinsics
 
 __all__ = ["timesync_sample", "TimeSync", "StreamClock", "px4_thrust", "hover_from_airframe",
-           "load_calibration", "scale_intrinsics", "CalibrationError", "percentile"]
+           "load_calibration", "scale_intrinsics", "CalibrationError", "percentile",
+           "parse_sdp", "rtp_header", "H264Depacketizer"]
 
 
 # ------------------------------------------------------------------------ TIMESYNC
@@ -263,3 +264,120 @@ def scale_intrinsics(K: Intrinsics, width: int, height: int) -> Intrinsics:
 
 def percentile(a, q: float) -> float:
     return float(np.percentile(np.asarray(a, dtype=float), q))
+
+
+# ------------------------------------------------------------------------ RTP/H.264 in
+def parse_sdp(text: str) -> dict:
+    """The one video stream of an SDP description (RFC 4566): ``{"host", "port", "pt",
+    "encoding", "clock_hz"}``.  Raises ValueError when there is no ``m=video`` line."""
+    host, media, rtpmap = None, None, {}
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith("c=") and (media is None or host is None):
+            parts = line[2:].split()
+            if len(parts) >= 3:
+                host = parts[2].split("/")[0]
+        elif line.startswith("m=video") and media is None:
+            parts = line[2:].split()
+            if len(parts) < 4 or not parts[1].split("/")[0].isdigit():
+                raise ValueError(f"SDP: bad media line {line!r}")
+            media = (int(parts[1].split("/")[0]), parts[2], [int(p) for p in parts[3:]
+                                                              if p.isdigit()])
+        elif line.startswith("a=rtpmap:"):
+            k, _, v = line[len("a=rtpmap:"):].partition(" ")
+            if k.isdigit():
+                enc, _, clk = v.partition("/")
+                rtpmap[int(k)] = (enc.upper(), int(clk.split("/")[0]) if clk[:1].isdigit() else 0)
+    if media is None:
+        raise ValueError("SDP: no m=video line")
+    port, proto, pts = media
+    pt = pts[0] if pts else 96
+    enc, clk = rtpmap.get(pt, ("", 0))
+    return {"host": host or "0.0.0.0", "port": port, "proto": proto, "pt": pt,
+            "encoding": enc, "clock_hz": clk}
+
+
+def rtp_header(pkt: bytes):
+    """(payload type, marker, sequence, timestamp, ssrc, payload) of an RTP packet
+    (RFC 3550: CSRCs, extension and padding skipped), or None if it is not one."""
+    if len(pkt) < 12 or pkt[0] >> 6 != 2:
+        return None
+    cc, x, p = pkt[0] & 0x0F, pkt[0] & 0x10, pkt[0] & 0x20
+    off = 12 + 4 * cc
+    if x:
+        if len(pkt) < off + 4:
+            return None
+        off += 4 + 4 * int.from_bytes(pkt[off + 2:off + 4], "big")
+    end = len(pkt) - (pkt[-1] if p else 0)
+    if off > end:
+        return None
+    return (pkt[1] & 0x7F, bool(pkt[1] & 0x80), int.from_bytes(pkt[2:4], "big"),
+            int.from_bytes(pkt[4:8], "big"), int.from_bytes(pkt[8:12], "big"), pkt[off:end])
+
+
+class H264Depacketizer:
+    """RTP → H.264 access units (RFC 6184, non-interleaved: single NAL units, STAP-A,
+    FU-A), an access unit complete at its **marker bit** — FFmpeg's RTP demuxer instead
+    runs its H.264 parser, which closes a frame only when the next one starts: a frame
+    period of latency (33 ms at 30 fps) that a controller should not carry.
+    ``push(packet)`` → ``[(rtp timestamp, Annex B bytes)]`` of the access units it
+    completed; an access unit with a lost packet (sequence gap) is dropped (``lost``)."""
+
+    SC = b"\x00\x00\x00\x01"
+
+    def __init__(self, pt: int | None = None):
+        self.pt = pt
+        self.nals: list = []
+        self.ts = None
+        self.fu: bytearray | None = None
+        self.next_seq = None
+        self.broken = False
+        self.lost = self.foreign = self.packets = 0
+
+    def push(self, pkt: bytes) -> list:
+        h = rtp_header(pkt)
+        if h is None or (self.pt is not None and h[0] != self.pt):
+            self.foreign += 1
+            return []
+        _pt, marker, seq, ts, _ssrc, pl = h
+        self.packets += 1
+        out = []
+        if self.next_seq is not None and seq != self.next_seq:
+            self.broken = True  # a packet lost (or reordered): this access unit is damaged
+        self.next_seq = (seq + 1) & 0xFFFF
+        if self.ts is not None and ts != self.ts and self.nals:
+            self._reset(lost=True)  # a new frame began without the old one's marker
+        self.ts = ts
+        if pl:
+            typ = pl[0] & 0x1F
+            if 1 <= typ <= 23:
+                self.nals.append(bytes(pl))
+            elif typ == 24:  # STAP-A: 16-bit sizes
+                i = 1
+                while i + 2 <= len(pl):
+                    n = int.from_bytes(pl[i:i + 2], "big")
+                    self.nals.append(bytes(pl[i + 2:i + 2 + n]))
+                    i += 2 + n
+            elif typ == 28 and len(pl) >= 2:  # FU-A
+                start, end = pl[1] & 0x80, pl[1] & 0x40
+                if start:
+                    self.fu = bytearray([(pl[0] & 0xE0) | (pl[1] & 0x1F)])
+                if self.fu is None:
+                    self.broken = True
+                else:
+                    self.fu += pl[2:]
+                    if end:
+                        self.nals.append(bytes(self.fu))
+                        self.fu = None
+        if marker:
+            if self.nals and not self.broken:
+                out.append((ts, b"".join(self.SC + n for n in self.nals)))
+                self._reset(lost=False)
+            else:
+                self._reset(lost=bool(self.nals) or self.broken)
+        return out
+
+    def _reset(self, lost: bool):
+        if lost:
+            self.lost += 1
+        self.nals, self.fu, self.broken = [], None, False

@@ -14,7 +14,11 @@
 - **Video** (:class:`VideoSource`): decoded by FFmpeg through PyAV on a thread of its own:
   an SDP file (RTP/H.264, e.g. ``sitl vehicle --video-sdp``), ``rtsp://``, ``udp://``
   (MPEG-TS, as FFmpeg opens it), a V4L2 device ``/dev/videoN`` or a file (played at its
-  own rate).  Only the newest frame is kept (a slow vision drops frames, never lags).
+  own rate).  An SDP of RTP/H.264 is by default depacketized here on the RTP marker bit
+  (:class:`RtpH264Source`; FFmpeg's RTP demuxer holds each frame until the next one
+  starts: 33 ms more at 30 fps) and decoded by FFmpeg; ``--video-demux ffmpeg`` uses
+  FFmpeg's demuxer for it too.  Only the newest frame is kept (a slow vision drops
+  frames, never lags).
   Intrinsics and distortion from ``--calibration`` (OpenCV's YAML); a distorted lens is
   undistorted (``cv2.remap``, the same camera matrix) before the vision.
 - **Timestamps**: the stream clock mapped to the autopilot's with TIMESYNC at 10 Hz
@@ -48,7 +52,7 @@ from vtrack.companion.standard import (StreamClock, TimeSync, hover_from_airfram
 from vtrack.wire.frame_meta import FrameMeta
 from vtrack.wire.mav import Codec, Parser, mavlink, packet_header, split_packets
 
-__all__ = ["MavlinkLink", "VideoSource", "StandardLink", "DryRunEngagement", "run_standard",
+__all__ = ["MavlinkLink", "VideoSource", "RtpH264Source", "open_video", "StandardLink", "DryRunEngagement", "run_standard",
            "LinkError", "check_mavlink_url", "SENT_IN_DRY_RUN"]
 
 A = mavlink
@@ -255,6 +259,100 @@ class VideoSource:
         with self._cv:
             self._cv.notify_all()
         self._thread.join(timeout=1.0)  # a blocked read ends with the process (daemon)
+
+
+class RtpH264Source(VideoSource):
+    """An SDP-described RTP/H.264 stream, depacketized on the marker bit
+    (:class:`vtrack.companion.standard.H264Depacketizer`) and decoded by FFmpeg's H.264
+    decoder through PyAV: a frame period less latency than FFmpeg's RTP demuxer (whose
+    parser holds each frame until the next begins).  Timestamps: the RTP clock itself
+    (unwrapped, relative to the first packet), as the demuxer gives them."""
+
+    def __init__(self, url: str, sdp: dict):
+        super().__init__(url)
+        self.sdp = sdp
+        self.depack = None
+
+    def _run(self):
+        import socket
+
+        from vtrack.companion.standard import H264Depacketizer
+
+        try:
+            import av
+        except ImportError:
+            self.error = "--video needs PyAV (pip install 'vtrack[video]')"
+            self.opened.set()
+            return
+        host, port = self.sdp["host"], self.sdp["port"]
+        sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
+                             socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+            sock.bind((host, port))
+            sock.settimeout(0.2)
+            cc = av.CodecContext.create("h264", "r")
+            cc.thread_count = 1
+            cc.options = {"flags": "low_delay"}
+        except (OSError, av.FFmpegError) as e:
+            sock.close()
+            self.error = f"--video {self.url}: udp {host}:{port}: {getattr(e, 'strerror', None) or e}"
+            self.opened.set()
+            return
+        self.depack = dp = H264Depacketizer(self.sdp["pt"])
+        clock = float(self.sdp["clock_hz"] or 90000)
+        self.opened.set()
+        ts0 = last = None
+        wraps = 0
+        try:
+            while not self._stop:
+                try:
+                    pkt = sock.recv(65536)
+                except socket.timeout:
+                    continue
+                t = time.perf_counter()
+                for ts, au in dp.push(pkt):
+                    if last is not None and ts - last < -(1 << 31):
+                        wraps += 1
+                    last = ts
+                    if ts0 is None:
+                        ts0 = ts
+                    try:
+                        frames = cc.decode(av.Packet(au))
+                    except av.FFmpegError:
+                        self.errors += 1
+                        continue
+                    for fr in frames:
+                        img = fr.to_ndarray(format="gray")
+                        arrival = time.perf_counter()
+                        self.decode_ms.append(1e3 * (arrival - t))
+                        pts = (ts + (wraps << 32) - ts0) / clock
+                        with self._cv:
+                            self.frames += 1
+                            self._slot = (self.frames, img, pts, arrival)
+                            self._cv.notify_all()
+        except Exception as e:
+            self.error = f"--video {self.url}: {type(e).__name__}: {str(e)[:160]}"
+        finally:
+            sock.close()
+
+
+def open_video(url: str, demux: str = "auto") -> VideoSource:
+    """The source for ``--video URL``: an SDP file describing RTP/H.264 is read on its
+    marker bits (:class:`RtpH264Source`) unless ``demux == "ffmpeg"``; anything else (and
+    other SDPs) through FFmpeg's demuxers (:class:`VideoSource`)."""
+    if demux == "auto" and url.endswith(".sdp"):
+        from vtrack.companion.standard import parse_sdp
+        try:
+            with open(url) as f:
+                sdp = parse_sdp(f.read())
+        except OSError as e:
+            raise LinkError(f"--video {url}: {e.strerror or e}") from None
+        except ValueError as e:
+            raise LinkError(f"--video {url}: {e}") from None
+        if sdp["encoding"] == "H264" and sdp["proto"] == "RTP/AVP":
+            return RtpH264Source(url, sdp)
+    return VideoSource(url)
 
 
 class DryRunEngagement(Engagement):
@@ -501,6 +599,9 @@ class StandardLink:
                               "p50": percentile(u, 50), "p99": percentile(u, 99)}},
                 "video_in": None if self.video is None else {
                     "frames": self.video.frames, "decode_errors": self.video.errors,
+                    "source": type(self.video).__name__,
+                    "rtp_lost_frames": getattr(getattr(self.video, "depack", None), "lost",
+                                               None),
                     "error": self.video.error, "eof": self.video.eof,
                     "decode_ms": None if not self.video.decode_ms else {
                         "p50": percentile(self.video.decode_ms, 50),
