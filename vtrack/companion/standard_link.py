@@ -620,6 +620,7 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
     """Control periods at ``control_rate_hz`` of wall time; vision on a worker thread
     taking the newest decoded frame (as :func:`vtrack.companion.process.run_realtime`)."""
     results: queue.Queue = queue.Queue()
+    to_log: queue.Queue = queue.Queue()
 
     def vision_loop():
         seq = 0
@@ -632,11 +633,11 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
             if img is None:
                 continue
             comp.last_frame = (img, meta)
-            if comp.recorder is not None:
-                import cv2
+            if comp.recorder is not None:  # encoded here, written by the control thread
+                import cv2                  # (the MCAP writer is not thread-safe)
                 ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
                 if ok:
-                    comp.recorder.frame(meta.t_exposure_s, jpg.tobytes(), meta.to_json())
+                    to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
             vis = comp.vision
             if vis is not None:
                 t0 = time.perf_counter()
@@ -667,6 +668,11 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
                     return
                 link.alive.last = None
                 print(f"sitl companion: vehicle lost: {why}; idle", file=sys.stderr, flush=True)
+            while not to_log.empty():
+                if comp.recorder is not None:
+                    comp.recorder.frame(*to_log.get())
+                else:
+                    to_log.get()
             while not results.empty():
                 comp.on_vision(results.get())
             if not link.ready or comp.odo is None:

@@ -1,0 +1,159 @@
+"""The companion on standard interfaces only (MAVLink over UDP + RTP/H.264 video, real
+time) against the lockstep zenoh path: position error, effort, exposure → command latency.
+
+    python bench/standard_link.py [--starts 5] [--duration 30] [--paths standard,zenoh]
+
+Each start k perturbs the seed's start pose as bench/ladder_leader_follow.py does (±0.3 m,
+±0.02 rad, seed k: sensor noise too) and flies ``sitl run`` twice: ``--companion-link
+standard`` (real time: vehicle and companion joined only by UDP MAVLink and RTP video) and
+the default lockstep zenoh path.  Figures over the scoring window of ``summary.json``
+(the second half of the flight): position error RMS ‖x_CL − x_CL*‖, orientation RMS, the
+effort block (torque RMS, share of samples at a torque limit), and exposure → command
+latency p50/p99.
+
+Latency on the standard link is measured by the companion in the autopilot's clock
+(TIMESYNC) against exposure times it mapped from the RTP clock; that map is late by the
+pipeline's least delay (it cannot be seen from arrivals: docs/REAL_DRONE.md), so the
+bench also prints the *true* figure: the companion listens before the vehicle starts, so
+pts 0 is the vehicle's first frame, whose exposure (``video.t_first``) the vehicle
+reports; the bias is the companion's ``pts0_ap_s`` minus it.  On the lockstep path the
+figure is in sim time (the configured vision latency plus the wait for the next tick).
+
+Targets (issue 17): all starts converge; standard position RMS ≤ 1.2× the zenoh path's;
+exposure → command p50 / p99 ≤ 40 / 80 ms.  Real time on a shared 2-core machine: the
+load (``uptime``) is printed before and after, as the figures depend on it.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import _common  # noqa: F401
+import numpy as np
+
+from vtrack import config as scenario
+
+
+def perturbed_table(seed: int):
+    """The leader-follow table with bench/ladder_leader_follow.py's perturbed start."""
+    rng = np.random.default_rng(seed)
+    table, _ = scenario.load_table("leader-follow")
+    v = table["vehicle"]
+    table["seed"] = seed
+    v["initial_position_m"] = [float(x) for x in np.array(v["initial_position_m"]) +
+                               rng.uniform(-0.3, 0.3, 3)]
+    v["initial_rpy_rad"] = [float(x) for x in np.array(v["initial_rpy_rad"]) +
+                            rng.uniform(-0.02, 0.02, 3)]
+    return table
+
+
+def fly(path: str, seed: int, duration: float, root: Path) -> dict:
+    out = root / f"{path}-{seed}"
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        f.write(scenario.dumps(perturbed_table(seed)))
+    cmd = [sys.executable, "-m", "vtrack.cli", "run", f.name, "--duration", f"{duration:g}",
+           "--out", str(out), "--no-progress", "--no-report"]
+    if path == "standard":
+        cmd += ["--companion-link", "standard"]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    os.unlink(f.name)
+    try:
+        s = json.loads((out / "summary.json").read_text())
+        c = json.loads((out / "companion.json").read_text())
+        v = json.loads((out / "vehicle.json").read_text())
+    except (OSError, ValueError):
+        return {"path": path, "seed": seed, "ok": False, "why": p.stderr[-300:]}
+    tr, ef = s["tracking"], s["effort"]
+    e2c = c.get("exposure_to_command_ms") or {}
+    r = {"path": path, "seed": seed, "ok": p.returncode == 0 and not s["diverged"],
+         "rc": p.returncode, "wall_s": wall,
+         "pos_rms": tr.get("position_error_rms_m"), "ori_rms": tr.get("orientation_error_rms_rad"),
+         "torque_rms": ef.get("torque_rms_n_m"),
+         "at_limit": ef.get("any_torque_at_limit_fraction"),
+         "e2c_p50": e2c.get("p50"), "e2c_p99": e2c.get("p99"), "vision_ok": c.get("vision_ok"),
+         "frames": c.get("frames")}
+    sl = c.get("standard_link")
+    if sl:
+        clk = sl["clock"]
+        t_first = (v.get("video") or {}).get("t_first")
+        pts0 = clk["stream"].get("pts0_ap_s")
+        bias_ms = None if t_first is None or pts0 is None else 1e3 * (pts0 - t_first)
+        r.update(bias_ms=bias_ms, unc_p50=(clk["uncertainty_ms"] or {}).get("p50"),
+                 unc_p99=(clk["uncertainty_ms"] or {}).get("p99"),
+                 rtt_p50=(clk["timesync"]["rtt_ms"] or {}).get("p50"),
+                 ts_outliers=clk["timesync"].get("outliers"),
+                 true_p50=None if bias_ms is None or r["e2c_p50"] is None else r["e2c_p50"] + bias_ms,
+                 true_p99=None if bias_ms is None or r["e2c_p99"] is None else r["e2c_p99"] + bias_ms,
+                 decode_p50=(sl["video_in"]["decode_ms"] or {}).get("p50"),
+                 vehicle_rtf=v.get("real_time_factor"))
+    return r
+
+
+def uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return "?"
+
+
+def fmt(x, f="{:.3f}"):
+    return "-" if x is None else f.format(x)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--starts", type=int, default=5)
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--paths", default="standard,zenoh")
+    a = ap.parse_args()
+    print(f"command: python bench/standard_link.py --starts {a.starts} --duration "
+          f"{a.duration:g} --paths {a.paths}")
+    print(f"load before: {uptime()}")
+    root = Path(tempfile.mkdtemp(prefix="vtrack-standard-"))
+    rows = []
+    for seed in range(a.starts):
+        for path in a.paths.split(","):
+            r = fly(path, seed, a.duration, root)
+            rows.append(r)
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
+                              for k, v in r.items()}), flush=True)
+    print(f"load after: {uptime()}")
+    print(f"\nrun folders: {root}")
+    print(f"\n{'path':9} {'conv':>5} {'pos RMS m':>10} {'ori RMS':>8} {'τ RMS N·m':>20} "
+          f"{'at lim':>7} {'e→c p50/p99 ms (measured)':>26} {'true p50/p99':>14}")
+    summ = {}
+    for path in a.paths.split(","):
+        rs = [r for r in rows if r["path"] == path]
+        ok = [r for r in rs if r["ok"]]
+        pos = [r["pos_rms"] for r in ok if r["pos_rms"] is not None]
+        summ[path] = float(np.mean(pos)) if pos else None
+        for r in rs:
+            tq = r.get("torque_rms")
+            print(f"{path:9} {('yes' if r['ok'] else 'NO'):>5} {fmt(r.get('pos_rms')):>10} "
+                  f"{fmt(r.get('ori_rms'), '{:.4f}'):>8} "
+                  f"{('-' if not tq else ' '.join(f'{x:.2f}' for x in tq)):>20} "
+                  f"{fmt(r.get('at_limit'), '{:.3f}'):>7} "
+                  f"{fmt(r.get('e2c_p50'), '{:.1f}') + ' / ' + fmt(r.get('e2c_p99'), '{:.1f}'):>26} "
+                  f"{fmt(r.get('true_p50'), '{:.1f}') + ' / ' + fmt(r.get('true_p99'), '{:.1f}'):>14}")
+        print(f"{path:9} {len(ok)}/{len(rs)} converged; mean position RMS {fmt(summ[path])} m")
+    if summ.get("standard") and summ.get("zenoh"):
+        print(f"\nstandard / zenoh position RMS: {summ['standard'] / summ['zenoh']:.3f} "
+              "(target ≤ 1.2)")
+    std = [r for r in rows if r["path"] == "standard" and r.get("true_p50") is not None]
+    if std:
+        print("standard link exposure → command, true (bias-corrected), pooled medians: p50 "
+              f"{np.median([r['true_p50'] for r in std]):.1f} ms, p99 "
+              f"{np.median([r['true_p99'] for r in std]):.1f} ms (target ≤ 40 / 80); the map's "
+              f"bias {np.median([r['bias_ms'] for r in std]):.1f} ms, its measured "
+              f"uncertainty p50 {np.median([r['unc_p50'] for r in std]):.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
