@@ -186,14 +186,16 @@ def test_vision_takes_a_decoded_grey_frame(tmp_path):
 
 
 # ------------------------------------------------------------------ the video, decoded by FFmpeg
-def test_rtp_stream_decoded_through_an_sdp_file(tmp_path):
-    """The vehicle's VideoStreamer → RTP/H.264 over UDP → VideoSource (PyAV opening the
-    SDP file): frames arrive, show what was sent, and their pts advance at the stream's
-    frame period (the stream clock the link maps to the autopilot's)."""
+@pytest.mark.parametrize("demux", ["auto", "ffmpeg"])
+def test_rtp_stream_decoded_through_an_sdp_file(tmp_path, demux):
+    """The vehicle's VideoStreamer → RTP/H.264 over UDP → the companion's source for the
+    SDP file (the marker-bit depacketizer + FFmpeg's decoder, or FFmpeg's RTP demuxer):
+    frames arrive, show what was sent, and their pts advance at the stream's frame
+    period (the stream clock the link maps to the autopilot's)."""
     pytest.importorskip("av")
     import socket
 
-    from vtrack.companion.standard_link import VideoSource
+    from vtrack.companion.standard_link import RtpH264Source, VideoSource, open_video
     from vtrack.vehicle.camera.stream import VideoStreamer
 
     with socket.socket(type=socket.SOCK_DGRAM) as s:
@@ -201,7 +203,9 @@ def test_rtp_stream_decoded_through_an_sdp_file(tmp_path):
         port = s.getsockname()[1]
     tx = VideoStreamer(320, 240, fps=30, dest=("127.0.0.1", port), gop=5)
     tx.write_sdp(tmp_path / "s.sdp")
-    rx = VideoSource(str(tmp_path / "s.sdp")).start()
+    rx = open_video(str(tmp_path / "s.sdp"), demux)
+    assert type(rx) is (RtpH264Source if demux == "auto" else VideoSource)
+    rx.start()
     assert rx.opened.wait(20) and rx.error is None
     tx.start()
     got, seq = [], 0

@@ -200,6 +200,10 @@ class VideoSource:
         return self
 
     def _run(self):
+        # FFmpeg binds its sockets at once but then probes the stream, which needs
+        # packets: "opened" is said before (a failure comes as ``error``), so that a
+        # sender started after it is not waited for
+        threading.Timer(0.3, self.opened.set).start()
         try:
             self._container = c = self._open()
             st = c.streams.video[0]
