@@ -42,12 +42,11 @@ def test_timesync_keeps_the_least_round_trip_and_relocks_on_a_jump():
     for rtt in rtts:  # each answer stamped 1/4 of the way: a biased midpoint
         ts.add(t, t + int(rtt / 4) + true_off, t + int(rtt))
         t += 100_000_000
-    assert ts.bound_ns == int(3e6) // 2
-    assert abs(ts.offset_ns - true_off) <= ts.bound_ns
+    assert abs(ts.offset_ns - true_off) <= ts.bound_ns < 10e6  # the worst half is 30 ms
     assert ts.to_ap(1.0) == pytest.approx(1.0 + ts.offset_ns * 1e-9)
-    # one answer stamped 200 ms late (an autopilot starved of CPU): set aside
+    # one answer stamped 300 ms late (an autopilot starved of CPU): set aside
     best = ts.offset_ns
-    ts.add(t, t + 200_000_000 + true_off, t + 2_000)
+    ts.add(t, t + 300_000_000 + true_off, t + 2_000)
     assert ts.offset_ns == best and ts.outliers == 1 and ts.resets == 0
     # the autopilot restarted its clock: three answers that agree far off start over
     for k in range(3):
@@ -56,6 +55,25 @@ def test_timesync_keeps_the_least_round_trip_and_relocks_on_a_jump():
     assert ts.resets == 1 and ts.offset_ns == 7_000_000_000
     s = ts.stats()
     assert s["samples"] == 9 and s["rtt_ms"]["p50"] > 0
+
+
+def test_timesync_follows_an_autopilot_clock_at_another_rate():
+    """A SITL autopilot at 0.8× real time (its clock loses 200 ms per second against the
+    companion's): the fitted rate follows it, and the map stays within its bound where a
+    constant offset would be 200 ms off after a second."""
+    rng = np.random.default_rng(5)
+    ts = TimeSync()
+    t, errs = 10**12, []
+    for k in range(60):  # 6 s at 10 Hz
+        up, down = (int(x) for x in rng.integers(200_000, 4_000_000, 2))
+        remote = lambda local: int(0.8 * (local - 10**12)) + 5 * 10**9  # noqa: E731
+        ts.add(t, remote(t + up), t + up + down)
+        if k > 10:
+            q = t + up + down + 50_000_000  # 50 ms after the last answer
+            errs.append(abs(ts.to_ap(q * 1e-9) * 1e9 - remote(q)))
+        t += 100_000_000
+    assert ts.rate == pytest.approx(-0.2, abs=0.01)
+    assert max(errs) < 3e6 and ts.resets == 0 and ts.outliers == 0
 
 
 # ------------------------------------------------------------------ stream clock

@@ -13,11 +13,14 @@ FFmpeg's RTP demuxer unwraps it, relative to the first packet received).
   ts1`` echoed.  With the answer received at local ``now``, the offset (ap − local) lies
   in [tc1 − now, tc1 − ts1]: its midpoint ``tc1 − (ts1 + now)/2`` is the estimate and half
   the round trip ``(now − ts1)/2`` a hard bound on its error (:func:`timesync_sample`).
-  :class:`TimeSync` keeps the sample of least round trip among the recent ones (as NTP's
-  clock filter), so a late answer never spoils the estimate, and re-locks on a jump.
-- pts → local: the stream has no sender report with a wall clock (a camera's RTCP SR
-  would give one in *its* clock), so the map is learnt from arrivals: each decoded frame
-  gives ``d = arrival − pts``, the exposure-to-arrival delay plus a constant; the least
+  :class:`TimeSync` fits the offset and its rate through the answers of least round trip
+  among the recent ones (as NTP's clock filter), so a late answer never spoils the
+  estimate and a clock at another rate (a SITL slower than real time) is followed; it
+  re-locks on a jump.
+- pts → ap: the stream has no sender report with a wall clock (a camera's RTCP SR
+  would give one in *its* clock), so the map is learnt from arrivals, each stamped in the
+  autopilot's time through TIMESYNC: each decoded frame gives ``d = arrival − pts``, the
+  exposure-to-arrival delay plus a constant; the least
   ``d`` over a sliding window (:class:`StreamClock`) is the frame that came through
   fastest.  Exposure is then ``pts + d_min − fixed_delay_s``, where ``fixed_delay_s`` is
   the pipeline's least exposure → decoded delay (sensor readout, encoder, network,
@@ -67,29 +70,36 @@ def timesync_sample(ts1_local_ns: int, tc1_remote_ns: int, now_local_ns: int):
 
 
 class TimeSync:
-    """local → autopilot time from TIMESYNC samples (module docstring).
+    """local → autopilot time from TIMESYNC samples (module docstring), with the rate.
 
-    ``add(ts1, tc1, now)`` per answer; ``offset_ns`` (ap − local) is the offset of the
-    sample with the least round trip among those of the last ``window_s``; ``bound_ns``
-    its half round trip.  A sample whose interval ``offset ± half_rtt`` misses the current
-    one by more than ``jump_s`` is an outlier (an autopilot stamping late under load: its
-    answer is no clock) and is set aside (``outliers``); ``confirm`` outliers in a row
-    that agree with each other are a jump (the autopilot rebooted, the sim restarted):
-    the filter starts over from them (``resets``)."""
+    ``add(ts1, tc1, now)`` per answer.  The answers of the last ``window_s`` whose round
+    trip is at most the median (or within ``rtt_slack`` of the least) are the *good*
+    ones; the offset (ap −
+    local) is a line through them, fitted weighted by 1 / round trip, so a clock running
+    at another rate (PX4 SITL or vtrack's vehicle slower than real time on a loaded
+    machine; a crystal's ppm on a real drone) is followed, not lagged; ``bound_ns`` is
+    the least half round trip plus the fit's residual.  A sample far off the line
+    (``jump_s`` beyond its own and the line's bound) is an outlier (an answer stamped
+    late: no clock) and is set aside (``outliers``); ``confirm`` outliers in a row that
+    agree with each other are a jump (the autopilot rebooted, the sim restarted): the
+    filter starts over from them (``resets``)."""
 
-    def __init__(self, window_s: float = 3.0, jump_s: float = 0.05, confirm: int = 3):
+    def __init__(self, window_s: float = 2.0, jump_s: float = 0.05, confirm: int = 3,
+                 rtt_slack: float = 2.0):
         self.window_ns = int(window_s * 1e9)
         self.jump_ns = int(jump_s * 1e9)
+        self.confirm, self.rtt_slack = confirm, rtt_slack
         self.samples: deque = deque()  # (local now ns, offset ns, half rtt ns)
         self.n = 0
         self.resets = self.outliers = 0
-        self.confirm = confirm
         self._odd: list = []  # consecutive outliers
+        self._fit = None  # (t0 ns, offset at t0 ns, rate ns/s, bound ns)
+        self._fitted = False
         self.rtts_ns: deque = deque(maxlen=1000)  # for the summary
 
     @property
     def locked(self) -> bool:
-        return bool(self.samples)
+        return self._fit is not None
 
     def add(self, ts1_local_ns: int, tc1_remote_ns: int, now_local_ns: int) -> bool:
         """An answer; False if refused (negative round trip)."""
@@ -100,12 +110,14 @@ class TimeSync:
         self.n += 1
         self.rtts_ns.append(2 * half)
         smp = (int(now_local_ns), off, half)
-        if self.samples:
-            best = self._best()
-            if abs(off - best[1]) > half + best[2] + self.jump_ns:
+        if self._fit is not None:
+            pred, bound = self._predict(smp[0])
+            if not self._fitted:  # no rate yet: allow a clock up to 25 % off ours
+                bound += abs(smp[0] - self._fit[0]) // 4
+            if abs(off - pred) > half + bound + self.jump_ns:
                 self.outliers += 1
                 if self._odd and abs(off - self._odd[-1][1]) > half + self._odd[-1][2] + \
-                        self.jump_ns:
+                        self.jump_ns + abs(smp[0] - self._odd[-1][0]) // 10:
                     self._odd = []
                 self._odd.append(smp)
                 if len(self._odd) < self.confirm:
@@ -114,34 +126,67 @@ class TimeSync:
                 self.resets += 1
                 self.samples.extend(self._odd)
                 self._odd = []
+                self._refit()
                 return True
         self._odd = []
         self.samples.append(smp)
-        while self.samples and now_local_ns - self.samples[0][0] > self.window_ns and \
-                len(self.samples) > 1:
+        while len(self.samples) > 1 and now_local_ns - self.samples[0][0] > self.window_ns:
             self.samples.popleft()
+        self._refit()
         return True
 
-    def _best(self):
-        return min(self.samples, key=lambda s: s[2])
+    def _refit(self):
+        least = min(x[2] for x in self.samples)
+        med = float(np.median([x[2] for x in self.samples]))
+        # the better half by round trip (and any within rtt_slack of the least)
+        good = [x for x in self.samples
+                if x[2] <= max(med, self.rtt_slack * least + 500_000)]
+        span = lambda xs: xs[-1][0] - xs[0][0]  # noqa: E731
+        t0 = good[-1][0]
+        if len(good) >= 3 and span(good) > 0.3e9:
+            t = np.array([(x[0] - t0) * 1e-9 for x in good])
+            o = np.array([float(x[1] - good[-1][1]) for x in good])
+            w = 1.0 / (np.array([x[2] for x in good], dtype=float) + 1e5) ** 2
+            A = np.column_stack((np.ones_like(t), t)) * w[:, None]
+            (c0, rate), *_ = np.linalg.lstsq(A, o * w, rcond=None)
+            resid = float(np.sqrt(np.average((o - c0 - rate * t) ** 2, weights=w)))
+            self._fit = (t0, good[-1][1] + c0, float(rate), least + resid)
+            self._fitted = True
+        else:
+            self._fitted = False
+            best = min(good, key=lambda x: x[2])
+            self._fit = (best[0], best[1], 0.0, float(best[2]))
+
+    def _predict(self, local_ns: int):
+        t0, o0, rate, bound = self._fit
+        return o0 + rate * (local_ns - t0) * 1e-9, bound
 
     @property
     def offset_ns(self) -> int | None:
-        return self._best()[1] if self.samples else None
+        """The offset now (at the newest good sample)."""
+        return None if self._fit is None else int(self._fit[1])
+
+    @property
+    def rate(self) -> float | None:
+        """d(ap − local)/d(local): 0 for two clocks at the same rate."""
+        return None if self._fit is None else self._fit[2] * 1e-9  # the fit's is ns/s
 
     @property
     def bound_ns(self) -> int | None:
-        return self._best()[2] if self.samples else None
+        return None if self._fit is None else int(self._fit[3])
 
     def to_ap(self, local_s: float) -> float | None:
         """Local monotonic seconds → autopilot seconds (None before the first answer)."""
-        off = self.offset_ns
-        return None if off is None else local_s + off * 1e-9
+        if self._fit is None:
+            return None
+        off, _ = self._predict(int(local_s * 1e9))
+        return local_s + off * 1e-9
 
     def stats(self) -> dict:
         r = np.asarray(self.rtts_ns, dtype=float) * 1e-6
         return {"samples": self.n, "resets": self.resets, "outliers": self.outliers,
                 "offset_s": None if self.offset_ns is None else self.offset_ns * 1e-9,
+                "rate": self.rate,
                 "bound_ms": None if self.bound_ns is None else self.bound_ns * 1e-6,
                 "rtt_ms": None if r.size == 0 else {"p50": percentile(r, 50),
                                                      "p99": percentile(r, 99)}}
@@ -149,9 +194,11 @@ class TimeSync:
 
 # ------------------------------------------------------------------------ stream clock
 class StreamClock:
-    """Stream time (pts, s) → local time of exposure, learnt from arrivals (module
-    docstring).  ``add(pts_s, arrival_s)`` per decoded frame returns that frame's local
-    exposure time; ``jitter_s`` is p90 − min of ``arrival − pts`` over the window.  A pts
+    """Stream time (pts, s) → time of exposure, learnt from arrivals (module docstring),
+    in the clock the arrivals are given in (the standard link gives them in the
+    autopilot's, through :class:`TimeSync`: a stream stamped by the autopilot's clock, as
+    in SITL, then maps at rate 1 however fast the sim runs).  ``add(pts_s, arrival_s)``
+    per decoded frame returns that frame's exposure time; ``jitter_s`` is p90 − min of ``arrival − pts`` over the window.  A pts
     that jumps (a new stream, the sender restarted: ``d`` off its least by more than
     ``jump_s``) starts over."""
 

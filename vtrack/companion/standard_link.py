@@ -218,7 +218,7 @@ class VideoSource:
             for pkt in c.demux(st):
                 if self._stop:
                     break
-                t = time.perf_counter()
+                t = time.monotonic()
                 try:
                     frames = pkt.decode()
                 except Exception:  # a corrupt packet (lost RTP fragment): the next IDR heals
@@ -235,7 +235,7 @@ class VideoSource:
                         ahead = t0_wall + (pts - t0_pts) - time.perf_counter()
                         if ahead > 0:
                             time.sleep(ahead)
-                    arrival = time.perf_counter()
+                    arrival = time.monotonic()
                     self.decode_ms.append(1e3 * (arrival - t))
                     with self._cv:
                         self.frames += 1
@@ -314,7 +314,7 @@ class RtpH264Source(VideoSource):
                     pkt = sock.recv(65536)
                 except socket.timeout:
                     continue
-                t = time.perf_counter()
+                t = time.monotonic()
                 for ts, au in dp.push(pkt):
                     if last is not None and ts - last < -(1 << 31):
                         wraps += 1
@@ -328,7 +328,7 @@ class RtpH264Source(VideoSource):
                         continue
                     for fr in frames:
                         img = fr.to_ndarray(format="gray")
-                        arrival = time.perf_counter()
+                        arrival = time.monotonic()
                         self.decode_ms.append(1e3 * (arrival - t))
                         pts = (ts + (wraps << 32) - ts0) / clock
                         with self._cv:
@@ -549,10 +549,9 @@ class StandardLink:
         if got is None:
             return None
         seq, img, pts, arrival = got
-        t_local = self.sclock.add(pts, arrival)
         if not self.tsync.locked:
             return seq, None, None  # no autopilot time yet: the frame cannot be placed
-        t_exp = self.tsync.to_ap(t_local)
+        t_exp = self.sclock.add(pts, self.tsync.to_ap(arrival))  # arrival in the ap's time
         if self._K is None or (self._K.width, self._K.height) != (img.shape[1], img.shape[0]):
             self._K = scale_intrinsics(self.calib.K, img.shape[1], img.shape[0])
             self._undistort = None
@@ -585,7 +584,6 @@ class StandardLink:
 
     def stats(self) -> dict:
         u = list(self.uncertainty_ms)
-        off = self.tsync.offset_ns
         return {"mavlink": self.mav.url, "video": None if self.video is None else self.video.url,
                 "dry_run": self.dry_run, "sent": dict(self.mav.sent),
                 "withheld": dict(self.withheld), "received": self.mav.received,
@@ -597,8 +595,8 @@ class StandardLink:
                                      "fixed_delay_s": self.sclock.fixed_delay_s,
                                      # autopilot time of pts 0 (a bench compares it with
                                      # the vehicle's own record of the stream's start)
-                                     "pts0_ap_s": None if off is None or not self.sclock.d
-                                     else self.sclock.exposure(0.0) + off * 1e-9},
+                                     "pts0_ap_s": None if not self.sclock.d
+                                     else self.sclock.exposure(0.0)},
                           "uncertainty_ms": None if not u else {
                               "p50": percentile(u, 50), "p99": percentile(u, 99)}},
                 "video_in": None if self.video is None else {
