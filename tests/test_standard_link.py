@@ -35,7 +35,7 @@ def test_timesync_sample_brackets_the_true_offset():
 
 
 def test_timesync_keeps_the_least_round_trip_and_relocks_on_a_jump():
-    ts = TimeSync(window_s=3.0)
+    ts = TimeSync(window_s=3.0, jump_s=0.05)
     true_off = -5_000_000_000
     t = 10**12
     rtts = [20e6, 3e6, 40e6, 8e6, 60e6]

@@ -84,7 +84,7 @@ class TimeSync:
     agree with each other are a jump (the autopilot rebooted, the sim restarted): the
     filter starts over from them (``resets``)."""
 
-    def __init__(self, window_s: float = 2.0, jump_s: float = 0.05, confirm: int = 3,
+    def __init__(self, window_s: float = 2.0, jump_s: float = 0.5, confirm: int = 3,
                  rtt_slack: float = 2.0):
         self.window_ns = int(window_s * 1e9)
         self.jump_ns = int(jump_s * 1e9)

@@ -394,6 +394,7 @@ class StandardLink:
         self.alive = Liveness(vehicle_timeout)
         self.lost: str | None = None
         self.bad = self.rejected_frames = 0
+        self.vision_errors = 0
         self.worker = None
         self.withheld: Counter = Counter()
         self.hover = hover
@@ -576,7 +577,7 @@ class StandardLink:
 
     def _gimbal_at(self, t: float):
         best = None
-        for tg, p, tl in reversed(self.gimbal_hist):
+        for tg, p, tl in reversed(list(self.gimbal_hist)):  # (appended by the control thread)
             best = (p, tl)
             if tg <= t:
                 break
@@ -589,6 +590,7 @@ class StandardLink:
                 "withheld": dict(self.withheld), "received": self.mav.received,
                 "bad": self.mav.bad,
                 "hover_thrust": self.hover, "hover_source": self.hover_source,
+                "vision_errors": self.vision_errors,
                 "clock": {"timesync": self.tsync.stats(),
                           "stream": {"frames": self.sclock.n, "resets": self.sclock.resets,
                                      "jitter_ms": 1e3 * self.sclock.jitter_s,
@@ -625,27 +627,39 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
     to_log: queue.Queue = queue.Queue()
 
     def vision_loop():
-        seq = 0
         while not stop.is_set():
-            got = link.take_frame(seq, timeout=0.1)
-            if got is None:
-                continue
-            seq, img, meta = got
-            comp.counts["frames_in"] += 1
-            if img is None:
-                continue
-            comp.last_frame = (img, meta)
-            if comp.recorder is not None:  # encoded here, written by the control thread
-                import cv2                  # (the MCAP writer is not thread-safe)
-                ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
-                if ok:
-                    to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
-            vis = comp.vision
-            if vis is not None:
-                t0 = time.perf_counter()
-                r = vis.process(img, meta)
-                comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
-                results.put(r)
+            try:
+                vision_step()
+            except Exception as e:  # never a silent death: say it, count it, go on
+                link.vision_errors += 1
+                if link.vision_errors <= 3:
+                    print(f"sitl companion: vision thread: {type(e).__name__}: {e}",
+                          file=sys.stderr, flush=True)
+                time.sleep(0.01)
+
+    seq_box = [0]
+
+    def vision_step():
+        seq = seq_box[0]
+        got = link.take_frame(seq, timeout=0.1)
+        if got is None:
+            return
+        seq_box[0], img, meta = got
+        comp.counts["frames_in"] += 1
+        if img is None:
+            return
+        comp.last_frame = (img, meta)
+        if comp.recorder is not None:  # encoded here, written by the control thread
+            import cv2                  # (the MCAP writer is not thread-safe)
+            ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+            if ok:
+                to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
+        vis = comp.vision
+        if vis is not None:
+            t0 = time.perf_counter()
+            r = vis.process(img, meta)
+            comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
+            results.put(r)
 
     worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
     worker.start()
