@@ -326,3 +326,45 @@ def test_depacketizer_inverts_the_vehicle_packetizer():
         if ts != lost_frame:
             assert got[ts] == b"".join(b"\x00\x00\x00\x01" + n for n in nals)
     assert dp.push(b"\x00" * 20) == [] and dp.foreign == 1
+
+
+def test_a_video_file_plays_at_its_own_rate(tmp_path):
+    """A recorded file (here an H.264 MP4 written with PyAV) is a source too: decoded by
+    FFmpeg, its frames handed over at their pts (as a camera would), then EOF."""
+    av = pytest.importorskip("av")
+    from fractions import Fraction
+
+    from vtrack.companion.standard_link import open_video
+
+    path = tmp_path / "clip.mp4"
+    with av.open(str(path), "w") as out:
+        st = out.add_stream("libx264", rate=30)
+        st.width, st.height, st.pix_fmt = 160, 120, "yuv420p"
+        st.codec_context.time_base = Fraction(1, 30)
+        for k in range(24):
+            img = np.full((120, 160), 40, np.uint8)
+            img[30:90, 10 + 4 * k:50 + 4 * k] = 230
+            fr = av.VideoFrame.from_ndarray(np.dstack([img] * 3), format="bgr24")
+            fr.pts = k
+            for p in st.encode(fr):
+                out.mux(p)
+        for p in st.encode(None):
+            out.mux(p)
+    src = open_video(str(path)).start()
+    got, seq = [], 0
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not (src.eof and src.latest(seq) is None):
+        f = src.latest(seq, 0.05)
+        if f is not None:
+            seq = f[0]
+            got.append(f)
+    src.close()
+    assert src.error is None and src.eof
+    assert len(got) >= 12  # the newest frame only: a slow reader may skip some
+    pts = np.array([g[2] for g in got])
+    arr = np.array([g[3] for g in got])
+    assert np.all(np.diff(pts) > 0)
+    assert np.all(np.abs(np.diff(pts) * 30 - np.round(np.diff(pts) * 30)) < 1e-6)
+    # paced: the arrivals span about the clip's length, not a burst
+    assert arr[-1] - arr[0] >= 0.5 * (pts[-1] - pts[0])
+    assert got[-1][1].shape == (120, 160) and got[-1][1][60].max() > 180
