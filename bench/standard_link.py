@@ -3,6 +3,9 @@ time) against the lockstep zenoh path: position error, effort, exposure → comm
 
     python bench/standard_link.py [--starts 5] [--duration 30] [--paths standard,zenoh]
 
+``--paths`` may also name ``zenoh-rt``: the zenoh path in real time (``sitl run
+--realtime``), to tell what real time on this machine costs from what the link does.
+
 Each start k perturbs the seed's start pose as bench/ladder_leader_follow.py does (±0.3 m,
 ±0.02 rad, seed k: sensor noise too) and flies ``sitl run`` twice: ``--companion-link
 standard`` (real time: vehicle and companion joined only by UDP MAVLink and RTP video) and
@@ -60,6 +63,8 @@ def fly(path: str, seed: int, duration: float, root: Path) -> dict:
            "--out", str(out), "--no-progress", "--no-report"]
     if path == "standard":
         cmd += ["--companion-link", "standard"]
+    elif path == "zenoh-rt":  # the zenoh path in real time: what real time alone costs
+        cmd += ["--realtime"]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -68,7 +73,7 @@ def fly(path: str, seed: int, duration: float, root: Path) -> dict:
         s = json.loads((out / "summary.json").read_text())
         c = json.loads((out / "companion.json").read_text())
         v = json.loads((out / "vehicle.json").read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError):  # (a run that wrote no summary)
         return {"path": path, "seed": seed, "ok": False, "why": p.stderr[-300:]}
     tr, ef = s["tracking"], s["effort"]
     e2c = c.get("exposure_to_command_ms") or {}
@@ -78,7 +83,7 @@ def fly(path: str, seed: int, duration: float, root: Path) -> dict:
          "torque_rms": ef.get("torque_rms_n_m"),
          "at_limit": ef.get("any_torque_at_limit_fraction"),
          "e2c_p50": e2c.get("p50"), "e2c_p99": e2c.get("p99"), "vision_ok": c.get("vision_ok"),
-         "frames": c.get("frames")}
+         "frames": c.get("frames"), "vehicle_rtf": v.get("real_time_factor")}
     sl = c.get("standard_link")
     if sl:
         clk = sl["clock"]
@@ -91,8 +96,7 @@ def fly(path: str, seed: int, duration: float, root: Path) -> dict:
                  ts_outliers=clk["timesync"].get("outliers"),
                  true_p50=None if bias_ms is None or r["e2c_p50"] is None else r["e2c_p50"] + bias_ms,
                  true_p99=None if bias_ms is None or r["e2c_p99"] is None else r["e2c_p99"] + bias_ms,
-                 decode_p50=(sl["video_in"]["decode_ms"] or {}).get("p50"),
-                 vehicle_rtf=v.get("real_time_factor"))
+                 decode_p50=(sl["video_in"]["decode_ms"] or {}).get("p50"))
     return r
 
 
@@ -127,7 +131,8 @@ def main():
     print(f"load after: {uptime()}")
     print(f"\nrun folders: {root}")
     print(f"\n{'path':9} {'conv':>5} {'pos RMS m':>10} {'ori RMS':>8} {'τ RMS N·m':>20} "
-          f"{'at lim':>7} {'e→c p50/p99 ms (measured)':>26} {'true p50/p99':>14}")
+          f"{'at lim':>7} {'e→c p50/p99 ms (measured)':>26} {'true p50/p99':>14} "
+          f"{'vehicle RTF':>11}")
     summ = {}
     for path in a.paths.split(","):
         rs = [r for r in rows if r["path"] == path]
@@ -141,7 +146,8 @@ def main():
                   f"{('-' if not tq else ' '.join(f'{x:.2f}' for x in tq)):>20} "
                   f"{fmt(r.get('at_limit'), '{:.3f}'):>7} "
                   f"{fmt(r.get('e2c_p50'), '{:.1f}') + ' / ' + fmt(r.get('e2c_p99'), '{:.1f}'):>26} "
-                  f"{fmt(r.get('true_p50'), '{:.1f}') + ' / ' + fmt(r.get('true_p99'), '{:.1f}'):>14}")
+                  f"{fmt(r.get('true_p50'), '{:.1f}') + ' / ' + fmt(r.get('true_p99'), '{:.1f}'):>14} "
+                  f"{fmt(r.get('vehicle_rtf'), '{:.2f}'):>11}")
         print(f"{path:9} {len(ok)}/{len(rs)} converged; mean position RMS {fmt(summ[path])} m")
     if summ.get("standard") and summ.get("zenoh"):
         print(f"\nstandard / zenoh position RMS: {summ['standard'] / summ['zenoh']:.3f} "
