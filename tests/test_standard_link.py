@@ -368,3 +368,12 @@ def test_a_video_file_plays_at_its_own_rate(tmp_path):
     # paced: the arrivals span about the clip's length, not a burst
     assert arr[-1] - arr[0] >= 0.5 * (pts[-1] - pts[0])
     assert got[-1][1].shape == (120, 160) and got[-1][1][60].max() > 180
+
+
+def test_sitl_run_standard_link_refuses_a_track_scenario(tmp_path, capsys):
+    from vtrack.gcs.run import main
+
+    assert main(["track-circle", "--companion-link", "standard", "--out",
+                 str(tmp_path / "r"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "leader-follow" in err and len(err.splitlines()) == 1

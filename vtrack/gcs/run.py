@@ -260,6 +260,10 @@ def main(argv=None) -> int:
     except scn.ScenarioError as e:
         print(f"sitl run: {e}", file=sys.stderr)
         return 2
+    if a.companion_link == "standard" and sc.mode != "leader-follow":
+        print(f"sitl run: --companion-link standard flies leader-follow scenarios, not "
+              f"{sc.mode}", file=sys.stderr)
+        return 2
     run_dir = Path(a.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -357,11 +361,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         ccmd.append("--lockstep")
     ccmd += shlex.split(a.companion_args)
     standard = a.companion_link == "standard"
-    if standard:
-        if sc.mode != "leader-follow":
-            print(f"sitl run: --companion-link standard flies leader-follow scenarios, not "
-                  f"{sc.mode}", file=sys.stderr)
-            return 2
+    if standard:  # (leader-follow only: checked in main)
         vcmd, ccmd = _standard_link(a, sc, run_dir, vcmd, ccmd)
     steps = sorted((s for s in sc.run.steps if not (
         standard and s.gcs.split()[:1] and s.gcs.split()[0] in _COMPANION_STEPS)),
