@@ -13,7 +13,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported (transport/mav.py)
 
 from vtrack import config as scenario  # noqa: E402
-from vtrack.logs.recorder import SCHEMAS, TOPICS, FlightRecorder  # noqa: E402
+from vtrack.logs.recorder import PROTOBUF_TOPICS, SCHEMAS, TOPICS, FlightRecorder  # noqa: E402
 from vtrack.ladder.summary import FIELDS, REQUIRED, error_series, tracking, validate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -74,34 +74,91 @@ def _complete_summary():
 # --------------------------------------------------------------------------- MCAP, tlog
 
 def test_mcap_has_the_documented_channels_and_schemas(run):
+    """Read with the mcap library alone (and mcap_protobuf's decoder, from the schemas in
+    the file), as a tool that knows nothing of vtrack would: frames and MAVLink are raw
+    bytes in protobuf, the rest JSON."""
     from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    class JsonFactory:  # mcap has no JSON decoder of its own
+        def decoder_for(self, encoding, schema):
+            return json.loads if encoding == "json" else None
 
     with open(run / "flight.mcap", "rb") as f:
-        reader = make_reader(f)
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonFactory()])
         summ = reader.get_summary()
         schemas = {s.id: s for s in summ.schemas.values()}
         assert {s.name for s in schemas.values()} == set(SCHEMAS)
-        assert all(s.encoding == "jsonschema" for s in schemas.values())
         chans = {c.topic: c for c in summ.channels.values()}
         assert set(chans) == set(TOPICS)
         for topic, c in chans.items():
-            assert c.message_encoding == "json"
+            pb = topic in PROTOBUF_TOPICS
+            assert c.message_encoding == ("protobuf" if pb else "json")
+            assert schemas[c.schema_id].encoding == ("protobuf" if pb else "jsonschema")
             assert schemas[c.schema_id].name == TOPICS[topic]
-        assert json.loads(schemas[chans["/camera/image"].schema_id].data)["title"] == \
-            "foxglove.CompressedImage"
+        assert schemas[chans["/camera/image"].schema_id].name == "foxglove.CompressedImage"
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         assert meta["vtrack"]["scenario"] == "leader-follow"
         seen = {}
-        for _s, ch, msg in reader.iter_messages(topics=["/truth", "/camera/image"]):
-            obj = json.loads(msg.data)
-            seen.setdefault(ch.topic, obj)
+        for _s, ch, msg, dec in reader.iter_decoded_messages(
+                topics=["/truth", "/camera/image", "/camera/meta", "/mavlink/out"]):
+            seen.setdefault(ch.topic, (msg, dec))
             if ch.topic == "/truth":  # log time = simulation time
-                assert msg.log_time == round(obj["t"] * 1e9)
-    import base64
-    img = seen["/camera/image"]
-    assert img["format"] == "jpeg" and base64.b64decode(img["data"])[:2] == b"\xff\xd8"
+                assert msg.log_time == round(dec["t"] * 1e9)
+    img_msg, img = seen["/camera/image"]
+    assert img.format == "jpeg" and img.frame_id == "camera" and img.data[:2] == b"\xff\xd8"
+    t_exp = seen["/camera/meta"][1]["t_exposure_s"]
+    assert img.timestamp.seconds + img.timestamp.nanos * 1e-9 == pytest.approx(t_exp, abs=1e-9)
+    assert img_msg.log_time == round(t_exp * 1e9)
+    # the raw frame is the JPEG the camera encoded: no base64, and OpenCV decodes it
+    import cv2
+    view = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
+    meta0 = seen["/camera/meta"][1]
+    assert view.shape[:2] == (meta0["height"], meta0["width"])
+    pkt = seen["/mavlink/out"][1]
+    assert pkt.data[0] == 0xFD and pkt.msgid == int.from_bytes(pkt.data[7:10], "little")
+    assert pkt.sysid == pkt.data[5] and pkt.compid == pkt.data[6]
     assert {"t", "x_IF_I", "R_I_F", "pan", "tilt", "u1", "tau", "x_IL_I", "R_I_L",
-            "v_IL_I", "mode", "armed"} <= set(seen["/truth"])
+            "v_IL_I", "mode", "armed"} <= set(seen["/truth"][1])
+
+
+def test_a_log_format_1_file_reads_the_same(run, tmp_path):
+    """The layout of before (every channel JSON, bytes base64) is still read, message for
+    message the same as format 2: the run's log rewritten in format 1 and read back."""
+    from vtrack.logs.reader import messages, metadata
+
+    src = run / "flight.mcap"
+    rec = FlightRecorder(tmp_path, metadata=metadata(src), log_format=1)
+    pending = None
+    for topic, t, obj in messages(src):
+        if topic.startswith("/mavlink/"):
+            rec.mavlink(topic.rsplit("/", 1)[1], t, obj["raw"])
+        elif topic == "/camera/image":
+            pending = obj["raw"]
+        elif topic == "/camera/meta":
+            rec.frame(t, pending, json.dumps(obj, separators=(",", ":")).encode())
+        else:
+            rec.json(topic, t, obj)
+    rec.close()
+    old = tmp_path / "flight.mcap"
+    from mcap.reader import make_reader
+    with open(old, "rb") as f:
+        assert {c.message_encoding for c in make_reader(f).get_summary().channels.values()} \
+            == {"json"}
+    a, b = list(messages(src)), list(messages(old))
+    assert len(a) == len(b) > 0
+    for (ta, sa, oa), (tb, sb, ob) in zip(a, b):
+        assert (ta, sa) == (tb, sb)
+        assert oa.get("raw") == ob.get("raw")
+        if ta.startswith("/mavlink/"):
+            assert (oa["msgid"], oa["sysid"], oa["compid"]) == \
+                (ob["msgid"], ob["sysid"], ob["compid"])
+        elif ta == "/camera/image":
+            assert oa["timestamp"] == ob["timestamp"] and oa["format"] == ob["format"]
+        else:
+            assert oa == ob
+    # and it is larger: base64 and JSON around every frame and packet
+    assert old.stat().st_size > src.stat().st_size
 
 
 def test_tlog_is_read_by_pymavlink(run):

@@ -1,9 +1,11 @@
 """Read a ``flight.mcap`` written by :class:`vtrack.logs.recorder.FlightRecorder`.
 
 ``messages(path)`` yields ``(topic, log_time_s, obj)`` in the order they were written
-(the companion's consumption order), ``obj`` being the decoded JSON, with raw bytes
-(``data`` of MAVLink packets and images) decoded from base64 into ``bytes`` under the key
-``raw``.  ``load(path)`` collects the lot per topic, ``metadata(path)`` gives the
+(the companion's consumption order), ``obj`` being the decoded message as a dict, with the
+raw bytes of MAVLink packets and images under the key ``raw``: protobuf channels (log
+format 2: ``/camera/image`` as ``foxglove.CompressedImage``, ``/mavlink/*`` as
+``vtrack.MavlinkPacket``, decoded from the schema in the file with ``mcap_protobuf``) and
+JSON ones (every channel of log format 1, where those bytes were base64) alike.  ``load(path)`` collects the lot per topic, ``metadata(path)`` gives the
 ``vtrack`` metadata record and ``scan(path)`` says what a file holds and what it lost
 (a :class:`LogStatus`) without decoding any message.
 
@@ -223,24 +225,93 @@ def scan(path) -> LogStatus:
     return st
 
 
+def _pb_obj(m) -> dict:
+    """A decoded protobuf message as the dict the JSON layout gave: fields by name, a
+    google.protobuf.Timestamp as {sec, nsec}, the bytes field ``data`` under ``raw``."""
+    out = {}
+    for f in m.DESCRIPTOR.fields:
+        v = getattr(m, f.name)
+        if f.message_type is not None:
+            if f.message_type.full_name == "google.protobuf.Timestamp":
+                v = {"sec": v.seconds, "nsec": v.nanos}
+            else:
+                v = _pb_obj(v)
+        out["raw" if f.name == "data" and isinstance(v, bytes) else f.name] = v
+    return out
+
+
+def _json_decoder(topic: str):
+    """Log format 1 (and the JSON channels of 2): bytes base64 in ``data``/``attachment``."""
+    if topic.startswith("/mavlink/") or topic == "/camera/image":
+        def dec(data):
+            obj = json.loads(data)
+            obj["raw"] = base64.b64decode(obj["data"])
+            return obj
+    elif topic == "/companion/command":
+        def dec(data):
+            obj = json.loads(data)
+            if obj.get("attachment"):
+                obj["raw"] = base64.b64decode(obj["attachment"])
+            return obj
+    else:
+        dec = json.loads
+    return dec
+
+
+def _decoder(path, channel, schema, factory):
+    if channel.message_encoding == "json":
+        return _json_decoder(channel.topic)
+    if channel.message_encoding == "protobuf":
+        if schema is None or schema.encoding != "protobuf":
+            raise LogReadError(f"{path}: channel {channel.topic} is protobuf without a "
+                               "protobuf schema")
+        try:
+            pb = factory.decoder_for("protobuf", schema)
+        except Exception as e:  # a FileDescriptorSet that does not parse
+            raise LogReadError(f"{path}: the protobuf schema {schema.name} of "
+                               f"{channel.topic} does not load ({type(e).__name__}: {e})") \
+                from None
+        return lambda data: _pb_obj(pb(data))
+    raise LogReadError(f"{path}: channel {channel.topic} has message encoding "
+                       f"{channel.message_encoding!r} (json or protobuf expected)")
+
+
 def messages(path, topics=None):
     """``(topic, log_time_s, obj)`` in write order; an unfinished log ends with one
-    :class:`RecoveredLogWarning` once its last complete chunk has been read."""
+    :class:`RecoveredLogWarning` once its last complete chunk has been read.
+
+    JSON channels give the decoded object; protobuf channels (log format 2's frames and
+    MAVLink) a dict of their fields.  Either way the raw bytes of a frame or packet (and a
+    command's attachment) are under ``raw``."""
+    from mcap.records import Channel, Schema
+    from mcap_protobuf.decoder import DecoderFactory
+
     want = None if topics is None else set(topics)
     st = LogStatus(str(path))
+    schemas, channels, decoders = {}, {}, {}
+    factory = DecoderFactory()
     for r in _walk(path, st):
         if not isinstance(r, tuple):
+            if isinstance(r, Schema):
+                schemas[r.id] = r
+            elif isinstance(r, Channel):
+                channels[r.id] = r
+                decoders.pop(r.id, None)
             continue
         topic, msg = r
         if want is not None and topic not in want:
             continue
+        dec = decoders.get(msg.channel_id)
+        if dec is None:
+            ch = channels.get(msg.channel_id)
+            if ch is None:
+                raise LogReadError(f"{path}: message {msg.sequence} on an unknown channel "
+                                   f"{msg.channel_id}")
+            dec = decoders[msg.channel_id] = _decoder(path, ch, schemas.get(ch.schema_id),
+                                                      factory)
         try:
-            obj = json.loads(msg.data)
-            if topic.startswith("/mavlink/") or topic == "/camera/image":
-                obj["raw"] = base64.b64decode(obj["data"])
-            elif topic == "/companion/command" and obj.get("attachment"):
-                obj["raw"] = base64.b64decode(obj["attachment"])
-        except (ValueError, TypeError, KeyError, AttributeError) as e:
+            obj = dec(msg.data)
+        except Exception as e:  # bad JSON or base64, a protobuf DecodeError, ...
             raise LogReadError(f"{path}: message {msg.sequence} on {topic} does not decode "
                                f"({type(e).__name__}: {e})") from None
         yield topic, msg.log_time * 1e-9, obj

@@ -4,12 +4,13 @@ The recorder runs in the companion (as PX4's logger runs on board) and writes wh
 companion consumed, *in the order it consumed it*: that is what makes ``sitl replay``
 exact for a lockstep log.  Log times are simulation time (ns).
 
-MCAP channels (message encoding ``json``, schema encoding ``jsonschema``):
+MCAP channels: frames and MAVLink in protobuf (raw bytes; :mod:`vtrack.logs.pb`), the
+rest in JSON (message encoding ``json``, schema encoding ``jsonschema``):
 
-    /camera/image        foxglove.CompressedImage   the JPEG (base64), as Foxglove opens it
+    /camera/image        foxglove.CompressedImage   protobuf: the JPEG bytes, as Foxglove opens it
     /camera/meta         vtrack.FrameMeta           exposure time, intrinsics, pan/tilt
-    /mavlink/out         vtrack.MavlinkPacket       raw MAVLink 2 from the vehicle
-    /mavlink/in          vtrack.MavlinkPacket       raw MAVLink 2 to the vehicle (the
+    /mavlink/out         vtrack.MavlinkPacket       protobuf: raw MAVLink 2 from the vehicle
+    /mavlink/in          vtrack.MavlinkPacket       protobuf: raw MAVLink 2 to the vehicle (the
                                                     companion's and the ground station's)
     /truth               vtrack.Truth               ground truth of follower, gimbal, leader
     /companion/state     vtrack.CompanionState      mode, vision quality, x̄_h, e_θ, ...
@@ -30,6 +31,9 @@ loses power may.
 prefixed by its time as a big-endian uint64 of microseconds since the Unix epoch: the
 run's wall-clock start plus simulation time), which pymavlink's ``mavlogdump.py`` and
 QGroundControl's log replay read.
+
+``log_format=1`` writes the layout of before (every channel JSON, frames and packets
+base64 in it), which the reader still reads; for benches and tests only.
 """
 
 from __future__ import annotations
@@ -41,9 +45,13 @@ import struct
 import time
 from pathlib import Path
 
+from vtrack.logs import pb
 from vtrack.wire.mav import packet_header
 
-__all__ = ["FlightRecorder", "SCHEMAS", "TOPICS", "CHUNK_PERIOD_S", "CHUNK_BYTES"]
+__all__ = ["FlightRecorder", "SCHEMAS", "TOPICS", "PROTOBUF_TOPICS", "CHUNK_PERIOD_S",
+           "CHUNK_BYTES", "LOG_FORMAT"]
+
+LOG_FORMAT = 2  # 1: all JSON, base64 bytes (before); 2: frames and MAVLink in protobuf
 
 # the most sim time a killed recorder may lose (the bound is ≤ 0.5 s; 0.25 s keeps a kill
 # after 25 s of a leader-follow flight under 1 % of its messages, for +0.5 % of file size:
@@ -59,6 +67,7 @@ _PACKET = {"type": "object", "properties": {
     "data": {"type": "string", "contentEncoding": "base64",
              "description": "the MAVLink 2 packet, bytes as sent"}}}
 
+#: the JSON schemas (jsonschema); for the PROTOBUF_TOPICS' two, those of log format 1
 SCHEMAS = {
     "foxglove.CompressedImage": {
         "title": "foxglove.CompressedImage", "type": "object", "properties": {
@@ -67,10 +76,10 @@ SCHEMAS = {
             "frame_id": {"type": "string"},
             "data": {"type": "string", "contentEncoding": "base64"},
             "format": {"type": "string"}}},
-    "vtrack.FrameMeta": {"type": "object", "description": "transport/frame_meta.py"},
+    "vtrack.FrameMeta": {"type": "object", "description": "vtrack/wire/frame_meta.py"},
     "vtrack.MavlinkPacket": _PACKET,
-    "vtrack.Truth": {"type": "object", "description": "simulator/vehicle_sim.py truth()"},
-    "vtrack.CompanionState": {"type": "object", "description": "autopilot/companion.py state()"},
+    "vtrack.Truth": {"type": "object", "description": "vtrack/vehicle/vehicle_sim.py truth()"},
+    "vtrack.CompanionState": {"type": "object", "description": "vtrack/companion/core.py state()"},
     "vtrack.ClockTick": {"type": "object", "properties": {
         "step": {"type": "integer"}, "t_ns": {"type": "integer"},
         "frames": {"type": "integer"}}},
@@ -79,6 +88,9 @@ SCHEMAS = {
         "attachment": {"type": ["string", "null"], "contentEncoding": "base64"},
         "reply": {"type": "object"}}},
 }
+
+#: the channels written in protobuf (log format 2); their schemas are :mod:`vtrack.logs.pb`'s
+PROTOBUF_TOPICS = frozenset({"/camera/image", "/mavlink/out", "/mavlink/in"})
 
 TOPICS = {
     "/camera/image": "foxglove.CompressedImage",
@@ -100,7 +112,8 @@ class FlightRecorder:
     only, as before the time bound; for the bench)."""
 
     def __init__(self, folder, epoch_unix: float | None = None, metadata: dict | None = None,
-                 chunk_period_s: float | None = CHUNK_PERIOD_S, chunk_bytes: int = CHUNK_BYTES):
+                 chunk_period_s: float | None = CHUNK_PERIOD_S, chunk_bytes: int = CHUNK_BYTES,
+                 log_format: int = LOG_FORMAT):
         from mcap.writer import CompressionType, Writer
 
         self.folder = Path(folder)
@@ -119,10 +132,17 @@ class FlightRecorder:
         self._open_t_ns = None       # newest log time in the open chunk
         self.chunks = 0              # chunks closed
         self.w.start(profile="", library="vtrack")
-        schema_ids = {name: self.w.register_schema(name, "jsonschema",
-                                                   json.dumps(s).encode())
+        if log_format not in (1, 2):
+            raise ValueError(f"log_format {log_format!r}: 1 or 2")
+        self.log_format = int(log_format)
+        self._pb = PROTOBUF_TOPICS if log_format == 2 else frozenset()
+        pb_names = {TOPICS[t] for t in self._pb}
+        schema_ids = {name: (self.w.register_schema(name, "protobuf", pb.schema_data(name))
+                             if name in pb_names else
+                             self.w.register_schema(name, "jsonschema", json.dumps(s).encode()))
                       for name, s in SCHEMAS.items()}
-        self.ch = {topic: self.w.register_channel(topic, "json", schema_ids[schema])
+        self.ch = {topic: self.w.register_channel(
+                       topic, "protobuf" if topic in self._pb else "json", schema_ids[schema])
                    for topic, schema in TOPICS.items()}
         self.w.add_metadata("vtrack", {k: str(v) for k, v in (metadata or {}).items()})
         self._mcap_f.flush()  # magic, header and metadata on disk before any message
@@ -175,9 +195,12 @@ class FlightRecorder:
             return
         t0 = time.perf_counter()
         msgid, sysid, compid = packet_header(data)
-        self._put(f"/mavlink/{direction}", t_s, {
-            "msgid": msgid, "sysid": sysid, "compid": compid,
-            "data": base64.b64encode(data).decode()})
+        topic = f"/mavlink/{direction}"
+        if topic in self._pb:
+            self._put(topic, t_s, pb.encode_packet(msgid, sysid, compid, data))
+        else:
+            self._put(topic, t_s, {"msgid": msgid, "sysid": sysid, "compid": compid,
+                                   "data": base64.b64encode(data).decode()})
         self._tlog.write(struct.pack(">Q", int(round((self.epoch + t_s) * 1e6))) + data)
         self.busy_s += time.perf_counter() - t0
 
@@ -185,11 +208,15 @@ class FlightRecorder:
         if self.closed:
             return
         t0 = time.perf_counter()
-        sec = int(t_s)
-        self._put("/camera/image", t_s, {
-            "timestamp": {"sec": sec, "nsec": int(round((t_s - sec) * 1e9))},
-            "frame_id": "camera", "format": "jpeg", "data": base64.b64encode(jpeg).decode()},
-            may_close=False)  # an image and its metadata always land in the same chunk
+        if "/camera/image" in self._pb:
+            img = pb.encode_image(t_s, bytes(jpeg))
+        else:
+            sec = int(t_s)
+            img = {"timestamp": {"sec": sec, "nsec": int(round((t_s - sec) * 1e9))},
+                   "frame_id": "camera", "format": "jpeg",
+                   "data": base64.b64encode(jpeg).decode()}
+        # an image and its metadata always land in the same chunk
+        self._put("/camera/image", t_s, img, may_close=False)
         self._put("/camera/meta", t_s, bytes(meta_json))
         self.busy_s += time.perf_counter() - t0
 
