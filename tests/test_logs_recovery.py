@@ -286,3 +286,27 @@ def test_a_log_time_mcap_cannot_store_is_refused_and_the_log_still_closes(tmp_pa
     rec.json("/truth", 2.0, {"t": 2.0})
     rec.close()
     assert reader.scan(tmp_path / "rec" / "flight.mcap").messages == 2
+
+
+def test_a_protobuf_message_that_does_not_decode_is_an_error(tmp_path):
+    """A frame channel in protobuf whose message is not a CompressedImage: LogReadError
+    naming the file, the message and the channel (never a traceback from protobuf)."""
+    from mcap.writer import Writer
+
+    from vtrack.logs import pb
+
+    p = tmp_path / "flight.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(library="test")
+        sid = w.register_schema(pb.IMAGE, "protobuf", pb.schema_data(pb.IMAGE))
+        ch = w.register_channel("/camera/image", "protobuf", sid)
+        w.add_message(ch, log_time=0, data=pb.encode_image(0.0, b"\xff\xd8ok"), publish_time=0)
+        w.add_message(ch, log_time=1, data=b"\xff\xff\xff\xff", publish_time=1, sequence=1)
+        w.finish()
+    with pytest.raises(LogReadError, match=r"message 1 on /camera/image does not decode") as ei:
+        reader.load(p)
+    assert str(p) in str(ei.value)
+    first = next(reader.messages(p))
+    assert first[0] == "/camera/image" and first[2]["raw"] == b"\xff\xd8ok"
+    assert first[2]["format"] == "jpeg" and first[2]["timestamp"] == {"sec": 0, "nsec": 0}
