@@ -24,8 +24,12 @@ Kinds, each trial with fresh processes:
     telemetry period) is printed beside it;
   - *command → ACK* (hold/land): from sending the command to its ACCEPTED COMMAND_ACK;
   - *re-engaged*: after the event, a companion request for OFFBOARD (COMMAND_LONG
-    DO_SET_MODE to OFFBOARD on ``mavlink/in``) or a vehicle HEARTBEAT in OFFBOARD; target
-    never, without a new command (none is sent).
+    DO_SET_MODE to OFFBOARD on ``mavlink/in``), a vehicle HEARTBEAT in OFFBOARD, or a
+    "mode OFFBOARD" in the vehicle's own exit summary (``--stats-out``, sim time: the
+    authority, since after a long SIGSTOP the companion's samples may no longer reach
+    this script's session); target never, without a new command (none is sent).
+  - *preempted after*: from the SIGCONT (or the command) to the companion's first
+    ``companion/state`` in mode "preempted" seen here.
 
 * ``veh-kill``: a real-time vehicle and a recording companion (``--record``,
   ``--vehicle-timeout 3``); once following for ``--settle`` s the vehicle is SIGKILLed.
@@ -51,6 +55,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -136,6 +141,18 @@ class Tap:
         with self.lock:
             return self.states[-1][1].get("mode") if self.states else None
 
+    def following(self) -> bool:
+        """The companion says "following", or the vehicle's HEARTBEAT is in OFFBOARD (the
+        companion's own samples may reach this session late or not at all)."""
+        from vtrack.wire.mav import PX4
+
+        with self.lock:
+            if self.states and self.states[-1][1].get("mode") == "following":
+                return True
+            hb = next((m for _t, m in reversed(self.out) if m.get_type() == "HEARTBEAT"
+                       and m.get_srcComponent() == 1), None)
+        return hb is not None and PX4.decode(hb.custom_mode)[0] == PX4.MAIN_OFFBOARD
+
     def snapshot(self):
         with self.lock:
             return list(self.inb), list(self.out), list(self.states)
@@ -146,9 +163,13 @@ class Tap:
         self.s.close()
 
 
-def _wait(cond, timeout, what):
+def _wait(cond, timeout, what, proc=None):
+    """Until ``cond()``; TimeoutError after ``timeout`` s, or as soon as ``proc`` exits."""
     deadline = time.monotonic() + timeout
     while not cond():
+        if proc is not None and proc.poll() is not None:
+            raise TimeoutError(f"{what}: it exited with {proc.returncode}: "
+                               f"{(proc.stderr.read() or '')[-300:]!r}")
         if time.monotonic() > deadline:
             raise TimeoutError(what)
         time.sleep(0.01)
@@ -175,14 +196,17 @@ def _is_offboard_request(m) -> bool:
 
 def companion_trial(kind: str, tmp: Path, a) -> dict:
     from vtrack.wire.mav import PX4, Codec, mavlink
+    from vtrack.wire.records import px4_mode_name
 
     _reference(tmp)
     r = {"kind": kind}
-    with VehicleProcess("--clock", "realtime", "--start", "air", "--no-udp") as vp:
+    with VehicleProcess("--clock", "realtime", "--start", "air", "--no-udp",
+                        stats=tmp / "veh.json") as vp:
         tap = Tap(vp.endpoint)
         comp = _companion(tmp, vp.endpoint, "--loss-stop", "20")
         try:
-            _wait(lambda: tap.mode() == "following", a.timeout, "the companion never followed")
+            _wait(tap.following, a.timeout, "the companion never followed",
+                  comp)
             time.sleep(a.settle)
             assert comp.poll() is None and vp.proc.poll() is None
             t_ev = time.monotonic()
@@ -206,14 +230,20 @@ def companion_trial(kind: str, tmp: Path, a) -> dict:
             time.sleep(a.watch)
             inb, out, states = tap.snapshot()
         finally:
-            if comp.poll() is None:
+            exited = comp.poll()
+            if exited is None:
                 comp.send_signal(signal.SIGCONT)
                 comp.send_signal(signal.SIGINT)
-                try:
-                    comp.wait(30)
-                except subprocess.TimeoutExpired:
-                    comp.kill()
+            try:
+                _o, err = comp.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                comp.kill()
+                _o, err = comp.communicate()
             tap.close()
+    r["companion_exit"] = "running" if exited is None else exited
+    r["companion_said"] = next((line[len("sitl companion: "):] for line in
+                                reversed((err or "").splitlines())
+                                if line.startswith("sitl companion: ") and "{" not in line), "")
     sp_types = ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED")
     sps = [t for t, m in inb if m.get_type() in sp_types and m.get_srcComponent() != 190
            and t <= t_ev + 0.5]
@@ -238,13 +268,24 @@ def companion_trial(kind: str, tmp: Path, a) -> dict:
         and m.get_srcComponent() == 1 and PX4.decode(m.custom_mode)[0] == PX4.MAIN_OFFBOARD)
     r["heartbeats_watched"] = sum(1 for t, m in out if t > t_watch and m.get_type() ==
                                   "HEARTBEAT" and m.get_srcComponent() == 1)
-    r["final_mode"] = next((m for _t, m in reversed(out) if m.get_type() == "HEARTBEAT"
-                            and m.get_srcComponent() == 1), None)
-    if r["final_mode"] is not None:
-        from vtrack.wire.mav import px4_mode_name
-        r["final_mode"] = px4_mode_name(r["final_mode"].custom_mode)
+    last_hb = next((m for _t, m in reversed(out) if m.get_type() == "HEARTBEAT"
+                    and m.get_srcComponent() == 1), None)
+    r["final_mode"] = None if last_hb is None else px4_mode_name(last_hb.custom_mode)
     r["companion_mode"] = states[-1][1].get("mode") if states else None
-    r["reengaged"] = bool(r["offboard_requests_after"] or r["offboard_heartbeats_after"])
+    pre = next((t for t, st in states if t > t_ev and st.get("mode") == "preempted"), None)
+    r["preempted_after_s"] = None if pre is None else pre - t_watch
+    r["states_watched"] = sum(1 for t, _st in states if t > t_watch)
+    # the vehicle's own record (its exit summary's mode events, sim time): the authority,
+    # whatever reached this script's session
+    t_sim_ev = _sim_at(out, t_ev)
+    try:
+        ev = json.loads((tmp / "veh.json").read_text())["events"]
+        r["vehicle_offboard_after"] = sum(1 for t, e in ev if e == "mode OFFBOARD"
+                                          and t_sim_ev is not None and t > t_sim_ev)
+    except (OSError, ValueError, KeyError):
+        r["vehicle_offboard_after"] = None  # no summary: counted as re-engaged below
+    r["reengaged"] = bool(r["offboard_requests_after"] or r["offboard_heartbeats_after"]
+                          or r["vehicle_offboard_after"] != 0)
     if kind in ("hold", "land"):
         r["ok"] = r["cmd_to_ack_s"] is not None and not r["reengaged"]
     else:
@@ -274,7 +315,7 @@ def veh_kill_trial(tmp: Path, a) -> dict:
         th = threading.Thread(target=read_err, daemon=True)
         th.start()
         try:
-            _wait(lambda: tap.mode() == "following", a.timeout, "the companion never followed")
+            _wait(tap.following, a.timeout, "the companion never followed")
             time.sleep(a.settle)
             vp.proc.kill()
             t_kill = time.monotonic()
@@ -380,7 +421,9 @@ def main():
             for kind in kinds:  # interleaved: load changes hit every kind alike
                 tmp = Path(d) / f"{kind}-{i:02d}"
                 tmp.mkdir()
-                (tmp / "ref.png").exists() or None
+                _reference(Path(d))
+                for f in ("ref.png", "ref.yaml"):
+                    shutil.copy(Path(d) / f, tmp / f)
                 try:
                     if kind in COMPANION_KINDS:
                         r = companion_trial(kind, tmp, a)

@@ -76,8 +76,9 @@ def report_log(path, companion_json=None):
     size = Path(path).stat().st_size
     rows, jpeg, summ = channels(path)
     target = 1.1 * jpeg + 10 * MB
-    print(f"\n{path}: {size / MB:.2f} MB; JPEG bytes of its {dict((r[0], r[2]) for r in rows).get('/camera/image', 0)} "
-          f"frames {jpeg / MB:.2f} MB; ratio {size / jpeg:.3f}; beyond the JPEGs "
+    frames = dict((r[0], r[2]) for r in rows).get("/camera/image", 0)
+    print(f"\n{path}: {size / MB:.2f} MB; JPEG bytes of its {frames} frames "
+          f"{jpeg / MB:.2f} MB; ratio {size / jpeg:.3f}; beyond the JPEGs "
           f"{(size - jpeg) / MB:.2f} MB")
     print(f"target 1.1 x JPEG + 10 MB = {target / MB:.2f} MB: "
           f"{'met' if size <= target else 'NOT met'} (margin {(target - size) / MB:.2f} MB)")
@@ -85,7 +86,8 @@ def report_log(path, companion_json=None):
     if chunks:
         print(f"chunks {len(chunks)}: {sum(c.compressed_size for c in chunks) / MB:.2f} MB "
               f"compressed of {sum(c.uncompressed_size for c in chunks) / MB:.2f} MB")
-    print(f"{'topic':22s} {'encoding':9s} {'messages':>9s} {'stored MB':>10s} {'zstd+index MB':>14s}")
+    print(f"{'topic':22s} {'encoding':9s} {'messages':>9s} {'stored MB':>10s} "
+          f"{'zstd+index MB':>14s}")
     for topic, enc, n, b, zb in rows:
         print(f"{topic:22s} {enc:9s} {n:9d} {b / MB:10.2f} {zb / MB:14.2f}")
     if companion_json and Path(companion_json).is_file():

@@ -19,7 +19,7 @@ from vtrack.vehicle.camera.reference import leader_reference_view
 from vtrack.wire import keys
 from vtrack.wire.lockstep import Ack, AckGate, BadSample, parse_ack
 from vtrack.wire.session import open_session
-from vehicle_helpers import ROOT, VehicleProcess
+from vehicle_helpers import ROOT, VehicleProcess, children_of, proc_gone
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
@@ -66,27 +66,6 @@ def _reference(tmp):
     img, K = leader_reference_view(sc)
     cv2.imwrite(str(tmp / "ref.png"), img)
     save_intrinsics(tmp / "ref.yaml", K.A, (K.width, K.height))
-
-
-def _proc_gone(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-    except FileNotFoundError:
-        return True
-
-
-def _children_of(pid: int) -> list[int]:
-    out = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/stat") as f:
-                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        out.append(int(d))
-            except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
-                pass
-    return out
 
 
 @pytest.mark.slow
@@ -150,13 +129,13 @@ def test_the_children_of_a_killed_sitl_run_end(tmp_path):
         while not (out / "flight.mcap").is_file():
             assert p.poll() is None and time.monotonic() < deadline
             time.sleep(0.2)
-        kids = _children_of(p.pid)
+        kids = children_of(p.pid)
         assert len(kids) == 2, kids
         p.kill()
         p.wait()
         t0 = time.monotonic()
-        while not all(_proc_gone(k) for k in kids):
-            assert time.monotonic() - t0 < 60, [k for k in kids if not _proc_gone(k)]
+        while not all(proc_gone(k) for k in kids):
+            assert time.monotonic() - t0 < 60, [k for k in kids if not proc_gone(k)]
             time.sleep(0.05)
         print(f"sitl run SIGKILL: both children gone after {time.monotonic() - t0:.2f} s")
     finally:

@@ -5,8 +5,9 @@
 raw bytes of MAVLink packets and images under the key ``raw``: protobuf channels (log
 format 2: ``/camera/image`` as ``foxglove.CompressedImage``, ``/mavlink/*`` as
 ``vtrack.MavlinkPacket``, decoded from the schema in the file with ``mcap_protobuf``) and
-JSON ones (every channel of log format 1, where those bytes were base64) alike.  ``load(path)`` collects the lot per topic, ``metadata(path)`` gives the
-``vtrack`` metadata record and ``scan(path)`` says what a file holds and what it lost
+JSON ones (every channel of log format 1, where those bytes were base64) alike.
+``load(path)`` collects the lot per topic, ``metadata(path)`` gives the ``vtrack``
+metadata record and ``scan(path)`` says what a file holds and what it lost
 (a :class:`LogStatus`) without decoding any message.
 
 **Unfinished logs.**  The file is read front to back with mcap's
