@@ -19,9 +19,11 @@ Kinds, each trial with fresh processes:
 
   - *hold delay* (kill/stop): from the last companion setpoint seen on ``mavlink/in``
     to the vehicle's "Failsafe: offboard lost" STATUSTEXT seen on ``mavlink/out``, wall
-    seconds; target ≤ COM_OF_LOSS_T + 20 ms (COM_OF_LOSS_T is 1 s).  The same in the
-    vehicle's sim time (the ODOMETRY ``time_usec`` last seen before each, so ± one
-    telemetry period) is printed beside it;
+    seconds, and the same in the vehicle's sim time (the ODOMETRY ``time_usec`` last seen
+    before each, so ± one telemetry period, 4 ms); target ≤ COM_OF_LOSS_T + 20 ms
+    (COM_OF_LOSS_T is 1 s), judged in sim time, the clock the vehicle's failsafe runs
+    on: a real-time vehicle on a loaded machine lags the wall clock and catches up, which
+    the wall figure shows as well;
   - *command → ACK* (hold/land): from sending the command to its ACCEPTED COMMAND_ACK;
   - *re-engaged*: after the event, a companion request for OFFBOARD (COMMAND_LONG
     DO_SET_MODE to OFFBOARD on ``mavlink/in``), a vehicle HEARTBEAT in OFFBOARD, or a
@@ -289,7 +291,9 @@ def companion_trial(kind: str, tmp: Path, a) -> dict:
     if kind in ("hold", "land"):
         r["ok"] = r["cmd_to_ack_s"] is not None and not r["reengaged"]
     else:
-        r["ok"] = (r["hold_delay_s"] is not None and r["hold_delay_s"] <= LOSS_T + TOL
+        # judged in the vehicle's clock (sim time), the one its failsafe runs on; the wall
+        # figure also holds the real-time vehicle's lag and catch-up on a loaded machine
+        r["ok"] = (r["hold_delay_sim_s"] is not None and r["hold_delay_sim_s"] <= LOSS_T + TOL
                    and not r["reengaged"])
     return r
 

@@ -14,7 +14,13 @@ import time
 from vtrack.wire import keys
 from vtrack.wire.mav import split_packets
 
-__all__ = ["Links", "Liveness", "CommandWorker"]
+__all__ = ["Links", "Liveness", "CommandWorker", "QUEUE_BYTES"]
+
+#: byte bound of each inbound queue (vtrack/wire/bounded.py), ≥ 10 s of what a flight
+#: sends there at its highest rate (1 kHz telemetry ≈ 0.2 MB/s; 30 frames/s of ≈ 45 KB;
+#: a reference upload is at most 64 MiB, so the command queue holds one and a half)
+QUEUE_BYTES = {"mavlink/out": 8 << 20, "mavlink/in": 4 << 20, "truth": 4 << 20,
+               "clock": 1 << 20, "camera/jpeg": 48 << 20, "companion/command": 96 << 20}
 
 
 class Liveness:
@@ -100,19 +106,31 @@ class Links:
                  vehicle_timeout: float = 3.0):
         import zenoh
 
-        FIFO, P = zenoh.handlers.FifoChannel, zenoh.Priority.INTERACTIVE_HIGH
-        k = lambda s: keys.key(s, sysid, fleet)  # noqa: E731
-        self.tel = session.declare_subscriber(k("mavlink/out"), FIFO(100000))
-        self.cam = session.declare_subscriber(
-            k("camera/jpeg"), FIFO(1000) if lockstep else zenoh.handlers.RingChannel(1))
+        from vtrack.wire.bounded import BoundedChannel as Q
         from vtrack.wire.wake import WakeChannel
 
-        self.clk = WakeChannel()  # a tick wakes the lockstep loop at once
-        self._clk_sub = session.declare_subscriber(k("clock"), self.clk.callback)
+        P = zenoh.Priority.INTERACTIVE_HIGH
+        k = lambda s: keys.key(s, sysid, fleet)  # noqa: E731
+        # every inbound queue bounded by bytes as well as by count (QUEUE_BYTES; beyond,
+        # the oldest are dropped and counted): a flood cannot take the memory
+        self.tel = Q(100000, QUEUE_BYTES["mavlink/out"])
+        self.cam = Q(1000, QUEUE_BYTES["camera/jpeg"]) if lockstep else None
+        self.clk = WakeChannel(100000, QUEUE_BYTES["clock"])  # a tick wakes the loop at once
         # logged only (never used for control): ground truth and others' MAVLink
-        self.truth = session.declare_subscriber(k("truth"), FIFO(100000))
-        self.others = session.declare_subscriber(k("mavlink/in"), FIFO(100000))
-        self.qbl = session.declare_queryable(k("companion/command"), FIFO(100))
+        self.truth = Q(100000, QUEUE_BYTES["truth"])
+        self.others = Q(100000, QUEUE_BYTES["mavlink/in"])
+        self.qbl = Q(100, QUEUE_BYTES["companion/command"])
+        self.queues = {"mavlink/out": self.tel, "clock": self.clk, "truth": self.truth,
+                       "mavlink/in": self.others, "companion/command": self.qbl}
+        self._subs = [session.declare_subscriber(k(key), ch.callback)
+                      for key, ch in self.queues.items() if key != "companion/command"]
+        if self.cam is None:  # real time: the newest frame only
+            self.cam = session.declare_subscriber(k("camera/jpeg"),
+                                                  zenoh.handlers.RingChannel(1))
+        else:
+            self.queues["camera/jpeg"] = self.cam
+            self._subs.append(session.declare_subscriber(k("camera/jpeg"), self.cam.callback))
+        self._qbl = session.declare_queryable(k("companion/command"), self.qbl.callback)
         block = zenoh.CongestionControl.BLOCK
         self.pub_in = session.declare_publisher(k("mavlink/in"), express=True, priority=P,
                                                 congestion_control=block)

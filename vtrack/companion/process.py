@@ -332,6 +332,9 @@ def summary(comp, stages, links=None) -> dict:
         s["bad_samples"] = links.bad
     if links is not None and links.rejected_frames:
         s["rejected_frames"] = links.rejected_frames
+    full = {} if links is None else {k: q.dropped for k, q in links.queues.items() if q.dropped}
+    if full:
+        s["dropped_queue_full"] = full  # samples dropped by a full inbound queue, per key
     if links is not None and getattr(links, "lost", None):
         s["vehicle_lost"] = links.lost
     return s

@@ -302,10 +302,14 @@ def main(argv=None) -> int:
         pub_clock = session.declare_publisher(k("clock"), express=True,
                                               priority=zenoh.Priority.INTERACTIVE_HIGH,
                                               congestion_control=zenoh.CongestionControl.BLOCK)
-        sub_in = session.declare_subscriber(k("mavlink/in"), zenoh.handlers.FifoChannel(100000))
+        from vtrack.wire.bounded import BoundedChannel
         from vtrack.wire.wake import WakeChannel
 
-        acks = WakeChannel()  # woken at once by an ack: the lockstep hand-off
+        # inbound queues bounded by bytes too (vtrack/wire/bounded.py): a flood of large
+        # samples cannot take the memory; the oldest are dropped and counted
+        sub_in = BoundedChannel(100000, 4 << 20)
+        in_sub = session.declare_subscriber(k("mavlink/in"), sub_in.callback)  # noqa: F841 (kept: declared)
+        acks = WakeChannel(100000, 1 << 20)  # woken at once by an ack: the lockstep hand-off
         ack_sub = session.declare_subscriber(k("clock/ack"), acks.callback)  # noqa: F841 (kept: declared)
         return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
                     links)
@@ -434,6 +438,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
                "events": sim.fc.events[-50:], "stages": sim.stages.as_dict()}
+    full = {key: q.dropped for key, q in (("mavlink/in", sub_in), ("clock/ack", sub_ack))
+            if getattr(q, "dropped", 0)}
+    if full:
+        summary["dropped_queue_full"] = full  # samples dropped by a full inbound queue
     if sim.video is not None:
         summary["video"] = sim.video.stats()
     if sim.camera_mav is not None:

@@ -49,8 +49,10 @@ class VehicleLink:
 
         own = session is None
         s = session or open_session(listen, connect)
-        sub = s.declare_subscriber(keys.key("mavlink/out", sysid, fleet),
-                                   zenoh.handlers.FifoChannel(100000))
+        from .bounded import BoundedChannel
+
+        q = BoundedChannel(100000, 8 << 20)  # bounded by bytes too (wire/bounded.py)
+        sub = s.declare_subscriber(keys.key("mavlink/out", sysid, fleet), q.callback)
         pub = s.declare_publisher(keys.key("mavlink/in", sysid, fleet), express=True,
                                   priority=zenoh.Priority.INTERACTIVE_HIGH,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
@@ -58,7 +60,7 @@ class VehicleLink:
         def poll():
             out = []
             while True:
-                smp = sub.try_recv()
+                smp = q.try_recv()
                 if smp is None:
                     return out
                 out.append(smp.payload.to_bytes())

@@ -11,37 +11,19 @@ docs/DESIGN.md).  Same reading interface as zenoh's channels: ``try_recv()``.
     sub = session.declare_subscriber(key, ch.callback)
     while (s := ch.try_recv()) is None:
         ch.wait(0.01)
+
+Its queue is a :class:`vtrack.wire.bounded.BoundedChannel`: at most ``maxlen`` samples
+and ``max_bytes`` bytes (the oldest dropped beyond), so a flood of large samples on a
+lockstep key cannot take the memory (bench/zenoh_fuzz.py).
 """
 
 from __future__ import annotations
 
-import collections
-import threading
+from vtrack.wire.bounded import BoundedChannel
 
 __all__ = ["WakeChannel"]
 
 
-class WakeChannel:
-    def __init__(self, maxlen: int = 100000):
-        self._q: collections.deque = collections.deque(maxlen=maxlen)
-        self._ev = threading.Event()
-
-    def callback(self, sample) -> None:
-        self._q.append(sample)
-        self._ev.set()
-
-    def try_recv(self):
-        try:
-            return self._q.popleft()
-        except IndexError:
-            self._ev.clear()
-            # a sample that landed between the pop and the clear must not be slept on
-            if self._q:
-                self._ev.set()
-            return None
-
-    def wait(self, timeout: float) -> bool:
-        """Block until a sample is queued (True) or ``timeout`` s pass (False)."""
-        if self._q:
-            return True
-        return self._ev.wait(timeout)
+class WakeChannel(BoundedChannel):
+    def __init__(self, maxlen: int = 100000, max_bytes: int = 16 << 20):
+        super().__init__(maxlen, max_bytes)
