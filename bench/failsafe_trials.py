@@ -401,6 +401,39 @@ def _stat(rows, key):
     return f"median {statistics.median(xs):.3f} max {max(xs):.3f} min {min(xs):.3f} (n={len(xs)})"
 
 
+def summarize(rows, kinds):
+    """The table per kind.  A trial that never got to the fault (the follow never
+    started: a setup failure on a loaded machine, no safety figure) is counted apart."""
+    print("\nper kind:")
+    for kind in kinds:
+        allr = [r for r in rows if r["kind"] == kind]
+        rs = [r for r in allr if "never followed" not in r.get("error", "")]
+        for r in rs:  # the verdict again from the figures (files of older versions too)
+            if kind.startswith("comp-") and "hold_delay_sim_s" in r:
+                r["ok"] = (r["hold_delay_sim_s"] is not None and not r.get("reengaged")
+                           and r["hold_delay_sim_s"] <= LOSS_T + TOL)
+        ok = sum(bool(r["ok"]) for r in rs)
+        setup = len(allr) - len(rs)
+        print(f"\n{kind}: {ok}/{len(rs)} pass" +
+              (f" ({setup} more never got to the fault: the follow did not start)"
+               if setup else ""))
+        keys = {"comp-kill": ["hold_delay_s", "hold_delay_sim_s"],
+                "comp-stop3": ["hold_delay_s", "hold_delay_sim_s"],
+                "comp-stop8": ["hold_delay_s", "hold_delay_sim_s"],
+                "hold": ["cmd_to_ack_s"], "land": ["cmd_to_ack_s"],
+                "veh-kill": ["lost_after_s", "exit_after_s", "log_messages"],
+                "run-kill": ["gone_after_s"]}[kind]
+        for k in keys:
+            print(f"  {k:18s} {_stat(rs, k)}")
+        if kind in COMPANION_KINDS:
+            print(f"  re-engaged         {sum(bool(r.get('reengaged')) for r in rs)}/{len(rs)}"
+                  f"; final modes {sorted({str(r.get('final_mode')) for r in rs})}"
+                  f"; companion {sorted({str(r.get('companion_mode')) for r in rs})}")
+        errs = [r["error"] for r in rs if "error" in r]
+        if errs:
+            print(f"  errors: {errs}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--trials", type=int, default=3, help="per kind (the figure: 20)")
@@ -410,7 +443,12 @@ def main():
     ap.add_argument("--watch", type=float, default=5.0, help="wall s watched after the fault")
     ap.add_argument("--timeout", type=float, default=120.0, help="wall s to wait for a follow")
     ap.add_argument("--json", help="write every trial's figures to this file")
+    ap.add_argument("--summarize", metavar="JSON", help="only print the table of a --json file")
     a = ap.parse_args()
+    if a.summarize:
+        rows = json.loads(Path(a.summarize).read_text())
+        summarize(rows, [k for k in KINDS if any(r["kind"] == k for r in rows)])
+        return
     kinds = [k.strip() for k in a.kinds.split(",") if k.strip()]
     bad = [k for k in kinds if k not in KINDS]
     if bad:
@@ -440,29 +478,12 @@ def main():
                 r["trial"] = i
                 r["load1"] = os.getloadavg()[0]
                 rows.append(r)
+                if a.json:  # after every trial: a cut-short run keeps what it measured
+                    Path(a.json).write_text(json.dumps(rows, indent=1, default=str))
                 print(f"{kind:10s} #{i:02d} " + " ".join(
                     f"{k}={_fmt(v)}" for k, v in r.items() if k not in ("kind", "trial")),
                     flush=True)
-    print("\nper kind:")
-    for kind in kinds:
-        rs = [r for r in rows if r["kind"] == kind]
-        ok = sum(bool(r["ok"]) for r in rs)
-        print(f"\n{kind}: {ok}/{len(rs)} pass")
-        keys = {"comp-kill": ["hold_delay_s", "hold_delay_sim_s"],
-                "comp-stop3": ["hold_delay_s", "hold_delay_sim_s"],
-                "comp-stop8": ["hold_delay_s", "hold_delay_sim_s"],
-                "hold": ["cmd_to_ack_s"], "land": ["cmd_to_ack_s"],
-                "veh-kill": ["lost_after_s", "exit_after_s", "log_messages"],
-                "run-kill": ["gone_after_s"]}[kind]
-        for k in keys:
-            print(f"  {k:18s} {_stat(rs, k)}")
-        if kind in COMPANION_KINDS:
-            print(f"  re-engaged         {sum(bool(r.get('reengaged')) for r in rs)}/{len(rs)}"
-                  f"; final modes {sorted({str(r.get('final_mode')) for r in rs})}"
-                  f"; companion {sorted({str(r.get('companion_mode')) for r in rs})}")
-        errs = [r["error"] for r in rs if "error" in r]
-        if errs:
-            print(f"  errors: {errs}")
+    summarize(rows, kinds)
     la = os.getloadavg()
     print(f"\nload: {la[0]:.2f} {la[1]:.2f} {la[2]:.2f} at the end")
     if a.json:
