@@ -19,8 +19,9 @@ Kinds, each trial with fresh processes:
 
   - *hold delay* (kill/stop): from the last companion setpoint seen on ``mavlink/in``
     to the vehicle's "Failsafe: offboard lost" STATUSTEXT seen on ``mavlink/out``, wall
-    seconds, and the same in the vehicle's sim time (the ODOMETRY ``time_usec`` last seen
-    before each, so ± one telemetry period, 4 ms); target ≤ COM_OF_LOSS_T + 20 ms
+    seconds, and the same in the vehicle's sim time (the failsafe's time from the
+    vehicle's own mode events, less the ODOMETRY ``time_usec`` last seen before that
+    setpoint, so ± one telemetry period, 4 ms); target ≤ COM_OF_LOSS_T + 20 ms
     (COM_OF_LOSS_T is 1 s), judged in sim time, the clock the vehicle's failsafe runs
     on: a real-time vehicle on a loaded machine lags the wall clock and catches up, which
     the wall figure shows as well;
@@ -284,8 +285,17 @@ def companion_trial(kind: str, tmp: Path, a) -> dict:
         ev = json.loads((tmp / "veh.json").read_text())["events"]
         r["vehicle_offboard_after"] = sum(1 for t, e in ev if e == "mode OFFBOARD"
                                           and t_sim_ev is not None and t > t_sim_ev)
+        t_fs = next((t for t, e in ev if "offboard lost" in e and t_sim_ev is not None
+                     and t > t_sim_ev - 0.05), None)
     except (OSError, ValueError, KeyError):
         r["vehicle_offboard_after"] = None  # no summary: counted as re-engaged below
+        t_fs = None
+    if kind not in ("hold", "land") and t_fs is not None and sps:
+        # the failsafe's exact sim time from the vehicle, against the sim time of the
+        # last setpoint seen here (± one telemetry period)
+        s_sp = _sim_at(out, max(t for t in sps if t <= t_ev + 0.05))
+        if s_sp is not None:
+            r["hold_delay_sim_s"] = t_fs - s_sp
     r["reengaged"] = bool(r["offboard_requests_after"] or r["offboard_heartbeats_after"]
                           or r["vehicle_offboard_after"] != 0)
     if kind in ("hold", "land"):
