@@ -4,6 +4,7 @@ sim time of exposure, sequence number, intrinsics A and the pan/tilt angles at e
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 
 from vtrack.geometry.camera import Intrinsics
@@ -42,4 +43,29 @@ class FrameMeta:
             raise ValueError("frame metadata: JSON nested too deeply") from None
         if not isinstance(d, dict):
             raise ValueError(f"frame metadata: a JSON {type(d).__name__}, not an object")
-        return cls(**d)
+        try:
+            m = cls(**d)
+        except TypeError as e:  # a key missing or unknown
+            raise ValueError(f"frame metadata: {e}") from None
+        m.check()
+        return m
+
+    def check(self) -> None:
+        """ValueError unless every field has its type and a finite value, the exposure
+        time is a sim time a log can store (0 ≤ t < 9.2e9 s: MCAP's uint64 ns) and the
+        image has a size: a stranger's sample must not reach the recorder or the vision
+        with ``t_exposure_s`` 2**63 or a string for ``fx``."""
+        for name in ("seq", "width", "height", "channels", "jpeg_quality"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise ValueError(f"frame metadata: {name} must be an integer, got {v!r:.40}")
+        for name in ("t_exposure_s", "fx", "fy", "cx", "cy", "pan_rad", "tilt_rad"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise ValueError(f"frame metadata: {name} must be a finite number, got "
+                                 f"{v!r:.40}")
+        if not 0.0 <= self.t_exposure_s < 9.2e9:
+            raise ValueError(f"frame metadata: t_exposure_s {self.t_exposure_s!r} s out of range")
+        if self.width < 1 or self.height < 1 or not isinstance(self.encoding, str):
+            raise ValueError("frame metadata: width and height must be positive, encoding "
+                             "a string")
