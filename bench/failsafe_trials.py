@@ -19,9 +19,10 @@ Kinds, each trial with fresh processes:
 
   - *hold delay* (kill/stop): from the last companion setpoint seen on ``mavlink/in``
     to the vehicle's "Failsafe: offboard lost" STATUSTEXT seen on ``mavlink/out``, wall
-    seconds, and the same in the vehicle's sim time (the failsafe's time from the
-    vehicle's own mode events, less the ODOMETRY ``time_usec`` last seen before that
-    setpoint, so ± one telemetry period, 4 ms); target ≤ COM_OF_LOSS_T + 20 ms
+    seconds, and the same in the vehicle's sim time (the vehicle's own mode event says
+    how long after its last setpoint it held; for a vehicle without that, the failsafe's
+    sim time less the ODOMETRY ``time_usec`` seen here with the last setpoint, which a
+    loaded machine delays); target ≤ COM_OF_LOSS_T + 20 ms
     (COM_OF_LOSS_T is 1 s), judged in sim time, the clock the vehicle's failsafe runs
     on: a real-time vehicle on a loaded machine lags the wall clock and catches up, which
     the wall figure shows as well;
@@ -290,7 +291,12 @@ def companion_trial(kind: str, tmp: Path, a) -> dict:
     except (OSError, ValueError, KeyError):
         r["vehicle_offboard_after"] = None  # no summary: counted as re-engaged below
         t_fs = None
-    if kind not in ("hold", "land") and t_fs is not None and sps:
+    silence = next((float(e.split("offboard lost, ")[1].split(" s after")[0])
+                    for t, e in (ev if t_fs is not None else ())
+                    if t == t_fs and "s after the last setpoint" in e), None)
+    if kind not in ("hold", "land") and silence is not None:
+        r["hold_delay_sim_s"] = silence  # the vehicle's own: exact, in its clock
+    elif kind not in ("hold", "land") and t_fs is not None and sps:
         # the failsafe's exact sim time from the vehicle, against the sim time of the
         # last setpoint seen here (± one telemetry period)
         s_sp = _sim_at(out, max(t for t in sps if t <= t_ev + 0.05))

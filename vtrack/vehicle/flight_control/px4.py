@@ -454,7 +454,9 @@ class FlightController(AutoModes, GimbalManager, Services):
         if self.mode == Mode.OFFBOARD:
             last = self._sp_times[-1] if self._sp_times else -math.inf
             if t - last > self.params.get("COM_OF_LOSS_T"):
-                self.set_mode(Mode.LOITER, t, q, "offboard lost")
+                # the silence in the event: bench/failsafe_trials.py's hold delay
+                self.set_mode(Mode.LOITER, t, q,
+                              f"offboard lost, {t - last:.4f} s after the last setpoint")
                 self.failsafe = ("hold", t)
                 self.statustext(A.MAV_SEVERITY_CRITICAL,
                                 "Failsafe: offboard lost, holding position", t)
