@@ -462,7 +462,10 @@ def main():
     ap.add_argument("--summarize", metavar="JSON", help="only print the table of a --json file")
     a = ap.parse_args()
     if a.summarize:
-        rows = json.loads(Path(a.summarize).read_text())
+        try:
+            rows = json.loads(Path(a.summarize).read_text())
+        except (OSError, ValueError) as e:
+            ap.error(f"--summarize {a.summarize}: {e}")
         summarize(rows, [k for k in KINDS if any(r["kind"] == k for r in rows)])
         return
     kinds = [k.strip() for k in a.kinds.split(",") if k.strip()]
