@@ -137,7 +137,7 @@ class Links:
         self.pub_ack = session.declare_publisher(k("clock/ack"), express=True, priority=P,
                                                  congestion_control=block)
         self.pub_state = session.declare_publisher(k("companion/state"))
-        self.own: set = set()
+        self.own: dict = {}  # packets we sent (bytes -> copies) not yet seen coming back
         self.bad = 0  # inbound samples dropped as malformed
         self.rejected_frames = 0  # camera frames refused by their header (size bounds)
         self.lost: str | None = None  # why the vehicle was lost, once it was
@@ -190,8 +190,12 @@ class Links:
                     self.bad += 1
         while (smp := self.others.try_recv()) is not None:
             data = smp.payload.to_bytes()
-            if data in self.own:
-                self.own.discard(data)
+            n = self.own.get(data, 0)
+            if n:  # our own packet coming back: logged once already, when sent
+                if n == 1:
+                    del self.own[data]
+                else:
+                    self.own[data] = n - 1
             elif rec is not None:
                 for pkt in split_packets(data):
                     rec.mavlink("in", comp.t, pkt)
@@ -244,7 +248,7 @@ class Links:
 
     def send(self, packets):
         for pkt in packets:
-            self.own.add(pkt)
+            self.own[pkt] = self.own.get(pkt, 0) + 1  # a multiset: the same bytes may go twice
             self.pub_in.put(pkt)
         if len(self.own) > 10000:
             self.own.clear()
