@@ -132,6 +132,11 @@ class Companion:
         self.codec = Codec(self.sysid, COMP_COMPANION)
         self.parser = Parser()
         self.thrust_max = sc.vehicle.thrust_max_n
+        # u1 (N, ≤ 0 lifts) → the autopilot's normalised thrust; None: the linear
+        # |u1| / thrust_max (vtrack's vehicle); the standard link sets PX4's (standard.py)
+        self.thrust_of = None
+        # the engagement of a follow/track session (the standard link's dry run swaps it)
+        self.engagement_factory = Engagement
         self.ref = self.vision = self.est = None
         self.odo = None  # (t, v_IF^F, ω_IF^F)
         self.att = None  # R_I^F (body → inertial) from ODOMETRY, for gravity feed-forward
@@ -150,7 +155,12 @@ class Companion:
         self.counts = {k: 0 for k in COUNTERS}
         self.last_result = None
         self.last_frame = None  # (jpeg, FrameMeta) of the newest frame
-        self.pending: list = []  # lockstep: (t_available, VisionResult)
+        self.pending: list = []  # lockstep: (t_available, VisionResult or its Future)
+        # lockstep: a single worker thread that runs the vision of each frame while the
+        # control thread goes on (set by the process shell; None = vision inline).  The
+        # result is joined at the tick it is due at, so a run stays reproducible.
+        self.vision_pool = None
+        self.vision_wait_s = 0.0  # wall time the control thread waited for those results
         self.recorder = None
         self._recorder_closing = None
         self.recorder_busy_s = 0.0  # wall time spent writing logs (closed recorders)
@@ -217,7 +227,7 @@ class Companion:
 
     def start_following(self):
         """A follow/track session starts: a fresh engagement (and preemption)."""
-        self.eng = Engagement(self.cfg)
+        self.eng = self.engagement_factory(self.cfg)
         self.preempted = None
         self.follow_requested = True
         self.follow_since = self.t
@@ -259,10 +269,19 @@ class Companion:
         self.last_frame = (data, meta)
         self.counts["frames_in"] += 1
         if self.vision is not None:
-            t0 = time.perf_counter()
-            r = self.vision.process(data, meta)
-            self.vision_ms.append(1e3 * (time.perf_counter() - t0))
+            if self.vision_pool is not None:
+                r = self.vision_pool.submit(self._run_vision, self.vision, data, meta)
+            else:
+                r = self._run_vision(self.vision, data, meta)
             self.pending.append((meta.t_exposure_s + latency, r))
+
+    def _run_vision(self, vision, data: bytes, meta):
+        """One frame's vision (on the worker thread when there is one: it touches only
+        ``vision``'s own tracking state and appends to ``vision_ms``)."""
+        t0 = time.perf_counter()
+        r = vision.process(data, meta)
+        self.vision_ms.append(1e3 * (time.perf_counter() - t0))
+        return r
 
     def tick(self, tick: dict) -> list[bytes]:
         """A lockstep tick: time moves on, due vision results apply, one control period."""
@@ -270,7 +289,12 @@ class Companion:
             self.recorder.json("/clock", tick["t_ns"] * 1e-9, tick)
         self.t = max(self.t, tick["t_ns"] * 1e-9)
         while self.pending and self.pending[0][0] <= self.t + 1e-9:
-            self.on_vision(self.pending.pop(0)[1])
+            r = self.pending.pop(0)[1]
+            if hasattr(r, "result"):  # a Future: joined (waited for only if not done)
+                t0 = time.perf_counter()
+                r = r.result()
+                self.vision_wait_s += time.perf_counter() - t0
+            self.on_vision(r)
         self.counts["ticks"] += 1
         return self.control()
 
@@ -405,6 +429,8 @@ class Companion:
             if ev is not None:
                 self.events.append((t, ev.value))
             rates, thrust = rates_and_thrust(Un, self.thrust_max)
+            if self.thrust_of is not None:
+                thrust = self.thrust_of(float(Un[0]))
             pr, tr = float(Un[4]), float(Un[5])
             self.mode = "following"
             if self._fresh_exposure is not None:
@@ -413,6 +439,8 @@ class Companion:
         else:
             rates, thrust = hold_setpoint(self.sc.vehicle.mass_kg, self.sc.vehicle.gravity_m_s2,
                                           self.thrust_max)
+            if self.thrust_of is not None:
+                thrust = self.thrust_of(-self.sc.vehicle.mass_kg * self.sc.vehicle.gravity_m_s2)
             pr = tr = 0.0
             if self.mode == "following":
                 out.append(self.statustext("Vision lost: holding"))

@@ -6,8 +6,10 @@ session (:class:`.links.Links`), runs one loop per clock mode and writes the exi
 summary:
 
 - :func:`run_lockstep` — one control period per vehicle tick.  A tick's frames are
-  processed after its ack, while the vehicle steps on; each result is applied
-  ``vision_latency_s`` after exposure, by a later tick, so a run is reproducible.
+  handed after its ack to a vision worker thread (``--vision-thread``, the default; OpenCV
+  releases the GIL, so vision overlaps the control thread and the vehicle's stepping);
+  each result is joined and applied ``vision_latency_s`` after exposure, by a later tick,
+  so a run is reproducible (the same results at the same ticks, thread or not).
 - :func:`run_realtime` — control periods at ``control_rate_hz`` of wall time; a worker
   thread takes the newest frame (older ones are dropped), so a frame in progress never
   delays a command.
@@ -89,6 +91,9 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
                          "paths are taken from it; default ./companion-data)")
     ap.add_argument("--lockstep", action="store_true",
                     help="answer the vehicle's lockstep ticks (run it with --clock lockstep)")
+    ap.add_argument("--vision-thread", action=argparse.BooleanOptionalAction, default=True,
+                    help="lockstep: run each frame's vision on a worker thread, joined at the "
+                         "tick its result is due at (default on; the results are the same)")
     ap.add_argument("--vehicle-timeout", type=float, default=3.0, metavar="S",
                     help="wall seconds without telemetry or a clock tick after which the "
                          "vehicle is lost (default 3)")
@@ -121,6 +126,31 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=0.0,
                     help="stop after this many sim seconds (0: until stopped)")
     ap.add_argument("--stats-out", metavar="FILE", help="write the exit summary as JSON here")
+    s = ap.add_argument_group(
+        "standard link (a real drone: no zenoh; vtrack/companion/standard_link.py)")
+    s.add_argument("--mavlink", metavar="URL",
+                   help="fly over this pymavlink connection instead of zenoh: "
+                        "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyX[,BAUD]; "
+                        "real time only, needs --follow (no command API)")
+    s.add_argument("--video", metavar="URL",
+                   help="with --mavlink: frames from a video source decoded by FFmpeg "
+                        "(PyAV): an SDP file (RTP/H.264), rtsp://, udp:// (MPEG-TS), "
+                        "/dev/videoN or a file")
+    s.add_argument("--calibration", metavar="FILE",
+                   help="with --video: the camera's OpenCV calibration YAML (camera_matrix, "
+                        "distortion_coefficients, image_width, image_height)")
+    s.add_argument("--video-demux", choices=("auto", "ffmpeg"), default="auto",
+                   help="an SDP of RTP/H.264: depacketize on the RTP marker bit, a frame "
+                        "less latency (auto, default) or with FFmpeg's RTP demuxer (ffmpeg)")
+    s.add_argument("--video-delay", type=float, default=0.0, metavar="S",
+                   help="the video pipeline's least exposure → decoded delay, subtracted "
+                        "from the mapped exposure times (default 0)")
+    s.add_argument("--hover-thrust", type=float, metavar="T",
+                   help="PX4's normalised hover thrust (default: MPC_THR_HOVER read from "
+                        "the autopilot, else the airframe's m g / thrust_max)")
+    s.add_argument("--dry-run", action="store_true",
+                   help="compute and log every command but send no setpoint, mode change "
+                        "or gimbal command (ground checks, props off)")
     return ap
 
 
@@ -181,6 +211,19 @@ def _tick_of(smp) -> dict | None:
 def run_lockstep(comp, links, args, stop, stages):
     """One control period per tick, until ``stop`` or ``--duration``."""
     frames_seen, last_tick, last_state = 0, -1, -1.0
+    if getattr(args, "vision_thread", False):
+        from concurrent.futures import ThreadPoolExecutor
+
+        comp.vision_pool = ThreadPoolExecutor(1, thread_name_prefix="vision")
+    try:
+        _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last_state)
+    finally:
+        if comp.vision_pool is not None:
+            comp.vision_pool.shutdown(wait=True, cancel_futures=True)
+            comp.vision_pool = None
+
+
+def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last_state):
     while not stop.is_set():
         if links.serve_commands(comp):
             links.alive.busy_until(time.perf_counter())  # our own work is not silence
@@ -219,14 +262,14 @@ def run_lockstep(comp, links, args, stop, stages):
             new_frames += got
         with stages("control"):
             packets = comp.tick(tick)
-        if tick.get("pipelined"):
-            links.ack(last_tick, b"".join(packets))
-        else:
-            links.send(packets)
-            links.ack(last_tick)
-        # vision after the ack, while the vehicle steps on (the log keeps this order)
+        # the period's packets ride on the ack: one zenoh sample a tick (a put costs
+        # 20-200 µs here), applied by the vehicle as it takes the ack
+        links.ack(last_tick, b"".join(packets))
+        # vision after the ack, while the vehicle steps on (the log keeps this order): on
+        # the worker thread, or here
         for data, meta, meta_json in new_frames:
-            with stages("vision (after the ack)"):
+            with stages("vision (after the ack)" if comp.vision_pool is None else
+                        "frames handed to vision"):
                 comp.feed_frame(data, meta, meta_json, comp.cfg.vision_latency_s)
         with stages("log truth + others' MAVLink"):
             links.drain_logged(comp)
@@ -322,10 +365,13 @@ def summary(comp, stages, links=None) -> dict:
     if comp.recorder is not None:
         stages.add("recorder (inside the above)", comp.recorder.busy_s)
     stages.add("recorder (inside the above)", comp.recorder_busy_s)
+    if comp.vision_wait_s:
+        stages.add("waiting for vision (inside control)", comp.vision_wait_s)
     s = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:],
          "vision_ms": _percentiles(comp.vision_ms),
          "exposure_to_command_ms": _percentiles(comp.exposure_to_command_ms),
-         "stages": stages.as_dict()}
+         "stages": stages.as_dict(),
+         "cpu_s": time.process_time()}  # this process, all threads, user + sys
     if comp.preempted:
         s["preempted"] = comp.preempted
     if links is not None and links.bad:
@@ -342,6 +388,8 @@ def summary(comp, stages, links=None) -> dict:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.mavlink or args.video or args.calibration or args.dry_run:
+        return main_standard(args)  # no zenoh at all on this path
     from vtrack import config as scn
     from vtrack.wire.mav import apply_signing_argument
 
@@ -412,3 +460,94 @@ def _percentiles(xs) -> dict | None:
     a = np.asarray(xs, dtype=float)
     return {"n": int(a.size), "p50": float(np.percentile(a, 50)),
             "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99))}
+
+
+def main_standard(args) -> int:
+    """``--mavlink URL [--video URL --calibration FILE] [--dry-run]``: the companion on
+    standard interfaces only (vtrack/companion/standard_link.py); no zenoh is imported."""
+    from vtrack import config as scn
+    from vtrack.companion.standard import CalibrationError, load_calibration
+    from vtrack.companion.standard_link import (LinkError, MavlinkLink, StandardLink,
+                                                check_mavlink_url, open_video, run_standard)
+    from vtrack.companion.vision.result import VisionError
+
+    def fail(why: str, code: int = 2) -> int:
+        print(f"sitl companion: {why}", file=sys.stderr)
+        return code
+
+    if not args.mavlink:
+        return fail("--video, --calibration and --dry-run go with --mavlink URL")
+    try:
+        check_mavlink_url(args.mavlink)
+    except ValueError as e:
+        return fail(str(e))
+    if args.lockstep:
+        return fail("--lockstep needs vtrack's zenoh clock: not with --mavlink")
+    if args.connect or args.zenoh_config:
+        return fail("--connect/--zenoh-config are zenoh options: not with --mavlink")
+    if args.video and not args.calibration:
+        return fail("--video needs --calibration FILE (the camera's OpenCV calibration)")
+    if args.calibration and not args.video:
+        return fail("--calibration goes with --video URL")
+    if not args.follow:
+        return fail("--mavlink has no command API: give --follow (with --reference and "
+                    "--intrinsics)")
+    if args.hover_thrust is not None and not 0.0 < args.hover_thrust < 1.0:
+        return fail(f"--hover-thrust {args.hover_thrust:g}: must be in (0, 1)")
+    try:
+        check_mavlink_url(args.mavlink)
+        calib = load_calibration(args.calibration) if args.calibration else None
+        comp = make_companion(args)
+    except (scn.ScenarioError, VisionError, ValueError) as e:  # CalibrationError included
+        return fail(str(e))
+    except Exception as e:  # cv2.error on a garbage reference: still one line
+        return fail(f"{type(e).__name__}: {str(e).strip().splitlines()[-1][:200]}")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    link = None
+    try:
+        try:
+            mav = MavlinkLink(args.mavlink, args.sysid)
+            video = open_video(args.video, args.video_demux).start() if args.video else None
+            link = StandardLink(comp, mav, video, calib, dry_run=args.dry_run,
+                                video_delay_s=args.video_delay, hover=args.hover_thrust,
+                                vehicle_timeout=args.vehicle_timeout)
+        except (LinkError, ValueError) as e:
+            return fail(str(e))
+        if video is not None:
+            video.opened.wait(15.0)  # FFmpeg has bound its sockets (or failed)
+            if video.error:
+                return fail(video.error)
+        print(f"sitl companion: MAVLink {args.mavlink}, video {args.video or 'none'}"
+              + (", DRY RUN (no setpoint, mode or gimbal command is sent)"
+                 if args.dry_run else ""), file=sys.stderr, flush=True)
+        if args.record:
+            r = comp.command("record.start", {"dir": args.record})
+            if not r.ok:
+                return fail(f"--record: {r.reason}")
+        stages = Stages()
+        try:
+            run_standard(comp, link, args, stop, stages)
+        except LinkError as e:
+            return fail(str(e))
+        if comp.recorder is not None:
+            comp.command("record.stop")
+        s = summary(comp, stages)
+        s["standard_link"] = link.stats()
+        s["zenoh_loaded"] = "zenoh" in sys.modules
+        if link.lost:
+            s["vehicle_lost"] = link.lost
+        print("sitl companion: " + json.dumps(s), file=sys.stderr)
+        if args.stats_out:
+            with open(args.stats_out, "w") as f:
+                json.dump(s, f, indent=2)
+        if link.lost and args.on_vehicle_loss == "exit":
+            return fail(f"vehicle lost: {link.lost}; stopped streaming, exiting", 3)
+        return 0
+    finally:
+        stop.set()
+        if link is not None:
+            link.close()
+        if comp.recorder is not None:
+            comp.recorder.close()
