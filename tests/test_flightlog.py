@@ -169,6 +169,7 @@ def test_tlog_is_read_by_pymavlink(run):
     while (msg := m.recv_match(blocking=False)) is not None:
         types.add(msg.get_type())
         stamps.append(msg._timestamp)
+    m.close()
     assert {"HEARTBEAT", "ODOMETRY"} <= types
     assert stamps == sorted(stamps) and stamps[-1] - stamps[0] == pytest.approx(DURATION, abs=0.1)
 

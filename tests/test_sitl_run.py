@@ -48,6 +48,7 @@ def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
     types = set()
     while (msg := m.recv_match(blocking=False)) is not None:
         types.add(msg.get_type())
+    m.close()
     assert {"HEARTBEAT", "ODOMETRY", "SET_ATTITUDE_TARGET", "GIMBAL_MANAGER_SET_ATTITUDE",
             "COMMAND_LONG", "COMMAND_ACK"} <= types
     # summary.json: the documented fields, and a flight that converged
