@@ -152,6 +152,13 @@ class Controller:
     # Trajectory tracker: cancel gravity's known part g R_I^F e3 in U of (103) (attitude
     # from telemetry).  Not in the seed: autopilot/control/trajectory_tracker.py says why.
     gravity_feedforward: bool = _f(False)
+    # Not in the seed (issue 15; docs/FEEDFORWARD.md): feed the known terms the law as
+    # printed leaves to its robust term.  "none" = the law as printed; "velocity" = the
+    # estimated leader velocity (leader-follow) or the recorded desired velocity (track)
+    # added to r_p of (36)/(93), and the leader's / desired camera's angular velocity
+    # cancelled in U's rotational block; "velocity+delta" also cancels δ's standing offset
+    # ‖δ‖ d*/k_p (docs/ERRATA.md E4).  vtrack/companion/control/feedforward.py.
+    feedforward: str = _f("none", choices=("none", "velocity", "velocity+delta"))
 
 
 @dataclass(frozen=True)

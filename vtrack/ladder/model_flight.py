@@ -48,6 +48,8 @@ class ModelLog:
     vision_ok: np.ndarray | None = None  # per frame, vision rung only
     vision_reasons: list | None = None  # per frame: None if measured, else the reason
     estimate_error: np.ndarray | None = None  # per logged step: (rotation rad, ‖x̄_h‖)
+    # controller.feedforward ≠ none, per logged step: [c, v̂_L^I (3), v_L^I truth (3)]
+    feedforward: np.ndarray | None = None
 
     def save(self, path):
         np.savez_compressed(path, **{k: np.asarray(v) for k, v in self.__dict__.items()
@@ -150,6 +152,15 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                           telemetry_hz, c.estimator_gain if estimator_gain is None else
                           estimator_gain, c.estimator_drift_gain, c.estimator_spread_frames)
     est_log = []
+    ff_src, ff_rung, ff_log = None, None, []
+    if g.feedforward != "none":
+        from vtrack.companion.control.ff_sources import LeaderFeedForward
+        ff_src = LeaderFeedForward()
+        if not vision:  # the model rung: the same estimator, fed ideal frames (in view)
+            c = sc.companion
+            ff_rung = VisionRung(d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
+                                 c.estimator_gain, c.estimator_drift_gain,
+                                 c.estimator_spread_frames)
     for k in range(n_steps + 1):
         t = k * dt
         L = leader.state(t)
@@ -168,11 +179,20 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
             rung.step(k, t, q, gim, measure)
             # no frame yet: nothing to servo on, hold the start (zero errors)
             Rb_c, xh_c = rung.estimate(t, (np.eye(3), np.zeros(3)))
-            st = LFState(Rb_c, xh_c, q.v, q.w, gim.pan, gim.tilt)
+            st = LFState(Rb_c, xh_c, q.v, q.w, gim.pan, gim.tilt, R_I_F=q.R)
             if k % log_every == 0:
                 est_log.append((log_rotation_error(Rb_c, Rb), float(np.linalg.norm(xh_c - xh))))
         else:
-            st = LFState(Rb, xh, q.v, q.w, gim.pan, gim.tilt)
+            st = LFState(Rb, xh, q.v, q.w, gim.pan, gim.tilt, R_I_F=q.R)
+        if ff_src is not None:
+            if ff_rung is not None:
+                ff_rung.step(k, t, q, gim, lambda: _ideal_result(K, x_IC, R_I_C, L, feats,
+                                                                 Rb, xh, t))
+            est = ff_rung.est if ff_rung is not None else rung.est
+            st.ff = ff_src.step(g, t, est, q.R, gim.pan, gim.tilt)  # (36'), (57')
+            if k % log_every == 0:
+                v_hat = ff_src.vel.v_L_I if st.ff is not None else np.zeros(3)
+                ff_log.append(np.concatenate(([ff_src.vel.weight], v_hat, L.v_IL_I)))
         Un, U, r, Bbar = control_inputs(st, g)  # (50)
         Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
         u1s, taus = saturate(Un[0], Ft, p)
@@ -190,7 +210,17 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
     res = rung.results if vision else []
     return ModelLog(*(np.array(c) for c in cols), scenario=sc.name,
                     vision_ok=np.array([r.ok for r in res], dtype=bool),
-                    vision_reasons=[r.reason for r in res], estimate_error=np.array(est_log))
+                    vision_reasons=[r.reason for r in res], estimate_error=np.array(est_log),
+                    feedforward=np.array(ff_log) if ff_log else None)
+
+
+def _ideal_result(K, x_IC, R_I_C, L, feats, Rb, xh, t):
+    """The model rung's "frame": the true R̄, x̄_h when all eight features are in view."""
+    from vtrack.companion.vision.result import VisionResult
+    uv, z = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
+    if not (np.all(z > 0) and np.all((uv >= -0.5) & (uv <= [K.width - 0.5, K.height - 0.5]))):
+        return VisionResult(False, reason="out of view")
+    return VisionResult(True, R_bar=Rb.copy(), xbar_h=xh.copy(), t_exposure_s=t)
 
 
 def log_rotation_error(Ra, Rb) -> float:

@@ -51,6 +51,8 @@ class TrackLog:
     gimbal: np.ndarray
     gimbal_rate: np.ndarray
     scenario: str = ""
+    # controller.feedforward ≠ none, per logged step: [c, ẋ_IF_d fed (3, I), truth (3, I)]
+    feedforward: np.ndarray | None = None
 
 
 def _vision_rung_setup(sc, duration, path):
@@ -112,6 +114,13 @@ def run_track_model(sc, duration: float | None = None, vision: bool = False,
         rung = VisionRung(d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
                           c.estimator_gain if estimator_gain is None else estimator_gain,
                           c.estimator_drift_gain, c.estimator_spread_frames)
+    ff_src, ff_track, ff_log = None, None, []
+    if g.feedforward != "none":
+        from vtrack.companion.control.ff_sources import TrackFeedForward
+        ff_src = TrackFeedForward()
+        # the desired camera's motion from the desired frames (camera rate), as from a
+        # recorded sequence: the vision rung's measured track, the model rung's ideal one
+        ff_track = desired if vision else _ideal_track(path, sc, duration, x_Cs, R_Cs, d_star)
     for k in range(n + 1):
         t = k * dt
         xd, Rd, pd, td, _vd = desired_pose(path, sc, t)
@@ -127,6 +136,14 @@ def run_track_model(sc, duration: float | None = None, vision: bool = False,
             # before the first frame: nothing to servo on, zero errors (hold)
             Rb, xh = rung.estimate(t, (Rbd, xdh))
         st = TTState(Rb, xh, Rbd, xdh, q.v, q.w, gim.pan, gim.tilt, q.R)
+        if ff_src is not None:
+            age = rung.est.age(t) if vision else 0.0
+            st.ff = ff_src.step(g, t, ff_track, d_star, Rb, Rbd, gim.pan, gim.tilt, q.R,
+                                age)  # (93'), (103')
+            if k % log_every == 0:
+                fed = ff_src.fed.v if ff_src.fed.v is not None else np.zeros(3)
+                ff_log.append(np.concatenate(([ff_src.last.weight if ff_src.last else 0.0],
+                                              fed, _vd)))
         truth = st if not vision else TTState(*truth_signals(
             q.x, q.R, gim.pan, gim.tilt, xd, Rd, pd, td, x_Cs, R_Cs, d_star), q.v, q.w,
             gim.pan, gim.tilt, q.R)
@@ -142,7 +159,24 @@ def run_track_model(sc, duration: float | None = None, vision: bool = False,
         q = step(q, u1s, taus, dt, p)
         gim = gimbal_step(gim, float(Un[4]), float(Un[5]), dt, gp)
     cols = list(zip(*rows))
-    return TrackLog(*(np.array(c) for c in cols), scenario=sc.name)
+    return TrackLog(*(np.array(c) for c in cols), scenario=sc.name,
+                    feedforward=np.array(ff_log) if ff_log else None)
+
+
+def _ideal_track(path, sc, duration, x_Cs, R_Cs, d_star):
+    """The desired frames' R̄_d, x̄_dh at the camera rate from the desired poses (ideal
+    features): a DesiredTrack as a perfect recording would give."""
+    from vtrack.companion.control.trajectory_tracker import truth_signals
+    from vtrack.companion.vision.sequence import DesiredTrack
+
+    ts = np.arange(0.0, duration + 1.0, 1.0 / sc.camera.rate_hz)
+    Rs, xs = [], []
+    for t in ts:
+        xd, Rd, pd, td, _ = desired_pose(path, sc, t)
+        _, _, Rbd, xdh = truth_signals(xd, Rd, pd, td, xd, Rd, pd, td, x_Cs, R_Cs, d_star)
+        Rs.append(Rbd)
+        xs.append(xdh)
+    return DesiredTrack(ts, np.array(Rs), np.array(xs))
 
 
 def plot_track(log: TrackLog, path, title: str | None = None):

@@ -56,6 +56,7 @@ class Gains:
     gimbal_rate_limit: float = 0.0  # rad/s per axis on θ̇_c; 0 = none
     gravity_feedforward: bool = False  # trajectory tracker only (trajectory_tracker.py)
     gravity: float = 9.81
+    feedforward: str = "none"  # controller.feedforward: feedforward.py (not in the seed)
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -64,7 +65,7 @@ class Gains:
                    c.zeta2_v_gain, c.zeta2_w_gain, c.sigma, v.mass_kg, tuple(v.inertia_kg_m2),
                    c.body_rate_limit_rad_s,
                    sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0,
-                   c.gravity_feedforward, v.gravity_m_s2)
+                   c.gravity_feedforward, v.gravity_m_s2, c.feedforward)
 
 
 def _sinc(x):
@@ -135,6 +136,8 @@ class LFState:
     w: np.ndarray  # ω_IF^F
     pan: float  # θ_p
     tilt: float  # θ_t
+    ff: object = None  # FeedForward (feedforward.py): known terms of (36'), (57'); None = none
+    R_I_F: np.ndarray | None = None  # attitude (body → inertial), for gravity feed-forward
 
 
 def auxiliary(s: LFState, g: Gains):
@@ -144,6 +147,8 @@ def auxiliary(s: LFState, g: Gains):
     R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C = (R_C^F)ᵀ: body → camera
     delta = np.asarray(g.delta, dtype=float)
     r_p = g.kp * s.xbar_h - R_FC @ s.v + R_FC @ delta  # (36)
+    if s.ff is not None:
+        r_p = r_p + s.ff.a  # (36'): the known leader velocity (and δ̄), feedforward.py
     r = np.concatenate((r_p, e))  # (35)
     B1 = np.zeros((6, 6))
     B1[:3, :3] = -R_FC
@@ -163,6 +168,13 @@ def control_inputs(s: LFState, g: Gains):
     """Ū_n = B̄⁻¹ U of (50), with U of (57).  Returns (Ū_n, U, r, B̄)."""
     e, L, R_FC, r_p, r, Bbar = auxiliary(s, g)
     U = robust_U(r, s.xbar_h, s.v, g)  # (57)
+    if g.gravity_feedforward and s.R_I_F is not None:
+        # not in the seed (issue 15, as the tracker's): N11 of (39) carries −(1/m) R_F^C N1,
+        # whose known part is gravity, −g R_F^C R_I^F e3; cancelled here.  Without it the
+        # law settles where (k_r k_p + 1) x̄_h,z = g (0.49 m low for the defaults)
+        U[:3] += g.gravity * (R_FC @ np.asarray(s.R_I_F)[2])
+    if s.ff is not None:
+        U[3:] -= L @ s.ff.w  # (57'): cancels the known part L_ω ω_IL^C of N12 (40)
     Un = command_limits(np.linalg.solve(Bbar, U), g)  # (50)
     return Un, U, r, Bbar
 
@@ -199,6 +211,8 @@ def _measurable_rates(s: LFState, Un: np.ndarray, g: Gains):
     w_IC_C = R_FC @ (s.w + w_FC_F)  # camera rate in C
     xh_dot = -skew(w_IC_C) @ s.xbar_h  # (34) without leader terms and without R v / d*
     v_dot = -np.cross(s.w, s.v) + np.array([0.0, 0.0, u1 / g.mass])  # (2) without N1
+    if g.gravity_feedforward and s.R_I_F is not None:
+        v_dot = v_dot + g.gravity * np.asarray(s.R_I_F)[2]  # its known part: gravity
     return w_CL_C, xh_dot, v_dot, thc
 
 
@@ -210,7 +224,8 @@ def Un_dot_known(s: LFState, g: Gains, h: float = 1e-6) -> np.ndarray:
 
     def moved(k):
         return LFState(exp_so3(k * h * w_CL) @ s.R_bar, s.xbar_h + k * h * xh_dot,
-                       s.v + k * h * v_dot, s.w, s.pan + k * h * thc[0], s.tilt + k * h * thc[1])
+                       s.v + k * h * v_dot, s.w, s.pan + k * h * thc[0], s.tilt + k * h * thc[1],
+                       s.ff, s.R_I_F)  # the feed-forward held: its derivative is in N22 (53)
 
     return (control_inputs(moved(1), g)[0] - control_inputs(moved(-1), g)[0]) / (2 * h)
 

@@ -50,6 +50,7 @@ class TTState:
     pan: float
     tilt: float
     R_I_F: np.ndarray | None = None  # attitude (body → inertial), for gravity feed-forward
+    ff: object = None  # FeedForward (feedforward.py): known terms of (93'), (103'); None = none
 
 
 def errors(s: TTState):
@@ -67,6 +68,8 @@ def auxiliary(s: TTState, g: Gains):
     R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C: body → camera
     delta = np.asarray(g.delta, dtype=float)
     r_p = g.kp * e_p + s.v + delta  # (93)
+    if s.ff is not None:
+        r_p = r_p + s.ff.a  # (93'): minus the desired velocity R_I^F ẋ_IF_d (and δ̄)
     r = np.concatenate((r_p, e))  # (92)
     B1 = np.zeros((6, 6))
     B1[:3, :3] = np.eye(3)
@@ -79,6 +82,8 @@ def control_inputs(s: TTState, g: Gains):
     """Ū_n = B̄⁻¹ U with U of (103).  Returns (Ū_n, U, r, B̄)."""
     e_p, e, L, R_FC, r, Bbar = auxiliary(s, g)
     U = robust_U(r, e_p, s.v, g)  # (103), ζ1 like (75)
+    if s.ff is not None:
+        U[3:] -= L @ s.ff.w  # (103'): cancels the known L_ω ω_IC_d^C of N12 (101)
     if g.gravity_feedforward and s.R_I_F is not None:
         # not in the seed: cancel the known part of N1/m in (100), gravity g R_I^F e3 in F
         # (B1's upper block is I, so it enters U directly).  Without it the tracker
@@ -111,7 +116,7 @@ def Un_dot_known(s: TTState, g: Gains, h: float = 1e-6) -> np.ndarray:
         ep_new = e_p + dt * ep_dot
         xh = (Rb @ s.R_bar_d.T) @ s.xbar_dh - R_CF2.T @ ep_new
         return TTState(Rb, xh, s.R_bar_d, s.xbar_dh, s.v + dt * v_dot, s.w, pan, tilt,
-                       s.R_I_F)
+                       s.R_I_F, s.ff)  # the feed-forward held: its derivative is in N22
 
     return (control_inputs(moved(1), g)[0] - control_inputs(moved(-1), g)[0]) / (2 * h)
 

@@ -120,6 +120,9 @@ class RelativePoseEstimator:
         self.t = None  # time of the estimate
         self.t_meas = None  # exposure time of the last frame used
         self._hist: list = []  # (t, R̄, x̄_h) after each propagation step
+        # the last frame's (t_exposure, rotation innovation, x̄_h innovation, frame
+        # interval s): what the propagation did not explain (leader_velocity.py reads it)
+        self.innovation = None
 
     @property
     def valid(self) -> bool:
@@ -178,6 +181,8 @@ class RelativePoseEstimator:
             return
         Rp, xp = past
         ir, ix = log_so3(R_m @ Rp.T), x_m - xp  # innovations at the exposure time
+        T_prev = t_exposure - self._t_prev_meas if self._t_prev_meas is not None else 0.0
+        self.innovation = (t_exposure, ir, ix, T_prev)
         if self.drift_gain > 0 and self._t_prev_meas is not None and \
                 t_exposure > self._t_prev_meas:
             T = t_exposure - self._t_prev_meas

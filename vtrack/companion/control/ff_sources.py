@@ -1,0 +1,111 @@
+"""Where the feed-forward's known terms come from, per mission, with their small state
+(δ̄_I's low-pass, the leader-velocity confidence).  The terms themselves are the pure
+functions of feedforward.py; the model, vision and SITL rungs all build them here.
+
+- :class:`LeaderFeedForward`: v̂_L, ω̂_IL from the relative-pose estimator's drift rates
+  (vtrack/companion/estimator/leader_velocity.py), faded by their confidence.
+- :class:`TrackFeedForward`: R_I^F ẋ_IF_d and ω_IC_d^C from the recorded sequence
+  (vtrack/companion/estimator/desired_rates.py), faded at the sequence's ends and when
+  the live estimate is stale.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import dataclasses
+
+from vtrack.companion.control.feedforward import (FadeLimits, FeedForward, clip_norm,
+                                                  leader_follow_terms, lowpass, ramp, slew,
+                                                  tracking_terms)
+from vtrack.companion.estimator.desired_rates import DesiredRates
+from vtrack.companion.estimator.leader_velocity import LeaderVelocity
+from vtrack.geometry.pantilt import R_F_C
+
+__all__ = ["LeaderFeedForward", "TrackFeedForward"]
+
+
+class _DeltaBar:
+    """δ̄_I = R_F^I δ low-passed in I (feedforward.py's module docstring)."""
+
+    def __init__(self):
+        self.y = None
+        self.t = None
+
+    def step(self, t: float, R_I_F, delta) -> np.ndarray:
+        target = np.asarray(R_I_F, float) @ np.asarray(delta, float)
+        self.y = lowpass(self.y, target, 0.0 if self.t is None else t - self.t)
+        self.t = t
+        return self.y
+
+
+class _Fed:
+    """What is fed, in I: c·v̂ and c·ω̂ slew-limited (FadeLimits.accel_*, rate_*)."""
+
+    def __init__(self, lim: FadeLimits):
+        self.lim, self.v, self.w, self.t = lim, None, None, None
+
+    def step(self, t, v_I, w_I, c):
+        lim = self.lim
+        dt = 0.0 if self.t is None else t - self.t
+        self.t = t
+        self.v = slew(self.v, c * clip_norm(v_I, lim.max_speed_m_s), dt, lim.accel_up_m_s2,
+                      lim.accel_down_m_s2)
+        self.w = slew(self.w, c * clip_norm(w_I, lim.max_rate_rad_s), dt, lim.rate_up_rad_s2,
+                      lim.rate_down_rad_s2)
+        return self.v, self.w
+
+
+class LeaderFeedForward:
+    def __init__(self, lim: FadeLimits = FadeLimits()):
+        self.lim = lim
+        self.vel = LeaderVelocity(lim)
+        self.dbar = _DeltaBar()
+        self.fed = _Fed(lim)
+        self.last: FeedForward | None = None
+
+    def step(self, g, t: float, est, R_I_F, pan: float, tilt: float) -> FeedForward | None:
+        """The FeedForward of (36'), (57') now, or None (mode none, or no attitude yet)."""
+        if g.feedforward == "none" or R_I_F is None:
+            return None
+        R_I_C = np.asarray(R_I_F, float) @ R_F_C(pan, tilt)  # camera → inertial
+        v, w, c = self.vel.update(est, t, R_I_C)
+        v, w = self.fed.step(t, v, w, c)
+        dbar = self.dbar.step(t, R_I_F, g.delta)
+        ff = leader_follow_terms(g.feedforward, v, w, 1.0, R_I_C, dbar, self.lim)
+        self.last = dataclasses.replace(ff, weight=c)
+        return self.last
+
+
+class TrackFeedForward:
+    def __init__(self, lim: FadeLimits = FadeLimits()):
+        self.lim = lim
+        self.rates: DesiredRates | None = None
+        self._for = None  # the DesiredTrack the rates were computed from
+        self.dbar = _DeltaBar()
+        self.fed = _Fed(lim)
+        self.last: FeedForward | None = None
+        self.v_d_I = None  # the desired velocity now, in I (m/s), for the logs
+
+    def step(self, g, t_track: float, desired, d_star: float, Rb, Rbd, pan: float,
+             tilt: float, R_I_F, age_s: float = 0.0) -> FeedForward | None:
+        """The FeedForward of (93'), (103') at the tracker's time ``t_track`` (s from its
+        start); ``age_s``: the live estimate's last frame age (a stale R̄ fades it)."""
+        if g.feedforward == "none" or R_I_F is None or desired is None:
+            return None
+        if self._for is not desired:
+            self.rates, self._for = DesiredRates.of(desired, d_star), desired
+        v_Cd, w_Cd, c = self.rates.at(t_track)
+        c *= ramp(age_s, self.lim.age_full_s, self.lim.age_zero_s)
+        R_IF = np.asarray(R_I_F, float)
+        R_e = np.asarray(Rb, float) @ np.asarray(Rbd, float).T  # (85): C_d → C
+        R_I_C = R_IF @ R_F_C(pan, tilt)  # camera → inertial
+        # in I, to be slew-limited there: ẋ_IF_d = R_C^I R_e (R_I^{C_d} ẋ_IF_d)
+        self.v_d_I = R_I_C @ (R_e @ v_Cd)
+        v_I, w_I = self.fed.step(t_track, self.v_d_I, R_I_C @ (R_e @ w_Cd), c)
+        v_d_F = R_IF.T @ v_I  # R_I^F ẋ_IF_d
+        w_d_C = R_I_C.T @ w_I  # ω_IC_d^C
+        dbar = self.dbar.step(t_track, R_I_F, g.delta)
+        ff = tracking_terms(g.feedforward, v_d_F, w_d_C, 1.0, R_I_F, dbar, self.lim)
+        self.last = dataclasses.replace(ff, weight=c)
+        return self.last
