@@ -202,6 +202,7 @@ class Companion:
             self.mission.d_star(ref), gain=self.cfg.estimator_gain,
             drift_gain=self.cfg.estimator_drift_gain,
             spread_s=self.cfg.estimator_spread_frames / self.sc.camera.rate_hz)
+        self.mission.est = self.est  # the feed-forward reads its drift rates (issue 15)
         self.last_ok = None
         self.pending = []
         self.mission.on_reference(self.vision, desired)
@@ -454,4 +455,6 @@ class Companion:
                                            "features": r.features_used,
                                            "reproj_rms_px": r.reproj_rms_px if r.ok else None,
                                            "path": r.path},
-            preempted=self.preempted, **self.counts, **extra)
+            preempted=self.preempted, **self.counts, **extra,
+            feedforward=self.mission.feedforward_state(self.t, self.gim[0], self.gim[1],
+                                                       self.att))

@@ -35,6 +35,12 @@ class Mission:
         self.sequence = None  # a desired sequence (vision/sequence.py), any mission may hold
         self.desired = None  # DesiredTrack: R̄_d(t), x̄_dh(t), the sequence measured against F*
         self.track_t0 = None
+        self.est = None  # the companion's RelativePoseEstimator (set with each reference)
+        self.ff = None  # the feed-forward's sources (control/ff_sources.py), per session
+        c = sc.controller
+        # the feed-forwards (not in the seed) need the attitude R_I^F from ODOMETRY
+        self.wants_attitude = type(self).wants_attitude or c.feedforward != "none" or \
+            c.gravity_feedforward
 
     # ------------------------------------------------------------ reference, vision, d*
     def load_reference(self, image_path: str, intrinsics_path: str):
@@ -95,9 +101,24 @@ class Mission:
         """Ū_n of the mission's law; returns (Ū_n, an event to log or None)."""
         raise NotImplementedError
 
+    def feedforward_state(self, t, pan, tilt, att) -> dict | None:
+        """``/companion/state``'s ``feedforward`` block (None: nothing to report)."""
+        return None
+
+    def _applied(self, Un):
+        """The disturbance observer learns from the thrust sent (clipped as it will be)."""
+        if self.ff is not None:
+            self.ff.dob.applied(min(0.0, max(-float(self.sc.vehicle.thrust_max_n),
+                                             float(Un[0]))))
+
+
+def _vec(v):
+    return None if v is None else [round(float(x), 4) for x in v]
+
 
 class LeaderFollow(Mission):
     engage_cmd = "follow"
+    wants_attitude = True  # /companion/state reports the leader's velocity in I
 
     def refusal(self, cmd, has_ref):
         if cmd == "track":
@@ -109,10 +130,39 @@ class LeaderFollow(Mission):
                     "or gcs reference capture)")
         return None
 
+    def on_engage(self):
+        super().on_engage()
+        from vtrack.companion.control.ff_sources import LeaderFeedForward
+        c = self.sc.controller
+        self.ff = LeaderFeedForward(dob_tau=c.disturbance_observer_tau_s) \
+            if c.feedforward != "none" or c.disturbance_observer_tau_s > 0 else None
+
     def law(self, g, t, Rb, xh, v, w, pan, tilt, att):
         from vtrack.companion.control.leader_follower import LFState, control_inputs
-        Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt), g)
+        ff = self.ff.step(g, t, self.est, att, pan, tilt, v, w) if self.ff is not None \
+            else None
+        Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt, ff, att), g)  # (36'), (57')
+        self._applied(Un)
         return Un, None
+
+    def feedforward_state(self, t, pan, tilt, att):
+        """The leader's velocity estimate v̂_L^I (m/s, NED; leader_velocity.py) whenever the
+        estimator learns it (``companion.estimator_drift_gain`` > 0), and what is fed."""
+        est = self.est
+        if est is None or not est.valid or att is None or est.drift_gain <= 0:
+            return None
+        import numpy as np
+
+        from vtrack.geometry.pantilt import R_F_C
+        R_I_C = np.asarray(att) @ R_F_C(pan, tilt)
+        d = {"mode": self.sc.controller.feedforward,
+             "leader_velocity_m_s": _vec(R_I_C @ (est.d_star * est.x_drift)),
+             "leader_rate_rad_s": _vec(R_I_C @ est.w_drift)}
+        if self.ff is not None and self.ff.last is not None:
+            d.update(weight=round(self.ff.last.weight, 4), fed_velocity_m_s=_vec(self.ff.fed.v),
+                     mismatch_m_s=(round(self.ff.vel.mismatch, 4)
+                                   if np.isfinite(self.ff.vel.mismatch) else None))
+        return d
 
 
 class Record(LeaderFollow):
@@ -176,6 +226,13 @@ class Track(Mission):
     def reply_data(self):
         return {"frames": len(self.desired.t_s), "duration_s": self.desired.duration_s}
 
+    def on_engage(self):
+        super().on_engage()
+        from vtrack.companion.control.ff_sources import TrackFeedForward
+        c = self.sc.controller
+        self.ff = TrackFeedForward(dob_tau=c.disturbance_observer_tau_s) \
+            if c.feedforward != "none" or c.disturbance_observer_tau_s > 0 else None
+
     def law(self, g, t, Rb, xh, v, w, pan, tilt, att):
         from vtrack.companion.control import trajectory_tracker as tt
         ev = None
@@ -183,8 +240,21 @@ class Track(Mission):
             self.track_t0 = t
             ev = Event.TRACKING_STARTS
         Rd, xd = self.desired.at(t - self.track_t0)
-        Un, *_ = tt.control_inputs(tt.TTState(Rb, xh, Rd, xd, v, w, pan, tilt, att), g)
+        ff = None
+        if self.ff is not None and self.est is not None:
+            ff = self.ff.step(g, t - self.track_t0, self.desired, self.est.d_star, Rb, Rd, pan,
+                              tilt, att, self.est.age(t), v, w)  # (93'), (103')
+        Un, *_ = tt.control_inputs(tt.TTState(Rb, xh, Rd, xd, v, w, pan, tilt, att, ff), g)
+        self._applied(Un)
         return Un, ev
+
+    def feedforward_state(self, t, pan, tilt, att):
+        """The desired velocity ẋ_IF_d (m/s, NED) from the recorded sequence, and what is fed."""
+        if self.ff is None or self.ff.last is None:
+            return None
+        return {"mode": self.sc.controller.feedforward,
+                "desired_velocity_m_s": _vec(self.ff.v_d_I),
+                "weight": round(self.ff.last.weight, 4), "fed_velocity_m_s": _vec(self.ff.fed.v)}
 
 
 def for_scenario(sc) -> Mission:

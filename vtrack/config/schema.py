@@ -159,6 +159,11 @@ class Controller:
     # cancelled in U's rotational block; "velocity+delta" also cancels δ's standing offset
     # ‖δ‖ d*/k_p (docs/ERRATA.md E4).  vtrack/companion/control/feedforward.py.
     feedforward: str = _f("none", choices=("none", "velocity", "velocity+delta"))
+    # Not in the seed (issue 15): a disturbance observer on (2) estimates N1/m (drag, wind,
+    # thrust error) from telemetry v, ω, the attitude and the thrust commanded, with this
+    # time constant (s), and cancels it in U's translational block (0 = off: N1 left to
+    # the robust term ζ1, as printed).  vtrack/companion/control/feedforward.py dob_step.
+    disturbance_observer_tau_s: float = _f(0.0, ge=0.0, le=60.0)
 
 
 @dataclass(frozen=True)

@@ -167,6 +167,23 @@ def comp_lockstep(children) -> bool:
     return p is not None and "--lockstep" in p.args
 
 
+def _estimator_block(run_dir: Path, truth, sc, comp, sequence) -> dict:
+    """summary.json's ``estimator`` block (vtrack.ladder.summary.velocity_estimate)."""
+    from vtrack.logs.reader import load
+    from vtrack.ladder.summary import velocity_estimate
+    from vtrack.wire.records import Event
+    states = [o for _t, o in load(run_dir / "flight.mcap", ["/companion/state"]).get(
+        "/companion/state", [])]
+    des, t0 = None, None
+    if sc.mode == "track" and sequence:
+        seq = Path(sequence)
+        seq = seq / "flight.mcap" if seq.is_dir() else seq
+        des = [o for _t, o in load(seq, ["/truth"]).get("/truth", [])]
+        t0 = next((e[0] for e in comp.get("events", [])
+                   if Event.of(e[1]) is Event.TRACKING_STARTS), None)
+    return velocity_estimate(states, truth, sc, desired_truth=des, t0=t0)
+
+
 def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
              sequence=None) -> dict:
     def read(name):
@@ -182,6 +199,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
     tracking, diverged = {"window_s": None, "position_error_rms_m": None,
                           "position_error_max_m": None, "orientation_error_rms_rad": None}, None
     effort = {"window_s": None, "samples": 0, "note": "no ground truth in the log"}
+    estimator = {"window_s": None, "samples": 0, "note": "no ground truth in the log"}
     if (run_dir / "flight.mcap").is_file():
         try:
             from vtrack.logs.reader import load
@@ -209,9 +227,10 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
                 from vtrack.ladder.summary import effort as effort_fn
                 win = tracking.get("window_s")
                 effort = effort_fn(truth, sc, t_from=win[0] if win else None)
+                estimator = _estimator_block(run_dir, truth, sc, comp, sequence)
         except Exception as e:
             tracking["note"] = f"not computed: {type(e).__name__}: {e}"
-            effort["note"] = tracking["note"]
+            effort["note"] = estimator["note"] = tracking["note"]
     failsafe = [e for e in veh.get("events", []) if any(
         w in str(e[1]).lower() for w in ("failsafe", "lost", "land"))]
     vis = comp.get("vision_ms") or {}
@@ -230,6 +249,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
                    "exposure_to_command_ms": {k: e2c.get(k) for k in ("p50", "p90", "p99")}},
         "tracking": tracking,
         "effort": effort,
+        "estimator": estimator,
         "failsafe_events": failsafe,
         "companion_events": comp.get("events", []),
         "gcs_events": events,

@@ -153,9 +153,9 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                           estimator_gain, c.estimator_drift_gain, c.estimator_spread_frames)
     est_log = []
     ff_src, ff_rung, ff_log = None, None, []
-    if g.feedforward != "none":
+    if g.feedforward != "none" or g.disturbance_observer_tau > 0:
         from vtrack.companion.control.ff_sources import LeaderFeedForward
-        ff_src = LeaderFeedForward()
+        ff_src = LeaderFeedForward(dob_tau=g.disturbance_observer_tau)
         if not vision:  # the model rung: the same estimator, fed ideal frames (in view)
             c = sc.companion
             ff_rung = VisionRung(d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
@@ -189,13 +189,15 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                 ff_rung.step(k, t, q, gim, lambda: _ideal_result(K, x_IC, R_I_C, L, feats,
                                                                  Rb, xh, t))
             est = ff_rung.est if ff_rung is not None else rung.est
-            st.ff = ff_src.step(g, t, est, q.R, gim.pan, gim.tilt)  # (36'), (57')
+            st.ff = ff_src.step(g, t, est, q.R, gim.pan, gim.tilt, q.v, q.w)  # (36'), (57')
             if k % log_every == 0:
                 v_hat = ff_src.vel.v_L_I if st.ff is not None else np.zeros(3)
                 ff_log.append(np.concatenate(([ff_src.vel.weight], v_hat, L.v_IL_I)))
         Un, U, r, Bbar = control_inputs(st, g)  # (50)
         Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
         u1s, taus = saturate(Un[0], Ft, p)
+        if ff_src is not None:
+            ff_src.dob.applied(u1s)
         if k % log_every == 0:
             uv, z = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
             vis = bool(np.all(z > 0) and np.all((uv >= -0.5) & (uv <= [K.width - 0.5,

@@ -115,9 +115,9 @@ def run_track_model(sc, duration: float | None = None, vision: bool = False,
                           c.estimator_gain if estimator_gain is None else estimator_gain,
                           c.estimator_drift_gain, c.estimator_spread_frames)
     ff_src, ff_track, ff_log = None, None, []
-    if g.feedforward != "none":
+    if g.feedforward != "none" or g.disturbance_observer_tau > 0:
         from vtrack.companion.control.ff_sources import TrackFeedForward
-        ff_src = TrackFeedForward()
+        ff_src = TrackFeedForward(dob_tau=g.disturbance_observer_tau)
         # the desired camera's motion from the desired frames (camera rate), as from a
         # recorded sequence: the vision rung's measured track, the model rung's ideal one
         ff_track = desired if vision else _ideal_track(path, sc, duration, x_Cs, R_Cs, d_star)
@@ -139,7 +139,7 @@ def run_track_model(sc, duration: float | None = None, vision: bool = False,
         if ff_src is not None:
             age = rung.est.age(t) if vision else 0.0
             st.ff = ff_src.step(g, t, ff_track, d_star, Rb, Rbd, gim.pan, gim.tilt, q.R,
-                                age)  # (93'), (103')
+                                age, q.v, q.w)  # (93'), (103')
             if k % log_every == 0:
                 fed = ff_src.fed.v if ff_src.fed.v is not None else np.zeros(3)
                 ff_log.append(np.concatenate(([ff_src.last.weight if ff_src.last else 0.0],
@@ -150,6 +150,8 @@ def run_track_model(sc, duration: float | None = None, vision: bool = False,
         Un, _U, r, Bbar = control_inputs(st, g)
         Ft, _ = tracking_torque(st, g, Un, Bbar, r)  # (104)
         u1s, taus = saturate(Un[0], Ft, p)
+        if ff_src is not None:
+            ff_src.dob.applied(u1s)
         if k % log_every == 0:
             _, e_p, e_th = errors(truth)  # the true errors, at every rung
             rows.append((t, q.x.copy(), xd, R_to_rpy(q.R), d_star * e_p, e_th, u1s, taus,

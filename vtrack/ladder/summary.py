@@ -22,6 +22,7 @@ import math
 import numpy as np
 
 __all__ = ["tracking", "error_series", "window", "effort", "effort_from_series", "FIELDS", "REQUIRED", "validate",
+           "velocity_estimate",
            "DIVERGED_POSITION_ERROR_M", "AT_LIMIT_TOLERANCE", "fields_table"]
 
 DIVERGED_POSITION_ERROR_M = 5.0
@@ -190,6 +191,58 @@ def effort_from_series(t, u1, tau, sc, window_start_s: float = 20.0,
                                           else None)}
 
 
+def velocity_estimate(states, truth, sc, window_start_s: float = 20.0,
+                      desired_truth=None, t0: float | None = None) -> dict:
+    """The ``estimator`` block of ``summary.json`` (see ``FIELDS``): the velocity the
+    companion reports in ``/companion/state``'s ``feedforward`` block against the truth,
+    over the tracking window.  Leader-follow: ``leader_velocity_m_s`` (the estimator's
+    v̂_L^I, vtrack/companion/estimator/leader_velocity.py) against /truth's ``v_IL_I`` at
+    the nearest truth sample; track: ``desired_velocity_m_s`` (from the recorded
+    sequence) against the recording flight's velocity at t − ``t0`` (central difference
+    of its ``x_IF_I``)."""
+    key = "desired_velocity_m_s" if sc.mode == "track" else "leader_velocity_m_s"
+    empty = {"window_s": None, "velocity_error_rms_m_s": None, "velocity_error_max_m_s": None,
+             "samples": 0}
+    st = [d for d in _samples(states) if isinstance(d.get("feedforward"), dict)
+          and d["feedforward"].get(key) is not None]
+    rows = _samples(truth)
+    if not st or not rows:
+        return {**empty, "note": "no velocity estimate in /companion/state" if not st else
+                "no ground truth in the log"}
+    t_end = max(float(d["t"]) for d in rows)
+    win = window(t_end, window_start_s)
+    if sc.mode == "track":
+        ref = _samples(desired_truth or [])
+        if not ref or t0 is None:
+            return {**empty, "window_s": win, "note": "no recording truth to compare with"}
+        tr = np.array([float(d["t"]) for d in ref])
+        tr = tr - tr[0]
+        xr = np.array([d["x_IF_I"] for d in ref], dtype=float).reshape(-1, 3)
+        vr = np.gradient(xr, tr, axis=0)
+
+        def truth_v(t):
+            return np.array([np.interp(t - t0, tr, vr[:, i]) for i in range(3)])
+    else:
+        tt = np.array([float(d["t"]) for d in rows])
+        vt = [d.get("v_IL_I") for d in rows]
+
+        def truth_v(t):
+            v = vt[int(np.argmin(np.abs(tt - t)))]
+            return None if v is None else np.asarray(v, dtype=float)
+    err = []
+    for d in st:
+        t = float(d["t"])
+        if not (win[0] <= t <= win[1]):
+            continue
+        v = truth_v(t)
+        if v is not None:
+            err.append(float(np.linalg.norm(np.asarray(d["feedforward"][key], float) - v)))
+    err = np.array(err)
+    err = err[np.isfinite(err)]
+    return {"window_s": win, "velocity_error_rms_m_s": _rms(err),
+            "velocity_error_max_m_s": _max(err), "samples": int(len(err))}
+
+
 def track_errors(truth, desired_truth, t0: float):
     """Trajectory tracking (Appendix I) from ground truth: for each sample of ``truth``
     at t ≥ t0, ‖x_IF − x_IF_d(t − t0)‖ (m) against the recording flight's truth
@@ -284,6 +337,12 @@ FIELDS: dict[str, str] = {
     "effort.u1_rms_dev_n": "RMS of u1 + m g (N): the thrust's deviation from hover",
     "effort.torque_sign_changes_per_s": "sign changes of τ_x, τ_y, τ_z between successive samples, per second of the window; null if the window holds one sample",
     "effort.note": "present when the figures are not computed, and why",
+    "estimator": "the companion's velocity estimate against the truth, from /companion/state's feedforward block in the tracking window (object): vtrack.ladder.summary.velocity_estimate()",
+    "estimator.window_s": "[start, end] of the window, sim time (s): the tracking window",
+    "estimator.velocity_error_rms_m_s": "RMS of ‖v̂ − v‖ (m/s): leader-follow the leader's estimated velocity (NED) against /truth's v_IL_I, track the desired velocity from the recorded sequence against the recording flight's; null if not computed",
+    "estimator.velocity_error_max_m_s": "maximum of ‖v̂ − v‖ over the window (m/s); null if not computed",
+    "estimator.samples": "/companion/state samples compared (10 Hz)",
+    "estimator.note": "present when the figures are not computed, and why (e.g. no estimate: companion.estimator_drift_gain = 0)",
     "failsafe_events": "failsafe and mode events as [t_s, text] pairs, in time order",
     "interrupted": "true if the run was stopped early (Ctrl-C, a process died, timeout)",
     "files": "the files written in the run folder (names relative to it)",
@@ -327,6 +386,10 @@ _TYPES = {
     "effort.torque_rms_n_m": (_LIST, _NULL), "effort.torque_max_abs_n_m": (_LIST, _NULL),
     "effort.u1_mean_n": (_NUM, _NULL), "effort.u1_rms_dev_n": (_NUM, _NULL),
     "effort.torque_sign_changes_per_s": (_LIST, _NULL), "effort.note": (_STR,),
+    "estimator": (_OBJ,), "estimator.window_s": (_LIST, _NULL),
+    "estimator.velocity_error_rms_m_s": (_NUM, _NULL),
+    "estimator.velocity_error_max_m_s": (_NUM, _NULL), "estimator.samples": (_INT,),
+    "estimator.note": (_STR,),
 }
 assert set(_TYPES) == set(FIELDS)
 

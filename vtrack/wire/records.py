@@ -217,12 +217,18 @@ class CompanionState:
     commands: int = 0
     xbar_h: list | None = None
     e_theta: list | None = None
+    # the feed-forward's sources (issue 15), NED: leader-follow {"mode",
+    # "leader_velocity_m_s", "leader_rate_rad_s", "weight", "fed_velocity_m_s",
+    # "mismatch_m_s"}; track {"mode", "desired_velocity_m_s", "weight", "fed_velocity_m_s"}
+    feedforward: dict | None = None
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         if self.xbar_h is None:
             d.pop("xbar_h")
             d.pop("e_theta")
+        if self.feedforward is None:
+            d.pop("feedforward")
         return d
 
     @classmethod

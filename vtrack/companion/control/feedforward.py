@@ -43,7 +43,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["MODES", "FeedForward", "FadeLimits", "ramp", "confidence", "clip_norm",
-           "lowpass", "slew", "leader_follow_terms", "tracking_terms", "DELTA_TAU_S"]
+           "lowpass", "slew", "leader_follow_terms", "tracking_terms", "DELTA_TAU_S",
+           "known_acceleration", "dob_step"]
 
 MODES = ("none", "velocity", "velocity+delta")
 # δ̄_I's low-pass time constant (s): slow against the loop's ω (the coupling survives),
@@ -54,12 +55,14 @@ DELTA_TAU_S = 2.0
 @dataclass(frozen=True)
 class FeedForward:
     """The known terms of the modified law: ``a`` added to r_p (36')/(93') (m/s, in r_p's
-    frame), ``w`` the known angular velocity of (40)/(101) (rad/s, in C), ``weight`` the
-    confidence c the velocity parts were scaled by (for the logs)."""
+    frame), ``w`` the known angular velocity of (40)/(101) (rad/s, in C), ``d`` the
+    disturbance observer's N̂1/m (m/s², body frame F) cancelled in U's translational block
+    (57'')/(103''), ``weight`` the confidence c the velocity parts were scaled by."""
 
     a: np.ndarray = field(default_factory=lambda: np.zeros(3))
     w: np.ndarray = field(default_factory=lambda: np.zeros(3))
     weight: float = 0.0
+    d: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -164,3 +167,25 @@ def tracking_terms(mode: str, v_d_F, w_d_C, weight: float, R_I_F, delta_bar_I,
     if mode == "velocity+delta" and delta_bar_I is not None and R_I_F is not None:
         a = a - np.asarray(R_I_F, dtype=float).T @ np.asarray(delta_bar_I, dtype=float)
     return FeedForward(a, w, c)
+
+
+def known_acceleration(v, w, u1: float, R_I_F, mass: float, gravity: float | None):
+    """The known part of v̇_IF^F of (2), m/s² in F: −S(ω) v + (u1/m) e3 (+ g R_I^F e3 when
+    gravity is cancelled on its own, ``controller.gravity_feedforward``; None: left to the
+    observer)."""
+    f = -np.cross(np.asarray(w, float), np.asarray(v, float)) + np.array([0.0, 0.0, u1 / mass])
+    if gravity is not None and R_I_F is not None:
+        f = f + gravity * np.asarray(R_I_F, float)[2]
+    return f
+
+
+def dob_step(z, d, f_known, v_now, dt: float, tau: float):
+    """A disturbance observer on (2): ż = f_known + d̂, d̂ = (v − z)/τ, so that
+    d/dt (v − z) = N1/m − d̂ and d̂ follows N1/m with a first-order lag τ (s).  One Euler
+    step over dt with the previous period's f_known and d̂; z None starts at v.
+    Returns (z, d̂) now.  Not in the seed (``controller.disturbance_observer_tau_s``)."""
+    v_now = np.asarray(v_now, dtype=float)
+    if z is None:
+        return v_now.copy(), np.zeros(3)
+    z = z + max(dt, 0.0) * (np.asarray(f_known, float) + d)
+    return z, (v_now - z) / tau

@@ -15,9 +15,9 @@ import numpy as np
 
 import dataclasses
 
-from vtrack.companion.control.feedforward import (FadeLimits, FeedForward, clip_norm,
-                                                  leader_follow_terms, lowpass, ramp, slew,
-                                                  tracking_terms)
+from vtrack.companion.control.feedforward import (FadeLimits, FeedForward, clip_norm, dob_step,
+                                                  known_acceleration, leader_follow_terms,
+                                                  lowpass, ramp, slew, tracking_terms)
 from vtrack.companion.estimator.desired_rates import DesiredRates
 from vtrack.companion.estimator.leader_velocity import LeaderVelocity
 from vtrack.geometry.pantilt import R_F_C
@@ -39,6 +39,35 @@ class _DeltaBar:
         return self.y
 
 
+class Disturbance:
+    """N̂1/m (m/s², F) by :func:`feedforward.dob_step` from telemetry v, ω, the attitude and
+    the thrust last commanded (:meth:`applied`).  ``tau`` ≤ 0: off (d̂ = None)."""
+
+    def __init__(self, tau: float):
+        self.tau = float(tau)
+        self.z = self.d = self.t = None
+        self.f_prev = None
+        self.u1 = None  # the thrust applied since the last step (N, ≤ 0 lifts)
+
+    def step(self, g, t, v, w, R_I_F):
+        if self.tau <= 0 or R_I_F is None:
+            return None
+        dt = 0.0 if self.t is None else t - self.t
+        if self.t is not None and dt <= 0:
+            return self.d
+        f = self.f_prev if self.f_prev is not None else np.zeros(3)
+        d = self.d if self.d is not None else np.zeros(3)
+        self.z, self.d = dob_step(self.z, d, f, v, dt, self.tau)
+        self.t = t
+        u1 = self.u1 if self.u1 is not None else -g.mass * g.gravity
+        self.f_prev = known_acceleration(v, w, u1, R_I_F, g.mass,
+                                         g.gravity if g.gravity_feedforward else None)
+        return self.d
+
+    def applied(self, u1: float):
+        self.u1 = float(u1)
+
+
 class _Fed:
     """What is fed, in I: c·v̂ and c·ω̂ slew-limited (FadeLimits.accel_*, rate_*)."""
 
@@ -57,29 +86,34 @@ class _Fed:
 
 
 class LeaderFeedForward:
-    def __init__(self, lim: FadeLimits = FadeLimits()):
+    def __init__(self, lim: FadeLimits = FadeLimits(), dob_tau: float = 0.0):
         self.lim = lim
+        self.dob = Disturbance(dob_tau)
         self.vel = LeaderVelocity(lim)
         self.dbar = _DeltaBar()
         self.fed = _Fed(lim)
         self.last: FeedForward | None = None
 
-    def step(self, g, t: float, est, R_I_F, pan: float, tilt: float) -> FeedForward | None:
-        """The FeedForward of (36'), (57') now, or None (mode none, or no attitude yet)."""
-        if g.feedforward == "none" or R_I_F is None:
+    def step(self, g, t: float, est, R_I_F, pan: float, tilt: float, v=None,
+             w_body=None) -> FeedForward | None:
+        """The FeedForward of (36'), (57') now, or None (no attitude yet); ``v``, ``w_body``:
+        telemetry v_IF^F, ω_IF^F, for the disturbance observer."""
+        if R_I_F is None:
             return None
+        d = self.dob.step(g, t, v, w_body, R_I_F) if v is not None else None
         R_I_C = np.asarray(R_I_F, float) @ R_F_C(pan, tilt)  # camera → inertial
         v, w, c = self.vel.update(est, t, R_I_C)
         v, w = self.fed.step(t, v, w, c)
         dbar = self.dbar.step(t, R_I_F, g.delta)
         ff = leader_follow_terms(g.feedforward, v, w, 1.0, R_I_C, dbar, self.lim)
-        self.last = dataclasses.replace(ff, weight=c)
+        self.last = dataclasses.replace(ff, weight=c, d=d)
         return self.last
 
 
 class TrackFeedForward:
-    def __init__(self, lim: FadeLimits = FadeLimits()):
+    def __init__(self, lim: FadeLimits = FadeLimits(), dob_tau: float = 0.0):
         self.lim = lim
+        self.dob = Disturbance(dob_tau)
         self.rates: DesiredRates | None = None
         self._for = None  # the DesiredTrack the rates were computed from
         self.dbar = _DeltaBar()
@@ -88,11 +122,12 @@ class TrackFeedForward:
         self.v_d_I = None  # the desired velocity now, in I (m/s), for the logs
 
     def step(self, g, t_track: float, desired, d_star: float, Rb, Rbd, pan: float,
-             tilt: float, R_I_F, age_s: float = 0.0) -> FeedForward | None:
+             tilt: float, R_I_F, age_s: float = 0.0, v=None, w_body=None) -> FeedForward | None:
         """The FeedForward of (93'), (103') at the tracker's time ``t_track`` (s from its
         start); ``age_s``: the live estimate's last frame age (a stale R̄ fades it)."""
-        if g.feedforward == "none" or R_I_F is None or desired is None:
+        if R_I_F is None or desired is None:
             return None
+        d = self.dob.step(g, t_track, v, w_body, R_I_F) if v is not None else None
         if self._for is not desired:
             self.rates, self._for = DesiredRates.of(desired, d_star), desired
         v_Cd, w_Cd, c = self.rates.at(t_track)
@@ -107,5 +142,5 @@ class TrackFeedForward:
         w_d_C = R_I_C.T @ w_I  # ω_IC_d^C
         dbar = self.dbar.step(t_track, R_I_F, g.delta)
         ff = tracking_terms(g.feedforward, v_d_F, w_d_C, 1.0, R_I_F, dbar, self.lim)
-        self.last = dataclasses.replace(ff, weight=c)
+        self.last = dataclasses.replace(ff, weight=c, d=d)
         return self.last

@@ -57,6 +57,7 @@ class Gains:
     gravity_feedforward: bool = False  # trajectory tracker only (trajectory_tracker.py)
     gravity: float = 9.81
     feedforward: str = "none"  # controller.feedforward: feedforward.py (not in the seed)
+    disturbance_observer_tau: float = 0.0  # controller.disturbance_observer_tau_s (0 = off)
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -65,7 +66,8 @@ class Gains:
                    c.zeta2_v_gain, c.zeta2_w_gain, c.sigma, v.mass_kg, tuple(v.inertia_kg_m2),
                    c.body_rate_limit_rad_s,
                    sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0,
-                   c.gravity_feedforward, v.gravity_m_s2, c.feedforward)
+                   c.gravity_feedforward, v.gravity_m_s2, c.feedforward,
+                   c.disturbance_observer_tau_s)
 
 
 def _sinc(x):
@@ -175,6 +177,8 @@ def control_inputs(s: LFState, g: Gains):
         U[:3] += g.gravity * (R_FC @ np.asarray(s.R_I_F)[2])
     if s.ff is not None:
         U[3:] -= L @ s.ff.w  # (57'): cancels the known part L_ω ω_IL^C of N12 (40)
+        if s.ff.d is not None:  # (57''): N11 ∋ −(1/m) R_F^C N1 (39), N1/m observed as d̂
+            U[:3] += R_FC @ s.ff.d
     Un = command_limits(np.linalg.solve(Bbar, U), g)  # (50)
     return Un, U, r, Bbar
 

@@ -84,6 +84,8 @@ def control_inputs(s: TTState, g: Gains):
     U = robust_U(r, e_p, s.v, g)  # (103), ζ1 like (75)
     if s.ff is not None:
         U[3:] -= L @ s.ff.w  # (103'): cancels the known L_ω ω_IC_d^C of N12 (101)
+        if s.ff.d is not None:  # (103''): N11 ∋ (1/m) N1 (100), N1/m observed as d̂
+            U[:3] -= s.ff.d
     if g.gravity_feedforward and s.R_I_F is not None:
         # not in the seed: cancel the known part of N1/m in (100), gravity g R_I^F e3 in F
         # (B1's upper block is I, so it enters U directly).  Without it the tracker
