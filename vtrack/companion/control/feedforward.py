@@ -63,6 +63,9 @@ class FeedForward:
     w: np.ndarray = field(default_factory=lambda: np.zeros(3))
     weight: float = 0.0
     d: np.ndarray | None = None
+    # tracking: the desired camera's known motion (R_I^{C_d} ẋ_IF_d m/s, ω_IC_d^{C_d} rad/s,
+    # d* m), faded as ``a`` is, for U̇_n1 of (104) (trajectory_tracker.Un_dot_known)
+    desired: tuple | None = None
 
 
 @dataclass(frozen=True)

@@ -142,5 +142,9 @@ class TrackFeedForward:
         w_d_C = R_I_C.T @ w_I  # ω_IC_d^C
         dbar = self.dbar.step(t_track, R_I_F, g.delta)
         ff = tracking_terms(g.feedforward, v_d_F, w_d_C, 1.0, R_I_F, dbar, self.lim)
-        self.last = dataclasses.replace(ff, weight=c, d=d)
+        des = None
+        if g.feedforward != "none":  # the fed rates, back in C_d
+            R_CdI = (R_I_C @ R_e).T
+            des = (R_CdI @ v_I, R_CdI @ w_I, float(d_star))
+        self.last = dataclasses.replace(ff, weight=c, d=d, desired=des)
         return self.last

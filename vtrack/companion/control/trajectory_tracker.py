@@ -107,17 +107,32 @@ def Un_dot_known(s: TTState, g: Gains, h: float = 1e-6) -> np.ndarray:
     v_dot = -np.cross(s.w, s.v) + np.array([0.0, 0.0, u1 / g.mass])  # (2) without N1
     if g.gravity_feedforward and s.R_I_F is not None:
         v_dot = v_dot + g.gravity * np.asarray(s.R_I_F)[2]  # its known part: gravity
+    des = getattr(s.ff, "desired", None)  # the feed-forward's known desired motion
+    if des is not None:
+        # not in the seed (issue 15): with the desired rates known from the sequence (and
+        # d* with them), U̇_n1 also follows them: R̄_d by −S(ω_d) R̄_d, x̄_dh by (ERRATA E3)
+        # −S(ω_d) x̄_dh − R_I^{C_d} ẋ_IF_d / d*, e_p by the whole of (90)
+        v_Cd, w_Cd, d_s = des
+        R_e = s.R_bar @ s.R_bar_d.T
+        ep_dot = ep_dot + (s.v - R_F_C(s.pan, s.tilt) @ (R_e @ v_Cd)) / d_s  # (90)
+        xdh_dot = -np.cross(w_Cd, s.xbar_dh) - v_Cd / d_s
+    else:
+        w_Cd, xdh_dot = np.zeros(3), np.zeros(3)
+    if s.ff is not None and s.ff.d is not None:
+        v_dot = v_dot + s.ff.d  # N1/m as observed
     # move R̄ (hence R_e = R̄ R̄_dᵀ) by Ṙ_e = −S(ω_CdC^C) R_e; keep x̄_dh, and move x̄_h so
     # that e_p = R_C^F (R_e x̄_dh − x̄_h) moves by ep_dot
 
     def moved(k):
         dt = k * h
         Rb = exp_so3(-dt * w_CdC_C) @ s.R_bar
+        Rbd = exp_so3(-dt * w_Cd) @ s.R_bar_d if des is not None else s.R_bar_d
+        xdh = s.xbar_dh + dt * xdh_dot
         pan, tilt = s.pan + dt * thc[0], s.tilt + dt * thc[1]
         R_CF2 = R_F_C(pan, tilt)
         ep_new = e_p + dt * ep_dot
-        xh = (Rb @ s.R_bar_d.T) @ s.xbar_dh - R_CF2.T @ ep_new
-        return TTState(Rb, xh, s.R_bar_d, s.xbar_dh, s.v + dt * v_dot, s.w, pan, tilt,
+        xh = (Rb @ Rbd.T) @ xdh - R_CF2.T @ ep_new
+        return TTState(Rb, xh, Rbd, xdh, s.v + dt * v_dot, s.w, pan, tilt,
                        s.R_I_F, s.ff)  # the feed-forward held: its derivative is in N22
 
     return (control_inputs(moved(1), g)[0] - control_inputs(moved(-1), g)[0]) / (2 * h)
