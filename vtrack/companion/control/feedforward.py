@@ -78,6 +78,10 @@ class FadeLimits:
     frames_full: int = 30  # ... full from this many (≈1 s at 30 Hz: the drift re-learnt)
     mismatch_full_m_s: float = 0.05  # unexplained relative speed: full weight below ...
     mismatch_zero_m_s: float = 0.25  # ... none above (a stop, a sharp turn)
+    # the mismatch is held at its peak, decaying with this time constant (s): right after a
+    # stop or a re-acquisition the drift rates ring for a second or two while innovations
+    # pass through zero, and the weight must not come back before they settle
+    mismatch_hold_s: float = 1.0
     max_speed_m_s: float = 3.0  # the velocity fed is clipped to this norm
     max_rate_rad_s: float = 0.5  # the angular velocity fed is clipped to this norm
     # The fed velocity (in I) moves toward c·v̂ at most this fast (m/s²): a step of r_p of

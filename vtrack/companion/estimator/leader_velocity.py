@@ -20,7 +20,9 @@ complementary filter (gain α) settles with ix = e T / α, T the frame interval,
     mismatch = d* α ‖EMA(ix)‖ / T  (+ the same for the rotation's innovation, × d*)
 
 is the relative speed (m/s) the estimate misses: ≈ 0 once the drift has learnt a steady
-leader, ≈ the step in speed right after the leader stops or turns sharply.  With the
+leader, ≈ the step in speed right after the leader stops or turns sharply.  Its peak is
+held, decaying over ``FadeLimits.mismatch_hold_s``, because the drift rates ring while
+they re-learn and the innovations cross zero on the way.  With the
 frame's age and the count of frames since the pattern was (re)acquired it sets c of
 feedforward.confidence.  Measured noise floor (vision rung, leader-follow, ideal
 tracking): a few cm/s against the 5 cm/s where the fade starts.
@@ -72,8 +74,11 @@ class LeaderVelocity:
         self.ema_x = (1 - k) * self.ema_x + k * np.asarray(ix, float)
         self.ema_r = (1 - k) * self.ema_r + k * np.asarray(ir, float)
         if self.frames >= 2:
-            self.mismatch = est.d_star * est.gain * (float(np.linalg.norm(self.ema_x)) +
-                                                     float(np.linalg.norm(self.ema_r))) / T
+            m = est.d_star * est.gain * (float(np.linalg.norm(self.ema_x)) +
+                                         float(np.linalg.norm(self.ema_r))) / T
+            held = self.mismatch * math.exp(-T / self.lim.mismatch_hold_s) \
+                if math.isfinite(self.mismatch) else 0.0
+            self.mismatch = max(m, held)  # peak, held and decaying
 
     def update(self, est, t: float, R_I_C):
         """(v̂_L^I m/s, ω̂_IL^I rad/s, c) at time t; ``R_I_C`` camera → inertial now."""

@@ -1,0 +1,266 @@
+"""controller.feedforward (issue 15): the known terms, their fade, the sources.
+
+The estimator runs for real (RelativePoseEstimator fed telemetry at 250 Hz and frames at
+30 Hz of a leader seen from a hovering follower); no mocks.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from vtrack import config as scenario
+from vtrack.companion.control import feedforward as ffm
+from vtrack.companion.control.ff_sources import LeaderFeedForward, TrackFeedForward
+from vtrack.companion.control.leader_follower import Gains, LFState, auxiliary, control_inputs
+from vtrack.companion.control import trajectory_tracker as tt
+from vtrack.companion.estimator.desired_rates import DesiredRates, desired_rates
+from vtrack.companion.estimator.relative_pose import RelativePoseEstimator, Telemetry
+from vtrack.geometry.pantilt import R_F_C
+from vtrack.geometry.so3 import exp_so3, rot_z
+
+
+# ------------------------------------------------------------------ pure pieces
+
+def test_ramp_and_confidence_fade_on_age_first_frames_and_mismatch():
+    lim = ffm.FadeLimits()
+    assert ffm.confidence(0.0, 100, 0.0, lim) == 1.0
+    assert ffm.confidence(lim.age_zero_s, 100, 0.0, lim) == 0.0  # pattern lost
+    assert ffm.confidence(0.0, lim.frames_zero, 0.0, lim) == 0.0  # first frames
+    assert ffm.confidence(0.0, 100, lim.mismatch_zero_m_s, lim) == 0.0  # stop / sharp turn
+    assert ffm.confidence(0.0, 100, math.inf, lim) == 0.0  # nothing compared yet
+    mid = ffm.confidence(0.5 * (lim.age_full_s + lim.age_zero_s), 100, 0.0, lim)
+    assert 0.4 < mid < 0.6
+    ages = np.linspace(0, 1, 50)
+    c = [ffm.confidence(a, 100, 0.0, lim) for a in ages]
+    assert all(b <= a for a, b in zip(c, c[1:]))  # monotone in the age
+
+
+def test_none_mode_is_the_law_as_printed():
+    g = Gains()
+    rng = np.random.default_rng(3)
+    s = LFState(exp_so3(rng.normal(0, 0.1, 3)), rng.normal(0, 0.05, 3), rng.normal(0, 0.3, 3),
+                rng.normal(0, 0.1, 3), 0.1, -0.05)
+    ff = ffm.leader_follow_terms("none", [1.0, 0, 0], [0, 0, 0.1], 1.0, np.eye(3),
+                                 [0.1, 0, 0.5])
+    assert not ff.a.any() and not ff.w.any()
+    Un0 = control_inputs(s, g)[0]
+    Un1 = control_inputs(dataclasses.replace(s, ff=ff), g)[0]
+    assert np.array_equal(Un0, Un1)
+
+
+def test_velocity_term_enters_r_p_and_the_rotation_term_U():
+    g = Gains(feedforward="velocity")
+    s = LFState(np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), 0.0, 0.0)
+    R_I_C = R_F_C(0.0, 0.0)  # level body, gimbal at zero
+    v_L, w_L = np.array([0.5, 0.2, 0.0]), np.array([0.0, 0.0, 0.05])
+    ff = ffm.leader_follow_terms("velocity", v_L, w_L, 1.0, R_I_C, None)
+    r_p0 = auxiliary(s, g)[3]
+    r_p1 = auxiliary(dataclasses.replace(s, ff=ff), g)[3]
+    assert np.allclose(r_p1 - r_p0, R_I_C.T @ v_L)  # (36'): the leader velocity in C
+    U0 = control_inputs(s, g)[1]
+    U1 = control_inputs(dataclasses.replace(s, ff=ff), g)[1]
+    # (57'): U's rotational block loses L_ω ω_IL^C (L_ω = I at e_θ = 0), the velocity
+    # term moves it through −k_r r
+    assert np.allclose(U1[3:] - U0[3:], -R_I_C.T @ w_L)
+    assert np.allclose(U1[:3] - U0[:3], -g.kr * R_I_C.T @ v_L)
+    half = ffm.leader_follow_terms("velocity", v_L, w_L, 0.5, R_I_C, None)
+    assert np.allclose(half.a, 0.5 * ff.a) and np.allclose(half.w, 0.5 * ff.w)
+
+
+def test_delta_offset_cancels_at_rest_and_is_an_inertial_vector():
+    """At rest δ̄_I settles on R_F^I δ, and a = −R_I^C δ̄_I cancels R_F^C δ of (36): the
+    equilibrium r_p = 0 then has x̄_h = 0 instead of −R_F^C δ/k_p (ERRATA E4)."""
+    g = Gains(feedforward="velocity+delta")
+    R_I_F = rot_z(0.7) @ exp_so3(np.array([0.05, -0.03, 0.0]))
+    pan, tilt = 0.2, -0.1
+    src = LeaderFeedForward()
+    for k in range(3000):  # 30 s at 100 Hz, no estimator: only δ̄ acts
+        ff = src.step(g, 0.01 * k, None, R_I_F, pan, tilt)
+    s = LFState(np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), pan, tilt, ff)
+    r_p = auxiliary(s, g)[3]
+    assert np.allclose(r_p, 0.0, atol=1e-5)
+    # a body rotation moves the term as an inertial vector (the coupling of B̄ survives)
+    R2 = R_I_F @ exp_so3(np.array([0.3, 0.0, 0.0]))
+    ff2 = src.step(g, 30.0 + 1e-3, None, R2, pan, tilt)
+    R_I_C2 = R2 @ R_F_C(pan, tilt)
+    assert np.allclose(ff2.a, -R_I_C2.T @ src.dbar.y)
+    assert np.linalg.norm(ff2.a + R_F_C(pan, tilt).T @ np.asarray(g.delta)) > 0.1
+
+
+def test_tracker_velocity_and_delta_terms():
+    g = Gains(feedforward="velocity+delta", delta=(0.5, 0.0, 0.5))
+    v_d_F = np.array([1.0, 0.0, 0.0])
+    ff = ffm.tracking_terms("velocity+delta", v_d_F, np.zeros(3), 1.0, np.eye(3),
+                            np.asarray(g.delta))
+    s = tt.TTState(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), v_d_F, np.zeros(3), 0.0,
+                   0.0, np.eye(3), ff)
+    _e_p, _e, _L, _R, r, _B = tt.auxiliary(s, g)
+    assert np.allclose(r[:3], 0.0)  # flying the desired velocity on the path: r_p = 0
+
+
+def test_slew_and_lowpass():
+    y = None
+    for _ in range(10):
+        y = ffm.slew(y, [1.0, 0, 0], 0.1, up=0.5, down=2.0)
+    assert np.isclose(y[0], 0.5)  # 10 × 0.1 s at 0.5 m/s²
+    y = ffm.slew(y, [0.0, 0, 0], 0.1, up=0.5, down=2.0)
+    assert np.isclose(y[0], 0.3)
+    assert np.allclose(ffm.lowpass(None, [2.0, 0, 0], 0.0), 0.0)  # starts from zero
+    z = None
+    for _ in range(1000):
+        z = ffm.lowpass(z, [2.0, 0, 0], 0.01, tau=1.0)
+    assert np.isclose(z[0], 2.0 * (1 - math.exp(-10)), rtol=1e-9)
+    assert not ffm.clip_norm([np.nan, 0, 0], 1.0).any()
+
+
+def test_disturbance_observer_follows_a_constant_force():
+    """(2) with a constant N1/m: d̂ of dob_step converges to it (first-order, τ)."""
+    tau, dt, m = 0.5, 0.004, 0.6
+    d_true = np.array([-0.6, 0.2, 0.1])
+    v, w = np.zeros(3), np.array([0.0, 0.0, 0.2])
+    u1 = -m * 9.81
+    z = d = None
+    for k in range(int(5.0 / dt)):
+        f = ffm.known_acceleration(v, w, u1, np.eye(3), m, 9.81)
+        z, d = ffm.dob_step(z, d if d is not None else np.zeros(3), f_prev if k else f, v,
+                            dt if k else 0.0, tau)
+        f_prev = f
+        v = v + dt * (f + d_true)
+    assert np.allclose(d, d_true, atol=1e-3)
+
+
+# ------------------------------------------------------------------ the leader's velocity
+
+def _fly(v_of_t, frames_ok, T, d=10.0):
+    """A hovering follower (level, gimbal at zero) over a leader moving at v_of_t(t) in I;
+    frames at 30 Hz when frames_ok(t); the estimator and the feed-forward's sources as
+    the companion runs them.  Returns (t, fed v (I), c, true v) per 4 ms."""
+    est = RelativePoseEstimator(d, gain=0.04, drift_gain=0.005, spread_s=2 / 30)
+    src = LeaderFeedForward()
+    g = Gains(feedforward="velocity")
+    R_I_F = np.eye(3)
+    R_I_C = R_I_F @ R_F_C(0.0, 0.0)
+    x_C, x_L = np.array([0.0, 0.0, -d]), np.zeros(3)
+    dt, next_frame, out = 1 / 250, 0.0, []
+    for k in range(int(T / dt) + 1):
+        t = k * dt
+        est.on_telemetry(Telemetry(t, np.zeros(3), np.zeros(3), 0.0, 0.0))
+        if t + 1e-9 >= next_frame:
+            next_frame += 1 / 30
+            if frames_ok(t):
+                xh = (R_I_C.T @ (x_L - x_C) - np.array([0.0, 0.0, d])) / d  # (15), (30)
+                est.on_measurement(t, np.eye(3), xh)
+        f = src.step(g, t, est, R_I_F, 0.0, 0.0)
+        out.append((t, src.fed.v.copy(), f.weight, np.asarray(v_of_t(t), float)))
+        x_L = x_L + np.asarray(v_of_t(t), float) * dt
+    return out
+
+
+def _max_fed(out, t0, t1):
+    return max(float(np.linalg.norm(v)) for t, v, _c, _vt in out if t0 <= t < t1)
+
+
+V = np.array([0.5, 0.2, 0.0])
+
+
+def test_the_leader_velocity_is_learnt_and_fed_in_gradually():
+    out = _fly(lambda t: V, lambda t: True, 10.0)
+    assert _max_fed(out, 0.0, 0.15) == 0.0  # the first 5 frames: nothing fed
+    err = [float(np.linalg.norm(v - vt)) for t, v, _c, vt in out if t >= 7.0]
+    assert max(err) < 0.02  # m/s, of 0.54
+    fed = np.array([np.linalg.norm(v) for _t, v, _c, _vt in out])
+    assert np.max(np.diff(fed)) <= ffm.FadeLimits().accel_up_m_s2 / 250 + 1e-9  # slew
+
+
+def test_pattern_lost_the_velocity_fades_and_is_not_fed_stale_after_reacquisition():
+    # lost for 2 s; the leader stops while unseen, and stays stopped
+    out = _fly(lambda t: V if t < 11 else np.zeros(3), lambda t: not (10 <= t < 12), 20.0)
+    lim = ffm.FadeLimits()
+    t_gone = 10.0 + lim.age_zero_s + float(np.linalg.norm(V)) / lim.accel_down_m_s2 + 0.05
+    assert _max_fed(out, t_gone, 12.0) == 0.0  # gone within ≈ 0.7 s of the last frame
+    # re-acquired: never the stale 0.54 m/s (the drift rates ring while they re-learn)
+    assert _max_fed(out, 12.0, 20.0) < 0.2
+    assert _max_fed(out, 18.0, 20.0) < 0.1
+
+
+def test_a_leader_that_stops_fades_the_feed_forward():
+    out = _fly(lambda t: V if t < 10 else np.zeros(3), lambda t: True, 16.0)
+    assert _max_fed(out, 9.5, 10.0) > 0.5
+    assert _max_fed(out, 10.5, 16.0) < 0.2  # of the 0.54 m/s the stop made stale
+    assert _max_fed(out, 14.0, 16.0) < 0.1
+
+
+# ------------------------------------------------------------------ desired rates
+
+def _circle_track(noise=0.0, seed=0, T=20.0, rate=30.0):
+    """Desired frames of the track-circle path, as ideal (or noisy) measurements."""
+    from vtrack.ladder.model_tracking import _ideal_track, desired_path
+    sc = scenario.load("track-circle")
+    x_Cs = np.array(sc.reference.position_m, dtype=float)
+    d_star = -float(x_Cs[2])
+    trk = _ideal_track(desired_path(sc), sc, T, x_Cs, rot_z(sc.reference.yaw_rad), d_star)
+    if noise:
+        rng = np.random.default_rng(seed)
+        trk = dataclasses.replace(trk, xbar_dh=trk.xbar_dh + rng.normal(0, noise,
+                                                                          trk.xbar_dh.shape))
+    return sc, trk, d_star
+
+
+def test_desired_rates_recover_the_path_velocity_from_noisy_frames():
+    sc, trk, d_star = _circle_track(noise=7e-4)  # 4 cm at d* = 60 m, per frame
+    v_Cd, w_Cd = desired_rates(trk.t_s, trk.R_bar_d, trk.xbar_dh, d_star)
+    from vtrack.ladder.model_tracking import desired_path, desired_pose
+    path = desired_path(sc)
+    errs, werr = [], []
+    for k in range(30, len(trk.t_s) - 30):
+        t = trk.t_s[k]
+        xd, Rd, pd, td, vd = desired_pose(path, sc, t)
+        R_I_Cd = Rd @ R_F_C(pd, td)
+        errs.append(np.linalg.norm(R_I_Cd @ v_Cd[k] - vd))  # m/s, in I
+        werr.append(np.linalg.norm(np.cross(R_I_Cd @ w_Cd[k], [0.0, 0.0, 1.0])))
+    assert np.sqrt(np.mean(np.square(errs))) < 0.06  # of 1 m/s
+    assert max(werr) < 0.01  # the desired camera turns about the vertical only
+    yaw_rate = np.mean([(R_F_C(0, 0) @ w)[2] for w in w_Cd[30:-30]])
+    assert abs(abs(yaw_rate) - sc.trajectory.speed_m_s / sc.trajectory.radius_m) < 2e-3
+
+
+def test_desired_rates_weight_is_zero_outside_the_sequence_and_ramps_at_its_end():
+    _sc, trk, d_star = _circle_track(T=5.0)
+    dr = DesiredRates.of(trk, d_star)
+    end = float(trk.t_s[-1])
+    assert dr.at(-0.1)[2] == 0.0 and dr.at(end + 0.01)[2] == 0.0
+    assert dr.at(end / 2)[2] == 1.0
+    assert 0.0 < dr.at(end - 0.25)[2] < 1.0
+
+
+def test_track_feed_forward_fades_with_a_stale_live_estimate():
+    sc, trk, d_star = _circle_track(T=6.0)
+    g = Gains(feedforward="velocity")
+    src = TrackFeedForward()
+    R_I_F = np.eye(3)
+    Rbd, xdh = trk.at(2.0)
+    ff = None
+    for k in range(300):
+        t = 0.01 * k
+        ff = src.step(g, t, trk, d_star, Rbd, Rbd, 0.0, 0.0, R_I_F, age_s=0.0)
+    assert ff.weight == 1.0 and np.linalg.norm(src.fed.v) > 0.5
+    ff = src.step(g, 3.0, trk, d_star, Rbd, Rbd, 0.0, 0.0, R_I_F, age_s=1.0)
+    assert ff.weight == 0.0
+
+
+# ------------------------------------------------------------------ scenarios
+
+def test_feedforward_scenarios_and_the_schema():
+    lf, tc = scenario.load("leader-follow-ff"), scenario.load("track-circle-ff")
+    assert lf.controller.feedforward == tc.controller.feedforward == "velocity+delta"
+    # the seed-reproduction scenarios keep the law as printed
+    for name in ("leader-follow", "track-circle", "record-circle"):
+        c = scenario.load(name).controller
+        assert c.feedforward == "none" and c.disturbance_observer_tau_s == 0.0
+    assert scenario.load("leader-follow").controller.gravity_feedforward is False
+    table, _ = scenario.load_table("leader-follow")
+    table["controller"]["feedforward"] = "velocity+gravity"
+    with pytest.raises(scenario.ScenarioError, match="controller.feedforward: must be one of"):
+        scenario.parse(table)
