@@ -1,6 +1,7 @@
 """The fidelity ladder for leader-following (DESIGN.md), measured from ground truth.
 
     python bench/ladder_leader_follow.py [--duration 60] [--seeds 5] [--rungs model,vision,sitl]
+                                         [--scenario leader-follow|leader-follow-ff]
 
 Rungs: ``model`` (one process, ideal features, (58) exactly at 1 kHz), ``vision``
 (the same, R̄ and x̄_h from rendered JPEG frames at 30 Hz through the companion's vision,
@@ -41,7 +42,7 @@ def perturbed(sc, seed, body_rate_limit=None):
     return dataclasses.replace(sc, seed=seed, vehicle=v)
 
 
-def sitl_one(seed, duration, limit, out_root):
+def sitl_one(seed, duration, limit, out_root, name="leader-follow"):
     """One ``sitl run`` of the perturbed scenario; (pos, ori) series after 20 s from its log."""
     import subprocess
     import sys
@@ -51,8 +52,8 @@ def sitl_one(seed, duration, limit, out_root):
     from vtrack.logs.reader import load
     from vtrack.ladder.summary import error_series
 
-    table, _ = scenario.load_table("leader-follow")
-    base = perturbed(scenario.load("leader-follow"), seed, limit)
+    table, _ = scenario.load_table(name)
+    base = perturbed(scenario.load(name), seed, limit)
     table["seed"] = seed
     table["vehicle"]["initial_position_m"] = [float(x) for x in base.vehicle.initial_position_m]
     table["vehicle"]["initial_rpy_rad"] = [float(x) for x in base.vehicle.initial_rpy_rad]
@@ -76,10 +77,10 @@ def sitl_one(seed, duration, limit, out_root):
 
 
 def one(args):
-    rung, seed, duration, limit, dscale = args
+    rung, seed, duration, limit, dscale, name = args
     if rung == "sitl":
-        return sitl_one(seed, duration, limit, "/tmp/vtrack-ladder")
-    sc = perturbed(scenario.load("leader-follow"), seed, limit)
+        return sitl_one(seed, duration, limit, f"/tmp/vtrack-ladder-{name}", name)
+    sc = perturbed(scenario.load(name), seed, limit)
     t0 = time.perf_counter()
     if rung == "vision" and dscale != 1.0:
         from vtrack.ladder.model_flight import _run_seed
@@ -108,16 +109,19 @@ def main():
                          "printed, no clipping of ω_n)")
     ap.add_argument("--d-star-scale", type=float, default=1.0,
                     help="vision rung: the estimator's d* is the reference's times this")
+    ap.add_argument("--scenario", default="leader-follow",
+                    help="leader-follow (the seed's law) or leader-follow-ff (issue 15)")
     a = ap.parse_args()
     lim = "" if a.d_star_scale == 1.0 else f" --d-star-scale {a.d_star_scale:g}"
+    lim += "" if a.scenario == "leader-follow" else f" --scenario {a.scenario}"
     lim += "" if a.body_rate_limit is None else f" --body-rate-limit {a.body_rate_limit:g}"
     print(f"command: python bench/ladder_leader_follow.py --duration {a.duration:g} "
           f"--seeds {a.seeds} --rungs {a.rungs}{lim}")
-    jobs = [(r, s, a.duration, a.body_rate_limit, a.d_star_scale) for r in a.rungs.split(",")
-            for s in range(a.seeds) if r != "sitl"]
+    jobs = [(r, s, a.duration, a.body_rate_limit, a.d_star_scale, a.scenario)
+            for r in a.rungs.split(",") for s in range(a.seeds) if r != "sitl"]
     with mp.Pool(2) as pool:
         res = pool.map(one, jobs) if jobs else []
-    res += [one(("sitl", s, a.duration, a.body_rate_limit, 1.0))
+    res += [one(("sitl", s, a.duration, a.body_rate_limit, 1.0, a.scenario))
             for s in range(a.seeds) if "sitl" in a.rungs.split(",")]
     summary = {}
     for rung in a.rungs.split(","):

@@ -1,6 +1,7 @@
 """The fidelity ladder for trajectory tracking (Appendix I), measured from ground truth.
 
     python bench/ladder_track.py [--duration 60] [--rungs model,vision,sitl]
+                                 [--scenario track-circle|track-circle-ff] [--sequence RUN_DIR]
 
 Rungs: ``model`` (one process, ideal features, (104) exactly at 1 kHz, the desired
 trajectory the analytic circle), ``vision`` (the same, R̄ and x̄_h from rendered JPEG
@@ -28,10 +29,10 @@ import numpy as np
 from vtrack import config as scenario
 
 
-def model_like(vision: bool, duration: float):
+def model_like(vision: bool, duration: float, name: str = "track-circle"):
     from vtrack.ladder.model_tracking import run_track_model
 
-    sc = scenario.load("track-circle")
+    sc = scenario.load(name)
     t0 = time.perf_counter()
     log = run_track_model(sc, duration, vision=vision)
     wall = time.perf_counter() - t0
@@ -41,15 +42,17 @@ def model_like(vision: bool, duration: float):
     return pos, ori, wall, None
 
 
-def sitl(duration: float):
+def sitl(duration: float, name: str = "track-circle", sequence: str | None = None):
     out = Path(tempfile.mkdtemp(prefix="vtrack-ladder-track-"))
     t0 = time.perf_counter()
     py = [sys.executable, "-m", "vtrack.cli", "run"]
-    subprocess.run(py + ["record-circle", "--duration", f"{duration + 5:g}", "--out",
-                         str(out / "record"), "--no-progress", "--no-report"], check=True,
-                   capture_output=True)
-    subprocess.run(py + ["track-circle", "--duration", f"{duration:g}", "--sequence",
-                         str(out / "record"), "--out", str(out / "track"), "--no-progress"],
+    rec = Path(sequence) if sequence else out / "record"
+    if not sequence:
+        subprocess.run(py + ["record-circle", "--duration", f"{duration + 5:g}", "--out",
+                             str(rec), "--no-progress", "--no-report"], check=True,
+                       capture_output=True)
+    subprocess.run(py + [name, "--duration", f"{duration:g}", "--sequence",
+                         str(rec), "--out", str(out / "track"), "--no-progress"],
                    check=True, capture_output=True)
     wall = time.perf_counter() - t0
     from vtrack.logs.reader import load
@@ -58,7 +61,7 @@ def sitl(duration: float):
     s = json.loads((out / "track" / "summary.json").read_text())
     t_eng = s["tracking"]["engaged_at_s"]
     cur = [o for _t, o in load(out / "track" / "flight.mcap", ["/truth"])["/truth"]]
-    des = [o for _t, o in load(out / "record" / "flight.mcap", ["/truth"])["/truth"]]
+    des = [o for _t, o in load(rec / "flight.mcap", ["/truth"])["/truth"]]
     t, pos, ori = track_errors(cur, des, t_eng)
     late = t - t_eng >= 20.0
     return pos[late], ori[late], wall, {"run": str(out), "engaged_at_s": t_eng,
@@ -70,12 +73,17 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--rungs", default="model,vision,sitl")
+    ap.add_argument("--scenario", default="track-circle",
+                    help="track-circle (the seed's law) or track-circle-ff (issue 15)")
+    ap.add_argument("--sequence", default=None,
+                    help="SITL rung: track this recorded run folder instead of recording one")
     a = ap.parse_args()
-    print(f"command: python bench/ladder_track.py --duration {a.duration:g} --rungs {a.rungs}")
+    print(f"command: python bench/ladder_track.py --duration {a.duration:g} --rungs {a.rungs}"
+          f" --scenario {a.scenario}" + (f" --sequence {a.sequence}" if a.sequence else ""))
     res = {}
     for rung in a.rungs.split(","):
-        pos, ori, wall, extra = sitl(a.duration) if rung == "sitl" else \
-            model_like(rung == "vision", a.duration)
+        pos, ori, wall, extra = sitl(a.duration, a.scenario, a.sequence) if rung == "sitl" \
+            else model_like(rung == "vision", a.duration, a.scenario)
         res[rung] = (float(np.sqrt(np.mean(pos ** 2))), float(pos.max()),
                      float(np.sqrt(np.mean(ori ** 2))))
         print(f"{rung:6s} rung ({a.duration:g} s, figures from 20 s after engaging): "

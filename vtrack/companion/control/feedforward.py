@@ -66,6 +66,9 @@ class FeedForward:
     # tracking: the desired camera's known motion (R_I^{C_d} ẋ_IF_d m/s, ω_IC_d^{C_d} rad/s,
     # d* m), faded as ``a`` is, for U̇_n1 of (104) (trajectory_tracker.Un_dot_known)
     desired: tuple | None = None
+    # leader-following: the leader's known term of (34) (d*·, m/s in C) and d* (m), faded
+    # as ``a``, for U̇_n1 of (58) (leader_follower.Un_dot_known)
+    leader: tuple | None = None
 
 
 @dataclass(frozen=True)

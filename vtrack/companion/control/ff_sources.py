@@ -106,7 +106,9 @@ class LeaderFeedForward:
         v, w = self.fed.step(t, v, w, c)
         dbar = self.dbar.step(t, R_I_F, g.delta)
         ff = leader_follow_terms(g.feedforward, v, w, 1.0, R_I_C, dbar, self.lim)
-        self.last = dataclasses.replace(ff, weight=c, d=d)
+        lead = (R_I_C.T @ v, float(est.d_star)) if g.feedforward != "none" and est is not None \
+            else None
+        self.last = dataclasses.replace(ff, weight=c, d=d, leader=lead)
         return self.last
 
 

@@ -214,6 +214,13 @@ def _measurable_rates(s: LFState, Un: np.ndarray, g: Gains):
     w_CL_C = -R_FC @ s.w - R_FC @ w_FC_F  # (25) without ω_IL^C
     w_IC_C = R_FC @ (s.w + w_FC_F)  # camera rate in C
     xh_dot = -skew(w_IC_C) @ s.xbar_h  # (34) without leader terms and without R v / d*
+    lead = getattr(s.ff, "leader", None)
+    if lead is not None:
+        # not in the seed (issue 15): with the leader's terms estimated (and d* with them),
+        # U̇_n1 follows the whole of (25) and (34)
+        v_L_C, d_s = lead
+        w_CL_C = w_CL_C + s.ff.w  # (25): + ω_IL^C
+        xh_dot = xh_dot + (v_L_C - R_FC @ s.v) / d_s  # (34)
     v_dot = -np.cross(s.w, s.v) + np.array([0.0, 0.0, u1 / g.mass])  # (2) without N1
     if g.gravity_feedforward and s.R_I_F is not None:
         v_dot = v_dot + g.gravity * np.asarray(s.R_I_F)[2]  # its known part: gravity
