@@ -148,7 +148,8 @@ def _arrays(truth: list[dict], sc) -> dict:
         inside = np.all(z > 0) and np.all((p >= -0.5) & (p <= [K.width - 0.5, K.height - 0.5]))
         if inside:
             uv[i], vis[i] = p, True
-    a.update({"x_L": x_L, "xbar_h": xh, "e_theta": eth, "uv": uv, "in_view": vis,
+    v_L = col("v_IL_I", 3) if all("v_IL_I" in d for d in truth) else np.full((n, 3), np.nan)
+    a.update({"x_L": x_L, "v_L": v_L, "xbar_h": xh, "e_theta": eth, "uv": uv, "in_view": vis,
               "size": (K.width, K.height)})
     return a
 
@@ -226,9 +227,12 @@ def draw_report(mcap_path, png_path, sc=None, title=None) -> dict:
     a = _arrays(truth, sc)
     t, win = a["t"], tr.get("window_s")
     lf = "xbar_h" in a
+    vel = _velocity_estimates(mcap_path, sc)
+    nc = 4 if vel is not None else 3
+    at = {1: 1, 2: 2, 3: 3, 4: nc + 1, 5: nc + 2, 6: nc + 3}  # the seed's six panels
 
-    fig = plt.figure(figsize=(14, 9))
-    ax = fig.add_subplot(2, 3, 1, projection="3d")
+    fig = plt.figure(figsize=(14 if nc == 3 else 18, 9))
+    ax = fig.add_subplot(2, nc, at[1], projection="3d")
     every = max(1, len(t) // 20)
     if lf:
         ax.plot(a["x_L"][:, 0], a["x_L"][:, 1], -a["x_L"][:, 2], "s-", ms=2, markevery=every,
@@ -242,26 +246,26 @@ def draw_report(mcap_path, png_path, sc=None, title=None) -> dict:
     ax.legend(fontsize=8)
 
     if lf:
-        ax = fig.add_subplot(2, 3, 2)
+        ax = fig.add_subplot(2, nc, at[2])
         _series(ax, t, a["xbar_h"], ["x̄_h,x", "x̄_h,y", "x̄_h,z"],
                 "True position error x̄_h (dimensionless, cf. Fig. 4)")
         _shade(ax, win)
-        ax = fig.add_subplot(2, 3, 3)
+        ax = fig.add_subplot(2, nc, at[3])
         _series(ax, t, 1e3 * a["e_theta"], ["e_θ,x", "e_θ,y", "e_θ,z"],
                 "True orientation error e_θ (cf. Fig. 4)", "mrad")
         _shade(ax, win)
     else:
-        ax = fig.add_subplot(2, 3, 2)
+        ax = fig.add_subplot(2, nc, at[2])
         _series(ax, t, a["x_F"][:, :2], ["x north", "y east"], "Follower position", "m")
-        ax = fig.add_subplot(2, 3, 3)
+        ax = fig.add_subplot(2, nc, at[3])
         _series(ax, t, -a["x_F"][:, 2:3], ["altitude"], "Follower altitude", "m")
-    ax = fig.add_subplot(2, 3, 4)
+    ax = fig.add_subplot(2, nc, at[4])
     effort_panel(ax, t, a["u1"], a["tau"], sc, effort(truth, sc, t_from=win[0] if win else None))
     _shade(ax, win)
     _mode_changes(ax, t, a["mode"])
-    _series(fig.add_subplot(2, 3, 5), t, a["rates"], ["θ̇_p", "θ̇_t"],
+    _series(fig.add_subplot(2, nc, at[5]), t, a["rates"], ["θ̇_p", "θ̇_t"],
             "Pan-tilt rates (cf. Fig. 6)", "rad/s")
-    ax = fig.add_subplot(2, 3, 6)
+    ax = fig.add_subplot(2, nc, at[6])
     if lf:
         w, h = a["size"]
         for i in range(a["uv"].shape[1]):
@@ -278,6 +282,22 @@ def draw_report(mcap_path, png_path, sc=None, title=None) -> dict:
         ax.set_title("Follower ground track", fontsize=10)
         ax.grid(alpha=0.3)
 
+    if vel is not None:  # the feed-forward's velocity (issue 15) against the truth
+        ax = fig.add_subplot(2, nc, 4)
+        tv, V, label = vel
+        for i, (name, style) in enumerate((("north", "C0"), ("east", "C1"))):
+            ax.plot(tv, V[:, i], "--", color=style, lw=1.0, label=f"{label} {name} (estimate)")
+        if lf:
+            for i, (name, style) in enumerate((("north", "C0"), ("east", "C1"))):
+                ax.plot(t, a["v_L"][:, i], "-", color=style, lw=0.8, alpha=0.6,
+                        label=f"leader {name} (truth)")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("m/s")
+        ax.set_title("Velocity fed forward: estimate vs truth", fontsize=10)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        _shade(ax, win)
+
     if title is None:
         title = f"Flight {Path(mcap_path).parent.name or mcap_path}: {sc.name} ({sc.mode})"
         if tr.get("position_error_rms_m") is not None:
@@ -291,6 +311,23 @@ def draw_report(mcap_path, png_path, sc=None, title=None) -> dict:
     fig.savefig(png_path, dpi=90)
     plt.close(fig)
     return tr
+
+
+def _velocity_estimates(mcap_path, sc):
+    """(t, (N,3) velocity, label) from /companion/state's feedforward block: the leader's
+    estimated velocity (leader-follow) or the desired velocity (track); None if absent."""
+    try:
+        from vtrack.logs.reader import load
+        st = load(mcap_path, ["/companion/state"]).get("/companion/state", [])
+    except Exception:
+        return None
+    key = "desired_velocity_m_s" if sc.mode == "track" else "leader_velocity_m_s"
+    rows = [(float(o["t"]), o["feedforward"][key]) for _t, o in st
+            if isinstance(o.get("feedforward"), dict) and o["feedforward"].get(key)]
+    if len(rows) < 2:
+        return None
+    return (np.array([r[0] for r in rows]), np.array([r[1] for r in rows], dtype=float),
+            "desired" if sc.mode == "track" else "leader")
 
 
 def _update_summary(path: Path, tr: dict, eff: dict | None = None) -> str | None:
