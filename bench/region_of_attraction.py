@@ -3,14 +3,18 @@ leader paths, each start one that sees the whole pattern, classified converged /
 diverged.
 
     python bench/region_of_attraction.py [--rung model|vision] [--duration 30] [--quick]
-                                         [--scenario leader-follow]
+                                         [--scenario leader-follow|leader-follow-ff]
+                                         [--heights 5,10,15] [--yaws 4] [--paths a,b]
+                                         [--seeds 1] [--position-error-limit L]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
 0 or 0.2 rad; a start is kept only if all eight features are inside the image at t = 0.
-Leader paths: the default circle (r 10 m, 0.5 m/s), a sharper circle (r 6 m, 1.0 m/s), a
-figure-eight (half-length 10 m, peak ≈ 0.9 m/s) and a line with stops (waypoints at
-0.8 m/s, 4 s stops).
+Leader paths: circles of r 10 m at 0.3, 0.5 (the default) and 1.0 m/s, a sharper circle
+(r 6 m, 1.0 m/s), a figure-eight (half-length 10 m, peak ≈ 0.9 m/s) and a line with stops
+(waypoints at 0.8 m/s, 4 s stops).  ``--seeds N`` perturbs each start by ±0.3 m (seed
+0 unperturbed); ``--position-error-limit`` overrides controller.position_error_limit
+(issue 15: the law's x̄_h seen at most this norm, the region's widening).
 
 Classes, from ground truth (the model rung has ideal features, so "lost" means the
 pattern left the image at some time after the first second — at the vision rung that is
@@ -38,7 +42,9 @@ from vtrack.vehicle.camera.sensor import intrinsics_from_scenario
 from vtrack.vehicle.world.leader import Leader
 
 PATHS = {
+    "circle 0.3": dict(kind="circle", radius_m=10.0, speed_m_s=0.3),
     "circle 0.5": dict(kind="circle", radius_m=10.0, speed_m_s=0.5),
+    "circle 1.0": dict(kind="circle", radius_m=10.0, speed_m_s=1.0),
     "circle 1.0 r6": dict(kind="circle", radius_m=6.0, speed_m_s=1.0),
     "figure-eight": dict(kind="figure-eight", radius_m=10.0, period_s=70.0),
     "line stops": dict(kind="waypoints", waypoints=[[0, 0, -10], [12, 0, -0.4], [16, 0, -0.4],
@@ -83,6 +89,12 @@ def _one(args):
     rung, path_name, height, lateral, yaw_off, tilt, duration, seed = args
     base = scenario.load(args_scenario[0])
     base = dataclasses.replace(base, seed=seed)
+    if args_scenario[1] is not None:
+        base = dataclasses.replace(base, controller=dataclasses.replace(
+            base.controller, position_error_limit=args_scenario[1]))
+    if seed > 0:  # a perturbed start, as the ladder's
+        lateral = lateral + float(np.random.default_rng(seed).uniform(-0.3, 0.3))
+        height = height + float(np.random.default_rng(seed + 100).uniform(-0.3, 0.3))
     sc, visible = scenario_for(base, path_name, height, lateral, yaw_off, tilt)
     if not visible:
         return args, "not in view", None, 0.0
@@ -109,7 +121,7 @@ def _one(args):
     return args, cls, rms, wall
 
 
-args_scenario = ["leader-follow"]
+args_scenario = ["leader-follow", None]  # scenario, position_error_limit override
 
 
 def main():
@@ -120,36 +132,54 @@ def main():
                     "15; yaw 0, ±π/2, π; no lateral offset, no tilt)")
     ap.add_argument("--scenario", default="leader-follow")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--heights", default=None, help="comma list (m above the leader)")
+    ap.add_argument("--yaws", type=int, default=None, help="yaw offsets: N evenly over ±π")
+    ap.add_argument("--paths", default=None, help="comma list of: " + ", ".join(PATHS))
+    ap.add_argument("--seeds", type=int, default=1, help="starts per grid point (0: as is)")
+    ap.add_argument("--position-error-limit", type=float, default=None)
     a = ap.parse_args()
     args_scenario[0] = a.scenario
+    args_scenario[1] = a.position_error_limit
+    extra = "".join(f" --{k.replace('_', '-')} {v}" for k, v in vars(a).items()
+                    if k in ("heights", "yaws", "paths", "position_error_limit") and v is not None)
     print(f"command: python bench/region_of_attraction.py --rung {a.rung} --duration "
-          f"{a.duration:g}{' --quick' if a.quick else ''} --scenario {a.scenario}")
+          f"{a.duration:g}{' --quick' if a.quick else ''} --scenario {a.scenario} "
+          f"--seeds {a.seeds}{extra}")
     heights = [5.0, 10.0, 15.0] if a.quick else [5.0, 7.5, 10.0, 12.5, 15.0]
+    if a.heights:
+        heights = [float(h) for h in a.heights.split(",")]
     laterals = [0.0] if a.quick else [0.0, 2.0]
     yaws = [0.0, math.pi / 2, math.pi, -math.pi / 2] if a.quick else \
         [0.0, math.pi / 4, math.pi / 2, 3 * math.pi / 4, math.pi, -3 * math.pi / 4,
          -math.pi / 2, -math.pi / 4]
+    if a.yaws:
+        yaws = [-math.pi + 2 * math.pi * (k + 0.5) / a.yaws for k in range(a.yaws)]
     tilts = [0.0] if a.quick else [0.0, 0.2]
-    jobs = [(a.rung, p, h, lat, y, tl, a.duration, 1) for p in PATHS for h, lat, y, tl in
-            itertools.product(heights, laterals, yaws, tilts)]
+    paths = a.paths.split(",") if a.paths else list(PATHS)
+    bad = [p for p in paths if p not in PATHS]
+    if bad:
+        raise SystemExit(f"region_of_attraction: unknown path {bad[0]!r} (known: "
+                         f"{', '.join(PATHS)})")
+    jobs = [(a.rung, p, h, lat, y, tl, a.duration, s) for p in paths for h, lat, y, tl in
+            itertools.product(heights, laterals, yaws, tilts) for s in range(a.seeds)]
     with mp.Pool(a.jobs) as pool:
         res = pool.map(one, jobs)
     print(f"\n{len(jobs)} starts × paths, {a.rung} rung, {a.duration:g} s; position RMS "
           "after 20 s for the converged")
     print("| path | in view | converged | lost | diverged | position RMS median / max (m) |")
     print("|---|---|---|---|---|---|")
-    for p in PATHS:
+    for p in paths:
         rows = [r for r in res if r[0][1] == p and r[1] != "not in view"]
         c = [r for r in rows if r[1] == "converged"]
         rms = [r[2] for r in c if r[2] is not None]
         print(f"| {p} | {len(rows)} | {len(c)} | {sum(r[1] == 'lost' for r in rows)} | "
               f"{sum(r[1] == 'diverged' for r in rows)} | "
               + (f"{np.median(rms):.3f} / {np.max(rms):.3f}" if rms else "–") + " |")
-    print("\nnot converged (path, height m, lateral m, yaw offset rad, tilt rad → class):")
+    print("\nnot converged (path, height m, lateral m, yaw offset rad, tilt rad, seed → class):")
     for r in res:
         if r[1] in ("lost", "diverged") or r[1].startswith("error"):
-            _, p, h, lat, y, tl, *_ = r[0]
-            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g} → {r[1]}")
+            _, p, h, lat, y, tl, _dur, sd = r[0]
+            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd} → {r[1]}")
 
 
 if __name__ == "__main__":

@@ -121,13 +121,11 @@ def test_disturbance_observer_follows_a_constant_force():
     d_true = np.array([-0.6, 0.2, 0.1])
     v, w = np.zeros(3), np.array([0.0, 0.0, 0.2])
     u1 = -m * 9.81
-    z = d = None
+    z, d, f_prev = None, np.zeros(3), np.zeros(3)
     for k in range(int(5.0 / dt)):
-        f = ffm.known_acceleration(v, w, u1, np.eye(3), m, 9.81)
-        z, d = ffm.dob_step(z, d if d is not None else np.zeros(3), f_prev if k else f, v,
-                            dt if k else 0.0, tau)
-        f_prev = f
-        v = v + dt * (f + d_true)
+        z, d = ffm.dob_step(z, d, f_prev, v, dt if k else 0.0, tau)  # z_k, d̂_k from v_k
+        f_prev = ffm.known_acceleration(v, w, u1, np.eye(3), m, 9.81)
+        v = v + dt * (f_prev + d_true)  # (2) with N1/m = d_true
     assert np.allclose(d, d_true, atol=1e-3)
 
 
@@ -264,3 +262,49 @@ def test_feedforward_scenarios_and_the_schema():
     table["controller"]["feedforward"] = "velocity+gravity"
     with pytest.raises(scenario.ScenarioError, match="controller.feedforward: must be one of"):
         scenario.parse(table)
+
+
+# ------------------------------------------------------------------ the companion
+
+@pytest.fixture(scope="module")
+def sc():
+    return scenario.load("leader-follow-ff")
+
+
+from test_companion_core import Bench, make, reference  # noqa: E402,F401  (the core's harness)
+
+
+def test_companion_state_reports_the_feed_forward_and_fades_it_when_vision_is_lost(sc,
+                                                                                   reference):
+    import json
+
+    from vtrack.wire.records import CompanionState
+
+    c = make(sc, reference)
+    b = Bench(c)
+    assert c.command("follow").ok
+    b.run(4.0)
+    assert c.mode == "following"
+    st = c.state().to_dict()
+    ff = st["feedforward"]
+    assert ff["mode"] == "velocity+delta" and ff["weight"] == 1.0
+    # the scripted leader stands still in the image: no velocity learnt, none fed
+    assert np.linalg.norm(ff["leader_velocity_m_s"]) < 0.02
+    assert np.linalg.norm(ff["fed_velocity_m_s"]) < 0.02
+    back = CompanionState.from_dict(json.loads(json.dumps(st)))
+    assert back.feedforward == ff
+    b.vision = False
+    b.run(0.5)
+    assert c.state().feedforward["weight"] == 0.0  # lost: nothing fed
+
+
+def test_velocity_estimate_block_of_summary_json(sc):
+    from vtrack.ladder.summary import velocity_estimate
+    truth = [{"t": 0.1 * k, "v_IL_I": [0.5, 0.0, 0.0]} for k in range(500)]
+    states = [{"t": 0.1 * k, "feedforward": {"leader_velocity_m_s": [0.5, 0.03, 0.0]}}
+              for k in range(500)]
+    e = velocity_estimate(states, truth, sc)
+    assert e["window_s"] == pytest.approx([20.0, 49.9]) and abs(e["samples"] - 300) <= 1
+    assert e["velocity_error_rms_m_s"] == pytest.approx(0.03)
+    none = velocity_estimate([{"t": 1.0}], truth, sc)
+    assert none["velocity_error_rms_m_s"] is None and "no velocity estimate" in none["note"]

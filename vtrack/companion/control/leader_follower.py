@@ -58,6 +58,7 @@ class Gains:
     gravity: float = 9.81
     feedforward: str = "none"  # controller.feedforward: feedforward.py (not in the seed)
     disturbance_observer_tau: float = 0.0  # controller.disturbance_observer_tau_s (0 = off)
+    position_error_limit: float = 0.0  # controller.position_error_limit: ‖x̄_h‖ seen (0 = none)
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -67,7 +68,7 @@ class Gains:
                    c.body_rate_limit_rad_s,
                    sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0,
                    c.gravity_feedforward, v.gravity_m_s2, c.feedforward,
-                   c.disturbance_observer_tau_s)
+                   c.disturbance_observer_tau_s, c.position_error_limit)
 
 
 def _sinc(x):
@@ -148,7 +149,7 @@ def auxiliary(s: LFState, g: Gains):
     L = L_omega(e)  # (26)
     R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C = (R_C^F)ᵀ: body → camera
     delta = np.asarray(g.delta, dtype=float)
-    r_p = g.kp * s.xbar_h - R_FC @ s.v + R_FC @ delta  # (36)
+    r_p = g.kp * seen_error(s.xbar_h, g) - R_FC @ s.v + R_FC @ delta  # (36)
     if s.ff is not None:
         r_p = r_p + s.ff.a  # (36'): the known leader velocity (and δ̄), feedforward.py
     r = np.concatenate((r_p, e))  # (35)
@@ -157,6 +158,20 @@ def auxiliary(s: LFState, g: Gains):
     B1[3:, 3:] = -L @ R_FC  # (42)
     Bbar = B1 @ B2_matrix(delta, s.pan, g.mass)  # (41)
     return e, L, R_FC, r_p, r, Bbar
+
+
+def seen_error(pos_err: np.ndarray, g: Gains) -> np.ndarray:
+    """The position error the law acts on: x̄_h (or e_p) itself, or, with
+    ``controller.position_error_limit`` L > 0 (not in the seed, issue 15), scaled down to
+    ‖·‖ ≤ L.  Far from the goal the seed's k_p x̄_h in r_p (36) asks for k_p ‖x̄_h‖ of
+    relative velocity at once (5 m of a 10 m d* at k_p = 20: 10 m/s through k_r/δ3 into
+    ω_n and θ̇_c): the rates saturate, the gimbal swings to its stop and the pattern leaves
+    the view within 0.5 s (the 15 m starts of bench/region_of_attraction.py).  Limited,
+    the far start is approached at ≤ k_p L d* m/s; within L the law is the seed's."""
+    if g.position_error_limit <= 0:
+        return pos_err
+    n = float(np.linalg.norm(pos_err))
+    return pos_err * (g.position_error_limit / n) if n > g.position_error_limit else pos_err
 
 
 def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.ndarray:
@@ -169,7 +184,7 @@ def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.
 def control_inputs(s: LFState, g: Gains):
     """Ū_n = B̄⁻¹ U of (50), with U of (57).  Returns (Ū_n, U, r, B̄)."""
     e, L, R_FC, r_p, r, Bbar = auxiliary(s, g)
-    U = robust_U(r, s.xbar_h, s.v, g)  # (57)
+    U = robust_U(r, seen_error(s.xbar_h, g), s.v, g)  # (57)
     if g.gravity_feedforward and s.R_I_F is not None:
         # not in the seed (issue 15, as the tracker's): N11 of (39) carries −(1/m) R_F^C N1,
         # whose known part is gravity, −g R_F^C R_I^F e3; cancelled here.  Without it the
