@@ -308,3 +308,17 @@ def test_velocity_estimate_block_of_summary_json(sc):
     assert e["velocity_error_rms_m_s"] == pytest.approx(0.03)
     none = velocity_estimate([{"t": 1.0}], truth, sc)
     assert none["velocity_error_rms_m_s"] is None and "no velocity estimate" in none["note"]
+
+
+def test_position_error_limit_clips_what_the_law_sees_and_is_off_by_default():
+    from vtrack.companion.control.leader_follower import seen_error
+    x = np.array([0.0, 0.3, 0.4])  # ‖x̄_h‖ = 0.5: 5 m at d* = 10 m
+    assert np.array_equal(seen_error(x, Gains()), x)
+    g = Gains(position_error_limit=0.05)
+    assert np.allclose(seen_error(x, g), 0.1 * x)
+    assert np.array_equal(seen_error(0.01 * x, g), 0.01 * x)  # inside: the seed's law
+    s = LFState(np.eye(3), x, np.zeros(3), np.zeros(3), 0.0, 0.0)
+    r_p = auxiliary(s, g)[3]
+    assert np.linalg.norm(r_p - R_F_C(0.0, 0.0).T @ np.asarray(g.delta)) == \
+        pytest.approx(g.kp * 0.05)  # approached at ≤ k_p L
+    assert scenario.load("leader-follow-ff").controller.position_error_limit == 0.0

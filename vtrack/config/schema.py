@@ -164,10 +164,11 @@ class Controller:
     # time constant (s), and cancels it in U's translational block (0 = off: N1 left to
     # the robust term ζ1, as printed).  vtrack/companion/control/feedforward.py dob_step.
     disturbance_observer_tau_s: float = _f(0.0, ge=0.0, le=60.0)
-    # Not in the seed (issue 15): the law acts on the position error x̄_h (e_p) scaled down
-    # to this norm (dimensionless, × d* in metres; 0 = none, as printed), so a far start is
-    # approached at ≤ k_p·limit·d* m/s instead of saturating ω_n and θ̇_c and losing the
-    # pattern.  vtrack/companion/control/leader_follower.py seen_error.
+    # Not in the seed (issue 15), leader-following: the law acts on the position error x̄_h
+    # scaled down to this norm (dimensionless, × d* in metres; 0 = none, as printed), so a
+    # far start is approached at ≤ k_p·limit·d* m/s instead of saturating ω_n and θ̇_c and
+    # losing the pattern; it must exceed the law's standing offset (0.074 as printed, ≈ 0
+    # with the feed-forward).  vtrack/companion/control/leader_follower.py seen_error.
     position_error_limit: float = _f(0.0, ge=0.0)
 
 
