@@ -1,0 +1,642 @@
+"""``sitl fleet``: several vehicles in one world — one process, one leader, one clock.
+
+Where the physics runs (issue 16): one process steps every airframe (a
+:class:`~vtrack.vehicle.vehicle_sim.VehicleSim` each, sharing one
+:class:`~vtrack.vehicle.world.leader.Leader`) with one clock.  Lockstep is then
+deterministic by construction — each airframe sees exactly what a single vehicle process
+would, at the same simulated instants — and the world's state (the leader, every
+follower's position for the separation check) lives in one place; a vehicle process per
+airframe would need its own world copy and a cross-process barrier per tick.  The cost:
+one core for all airframes (bench/fleet.py measures both layouts).
+
+Each airframe keeps its own identity, exactly as N ``sitl vehicle --sysid N`` would:
+- zenoh key space ``<fleet>/vehicle/<sysid>/…`` (vtrack/wire/keys.py), all on one session
+  listening by default on every vehicle's own endpoint (tcp/127.0.0.1:7447 + sysid − 1);
+- UDP MAVLink links, PX4 SITL's multi-instance convention: instance i = sysid − 1 sends to
+  127.0.0.1:14550 + i (QGroundControl, MAVProxy) and 127.0.0.1:14540 + i (MAVSDK);
+- its own lockstep clock keys: each period the process publishes a tick on every
+  vehicle's ``clock`` (with that vehicle's frame count) and waits until
+  ``--lockstep-clients`` clients of *each* vehicle have acknowledged on its ``clock/ack``
+  (its companion, and ``sitl run``'s ground station); then every airframe integrates the
+  period.  Pipelined lockstep is not offered here.
+
+Vehicles come from a fleet scenario's ``[[followers]]`` (vtrack/config/fleet.py) or, with
+``--count N``, from N copies of a scenario's one follower (sysid ``--first-sysid`` + i,
+each ``--spacing`` m further east): the camera-less benches.
+
+In real time (``--clock realtime``) the exit summary reports how late the loop fell behind
+the wall clock (``late_max_ms``, and the steps later than 5 ms).  Per-vehicle summaries (as
+``sitl vehicle --stats-out``) go to ``--stats-dir``/vehicle-<sysid>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+from vtrack.wire import keys
+from vtrack.wire.lockstep import Tick
+
+from .vehicle_process import (MAX_ATTACHED, UdpLink, _await_acks, _param, _zenoh_error,
+                              default_endpoint, endpoints_line)
+
+__all__ = ["FleetSim", "build_parser", "main", "LATE_MS"]
+
+LATE_MS = 5.0  # real time: a step later than this behind the wall clock is counted
+
+
+class FleetSim:
+    """N airframes in one world: one leader, one clock (``dt`` and step index shared).
+    ``vehicles``: ``[(sysid, scenario)]``; the other arguments are VehicleSim's."""
+
+    def __init__(self, vehicles, start="ground", home=None, params=None, camera=True,
+                 camera_rate=None):
+        from .telemetry import Home
+        from .vehicle_sim import VehicleSim
+
+        if not vehicles:
+            raise ValueError("a fleet needs at least one vehicle")
+        ids = [s for s, _ in vehicles]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"sysids must differ, got {ids}")
+        # one world: the followers' cameras draw one Scene (ground, markers, the leader's
+        # plate; ≈ 0.9 s and its textures each), built once per distinct look; each
+        # camera's own sensor noise (seed + sysid − 1: vehicle 1 draws as it would alone)
+        from .camera.camera_protocol import CameraComponent
+        from .camera.render import Scene
+        from .camera.sensor import CameraSensor
+
+        scenes: dict = {}
+        self.sims = []
+        for sysid, sc in vehicles:
+            sim = VehicleSim(sc, sysid, start, home or Home(), params, camera=False,
+                             camera_rate=camera_rate)
+            if camera:
+                look = repr((sc.camera.color, sc.seed, sc.ground, sc.leader, sc.mode))
+                if look not in scenes:
+                    scenes[look] = Scene.from_scenario(sc)
+                sim.camera = CameraSensor.from_scenario(
+                    dataclasses.replace(sc, seed=sc.seed + sysid - 1), scenes[look])
+                sim.camera_mav = CameraComponent.from_scenario(sc, sysid, fps=camera_rate)
+            self.sims.append(sim)
+        self.scenes = len(scenes)
+        dts = {s.dt for s in self.sims}
+        if len(dts) != 1:
+            raise ValueError("every airframe of a fleet steps at one physics rate "
+                             f"(vehicle.physics_rate_hz), got {sorted(1 / d for d in dts)}")
+        leader = self.sims[0].leader
+        for s in self.sims[1:]:
+            s.leader = leader  # one world: the same leader object for every camera and truth
+        self.dt = self.sims[0].dt
+
+    @property
+    def k(self) -> int:
+        return self.sims[0].k
+
+    @property
+    def t(self) -> float:
+        return self.sims[0].t
+
+    def positions(self):
+        """{sysid: x_IF_I} (m, NED) of every airframe now."""
+        return {s.sysid: s.q.x.copy() for s in self.sims}
+
+
+class SeparationMonitor:
+    """Distances between every pair of airframes (m, between body origins in I), checked
+    at simulated times: the closest pair seen, and an event ``[t_s, text]`` when a pair
+    comes closer than ``min_m`` and when it is apart again (0: only the closest kept)."""
+
+    def __init__(self, min_m: float = 0.0):
+        self.min_m = float(min_m)
+        self.closest = (float("inf"), None, None)  # (m, (a, b), t_s)
+        self.below: set = set()
+        self.events: list = []
+
+    def check(self, t: float, positions: dict) -> list:
+        import numpy as np
+
+        ids = sorted(positions)
+        new = []
+        for i, a in enumerate(ids):
+            for b in ids[i + 1:]:
+                d = float(np.linalg.norm(positions[a] - positions[b]))
+                if d < self.closest[0]:
+                    self.closest = (d, (a, b), t)
+                if self.min_m <= 0:
+                    continue
+                if d < self.min_m and (a, b) not in self.below:
+                    self.below.add((a, b))
+                    new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart, "
+                                   f"closer than {self.min_m:g} m"])
+                elif d >= self.min_m and (a, b) in self.below:
+                    self.below.discard((a, b))
+                    new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart again"])
+        self.events += new
+        return new
+
+    def as_dict(self) -> dict:
+        d, pair, t = self.closest
+        return {"min_separation_m": self.min_m,
+                "closest_m": d if pair else None, "closest_pair": list(pair) if pair else None,
+                "closest_at_s": t, "events": self.events[-200:]}
+
+
+def clones(sc, n: int, first_sysid: int = 1, spacing_m: float = 5.0):
+    """``[(sysid, scenario)]``: ``n`` copies of ``sc``'s follower, each ``spacing_m``
+    further east (I's y axis) than the one before."""
+    out = []
+    for i in range(n):
+        x = list(sc.vehicle.initial_position_m)
+        x[1] += i * spacing_m
+        out.append((first_sysid + i, dataclasses.replace(
+            sc, vehicle=dataclasses.replace(sc.vehicle, initial_position_m=x))))
+    return out
+
+
+def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description="Several simulated vehicles in one "
+                                 "world (one leader, one clock), each its own MAVLink "
+                                 "identity on zenoh and UDP.")
+    from vtrack.wire.mav import add_signing_argument
+    add_signing_argument(ap)
+    ap.add_argument("--scenario", default="formation",
+                    help="a fleet scenario ([[followers]]) or, with --count, any scenario "
+                         "(default formation)")
+    ap.add_argument("--count", type=int, default=0,
+                    help="N copies of the scenario's follower instead of its [[followers]]")
+    ap.add_argument("--first-sysid", type=int, default=1, help="with --count: the first sysid")
+    ap.add_argument("--spacing", type=float, default=5.0,
+                    help="with --count: metres east between copies (default 5)")
+    ap.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="zenoh key prefix (default vtrack)")
+    ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="zenoh endpoint to listen on (repeatable; default every "
+                         "vehicle's own, tcp/127.0.0.1:7447 shifted by its sysid − 1)")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh endpoint to connect to, e.g. a router (repeatable)")
+    ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
+    ap.add_argument("--clock", choices=("realtime", "lockstep", "free"), default="realtime")
+    ap.add_argument("--speed", type=float, default=1.0, help="real-time factor in realtime mode")
+    ap.add_argument("--lockstep-clients", type=int, default=1,
+                    help="clients of *each* vehicle that acknowledge its ticks (default 1)")
+    ap.add_argument("--lockstep-period", type=float, default=0.01,
+                    help="sim seconds between lockstep ticks (default 0.01)")
+    ap.add_argument("--lockstep-timeout", type=float, default=30.0,
+                    help="silence (wall s) of a vehicle's client before giving up (default 30)")
+    ap.add_argument("--lockstep-lead", type=int, default=1, metavar="P",
+                    help="lockstep: a vehicle whose clients have answered integrates its "
+                         "period and ticks again while the others still compute, at most P "
+                         "periods ahead of the slowest (default 1; 0: every vehicle waits "
+                         "for all); the bytes of each vehicle are the same either way")
+    ap.add_argument("--no-udp", action="store_true", help="no UDP MAVLink links")
+    ap.add_argument("--start", choices=("ground", "air"), default="ground")
+    ap.add_argument("--duration", type=float, default=0.0,
+                    help="stop after this many simulated seconds (default 0: until stopped)")
+    ap.add_argument("--no-camera", action="store_true", help="do not render camera frames")
+    ap.add_argument("--camera-rate", type=float, help="frames per second (default: scenario's)")
+    ap.add_argument("--truth-rate", type=float, default=50.0,
+                    help="ground-truth samples per second per vehicle (default 50, 0 = off)")
+    ap.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE",
+                    help="a flight-controller parameter for every vehicle (repeatable)")
+    ap.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT")
+    ap.add_argument("--min-separation", type=float, default=0.0, metavar="M",
+                    help="any two vehicles closer than M metres is an event (default: the "
+                         "scenario's min_separation_m)")
+    ap.add_argument("--stats-out", metavar="FILE", help="the fleet's exit summary as JSON")
+    ap.add_argument("--stats-dir", metavar="DIR",
+                    help="each vehicle's exit summary as DIR/vehicle-<sysid>.json")
+    return ap
+
+
+def _check(a) -> str | None:
+    import math
+    for flag in ("speed", "lockstep_period", "lockstep_timeout", "spacing"):
+        v = getattr(a, flag)
+        if not math.isfinite(v) or v <= 0:
+            return f"--{flag.replace('_', '-')} {v:g}: must be a finite number > 0"
+    if a.count < 0 or (a.count and not 1 <= a.first_sysid <= 256 - a.count):
+        return f"--count {a.count} from --first-sysid {a.first_sysid}: sysids are 1..255"
+    if a.lockstep_clients < 1:
+        return f"--lockstep-clients {a.lockstep_clients}: at least 1"
+    return None
+
+
+def load_vehicles(a):
+    """``[(sysid, scenario)]`` of the command line; raises ScenarioError or ValueError."""
+    from vtrack import config as scn
+    from vtrack.config.fleet import follower_scenarios
+
+    table, path = scn.load_table(a.scenario)
+    sc = scn.parse(table, str(path))
+    if a.count:
+        return clones(sc, a.count, a.first_sysid, a.spacing)
+    if not sc.followers:
+        raise ValueError(f"{path}: no [[followers]]: a fleet scenario lists them (or give "
+                         "--count N for copies of its one follower)")
+    return follower_scenarios(table, str(path))
+
+
+class _SharedWake:
+    """A WakeChannel whose event is shared by every vehicle's ack channel, so one wait on
+    that event wakes on any vehicle's ack (vtrack/wire/wake.py).  The reader waits on the
+    event itself, clears it, then polls every channel: a channel holding an ack it may
+    not take yet (its vehicle is ahead) must not keep waking it."""
+
+    def __init__(self, event):
+        import collections
+        self._q: collections.deque = collections.deque(maxlen=100000)
+        self._ev = event
+
+    def callback(self, sample) -> None:
+        self._q.append(sample)
+        self._ev.set()
+
+    def try_recv(self):
+        try:
+            return self._q.popleft()
+        except IndexError:
+            return None
+
+    def wait(self, timeout: float) -> bool:
+        """For a reader of this one channel (vehicle_process._await_acks, which empties it
+        before each wait): a queued sample, or the next one from any vehicle."""
+        if self._q:
+            return True
+        got = self._ev.wait(timeout)
+        self._ev.clear()
+        return got
+
+
+
+class _Port:
+    """One vehicle's zenoh keys, UDP links and counters."""
+
+    def __init__(self, session, sim, fleet: str, links, wake=None):
+        import zenoh
+
+        from vtrack.wire.wake import WakeChannel
+
+        k = lambda s: keys.key(s, sim.sysid, fleet)  # noqa: E731
+        self.sim, self.links = sim, links
+        self.pub_out = session.declare_publisher(
+            k("mavlink/out"), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH,
+            congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pub_cam = session.declare_publisher(
+            k("camera/jpeg"), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pub_truth = session.declare_publisher(k("truth"))
+        self.pub_clock = session.declare_publisher(
+            k("clock"), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH,
+            congestion_control=zenoh.CongestionControl.BLOCK)
+        self.sub_in = session.declare_subscriber(k("mavlink/in"),
+                                                 zenoh.handlers.FifoChannel(100000))
+        self.acks = _SharedWake(wake) if wake is not None else WakeChannel()
+        self.ack_sub = session.declare_subscriber(k("clock/ack"), self.acks.callback)
+        self.stats = {"mavlink_in_zenoh": 0, "mavlink_in_udp": 0, "mavlink_out": 0,
+                      "frames": 0, "lockstep_ticks": 0, "lockstep_timeouts": 0}
+        self.held: list = []
+        self.released: dict = {}
+        self.tick = None
+        self.gate = None  # overlapped lockstep: this vehicle's AckGate
+        self.attached: dict = {}  # step -> its clients' MAVLink, riding on their acks
+        self.step_id = 0
+        self.wait0 = self.next_pub = 0.0
+        self.done = False
+
+    def drain(self, readable=None) -> int:
+        """Inputs from zenoh and UDP; ``readable``: the UDP sockets a select() found ready
+        (one syscall for every link of the fleet instead of a failing recvfrom on each,
+        ≈ 20 µs apiece), None to try every link."""
+        n = 0
+        while True:
+            s = self.sub_in.try_recv()
+            if s is None:
+                break
+            self.stats["mavlink_in_zenoh"] += 1
+            self.sim.receive(s.payload.to_bytes())
+            n += 1
+        for link in self.links:
+            if readable is not None and link.sock not in readable:
+                continue
+            for data, addr in link.recv_all():
+                self.stats["mavlink_in_udp"] += 1
+                if self.sim.receive(data):
+                    link.heard(addr)
+                n += 1
+        return n
+
+    def publish(self, packets):
+        if packets:
+            self.pub_out.put(b"".join(packets))
+        for pkt in packets:
+            for link in self.links:
+                link.send(pkt)
+        self.stats["mavlink_out"] += len(packets)
+
+    def step_once(self, lockstep: bool, truth_every: int, readable=None):
+        """Inputs, one physics step, its outputs (held until the tick in lockstep)."""
+        self.drain(readable)
+        out, frames = self.sim.step()
+        if lockstep:
+            self.held.extend(out)
+        else:
+            self.publish(out)
+        for fr in frames:
+            self.pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
+            self.stats["frames"] += 1
+        if truth_every and self.sim.k % truth_every == 0:
+            self.pub_truth.put(self.sim.truth_json())
+
+    def open_tick(self, step_id: int, now: float):
+        """Lockstep: the period's packets and the state at the tick, then the tick."""
+        self.publish(self.held + self.sim.emit())
+        self.held.clear()
+        self.tick = Tick(step_id, int(round(self.sim.t * 1e9)), self.stats["frames"]).to_json()
+        self.pub_clock.put(self.tick)
+        self.step_id, self.wait0, self.next_pub = step_id, now, now + 0.25
+
+    def apply_attached(self, step_id: int):
+        """The clients' MAVLink for ``step_id`` (on their acks), applied now."""
+        for blob in self.attached.pop(step_id, []):
+            self.stats["mavlink_in_attached"] = self.stats.get("mavlink_in_attached", 0) + 1
+            self.sim.receive(blob)
+
+    def poll_acks(self, n_clients: int, timeout: float):
+        """Lockstep, without blocking: True once this vehicle's tick ``step_id`` is
+        answered, False while waiting (the tick re-published every 0.25 s), None when a
+        client it waits for has been silent for ``timeout`` s (as
+        vehicle_process._await_acks, whose gate rules these are)."""
+        from vtrack.wire.lockstep import AckGate, BadSample, parse_ack
+
+        now = time.perf_counter()
+        if self.gate is None:
+            self.gate = AckGate({}, admit=n_clients, started=now)
+        while (smp := self.acks.try_recv()) is not None:
+            try:
+                ack = parse_ack(smp.payload.to_bytes())
+                if self.gate.offer(ack, now) and ack.step is not None and \
+                        smp.attachment is not None and \
+                        self.step_id <= ack.step <= self.step_id + 1:
+                    blob = smp.attachment.to_bytes()  # as vehicle_process._await_acks
+                    if len(blob) <= MAX_ATTACHED:
+                        self.attached.setdefault(ack.step, []).append(blob)
+            except BadSample:
+                self.gate.ignored += 1
+        if self.gate.answered(self.step_id):
+            self.gate.forget_before(self.step_id - 1)
+            self.apply_attached(self.step_id)
+            self.sim.stages.add("lockstep wait", now - self.wait0)
+            return True
+        if self.gate.silent_for(self.step_id, now, since=self.wait0) > timeout:
+            return None
+        if now > self.next_pub:
+            self.pub_clock.put(self.tick)
+            self.next_pub = now + 0.25
+        return False
+
+    def summary(self, wall: float) -> dict:
+        sim = self.sim
+        return {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
+                "real_time_factor": sim.t / wall if wall > 0 else None, **self.stats,
+                "parser_bad": sim.parser.bad, "parser_unknown": sim.parser.unknown,
+                "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
+                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
+                "events": sim.fc.events[-50:], "stages": sim.stages.as_dict(),
+                "udp": [list(ln.remote) for ln in self.links]}
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+    from vtrack import config as scn
+    from vtrack.wire.mav import apply_signing_argument
+
+    from .telemetry import Home
+
+    why = _check(a) or apply_signing_argument(a.signing_key)
+    if why:
+        print(f"sitl fleet: {why}", file=sys.stderr)
+        return 2
+    try:
+        vehicles = load_vehicles(a)
+        if not a.min_separation:
+            a.min_separation = float(scn.load(a.scenario).min_separation_m)
+        lat, lon, alt = (float(v) for v in a.home.split(","))
+        fleet = FleetSim(vehicles, a.start, Home(lat, lon, alt), dict(a.param),
+                         camera=not a.no_camera, camera_rate=a.camera_rate)
+    except (scn.ScenarioError, ValueError) as e:
+        print(f"sitl fleet: {e}", file=sys.stderr)
+        return 2
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    from vtrack.wire.session import open_session
+
+    # by default every vehicle's own endpoint (7447 + sysid − 1), as N `sitl vehicle`s:
+    # `gcs --sysid N` and `sitl companion --sysid N` find theirs without --connect
+    listen = a.listen if a.listen is not None else \
+        [default_endpoint(s.sysid) for s in fleet.sims]
+    try:
+        session = open_session(listen, a.connect, config_file=a.zenoh_config)
+    except Exception as e:  # zenoh.ZError: a port in use, a bad endpoint
+        print(f"sitl fleet: {_zenoh_error(e, listen)}", file=sys.stderr)
+        return 2
+    ports: list[_Port] = []
+    import threading
+    wake = threading.Event()
+    try:
+        for sim in fleet.sims:
+            i = sim.sysid - 1  # PX4 SITL instance
+            try:
+                links = [] if a.no_udp else [UdpLink(("127.0.0.1", 14550 + i)),
+                                             UdpLink(("127.0.0.1", 14540 + i))]
+            except OSError as e:
+                print(f"sitl fleet: MAVLink UDP: cannot open a socket ({e.strerror}); use "
+                      "--no-udp", file=sys.stderr)
+                return 2
+            ports.append(_Port(session, sim, a.fleet, links, wake))
+            print(f"sitl fleet: vehicle {sim.sysid}: " + endpoints_line(
+                listen, [ln.remote for ln in links]), file=sys.stderr, flush=True)
+        return _run(a, fleet, ports, stop, wake)
+    finally:
+        for p in ports:
+            for link in p.links:
+                link.close()
+        session.close()
+
+
+def _readable(socks) -> set | None:
+    """The sockets with a datagram waiting (None when there are none to watch)."""
+    import select
+    if not socks:
+        return None
+    try:
+        return set(select.select(socks, [], [], 0)[0])
+    except (OSError, ValueError):
+        return None  # a closed socket: try them all
+
+
+def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, sep_every,
+                         while_waiting, wake) -> int:
+    """Lockstep where each vehicle moves on as soon as *its* clients have answered: it
+    integrates its period and publishes its next tick while the others' companions still
+    compute (their CPU overlaps its physics).  A vehicle runs at most ``--lockstep-lead``
+    periods ahead of the slowest.  Each vehicle's inputs and outputs, and so its bytes, are
+    those of the synchronous schedule; the separation check runs on the positions every
+    vehicle had at the same step, once all have passed it."""
+    now = time.perf_counter()
+    for p in ports:
+        p.open_tick(0, now)
+    boundary_pos: dict = {}  # step k (a multiple of sep_every) -> {sysid: x}
+    lead = int(a.lockstep_lead)
+    while not stop["flag"]:
+        live = [p for p in ports if not p.done]
+        if not live:
+            return 0
+        slowest = min(p.step_id for p in live)
+        moved = False
+        for p in live:
+            if p.step_id > slowest + lead:
+                continue
+            st = p.poll_acks(a.lockstep_clients, a.lockstep_timeout)
+            if st is None:
+                p.stats["lockstep_timeouts"] += 1
+                print(f"sitl fleet: lockstep: vehicle {p.sim.sysid}: no ack for step "
+                      f"{p.step_id} within {a.lockstep_timeout:g} s; stopping", file=sys.stderr)
+                return 3
+            if not st:
+                continue
+            p.stats["lockstep_ticks"] += 1
+            moved = True
+            for _ in range(spt):
+                if n_max is not None and p.sim.k >= n_max:
+                    break
+                p.step_once(True, truth_every)
+                if len(ports) > 1 and p.sim.k % sep_every == 0:
+                    boundary_pos.setdefault(p.sim.k, {})[p.sim.sysid] = p.sim.q.x.copy()
+            if n_max is not None and p.sim.k >= n_max:
+                p.done = True
+                p.publish(p.held)
+                p.held.clear()
+            else:
+                p.open_tick(p.step_id + 1, time.perf_counter())
+        for k in sorted(boundary_pos):
+            if len(boundary_pos[k]) < len(ports):
+                break
+            for ev in sep.check(k * fleet.dt, boundary_pos.pop(k)):
+                print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
+        if not moved:
+            while_waiting()
+            if wake is not None:
+                wake.wait(0.001)  # any vehicle's ack wakes it at once; inputs every 1 ms
+                wake.clear()
+            else:
+                time.sleep(0.0002)
+    return 0
+
+
+def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
+    spt = max(1, int(round(a.lockstep_period / fleet.dt)))
+    lockstep = a.clock == "lockstep"
+    truth_every = int(round(1.0 / (a.truth_rate * fleet.dt))) if a.truth_rate > 0 else 0
+    n_max = int(round(a.duration / fleet.dt)) if a.duration > 0 else None
+    sep = SeparationMonitor(a.min_separation)
+    sep_every = max(1, int(round(0.02 / fleet.dt)))  # 50 Hz of simulated time
+    late = {"max_ms": 0.0, "steps_over": 0, "at_s": None}
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    result = 0
+
+    socks = [ln.sock for p in ports for ln in p.links]
+
+    def while_waiting():
+        ready = _readable(socks)
+        for p in ports:
+            if p.drain(ready):
+                p.publish(p.sim.replies())
+
+    if lockstep and a.lockstep_lead > 0:
+        result = _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep,
+                                      sep_every, while_waiting, wake)
+    while not (lockstep and a.lockstep_lead > 0) and not stop["flag"] and \
+            (n_max is None or fleet.k < n_max):
+        if lockstep and fleet.k % spt == 0:
+            step_id = fleet.k // spt
+            t_ns = int(round(fleet.t * 1e9))
+            for p in ports:
+                p.publish(p.held + p.sim.emit())
+                p.held.clear()
+                p.tick = Tick(step_id, t_ns, p.stats["frames"]).to_json()
+                p.pub_clock.put(p.tick)
+            ok = True
+            for p in ports:  # every vehicle's clients: the slowest sets the pace
+                t_wait = time.perf_counter()
+                ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
+                                 stop, while_waiting, lambda p=p: p.pub_clock.put(p.tick),
+                                 p.released, attached=p.attached)
+                if ok:
+                    p.apply_attached(step_id)
+                p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
+                if not ok:
+                    if not stop["flag"]:
+                        p.stats["lockstep_timeouts"] += 1
+                        print(f"sitl fleet: lockstep: vehicle {p.sim.sysid}: no ack for step "
+                              f"{step_id} within {a.lockstep_timeout:g} s; stopping",
+                              file=sys.stderr)
+                        result = 3
+                    break
+                p.stats["lockstep_ticks"] += 1
+            if not ok:
+                break
+        ready = _readable(socks)
+        for p in ports:
+            p.step_once(lockstep, truth_every, ready)
+        if len(ports) > 1 and fleet.k % sep_every == 0:
+            for ev in sep.check(fleet.t, fleet.positions()):
+                print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
+        if a.clock == "realtime":
+            behind = (time.perf_counter() - wall0) - fleet.t / a.speed
+            if behind * 1e3 > late["max_ms"]:
+                late["max_ms"], late["at_s"] = behind * 1e3, fleet.t
+            if behind * 1e3 > LATE_MS:
+                late["steps_over"] += 1
+            while not stop["flag"]:
+                ahead = fleet.t / a.speed - (time.perf_counter() - wall0)
+                if ahead <= 0.0:
+                    break
+                while_waiting()
+                time.sleep(min(ahead, 0.0003))
+    for p in ports:
+        if p.held:
+            p.publish(p.held)
+    wall = time.perf_counter() - wall0
+    per = [p.summary(wall) for p in ports]
+    summary = {"vehicles": len(ports), "sysids": [p.sim.sysid for p in ports],
+               "clock": a.clock, "sim_time_s": fleet.t, "wall_time_s": wall,
+               "real_time_factor": fleet.t / wall if wall > 0 else None,
+               "camera": not a.no_camera, "separation": sep.as_dict(),
+               # CPU seconds of this process (all threads): the cost, whatever the load
+               "cpu_time_s": time.process_time() - cpu0}
+    if a.clock == "realtime":
+        summary.update({"late_max_ms": late["max_ms"], "late_max_at_s": late["at_s"],
+                        f"steps_late_over_{LATE_MS:g}ms":
+                        late["steps_over"], "steps": fleet.k})
+    print("sitl fleet: " + json.dumps(summary), file=sys.stderr)
+    if a.stats_out:
+        Path(a.stats_out).write_text(json.dumps({**summary, "per_vehicle": per}, indent=2))
+    if a.stats_dir:
+        d = Path(a.stats_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        for s in per:
+            (d / f"vehicle-{s['sysid']}.json").write_text(json.dumps(s, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main())
