@@ -152,6 +152,24 @@ class Controller:
     # Trajectory tracker: cancel gravity's known part g R_I^F e3 in U of (103) (attitude
     # from telemetry).  Not in the seed: autopilot/control/trajectory_tracker.py says why.
     gravity_feedforward: bool = _f(False)
+    # Not in the seed (issue 15; docs/FEEDFORWARD.md): feed the known terms the law as
+    # printed leaves to its robust term.  "none" = the law as printed; "velocity" = the
+    # estimated leader velocity (leader-follow) or the recorded desired velocity (track)
+    # added to r_p of (36)/(93), and the leader's / desired camera's angular velocity
+    # cancelled in U's rotational block; "velocity+delta" also cancels δ's standing offset
+    # ‖δ‖ d*/k_p (docs/ERRATA.md E4).  vtrack/companion/control/feedforward.py.
+    feedforward: str = _f("none", choices=("none", "velocity", "velocity+delta"))
+    # Not in the seed (issue 15): a disturbance observer on (2) estimates N1/m (drag, wind,
+    # thrust error) from telemetry v, ω, the attitude and the thrust commanded, with this
+    # time constant (s), and cancels it in U's translational block (0 = off: N1 left to
+    # the robust term ζ1, as printed).  vtrack/companion/control/feedforward.py dob_step.
+    disturbance_observer_tau_s: float = _f(0.0, ge=0.0, le=60.0)
+    # Not in the seed (issue 15), leader-following: the law acts on the position error x̄_h
+    # scaled down to this norm (dimensionless, × d* in metres; 0 = none, as printed), so a
+    # far start is approached at ≤ k_p·limit·d* m/s instead of saturating ω_n and θ̇_c and
+    # losing the pattern; it must exceed the law's standing offset (0.074 as printed, ≈ 0
+    # with the feed-forward).  vtrack/companion/control/leader_follower.py seen_error.
+    position_error_limit: float = _f(0.0, ge=0.0)
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,9 @@ class Gains:
     gimbal_rate_limit: float = 0.0  # rad/s per axis on θ̇_c; 0 = none
     gravity_feedforward: bool = False  # trajectory tracker only (trajectory_tracker.py)
     gravity: float = 9.81
+    feedforward: str = "none"  # controller.feedforward: feedforward.py (not in the seed)
+    disturbance_observer_tau: float = 0.0  # controller.disturbance_observer_tau_s (0 = off)
+    position_error_limit: float = 0.0  # controller.position_error_limit: ‖x̄_h‖ seen (0 = none)
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -64,7 +67,8 @@ class Gains:
                    c.zeta2_v_gain, c.zeta2_w_gain, c.sigma, v.mass_kg, tuple(v.inertia_kg_m2),
                    c.body_rate_limit_rad_s,
                    sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0,
-                   c.gravity_feedforward, v.gravity_m_s2)
+                   c.gravity_feedforward, v.gravity_m_s2, c.feedforward,
+                   c.disturbance_observer_tau_s, c.position_error_limit)
 
 
 def _sinc(x):
@@ -135,6 +139,8 @@ class LFState:
     w: np.ndarray  # ω_IF^F
     pan: float  # θ_p
     tilt: float  # θ_t
+    ff: object = None  # FeedForward (feedforward.py): known terms of (36'), (57'); None = none
+    R_I_F: np.ndarray | None = None  # attitude (body → inertial), for gravity feed-forward
 
 
 def auxiliary(s: LFState, g: Gains):
@@ -143,13 +149,29 @@ def auxiliary(s: LFState, g: Gains):
     L = L_omega(e)  # (26)
     R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C = (R_C^F)ᵀ: body → camera
     delta = np.asarray(g.delta, dtype=float)
-    r_p = g.kp * s.xbar_h - R_FC @ s.v + R_FC @ delta  # (36)
+    r_p = g.kp * seen_error(s.xbar_h, g) - R_FC @ s.v + R_FC @ delta  # (36)
+    if s.ff is not None:
+        r_p = r_p + s.ff.a  # (36'): the known leader velocity (and δ̄), feedforward.py
     r = np.concatenate((r_p, e))  # (35)
     B1 = np.zeros((6, 6))
     B1[:3, :3] = -R_FC
     B1[3:, 3:] = -L @ R_FC  # (42)
     Bbar = B1 @ B2_matrix(delta, s.pan, g.mass)  # (41)
     return e, L, R_FC, r_p, r, Bbar
+
+
+def seen_error(pos_err: np.ndarray, g: Gains) -> np.ndarray:
+    """The position error the law acts on: x̄_h (or e_p) itself, or, with
+    ``controller.position_error_limit`` L > 0 (not in the seed, issue 15), scaled down to
+    ‖·‖ ≤ L.  Far from the goal the seed's k_p x̄_h in r_p (36) asks for k_p ‖x̄_h‖ of
+    relative velocity at once (5 m of a 10 m d* at k_p = 20: 10 m/s through k_r/δ3 into
+    ω_n and θ̇_c): the rates saturate, the gimbal swings to its stop and the pattern leaves
+    the view within 0.5 s (the 15 m starts of bench/region_of_attraction.py).  Limited,
+    the far start is approached at ≤ k_p L d* m/s; within L the law is the seed's."""
+    if g.position_error_limit <= 0:
+        return pos_err
+    n = float(np.linalg.norm(pos_err))
+    return pos_err * (g.position_error_limit / n) if n > g.position_error_limit else pos_err
 
 
 def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.ndarray:
@@ -162,7 +184,16 @@ def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.
 def control_inputs(s: LFState, g: Gains):
     """Ū_n = B̄⁻¹ U of (50), with U of (57).  Returns (Ū_n, U, r, B̄)."""
     e, L, R_FC, r_p, r, Bbar = auxiliary(s, g)
-    U = robust_U(r, s.xbar_h, s.v, g)  # (57)
+    U = robust_U(r, seen_error(s.xbar_h, g), s.v, g)  # (57)
+    if g.gravity_feedforward and s.R_I_F is not None:
+        # not in the seed (issue 15, as the tracker's): N11 of (39) carries −(1/m) R_F^C N1,
+        # whose known part is gravity, −g R_F^C R_I^F e3; cancelled here.  Without it the
+        # law settles where (k_r k_p + 1) x̄_h,z = g (0.49 m low for the defaults)
+        U[:3] += g.gravity * (R_FC @ np.asarray(s.R_I_F)[2])
+    if s.ff is not None:
+        U[3:] -= L @ s.ff.w  # (57'): cancels the known part L_ω ω_IL^C of N12 (40)
+        if s.ff.d is not None:  # (57''): N11 ∋ −(1/m) R_F^C N1 (39), N1/m observed as d̂
+            U[:3] += R_FC @ s.ff.d
     Un = command_limits(np.linalg.solve(Bbar, U), g)  # (50)
     return Un, U, r, Bbar
 
@@ -198,7 +229,16 @@ def _measurable_rates(s: LFState, Un: np.ndarray, g: Gains):
     w_CL_C = -R_FC @ s.w - R_FC @ w_FC_F  # (25) without ω_IL^C
     w_IC_C = R_FC @ (s.w + w_FC_F)  # camera rate in C
     xh_dot = -skew(w_IC_C) @ s.xbar_h  # (34) without leader terms and without R v / d*
+    lead = getattr(s.ff, "leader", None)
+    if lead is not None:
+        # not in the seed (issue 15): with the leader's terms estimated (and d* with them),
+        # U̇_n1 follows the whole of (25) and (34)
+        v_L_C, d_s = lead
+        w_CL_C = w_CL_C + s.ff.w  # (25): + ω_IL^C
+        xh_dot = xh_dot + (v_L_C - R_FC @ s.v) / d_s  # (34)
     v_dot = -np.cross(s.w, s.v) + np.array([0.0, 0.0, u1 / g.mass])  # (2) without N1
+    if g.gravity_feedforward and s.R_I_F is not None:
+        v_dot = v_dot + g.gravity * np.asarray(s.R_I_F)[2]  # its known part: gravity
     return w_CL_C, xh_dot, v_dot, thc
 
 
@@ -210,7 +250,8 @@ def Un_dot_known(s: LFState, g: Gains, h: float = 1e-6) -> np.ndarray:
 
     def moved(k):
         return LFState(exp_so3(k * h * w_CL) @ s.R_bar, s.xbar_h + k * h * xh_dot,
-                       s.v + k * h * v_dot, s.w, s.pan + k * h * thc[0], s.tilt + k * h * thc[1])
+                       s.v + k * h * v_dot, s.w, s.pan + k * h * thc[0], s.tilt + k * h * thc[1],
+                       s.ff, s.R_I_F)  # the feed-forward held: its derivative is in N22 (53)
 
     return (control_inputs(moved(1), g)[0] - control_inputs(moved(-1), g)[0]) / (2 * h)
 

@@ -50,6 +50,7 @@ class TTState:
     pan: float
     tilt: float
     R_I_F: np.ndarray | None = None  # attitude (body → inertial), for gravity feed-forward
+    ff: object = None  # FeedForward (feedforward.py): known terms of (93'), (103'); None = none
 
 
 def errors(s: TTState):
@@ -67,6 +68,8 @@ def auxiliary(s: TTState, g: Gains):
     R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C: body → camera
     delta = np.asarray(g.delta, dtype=float)
     r_p = g.kp * e_p + s.v + delta  # (93)
+    if s.ff is not None:
+        r_p = r_p + s.ff.a  # (93'): minus the desired velocity R_I^F ẋ_IF_d (and δ̄)
     r = np.concatenate((r_p, e))  # (92)
     B1 = np.zeros((6, 6))
     B1[:3, :3] = np.eye(3)
@@ -79,6 +82,10 @@ def control_inputs(s: TTState, g: Gains):
     """Ū_n = B̄⁻¹ U with U of (103).  Returns (Ū_n, U, r, B̄)."""
     e_p, e, L, R_FC, r, Bbar = auxiliary(s, g)
     U = robust_U(r, e_p, s.v, g)  # (103), ζ1 like (75)
+    if s.ff is not None:
+        U[3:] -= L @ s.ff.w  # (103'): cancels the known L_ω ω_IC_d^C of N12 (101)
+        if s.ff.d is not None:  # (103''): N11 ∋ (1/m) N1 (100), N1/m observed as d̂
+            U[:3] -= s.ff.d
     if g.gravity_feedforward and s.R_I_F is not None:
         # not in the seed: cancel the known part of N1/m in (100), gravity g R_I^F e3 in F
         # (B1's upper block is I, so it enters U directly).  Without it the tracker
@@ -100,18 +107,33 @@ def Un_dot_known(s: TTState, g: Gains, h: float = 1e-6) -> np.ndarray:
     v_dot = -np.cross(s.w, s.v) + np.array([0.0, 0.0, u1 / g.mass])  # (2) without N1
     if g.gravity_feedforward and s.R_I_F is not None:
         v_dot = v_dot + g.gravity * np.asarray(s.R_I_F)[2]  # its known part: gravity
+    des = getattr(s.ff, "desired", None)  # the feed-forward's known desired motion
+    if des is not None:
+        # not in the seed (issue 15): with the desired rates known from the sequence (and
+        # d* with them), U̇_n1 also follows them: R̄_d by −S(ω_d) R̄_d, x̄_dh by (ERRATA E3)
+        # −S(ω_d) x̄_dh − R_I^{C_d} ẋ_IF_d / d*, e_p by the whole of (90)
+        v_Cd, w_Cd, d_s = des
+        R_e = s.R_bar @ s.R_bar_d.T
+        ep_dot = ep_dot + (s.v - R_F_C(s.pan, s.tilt) @ (R_e @ v_Cd)) / d_s  # (90)
+        xdh_dot = -np.cross(w_Cd, s.xbar_dh) - v_Cd / d_s
+    else:
+        w_Cd, xdh_dot = np.zeros(3), np.zeros(3)
+    if s.ff is not None and s.ff.d is not None:
+        v_dot = v_dot + s.ff.d  # N1/m as observed
     # move R̄ (hence R_e = R̄ R̄_dᵀ) by Ṙ_e = −S(ω_CdC^C) R_e; keep x̄_dh, and move x̄_h so
     # that e_p = R_C^F (R_e x̄_dh − x̄_h) moves by ep_dot
 
     def moved(k):
         dt = k * h
         Rb = exp_so3(-dt * w_CdC_C) @ s.R_bar
+        Rbd = exp_so3(-dt * w_Cd) @ s.R_bar_d if des is not None else s.R_bar_d
+        xdh = s.xbar_dh + dt * xdh_dot
         pan, tilt = s.pan + dt * thc[0], s.tilt + dt * thc[1]
         R_CF2 = R_F_C(pan, tilt)
         ep_new = e_p + dt * ep_dot
-        xh = (Rb @ s.R_bar_d.T) @ s.xbar_dh - R_CF2.T @ ep_new
-        return TTState(Rb, xh, s.R_bar_d, s.xbar_dh, s.v + dt * v_dot, s.w, pan, tilt,
-                       s.R_I_F)
+        xh = (Rb @ Rbd.T) @ xdh - R_CF2.T @ ep_new
+        return TTState(Rb, xh, Rbd, xdh, s.v + dt * v_dot, s.w, pan, tilt,
+                       s.R_I_F, s.ff)  # the feed-forward held: its derivative is in N22
 
     return (control_inputs(moved(1), g)[0] - control_inputs(moved(-1), g)[0]) / (2 * h)
 
