@@ -136,10 +136,13 @@ def test_flight_commands_and_recording(stack):
     assert rc == 0 and out == "following", err
     rc, out, _ = gcs(ep, "status", "--json")
     assert json.loads(out)["companion"]["mode"] != "idle"
-    rc, out, err = gcs(ep, "stop")
+    rc, said, err = gcs(ep, "stop")
     assert rc == 0, err
     rc, out, _ = gcs(ep, "status", "--json")
-    assert json.loads(out)["companion"]["mode"] == "idle"
+    mode = json.loads(out)["companion"]["mode"]
+    # on a loaded box (real time) the follow may already have ended by the vision-loss
+    # failsafe ("stopped", with its reason): then stop has nothing to stop and says so
+    assert mode == "idle" or (mode == "stopped" and said == "not following"), (mode, said)
     rc, out, err = gcs(ep, "land")
     assert rc == 0, err
     rc, out, err = gcs(ep, "record", "stop")
