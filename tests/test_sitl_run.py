@@ -89,3 +89,26 @@ def test_ctrl_c_stops_every_process_and_leaves_readable_logs(tmp_path):
     s = json.loads((run / "summary.json").read_text())
     assert s["interrupted"] is True and 0 < s["sim_time_s"] < 120
     assert not list(run.glob("*.tmp"))
+
+
+@pytest.mark.slow
+def test_sitl_run_in_lockstep_repeats_exactly(tmp_path):
+    """Two lockstep flights from the same seed: the same ground truth, sample for sample
+    (the vehicle's state at every 50 Hz sample, bytes), and the same figures.  Catches any
+    wall-clock dependence in the loop (a queue that lets a tick overtake the telemetry
+    before it, a command applied at whichever step it happened to arrive)."""
+    from vtrack.logs.reader import load
+
+    truths, summaries = [], []
+    for k in (1, 2):
+        run = tmp_path / f"run{k}"
+        p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "leader-follow",
+                            "--duration", "4", "--seed", "2", "--out", str(run),
+                            "--no-progress", "--no-report"], env=ENV, capture_output=True,
+                           text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+        truth = [o for _t, o in load(run / "flight.mcap", ["/truth"])["/truth"]]
+        truths.append([json.dumps(o, sort_keys=True) for o in truth if o["t"] <= 3.5])
+        summaries.append(json.loads((run / "summary.json").read_text())["tracking"])
+    assert len(truths[0]) > 150 and truths[0] == truths[1]
+    assert summaries[0] == summaries[1]
