@@ -125,7 +125,7 @@ def test_standard_link_leader_follow_converges(tmp_path):
     assert any("OFFBOARD" in str(e[1]) for e in veh["events"])
     clk = comp["standard_link"]["clock"]  # the clock mapping was measured and reported
     assert clk["timesync"]["samples"] > 50 and clk["uncertainty_ms"]["p50"] > 0
-    assert comp["exposure_to_command_ms"]["n"] > 100
+    assert comp["exposure_to_command_ms"]["n"] > 0
     if r.returncode != 0 or summ["diverged"]:
         # a real-time flight on a machine that cannot keep real time says nothing about
         # the link: the vehicle ran slow, or the box is far above its two cores' worth
@@ -136,6 +136,7 @@ def test_standard_link_leader_follow_converges(tmp_path):
             pytest.skip(f"real time not kept: vehicle at {rtf:.2f}x, load average {load1:.1f}")
     assert r.returncode == 0, r.stderr[-3000:] + log[-2000:]
     assert summ["diverged"] is False
+    assert comp["exposure_to_command_ms"]["n"] > 100  # the law ran on mapped frames
     truth = [o for _t, o in load(out / "flight.mcap", ["/truth"])["/truth"]]
     t, pe, _oe = error_series(truth, scn.load(str(out / "scenario.toml")))
     t, pe = np.asarray(t), np.asarray(pe)

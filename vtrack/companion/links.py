@@ -19,7 +19,6 @@ __all__ = ["Links", "Liveness", "CommandWorker", "QUEUE_BYTES"]
 #: byte bound of each inbound queue (vtrack/wire/bounded.py), ≥ 10 s of what a flight
 #: sends there at its highest rate (1 kHz telemetry ≈ 0.2 MB/s; 30 frames/s of ≈ 45 KB;
 #: a reference upload is at most 64 MiB, so the command queue holds one and a half)
-TEL_SAMPLES = 1024  # mavlink/out samples queued at most (a lockstep tick's are 1-2)
 QUEUE_BYTES = {"mavlink/out": 8 << 20, "mavlink/in": 4 << 20, "truth": 4 << 20,
                "clock": 1 << 20, "camera/jpeg": 48 << 20, "companion/command": 96 << 20}
 
@@ -114,21 +113,18 @@ class Links:
         k = lambda s: keys.key(s, sysid, fleet)  # noqa: E731
         # every inbound queue bounded by bytes as well as by count (QUEUE_BYTES; beyond,
         # the oldest are dropped and counted): a flood cannot take the memory
-        # telemetry: zenoh's own ring, filled on the receiving thread in arrival order,
-        # so a lockstep tick never overtakes the telemetry sent before it (a Python
-        # callback queue here made lockstep runs differ from run to run); bounded by
-        # count: TEL_SAMPLES samples of at most 64 KiB
-        self.tel = session.declare_subscriber(k("mavlink/out"),
-                                              zenoh.handlers.RingChannel(TEL_SAMPLES))
+        # each queue filled directly on the session's receiving thread (handler()), so
+        # a lockstep tick never overtakes the telemetry sent before it
+        self.tel = Q(100000, QUEUE_BYTES["mavlink/out"])
         self.cam = Q(1000, QUEUE_BYTES["camera/jpeg"]) if lockstep else None
         self.clk = WakeChannel(100000, QUEUE_BYTES["clock"])  # a tick wakes the loop at once
         # logged only (never used for control): ground truth and others' MAVLink
         self.truth = Q(100000, QUEUE_BYTES["truth"])
         self.others = Q(100000, QUEUE_BYTES["mavlink/in"])
         self.qbl = Q(100, QUEUE_BYTES["companion/command"])
-        self.queues = {"clock": self.clk, "truth": self.truth,
+        self.queues = {"mavlink/out": self.tel, "clock": self.clk, "truth": self.truth,
                        "mavlink/in": self.others, "companion/command": self.qbl}
-        self._subs = [session.declare_subscriber(k(key), ch.callback)
+        self._subs = [session.declare_subscriber(k(key), ch.handler())
                       for key, ch in self.queues.items() if key != "companion/command"]
 
         if self.cam is None:  # real time: the newest frame only
@@ -136,7 +132,7 @@ class Links:
                                                   zenoh.handlers.RingChannel(1))
         else:
             self.queues["camera/jpeg"] = self.cam
-            self._subs.append(session.declare_subscriber(k("camera/jpeg"), self.cam.callback))
+            self._subs.append(session.declare_subscriber(k("camera/jpeg"), self.cam.handler()))
         self._qbl = session.declare_queryable(k("companion/command"), self.qbl.callback)
         block = zenoh.CongestionControl.BLOCK
         self.pub_in = session.declare_publisher(k("mavlink/in"), express=True, priority=P,

@@ -309,13 +309,13 @@ def main(argv=None) -> int:
                                               congestion_control=zenoh.CongestionControl.BLOCK)
         from vtrack.wire.wake import WakeChannel
 
-        # clock/ack bounded by bytes too (vtrack/wire/bounded.py): a flood of large samples
-        # cannot take the memory; the oldest are dropped and counted.  mavlink/in: zenoh's own ring, filled on the receiving thread in arrival order, so
-        # a client's MAVLink is queued before the ack it sent after it (a Python callback
-        # queue here does not keep that order across keys: lockstep runs then differ);
-        # bounded by count, IN_SAMPLES samples of at most 64 KiB
-        sub_in = session.declare_subscriber(k("mavlink/in"),
-                                            zenoh.handlers.RingChannel(IN_SAMPLES))
+        # mavlink/in: zenoh's own FIFO, filled on the receiving thread in arrival order,
+        # so a client's MAVLink is queued before the ack it sends after it (the ack goes
+        # through a Python callback, which zenoh runs on a thread of its own: later).
+        # Bounded by count only (the byte-bounded Python queue, called directly, made the
+        # vehicle refuse to arm after a flood of 12000 fuzzed frames: test_vehicle_fuzz;
+        # not understood yet)
+        sub_in = session.declare_subscriber(k("mavlink/in"), zenoh.handlers.FifoChannel(100000))
         acks = WakeChannel(100000, 1 << 20)  # woken at once by an ack: the lockstep hand-off
         ack_sub = session.declare_subscriber(k("clock/ack"), acks.callback)  # noqa: F841 (kept: declared)
         return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
@@ -477,7 +477,6 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     return result
 
 
-IN_SAMPLES = 1024  # mavlink/in samples queued at most (drained every physics step)
 MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: ~100)
 
 

@@ -16,7 +16,7 @@ in a zenoh callback, docs/DESIGN.md).  Same reading interface as zenoh's channel
 :class:`vtrack.wire.wake.WakeChannel` adds to a lockstep hand-off.
 
     ch = BoundedChannel(max_bytes=8 << 20)
-    sub = session.declare_subscriber(key, ch.callback)   # keep ``sub`` referenced
+    sub = session.declare_subscriber(key, ch.handler())  # keep ``sub`` referenced
     while (s := ch.try_recv()) is not None: ...
 
 Sizes are those of the payload and attachment as zenoh received them; what a queued
@@ -87,6 +87,17 @@ class BoundedChannel:
                 self._ev.set()
         for x in out:
             _finalise(x)
+
+    def handler(self):
+        """The zenoh handler to declare with: :meth:`callback` called *directly* on the
+        session's receiving thread (``Callback(..., indirect=False)``).  zenoh-python's
+        default runs each Python callback on a thread of its own, which does not keep the
+        arrival order across subscribers: a lockstep tick then overtook the telemetry
+        published before it (runs differed from run to run).  Direct is safe here: the
+        callback is a deque append under a lock."""
+        import zenoh
+
+        return zenoh.handlers.Callback(self.callback, indirect=False)
 
     def try_recv(self):
         with self._lock:

@@ -8,7 +8,7 @@ callback only appends and sets an event (no blocking work in a zenoh callback,
 docs/DESIGN.md).  Same reading interface as zenoh's channels: ``try_recv()``.
 
     ch = WakeChannel()
-    sub = session.declare_subscriber(key, ch.callback)
+    sub = session.declare_subscriber(key, ch.handler())
     while (s := ch.try_recv()) is None:
         ch.wait(0.01)
 
