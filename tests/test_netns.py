@@ -5,6 +5,7 @@ A, the companion in B, ``sitl router`` here listening on both links.  A and B ha
 to each other, so every camera frame the companion counts and every telemetry sample
 crossed the router.  Skipped where namespaces cannot be made (needs CAP_NET_ADMIN)."""
 
+import itertools
 import os
 import select
 import signal
@@ -17,6 +18,7 @@ import pytest
 from vehicle_helpers import ROOT, free_port
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT), MAVLINK20="1")
+_USES = itertools.count()
 
 
 def _ip(*args, ns=None, check=True):
@@ -27,8 +29,11 @@ def _ip(*args, ns=None, check=True):
 @pytest.fixture
 def two_networks():
     """({"a": ns, "b": ns}, {"a": router address on A's link, "b": ... on B's})."""
-    tag = f"{os.getpid() % 100000}"
-    net = 100 + os.getpid() % 100
+    # a fresh tag per use: the kernel removes a deleted namespace's veth pair
+    # asynchronously, so the next test must not reuse the names (EEXIST)
+    n = next(_USES)
+    tag = f"{os.getpid() % 10000}{n % 10}"
+    net = 100 + (os.getpid() + n) % 100
     names = {"a": f"vt{tag}a", "b": f"vt{tag}b"}
     made = []
     try:
@@ -48,6 +53,8 @@ def two_networks():
     finally:
         for ns in made:
             _ip("netns", "del", ns, check=False)  # its veth end goes with it
+        for side in names:
+            _ip("link", "del", f"vt{tag}{side}0", check=False)  # if not gone already
 
 
 def _start(cmd, ns=None):
