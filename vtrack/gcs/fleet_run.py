@@ -32,7 +32,7 @@ import sys
 import time
 from pathlib import Path
 
-from vtrack.gcs.run_support import (EXIT_DIVERGED, _child_env, _KeepAlive, _preexec,
+from vtrack.gcs.run_support import (_KeepAlive, _preexec, finish,
                                     _summary, _write_atomic)
 
 __all__ = ["fly_fleet", "fleet_summary"]
@@ -67,7 +67,7 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
     from vtrack.gcs.cli import build_parser as gcs_parser
     from vtrack.gcs.cli import run_command
     from vtrack.gcs.client import GcsError, GroundStation
-    from vtrack.gcs.run import _free_port, _reference
+    from vtrack.gcs.run import _children_setup, _reference
     from vtrack.wire import keys
     from vtrack.wire.lockstep import BadSample, parse_tick
     from vtrack.wire.session import SessionError, open_session
@@ -82,15 +82,7 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                       scn.dumps(ft))
         _reference(fsc, d)
         vdirs[sysid], vscen[sysid] = d, fsc
-    if a.lockstep_period is None:
-        a.lockstep_period = 1.0 / sc.run.control_rate_hz
-    port = a.port or _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    lockstep = not a.realtime
-    env = _child_env()
-    zc = ["--zenoh-config", a.zenoh_config] if a.zenoh_config else []
-    zc += ["--signing-key", a.signing_key] if a.signing_key else []
-    py = [sys.executable, "-m", "vtrack.cli"]
+    endpoint, lockstep, env, zc, py = _children_setup(a, sc)
     fcmd = py + ["fleet", "--scenario", str(scen_path), "--listen", endpoint,
                  "--start", sc.run.vehicle_start, "--duration", f"{sc.duration_s:g}",
                  "--stats-dir", str(run_dir), "--stats-out", str(run_dir / "fleet.json"),
@@ -346,19 +338,5 @@ def _finish_fleet(a, sc, vscen, vdirs, run_dir, wall0, progress, sim_t, events, 
           + (f"; closest pair {sep['closest_pair']} at {sep['closest_m']:.2f} m"
              if sep.get("closest_m") is not None else "")
           + (f"; {len(sep['events'])} separation events" if sep["events"] else ""))
-    if error:
-        print(f"sitl run: {error}", file=sys.stderr)
-    if failed and not stop["flag"]:
-        print(f"sitl run: FAILED: {failed}", file=sys.stderr)
-    print(f"run folder: {run_dir}")
-    if (run_dir / "report.png").is_file():
-        print(f"report: {run_dir / 'report.png'}")
-    if stop["flag"]:
-        return 130
-    if error or failed:
-        return 1
-    if summary["diverged"]:
-        print(f"sitl run: DIVERGED (vehicles {fsum['fleet']['diverged_sysids']}); exit "
-              f"{EXIT_DIVERGED}")
-        return EXIT_DIVERGED
-    return 0
+    return finish(run_dir, summary, error, failed, stop,
+                  f"vehicles {fsum['fleet']['diverged_sysids']}")

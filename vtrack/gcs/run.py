@@ -98,6 +98,19 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
     return ap
 
 
+def _children_setup(a, sc):
+    """What every child of ``sitl run`` (one vehicle or a fleet) is started with: the
+    zenoh endpoint on loopback, lockstep or not, the environment, the zenoh-config and
+    signing options to hand on, and the interpreter command.  Fills in the lockstep
+    period from the scenario's control rate."""
+    if a.lockstep_period is None:
+        a.lockstep_period = 1.0 / sc.run.control_rate_hz
+    endpoint = f"tcp/127.0.0.1:{a.port or _free_port()}"
+    zc = ["--zenoh-config", a.zenoh_config] if a.zenoh_config else []
+    zc += ["--signing-key", a.signing_key] if a.signing_key else []
+    return endpoint, not a.realtime, _child_env(), zc, [sys.executable, "-m", "vtrack.cli"]
+
+
 def _free_port(kind=None) -> int:
     import socket
     with socket.socket(type=kind or socket.SOCK_STREAM) as s:
@@ -351,15 +364,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     if sc.mode in ("leader-follow", "track"):
         _reference(sc, run_dir)
     mission = _Mission(sc) if sc.mode == "record" else None
-    if a.lockstep_period is None:
-        a.lockstep_period = 1.0 / sc.run.control_rate_hz
-    port = a.port or _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    lockstep = not a.realtime
-    env = _child_env()
-    zc = ["--zenoh-config", a.zenoh_config] if a.zenoh_config else []
-    zc += ["--signing-key", a.signing_key] if a.signing_key else []
-    py = [sys.executable, "-m", "vtrack.cli"]
+    endpoint, lockstep, env, zc, py = _children_setup(a, sc)
     vcmd = py + ["vehicle", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--listen", endpoint, "--start", sc.run.vehicle_start,
                  "--duration", f"{sc.duration_s:g}", "--stats-out", str(run_dir / "vehicle.json")

@@ -76,6 +76,12 @@ def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, e
              f"{tr['orientation_error_rms_rad']:.4f} rad over {tr['window_s']}"
              if tr.get("position_error_rms_m") is not None else "")
           + ("; DIVERGED" if summary.get("diverged") else ""))
+    return finish(run_dir, summary, error, failed, stop, _diverged_why(summary))
+
+
+def finish(run_dir, summary: dict, error, failed, stop, diverged_why: str) -> int:
+    """The last lines of ``sitl run`` (one follower or a fleet) and its exit status: 130
+    interrupted, 1 an error or a failed child, EXIT_DIVERGED when summary.json says so."""
     if error:
         print(f"sitl run: {error}", file=sys.stderr)
     if failed and not stop["flag"]:
@@ -89,7 +95,7 @@ def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, e
         return 1
     if summary.get("diverged"):
         # the last line says so: a script reading only the tail, or only $?, cannot miss it
-        print(f"sitl run: DIVERGED ({_diverged_why(summary)}); exit {EXIT_DIVERGED}")
+        print(f"sitl run: DIVERGED ({diverged_why}); exit {EXIT_DIVERGED}")
         return EXIT_DIVERGED
     return 0
 
