@@ -77,3 +77,41 @@ def test_bookkeeping_is_bounded():
         g.offer(Ack(s, "companion"))
         g.forget_before(s - 2)
     assert len(g._seen) <= 3
+
+
+def test_pipelined_a_computing_client_lags_one_tick_but_a_holder_does_not():
+    """Pipelined lockstep at tick S: the companion must have answered S − 1 (its commands
+    for S arrive while the vehicle integrates S), the ground station that holds the clock
+    S itself, so what it sends while holding applies at S in both modes."""
+    g = AckGate({"companion": False, "gcs": True})
+    assert not g.answered(0, lag=1)  # tick 0: everyone (max(0, S − 1) = 0)
+    g.offer(Ack(0, "companion"))
+    g.offer(Ack(0, "gcs", until=5))
+    assert g.answered(0, lag=1) and g.answered(1, lag=1)  # companion's 0 is enough at 1
+    assert not g.answered(2, lag=1) and g.waiting_for(2, lag=1) == ["companion"]
+    for s in range(1, 5):
+        g.offer(Ack(s, "companion"))
+    assert g.answered(5, lag=1) is False  # the companion's 4 is in; the gcs's 5 is not
+    assert g.waiting_for(5, lag=1) == ["gcs"]
+    g.offer(Ack(5, "gcs", until=9))
+    assert g.answered(5, lag=1)
+    assert g.silent_for(6, now=10.0, since=9.0, lag=1) == 1.0  # companion's 5 awaited
+
+
+def test_telemetry_stamps_round_trip_and_junk_is_no_stamp():
+    from vtrack.wire.lockstep import parse_tel_stamp, tel_stamp
+
+    assert parse_tel_stamp(tel_stamp(0)) == 0 and parse_tel_stamp(tel_stamp(2 ** 40)) == 2 ** 40
+    for junk in (None, b"", b"-1", b"1e3", b"x" * 20, b"1" * 17, "Ω".encode()):
+        assert parse_tel_stamp(junk) is None, junk
+
+
+def test_a_companion_command_may_carry_the_tick_it_was_issued_at():
+    from vtrack.wire.records import CommandError, CompanionCommand
+
+    c = CompanionCommand.from_payload(json.dumps({"cmd": "follow", "args": {}, "step": 7}))
+    assert c.step == 7 and json.loads(c.payload())["step"] == 7
+    assert "step" not in json.loads(CompanionCommand("follow").payload())
+    for bad in (-1, 1.5, True, "3", 2 ** 60):
+        with pytest.raises(CommandError, match="step"):
+            CompanionCommand.from_payload(json.dumps({"cmd": "follow", "step": bad}))

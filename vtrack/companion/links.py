@@ -6,6 +6,7 @@ with :class:`Liveness`, the vehicle-silence bound.  Used by
 
 from __future__ import annotations
 
+import collections
 import json
 import queue
 import threading
@@ -122,6 +123,11 @@ class Links:
         self.truth = Q(100000, QUEUE_BYTES["truth"])
         self.others = Q(100000, QUEUE_BYTES["mavlink/in"])
         self.qbl = Q(100, QUEUE_BYTES["companion/command"])
+        # lockstep: the last tick computed (None in real time), and the commands stamped
+        # with a later tick, held until it is computed (serve_commands)
+        self.last_tick: int | None = -1 if lockstep else None
+        self.deferred: list = []
+        self._tel_later: collections.deque = collections.deque()  # (stamp, bytes)
         self.queues = {"mavlink/out": self.tel, "clock": self.clk, "truth": self.truth,
                        "mavlink/in": self.others, "companion/command": self.qbl}
         self._subs = [session.declare_subscriber(k(key), ch.handler())
@@ -172,12 +178,22 @@ class Links:
         if self.worker is not None:
             self.worker.close()
 
-    def drain_tel(self, comp, stages):
+    def drain_tel(self, comp, stages, upto: int | None = None):
+        """Feed the vehicle's MAVLink to the companion.  Lockstep (``upto`` = the tick
+        being computed, or the last one): only the samples stamped for a tick ≤ ``upto``
+        (vtrack.wire.lockstep.tel_stamp); later ones wait, in order, for their tick."""
+        from vtrack.wire.lockstep import parse_tel_stamp
+
         t0 = time.perf_counter()
         n = 0
+        later = self._tel_later
         while (smp := self.tel.try_recv()) is not None:
-            comp.feed_mavlink(smp.payload.to_bytes())
             n += 1
+            att = smp.attachment
+            later.append((parse_tel_stamp(att.to_bytes()) if att is not None else None,
+                          smp.payload.to_bytes()))
+        while later and (upto is None or later[0][0] is None or later[0][0] <= upto):
+            comp.feed_mavlink(later.popleft()[1])
         if n:
             self.alive.heard()
         stages.add("telemetry in", time.perf_counter() - t0)
@@ -211,10 +227,22 @@ class Links:
         from vtrack.companion.command_api import HEAVY, dispatch, parse
 
         n = self.worker.apply_done() if self.worker is not None else 0
+        due = []
+        if self.deferred and self.last_tick is not None:
+            due = [d for d in self.deferred if d[1].step <= self.last_tick]
+            self.deferred = [d for d in self.deferred if d[1].step > self.last_tick]
         while (q := self.qbl.try_recv()) is not None:
             payload = q.payload.to_bytes() if q.payload is not None else None
             blob = q.attachment.to_bytes() if q.attachment is not None else None
             cmd = parse(payload, blob)
+            if not isinstance(cmd, str) and cmd.step is not None and \
+                    self.last_tick is not None and cmd.step > self.last_tick:
+                # lockstep: issued at a tick not computed yet; served once it is, so the
+                # command applies from the period after it in every run
+                self.deferred.append((q, cmd))
+                continue
+            due.append((q, cmd))
+        for q, cmd in due:
             if not isinstance(cmd, str) and cmd.cmd in HEAVY and self.worker is not None:
                 self.worker.submit(q, cmd)  # replied once applied
                 continue
@@ -226,13 +254,16 @@ class Links:
             n += 1
         return n
 
-    def take_frames(self) -> list:
+    def take_frames(self, limit: int | None = None) -> list:
+        """The camera samples received (at most ``limit``: lockstep takes exactly the
+        frames a tick counts, never the next period's), checked; bad ones counted."""
         from vtrack.wire.frame_meta import FrameMeta
 
         from vtrack.wire import images
 
         out = []
-        while (smp := self.cam.try_recv()) is not None:
+        while (limit is None or self.taken < limit) and \
+                (smp := self.cam.try_recv()) is not None:
             self.taken += 1
             try:
                 meta_json = smp.attachment.to_bytes()

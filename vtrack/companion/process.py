@@ -229,7 +229,7 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             links.alive.busy_until(time.perf_counter())  # our own work is not silence
         smp = links.clk.try_recv()
         if smp is None:
-            links.drain_tel(comp, stages)
+            links.drain_tel(comp, stages, upto=last_tick)
             links.drain_logged(comp)
             if links.alive.lost(time.perf_counter()):
                 if not _vehicle_lost(comp, links, args):
@@ -247,7 +247,7 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             links.ack(tick["step"])  # a re-published tick: its ack may have been lost
             continue
         last_tick = tick["step"]
-        links.drain_tel(comp, stages)
+        links.drain_tel(comp, stages, upto=last_tick)  # the state at the tick, not later
         # every frame the vehicle has published before this tick, in order (the tick says
         # how many), so that a lockstep run is reproducible
         want = int(tick.get("frames", 0))
@@ -255,7 +255,7 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
         new_frames = []
         while frames_seen < want and time.perf_counter() < deadline:
             before = links.taken
-            got = links.take_frames()
+            got = links.take_frames(limit=links.taken + want - frames_seen)
             if links.taken == before:
                 time.sleep(0.0002)
             frames_seen += links.taken - before
@@ -265,6 +265,7 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
         # the period's packets ride on the ack: one zenoh sample a tick (a put costs
         # 20-200 µs here), applied by the vehicle as it takes the ack
         links.ack(last_tick, b"".join(packets))
+        links.last_tick = last_tick  # commands stamped with this tick may be served now
         # vision after the ack, while the vehicle steps on (the log keeps this order): on
         # the worker thread, or here
         for data, meta, meta_json in new_frames:

@@ -38,6 +38,9 @@ class GroundStation:
         from vtrack.wire.session import open_session
 
         self.sysid, self.fleet, self.timeout = sysid, fleet, timeout
+        # lockstep, set by a ground station that holds the clock (sitl run): the tick its
+        # companion commands are issued at (served after the companion computed it)
+        self.lockstep_step: int | None = None
         self._own_session = session is None and (udp is None or bool(connect))
         self.session = session
         if self._own_session:
@@ -170,7 +173,7 @@ class GroundStation:
         if self.session is None:
             raise GcsError(f"{cmd}: the companion is reached over zenoh (give --connect)")
         try:
-            request = CompanionCommand(cmd, args or {}, blob)
+            request = CompanionCommand(cmd, args or {}, blob, self.lockstep_step)
         except CommandError as e:
             raise GcsError(str(e)) from None
         t = self.timeout if timeout is None else timeout

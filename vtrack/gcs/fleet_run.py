@@ -185,6 +185,7 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                 time.sleep(0.01)
             while i < len(steps) and steps[i].at_s <= sim_t + 1e-9:
                 for s, gs in stations.items():
+                    gs.lockstep_step = last_tick if lockstep else None
                     line = steps[i].gcs.replace("{run_dir}", str(vdirs[s]))
                     out = run_command(gs, parser.parse_args(shlex.split(line)))
                     events[s].append([sim_t, f"gcs {line}: {out}"])

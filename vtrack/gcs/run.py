@@ -484,6 +484,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 gs.link.pump()
                 sim_t = st.time_usec * 1e-6 if st is not None else 0.0
                 time.sleep(0.01)
+            if lockstep:
+                gs.lockstep_step = last_tick  # companion commands served after this tick
             if mission is not None:
                 mission.step(gs, sim_t, events)
             while i < len(steps) and steps[i].at_s <= sim_t + 1e-9:

@@ -35,7 +35,7 @@ import sys
 import time
 
 from vtrack.wire import keys
-from vtrack.wire.lockstep import Tick
+from vtrack.wire.lockstep import Tick, tel_stamp
 from vtrack.wire.session import DEFAULT_ENDPOINT
 
 __all__ = ["main", "build_parser", "default_endpoint"]
@@ -356,12 +356,16 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             if sim.video is not None:
                 sim.video.push_jpeg(fr.jpeg, fr.meta.t_exposure_s)  # a queue put
 
-    def publish(packets):
+    def publish(packets, stamp: int | None = None):
         # one zenoh sample per physics step holding that step's packets (a put costs
         # ~80 µs with a subscriber under load, whatever its size); one datagram per
-        # packet on UDP, as PX4 SITL sends
+        # packet on UDP, as PX4 SITL sends.  Lockstep: stamped with the first tick that
+        # may use it (vtrack.wire.lockstep.tel_stamp)
         if packets:
-            pub_out.put(b"".join(packets))
+            if stamp is None:
+                pub_out.put(b"".join(packets))
+            else:
+                pub_out.put(b"".join(packets), attachment=tel_stamp(stamp))
         for pkt in packets:
             for link in links:
                 link.send(pkt)
@@ -390,7 +394,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 publish_frames(sim.take_frames(before_t=sim.t - args.lockstep_period + 1e-9))
             # the period's packets in one sample (a put costs ~80 µs, whatever its size),
             # then the state at the tick's time, before the tick
-            publish(held + sim.emit())
+            publish(held + sim.emit(), stamp=step_id)
             held.clear()
             tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"],
                         pipeline).to_json()
@@ -399,16 +403,20 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 # answer commands while the clock is held (a ground station that holds
                 # the clock waits for its acks), at the current sim time
                 if drain_inputs():
-                    publish(sim.replies())
+                    publish(sim.replies(), stamp=step_id + 1)  # after the tick: the next
 
             t_wait = time.perf_counter()
             # pipelined: wait for the previous tick's acks (their commands apply now),
             # while the clients compute this one's; the first tick is waited for (the
-            # clients join there), so its commands apply at once
-            wait_for = step_id - 1 if pipeline and step_id > 0 else step_id
+            # clients join there), so its commands apply at once.  A holder (sitl run's
+            # ground station) is waited for at this tick in both modes: what it sends
+            # while it holds the clock applies here (vtrack.wire.lockstep.AckGate)
+            lag = 1 if pipeline and step_id > 0 else 0
+            wait_for = step_id - lag
             ok = _await_acks(
-                sub_ack, wait_for, args.lockstep_clients, args.lockstep_timeout, stop,
-                while_waiting, lambda: pub_clock.put(tick), released, attached=attached)
+                sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout, stop,
+                while_waiting, lambda: pub_clock.put(tick), released, attached=attached,
+                lag=lag)
             if ok and wait_for >= 0:
                 # the period's MAVLink of each client rides on its ack (one sample a tick):
                 # applied now, at the tick's time (pipelined: one period late)
@@ -481,8 +489,10 @@ MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: 
 
 
 def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
-                released=None, republish_every=0.25, attached=None) -> bool:
-    """Wait for ``n_clients`` acks of ``step_id``.  The tick is re-published every
+                released=None, republish_every=0.25, attached=None, lag=0) -> bool:
+    """Wait for ``n_clients`` acks of ``step_id`` (``lag`` = 1, pipelined: of
+    ``step_id − 1``, but a holder's of ``step_id``: :meth:`AckGate.waiting_for`).
+    The tick is re-published every
     ``republish_every`` s meanwhile, so a client that joins late still sees it (clients
     must ignore ticks they have already answered).  An ack may carry ``"until": S``: that
     client need not acknowledge again before step S (a ground station that only holds the
@@ -502,11 +512,11 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
         gate = state["gate"] = AckGate({}, admit=n_clients, started=time.perf_counter())
     now = time.perf_counter()
     wait0, next_pub = now, now + republish_every
-    while not gate.answered(step_id):
+    while not gate.answered(step_id, lag):
         s = sub_ack.try_recv()
         if s is None:
             now = time.perf_counter()
-            if stop["flag"] or gate.silent_for(step_id, now, since=wait0) > timeout:
+            if stop["flag"] or gate.silent_for(step_id, now, since=wait0, lag=lag) > timeout:
                 return False
             if now > next_pub:
                 republish()
@@ -521,7 +531,7 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
             ack = parse_ack(s.payload.to_bytes())
             if gate.offer(ack, time.perf_counter()) and attached is not None and \
                     ack.step is not None and s.attachment is not None and \
-                    step_id <= ack.step <= step_id + 1:
+                    step_id - lag <= ack.step <= step_id + 1:
                 # the client's MAVLink for that step rides on its ack (bounded: only for
                 # the step waited for or the next, at most MAX_ATTACHED bytes)
                 blob = s.attachment.to_bytes()
@@ -531,7 +541,7 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
                     gate.ignored += 1
         except BadSample:
             gate.ignored += 1
-    gate.forget_before(step_id - 1)
+    gate.forget_before(step_id - 1 - lag)
     return True
 
 

@@ -30,7 +30,7 @@ import math
 from dataclasses import dataclass, field
 
 __all__ = ["Tick", "Ack", "BadSample", "parse_tick", "parse_ack", "AckGate", "MAX_STEP",
-           "KEEPALIVE_S", "keepalive_json"]
+           "KEEPALIVE_S", "keepalive_json", "tel_stamp", "parse_tel_stamp"]
 
 KEEPALIVE_S = 0.5  # wall seconds between a client's keep-alives
 
@@ -118,6 +118,22 @@ class Ack:
         return json.dumps(d)
 
 
+def tel_stamp(step: int) -> bytes:
+    """The attachment of a lockstep ``mavlink/out`` sample: the first tick whose control
+    period may use it (ASCII digits).  A sample published before tick S says S; one
+    published while the vehicle waits at tick S (its replies) says S + 1.  A client that
+    computes tick S reads only the samples stamped ≤ S, so a vehicle that runs ahead
+    (pipelined lockstep) never hands it the next period's state early."""
+    return str(int(step)).encode()
+
+
+def parse_tel_stamp(attachment: bytes | None) -> int | None:
+    """A ``mavlink/out`` sample's stamp, or None (none, or not a stamp: used at once)."""
+    if not attachment or len(attachment) > 16 or not attachment.isdigit():
+        return None
+    return int(attachment)
+
+
 def keepalive_json(client: str) -> str:
     return json.dumps({"client": client, "alive": True})
 
@@ -197,24 +213,35 @@ class AckGate:
         self._seen.setdefault(ack.step, set()).add(ack.client)
         return True
 
-    def waiting_for(self, step: int) -> list[str]:
+    def waiting_for(self, step: int, lag: int = 0) -> list[str]:
         """The registered clients that have neither acknowledged ``step`` nor promised past
-        it (an unfilled ``admit`` slot is named ``"?"``)."""
-        seen = self._seen.get(step, set())
-        out = [c for c in self.clients if c not in seen and self.released.get(c, -1) <= step]
+        it (an unfilled ``admit`` slot is named ``"?"``).
+
+        ``lag`` = 1 is pipelined lockstep at tick ``step``: a client that computes periods
+        must have acknowledged ``step − 1`` only (its commands for period ``step`` arrive
+        while the vehicle integrates it), but a *holder* (a client that has promised
+        ``until``: a ground station issuing commands at its own steps) ``step`` itself, so
+        that what it sends while the clock is held at ``step`` applies at ``step`` in both
+        modes (the same run, sample for sample)."""
+        out = []
+        for c in self.clients:
+            s = step if c in self.released else max(0, step - lag)
+            if c not in self._seen.get(s, ()) and self.released.get(c, -1) <= s:
+                out.append(c)
         return out + ["?"] * max(0, self.admit - len(self.clients))
 
-    def answered(self, step: int) -> bool:
-        return not self.waiting_for(step)
+    def answered(self, step: int, lag: int = 0) -> bool:
+        return not self.waiting_for(step, lag)
 
-    def silent_for(self, step: int, now: float, since: float | None = None) -> float:
+    def silent_for(self, step: int, now: float, since: float | None = None,
+                   lag: int = 0) -> float:
         """Seconds the quietest client ``step`` waits for has been silent (0 when none
         is awaited), counted from ``since`` at the earliest (the start of this wait;
         default ``started``): a holder released for minutes is not silent the moment the
         clock reaches its step."""
         base = self.started if since is None else since
         return max((now - max(self.last_alive.get(c, base), base)
-                    for c in self.waiting_for(step)), default=0.0)
+                    for c in self.waiting_for(step, lag)), default=0.0)
 
     def forget_before(self, step: int) -> None:
         """Drop the bookkeeping of steps before ``step`` (bounded memory)."""

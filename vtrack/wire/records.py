@@ -93,9 +93,18 @@ class CompanionCommand:
     cmd: str
     args: dict = field(default_factory=dict)
     attachment: bytes | None = None
+    # lockstep: the tick at which the sender holds the clock (``sitl run``'s ground
+    # station); the companion serves the command once it has computed that tick, so it
+    # applies from the next period whatever the wall clock did (docs/MAVLINK.md, Lockstep)
+    step: int | None = None
 
     def __post_init__(self):
         _validate(self.cmd, self.args)
+        if self.step is not None and (isinstance(self.step, bool) or
+                                      not isinstance(self.step, int) or
+                                      not 0 <= self.step <= 2 ** 53):
+            raise CommandError(f"malformed command: 'step' must be a tick number, got "
+                               f"{self.step!r}"[:200])
 
     @classmethod
     def from_payload(cls, payload: bytes | None, attachment: bytes | None = None):
@@ -107,14 +116,18 @@ class CompanionCommand:
         if not isinstance(req, dict):
             raise CommandError("malformed command: expected a JSON object "
                                '{"cmd": ..., "args": {...}}')
-        extra = set(req) - {"cmd", "args"}
+        extra = set(req) - {"cmd", "args", "step"}
         if extra:
             raise CommandError(f"malformed command: unknown field(s) {sorted(extra)}")
         args = req.get("args")
-        return cls(req.get("cmd"), {} if args is None else args, attachment or None)
+        return cls(req.get("cmd"), {} if args is None else args, attachment or None,
+                   req.get("step"))
 
     def payload(self) -> str:
-        return json.dumps({"cmd": self.cmd, "args": self.args})
+        d = {"cmd": self.cmd, "args": self.args}
+        if self.step is not None:
+            d["step"] = self.step
+        return json.dumps(d)
 
 
 def _validate(cmd, args):
