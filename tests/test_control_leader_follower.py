@@ -180,3 +180,25 @@ def test_the_vision_rung_converges_through_rendered_frames():
     assert log.vision_ok.mean() > 0.9
     assert np.max(np.linalg.norm(log.xbar_h[late], axis=1)) < 0.12
     assert np.sqrt(np.mean(np.sum(log.e_theta[late] ** 2, axis=1))) < 0.03
+
+
+def test_the_closed_form_of_B_bar_inverse_is_the_6x6_solve():
+    """(50) by elimination (solve_B2, L_ω⁻¹ of (122)) against np.linalg.solve on B̄ of (41),
+    for the leader law and the tracker's B̄ of (96)."""
+    import dataclasses
+
+    from vtrack.companion.control import trajectory_tracker as tt
+    from vtrack.geometry.so3 import exp_so3
+
+    g = dataclasses.replace(Gains(), body_rate_limit=0.0, gimbal_rate_limit=0.0)
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        s = LFState(exp_so3(rng.normal(size=3) * 0.8), rng.normal(size=3) * 0.2,
+                    rng.normal(size=3), rng.normal(size=3), rng.uniform(-1.4, 1.4),
+                    rng.uniform(-1.4, 1.4))
+        Un, U, _r, B = control_inputs(s, g)
+        assert np.allclose(Un, np.linalg.solve(B, U), rtol=1e-12, atol=1e-12)
+        ts = tt.TTState(s.R_bar, s.xbar_h, exp_so3(rng.normal(size=3) * 0.3),
+                        rng.normal(size=3) * 0.2, s.v, s.w, s.pan, s.tilt)
+        Un, U, _r, B = tt.control_inputs(ts, g)
+        assert np.allclose(Un, np.linalg.solve(B, U), rtol=1e-12, atol=1e-12)

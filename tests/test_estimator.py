@@ -96,3 +96,21 @@ def test_propagate_is_exact_for_held_inputs():
         R2, x2 = propagate(R2, x2, tel, 0.01, D)
     np.testing.assert_allclose(R1, R2, atol=1e-12)
     np.testing.assert_allclose(x1, x2, atol=1e-12)
+
+
+def test_propagate_on_floats_is_the_matrix_form():
+    """The float form of (25)/(27)/(34) (the companion's hot path) against the matrix form
+    as written, over random states, tiny and large steps."""
+    from vtrack.companion.estimator.relative_pose import propagate_reference
+    from vtrack.geometry.so3 import exp_so3
+
+    rng = np.random.default_rng(3)
+    for i in range(300):
+        R, x = exp_so3(rng.normal(size=3)), rng.normal(size=3)
+        tel = Telemetry(0.0, rng.normal(size=3), rng.normal(size=3) * (1e-7 if i % 4 == 0
+                                                                        else 1.0),
+                        *rng.uniform(-1.4, 1.4, size=4))
+        dt = (0.004, 1e-9, 0.05)[i % 3]
+        (R1, x1), (R2, x2) = propagate(R, x, tel, dt, 10.0), propagate_reference(R, x, tel,
+                                                                                  dt, 10.0)
+        assert np.allclose(R1, R2, atol=1e-13) and np.allclose(x1, x2, atol=1e-13)

@@ -141,7 +141,7 @@ class LeaderFollow(Mission):
         from vtrack.companion.control.leader_follower import LFState, control_inputs
         ff = self.ff.step(g, t, self.est, att, pan, tilt, v, w) if self.ff is not None \
             else None
-        Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt, ff, att), g)  # (36'), (57')
+        Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt, ff, att), g, False)  # (36'), (57')
         self._applied(Un)
         return Un, None
 
@@ -244,7 +244,8 @@ class Track(Mission):
         if self.ff is not None and self.est is not None:
             ff = self.ff.step(g, t - self.track_t0, self.desired, self.est.d_star, Rb, Rd, pan,
                               tilt, att, self.est.age(t), v, w)  # (93'), (103')
-        Un, *_ = tt.control_inputs(tt.TTState(Rb, xh, Rd, xd, v, w, pan, tilt, att, ff), g)
+        Un, *_ = tt.control_inputs(tt.TTState(Rb, xh, Rd, xd, v, w, pan, tilt, att, ff), g,
+                                   False)
         self._applied(Un)
         return Un, ev
 

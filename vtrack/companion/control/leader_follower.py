@@ -32,7 +32,7 @@ from vtrack.geometry.pantilt import J_c, R_F_C
 from vtrack.geometry.so3 import exp_so3, log_so3, skew
 
 __all__ = ["Gains", "L_omega", "L_omega_inv", "B2_matrix", "check_remark6", "LFState",
-           "auxiliary", "robust_U", "control_inputs", "command_limits", "torque", "Un_dot_known", "lyapunov"]
+           "auxiliary", "robust_U", "solve_B2", "solve_Bbar", "control_inputs", "command_limits", "torque", "Un_dot_known", "lyapunov"]
 
 PI = np.zeros((3, 6))
 PI[0, 1] = PI[1, 2] = PI[2, 3] = 1.0  # (49)
@@ -143,21 +143,50 @@ class LFState:
     R_I_F: np.ndarray | None = None  # attitude (body → inertial), for gravity feed-forward
 
 
-def auxiliary(s: LFState, g: Gains):
-    """(e_θ, L_ω, R_F^C, r_p, r, B̄): the error signals and input matrix of (23)-(43)."""
+def auxiliary(s: LFState, g: Gains, with_B: bool = True):
+    """(e_θ, L_ω, R_F^C, r_p, r, B̄): the error signals and input matrix of (23)-(43)
+    (B̄ None unless ``with_B``: (50) is solved in closed form, :func:`solve_Bbar`)."""
     e = log_so3(s.R_bar)  # (23)
     L = L_omega(e)  # (26)
     R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C = (R_C^F)ᵀ: body → camera
     delta = np.asarray(g.delta, dtype=float)
-    r_p = g.kp * seen_error(s.xbar_h, g) - R_FC @ s.v + R_FC @ delta  # (36)
+    r_p = g.kp * seen_error(s.xbar_h, g) + R_FC @ (delta - s.v)  # (36)
     if s.ff is not None:
         r_p = r_p + s.ff.a  # (36'): the known leader velocity (and δ̄), feedforward.py
     r = np.concatenate((r_p, e))  # (35)
-    B1 = np.zeros((6, 6))
-    B1[:3, :3] = -R_FC
-    B1[3:, 3:] = -L @ R_FC  # (42)
-    Bbar = B1 @ B2_matrix(delta, s.pan, g.mass)  # (41)
+    Bbar = None
+    if with_B:
+        B1 = np.zeros((6, 6))
+        B1[:3, :3] = -R_FC
+        B1[3:, 3:] = -L @ R_FC  # (42)
+        Bbar = B1 @ B2_matrix(delta, s.pan, g.mass)  # (41)
     return e, L, R_FC, r_p, r, Bbar
+
+
+def solve_B2(z, delta, pan: float, mass: float) -> np.ndarray:
+    """y = B2⁻¹ z for B2 of (43), by elimination (no 6×6 solve): with y = [u1, ω_n, θ̇_c]
+    the rows of (43) read z0 = −δ3 ω2 + δ2 ω3, z1 = δ3 ω1 − δ1 ω3, z2 = u1/m − δ2 ω1 + δ1 ω2,
+    z3 = ω1 + θ̇_p, z4 = ω2 + cos θ_p θ̇_t, z5 = ω3 + sin θ_p θ̇_t, so
+    θ̇_t = (z0 + δ3 z4 − δ2 z5) / α1 with α1 = cos θ_p δ3 − sin θ_p δ2 of (121) (Remark 6:
+    B2 is invertible iff δ3 α1 ≠ 0, check_remark6)."""
+    d1, d2, d3 = delta
+    c, sn = math.cos(pan), math.sin(pan)
+    z0, z1, z2, z3, z4, z5 = (float(v) for v in z)
+    tt = (z0 + d3 * z4 - d2 * z5) / (c * d3 - sn * d2)
+    w2 = z4 - c * tt
+    w3 = z5 - sn * tt
+    w1 = (z1 + d1 * w3) / d3
+    return np.array([mass * (z2 + d2 * w1 - d1 * w2), w1, w2, w3, z3 - w1, tt])
+
+
+def solve_Bbar(U, R_FC, e_theta, delta, pan: float, mass: float, upper=None) -> np.ndarray:
+    """Ū_n = B̄⁻¹ U of (50) with B̄ = B1 B2 (41): B1⁻¹ = diag(−R_C^F, −R_C^F L_ω⁻¹) of (42)
+    (L_ω⁻¹ in closed form, (122)), then :func:`solve_B2`.  ``upper`` overrides B1's upper
+    block inverse applied to U[:3] (the tracker's B1 of (97) has I there)."""
+    R_CF = R_FC.T
+    top = -(R_CF @ U[:3]) if upper is None else upper
+    bot = -(R_CF @ (L_omega_inv(e_theta) @ U[3:]))
+    return solve_B2(np.concatenate((top, bot)), delta, pan, mass)
 
 
 def seen_error(pos_err: np.ndarray, g: Gains) -> np.ndarray:
@@ -181,9 +210,10 @@ def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.
     return -g.kr * r - np.concatenate((pos_err, np.zeros(3))) - r * (zeta1 ** 2 / g.eps1)
 
 
-def control_inputs(s: LFState, g: Gains):
-    """Ū_n = B̄⁻¹ U of (50), with U of (57).  Returns (Ū_n, U, r, B̄)."""
-    e, L, R_FC, r_p, r, Bbar = auxiliary(s, g)
+def control_inputs(s: LFState, g: Gains, with_B: bool = True):
+    """Ū_n = B̄⁻¹ U of (50), with U of (57).  Returns (Ū_n, U, r, B̄); B̄ is None unless
+    ``with_B`` (only (58)'s −Π B̄ᵀ r needs the matrix)."""
+    e, L, R_FC, r_p, r, Bbar = auxiliary(s, g, with_B)
     U = robust_U(r, seen_error(s.xbar_h, g), s.v, g)  # (57)
     if g.gravity_feedforward and s.R_I_F is not None:
         # not in the seed (issue 15, as the tracker's): N11 of (39) carries −(1/m) R_F^C N1,
@@ -194,7 +224,7 @@ def control_inputs(s: LFState, g: Gains):
         U[3:] -= L @ s.ff.w  # (57'): cancels the known part L_ω ω_IL^C of N12 (40)
         if s.ff.d is not None:  # (57''): N11 ∋ −(1/m) R_F^C N1 (39), N1/m observed as d̂
             U[:3] += R_FC @ s.ff.d
-    Un = command_limits(np.linalg.solve(Bbar, U), g)  # (50)
+    Un = command_limits(solve_Bbar(U, R_FC, e, g.delta, s.pan, g.mass), g)  # (50)
     return Un, U, r, Bbar
 
 
@@ -213,12 +243,12 @@ def command_limits(Un: np.ndarray, g: Gains) -> np.ndarray:
     """
     if g.body_rate_limit <= 0 and g.gimbal_rate_limit <= 0:
         return Un
-    Un = Un.copy()
-    if g.body_rate_limit > 0:
-        Un[1:4] = np.clip(Un[1:4], -g.body_rate_limit, g.body_rate_limit)
-    if g.gimbal_rate_limit > 0:
-        Un[4:6] = np.clip(Un[4:6], -g.gimbal_rate_limit, g.gimbal_rate_limit)
-    return Un
+    u = Un.tolist()
+    for i, lim in ((1, g.body_rate_limit), (2, g.body_rate_limit), (3, g.body_rate_limit),
+                   (4, g.gimbal_rate_limit), (5, g.gimbal_rate_limit)):
+        if lim > 0:
+            u[i] = min(lim, max(-lim, u[i]))
+    return np.array(u)
 
 
 def _measurable_rates(s: LFState, Un: np.ndarray, g: Gains):
@@ -245,7 +275,7 @@ def _measurable_rates(s: LFState, Un: np.ndarray, g: Gains):
 def Un_dot_known(s: LFState, g: Gains, h: float = 1e-6) -> np.ndarray:
     """U̇_n1 (Appendix II, (117)): dŪ_n/dt along the measurable motion, by a central
     difference of (50) along it (R̄ moves on SO(3) by (27), the rest linearly)."""
-    Un, *_ = control_inputs(s, g)
+    Un, *_ = control_inputs(s, g, False)
     w_CL, xh_dot, v_dot, thc = _measurable_rates(s, Un, g)
 
     def moved(k):
@@ -253,7 +283,8 @@ def Un_dot_known(s: LFState, g: Gains, h: float = 1e-6) -> np.ndarray:
                        s.v + k * h * v_dot, s.w, s.pan + k * h * thc[0], s.tilt + k * h * thc[1],
                        s.ff, s.R_I_F)  # the feed-forward held: its derivative is in N22 (53)
 
-    return (control_inputs(moved(1), g)[0] - control_inputs(moved(-1), g)[0]) / (2 * h)
+    return (control_inputs(moved(1), g, False)[0] -
+            control_inputs(moved(-1), g, False)[0]) / (2 * h)
 
 
 def torque(s: LFState, g: Gains, Un=None, Bbar=None, r=None, Un_dot1=None):

@@ -31,7 +31,8 @@ import numpy as np
 from vtrack.geometry.pantilt import J_c, R_F_C
 from vtrack.geometry.so3 import exp_so3, log_so3
 
-from .leader_follower import B2_matrix, Gains, L_omega, command_limits, robust_U, torque
+from .leader_follower import (B2_matrix, Gains, L_omega, command_limits, robust_U, solve_Bbar,
+                              torque)
 
 __all__ = ["TTState", "errors", "auxiliary", "control_inputs", "Un_dot_known",
            "tracking_torque", "lyapunov", "truth_signals", "Gains"]
@@ -61,8 +62,8 @@ def errors(s: TTState):
     return R_e, e_p, log_so3(R_e)  # (88)
 
 
-def auxiliary(s: TTState, g: Gains):
-    """(e_p, e_θ, L_ω, R_F^C, r, B̄) of (84)-(98)."""
+def auxiliary(s: TTState, g: Gains, with_B: bool = True):
+    """(e_p, e_θ, L_ω, R_F^C, r, B̄) of (84)-(98) (B̄ None unless ``with_B``)."""
     _, e_p, e = errors(s)
     L = L_omega(e)
     R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C: body → camera
@@ -71,16 +72,18 @@ def auxiliary(s: TTState, g: Gains):
     if s.ff is not None:
         r_p = r_p + s.ff.a  # (93'): minus the desired velocity R_I^F ẋ_IF_d (and δ̄)
     r = np.concatenate((r_p, e))  # (92)
-    B1 = np.zeros((6, 6))
-    B1[:3, :3] = np.eye(3)
-    B1[3:, 3:] = -L @ R_FC  # (97)
-    Bbar = B1 @ B2_matrix(delta, s.pan, g.mass)  # (96)
+    Bbar = None
+    if with_B:
+        B1 = np.zeros((6, 6))
+        B1[:3, :3] = np.eye(3)
+        B1[3:, 3:] = -L @ R_FC  # (97)
+        Bbar = B1 @ B2_matrix(delta, s.pan, g.mass)  # (96)
     return e_p, e, L, R_FC, r, Bbar
 
 
-def control_inputs(s: TTState, g: Gains):
-    """Ū_n = B̄⁻¹ U with U of (103).  Returns (Ū_n, U, r, B̄)."""
-    e_p, e, L, R_FC, r, Bbar = auxiliary(s, g)
+def control_inputs(s: TTState, g: Gains, with_B: bool = True):
+    """Ū_n = B̄⁻¹ U with U of (103).  Returns (Ū_n, U, r, B̄); B̄ None unless ``with_B``."""
+    e_p, e, L, R_FC, r, Bbar = auxiliary(s, g, with_B)
     U = robust_U(r, e_p, s.v, g)  # (103), ζ1 like (75)
     if s.ff is not None:
         U[3:] -= L @ s.ff.w  # (103'): cancels the known L_ω ω_IC_d^C of N12 (101)
@@ -92,13 +95,14 @@ def control_inputs(s: TTState, g: Gains):
         # settles where (k_r k_p + 1) e_p,z = g − k_r δ3: 0.215, i.e. 12.9 m below the
         # path for the survey reference's d* = 60 m (measured 13.6 m: tests/test_control_trajectory.py).
         U = U - np.concatenate((g.gravity * np.asarray(s.R_I_F)[2], np.zeros(3)))
-    Un = command_limits(np.linalg.solve(Bbar, U), g)
+    # B1 of (97) has I in its upper block: B1⁻¹ U = [U_p; −R_C^F L_ω⁻¹ U_θ], then B2⁻¹
+    Un = command_limits(solve_Bbar(U, R_FC, e, g.delta, s.pan, g.mass, upper=U[:3]), g)
     return Un, U, r, Bbar
 
 
 def Un_dot_known(s: TTState, g: Gains, h: float = 1e-6) -> np.ndarray:
     """U̇_n1 of (104): dŪ_n/dt along the measurable motion (module docstring)."""
-    Un, *_ = control_inputs(s, g)
+    Un, *_ = control_inputs(s, g, False)
     u1, thc = Un[0], Un[4:6]
     R_FC = R_F_C(s.pan, s.tilt).T
     w_CdC_C = R_FC @ (s.w + J_c(s.pan) @ thc)  # (91) without ω_IC_d^C
@@ -135,7 +139,8 @@ def Un_dot_known(s: TTState, g: Gains, h: float = 1e-6) -> np.ndarray:
         return TTState(Rb, xh, Rbd, xdh, s.v + dt * v_dot, s.w, pan, tilt,
                        s.R_I_F, s.ff)  # the feed-forward held: its derivative is in N22
 
-    return (control_inputs(moved(1), g)[0] - control_inputs(moved(-1), g)[0]) / (2 * h)
+    return (control_inputs(moved(1), g, False)[0] -
+            control_inputs(moved(-1), g, False)[0]) / (2 * h)
 
 
 def tracking_torque(s: TTState, g: Gains, Un=None, Bbar=None, r=None):

@@ -25,6 +25,7 @@ out of view.  When unsure, err high.
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +33,7 @@ import numpy as np
 from vtrack.geometry.pantilt import J_c, R_F_C
 from vtrack.geometry.so3 import exp_so3, log_so3, skew
 
-__all__ = ["Telemetry", "propagate", "RelativePoseEstimator"]
+__all__ = ["Telemetry", "propagate", "propagate_reference", "RelativePoseEstimator"]
 
 
 @dataclass(frozen=True)
@@ -46,8 +47,72 @@ class Telemetry:
     tilt_rate: float = 0.0
 
 
-def propagate(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float):
-    """One zero-order-hold step of (25)/(27) and (34) with the leader's terms zero."""
+def propagate(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float,
+              w_extra=None, x_extra=None):
+    """One zero-order-hold step of (25)/(27) and (34) with the leader's terms zero.
+
+    ``w_extra`` (rad, C) and ``x_extra`` (C), when given, are added after the step as
+    ``R̄ ← exp(S(w_extra)) R̄``, ``x̄_h ← x̄_h + x_extra`` (the estimator's drift rates and
+    correction share over the interval, :meth:`RelativePoseEstimator._prop`).
+
+    On plain floats (NumPy's per-call cost dominates on 3-vectors: 12 µs here against
+    ~100 µs); ``tests/test_estimator.py`` checks it against the matrix form below.
+
+        R_F^C = R_F_C(θ_p, θ_t)ᵀ (body → camera, (8)),  ω_FC^F = J_c θ̇_c (9)
+        ω_IC^C = R_F^C (ω + ω_FC^F),  ω_CL^C = −ω_IC^C                       (25)
+        R̄(dt) = exp(S(ω_CL^C dt)) R̄                                          (27)
+        x̄_h(dt) = E x̄_h + dt J_l b,  E = exp(S(−ω_IC^C dt)),  b = −R_F^C v / d*  (34)
+
+    (34) is linear in x̄_h: exact for the held inputs; the integral of exp(A s) b is the
+    closed form of the left Jacobian J_l of SO(3) at −ω_IC^C dt.
+    """
+    if dt <= 0:
+        return R_bar, xbar_h
+    cp, sp = math.cos(tel.pan), math.sin(tel.pan)
+    ct, st = math.cos(tel.tilt), math.sin(tel.tilt)
+    w0, w1, w2 = (float(c) for c in tel.w)
+    v0, v1, v2 = (float(c) for c in tel.v)
+    # ω + ω_FC^F in F, then its components in C: R_F^C = (R_C^F)ᵀ, R_C^F of (8) =
+    # [[ct, 0, st], [sp st, cp, −sp ct], [−cp st, sp, cp ct]]
+    W0, W1, W2 = w0 + tel.pan_rate, w1 + cp * tel.tilt_rate, w2 + sp * tel.tilt_rate
+    c0 = ct * W0 + sp * st * W1 - cp * st * W2
+    c1 = cp * W1 + sp * W2
+    c2 = st * W0 - sp * ct * W1 + cp * ct * W2
+    # a = ω_CL^C dt = −ω_IC^C dt: the rotation vector of E (the same for (27) and (34))
+    a0, a1, a2 = -c0 * dt, -c1 * dt, -c2 * dt
+    th2 = a0 * a0 + a1 * a1 + a2 * a2
+    if th2 < 1e-12:
+        A, B, C = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
+    else:
+        th = math.sqrt(th2)
+        sn, cs = math.sin(th), math.cos(th)
+        A, B, C = sn / th, (1.0 - cs) / th2, (th - sn) / (th2 * th)
+    # E = I + A S(a) + B S(a)²  (Rodrigues)
+    E = ((1.0 - B * (a1 * a1 + a2 * a2), -A * a2 + B * a0 * a1, A * a1 + B * a0 * a2),
+         (A * a2 + B * a0 * a1, 1.0 - B * (a0 * a0 + a2 * a2), -A * a0 + B * a1 * a2),
+         (-A * a1 + B * a0 * a2, A * a0 + B * a1 * a2, 1.0 - B * (a0 * a0 + a1 * a1)))
+    # b = −R_F^C v / d*
+    k = -1.0 / d_star
+    b0 = k * (ct * v0 + sp * st * v1 - cp * st * v2)
+    b1 = k * (cp * v1 + sp * v2)
+    b2 = k * (st * v0 - sp * ct * v1 + cp * ct * v2)
+    # J_l b = b + B (a × b) + C a × (a × b)
+    q0, q1, q2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    r0, r1, r2 = a1 * q2 - a2 * q1, a2 * q0 - a0 * q2, a0 * q1 - a1 * q0
+    j0, j1, j2 = b0 + B * q0 + C * r0, b1 + B * q1 + C * r1, b2 + B * q2 + C * r2
+    x0, x1, x2 = (float(c) for c in xbar_h)
+    xn = [E[i][0] * x0 + E[i][1] * x1 + E[i][2] * x2 + dt * (j0, j1, j2)[i] for i in range(3)]
+    R = np.array(E) @ R_bar
+    if w_extra is not None:
+        R = exp_so3(w_extra) @ R
+    x = np.array(xn)
+    if x_extra is not None:
+        x = x + x_extra
+    return R, x
+
+
+def propagate_reference(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float):
+    """:func:`propagate` in its matrix form (the equations as written; tests only)."""
     if dt <= 0:
         return R_bar, xbar_h
     R_FC = R_F_C(tel.pan, tel.tilt).T  # R_F^C: body → camera
@@ -55,10 +120,8 @@ def propagate(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float):
     w_CL_C = -R_FC @ (tel.w + w_FC_F)  # (25)
     w_IC_C = R_FC @ (tel.w + w_FC_F)
     R_new = exp_so3(w_CL_C * dt) @ R_bar  # (27)
-    # (34) is linear in x̄_h: exact for the held inputs with the rotation's exponential
     b = -R_FC @ tel.v / d_star
     E = exp_so3(-w_IC_C * dt)  # = exp(A dt)
-    # x(dt) = E x0 + ∫ exp(A s) ds b; the integral by the closed form of the left Jacobian
     th = float(np.linalg.norm(w_IC_C * dt))
     K = skew(-w_IC_C * dt)
     if th < 1e-6:
@@ -211,12 +274,11 @@ class RelativePoseEstimator:
     def _prop(self, R_bar, xbar_h, tel, dt, t0):
         """:func:`propagate` over [t0, t0 + dt], plus the drift rates and the share of
         the correction in flight that falls in the interval."""
-        R, x = propagate(R_bar, xbar_h, tel, dt, self.d_star)
         wd, xd = self.w_drift * dt, self.x_drift * dt
         if self._spread is not None:
             t_end, wr, xr = self._spread
             f = max(0.0, min(t0 + dt, t_end) - t0)
             wd, xd = wd + wr * f, xd + xr * f
         if not (wd.any() or xd.any()):
-            return R, x
-        return exp_so3(wd) @ R, x + xd
+            return propagate(R_bar, xbar_h, tel, dt, self.d_star)
+        return propagate(R_bar, xbar_h, tel, dt, self.d_star, wd, xd)
