@@ -96,7 +96,10 @@ def test_sitl_run_in_lockstep_repeats_exactly(tmp_path):
     """Two lockstep flights from the same seed: the same ground truth, sample for sample
     (the vehicle's state at every 50 Hz sample, bytes), and the same figures.  Catches any
     wall-clock dependence in the loop (a queue that lets a tick overtake the telemetry
-    before it, a command applied at whichever step it happened to arrive)."""
+    before it, a command applied at whichever step it happened to arrive).  Lockstep is
+    pipelined by default (run.lockstep_pipeline): the vehicle runs a period ahead, so
+    this also catches a companion reading the next period's telemetry or frames early, or
+    a ground-station command applied mid-period."""
     from vtrack.logs.reader import load
 
     truths, summaries = [], []

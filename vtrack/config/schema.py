@@ -257,8 +257,11 @@ class Run:
     control_rate_hz: float = _f(100.0, gt=0.0, le=1000.0)  # companion control periods / s
     telemetry_rate_hz: float = _f(250.0, gt=0.0, le=1000.0)  # ODOMETRY, gimbal status
     # lockstep: the vehicle integrates a period while the companion computes the next
-    # command, which then applies one period later (docs/MAVLINK.md, "Lockstep")
-    lockstep_pipeline: bool = _f(False)
+    # command, which then applies one period later (docs/MAVLINK.md, "Lockstep").  The
+    # default since turn 5: the 5-start SITL ladder is the same (0.779 vs 0.780 m, 0.0057
+    # vs 0.0056 rad, none diverged), runs repeat sample for sample, the two processes
+    # compute at the same time instead of taking turns
+    lockstep_pipeline: bool = _f(True)
 
 
 @dataclass(frozen=True)
