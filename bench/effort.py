@@ -64,12 +64,14 @@ def in_process(rung, sc, duration, window):
     return {"effort": eff, "pos": pos, "ori": ori, "wall": wall}
 
 
-def sitl(sc, seed, duration, window, out_root):
+def sitl(sc, seed, duration, window, out_root, physics_rate=None):
     from vtrack.logs.reader import load
     table, _ = scenario.load_table("leader-follow")
     table["seed"] = seed
     table["vehicle"]["initial_position_m"] = [float(x) for x in sc.vehicle.initial_position_m]
     table["vehicle"]["initial_rpy_rad"] = [float(x) for x in sc.vehicle.initial_rpy_rad]
+    if physics_rate:  # the SITL vehicle's physics step only (the model rung stays 1 kHz)
+        table["vehicle"]["physics_rate_hz"] = float(physics_rate)
     out = Path(out_root) / f"seed{seed}"
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(scenario.dumps(table))
@@ -133,16 +135,20 @@ def main():
     ap.add_argument("--perturb", action="store_true")
     ap.add_argument("--window", type=float, default=20.0, help="figures after this (s)")
     ap.add_argument("--out", default="/tmp/vtrack-effort")
+    ap.add_argument("--physics-rate", type=float, default=None,
+                    help="sitl rung: vehicle.physics_rate_hz (default: the scenario's)")
     a = ap.parse_args()
     rungs = a.rungs.split(",")
     print(f"command: python bench/effort.py --duration {a.duration:g} --seeds {a.seeds} "
-          f"--rungs {a.rungs}{' --perturb' if a.perturb else ''} --window {a.window:g}")
+          f"--rungs {a.rungs}{' --perturb' if a.perturb else ''} --window {a.window:g}"
+          + (f" --physics-rate {a.physics_rate:g}" if a.physics_rate else ""))
     ok_all = True
     for seed in (int(s) for s in a.seeds.split(",")):
         sc = scenario_for(seed, a.perturb)
         res = {}
         for rung in rungs:
-            res[rung] = (sitl(sc, seed, a.duration, a.window, a.out) if rung == "sitl" else
+            res[rung] = (sitl(sc, seed, a.duration, a.window, a.out, a.physics_rate)
+                         if rung == "sitl" else
                          in_process(rung, sc, a.duration, a.window))
         print(f"\nseed {seed}{' (perturbed start)' if a.perturb else ''}, "
               f"{a.duration:g} s simulated, figures after {a.window:g} s:")

@@ -42,7 +42,7 @@ def perturbed(sc, seed, body_rate_limit=None):
     return dataclasses.replace(sc, seed=seed, vehicle=v)
 
 
-def sitl_one(seed, duration, limit, out_root, name="leader-follow"):
+def sitl_one(seed, duration, limit, out_root, name="leader-follow", physics_rate=None):
     """One ``sitl run`` of the perturbed scenario; (pos, ori) series after 20 s from its log."""
     import subprocess
     import sys
@@ -59,6 +59,8 @@ def sitl_one(seed, duration, limit, out_root, name="leader-follow"):
     table["vehicle"]["initial_rpy_rad"] = [float(x) for x in base.vehicle.initial_rpy_rad]
     if limit is not None:
         table["controller"]["body_rate_limit_rad_s"] = float(limit)
+    if physics_rate:  # the SITL vehicle's physics step only (the model rung stays 1 kHz)
+        table["vehicle"]["physics_rate_hz"] = float(physics_rate)
     out = Path(out_root) / f"seed{seed}"
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(scenario.dumps(table))
@@ -77,9 +79,10 @@ def sitl_one(seed, duration, limit, out_root, name="leader-follow"):
 
 
 def one(args):
-    rung, seed, duration, limit, dscale, name = args
+    rung, seed, duration, limit, dscale, name, prate = args
     if rung == "sitl":
-        return sitl_one(seed, duration, limit, f"/tmp/vtrack-ladder-{name}", name)
+        return sitl_one(seed, duration, limit, f"/tmp/vtrack-ladder-{name}-{prate or 0:g}",
+                        name, prate)
     sc = perturbed(scenario.load(name), seed, limit)
     t0 = time.perf_counter()
     if rung == "vision" and dscale != 1.0:
@@ -111,17 +114,20 @@ def main():
                     help="vision rung: the estimator's d* is the reference's times this")
     ap.add_argument("--scenario", default="leader-follow",
                     help="leader-follow (the seed's law) or leader-follow-ff (issue 15)")
+    ap.add_argument("--physics-rate", type=float, default=None,
+                    help="sitl rung: vehicle.physics_rate_hz (default: the scenario's)")
     a = ap.parse_args()
     lim = "" if a.d_star_scale == 1.0 else f" --d-star-scale {a.d_star_scale:g}"
     lim += "" if a.scenario == "leader-follow" else f" --scenario {a.scenario}"
     lim += "" if a.body_rate_limit is None else f" --body-rate-limit {a.body_rate_limit:g}"
+    lim += "" if a.physics_rate is None else f" --physics-rate {a.physics_rate:g}"
     print(f"command: python bench/ladder_leader_follow.py --duration {a.duration:g} "
           f"--seeds {a.seeds} --rungs {a.rungs}{lim}")
-    jobs = [(r, s, a.duration, a.body_rate_limit, a.d_star_scale, a.scenario)
+    jobs = [(r, s, a.duration, a.body_rate_limit, a.d_star_scale, a.scenario, None)
             for r in a.rungs.split(",") for s in range(a.seeds) if r != "sitl"]
     with mp.Pool(2) as pool:
         res = pool.map(one, jobs) if jobs else []
-    res += [one(("sitl", s, a.duration, a.body_rate_limit, 1.0, a.scenario))
+    res += [one(("sitl", s, a.duration, a.body_rate_limit, 1.0, a.scenario, a.physics_rate))
             for s in range(a.seeds) if "sitl" in a.rungs.split(",")]
     summary = {}
     for rung in a.rungs.split(","):

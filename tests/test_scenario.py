@@ -41,7 +41,7 @@ def test_load_by_path_and_unknown_name(tmp_path):
     ({"vehicel": {}}, "vehicel", "unknown key"),
     ({"vehicle": {"mass_kg": "heavy"}}, "vehicle.mass_kg", "must be a number"),
     ({"vehicle": {"mass_kg": -1.0}}, "vehicle.mass_kg", "must be > 0"),
-    ({"vehicle": {"physics_rate_hz": 100.0}}, "vehicle.physics_rate_hz", "must be >= 500"),
+    ({"vehicle": {"physics_rate_hz": 100.0}}, "vehicle.physics_rate_hz", "must be >= 250"),
     ({"vehicle": {"inertia_kg_m2": [0.4, 0.4]}}, "vehicle.inertia_kg_m2", "3 elements"),
     ({"vehicle": {"inertia_kg_m2": [0.4, 0.0, 0.6]}}, "vehicle.inertia_kg_m2[1]", "> 0"),
     ({"camera": {"width_px": 640.5}}, "camera.width_px", "must be an integer"),

@@ -71,7 +71,8 @@ class Vehicle:
     gravity_m_s2: float = _f(9.81, ge=0.0)
     thrust_max_n: float = _f(20.0, gt=0.0)
     torque_max_n_m: float = _f(5.0, gt=0.0)
-    physics_rate_hz: float = _f(1000.0, ge=500.0, le=20000.0)
+    # down to 250 Hz: PX4's Gazebo-classic and jMAVSim step
+    physics_rate_hz: float = _f(1000.0, ge=250.0, le=20000.0)
     # Start pose.  ``initial_position_relative_to = "leader"`` measures the position from
     # the leader pattern's start point (axes of I), "ground" from I's origin.
     initial_position_m: list[float] = _f([0.0, 0.0, -5.0], length=3)
