@@ -33,9 +33,30 @@ def main():
     ap.add_argument("--rate", type=float, default=None, help="physics_rate_hz (default: the scenario's)")
     ap.add_argument("--period", type=float, default=0.004)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--repeat", type=int, default=3, help="runs; the least CPU is printed")
     a = ap.parse_args()
     print(f"command: python bench/vehicle_step.py --duration {a.duration:g} --period {a.period:g}"
           + (f" --rate {a.rate:g}" if a.rate else "") + (" --profile" if a.profile else ""))
+    best = None
+    for _ in range(a.repeat):
+        r = one_run(a)
+        if best is None or r[0] < best[0]:
+            best = r
+    cpu, T, sim, steps, npk, parts, pr = best
+    print(f"simulated {T:.2f} s at {1 / sim.dt:g} Hz physics, {steps} steps a period; mode "
+          f"{sim.fc.mode_name()}, {npk} packets; CPU {cpu:.2f} s = {1e3 * cpu / T:.1f} ms per "
+          f"simulated second (least of {a.repeat} runs)")
+    for k, v in parts.items():
+        print(f"  {k:12s} {1e3 * v / T:7.1f} ms per simulated s")
+    st = sim.q
+    blob = struct.pack("<18d4d", *st.x, *st.v, *st.R.ravel(), *st.w, sim.g.pan, sim.g.tilt,
+                       sim.fc.battery.charge_mah, sim.u1)
+    print("state digest", hashlib.sha1(blob).hexdigest()[:16], "x", st.x.tolist())
+    if a.profile:
+        pstats.Stats(pr).sort_stats("tottime").print_stats(35)
+
+
+def one_run(a):
     sc = scenario.load("leader-follow")
     if a.rate:
         sc = dataclasses.replace(sc, vehicle=dataclasses.replace(sc.vehicle,
@@ -86,24 +107,14 @@ def main():
             parts["truth json"] += tj
 
     c0 = time.process_time()
+    pr = None
     if a.profile:
         pr = cProfile.Profile()
         pr.runcall(run)
     else:
         run()
     cpu = time.process_time() - c0
-    T = sim.t
-    print(f"simulated {T:.2f} s at {1 / sim.dt:g} Hz physics, {steps} steps a period; mode "
-          f"{sim.fc.mode_name()}, {npk} packets; CPU {cpu:.2f} s = {1e3 * cpu / T:.1f} ms per "
-          "simulated second")
-    for k, v in parts.items():
-        print(f"  {k:12s} {1e3 * v / T:7.1f} ms per simulated s")
-    st = sim.q
-    blob = struct.pack("<18d4d", *st.x, *st.v, *st.R.ravel(), *st.w, sim.g.pan, sim.g.tilt,
-                       sim.fc.battery.charge_mah, sim.u1)
-    print("state digest", hashlib.sha1(blob).hexdigest()[:16], "x", st.x.tolist())
-    if a.profile:
-        pstats.Stats(pr).sort_stats("tottime").print_stats(35)
+    return cpu, sim.t, sim, steps, npk, parts, pr
 
 
 if __name__ == "__main__":

@@ -102,6 +102,7 @@ class Telemetry:
         self.last_u1 = 0.0
         self.last_tau = np.zeros(3)
         self.home_x = np.zeros(3)
+        self._derived_for = None  # _Derived of the last state asked about
 
     # MAV_CMD_SET_MESSAGE_INTERVAL semantics: −1 off, 0 default, > 0 period in µs.
     def set_interval(self, msg_id: int, interval_us: float) -> bool:
@@ -156,6 +157,13 @@ class Telemetry:
         return out
 
     # ------------------------------------------------------------------ builders
+    def _derived(self, q) -> "_Derived":
+        # the state is immutable (each physics step makes new arrays): keyed by identity
+        d = self._derived_for
+        if d is None or d.q is not q or d.home is not self.home:
+            d = self._derived_for = _Derived(q, self.home)
+        return d
+
     def _build(self, msg_id, t, q, g, on_ground, compid):
         fc = self.fc
         ms = int(t * 1000)
@@ -197,17 +205,38 @@ class Telemetry:
                 ls = A.MAV_LANDED_STATE_IN_AIR
             return [(COMP_AUTOPILOT, A.MAVLink_extended_sys_state_message(
                 A.MAV_VTOL_STATE_UNDEFINED, ls))]
-        rpy = _rpy(q.R)
+        d = self._derived(q)  # what several messages share, once per state (lazily)
+        if msg_id == A.MAVLINK_MSG_ID_ODOMETRY:  # the 250 Hz one first
+            return [(COMP_AUTOPILOT, A.MAVLink_odometry_message(
+                us, A.MAV_FRAME_LOCAL_NED, A.MAV_FRAME_BODY_FRD, *q.x, d.qa, *q.v, *q.w,
+                _NAN21, _NAN21, 0, A.MAV_ESTIMATOR_TYPE_NAIVE, 100))]
+        if msg_id == A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS:
+            w = g.omega_FC_F
+            flags = A.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | A.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
+            return [(COMP_GIMBAL, A.MAVLink_gimbal_device_attitude_status_message(
+                0, 0, ms, flags, gimbal_quaternion(g.pan, g.tilt), *w, 0, math.nan, math.nan,
+                0))]
         if msg_id == A.MAVLINK_MSG_ID_ATTITUDE:
-            return [(COMP_AUTOPILOT, A.MAVLink_attitude_message(ms, *rpy, *q.w))]
-        qa = quat_from_R(q.R)
+            return [(COMP_AUTOPILOT, A.MAVLink_attitude_message(ms, *d.rpy, *q.w))]
         if msg_id == A.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             return [(COMP_AUTOPILOT, A.MAVLink_attitude_quaternion_message(
-                ms, *qa, *q.w, [0.0, 0.0, 0.0, 0.0]))]
-        v_I = q.R @ q.v
+                ms, *d.qa, *q.w, [0.0, 0.0, 0.0, 0.0]))]
         if msg_id == A.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return [(COMP_AUTOPILOT, A.MAVLink_local_position_ned_message(ms, *q.x, *v_I))]
-        lat, lon, alt = self.home.to_global(q.x)
+            return [(COMP_AUTOPILOT, A.MAVLink_local_position_ned_message(ms, *q.x, *d.v_I))]
+        if msg_id == A.MAVLINK_MSG_ID_HIGHRES_IMU:
+            p = self.qp
+            f = np.array([0.0, 0.0, self.last_u1 / p.mass]) - \
+                (p.force_disturbance_gain / p.mass) * np.tanh(q.v)  # specific force, F
+            if on_ground:
+                f = -p.gravity * q.R[2]  # the ground holds it up
+            mag_I = np.array([0.21, 0.015, 0.43])  # gauss, roughly Zurich
+            mag = q.R.T @ mag_I
+            alt = d.geo[2]
+            pres = 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588
+            return [(COMP_AUTOPILOT, A.MAVLink_highres_imu_message(
+                us, *f, *q.w, *mag, pres, 0.0, alt, 25.0, 0x1FFF, 0))]
+        rpy, v_I = d.rpy, d.v_I
+        lat, lon, alt = d.geo
         if msg_id == A.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             hdg = int(round(math.degrees(rpy[2]) % 360 * 100)) % 36000
             return [(COMP_AUTOPILOT, A.MAVLink_global_position_int_message(
@@ -229,28 +258,6 @@ class Telemetry:
             return [(COMP_AUTOPILOT, A.MAVLink_attitude_target_message(
                 ms, A.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
                 *(float(v) for v in fc.rates_sp), float(fc.thrust_sp)))]
-        if msg_id == A.MAVLINK_MSG_ID_HIGHRES_IMU:
-            p = self.qp
-            f = np.array([0.0, 0.0, self.last_u1 / p.mass]) - \
-                (p.force_disturbance_gain / p.mass) * np.tanh(q.v)  # specific force, F
-            if on_ground:
-                f = -p.gravity * q.R[2]  # the ground holds it up
-            mag_I = np.array([0.21, 0.015, 0.43])  # gauss, roughly Zurich
-            mag = q.R.T @ mag_I
-            pres = 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588
-            return [(COMP_AUTOPILOT, A.MAVLink_highres_imu_message(
-                us, *f, *q.w, *mag, pres, 0.0, alt, 25.0, 0x1FFF, 0))]
-        if msg_id == A.MAVLINK_MSG_ID_ODOMETRY:
-            nan21 = [math.nan] + [0.0] * 20
-            return [(COMP_AUTOPILOT, A.MAVLink_odometry_message(
-                us, A.MAV_FRAME_LOCAL_NED, A.MAV_FRAME_BODY_FRD, *q.x, qa, *q.v, *q.w, nan21,
-                nan21, 0, A.MAV_ESTIMATOR_TYPE_NAIVE, 100))]
-        if msg_id == A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS:
-            w = g.omega_FC_F
-            flags = A.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | A.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
-            return [(COMP_GIMBAL, A.MAVLink_gimbal_device_attitude_status_message(
-                0, 0, ms, flags, gimbal_quaternion(g.pan, g.tilt), *w, 0, math.nan, math.nan,
-                0))]
         if msg_id == A.MAVLINK_MSG_ID_SYSTEM_TIME:
             return [(COMP_AUTOPILOT, A.MAVLink_system_time_message(0, ms))]
         if msg_id == A.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -320,6 +327,44 @@ class Telemetry:
         if msg_id == A.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS:
             return [(COMP_AUTOPILOT, fc.gimbal_manager_status_msg(t))]
         return None
+
+
+_NAN21 = [math.nan] + [0.0] * 20  # ODOMETRY's covariances: unknown (pymavlink only reads it)
+
+
+class _Derived:
+    """Roll-pitch-yaw, the attitude quaternion, v_IF^I and the geodetic position of one
+    state, each computed on first use: the messages due at one step share them."""
+
+    __slots__ = ("q", "home", "_rpy", "_qa", "_v_I", "_geo")
+
+    def __init__(self, q, home):
+        self.q, self.home = q, home
+        self._rpy = self._qa = self._v_I = self._geo = None
+
+    @property
+    def rpy(self):
+        if self._rpy is None:
+            self._rpy = _rpy(self.q.R)
+        return self._rpy
+
+    @property
+    def qa(self):
+        if self._qa is None:
+            self._qa = quat_from_R(self.q.R)
+        return self._qa
+
+    @property
+    def v_I(self):
+        if self._v_I is None:
+            self._v_I = self.q.R @ self.q.v
+        return self._v_I
+
+    @property
+    def geo(self):
+        if self._geo is None:
+            self._geo = self.home.to_global(self.q.x)
+        return self._geo
 
 
 def _rpy(R):

@@ -29,7 +29,7 @@ from .physics.from_scenario import gimbal_params, initial_state, quad_params
 from .telemetry import Home, Telemetry
 from .physics.gimbal import gimbal_step
 from .physics.ground_contact import apply_ground_contact
-from .physics.quadrotor import QuadState, saturate, step
+from .physics.quadrotor import QuadState, saturate, step_saturated
 from .world.leader import Leader
 
 __all__ = ["VehicleSim"]
@@ -235,10 +235,11 @@ class VehicleSim:
         u1, tau, pr, tr = self.fc.control(t, self.dt, self.q, self.g, self.on_ground)
         out += self._pack(self.fc.outbox)
         self.fc.outbox.clear()
-        self.u1, self.tau = saturate(u1, tau, self.qp)
-        self.telemetry.last_u1 = self.u1
-        self.fc.battery_update(self.dt, self.u1, self.on_ground, t)  # the thrust applied
-        q = step(self.q, self.u1, self.tau, self.dt, self.qp)
+        self.u1, self.tau = u1, tau = saturate(u1, tau, self.qp)
+        self.telemetry.last_u1 = u1
+        self.fc.battery_update(self.dt, u1, self.on_ground, t)  # the thrust applied
+        t0, t1_, t2 = tau.tolist()
+        q = step_saturated(self.q, u1, t0, t1_, t2, self.dt, self.qp)  # saturated above
         self.q, self.on_ground = apply_ground_contact(q, self.u1, self.qp)
         self.g = gimbal_step(self.g, pr, tr, self.dt, self.gp)
         self.k += 1

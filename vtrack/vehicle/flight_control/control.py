@@ -111,6 +111,8 @@ class RateController:
                  zeta2_v_gain: float = 0.1, zeta2_w_gain: float = 0.1,
                  ref_tau: float = 1.0 / (2.0 * math.pi * 30.0)):
         self.M = np.asarray(inertia, dtype=float)  # diagonal
+        self._M = tuple(self.M.tolist())
+        self._a_for, self._a = None, 0.0  # the filter's 1 − e^(−dt/τ_r), for (dt, τ_r)
         self.k_eta = k_eta
         self.eps2 = eps2
         self.gv, self.gw = zeta2_v_gain, zeta2_w_gain
@@ -118,24 +120,40 @@ class RateController:
         self.reset()
 
     def reset(self):
-        self._ref = None  # ω_r (rad/s, F); None: start from the next setpoint
+        self._ref = None  # ω_r (rad/s, F), 3 floats; None: start from the next setpoint
 
     def torque(self, w_n, w, v, dt: float) -> np.ndarray:
         """Torque (N·m, F) for the setpoint ``w_n`` (rad/s, F, sampled every step and held
         between offboard updates), the body rate ``w`` (rad/s, F) and velocity ``v``
-        (m/s, F), over a step of ``dt`` s."""
-        w_n = np.asarray(w_n, dtype=float)
-        if self._ref is None or self.ref_tau <= 0.0:
-            self._ref = w_n.copy()
-            wdot_r = np.zeros(3)
-            eta = w_n - w  # (47)
+        (m/s, F), over a step of ``dt`` s.
+
+        On floats, element by element in the order NumPy would (the same numbers); the
+        norms of (76) as NumPy's (√(x·x) with its dot)."""
+        n0, n1, n2 = float(w_n[0]), float(w_n[1]), float(w_n[2])
+        w = np.asarray(w, dtype=float)
+        v = np.asarray(v, dtype=float)
+        w0, w1, w2 = w.tolist()
+        ref = self._ref
+        if ref is None or self.ref_tau <= 0.0:
+            self._ref = (n0, n1, n2)
+            d0 = d1 = d2 = 0.0
+            e0, e1, e2 = n0 - w0, n1 - w1, n2 - w2  # (47)
         else:
-            eta = self._ref - w  # (47): ω_r and ω both at the start of the step
-            a = 1.0 - math.exp(-dt / self.ref_tau)  # exact for w_n held over the step
-            wdot_r = (w_n - self._ref) * (a / dt)  # mean ω̇_r over the step
-            self._ref = self._ref + (w_n - self._ref) * a
-        zeta2 = self.gv * float(np.linalg.norm(v)) + self.gw * float(np.linalg.norm(w))  # (76)
-        Mw = self.M * w
-        SwMw = np.array([w[1] * Mw[2] - w[2] * Mw[1], w[2] * Mw[0] - w[0] * Mw[2],
-                         w[0] * Mw[1] - w[1] * Mw[0]])
-        return self.M * wdot_r + SwMw + self.k_eta * eta + eta * (zeta2 ** 2 / self.eps2)  # (58)
+            f0, f1, f2 = ref
+            e0, e1, e2 = f0 - w0, f1 - w1, f2 - w2  # (47): ω_r and ω both at the start
+            if self._a_for != (dt, self.ref_tau):
+                self._a_for = (dt, self.ref_tau)
+                self._a = 1.0 - math.exp(-dt / self.ref_tau)  # exact for w_n held over dt
+            a = self._a
+            k = a / dt
+            d0, d1, d2 = (n0 - f0) * k, (n1 - f1) * k, (n2 - f2) * k  # mean ω̇_r over the step
+            self._ref = (f0 + (n0 - f0) * a, f1 + (n1 - f1) * a, f2 + (n2 - f2) * a)
+        zeta2 = self.gv * math.sqrt(v.dot(v)) + self.gw * math.sqrt(w.dot(w))  # (76)
+        M0, M1, M2 = self._M
+        h0, h1, h2 = M0 * w0, M1 * w1, M2 * w2
+        c = zeta2 ** 2 / self.eps2
+        ke = self.k_eta
+        return np.array([  # (58)
+            M0 * d0 + (w1 * h2 - w2 * h1) + ke * e0 + e0 * c,
+            M1 * d1 + (w2 * h0 - w0 * h2) + ke * e1 + e1 * c,
+            M2 * d2 + (w0 * h1 - w1 * h0) + ke * e2 + e2 * c])

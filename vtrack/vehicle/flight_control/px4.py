@@ -45,6 +45,8 @@ __all__ = ["Params", "scenario_params", "FlightController", "COMP_AUTOPILOT", "C
            "PARAM_SPEC", "GIMBAL_MANAGER_COMMANDS", "Setpoint"]
 
 A = mavlink  # short alias for constants
+_ZERO3 = np.zeros(3)  # disarmed: no torque, no rates (shared, never written to)
+_ZERO3.flags.writeable = False
 
 
 @dataclass
@@ -335,9 +337,12 @@ class FlightController(AutoModes, GimbalManager, Services):
                 return self._reject("thrust")
             thrust = self.thrust_linear(msg.thrust)
         if m & A.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
-            if m & 0b111 or not np.all(np.isfinite(rates)):
+            r0, r1, r2 = msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate
+            # on the three floats (NumPy's all/isfinite/max on a 3-vector cost more)
+            if m & 0b111 or not (math.isfinite(r0) and math.isfinite(r1) and
+                                 math.isfinite(r2)):
                 return self._reject("rates")
-            if np.max(np.abs(rates)) > self.params.get("VT_OF_MAX_RATE"):
+            if max(abs(r0), abs(r1), abs(r2)) > self.params.get("VT_OF_MAX_RATE"):
                 return self._reject("rates out of range")
             self._note_setpoint(Setpoint("rates", t, rates=rates, thrust=thrust), t)
         else:
@@ -379,11 +384,10 @@ class FlightController(AutoModes, GimbalManager, Services):
         self._mode_logic(t, q, on_ground)
         pr, tr = self.gimbal_cmd.rates_now(t, g.pan, g.tilt)
         if not self.armed:
-            self.thrust_sp, self.rates_sp = 0.0, np.zeros(3)
-            return 0.0, np.zeros(3), pr, tr
+            self.thrust_sp, self.rates_sp = 0.0, _ZERO3
+            return 0.0, _ZERO3, pr, tr
         p = self.quad
         gains = self.gains
-        v_I = q.R @ q.v
         sp = self.setpoint
         if self.mode == Mode.OFFBOARD and sp is not None and sp.kind in ("rates", "attitude"):
             u1 = -sp.thrust * p.thrust_max
@@ -394,6 +398,7 @@ class FlightController(AutoModes, GimbalManager, Services):
                 w_n = np.clip(-6.0 * 0.5 * vee(R_d.T @ q.R - q.R.T @ R_d), -3.0, 3.0)
             self.thrust_sp = sp.thrust
         else:
+            v_I = q.R @ q.v  # only the position loop needs it
             x_sp, v_sp, yaw = self._position_target(q, v_I)
             u1, w_n = position_control(q.x, v_I, q.R, x_sp, v_sp, yaw, p.mass, p.gravity,
                                        p.thrust_max, gains)

@@ -36,6 +36,7 @@ __all__ = [
     "saturate",
     "derivatives",
     "step",
+    "step_saturated",
     "rotor_matrix",
     "rotor_speeds_to_inputs",
     "inputs_to_rotor_speeds",
@@ -141,30 +142,58 @@ def _rhs(v0, v1, v2, r, w0, w1, w2, u1, t0, t1, t2, c):
 def step(s: QuadState, u1: float, tau, dt: float, p: QuadParams) -> QuadState:
     """Advance the state by ``dt`` with RK4, inputs held (after saturation) over the step."""
     u1, tau = saturate(u1, tau, p)
-    t0, t1, t2 = float(tau[0]), float(tau[1]), float(tau[2])
+    return step_saturated(s, u1, float(tau[0]), float(tau[1]), float(tau[2]), dt, p)
+
+
+_3I = 3.0 * np.eye(3)  # orthonormalize's constant, made once (the same values)
+
+
+def step_saturated(s: QuadState, u1: float, t0: float, t1: float, t2: float, dt: float,
+                   p: QuadParams) -> QuadState:
+    """:func:`step` for inputs already saturated (:func:`saturate`), on floats: classical
+    RK4 of (1)-(4) unrolled (the same operations, in the same order, as the reference
+    form), then the Newton polar step of :func:`vtrack.geometry.so3.orthonormalize`."""
     J = p.inertia
     c = (p.mass, p.gravity, p.force_disturbance_gain, p.torque_disturbance_gain,
          float(J[0]), float(J[1]), float(J[2]))
-    x = s.x.tolist()
-    v = s.v.tolist()
+    x0, x1, x2 = s.x.tolist()
+    v0, v1, v2 = s.v.tolist()
     r = s.R.ravel().tolist()
-    w = s.w.tolist()
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
+    w0, w1, w2 = s.w.tolist()
     h = 0.5 * dt
-    k1 = _rhs(*v, r, *w, u1, t0, t1, t2, c)
-    k2 = _rhs(*[v[i] + h * k1[1][i] for i in range(3)], [r[i] + h * k1[2][i] for i in range(9)],
-              *[w[i] + h * k1[3][i] for i in range(3)], u1, t0, t1, t2, c)
-    k3 = _rhs(*[v[i] + h * k2[1][i] for i in range(3)], [r[i] + h * k2[2][i] for i in range(9)],
-              *[w[i] + h * k2[3][i] for i in range(3)], u1, t0, t1, t2, c)
-    k4 = _rhs(*[v[i] + dt * k3[1][i] for i in range(3)], [r[i] + dt * k3[2][i] for i in range(9)],
-              *[w[i] + dt * k3[3][i] for i in range(3)], u1, t0, t1, t2, c)
+    d1, a1, b1, c1 = _rhs(v0, v1, v2, r, w0, w1, w2, u1, t0, t1, t2, c)
+    _, a2, b2, c2 = k2 = _rhs(
+        v0 + h * a1[0], v1 + h * a1[1], v2 + h * a1[2],
+        (r0 + h * b1[0], r1 + h * b1[1], r2 + h * b1[2], r3 + h * b1[3], r4 + h * b1[4],
+         r5 + h * b1[5], r6 + h * b1[6], r7 + h * b1[7], r8 + h * b1[8]),
+        w0 + h * c1[0], w1 + h * c1[1], w2 + h * c1[2], u1, t0, t1, t2, c)
+    _, a3, b3, c3 = k3 = _rhs(
+        v0 + h * a2[0], v1 + h * a2[1], v2 + h * a2[2],
+        (r0 + h * b2[0], r1 + h * b2[1], r2 + h * b2[2], r3 + h * b2[3], r4 + h * b2[4],
+         r5 + h * b2[5], r6 + h * b2[6], r7 + h * b2[7], r8 + h * b2[8]),
+        w0 + h * c2[0], w1 + h * c2[1], w2 + h * c2[2], u1, t0, t1, t2, c)
+    _, a4, b4, c4 = k4 = _rhs(
+        v0 + dt * a3[0], v1 + dt * a3[1], v2 + dt * a3[2],
+        (r0 + dt * b3[0], r1 + dt * b3[1], r2 + dt * b3[2], r3 + dt * b3[3], r4 + dt * b3[4],
+         r5 + dt * b3[5], r6 + dt * b3[6], r7 + dt * b3[7], r8 + dt * b3[8]),
+        w0 + dt * c3[0], w1 + dt * c3[1], w2 + dt * c3[2], u1, t0, t1, t2, c)
+    d2, d3, d4 = k2[0], k3[0], k4[0]
     e = dt / 6.0
-
-    def comb(j, y, n):
-        a, b, cc, d = k1[j], k2[j], k3[j], k4[j]
-        return [y[i] + e * (a[i] + 2.0 * (b[i] + cc[i]) + d[i]) for i in range(n)]
-
-    R = orthonormalize(np.array(comb(2, r, 9)).reshape(3, 3))
-    return QuadState(np.array(comb(0, x, 3)), np.array(comb(1, v, 3)), R, np.array(comb(3, w, 3)))
+    R = np.array([r[i] + e * (b1[i] + 2.0 * (b2[i] + b3[i]) + b4[i]) for i in range(9)])
+    R = R.reshape(3, 3)
+    R = R @ (_3I - R.T @ R) * 0.5  # orthonormalize (so3.py), the constant made once
+    return QuadState(
+        np.array([x0 + e * (d1[0] + 2.0 * (d2[0] + d3[0]) + d4[0]),
+                  x1 + e * (d1[1] + 2.0 * (d2[1] + d3[1]) + d4[1]),
+                  x2 + e * (d1[2] + 2.0 * (d2[2] + d3[2]) + d4[2])]),
+        np.array([v0 + e * (a1[0] + 2.0 * (a2[0] + a3[0]) + a4[0]),
+                  v1 + e * (a1[1] + 2.0 * (a2[1] + a3[1]) + a4[1]),
+                  v2 + e * (a1[2] + 2.0 * (a2[2] + a3[2]) + a4[2])]),
+        R,
+        np.array([w0 + e * (c1[0] + 2.0 * (c2[0] + c3[0]) + c4[0]),
+                  w1 + e * (c1[1] + 2.0 * (c2[1] + c3[1]) + c4[1]),
+                  w2 + e * (c1[2] + 2.0 * (c2[2] + c3[2]) + c4[2])]))
 
 
 def rotor_matrix(p: QuadParams) -> np.ndarray:
