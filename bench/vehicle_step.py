@@ -33,10 +33,12 @@ def main():
     ap.add_argument("--rate", type=float, default=None, help="physics_rate_hz (default: the scenario's)")
     ap.add_argument("--period", type=float, default=0.004)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--hold", action="store_true",
+                    help="no setpoints: the vehicle holds position (the fleet bench's case)")
     ap.add_argument("--repeat", type=int, default=3, help="runs; the least CPU is printed")
     a = ap.parse_args()
     print(f"command: python bench/vehicle_step.py --duration {a.duration:g} --period {a.period:g}"
-          + (f" --rate {a.rate:g}" if a.rate else "") + (" --profile" if a.profile else ""))
+          + (f" --rate {a.rate:g}" if a.rate else "") + (" --profile" if a.profile else "") + (" --hold" if a.hold else ""))
     best = None
     for _ in range(a.repeat):
         r = one_run(a)
@@ -74,9 +76,11 @@ def one_run(a):
             1, 1, 0, 0, [math.nan] * 4, 0.0, 0.2 * math.sin(t), 0.1 * math.cos(t))
         return gcs.pack(m1) + gcs.pack(m2)
 
-    sim.receive(setpoints(0.0))
-    sim.receive(gcs.pack(A.MAVLink_command_long_message(
-        1, 1, A.MAV_CMD_DO_SET_MODE, 0, A.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)))
+    if not a.hold:
+        sim.receive(setpoints(0.0))
+        sim.receive(gcs.pack(A.MAVLink_command_long_message(
+            1, 1, A.MAV_CMD_DO_SET_MODE, 0, A.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0,
+            0)))
     steps = max(1, int(round(a.period / sim.dt)))
     truth_every = int(round(1.0 / (50.0 * sim.dt)))
     n_ticks = int(round(a.duration / a.period))
@@ -90,7 +94,8 @@ def one_run(a):
             t0 = pc()
             npk += len(sim.emit())
             t1 = pc()
-            sim.receive(setpoints(sim.t))
+            if not a.hold:
+                sim.receive(setpoints(sim.t))
             t2 = pc()
             tj = 0.0
             for _ in range(steps):

@@ -60,7 +60,8 @@ def position_control(x_I, v_I, R_I_F, x_sp, v_sp, yaw_sp: float, mass: float,
     Written on floats: it runs every physics step, and NumPy's per-call overhead on
     3-vectors cost more than the arithmetic.
     """
-    ex, ey, ez = (float(x_sp[i]) - float(x_I[i]) for i in range(3))
+    s0, s1, s2 = x_sp[0], x_sp[1], x_sp[2]
+    ex, ey, ez = float(s0) - float(x_I[0]), float(s1) - float(x_I[1]), float(s2) - float(x_I[2])
     kxy, kz = g.kp_xy / g.kd_xy, g.kp_z / g.kd_z
     vx, vy = kxy * ex, kxy * ey
     n = math.hypot(vx, vy)
@@ -84,16 +85,21 @@ def position_control(x_I, v_I, R_I_F, x_sp, v_sp, yaw_sp: float, mass: float,
     nb2 = math.sqrt(b2[0] ** 2 + b2[1] ** 2 + b2[2] ** 2)
     b2 = (b2[0] / nb2, b2[1] / nb2, b2[2] / nb2)
     b1 = _cross(b2, b3)
-    R = R_I_F
-    r = [[float(R[i][j]) for j in range(3)] for i in range(3)]
-    u1 = fx * r[0][2] + fy * r[1][2] + fz * r[2][2]  # on the current body z: < 0 lifts
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_I_F, dtype=float).tolist()
+    u1 = fx * r02 + fy * r12 + fz * r22  # on the current body z: < 0 lifts
     u1 = max(-thrust_max, min(0.0, u1))
-    # e_R = ½ vee(R_dᵀR − RᵀR_d), R_d = [b1 b2 b3]: with M = R_dᵀR, e_R = ½ vee(M − Mᵀ).
-    d = (b1, b2, b3)
-    M = [[sum(d[i][k] * r[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
-    e = (0.5 * (M[2][1] - M[1][2]), 0.5 * (M[0][2] - M[2][0]), 0.5 * (M[1][0] - M[0][1]))
-    lim = g.max_rate
-    w_n = np.array([max(-lim, min(lim, -g.k_att * c)) for c in e])
+    # e_R = ½ vee(R_dᵀR − RᵀR_d), R_d = [b1 b2 b3]: with M = R_dᵀR, e_R = ½ vee(M − Mᵀ);
+    # only the off-diagonal M_ij = b_i · R[:, j] are needed (summed from 0.0, in order)
+    M21 = 0.0 + b3[0] * r01 + b3[1] * r11 + b3[2] * r21
+    M12 = 0.0 + b2[0] * r02 + b2[1] * r12 + b2[2] * r22
+    M02 = 0.0 + b1[0] * r02 + b1[1] * r12 + b1[2] * r22
+    M20 = 0.0 + b3[0] * r00 + b3[1] * r10 + b3[2] * r20
+    M10 = 0.0 + b2[0] * r00 + b2[1] * r10 + b2[2] * r20
+    M01 = 0.0 + b1[0] * r01 + b1[1] * r11 + b1[2] * r21
+    lim, k = g.max_rate, g.k_att
+    w_n = np.array([max(-lim, min(lim, -k * (0.5 * (M21 - M12)))),
+                    max(-lim, min(lim, -k * (0.5 * (M02 - M20)))),
+                    max(-lim, min(lim, -k * (0.5 * (M10 - M01))))])
     return u1, w_n
 
 

@@ -24,8 +24,10 @@ class GimbalManager:
         if not self.gimbal_control_allowed(msg):
             return self._reject("gimbal: another client has control")
         wx, wy, wz = msg.angular_velocity_x, msg.angular_velocity_y, msg.angular_velocity_z
-        qq = np.array(msg.q, dtype=float)
-        if np.all(np.isfinite(qq)) and abs(np.linalg.norm(qq) - 1) < 0.05:
+        mq = msg.q
+        # rates only (the companion's case, each control period): q is NaN, no NumPy
+        if all(math.isfinite(v) for v in mq) and \
+                abs(np.linalg.norm(qq := np.array(mq, dtype=float)) - 1) < 0.05:
             d = R_from_quat(qq)[:, 0]  # gimbal x = optical axis, in the vehicle frame
             pitch = math.asin(max(-1.0, min(1.0, -d[2])))
             yaw = math.atan2(d[1], d[0])
