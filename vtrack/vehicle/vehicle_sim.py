@@ -191,6 +191,8 @@ class VehicleSim:
 
     def replies(self) -> list[bytes]:
         """Packets answering what was received since the last step (acks, values...)."""
+        if not self.fc.outbox and not self.forward:
+            return []  # most steps
         out = self._pack(self.fc.outbox) + self.forward
         self.fc.outbox.clear()
         self.forward = []
