@@ -127,8 +127,11 @@ def part_cost(a):
                   f"{s['fleet']['worst']['position_error_rms_m']:.3f} m   [{load}]")
 
 
+SCENARIO = "leader-follow"  # what --count clones; --physics-rate writes a copy (main)
+
+
 def _fleet_rt(count, duration, first=1, free=False, extra=()):
-    cmd = [sys.executable, "-m", "vtrack.cli", "fleet", "--scenario", "leader-follow",
+    cmd = [sys.executable, "-m", "vtrack.cli", "fleet", "--scenario", SCENARIO,
            "--count", str(count), "--first-sysid", str(first), "--no-camera", "--start",
            "air", "--no-udp", "--duration", f"{duration:g}", "--listen",
            f"tcp/127.0.0.1:{_common_port()}", "--clock", "free" if free else "realtime",
@@ -204,7 +207,17 @@ def main():
     ap.add_argument("--lead", type=int, default=1, help="cost: sitl fleet --lockstep-lead")
     ap.add_argument("--counts", default="1,2,4,6,8,12,16")
     ap.add_argument("--count", type=int, default=4)
+    ap.add_argument("--physics-rate", type=float, default=None,
+                    help="realtime/layout: vehicle.physics_rate_hz of the cloned scenario")
     a = ap.parse_args()
+    if a.physics_rate:
+        global SCENARIO
+        table, _ = scn.load_table("leader-follow")
+        table["vehicle"]["physics_rate_hz"] = float(a.physics_rate)
+        f = tempfile.NamedTemporaryFile("w", suffix=".toml", prefix="fleet-", delete=False)
+        f.write(scn.dumps(table))
+        f.close()
+        SCENARIO = f.name
     a.duration = a.duration or {"formation": 60.0, "cost": 10.0, "realtime": 10.0,
                                 "layout": 5.0}[a.part]
     print("command: python bench/fleet.py " + " ".join(sys.argv[1:]))
