@@ -5,9 +5,9 @@
     python bench/fleet.py cost [--duration 10] [--max 4] [--lead 1]   wall time per
         simulated second for N = 1..4 followers with vision, lockstep, and how busy the
         fleet process was (--lead 0: every vehicle waits for all, no overlap)
-    python bench/fleet.py realtime [--duration 10] [--counts 1,2,4,8,12,16]   camera-less
-        vehicles holding position at 1x in one `sitl fleet` process (and split over two):
-        how late the loop fell behind the wall clock (late_max_ms, steps late > 5 ms)
+    python bench/fleet.py realtime [--duration 10] [--counts 1,2,4,8,12,16] [--physics-rate HZ]
+        camera-less vehicles holding position at 1x in one `sitl fleet` process (and split
+        over two): how late the loop fell behind the wall clock (late_max_ms, steps late > 5 ms)
     python bench/fleet.py layout [--count 4] [--duration 5]   the physics' layout: N
         airframes in one `sitl fleet --clock free` against N `sitl vehicle --clock free`
         processes, simulated seconds per wall second
