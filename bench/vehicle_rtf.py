@@ -42,7 +42,8 @@ def main():
     for name, s in (("camera off", off), ("camera on (30 Hz, 640x480 mono JPEG)", on)):
         print(f"{name:<40} real-time factor {s['real_time_factor']:6.2f}x   "
               f"({s['sim_time_s']:.0f} s sim in {s['wall_time_s']:.2f} s; "
-              f"{s['mavlink_out']} MAVLink packets, {s['frames']} frames)")
+              f"{s['mavlink_out']} MAVLink packets, {s['frames']} frames); CPU "
+              f"{1e3 * s['cpu_s'] / s['sim_time_s']:.0f} ms per simulated s (all threads)")
     print(f"camera cost: {(on['wall_time_s'] - off['wall_time_s']) / max(on['frames'], 1) * 1e3:.2f} "
           "ms per frame (render + encode + publish)")
 
