@@ -372,6 +372,11 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     vcmd += (["--clock", "lockstep", "--lockstep-clients", "2", "--lockstep-period",
               f"{a.lockstep_period:g}"] if lockstep else
              ["--clock", "realtime", "--speed", f"{a.speed:g}"])
+    if not lockstep and a.companion_link != "standard":
+        # real time starts paused (as gz sim without -r): the clock runs once the
+        # scenario's t = 0 steps are done (companion up, reference loaded, following), so a
+        # real-time flight starts where a lockstep one does, not seconds into it
+        vcmd += ["--paused"]
     ccmd = py + ["companion", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--connect", endpoint, "--stats-out", str(run_dir / "companion.json"),
                  "--control-rate", f"{1.0 / a.lockstep_period:g}",
@@ -449,6 +454,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                                           "metadata": meta})
         parser = gcs_parser()
         i = 0
+        paused = "--paused" in vcmd
         last_tick = -1
         while not stop["flag"]:
             if children["vehicle"].poll() is not None:
@@ -492,6 +498,10 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 out = run_command(gs, parser.parse_args(shlex.split(line)))
                 events.append([sim_t, f"gcs {line}: {out}"])
                 i += 1
+            if paused and (i >= len(steps) or steps[i].at_s > 0):
+                ack.put(json.dumps({"step": 0, "client": "gcs"}))  # play (vehicle --paused)
+                events.append([sim_t, "gcs: clock started"])
+                paused = False
             if lockstep:
                 period = a.lockstep_period
                 nxt = FOREVER if i >= len(steps) else \

@@ -137,6 +137,11 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
     ap.add_argument("--clock", choices=("realtime", "lockstep", "free"), default="realtime",
                     help="realtime (default), lockstep with the companion, or free-running")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time factor in realtime mode")
+    ap.add_argument("--paused", action="store_true",
+                    help="realtime: start paused (as gz sim without -r) — the clock stays at "
+                         "0, commands answered, until an ack of step 0 on clock/ack (sitl run "
+                         "sends it once the scenario's t = 0 steps are done) or "
+                         "--lockstep-timeout s")
     ap.add_argument("--lockstep-clients", type=int, default=1,
                     help="clients that must acknowledge each lockstep tick (default 1)")
     ap.add_argument("--lockstep-period", type=float, default=0.01,
@@ -378,6 +383,9 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     released: dict = {}  # lockstep client -> first step it must acknowledge again
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
     n_max = int(round(args.duration / sim.dt)) if args.duration > 0 else None
+    if args.clock == "realtime" and getattr(args, "paused", False):
+        stats["paused_wall_s"] = _wait_for_go(sub_ack, args.lockstep_timeout, stop,
+                                              lambda: drain_inputs() and publish(sim.replies()))
     wall0 = time.perf_counter()
     result = 0
     while not stop["flag"] and (n_max is None or sim.k < n_max):
@@ -475,6 +483,33 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         with open(args.stats_out, "w") as f:
             json.dump(summary, f, indent=2)
     return result
+
+
+def _wait_for_go(sub_ack, timeout, stop, serve) -> float:
+    """``--paused``: hold the clock at 0 until any client acknowledges step 0 on
+    ``clock/ack`` (a keep-alive does not count), serving input meanwhile; after
+    ``timeout`` wall seconds without one, start anyway (said on stderr).  Returns the
+    wall seconds paused."""
+    from vtrack.wire.lockstep import BadSample, parse_ack
+
+    t0 = time.perf_counter()
+    while not stop["flag"]:
+        s = sub_ack.try_recv()
+        if s is not None:
+            try:
+                a = parse_ack(s.payload.to_bytes())
+            except BadSample:
+                continue
+            if not a.alive and a.step == 0:
+                break
+            continue
+        if time.perf_counter() - t0 > timeout:
+            print(f"sitl vehicle: --paused: no start within {timeout:g} s; starting",
+                  file=sys.stderr, flush=True)
+            break
+        serve()
+        sub_ack.wait(0.002)
+    return time.perf_counter() - t0
 
 
 MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: ~100)
