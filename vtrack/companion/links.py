@@ -124,7 +124,14 @@ class Links:
         self.qbl = Q(100, QUEUE_BYTES["companion/command"])
         self.queues = {"mavlink/out": self.tel, "clock": self.clk, "truth": self.truth,
                        "mavlink/in": self.others, "companion/command": self.qbl}
-        self._subs = [session.declare_subscriber(k(key), ch.handler())
+        # lockstep: called on the receiving thread (arrival order across keys, for a
+        # reproducible run); real time: from zenoh-python's callback thread, so the
+        # receiving thread never waits for the GIL — called directly, it stalled every
+        # key of the link behind the interpreter, the camera's frames too (real time
+        # stalls, vtrack/companion/realtime.py)
+        hd = (lambda ch: ch.handler()) if lockstep else \
+            (lambda ch: zenoh.handlers.Callback(ch.callback, indirect=True))
+        self._subs = [session.declare_subscriber(k(key), hd(ch))
                       for key, ch in self.queues.items() if key != "companion/command"]
 
         if self.cam is None:  # real time: the newest frame only

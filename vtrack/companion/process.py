@@ -52,6 +52,7 @@ from vtrack.companion.config import CompanionConfig
 from vtrack.companion.core import Companion
 from vtrack.wire import keys
 from vtrack.companion.links import CommandWorker, Links, Liveness
+from vtrack.companion.realtime import run_realtime  # (real time: its own module)
 from vtrack.wire.timing import Stages
 
 __all__ = ["main", "build_parser", "make_companion", "Links", "run_lockstep", "run_realtime",
@@ -278,65 +279,6 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             break
 
 
-def run_realtime(comp, links, args, stop, stages):
-    """Control periods at ``control_rate_hz`` of wall time, vision on a worker thread."""
-    results: queue.Queue = queue.Queue()
-    frames_in: queue.Queue = queue.Queue(maxsize=1)
-
-    def vision_loop():
-        while not stop.is_set():
-            try:
-                data, meta = frames_in.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            vis = comp.vision
-            if vis is not None:
-                t0 = time.perf_counter()
-                r = vis.process(data, meta)
-                comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
-                results.put(r)
-
-    worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
-    worker.start()
-    if links.worker is None:
-        links.worker = CommandWorker(comp)
-    period = 1.0 / comp.cfg.control_rate_hz
-    next_t, last_state = time.perf_counter(), -1.0
-    try:
-        while not stop.is_set():
-            links.serve_commands(comp)
-            now = time.perf_counter()
-            if now < next_t:
-                time.sleep(min(next_t - now, 0.002))
-                continue
-            next_t += period
-            links.drain_tel(comp, stages)
-            if links.alive.lost(time.perf_counter()):
-                if not _vehicle_lost(comp, links, args):
-                    return
-            links.drain_logged(comp)
-            got = links.take_frames()
-            comp.counts["frames_in"] += len(got)
-            for data, meta, meta_json in got[-1:]:
-                comp.last_frame = (data, meta)
-                if comp.recorder is not None:
-                    comp.recorder.frame(meta.t_exposure_s, data, meta_json)
-                try:
-                    frames_in.put_nowait((data, meta))
-                except queue.Full:
-                    pass  # the worker is busy: this frame is dropped
-            while not results.empty():
-                comp.on_vision(results.get())
-            links.send(comp.tick({"step": comp.counts["ticks"],
-                                  "t_ns": int(round(comp.t * 1e9))}))
-            last_state = _publish_state(comp, links, last_state)
-            if args.duration and comp.t >= args.duration:
-                break
-    finally:
-        stop.set()
-        worker.join(timeout=2)
-
-
 def _vehicle_lost(comp, links, args) -> bool:
     """The vehicle fell silent: stop streaming; True to go on (idle), False to exit."""
     why = (f"no telemetry or clock tick for {links.alive.bound:g} s (wall)")
@@ -383,6 +325,8 @@ def summary(comp, stages, links=None) -> dict:
         s["dropped_queue_full"] = full  # samples dropped by a full inbound queue, per key
     if links is not None and getattr(links, "lost", None):
         s["vehicle_lost"] = links.lost
+    if getattr(comp, "realtime", None) is not None:
+        s["realtime"] = comp.realtime.as_dict()  # lateness, wall exposure → command
     return s
 
 

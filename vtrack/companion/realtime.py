@@ -1,0 +1,204 @@
+"""The companion against the wall clock: ``sitl companion`` without ``--lockstep``
+(:func:`run_realtime`) and the standard link's loop (vtrack/companion/standard_link.py),
+with what keeps a real-time loop on time on a shared machine and what measures it.
+
+**What stalled it** (py-spy ``--native --idle`` on the companion of ``sitl run --realtime``
+with both cores busy, docs/REAL_DRONE.md "Real time"): zenoh's receiving thread spent
+about half its samples in ``PyGILState_Ensure``, waiting for the GIL to run the
+companion's queue callbacks, which were called directly on it (``indirect=False``, for
+lockstep's arrival order).  Every sample of the link — the camera's frames too, whose
+channel needs no GIL — then waited behind the interpreter: 58 of 750 frames reached
+the companion, exposure → command 365 ms median, and the vehicle's offboard-loss
+failsafe took over.  In real time the order across keys does not matter, so the queues
+are filled from zenoh-python's own callback thread instead (``indirect=True``,
+:class:`vtrack.companion.links.Links`); the receiving thread never waits for Python.
+
+:func:`tune_runtime` then does what a real-time Python process should once it has
+started: ``gc.freeze()`` (the start-up objects — OpenCV, NumPy, pymavlink's tables — are
+never scanned again, so a full collection is short), a larger generation-0 threshold
+(fewer collections: the loop allocates small short-lived objects), a 1 ms GIL switch
+interval instead of 5 ms (a thread waiting for the GIL — the callback thread with a
+sample, the control thread at its deadline — gets it sooner), and one OpenCV thread
+(vision runs on a worker thread of its own; OpenCV's pool on a 2-core box competes
+with the control thread and the vehicle).
+
+**Deadlines, not naps**: a control period starts at its deadline (one sleep until it);
+periods missed by a stall are skipped, never run back to back on the same telemetry;
+each period's lateness is measured (:class:`RealtimeStats`).
+
+**Exposure → command in wall time** (``exposure_to_command_wall_ms``): the vehicle's
+frame times are sim time; the companion maps them to its own monotonic clock from
+telemetry arrivals (:class:`vtrack.companion.standard.StreamClock` with the ODOMETRY time
+as the stream time: the least ``arrival − t`` over 2 s is the fastest sample), and
+measures from the mapped exposure to the moment the command is handed to zenoh.  It
+holds the vehicle's render/encode time, transport, the wait for the vision worker,
+vision and the wait for the next period.  At ``--speed`` ≠ 1 the map does not hold.
+"""
+
+from __future__ import annotations
+
+import gc
+import queue
+import sys
+import threading
+import time
+
+import numpy as np
+
+__all__ = ["tune_runtime", "RealtimeStats", "run_realtime", "next_deadline"]
+
+
+def tune_runtime(switch_interval_s: float = 0.001, gen0: int = 50_000) -> dict:
+    """Once start-up is done (imports, reference, sessions): what keeps a real-time
+    process on time (module docstring).  Returns what it set, for the exit summary."""
+    out = {"switch_interval_s": switch_interval_s, "gc_gen0_threshold": gen0}
+    gc.collect()
+    gc.freeze()
+    out["gc_frozen_objects"] = gc.get_freeze_count()
+    _, g1, g2 = gc.get_threshold()
+    gc.set_threshold(gen0, g1, g2)
+    sys.setswitchinterval(switch_interval_s)
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+        out["opencv_threads"] = cv2.getNumThreads()
+    except ImportError:  # pragma: no cover (OpenCV is a dependency)
+        pass
+    return out
+
+
+def next_deadline(deadline: float, period: float, now: float) -> tuple[float, int]:
+    """The next period's start after the one due at ``deadline`` has run at ``now``
+    (wall s): ``deadline + period``, or, when a stall made the loop miss whole periods,
+    the first one still ahead of ``now`` on the same grid.  Returns (next deadline,
+    periods skipped)."""
+    nxt = deadline + period
+    if nxt >= now:
+        return nxt, 0
+    missed = int((now - nxt) // period) + 1
+    return nxt + missed * period, missed
+
+
+class RealtimeStats:
+    """Per-period lateness (wall ms a period started after its deadline), periods skipped
+    by stalls, and exposure → command in wall ms (module docstring)."""
+
+    def __init__(self, window_s: float = 2.0):
+        from vtrack.companion.standard import StreamClock
+
+        self.clock = StreamClock(window_s=window_s, jump_s=1.0)
+        self.late_ms: list = []
+        self.skipped = 0
+        self.e2c_wall_ms: list = []
+        self._t_seen = None
+        self._n_e2c = 0
+        self.tuning: dict = {}
+
+    def period(self, deadline: float, now: float):
+        self.late_ms.append(1e3 * (now - deadline))
+
+    def telemetry(self, t_sim: float, arrival_wall: float):
+        """A new vehicle time (ODOMETRY) seen at ``arrival_wall``: the sim → wall map."""
+        if self._t_seen is None or t_sim > self._t_seen:
+            self._t_seen = t_sim
+            self.clock.add(t_sim, arrival_wall)
+
+    def commanded(self, comp, sent_wall: float):
+        """After a control period: a setpoint computed with a new frame was handed over at
+        ``sent_wall``: its exposure (sim) through the map, to wall ms."""
+        n = len(comp.exposure_to_command_ms)
+        if n > self._n_e2c and self.clock.n:
+            t_exp = comp.t - comp.exposure_to_command_ms[-1] * 1e-3
+            self.e2c_wall_ms.append(1e3 * (sent_wall - self.clock.exposure(t_exp)))
+        self._n_e2c = n
+
+    def as_dict(self) -> dict:
+        def pct(xs):
+            if not xs:
+                return None
+            a = np.asarray(xs, dtype=float)
+            return {"n": int(a.size), "p50": float(np.percentile(a, 50)),
+                    "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)),
+                    "max": float(a.max())}
+
+        late = np.asarray(self.late_ms, dtype=float)
+        return {"exposure_to_command_wall_ms": pct(self.e2c_wall_ms),
+                "control_late_ms": pct(self.late_ms),
+                "control_periods_skipped": self.skipped,
+                "control_stalls_over_50ms": int((late > 50.0).sum()) if late.size else 0,
+                "runtime": self.tuning}
+
+
+def run_realtime(comp, links, args, stop, stages):
+    """Control periods at ``control_rate_hz`` of wall time, vision on a worker thread
+    taking the newest frame (older ones are dropped), so a frame in progress never
+    delays a command."""
+    from vtrack.companion.links import CommandWorker
+    from vtrack.companion.process import _publish_state, _vehicle_lost
+
+    results: queue.Queue = queue.Queue()
+    frames_in: queue.Queue = queue.Queue(maxsize=1)
+    rts = comp.realtime = RealtimeStats()
+
+    def vision_loop():
+        while not stop.is_set():
+            try:
+                data, meta = frames_in.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            vis = comp.vision
+            if vis is not None:
+                t0 = time.perf_counter()
+                r = vis.process(data, meta)
+                comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
+                results.put(r)
+
+    worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
+    worker.start()
+    if links.worker is None:
+        links.worker = CommandWorker(comp)
+    rts.tuning = tune_runtime()
+    period = 1.0 / comp.cfg.control_rate_hz
+    deadline, last_state = time.perf_counter(), -1.0
+    try:
+        while not stop.is_set():
+            links.serve_commands(comp)
+            now = time.perf_counter()
+            if now < deadline:
+                time.sleep(deadline - now)  # one sleep to the deadline
+                continue
+            rts.period(deadline, now)
+            deadline, skipped = next_deadline(deadline, period, now)
+            rts.skipped += skipped
+            t_before = comp.t
+            links.drain_tel(comp, stages)
+            if comp.t > t_before:
+                rts.telemetry(comp.t, time.perf_counter())
+            if links.alive.lost(time.perf_counter()):
+                if not _vehicle_lost(comp, links, args):
+                    return
+            links.drain_logged(comp)
+            got = links.take_frames()
+            comp.counts["frames_in"] += len(got)
+            for data, meta, meta_json in got[-1:]:
+                comp.last_frame = (data, meta)
+                if comp.recorder is not None:
+                    comp.recorder.frame(meta.t_exposure_s, data, meta_json)
+                try:
+                    frames_in.put_nowait((data, meta))
+                except queue.Full:
+                    pass  # the worker is busy: this frame is dropped
+            while not results.empty():
+                comp.on_vision(results.get())
+            with stages("control"):
+                pkts = comp.tick({"step": comp.counts["ticks"],
+                                  "t_ns": int(round(comp.t * 1e9))})
+            links.send(pkts)
+            rts.commanded(comp, time.perf_counter())
+            last_state = _publish_state(comp, links, last_state)
+            if args.duration and comp.t >= args.duration:
+                break
+    finally:
+        stop.set()
+        worker.join(timeout=2)
