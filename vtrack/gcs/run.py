@@ -61,6 +61,11 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                     help="run against the wall clock instead of lockstep")
     ap.add_argument("--speed", type=float, default=1.0,
                     help="with --realtime: simulated seconds per wall second (default 1)")
+    ap.add_argument("--nice", type=int, default=0, metavar="N",
+                    help="with --realtime: run the vehicle and the companion at this nice "
+                         "value (as nice -n N; -20..19, negative needs root or "
+                         "CAP_SYS_NICE): on a busy machine a real-time loop needs the CPU "
+                         "it is promised (docs/REAL_DRONE.md); default 0")
     ap.add_argument("--lockstep-period", type=float, default=None,
                     help="simulated seconds per lockstep tick = the companion's control "
                          "period (default: 1 / the scenario's run.control_rate_hz)")
@@ -235,11 +240,47 @@ def _check_args(a) -> str | None:
             return f"--{flag.replace('_', '-')}: {e}"
     if a.sequence is not None and not Path(a.sequence).exists():
         return f"--sequence {a.sequence}: no such file or folder"
+    if a.nice:
+        if not -20 <= a.nice <= 19:
+            return f"--nice {a.nice}: must be -20..19"
+        if not (a.realtime or a.companion_link == "standard"):
+            return "--nice goes with --realtime (lockstep waits for its slowest process)"
+        if a.nice < 0 and not _may_raise_priority(-a.nice):
+            return (f"--nice {a.nice}: not permitted (needs root, CAP_SYS_NICE or "
+                    "RLIMIT_NICE)")
     if a.companion_link == "standard":
         if a.signing or a.signing_key:
             return "--companion-link standard: MAVLink signing is not wired on that link"
         a.realtime = True  # no lockstep over standard interfaces
     return None
+
+
+def _may_raise_priority(n: int) -> bool:
+    import resource
+
+    if os.geteuid() == 0:
+        return True
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # allows nice down to 20 - soft
+    return soft == resource.RLIM_INFINITY or 20 - soft <= -n
+
+
+def _with_nice(preexec, nice: int):
+    """A preexec_fn that also sets the child's nice value (before exec: every thread it
+    starts inherits it) and, where the kernel groups tasks by session (CFS autogroup,
+    /proc/sys/kernel/sched_autogroup_enabled; each child has a session of its own), its
+    group's: there a task's nice weighs only against its own session's tasks."""
+    if not nice:
+        return preexec
+
+    def pre():
+        preexec()
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
+        except OSError:  # no autogroup (kernel option off, or not Linux)
+            pass
+    return pre
 
 
 def _copy_sequence(seq: str, run_dir: Path) -> str:
@@ -413,7 +454,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         def start(name, cmd):
             children[name] = subprocess.Popen(cmd, env=env, stdout=logs[name],
                                               stderr=subprocess.STDOUT,
-                                              start_new_session=True, preexec_fn=_preexec())
+                                              start_new_session=True,
+                                              preexec_fn=_with_nice(_preexec(), a.nice))
 
         if standard:  # the companion listens first: it sees the stream from its start
             start("companion", ccmd)
