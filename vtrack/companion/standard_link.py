@@ -661,17 +661,23 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
             comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
             results.put(r)
 
+    from vtrack.companion.realtime import RealtimeStats, next_deadline, tune_runtime
+
     worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
     worker.start()
+    rts = comp.realtime = RealtimeStats()
+    rts.tuning = tune_runtime()
     period = 1.0 / comp.cfg.control_rate_hz
     next_t, last_state = time.perf_counter(), -1.0
     try:
         while not stop.is_set():
             now = time.perf_counter()
             if now < next_t:
-                time.sleep(min(next_t - now, 0.002))
+                time.sleep(next_t - now)  # one sleep to the deadline
                 continue
-            next_t = max(next_t + period, now - period)
+            rts.period(next_t, now)
+            next_t, skipped = next_deadline(next_t, period, now)
+            rts.skipped += skipped
             link.pump(stages)
             link.housekeeping()
             if link.video is not None and link.video.error and link.video.frames == 0:
@@ -696,6 +702,11 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
             with stages("control"):
                 pkts = comp.tick({"step": comp.counts["ticks"], "t_ns": int(round(comp.t * 1e9))})
             link.send(pkts)
+            if len(comp.exposure_to_command_ms) > rts._n_e2c and link.tsync.locked:
+                # wall: from the mapped exposure to the send, both in the autopilot's time
+                t_exp = comp.t - comp.exposure_to_command_ms[-1] * 1e-3
+                rts.e2c_wall_ms.append(1e3 * (link.tsync.to_ap(time.monotonic()) - t_exp))
+            rts._n_e2c = len(comp.exposure_to_command_ms)
             if comp.t - last_state >= 0.1:
                 last_state = comp.t
                 if comp.recorder is not None:

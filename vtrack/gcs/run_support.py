@@ -30,6 +30,18 @@ def _die_with_parent(parent: int | None = None):
         os._exit(1)  # the parent died before prctl took effect
 
 
+def _realtime_block(rt) -> dict | None:
+    """summary.json's ``realtime`` (vtrack/ladder/summary.py FIELDS) from the companion's
+    exit summary; None in lockstep."""
+    if not rt:
+        return None
+    pick = lambda d: None if not d else {k: d.get(k) for k in ("p50", "p90", "p99", "max")}  # noqa: E731
+    return {"exposure_to_command_wall_ms": pick(rt.get("exposure_to_command_wall_ms")),
+            "control_late_ms": pick(rt.get("control_late_ms")),
+            "control_periods_skipped": int(rt.get("control_periods_skipped", 0)),
+            "control_stalls_over_50ms": int(rt.get("control_stalls_over_50ms", 0))}
+
+
 def _preexec():
     """The preexec_fn for a child of this process (its pid bound before the fork: the
     environment seen in preexec_fn is ours, not the child's)."""
@@ -253,6 +265,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
                    "lost": int(comp.get("frames", 0)) - int(comp.get("vision_ok", 0)),
                    "latency_ms": {k: vis.get(k) for k in ("p50", "p90", "p99")},
                    "exposure_to_command_ms": {k: e2c.get(k) for k in ("p50", "p90", "p99")}},
+        "realtime": _realtime_block(comp.get("realtime")),
         "tracking": tracking,
         "effort": effort,
         "estimator": estimator,

@@ -328,6 +328,13 @@ FIELDS: dict[str, str] = {
     "vision.exposure_to_command_ms.p50": "median (ms); null if no setpoint used a frame",
     "vision.exposure_to_command_ms.p90": "90th percentile (ms); null if no setpoint used a frame",
     "vision.exposure_to_command_ms.p99": "99th percentile (ms); null if no setpoint used a frame",
+    "realtime": "a real-time run's timing, as the companion measured it against its own monotonic clock (object; null in lockstep): vtrack/companion/realtime.py",
+    "realtime.exposure_to_command_wall_ms": "from a frame's exposure to the moment the first setpoint computed with it was sent, wall ms (object: p50, p90, p99, max): the vehicle's sim time of exposure mapped to the companion's clock by the fastest telemetry arrival over 2 s (standard link: the TIMESYNC-mapped exposure to the TIMESYNC-mapped send, late by the video pipeline's least delay); null if no setpoint used a frame",
+    "realtime.exposure_to_command_wall_ms.p50": "median (wall ms)",
+    "realtime.exposure_to_command_wall_ms.p99": "99th percentile (wall ms)",
+    "realtime.control_late_ms": "how late each control period started after its deadline, wall ms (object: p50, p90, p99, max)",
+    "realtime.control_periods_skipped": "control periods skipped because a stall made the loop miss their deadline (never run back to back)",
+    "realtime.control_stalls_over_50ms": "control periods that started more than 50 ms late",
     "tracking": "tracking figures from ground truth (object): vtrack.ladder.summary.tracking() for leader-follow, tracking_track() for track (errors ‖x_IF − x_IF_d(t − engaged_at_s)‖ against the recording flight's truth, and the camera's orientation against the desired camera's)",
     "tracking.engaged_at_s": "track mode: sim time the tracker engaged, the desired sequence's time origin",
     "tracking.window_s": "[start, end] of the scoring window, sim time (s): start 20 s, or half the flight if shorter than 40 s; end the last sample",
@@ -384,6 +391,11 @@ _TYPES = {
     "vision.exposure_to_command_ms.p50": (_NUM, _NULL),
     "vision.exposure_to_command_ms.p90": (_NUM, _NULL),
     "vision.exposure_to_command_ms.p99": (_NUM, _NULL),
+    "realtime": (_OBJ, _NULL), "realtime.exposure_to_command_wall_ms": (_OBJ, _NULL),
+    "realtime.exposure_to_command_wall_ms.p50": (_NUM,),
+    "realtime.exposure_to_command_wall_ms.p99": (_NUM,),
+    "realtime.control_late_ms": (_OBJ, _NULL), "realtime.control_periods_skipped": (_INT,),
+    "realtime.control_stalls_over_50ms": (_INT,),
     "tracking": (_OBJ,), "tracking.window_s": (_LIST, _NULL),
     "tracking.position_error_rms_m": (_NUM, _NULL),
     "tracking.position_error_max_m": (_NUM, _NULL),
@@ -464,7 +476,7 @@ def validate(summary: dict) -> list[str]:
             want = " or ".join(_NAMES[k] for k in kinds)
             problems.append(f"{key}: must be {want}, got {type(v).__name__} {v!r:.60}")
             continue
-        if _is(v, _INT) and key.startswith(("frames.", "vision.", "tracking.", "effort.")) and v < 0:
+        if _is(v, _INT) and key.startswith(("frames.", "vision.", "tracking.", "effort.", "realtime.")) and v < 0:
             problems.append(f"{key}: must be >= 0, got {v}")
         if _is(v, _NUM) and not math.isfinite(v):
             problems.append(f"{key}: must be finite, got {v}")
