@@ -409,6 +409,7 @@ class StandardLink:
         self._undistort = None
         self._K = None
         self.uncertainty_ms: deque = deque(maxlen=20000)
+        self.timing_weights: deque = deque(maxlen=20000)  # (w_R, w_x) per frame used
         self.latest_clock: dict = {}
         if dry_run:
             comp.engagement_factory = DryRunEngagement
@@ -575,6 +576,18 @@ class StandardLink:
                          encoding="raw", channels=1, jpeg_quality=0)
         return seq, np.ascontiguousarray(img), meta
 
+    def tell_estimator(self, unc_ms):
+        """The estimator told how uncertain the next frame's exposure time is (s): its
+        correction is weighted by it (vtrack/companion/estimator/timing.py)."""
+        est = self.comp.est
+        if est is not None:
+            est.t_sigma_s = 0.0 if unc_ms is None else float(unc_ms) * 1e-3
+
+    def note_weights(self, r):
+        est = self.comp.est
+        if est is not None and r.ok and est.t_sigma_s > 0:
+            self.timing_weights.append(est.timing_weights)
+
     def _gimbal_at(self, t: float):
         best = None
         for tg, p, tl in reversed(list(self.gimbal_hist)):  # (appended by the control thread)
@@ -600,7 +613,13 @@ class StandardLink:
                                      "pts0_ap_s": None if not self.sclock.d
                                      else self.sclock.exposure(0.0)},
                           "uncertainty_ms": None if not u else {
-                              "p50": percentile(u, 50), "p99": percentile(u, 99)}},
+                              "p50": percentile(u, 50), "p99": percentile(u, 99)},
+                          # the share of each frame's correction the estimator kept for it
+                          "timing_weight": None if not self.timing_weights else {
+                              ch: {"p50": percentile([x[i] for x in self.timing_weights], 50),
+                                   "p1": percentile([x[i] for x in self.timing_weights], 1),
+                                   "min": float(min(x[i] for x in self.timing_weights))}
+                              for i, ch in enumerate(("rotation", "xbar_h"))}},
                 "video_in": None if self.video is None else {
                     "frames": self.video.frames, "decode_errors": self.video.errors,
                     "source": type(self.video).__name__,
@@ -659,7 +678,7 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
             t0 = time.perf_counter()
             r = vis.process(img, meta)
             comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
-            results.put(r)
+            results.put((r, link.latest_clock.get("uncertainty_ms")))  # this frame's
 
     from vtrack.companion.realtime import RealtimeStats, next_deadline, tune_runtime
 
@@ -696,7 +715,10 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
                 else:
                     to_log.get()
             while not results.empty():
-                comp.on_vision(results.get())
+                r, unc_ms = results.get()
+                link.tell_estimator(unc_ms)  # the frame's timestamp uncertainty
+                comp.on_vision(r)
+                link.note_weights(r)
             if not link.ready or comp.odo is None:
                 continue
             with stages("control"):

@@ -123,6 +123,10 @@ class RelativePoseEstimator:
         # the last frame's (t_exposure, rotation innovation, x̄_h innovation, frame
         # interval s): what the propagation did not explain (leader_velocity.py reads it)
         self.innovation = None
+        # the exposure-time uncertainty (s) of the frames now coming (the standard link
+        # sets it from its clock map; 0: exact) and the last frame's (w_R, w_x) from it
+        self.t_sigma_s = 0.0
+        self.timing_weights = (1.0, 1.0)
 
     @property
     def valid(self) -> bool:
@@ -181,6 +185,8 @@ class RelativePoseEstimator:
             return
         Rp, xp = past
         ir, ix = log_so3(R_m @ Rp.T), x_m - xp  # innovations at the exposure time
+        if self.t_sigma_s > 0:  # an uncertain exposure time: keep less (estimator/timing.py)
+            ir, ix = self._timing_weighted(t_exposure, xp, ir, ix)
         T_prev = t_exposure - self._t_prev_meas if self._t_prev_meas is not None else 0.0
         self.innovation = (t_exposure, ir, ix, T_prev)
         if self.drift_gain > 0 and self._t_prev_meas is not None and \
@@ -198,6 +204,14 @@ class RelativePoseEstimator:
             return
         self.R_bar = exp_so3(dr) @ self.R_bar
         self.xbar_h = self.xbar_h + dx
+
+    def _timing_weighted(self, t_exposure, xp, ir, ix):
+        from vtrack.companion.estimator.timing import estimate_rates, timing_weight
+
+        k = max(0, bisect.bisect_right(self._t, t_exposure) - 1)
+        wR, wx = timing_weight(*estimate_rates(self.tel[k], xp, self.d_star), self.t_sigma_s)
+        self.timing_weights = (wR, wx)
+        return wR * ir, wx * ix
 
     def estimate(self, t: float):
         """(R̄, x̄_h) at time t ≥ the estimate's time, the last telemetry sample held
