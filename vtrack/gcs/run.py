@@ -417,7 +417,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         # real time starts paused (as gz sim without -r): the clock runs once the
         # scenario's t = 0 steps are done (companion up, reference loaded, following), so a
         # real-time flight starts where a lockstep one does, not seconds into it
-        vcmd += ["--paused"]
+        vcmd += ["--paused", "--lockstep-timeout", "90"]  # (the companion comes up in 60)
     ccmd = py + ["companion", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--connect", endpoint, "--stats-out", str(run_dir / "companion.json"),
                  "--control-rate", f"{1.0 / a.lockstep_period:g}",
