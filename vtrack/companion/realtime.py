@@ -22,9 +22,11 @@ sample, the control thread at its deadline — gets it sooner), and one OpenCV t
 (vision runs on a worker thread of its own; OpenCV's pool on a 2-core box competes
 with the control thread and the vehicle).
 
-**Deadlines, not naps**: a control period starts at its deadline (one sleep until it);
+**Deadlines, not naps**: a control period starts at its deadline (one wait until it);
 periods missed by a stall are skipped, never run back to back on the same telemetry;
-each period's lateness is measured (:class:`RealtimeStats`).
+each period's lateness is measured (:class:`RealtimeStats`).  A vision result ends the
+wait early: it is used by a period run at once (``control_periods_for_vision``), not up
+to a period later; the vision worker takes each frame as it lands, not at a period.
 
 **Exposure → command in wall time** (``exposure_to_command_wall_ms``): the vehicle's
 frame times are sim time; the companion maps them to its own monotonic clock from
@@ -90,6 +92,7 @@ class RealtimeStats:
         self.clock = StreamClock(window_s=window_s, jump_s=1.0)
         self.late_ms: list = []
         self.skipped = 0
+        self.extra = 0  # periods run at once for a fresh vision result
         self.e2c_wall_ms: list = []
         self._t_seen = None
         self._n_e2c = 0
@@ -126,27 +129,34 @@ class RealtimeStats:
         return {"exposure_to_command_wall_ms": pct(self.e2c_wall_ms),
                 "control_late_ms": pct(self.late_ms),
                 "control_periods_skipped": self.skipped,
+                "control_periods_for_vision": self.extra,
                 "control_stalls_over_50ms": int((late > 50.0).sum()) if late.size else 0,
                 "runtime": self.tuning}
 
 
 def run_realtime(comp, links, args, stop, stages):
-    """Control periods at ``control_rate_hz`` of wall time, vision on a worker thread
-    taking the newest frame (older ones are dropped), so a frame in progress never
-    delays a command."""
+    """Control periods at ``control_rate_hz`` of wall time; vision on a worker thread that
+    takes the newest frame itself as soon as it lands (older ones are dropped), so a frame
+    in progress never delays a command; a vision result wakes the control thread, which
+    runs an extra period with it at once (the grid of deadlines unchanged)."""
     from vtrack.companion.links import CommandWorker
     from vtrack.companion.process import _publish_state, _vehicle_lost
 
     results: queue.Queue = queue.Queue()
-    frames_in: queue.Queue = queue.Queue(maxsize=1)
+    to_log: queue.Queue = queue.Queue()  # frames for the recorder (control thread only)
     rts = comp.realtime = RealtimeStats()
 
     def vision_loop():
         while not stop.is_set():
-            try:
-                data, meta = frames_in.get(timeout=0.1)
-            except queue.Empty:
+            got = links.take_frames()  # (the camera's ring holds the newest only)
+            if not got:
+                time.sleep(0.001)
                 continue
+            comp.counts["frames_in"] += len(got)
+            data, meta, meta_json = got[-1]
+            comp.last_frame = (data, meta)
+            if comp.recorder is not None:
+                to_log.put((meta.t_exposure_s, data, meta_json))
             vis = comp.vision
             if vis is not None:
                 t0 = time.perf_counter()
@@ -161,16 +171,21 @@ def run_realtime(comp, links, args, stop, stages):
     rts.tuning = tune_runtime()
     period = 1.0 / comp.cfg.control_rate_hz
     deadline, last_state = time.perf_counter(), -1.0
+    fresh: list = []
     try:
         while not stop.is_set():
             links.serve_commands(comp)
             now = time.perf_counter()
             if now < deadline:
-                time.sleep(deadline - now)  # one sleep to the deadline
-                continue
-            rts.period(deadline, now)
-            deadline, skipped = next_deadline(deadline, period, now)
-            rts.skipped += skipped
+                try:  # asleep until the deadline, unless a vision result comes first
+                    fresh.append(results.get(timeout=deadline - now))
+                except queue.Empty:
+                    continue
+                rts.extra += 1  # a period now, for the result; the deadline stays
+            else:
+                rts.period(deadline, now)
+                deadline, skipped = next_deadline(deadline, period, now)
+                rts.skipped += skipped
             t_before = comp.t
             links.drain_tel(comp, stages)
             if comp.t > t_before:
@@ -179,18 +194,15 @@ def run_realtime(comp, links, args, stop, stages):
                 if not _vehicle_lost(comp, links, args):
                     return
             links.drain_logged(comp)
-            got = links.take_frames()
-            comp.counts["frames_in"] += len(got)
-            for data, meta, meta_json in got[-1:]:
-                comp.last_frame = (data, meta)
+            while not to_log.empty():
+                item = to_log.get()
                 if comp.recorder is not None:
-                    comp.recorder.frame(meta.t_exposure_s, data, meta_json)
-                try:
-                    frames_in.put_nowait((data, meta))
-                except queue.Full:
-                    pass  # the worker is busy: this frame is dropped
+                    comp.recorder.frame(*item)
             while not results.empty():
-                comp.on_vision(results.get())
+                fresh.append(results.get())
+            for r in fresh:
+                comp.on_vision(r)
+            fresh.clear()
             with stages("control"):
                 pkts = comp.tick({"step": comp.counts["ticks"],
                                   "t_ns": int(round(comp.t * 1e9))})

@@ -668,17 +668,17 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
         if img is None:
             return
         comp.last_frame = (img, meta)
-        if comp.recorder is not None:  # encoded here, written by the control thread
-            import cv2                  # (the MCAP writer is not thread-safe)
-            ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
-            if ok:
-                to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
         vis = comp.vision
         if vis is not None:
             t0 = time.perf_counter()
             r = vis.process(img, meta)
             comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
             results.put((r, link.latest_clock.get("uncertainty_ms")))  # this frame's
+        if comp.recorder is not None:  # encoded here after the vision (not in its way),
+            import cv2                  # written by the control thread (the MCAP writer
+            ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])  # is not
+            if ok:                                                                # thread-safe)
+                to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
 
     from vtrack.companion.realtime import RealtimeStats, next_deadline, tune_runtime
 
@@ -688,15 +688,20 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
     rts.tuning = tune_runtime()
     period = 1.0 / comp.cfg.control_rate_hz
     next_t, last_state = time.perf_counter(), -1.0
+    fresh: list = []
     try:
         while not stop.is_set():
             now = time.perf_counter()
             if now < next_t:
-                time.sleep(next_t - now)  # one sleep to the deadline
-                continue
-            rts.period(next_t, now)
-            next_t, skipped = next_deadline(next_t, period, now)
-            rts.skipped += skipped
+                try:  # asleep until the deadline, unless a vision result comes first
+                    fresh.append(results.get(timeout=next_t - now))
+                except queue.Empty:
+                    continue
+                rts.extra += 1  # a period now, for the result; the deadline stays
+            else:
+                rts.period(next_t, now)
+                next_t, skipped = next_deadline(next_t, period, now)
+                rts.skipped += skipped
             link.pump(stages)
             link.housekeeping()
             if link.video is not None and link.video.error and link.video.frames == 0:
@@ -715,10 +720,12 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
                 else:
                     to_log.get()
             while not results.empty():
-                r, unc_ms = results.get()
+                fresh.append(results.get())
+            for r, unc_ms in fresh:
                 link.tell_estimator(unc_ms)  # the frame's timestamp uncertainty
                 comp.on_vision(r)
                 link.note_weights(r)
+            fresh.clear()
             if not link.ready or comp.odo is None:
                 continue
             with stages("control"):
