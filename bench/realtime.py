@@ -5,7 +5,8 @@
 
 Arms: ``lockstep`` (the default ``sitl run``), ``realtime`` (``--realtime``), ``nice``
 (``--realtime --nice -10``: the vehicle's and companion's session groups weighted as
-``nice -10``, which needs root or CAP_SYS_NICE), ``standard`` (``--companion-link
+``nice -10``, which needs root or CAP_SYS_NICE), ``rt`` (``--realtime --rt-priority 10``:
+both in the kernel's SCHED_RR class, as ``chrt -r 10``), ``standard`` (``--companion-link
 standard``, real time over UDP MAVLink + RTP video).  Start k perturbs the seed's start
 pose as bench/ladder_leader_follow.py does (bench/standard_link.py ``perturbed_table``).
 
@@ -34,6 +35,7 @@ from standard_link import perturbed_table, uptime
 from vtrack import config as scenario
 
 ARMS = {"lockstep": [], "realtime": ["--realtime"], "nice": ["--realtime", "--nice", "-10"],
+        "rt": ["--realtime", "--rt-priority", "10"],
         "standard": ["--companion-link", "standard"]}
 
 
@@ -83,7 +85,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--starts", type=int, default=5)
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--arms", default="lockstep,realtime,nice")
+    ap.add_argument("--arms", default="lockstep,realtime,rt")
     ap.add_argument("--repeat", type=int, default=1, help="flights per start and arm")
     a = ap.parse_args()
     arms = a.arms.split(",")

@@ -66,6 +66,12 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                          "value (as nice -n N; -20..19, negative needs root or "
                          "CAP_SYS_NICE): on a busy machine a real-time loop needs the CPU "
                          "it is promised (docs/REAL_DRONE.md); default 0")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                    help="with --realtime: run the vehicle and the companion in the "
+                         "kernel's real-time class (SCHED_RR, priority 1..99; as chrt -r P; "
+                         "needs root or CAP_SYS_NICE; the kernel still keeps 5 %% of each "
+                         "CPU for others): the CPU a real-time loop is promised on a busy "
+                         "machine; default 0 (off)")
     ap.add_argument("--lockstep-period", type=float, default=None,
                     help="simulated seconds per lockstep tick = the companion's control "
                          "period (default: 1 / the scenario's run.control_rate_hz)")
@@ -240,6 +246,13 @@ def _check_args(a) -> str | None:
             return f"--{flag.replace('_', '-')}: {e}"
     if a.sequence is not None and not Path(a.sequence).exists():
         return f"--sequence {a.sequence}: no such file or folder"
+    if a.rt_priority:
+        if not 1 <= a.rt_priority <= 99:
+            return f"--rt-priority {a.rt_priority}: must be 1..99"
+        if not (a.realtime or a.companion_link == "standard"):
+            return "--rt-priority goes with --realtime"
+        if not _may_raise_priority(20):
+            return f"--rt-priority {a.rt_priority}: not permitted (needs root or CAP_SYS_NICE)"
     if a.nice:
         if not -20 <= a.nice <= 19:
             return f"--nice {a.nice}: must be -20..19"
@@ -262,6 +275,18 @@ def _may_raise_priority(n: int) -> bool:
         return True
     soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # allows nice down to 20 - soft
     return soft == resource.RLIM_INFINITY or 20 - soft <= -n
+
+
+def _with_rt(preexec, prio: int):
+    """A preexec_fn that also puts the child in SCHED_RR at ``prio`` (inherited by its
+    threads)."""
+    if not prio:
+        return preexec
+
+    def pre():
+        preexec()
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(prio))
+    return pre
 
 
 def _with_nice(preexec, nice: int):
@@ -455,7 +480,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
             children[name] = subprocess.Popen(cmd, env=env, stdout=logs[name],
                                               stderr=subprocess.STDOUT,
                                               start_new_session=True,
-                                              preexec_fn=_with_nice(_preexec(), a.nice))
+                                              preexec_fn=_with_rt(_with_nice(
+                                                  _preexec(), a.nice), a.rt_priority))
 
         if standard:  # the companion listens first: it sees the stream from its start
             start("companion", ccmd)
