@@ -36,7 +36,8 @@ from vtrack import config as scenario
 
 ARMS = {"lockstep": [], "realtime": ["--realtime"], "nice": ["--realtime", "--nice", "-10"],
         "rt": ["--realtime", "--rt-priority", "10"],
-        "standard": ["--companion-link", "standard"]}
+        "standard": ["--companion-link", "standard"],
+        "standard-rt": ["--companion-link", "standard", "--rt-priority", "10"]}
 
 
 def load1() -> float:
