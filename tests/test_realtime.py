@@ -128,3 +128,11 @@ def test_sitl_run_nice_needs_realtime():
     assert r.returncode == 2
     assert r.stderr.strip().splitlines()[-1] == \
         "sitl run: --nice goes with --realtime (lockstep waits for its slowest process)"
+
+
+def test_sitl_run_rt_priority_is_checked():
+    r = subprocess.run(PY + ["run", "leader-follow", "--rt-priority", "100", "--realtime",
+                             "--duration", "1"], env=ENV, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1] == "sitl run: --rt-priority 100: must be 1..99"
