@@ -409,6 +409,7 @@ class StandardLink:
         self._undistort = None
         self._K = None
         self.uncertainty_ms: deque = deque(maxlen=20000)
+        self.timing_weights: deque = deque(maxlen=20000)  # (w_R, w_x) per frame used
         self.latest_clock: dict = {}
         if dry_run:
             comp.engagement_factory = DryRunEngagement
@@ -575,6 +576,18 @@ class StandardLink:
                          encoding="raw", channels=1, jpeg_quality=0)
         return seq, np.ascontiguousarray(img), meta
 
+    def tell_estimator(self, unc_ms):
+        """The estimator told how uncertain the next frame's exposure time is (s): its
+        correction is weighted by it (vtrack/companion/estimator/timing.py)."""
+        est = self.comp.est
+        if est is not None:
+            est.t_sigma_s = 0.0 if unc_ms is None else float(unc_ms) * 1e-3
+
+    def note_weights(self, r):
+        est = self.comp.est
+        if est is not None and r.ok and est.t_sigma_s > 0:
+            self.timing_weights.append(est.timing_weights)
+
     def _gimbal_at(self, t: float):
         best = None
         for tg, p, tl in reversed(list(self.gimbal_hist)):  # (appended by the control thread)
@@ -600,7 +613,13 @@ class StandardLink:
                                      "pts0_ap_s": None if not self.sclock.d
                                      else self.sclock.exposure(0.0)},
                           "uncertainty_ms": None if not u else {
-                              "p50": percentile(u, 50), "p99": percentile(u, 99)}},
+                              "p50": percentile(u, 50), "p99": percentile(u, 99)},
+                          # the share of each frame's correction the estimator kept for it
+                          "timing_weight": None if not self.timing_weights else {
+                              ch: {"p50": percentile([x[i] for x in self.timing_weights], 50),
+                                   "p1": percentile([x[i] for x in self.timing_weights], 1),
+                                   "min": float(min(x[i] for x in self.timing_weights))}
+                              for i, ch in enumerate(("rotation", "xbar_h"))}},
                 "video_in": None if self.video is None else {
                     "frames": self.video.frames, "decode_errors": self.video.errors,
                     "source": type(self.video).__name__,
@@ -649,29 +668,40 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
         if img is None:
             return
         comp.last_frame = (img, meta)
-        if comp.recorder is not None:  # encoded here, written by the control thread
-            import cv2                  # (the MCAP writer is not thread-safe)
-            ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
-            if ok:
-                to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
         vis = comp.vision
         if vis is not None:
             t0 = time.perf_counter()
             r = vis.process(img, meta)
             comp.vision_ms.append(1e3 * (time.perf_counter() - t0))
-            results.put(r)
+            results.put((r, link.latest_clock.get("uncertainty_ms")))  # this frame's
+        if comp.recorder is not None:  # encoded here after the vision (not in its way),
+            import cv2                  # written by the control thread (the MCAP writer
+            ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])  # is not
+            if ok:                                                                # thread-safe)
+                to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
+
+    from vtrack.companion.realtime import RealtimeStats, next_deadline, tune_runtime
 
     worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
     worker.start()
+    rts = comp.realtime = RealtimeStats()
+    rts.tuning = tune_runtime()
     period = 1.0 / comp.cfg.control_rate_hz
     next_t, last_state = time.perf_counter(), -1.0
+    fresh: list = []
     try:
         while not stop.is_set():
             now = time.perf_counter()
             if now < next_t:
-                time.sleep(min(next_t - now, 0.002))
-                continue
-            next_t = max(next_t + period, now - period)
+                try:  # asleep until the deadline, unless a vision result comes first
+                    fresh.append(results.get(timeout=next_t - now))
+                except queue.Empty:
+                    continue
+                rts.extra += 1  # a period now, for the result; the deadline stays
+            else:
+                rts.period(next_t, now)
+                next_t, skipped = next_deadline(next_t, period, now)
+                rts.skipped += skipped
             link.pump(stages)
             link.housekeeping()
             if link.video is not None and link.video.error and link.video.frames == 0:
@@ -690,12 +720,22 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
                 else:
                     to_log.get()
             while not results.empty():
-                comp.on_vision(results.get())
+                fresh.append(results.get())
+            for r, unc_ms in fresh:
+                link.tell_estimator(unc_ms)  # the frame's timestamp uncertainty
+                comp.on_vision(r)
+                link.note_weights(r)
+            fresh.clear()
             if not link.ready or comp.odo is None:
                 continue
             with stages("control"):
                 pkts = comp.tick({"step": comp.counts["ticks"], "t_ns": int(round(comp.t * 1e9))})
             link.send(pkts)
+            if len(comp.exposure_to_command_ms) > rts._n_e2c and link.tsync.locked:
+                # wall: from the mapped exposure to the send, both in the autopilot's time
+                t_exp = comp.t - comp.exposure_to_command_ms[-1] * 1e-3
+                rts.e2c_wall_ms.append(1e3 * (link.tsync.to_ap(time.monotonic()) - t_exp))
+            rts._n_e2c = len(comp.exposure_to_command_ms)
             if comp.t - last_state >= 0.1:
                 last_state = comp.t
                 if comp.recorder is not None:

@@ -61,6 +61,17 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                     help="run against the wall clock instead of lockstep")
     ap.add_argument("--speed", type=float, default=1.0,
                     help="with --realtime: simulated seconds per wall second (default 1)")
+    ap.add_argument("--nice", type=int, default=0, metavar="N",
+                    help="with --realtime: run the vehicle and the companion at this nice "
+                         "value (as nice -n N; -20..19, negative needs root or "
+                         "CAP_SYS_NICE): on a busy machine a real-time loop needs the CPU "
+                         "it is promised (docs/REAL_DRONE.md); default 0")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                    help="with --realtime: run the vehicle and the companion in the "
+                         "kernel's real-time class (SCHED_RR, priority 1..99; as chrt -r P; "
+                         "needs root or CAP_SYS_NICE; the kernel still keeps 5 %% of each "
+                         "CPU for others): the CPU a real-time loop is promised on a busy "
+                         "machine; default 0 (off)")
     ap.add_argument("--lockstep-period", type=float, default=None,
                     help="simulated seconds per lockstep tick = the companion's control "
                          "period (default: 1 / the scenario's run.control_rate_hz)")
@@ -235,11 +246,66 @@ def _check_args(a) -> str | None:
             return f"--{flag.replace('_', '-')}: {e}"
     if a.sequence is not None and not Path(a.sequence).exists():
         return f"--sequence {a.sequence}: no such file or folder"
+    if a.rt_priority:
+        if not 1 <= a.rt_priority <= 99:
+            return f"--rt-priority {a.rt_priority}: must be 1..99"
+        if not (a.realtime or a.companion_link == "standard"):
+            return "--rt-priority goes with --realtime"
+        if not _may_raise_priority(20):
+            return f"--rt-priority {a.rt_priority}: not permitted (needs root or CAP_SYS_NICE)"
+    if a.nice:
+        if not -20 <= a.nice <= 19:
+            return f"--nice {a.nice}: must be -20..19"
+        if not (a.realtime or a.companion_link == "standard"):
+            return "--nice goes with --realtime (lockstep waits for its slowest process)"
+        if a.nice < 0 and not _may_raise_priority(-a.nice):
+            return (f"--nice {a.nice}: not permitted (needs root, CAP_SYS_NICE or "
+                    "RLIMIT_NICE)")
     if a.companion_link == "standard":
         if a.signing or a.signing_key:
             return "--companion-link standard: MAVLink signing is not wired on that link"
         a.realtime = True  # no lockstep over standard interfaces
     return None
+
+
+def _may_raise_priority(n: int) -> bool:
+    import resource
+
+    if os.geteuid() == 0:
+        return True
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # allows nice down to 20 - soft
+    return soft == resource.RLIM_INFINITY or 20 - soft <= -n
+
+
+def _with_rt(preexec, prio: int):
+    """A preexec_fn that also puts the child in SCHED_RR at ``prio`` (inherited by its
+    threads)."""
+    if not prio:
+        return preexec
+
+    def pre():
+        preexec()
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(prio))
+    return pre
+
+
+def _with_nice(preexec, nice: int):
+    """A preexec_fn that also sets the child's nice value (before exec: every thread it
+    starts inherits it) and, where the kernel groups tasks by session (CFS autogroup,
+    /proc/sys/kernel/sched_autogroup_enabled; each child has a session of its own), its
+    group's: there a task's nice weighs only against its own session's tasks."""
+    if not nice:
+        return preexec
+
+    def pre():
+        preexec()
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
+        except OSError:  # no autogroup (kernel option off, or not Linux)
+            pass
+    return pre
 
 
 def _copy_sequence(seq: str, run_dir: Path) -> str:
@@ -372,6 +438,11 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     vcmd += (["--clock", "lockstep", "--lockstep-clients", "2", "--lockstep-period",
               f"{a.lockstep_period:g}"] if lockstep else
              ["--clock", "realtime", "--speed", f"{a.speed:g}"])
+    if not lockstep and a.companion_link != "standard":
+        # real time starts paused (as gz sim without -r): the clock runs once the
+        # scenario's t = 0 steps are done (companion up, reference loaded, following), so a
+        # real-time flight starts where a lockstep one does, not seconds into it
+        vcmd += ["--paused", "--lockstep-timeout", "90"]  # (the companion comes up in 60)
     ccmd = py + ["companion", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--connect", endpoint, "--stats-out", str(run_dir / "companion.json"),
                  "--control-rate", f"{1.0 / a.lockstep_period:g}",
@@ -408,7 +479,9 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         def start(name, cmd):
             children[name] = subprocess.Popen(cmd, env=env, stdout=logs[name],
                                               stderr=subprocess.STDOUT,
-                                              start_new_session=True, preexec_fn=_preexec())
+                                              start_new_session=True,
+                                              preexec_fn=_with_rt(_with_nice(
+                                                  _preexec(), a.nice), a.rt_priority))
 
         if standard:  # the companion listens first: it sees the stream from its start
             start("companion", ccmd)
@@ -449,6 +522,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                                           "metadata": meta})
         parser = gcs_parser()
         i = 0
+        paused = "--paused" in vcmd
         last_tick = -1
         while not stop["flag"]:
             if children["vehicle"].poll() is not None:
@@ -494,6 +568,10 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 out = run_command(gs, parser.parse_args(shlex.split(line)))
                 events.append([sim_t, f"gcs {line}: {out}"])
                 i += 1
+            if paused and (i >= len(steps) or steps[i].at_s > 0):
+                ack.put(json.dumps({"step": 0, "client": "gcs"}))  # play (vehicle --paused)
+                events.append([sim_t, "gcs: clock started"])
+                paused = False
             if lockstep:
                 period = a.lockstep_period
                 nxt = FOREVER if i >= len(steps) else \
