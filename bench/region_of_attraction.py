@@ -6,6 +6,7 @@ diverged.
                                          [--scenario leader-follow|leader-follow-ff]
                                          [--heights 5,10,15] [--yaws 4] [--paths a,b]
                                          [--seeds 1] [--position-error-limit L]
+                                         [--loss] [--reacquire] [--visibility]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -15,6 +16,14 @@ Leader paths: circles of r 10 m at 0.3, 0.5 (the default) and 1.0 m/s, a sharper
 (waypoints at 0.8 m/s, 4 s stops).  ``--seeds N`` perturbs each start by ±0.3 m (seed
 0 unperturbed); ``--position-error-limit`` overrides controller.position_error_limit
 (issue 15: the law's x̄_h seen at most this norm, the region's widening).
+
+``--loss`` applies the companion's loss rules (core.py: hold after
+``companion.loss_hold_s`` without the pattern, stop after ``loss_stop_s``; the model rung
+sees the pattern when all eight ideal features are in view); ``--reacquire`` turns on
+``controller.reacquire`` (it implies ``--loss``: the search replaces the hold,
+vtrack/companion/reacquire.py) and ``--visibility`` ``controller.visibility``
+(control/visibility.py).  With ``--loss`` a run whose follow ended (stopped, or the
+search gave up) is **lost**; the table also counts the re-acquisitions.
 
 Classes, from ground truth (the model rung has ideal features, so "lost" means the
 pattern left the image at some time after the first second — at the vision rung that is
@@ -28,6 +37,7 @@ import dataclasses
 import itertools
 import math
 import multiprocessing as mp
+import shlex
 import time
 
 import _common  # noqa: F401
@@ -37,7 +47,7 @@ from vtrack import config as scenario
 from vtrack.geometry.camera import camera_pose, project
 from vtrack.geometry.pantilt import R_F_C
 from vtrack.geometry.so3 import exp_so3, rpy_to_R
-from vtrack.ladder.model_flight import run_model_flight
+from vtrack.ladder.model_flight import _run_seed
 from vtrack.vehicle.camera.sensor import intrinsics_from_scenario
 from vtrack.vehicle.world.leader import Leader
 
@@ -82,7 +92,7 @@ def one(args):
     try:
         return _one(args)
     except Exception as e:  # reported as a row (an exception may not pickle back)
-        return args, f"error: {type(e).__name__}: {e}", None, 0.0
+        return args, f"error: {type(e).__name__}: {e}", None, 0.0, 0
 
 
 def _one(args):
@@ -92,18 +102,25 @@ def _one(args):
     if args_scenario[1] is not None:
         base = dataclasses.replace(base, controller=dataclasses.replace(
             base.controller, position_error_limit=args_scenario[1]))
+    opts = args_scenario[2]
+    c = base.controller
+    base = dataclasses.replace(base, controller=dataclasses.replace(
+        c, reacquire=dataclasses.replace(c.reacquire, enabled=c.reacquire.enabled or
+                                         opts["reacquire"]),
+        visibility=dataclasses.replace(c.visibility, enabled=c.visibility.enabled or
+                                       opts["visibility"])))
+    loss = opts["loss"] or base.controller.reacquire.enabled
     if seed > 0:  # a perturbed start, as the ladder's
         lateral = lateral + float(np.random.default_rng(seed).uniform(-0.3, 0.3))
         height = height + float(np.random.default_rng(seed + 100).uniform(-0.3, 0.3))
     sc, visible = scenario_for(base, path_name, height, lateral, yaw_off, tilt)
     if not visible:
-        return args, "not in view", None, 0.0
+        return args, "not in view", None, 0.0, 0
     t0 = time.perf_counter()
     try:
-        log = run_model_flight(sc, duration, controller="seed" if rung == "model" else
-                               "seed-vision")
+        log = _run_seed(sc, duration, vision=rung == "vision", loss=loss)
     except (FloatingPointError, ValueError, np.linalg.LinAlgError):
-        return args, "diverged", None, time.perf_counter() - t0
+        return args, "diverged", None, time.perf_counter() - t0, 0
     wall = time.perf_counter() - t0
     d = sc.follow.desired_height_m
     x_s = np.array([0.0, 0.0, d])
@@ -111,17 +128,22 @@ def _one(args):
                     for xh, e in zip(log.xbar_h, log.e_theta)])
     late = log.t >= min(20.0, 0.6 * duration)
     lost = bool(np.any(~log.in_view[log.t >= 1.0]))
-    if not np.all(np.isfinite(pos)) or pos[late].max() > 5.0:
+    reacq = sum(str(e[1]).startswith("re-acquired") for e in (log.events or []))
+    ended = loss and log.mode is not None and log.mode[-1] == 3  # stopped / gave up
+    if ended:
+        cls = "lost"
+    elif not np.all(np.isfinite(pos)) or pos[late].max() > 5.0:
         cls = "diverged"
     elif lost and pos[late].max() > 2.0:
         cls = "lost"
     else:
         cls = "converged"
     rms = float(np.sqrt(np.mean(pos[late] ** 2))) if np.all(np.isfinite(pos)) else None
-    return args, cls, rms, wall
+    return args, cls, rms, wall, reacq
 
 
-args_scenario = ["leader-follow", None]  # scenario, position_error_limit override
+# scenario, position_error_limit override, options
+args_scenario = ["leader-follow", None, {"loss": False, "reacquire": False, "visibility": False}]
 
 
 def main():
@@ -137,11 +159,19 @@ def main():
     ap.add_argument("--paths", default=None, help="comma list of: " + ", ".join(PATHS))
     ap.add_argument("--seeds", type=int, default=1, help="starts per grid point (0: as is)")
     ap.add_argument("--position-error-limit", type=float, default=None)
+    ap.add_argument("--loss", action="store_true", help="the companion's hold/stop rules")
+    ap.add_argument("--reacquire", action="store_true", help="controller.reacquire on")
+    ap.add_argument("--visibility", action="store_true", help="controller.visibility on")
+    ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
+    ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     a = ap.parse_args()
     args_scenario[0] = a.scenario
     args_scenario[1] = a.position_error_limit
-    extra = "".join(f" --{k.replace('_', '-')} {v}" for k, v in vars(a).items()
-                    if k in ("heights", "yaws", "paths", "position_error_limit") and v is not None)
+    args_scenario[2] = {"loss": a.loss, "reacquire": a.reacquire, "visibility": a.visibility}
+    extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
+                    if k in ("heights", "yaws", "paths", "position_error_limit", "laterals",
+                             "tilts") and v is not None)
+    extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
     print(f"command: python bench/region_of_attraction.py --rung {a.rung} --duration "
           f"{a.duration:g}{' --quick' if a.quick else ''} --scenario {a.scenario} "
           f"--seeds {a.seeds}{extra}")
@@ -155,6 +185,10 @@ def main():
     if a.yaws:
         yaws = [-math.pi + 2 * math.pi * (k + 0.5) / a.yaws for k in range(a.yaws)]
     tilts = [0.0] if a.quick else [0.0, 0.2]
+    if a.laterals:
+        laterals = [float(x) for x in a.laterals.split(",")]
+    if a.tilts:
+        tilts = [float(x) for x in a.tilts.split(",")]
     paths = a.paths.split(",") if a.paths else list(PATHS)
     bad = [p for p in paths if p not in PATHS]
     if bad:
@@ -166,15 +200,17 @@ def main():
         res = pool.map(one, jobs)
     print(f"\n{len(jobs)} starts × paths, {a.rung} rung, {a.duration:g} s; position RMS "
           "after 20 s for the converged")
-    print("| path | in view | converged | lost | diverged | position RMS median / max (m) |")
-    print("|---|---|---|---|---|---|")
+    print("| path | in view | converged | lost | diverged | position RMS median / max (m) "
+          "| re-acquisitions |")
+    print("|---|---|---|---|---|---|---|")
     for p in paths:
         rows = [r for r in res if r[0][1] == p and r[1] != "not in view"]
         c = [r for r in rows if r[1] == "converged"]
         rms = [r[2] for r in c if r[2] is not None]
         print(f"| {p} | {len(rows)} | {len(c)} | {sum(r[1] == 'lost' for r in rows)} | "
               f"{sum(r[1] == 'diverged' for r in rows)} | "
-              + (f"{np.median(rms):.3f} / {np.max(rms):.3f}" if rms else "–") + " |")
+              + (f"{np.median(rms):.3f} / {np.max(rms):.3f}" if rms else "–") +
+              f" | {sum(r[4] for r in rows)} |")
     print("\nnot converged (path, height m, lateral m, yaw offset rad, tilt rad, seed → class):")
     for r in res:
         if r[1] in ("lost", "diverged") or r[1].startswith("error"):

@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from vtrack.companion import missions
+from vtrack.companion import missions, reacquire
 from vtrack.companion.commands import (attitude_target_msg, gimbal_rate_msg, hold_setpoint,
                                        pan_tilt_from_status, rates_and_thrust)
 from vtrack.companion.config import CompanionConfig
@@ -145,6 +145,7 @@ class Companion:
         self.gim = (0.0, 0.0, 0.0, 0.0)  # pan, tilt, pan rate, tilt rate (rad, rad/s)
         self.hb = None
         self.eng: Engagement | None = None  # while a follow/track session runs
+        self.search = None  # controller.reacquire's searches of the session (reacquire.py)
         self.t = 0.0
         self.follow_requested = False
         self.follow_since = self.stream_since = self.last_ok = None
@@ -235,6 +236,8 @@ class Companion:
         self.stream_since = None
         self.mode = "waiting"
         self.mission.on_engage()
+        self.search = reacquire.new_session(self.sc) if self.mission.engage_cmd == "follow" \
+            else None
 
     def end_following(self, mode: str):
         self.follow_requested = False
@@ -343,6 +346,7 @@ class Companion:
         if r.ok and self.est is not None:
             self.counts["vision_ok"] += 1
             self.est.on_measurement(r.t_exposure_s, r.R_bar, r.xbar_h)
+            self.mission.seen = r  # controller.visibility's features
             self._fresh_exposure = r.t_exposure_s
             if self.last_ok is None or self.t - self.last_ok > self.cfg.loss_hold_s:
                 self.event(self.mission.acquired.value)
@@ -410,6 +414,9 @@ class Companion:
             return out + self._preempt(self.eng.preempted)
         seen = self.last_ok if self.last_ok is not None else self.follow_since
         lost_for = t - seen
+        searching = reacquire.control(self, t, lost_for)  # controller.reacquire: a search
+        if searching is not None:
+            return out + searching
         if lost_for > self.cfg.loss_stop_s:
             # the vehicle's failsafe takes over; following again needs a new `follow`
             # (never re-engage on our own out of a failsafe)

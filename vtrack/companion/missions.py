@@ -37,6 +37,8 @@ class Mission:
         self.track_t0 = None
         self.est = None  # the companion's RelativePoseEstimator (set with each reference)
         self.ff = None  # the feed-forward's sources (control/ff_sources.py), per session
+        self.seen = None  # the last VisionResult that measured (controller.visibility reads it)
+        self.visibility_scale = 1.0  # the last factor controller.visibility applied
         c = sc.controller
         # the feed-forwards (not in the seed) need the attitude R_I^F from ODOMETRY
         self.wants_attitude = type(self).wants_attitude or c.feedforward != "none" or \
@@ -142,8 +144,33 @@ class LeaderFollow(Mission):
         ff = self.ff.step(g, t, self.est, att, pan, tilt, v, w) if self.ff is not None \
             else None
         Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt, ff, att), g)  # (36'), (57')
+        Un = self._visible(Un, Rb, xh, v, pan, tilt)
         self._applied(Un)
         return Un, None
+
+    def on_reference(self, vision, desired=None):
+        self.A = getattr(getattr(vision, "ref", None), "A", None)
+        self.size = getattr(getattr(vision, "ref", None), "size", None)
+
+    def _visible(self, Un, Rb, xh, v, pan, tilt):
+        """controller.visibility (not in the seed, issue 15): ω_n and θ̇_c scaled so the
+        last measured features, moved by their predicted image motion, stay in view
+        (control/visibility.py); depth from the estimate, x_CL^C = d* x̄_h + R̄ [0,0,d*]."""
+        vis = self.sc.controller.visibility
+        r = self.seen
+        if not vis.enabled or r is None or r.points is None or getattr(self, "A", None) is None:
+            return Un
+        import numpy as np
+
+        from vtrack.companion.control.visibility import limit_rates
+        d = self.est.d_star
+        Z = float((d * np.asarray(xh) + np.asarray(Rb) @ np.array([0.0, 0.0, d]))[2])
+        A = self.A
+        size = self.size or (2 * A[0, 2] + 1, 2 * A[1, 2] + 1)
+        Un, self.visibility_scale = limit_rates(Un, r.points, np.full(len(r.points), Z),
+                                                A[0, 0], (A[0, 2], A[1, 2]), size, pan, tilt,
+                                                v, vis.horizon_s, vis.margin_px)
+        return Un
 
     def feedforward_state(self, t, pan, tilt, att):
         """The leader's velocity estimate v̂_L^I (m/s, NED; leader_velocity.py) whenever the

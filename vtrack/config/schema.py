@@ -133,6 +133,36 @@ class Leader:
 
 
 @dataclass(frozen=True)
+class Reacquire:
+    """Not in the seed (issue 15; docs/REACQUIRE.md): after the pattern is lost for
+    ``companion.loss_hold_s`` the companion searches instead of holding — it predicts where
+    the leader went (the estimator's last relative pose and drift velocity), pans/tilts
+    the gimbal toward the prediction, levels the body, damps its horizontal velocity and
+    climbs up to ``max_climb_m`` to widen the view, and re-engages by itself when the
+    pattern is seen again.  Only while the companion still holds OFFBOARD (never re-takes
+    it).  vtrack/companion/reacquire.py."""
+
+    enabled: bool = _f(False)
+    timeout_s: float = _f(8.0, gt=0.0, le=120.0)  # one search, then give up (stop streaming)
+    max_climb_m: float = _f(5.0, ge=0.0, le=50.0)  # climbed at most this per search
+    climb_rate_m_s: float = _f(1.0, ge=0.0, le=5.0)
+    max_attempts: int = _f(3, ge=1, le=100)  # searches per follow session
+    gimbal_gain: float = _f(3.0, gt=0.0, le=50.0)  # 1/s: pan/tilt rate per rad of aim error
+    max_tilt_rad: float = _f(0.3, gt=0.0, le=0.8)  # body tilt while damping its velocity
+
+
+@dataclass(frozen=True)
+class Visibility:
+    """Not in the seed (issue 15; docs/REACQUIRE.md): scale ω_n and θ̇_c of (50) down so
+    the pattern's corners, moved by the predicted image motion over ``horizon_s``, stay
+    ``margin_px`` inside the image.  vtrack/companion/control/visibility.py."""
+
+    enabled: bool = _f(False)
+    horizon_s: float = _f(0.2, gt=0.0, le=2.0)
+    margin_px: float = _f(10.0, ge=0.0, le=200.0)
+
+
+@dataclass(frozen=True)
 class Controller:
     """Gains of the seed's controller: (70)-(72), (75)-(76); Appendix I (113)-(115)."""
 
@@ -170,6 +200,9 @@ class Controller:
     # losing the pattern; it must exceed the law's standing offset (0.074 as printed, ≈ 0
     # with the feed-forward).  vtrack/companion/control/leader_follower.py seen_error.
     position_error_limit: float = _f(0.0, ge=0.0)
+    # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
+    reacquire: Reacquire = _f(None)
+    visibility: Visibility = _f(None)
 
 
 @dataclass(frozen=True)

@@ -50,10 +50,14 @@ class ModelLog:
     estimate_error: np.ndarray | None = None  # per logged step: (rotation rad, ‖x̄_h‖)
     # controller.feedforward ≠ none, per logged step: [c, v̂_L^I (3), v_L^I truth (3)]
     feedforward: np.ndarray | None = None
+    # loss=True (_run_seed): per logged step the companion's mode (LOSS_MODES index), and
+    # its events as (t, text)
+    mode: np.ndarray | None = None
+    events: list | None = None
 
     def save(self, path):
         np.savez_compressed(path, **{k: np.asarray(v) for k, v in self.__dict__.items()
-                                     if v is not None and k != "vision_reasons"})
+                                     if v is not None and k not in ("vision_reasons", "events")})
 
 
 def run_model_flight(sc, duration: float | None = None, controller: str = "hold") -> ModelLog:
@@ -115,11 +119,18 @@ def run_model_flight(sc, duration: float | None = None, controller: str = "hold"
 
 def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
               telemetry_hz: float = 250.0, estimator_gain: float | None = None,
-              ideal_frames: bool = False, d_star_scale: float = 1.0):
+              ideal_frames: bool = False, d_star_scale: float = 1.0, loss: bool = False):
     """``d_star_scale``: the estimator's d* is the reference's times this (how wrong
-    d* may be: the bench's --d-star-scale)."""
+    d* may be: the bench's --d-star-scale).  ``loss``: the companion's loss rules
+    (core.py) apply — the law only while the pattern was measured within
+    ``companion.loss_hold_s`` (the model rung: all eight ideal features in view), then
+    the hold (zero rates, hover thrust, gimbal still, through the vehicle's rate loop)
+    and, after ``loss_stop_s``, "stopped" (the follow has ended; the hold goes on as the
+    vehicle's failsafe would); or, with ``controller.reacquire.enabled``, the search of
+    vtrack/companion/reacquire.py.  ``controller.visibility`` applies either way."""
     from vtrack.companion.control.leader_follower import (Gains, LFState, check_remark6,
                                                    control_inputs, torque)
+    from vtrack.companion.control.visibility import limit_rates
     from vtrack.ladder.vision_rung import VisionRung
 
     duration = sc.duration_s if duration is None else duration
@@ -152,6 +163,7 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                           telemetry_hz, c.estimator_gain if estimator_gain is None else
                           estimator_gain, c.estimator_drift_gain, c.estimator_spread_frames)
     est_log = []
+    loss_st = _LossRules(sc, g, p, d_star, dt, latency, telemetry_hz) if loss else None
     ff_src, ff_rung, ff_log = None, None, []
     if g.feedforward != "none" or g.disturbance_observer_tau > 0:
         from vtrack.companion.control.ff_sources import LeaderFeedForward
@@ -184,6 +196,35 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                 est_log.append((log_rotation_error(Rb_c, Rb), float(np.linalg.norm(xh_c - xh))))
         else:
             st = LFState(Rb, xh, q.v, q.w, gim.pan, gim.tilt, R_I_F=q.R)
+        if loss_st is not None:
+            if not vision:
+                loss_st.rung.step(k, t, q, gim, lambda: _ideal_result(K, x_IC, R_I_C, L, feats,
+                                                                      Rb, xh, t))
+            cmd = loss_st.step(t, q, gim, rung if vision else loss_st.rung)
+            if cmd is not None:  # hold or search: the vehicle's rate loop flies it
+                if ff_src is not None and loss_st.restart_ff:
+                    ff_src = type(ff_src)(dob_tau=g.disturbance_observer_tau)
+                u1s, taus = saturate(-cmd.thrust_n, loss_st.rate.torque(cmd.rates, q.w, q.v,
+                                                                          dt), p)
+                if k % log_every == 0:
+                    uv, z = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
+                    vis = bool(np.all(z > 0) and np.all((uv >= -0.5) & (uv <= [
+                        K.width - 0.5, K.height - 0.5])))
+                    rows.append((t, q.x.copy(), R_to_rpy(q.R), L.x_IL_I.copy(), u1s, taus,
+                                 (gim.pan, gim.tilt), (cmd.pan_rate, cmd.tilt_rate), xh, eth,
+                                 uv, vis))
+                    loss_st.log_mode()
+                if k == n_steps:
+                    break
+                q = step(q, u1s, taus, dt, p)
+                gim = gimbal_step(gim, cmd.pan_rate, cmd.tilt_rate, dt, gp)
+                continue
+            if loss_st.restart_ff and ff_src is not None:
+                ff_src = type(ff_src)(dob_tau=g.disturbance_observer_tau)
+            loss_st.restart_ff = False
+            if vision:
+                Rb_c, xh_c = rung.estimate(t, (np.eye(3), np.zeros(3)))
+                st = LFState(Rb_c, xh_c, q.v, q.w, gim.pan, gim.tilt, R_I_F=q.R)
         if ff_src is not None:
             if ff_rung is not None:
                 ff_rung.step(k, t, q, gim, lambda: _ideal_result(K, x_IC, R_I_C, L, feats,
@@ -194,6 +235,15 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                 v_hat = ff_src.vel.v_L_I if st.ff is not None else np.zeros(3)
                 ff_log.append(np.concatenate(([ff_src.vel.weight], v_hat, L.v_IL_I)))
         Un, U, r, Bbar = control_inputs(st, g)  # (50)
+        if sc.controller.visibility.enabled:  # not in the seed: control/visibility.py
+            uv_v, z_v = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
+            if vision and rung.results and rung.results[-1].ok and \
+                    rung.results[-1].points is not None:
+                uv_v = rung.results[-1].points  # what the companion would use
+            Un, _s = limit_rates(Un, uv_v, np.full(len(uv_v), max(float(np.mean(z_v)), 0.1)),
+                                 K.fx, (K.cx, K.cy), (K.width, K.height), gim.pan, gim.tilt,
+                                 q.v, sc.controller.visibility.horizon_s,
+                                 sc.controller.visibility.margin_px)
         Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
         u1s, taus = saturate(Un[0], Ft, p)
         if ff_src is not None:
@@ -204,6 +254,8 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                                                                      K.height - 0.5])))
             rows.append((t, q.x.copy(), R_to_rpy(q.R), L.x_IL_I.copy(), u1s, taus,
                          (gim.pan, gim.tilt), (Un[4], Un[5]), xh, eth, uv, vis))
+            if loss_st is not None:
+                loss_st.log_mode()
         if k == n_steps:
             break
         q = step(q, u1s, taus, dt, p)
@@ -213,7 +265,92 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
     return ModelLog(*(np.array(c) for c in cols), scenario=sc.name,
                     vision_ok=np.array([r.ok for r in res], dtype=bool),
                     vision_reasons=[r.reason for r in res], estimate_error=np.array(est_log),
-                    feedforward=np.array(ff_log) if ff_log else None)
+                    feedforward=np.array(ff_log) if ff_log else None,
+                    mode=None if loss_st is None else np.array(loss_st.modes),
+                    events=None if loss_st is None else loss_st.events)
+
+
+LOSS_MODES = ("following", "holding", "searching", "stopped")
+
+
+class _LossRules:
+    """The companion's loss rules on a rung (_run_seed ``loss``): core.py's hold/stop
+    times and, with controller.reacquire, reacquire.Search — the same pure logic the
+    SITL companion runs, fed the rung's estimator."""
+
+    def __init__(self, sc, g, p, d_star, dt, latency, telemetry_hz):
+        from vtrack.companion import reacquire
+        from vtrack.ladder.vision_rung import VisionRung
+        c = sc.companion
+        self.hold_s, self.stop_s = c.loss_hold_s, c.loss_stop_s
+        self.search = reacquire.new_session(sc)
+        self.lim = reacquire.SearchLimits.from_scenario(sc)
+        # the model rung's estimator, fed ideal frames (the vision rung brings its own)
+        self.rung = VisionRung(d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
+                               c.estimator_gain, c.estimator_drift_gain,
+                               c.estimator_spread_frames)
+        self.rate = RateController(p.inertia, sc.controller.k_eta, sc.controller.eps2,
+                                   sc.controller.zeta2_v_gain, sc.controller.zeta2_w_gain)
+        self.last_ok, self.n_seen = 0.0, 0
+        self.mode, self.modes, self.events = "following", [], []
+        self.restart_ff = False
+
+    def log_mode(self):
+        self.modes.append(LOSS_MODES.index(self.mode))
+
+    def _hold(self):
+        from vtrack.companion.reacquire import SearchCommand
+        return SearchCommand(np.zeros(3), self.lim.mass_kg * self.lim.gravity_m_s2, 0.0, 0.0)
+
+    def step(self, t, q, gim, rung):
+        """The command while not following (None: the law runs)."""
+        from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
+        from vtrack.companion.reacquire import predict_leader_I
+        res = rung.results
+        for r in res[self.n_seen:]:
+            if r.ok:
+                self.last_ok = max(self.last_ok, r.t_exposure_s)
+        self.n_seen = len(res)
+        if self.mode == "stopped":
+            return self._hold()
+        lost_for = t - self.last_ok
+        s = self.search
+        if lost_for <= self.hold_s:
+            if s is not None and s.active:
+                self.events.append((t, f"re-acquired after {s.found(t):.1f} s"))
+                self.restart_ff = True
+            self.mode = "following"
+            return None
+        if s is not None and s.gave_up is None:
+            if not s.active:
+                e = rung.est
+                if not e.valid:
+                    self.mode = "holding"
+                    return self._hold()
+                Rb, xh = e.estimate(t)
+                p_I, v = predict_leader_I(Rb, xh, e.d_star, q.R, gim.pan, gim.tilt,
+                                          e.x_drift if e.drift_gain > 0 else None)
+                self.events.append((t, "Vision: leader lost"))
+                if s.start(t, p_I, v) is None:
+                    self.events.append((t, f"searching: attempt {s.attempts}"))
+                    rung.est = RelativePoseEstimator(e.d_star, history_s=e.history_s,
+                                                     gain=e.gain, drift_gain=e.drift_gain,
+                                                     spread_s=e.spread_s)
+            if s.active:
+                cmd = s.step(t, q.R, q.v, gim.pan, gim.tilt)
+                if cmd is not None:
+                    self.mode = "searching"
+                    return cmd
+                self.events.append((t, f"search gave up: {s.gave_up}"))
+                self.mode = "stopped"  # timed out: streaming stops at once
+                return self._hold()
+            self.events.append((t, f"search gave up: {s.gave_up}"))  # attempts used: as core
+        if lost_for > self.stop_s:
+            self.events.append((t, "stopped streaming"))
+            self.mode = "stopped"
+        else:
+            self.mode = "holding"
+        return self._hold()
 
 
 def _ideal_result(K, x_IC, R_I_C, L, feats, Rb, xh, t):

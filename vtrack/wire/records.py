@@ -58,6 +58,11 @@ class Event(str, enum.Enum):
     HOLDING = "holding"
     STOPPED_STREAMING = "stopped streaming"
     PREEMPTED = "preempted"
+    # controller.reacquire (issue 15, vtrack/companion/reacquire.py)
+    LEADER_LOST = "Vision: leader lost"
+    SEARCHING = "searching"
+    REACQUIRED = "re-acquired"
+    SEARCH_GAVE_UP = "search gave up"
 
     def text(self, detail: str | None = None) -> str:
         return self.value if not detail else f"{self.value}: {detail}"
@@ -194,7 +199,8 @@ COUNTERS = ("frames_in", "frames", "vision_ok", "setpoints", "ticks", "commands"
 @dataclass(frozen=True)
 class CompanionState:
     """The companion's state.  ``mode``: idle, waiting (for vision), engaging (asking for
-    OFFBOARD), following, holding (vision lost), stopped (vision lost too long: the
+    OFFBOARD), following, holding (vision lost), searching (vision lost,
+    controller.reacquire: looking for the leader), stopped (vision lost too long: the
     vehicle's failsafe has it), preempted (the pilot, a ground-station command or a
     failsafe took the vehicle out of OFFBOARD: ``preempted`` says how; nothing is streamed
     until a new follow/track).  ``xbar_h`` (x̄/d*, camera frame C) and ``e_theta``

@@ -1,0 +1,262 @@
+"""Re-acquire the leader after a loss (issue 15; not in the seed; docs/REACQUIRE.md).
+
+The seed's law needs the pattern in view.  As printed, the companion holds once vision
+is lost for ``companion.loss_hold_s`` and stops streaming after ``loss_stop_s`` (the
+vehicle's offboard-loss failsafe takes over).  With ``controller.reacquire.enabled`` the
+hold becomes a **search**:
+
+1. **predict** where the leader went: at the search's start the estimator's relative
+   pose, propagated over the loss (R̄, x̄_h of (14), (30)), gives the leader's position
+   relative to the camera, x_CL^C = d* x̄_h + R̄ x_CL*^C with x_CL*^C = [0, 0, d*]
+   (the desired view straight above the plate); in I,
+   p = R_I^F R_F^C(θ_p, θ_t) x_CL^C (8).  Its drift rate x_drift (34) gives the leader's
+   velocity v̂_L^I = R_I^C d* x_drift.  Then, each control period,
+   ṗ = v̂_L^I − R_I^F v_IF^F (the follower's own velocity from ODOMETRY);
+2. **aim** the camera at p: the optical axis of C in F is R_F^C e3 =
+   [sin θ_t, −sin θ_p cos θ_t, cos θ_p cos θ_t], so the aim is θ_t = asin(u_x),
+   θ_p = atan2(−u_y, u_z) for u = R_F^I p / ‖p‖, clipped inside the gimbal's limits, and
+   the rate command k (aim − θ) clipped to the gimbal's rate limit;
+3. **fly**: level the body, damp the horizontal velocity (a = −k_v v_h, tilt at most
+   ``max_tilt_rad``), and climb at ``climb_rate_m_s`` until ``max_climb_m`` above where
+   the search began (a wider footprint of the same field of view), then hold height;
+   the thrust and body rates are the vehicle's attitude-rate setpoint (commands.py);
+4. **re-engage** when a frame measures the pattern again: the estimator restarts from
+   that frame (a fresh one: the propagated estimate is stale by seconds, and its
+   correction gain would take many frames to pull it in), the feed-forward restarts
+   (never a stale velocity), and the law runs again; or **give up** after ``timeout_s``
+   or when the session's ``max_attempts`` searches are used: streaming stops, the
+   vehicle's failsafe takes over, as without the option.
+
+Events (``/companion/state`` mode and events, STATUSTEXT): ``Vision: leader lost``,
+``searching`` (attempt k/N, the predicted bearing), ``re-acquired`` (after s), ``search
+gave up`` (why).  Mode ``searching`` while it runs.
+
+**Pilot authority** (issue 13, core.Engagement): the search only runs while the
+companion holds OFFBOARD for this session (granted, never preempted).  It never asks for
+OFFBOARD: if the pilot, a ground station or a failsafe took the vehicle, the core's
+preemption ends the session first; a search that is not in OFFBOARD (still engaging)
+does not start — the core's hold applies.
+
+:class:`Search` is pure (sim time, NumPy in, a command out); :func:`control` is the
+core's one call into it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vtrack.geometry.pantilt import R_F_C
+
+__all__ = ["SearchLimits", "SearchCommand", "Search", "predict_leader_I", "aim_pan_tilt",
+           "level_and_climb", "new_session", "control"]
+
+E3 = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class SearchLimits:
+    """``controller.reacquire`` plus the vehicle's and gimbal's limits it needs."""
+
+    timeout_s: float = 8.0
+    max_climb_m: float = 5.0
+    climb_rate_m_s: float = 1.0
+    max_attempts: int = 3
+    gimbal_gain: float = 3.0
+    max_tilt_rad: float = 0.3
+    pan_limit_rad: float = 1.45
+    tilt_limit_rad: float = 1.45
+    gimbal_rate_rad_s: float = 3.0
+    mass_kg: float = 0.6
+    gravity_m_s2: float = 9.81
+    thrust_max_n: float = 20.0
+    velocity_gain: float = 0.8  # 1/s: horizontal velocity damping and climb-rate loop
+    attitude_gain: float = 4.0  # 1/s: body rate per rad of tilt error
+
+    @classmethod
+    def from_scenario(cls, sc) -> "SearchLimits":
+        r, g, v = sc.controller.reacquire, sc.gimbal, sc.vehicle
+        return cls(r.timeout_s, r.max_climb_m, r.climb_rate_m_s, r.max_attempts,
+                   r.gimbal_gain, r.max_tilt_rad, g.pan_limit_rad, g.tilt_limit_rad,
+                   g.rate_limit_rad_s, v.mass_kg, v.gravity_m_s2, v.thrust_max_n)
+
+
+@dataclass
+class SearchCommand:
+    rates: np.ndarray  # body rates ω (FRD, rad/s)
+    thrust_n: float  # thrust magnitude (N, ≥ 0)
+    pan_rate: float  # θ̇_p, θ̇_t (rad/s)
+    tilt_rate: float
+
+
+def predict_leader_I(R_bar, xbar_h, d_star, R_I_F, pan, tilt, x_drift=None):
+    """(p, v̂_L^I): the leader's plate centre relative to the camera in I (m) and its
+    velocity (m/s, I) from the estimator's R̄, x̄_h (14), (30) and drift rate (34)."""
+    R_I_C = np.asarray(R_I_F) @ R_F_C(pan, tilt)
+    x_CL = d_star * np.asarray(xbar_h, float) + np.asarray(R_bar) @ (d_star * E3)
+    v = np.zeros(3) if x_drift is None else R_I_C @ (d_star * np.asarray(x_drift, float))
+    return R_I_C @ x_CL, v
+
+
+def aim_pan_tilt(p_I, R_I_F, pan_limit, tilt_limit):
+    """(θ_p, θ_t) that put the optical axis along p (module docstring, step 2), clipped
+    to 0.95 of the gimbal's limits.  A target above the body (u_z ≤ 0) aims at the limit
+    on its side."""
+    u = np.asarray(R_I_F).T @ np.asarray(p_I, float)
+    n = float(np.linalg.norm(u))
+    if n < 1e-9:
+        return 0.0, 0.0
+    u = u / n
+    tilt = math.asin(max(-1.0, min(1.0, u[0])))
+    pan = math.atan2(-u[1], max(u[2], 1e-6))
+    return (max(-0.95 * pan_limit, min(0.95 * pan_limit, pan)),
+            max(-0.95 * tilt_limit, min(0.95 * tilt_limit, tilt)))
+
+
+def level_and_climb(R_I_F, v_I, climb_rate, lim: SearchLimits):
+    """(ω body rates, thrust N): the body's thrust axis −b3 steered to the specific
+    force m(a − g e3) of a = −k_v v_h + k_v (−climb_rate − v_z) e3 (NED, climb negative
+    z), its tilt at most ``max_tilt_rad``; ω = k_att R_F^I (b3 × b3_d), no yaw rate;
+    the thrust is the force's component on the current axis."""
+    R = np.asarray(R_I_F)
+    k = lim.velocity_gain
+    a = np.array([-k * v_I[0], -k * v_I[1], k * (-climb_rate - v_I[2])])
+    f = lim.mass_kg * (a - lim.gravity_m_s2 * E3)  # thrust force wanted (points up: f_z < 0)
+    b3d = -f / max(np.linalg.norm(f), 1e-9)  # desired body z (down)
+    tilt = math.acos(max(-1.0, min(1.0, float(b3d[2]))))
+    if tilt > lim.max_tilt_rad:  # keep the direction, bound the tilt
+        h = b3d[:2] / max(np.linalg.norm(b3d[:2]), 1e-9)
+        b3d = np.array([h[0] * math.sin(lim.max_tilt_rad), h[1] * math.sin(lim.max_tilt_rad),
+                        math.cos(lim.max_tilt_rad)])
+    b3 = R @ E3
+    w_I = lim.attitude_gain * np.cross(b3, b3d)
+    rates = R.T @ w_I
+    rates[2] = 0.0
+    thrust = float(min(lim.thrust_max_n, max(0.0, -f @ b3)))
+    return rates, thrust
+
+
+class Search:
+    """One follow session's searches (module docstring).  Pure: sim time in."""
+
+    def __init__(self, lim: SearchLimits):
+        self.lim = lim
+        self.attempts = 0
+        self.active = False
+        self.t0 = self.t_prev = None
+        self.p = self.v_L = None
+        self.climbed = 0.0
+        self.gave_up: str | None = None
+
+    def start(self, t, p_I, v_L_I) -> str | None:
+        """A loss: start a search from the prediction; returns why not (gave up) or None."""
+        if self.attempts >= self.lim.max_attempts:
+            self.gave_up = f"{self.attempts} of {self.lim.max_attempts} searches used"
+            return self.gave_up
+        self.attempts += 1
+        self.active, self.t0, self.t_prev = True, t, t
+        self.p, self.v_L = np.array(p_I, float), np.array(v_L_I, float)
+        self.climbed = 0.0
+        return None
+
+    def bearing_deg(self) -> float:
+        """The prediction's bearing from north (deg, I), for the event."""
+        return math.degrees(math.atan2(self.p[1], self.p[0]))
+
+    def step(self, t, R_I_F, v_F, pan, tilt) -> SearchCommand | None:
+        """The search's command now (None: timed out, ``gave_up`` says so)."""
+        if not self.active:
+            return None
+        if t - self.t0 > self.lim.timeout_s:
+            self.active = False
+            self.gave_up = f"not found within {self.lim.timeout_s:g} s"
+            return None
+        dt = max(0.0, t - self.t_prev)
+        self.t_prev = t
+        R = np.asarray(R_I_F)
+        v_I = R @ np.asarray(v_F, float)
+        self.p = self.p + (self.v_L - v_I) * dt
+        self.climbed += -v_I[2] * dt
+        climb = self.lim.climb_rate_m_s if self.climbed < self.lim.max_climb_m else 0.0
+        rates, thrust = level_and_climb(R, v_I, climb, self.lim)
+        ap, at = aim_pan_tilt(self.p, R, self.lim.pan_limit_rad, self.lim.tilt_limit_rad)
+        r = self.lim.gimbal_rate_rad_s
+        pr = max(-r, min(r, self.lim.gimbal_gain * (ap - pan)))
+        tr = max(-r, min(r, self.lim.gimbal_gain * (at - tilt)))
+        return SearchCommand(rates, thrust, pr, tr)
+
+    def found(self, t) -> float:
+        """The pattern is measured again: the search ends; returns how long it took."""
+        self.active = False
+        return t - self.t0
+
+
+# --------------------------------------------------------------------------- the core's hook
+
+
+def new_session(sc) -> Search | None:
+    """A follow session's searches, or None without ``controller.reacquire.enabled``."""
+    return Search(SearchLimits.from_scenario(sc)) if sc.controller.reacquire.enabled else None
+
+
+def _fresh_estimator(comp):
+    from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
+    e = comp.est
+    comp.est = RelativePoseEstimator(e.d_star, history_s=e.history_s, gain=e.gain,
+                                     drift_gain=e.drift_gain, spread_s=e.spread_s)
+    comp.mission.est = comp.est
+
+
+def control(comp, t: float, lost_for: float):
+    """The core's call at each control period of a follow session (core._control, before
+    its loss rules): the packets of a search step, or None to let the core go on (no
+    search: following, the core's own hold, or re-acquired this period)."""
+    from vtrack.companion.commands import attitude_target_msg, gimbal_rate_msg
+    from vtrack.wire.records import Event
+
+    s: Search | None = comp.search
+    if s is None:
+        return None
+    fresh = comp.last_ok is not None and lost_for <= comp.cfg.loss_hold_s
+    if s.active and fresh:
+        took = s.found(t)
+        comp.event(Event.REACQUIRED.text(f"after {took:.1f} s, attempt {s.attempts}"))
+        comp.mission.on_engage()  # the feed-forward restarts: no stale velocity
+        comp.mission.est = comp.est
+        return None
+    if s.gave_up is not None or fresh or comp.last_ok is None:
+        return None
+    if not s.active:
+        # only while OFFBOARD is ours (never re-taken) and the estimator has a pose
+        if not comp.eng.in_offboard or not comp.est.valid or comp.att is None:
+            return None
+        Rb, xh = comp.est.estimate(t)
+        pan, tilt = comp.gim[0], comp.gim[1]
+        p, v = predict_leader_I(Rb, xh, comp.est.d_star, comp.att, pan, tilt,
+                                comp.est.x_drift if comp.est.drift_gain > 0 else None)
+        comp.event(Event.LEADER_LOST.text(f"{lost_for:.1f} s without the pattern"))
+        why = s.start(t, p, v)
+        if why is not None:
+            comp.event(Event.SEARCH_GAVE_UP.text(why))
+            return None  # the core's hold, then stop
+        comp.event(Event.SEARCHING.text(
+            f"attempt {s.attempts}/{s.lim.max_attempts}, bearing {s.bearing_deg():.0f} deg, "
+            f"{np.linalg.norm(p[:2]):.1f} m"))
+        _fresh_estimator(comp)  # the next frame that sees the pattern sets it
+    cmd = s.step(t, comp.att, comp.odo[1], comp.gim[0], comp.gim[1])
+    if cmd is None:  # timed out: streaming stops, the vehicle's failsafe takes over
+        comp.event(Event.SEARCH_GAVE_UP.text(s.gave_up))
+        comp.end_following("stopped")
+        comp.events.append((t, Event.STOPPED_STREAMING.value))
+        return [comp.statustext("Vision lost: stopping setpoints")]
+    comp.mode = "searching"
+    comp.streaming = True
+    thrust = cmd.thrust_n / comp.thrust_max
+    if comp.thrust_of is not None:
+        thrust = comp.thrust_of(-cmd.thrust_n)
+    comp.counts["setpoints"] += 1
+    return [comp.codec.pack(attitude_target_msg(comp.sysid, t * 1000, cmd.rates, thrust)),
+            comp.codec.pack(gimbal_rate_msg(comp.sysid, comp.gim[0], cmd.pan_rate,
+                                            cmd.tilt_rate))]
