@@ -20,8 +20,10 @@ hold becomes a **search**:
    ``max_tilt_rad``), and climb at ``climb_rate_m_s`` until ``max_climb_m`` above where
    the search began (a wider footprint of the same field of view), then hold height;
    the thrust and body rates are the vehicle's attitude-rate setpoint (commands.py);
-4. **re-engage** when a frame measures the pattern again: the estimator restarts from
-   that frame (a fresh one: the propagated estimate is stale by seconds, and its
+4. **re-engage** when a frame measures the pattern again: the vision restarts at the
+   search's start (its feature order from before the loss is stale: it mislabelled the
+   features in SITL, e_θ of the wrong sign and the tilt rate at its limits) and the
+   estimator restarts from the first frame that sees the pattern (a fresh one: the propagated estimate is stale by seconds, and its
    correction gain would take many frames to pull it in), the feed-forward restarts
    (never a stale velocity), and the law runs again; or **give up** after ``timeout_s``
    or when the session's ``max_attempts`` searches are used: streaming stops, the
@@ -245,6 +247,9 @@ def control(comp, t: float, lost_for: float):
             f"attempt {s.attempts}/{s.lim.max_attempts}, bearing {s.bearing_deg():.0f} deg, "
             f"{np.linalg.norm(p[:2]):.1f} m"))
         _fresh_estimator(comp)  # the next frame that sees the pattern sets it
+        # and a fresh vision: the old one orders the features by where they were before
+        # the loss (its tracking state), which can mislabel them once the pattern is back
+        comp.vision = comp.mission.make_vision(comp.ref)
     cmd = s.step(t, comp.att, comp.odo[1], comp.gim[0], comp.gim[1])
     if cmd is None:  # timed out: streaming stops, the vehicle's failsafe takes over
         comp.event(Event.SEARCH_GAVE_UP.text(s.gave_up))

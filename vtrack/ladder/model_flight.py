@@ -201,6 +201,9 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
                 loss_st.rung.step(k, t, q, gim, lambda: _ideal_result(K, x_IC, R_I_C, L, feats,
                                                                       Rb, xh, t))
             cmd = loss_st.step(t, q, gim, rung if vision else loss_st.rung)
+            if vision and loss_st.reset_vision:  # a search starts: as reacquire.control
+                vision_pipe.reset()
+                loss_st.reset_vision = False
             if cmd is not None:  # hold or search: the vehicle's rate loop flies it
                 if ff_src is not None and loss_st.restart_ff:
                     ff_src = type(ff_src)(dob_tau=g.disturbance_observer_tau)
@@ -293,7 +296,7 @@ class _LossRules:
                                    sc.controller.zeta2_v_gain, sc.controller.zeta2_w_gain)
         self.last_ok, self.n_seen = 0.0, 0
         self.mode, self.modes, self.events = "following", [], []
-        self.restart_ff = False
+        self.restart_ff = self.reset_vision = False
 
     def log_mode(self):
         self.modes.append(LOSS_MODES.index(self.mode))
@@ -333,6 +336,7 @@ class _LossRules:
                 self.events.append((t, "Vision: leader lost"))
                 if s.start(t, p_I, v) is None:
                     self.events.append((t, f"searching: attempt {s.attempts}"))
+                    self.reset_vision = True
                     rung.est = RelativePoseEstimator(e.d_star, history_s=e.history_s,
                                                      gain=e.gain, drift_gain=e.drift_gain,
                                                      spread_s=e.spread_s)

@@ -72,7 +72,7 @@ class Event(str, enum.Enum):
         """The event a summary's text names (its detail stripped), or None."""
         head = str(text).split(": ", 1)[0]
         for e in cls:
-            if text == e.value or head == e.value:
+            if text == e.value or head == e.value or str(text).startswith(e.value + ": "):
                 return e
         return None
 
