@@ -1,0 +1,279 @@
+"""Re-acquire after a loss and the visibility-aware limits (issue 15; not in the seed):
+vtrack/companion/reacquire.py, vtrack/companion/control/visibility.py."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from test_companion_core import LOITER, OFFBOARD, Bench, make  # noqa: F401 (the core's bench)
+from vtrack import config as scenario
+from vtrack.companion import reacquire
+from vtrack.companion.control.visibility import image_velocity, limit_rates, visibility_scale
+from vtrack.geometry.camera import Intrinsics, camera_pose, project
+from vtrack.geometry.pantilt import R_F_C
+from vtrack.geometry.so3 import exp_so3, rpy_to_R
+from vtrack.wire.records import Event
+
+
+def with_options(sc, reacq=None, vis=None):
+    c = sc.controller
+    return dataclasses.replace(sc, controller=dataclasses.replace(
+        c, reacquire=dataclasses.replace(c.reacquire, **(reacq or {})),
+        visibility=dataclasses.replace(c.visibility, **(vis or {}))))
+
+
+@pytest.fixture(scope="module")
+def sc_on():
+    return with_options(scenario.load("leader-follow"), {"enabled": True, "timeout_s": 2.0,
+                                                         "max_attempts": 2})
+
+
+@pytest.fixture(scope="module")
+def reference(sc_on):
+    import tempfile
+
+    import cv2
+
+    from vtrack.companion.vision.reference import save_intrinsics
+    from vtrack.vehicle.camera.reference import leader_reference_view
+
+    img, K = leader_reference_view(sc_on)
+    ok, png = cv2.imencode(".png", img)
+    assert ok
+    with tempfile.TemporaryDirectory() as d:
+        save_intrinsics(f"{d}/ref.yaml", K.A, (K.width, K.height))
+        intr = open(f"{d}/ref.yaml").read()
+    return png.tobytes(), {"intrinsics": intr, "image_name": "ref.png",
+                           "intrinsics_name": "ref.yaml"}
+
+
+def test_off_in_every_seed_scenario():
+    for name in ("leader-follow", "track-circle", "leader-follow-ff", "track-circle-ff"):
+        c = scenario.load(name).controller
+        assert not c.reacquire.enabled and not c.visibility.enabled
+
+
+@pytest.mark.parametrize("key,value", [("timeout_s", 0.0), ("max_attempts", 0),
+                                       ("max_climb_m", -1.0), ("gimbal_gain", 0.0)])
+def test_keys_are_validated(key, value):
+    t, _ = scenario.load_table("leader-follow")
+    t["controller"]["reacquire"] = {key: value}
+    with pytest.raises(scenario.ScenarioError) as e:
+        scenario.parse(t)
+    assert e.value.key == f"controller.reacquire.{key}"
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+def test_prediction_is_the_leader_in_I():
+    """predict_leader_I inverts (30): the relative position and velocity the estimator
+    holds, rotated into I through the body and the gimbal (8)."""
+    d = 10.0
+    R_I_F, pan, tilt = rpy_to_R([0.05, -0.1, 0.7]), 0.3, -0.2
+    R_I_C = R_I_F @ R_F_C(pan, tilt)
+    Rb = exp_so3(np.array([0.02, -0.05, 0.3]))
+    rel_C = np.array([1.5, -2.0, 9.0])  # the leader's plate centre in C (m)
+    xh = (rel_C - Rb @ np.array([0.0, 0.0, d])) / d
+    v_C = np.array([0.4, 0.1, 0.0])
+    p, v = reacquire.predict_leader_I(Rb, xh, d, R_I_F, pan, tilt, v_C / d)
+    np.testing.assert_allclose(p, R_I_C @ rel_C, atol=1e-12)
+    np.testing.assert_allclose(v, R_I_C @ v_C, atol=1e-12)
+
+
+@pytest.mark.parametrize("target", [[3.0, 0.0, 10.0], [0.0, -4.0, 8.0], [2.0, 2.5, 6.0]])
+def test_aim_puts_the_optical_axis_on_the_target(target):
+    R_I_F = rpy_to_R([0.1, 0.05, 1.2])
+    pan, tilt = reacquire.aim_pan_tilt(np.array(target), R_I_F, 1.45, 1.45)
+    axis = R_I_F @ R_F_C(pan, tilt) @ np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(axis, np.array(target) / np.linalg.norm(target), atol=1e-9)
+
+
+def test_aim_stays_inside_the_gimbal_limits():
+    pan, tilt = reacquire.aim_pan_tilt(np.array([0.0, 50.0, 1.0]), np.eye(3), 1.0, 1.0)
+    assert abs(pan) <= 0.95 and abs(tilt) <= 0.95
+
+
+def test_level_and_climb_levels_damps_and_climbs():
+    lim = reacquire.SearchLimits()
+    R = rpy_to_R([0.2, -0.1, 0.5])  # rolled right, pitched down
+    rates, thrust = reacquire.level_and_climb(R, np.zeros(3), 0.0, lim)
+    assert rates[0] < 0 and rates[1] > 0 and rates[2] == 0.0  # back toward level
+    assert thrust == pytest.approx(lim.mass_kg * lim.gravity_m_s2 * math.cos(0.2) *
+                                   math.cos(0.1), rel=1e-6)
+    _, t_climb = reacquire.level_and_climb(np.eye(3), np.zeros(3), 1.0, lim)
+    assert t_climb > lim.mass_kg * lim.gravity_m_s2
+    # level, flying north: tilt back (nose up, pitch rate > 0), never past max_tilt_rad
+    rates, _ = reacquire.level_and_climb(np.eye(3), np.array([5.0, 0.0, 0.0]), 0.0, lim)
+    assert rates[1] > 0 and abs(rates[1]) <= lim.attitude_gain * math.sin(lim.max_tilt_rad) + 1e-9
+
+
+def test_search_aims_climbs_times_out_and_counts_attempts():
+    lim = reacquire.SearchLimits(timeout_s=1.0, max_climb_m=0.5, max_attempts=2)
+    s = reacquire.Search(lim)
+    assert s.start(0.0, np.array([5.0, 0.0, 10.0]), np.zeros(3)) is None
+    cmd = s.step(0.0, np.eye(3), np.zeros(3), 0.0, 0.0)
+    assert cmd.tilt_rate > 0 and cmd.pan_rate == pytest.approx(0.0)  # north = tilt +
+    assert cmd.thrust_n > lim.mass_kg * lim.gravity_m_s2  # climbing
+    # climbed max_climb_m (from the velocity it integrates): holds height
+    for k in range(1, 11):
+        cmd = s.step(0.1 * k, np.eye(3), np.array([0.0, 0.0, -1.0]), 0.0, 0.0)
+    assert s.climbed >= lim.max_climb_m
+    assert cmd.thrust_n < lim.mass_kg * lim.gravity_m_s2  # stop the climb
+    assert s.step(1.05, np.eye(3), np.zeros(3), 0.0, 0.0) is None and "1 s" in s.gave_up
+    s.gave_up = None
+    assert s.start(2.0, np.ones(3), np.zeros(3)) is None
+    assert s.found(2.5) == pytest.approx(0.5) and not s.active
+    assert "2 of 2" in s.start(3.0, np.ones(3), np.zeros(3))
+
+
+def test_search_follows_the_predicted_leader():
+    """The prediction moves with the leader's velocity and against the follower's."""
+    s = reacquire.Search(reacquire.SearchLimits())
+    s.start(0.0, np.array([0.0, 0.0, 10.0]), np.array([1.0, 0.0, 0.0]))
+    s.step(0.0, np.eye(3), np.zeros(3), 0.0, 0.0)
+    s.step(2.0, np.eye(3), np.array([0.5, 0.0, 0.0]), 0.0, 0.0)
+    np.testing.assert_allclose(s.p, [1.0, 0.0, 10.0])
+
+
+# --------------------------------------------------------------------------- visibility
+
+
+def test_image_velocity_matches_the_projection():
+    """The interaction matrix against a finite difference of geometry.camera.project."""
+    K = Intrinsics(640, 480, 500.0, 500.0, 319.5, 239.5)
+    P = np.array([[1.0, -2.0, 10.0], [-3.0, 1.0, 12.0], [0.5, 0.5, 8.0]])
+    v, w, h = np.array([0.3, -0.2, 0.5]), np.array([0.1, -0.2, 0.3]), 1e-6
+    uv0, z = project(K, np.zeros(3), np.eye(3), P)
+    uv1, _ = project(K, v * h, exp_so3(w * h), P)  # the camera moved by its twist in C
+    tr, rot = image_velocity(uv0, z, 500.0, (319.5, 239.5), v, w)
+    np.testing.assert_allclose(tr + rot, (uv1 - uv0) / h, rtol=1e-4, atol=1e-3)
+
+
+def test_visibility_scale_bounds_the_rotation():
+    uv = np.array([[600.0, 240.0], [320.0, 240.0]])
+    Z = np.full(2, 10.0)
+    f, c, size = 500.0, (319.5, 239.5), (640, 480)
+    # a yaw-free rotation about C's y moves features toward −u: harmless for 600 px...
+    assert visibility_scale(uv, Z, f, c, size, np.zeros(3), [0.0, 0.2, 0.0], 0.2, 10) == 1.0
+    # ...toward +u: the 600 px feature may move ≤ 629 − 600 px in 0.2 s
+    w = np.array([0.0, -1.0, 0.0])
+    s = visibility_scale(uv, Z, f, c, size, np.zeros(3), w, 0.2, 10)
+    assert 0.0 < s < 1.0
+    _, rot = image_velocity(uv, Z, f, c, np.zeros(3), w)
+    assert uv[0, 0] + 0.2 * s * rot[0, 0] == pytest.approx(640 - 1 - 10)
+    # the scaled command, through (8)-(9): Ū_n's rotational part only
+    Un = np.array([-6.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # tilt rate: C rotates about x_F
+    out, s2 = limit_rates(Un, uv, Z, f, c, size, 0.0, 0.0, np.zeros(3), 0.2, 10)
+    assert out[0] == Un[0] and s2 <= 1.0
+    np.testing.assert_allclose(out[1:], s2 * Un[1:])
+
+
+# --------------------------------------------------------------------------- the core
+
+
+def lose_and_find(sc_on, reference, lost_s, found=True):
+    c = make(sc_on, reference)
+    b = Bench(c)
+    assert c.command("follow").ok
+    b.run(3.0)
+    assert c.mode == "following" and b.mode == OFFBOARD
+    b.vision = False
+    b.run(lost_s)
+    return c, b
+
+
+def test_lost_then_searching_then_reacquired(sc_on, reference):
+    c, b = lose_and_find(sc_on, reference, 1.5)
+    assert c.mode == "searching" and c.streaming and c.state().mode == "searching"
+    names = [Event.of(e) for _t, e in c.events]
+    assert Event.LEADER_LOST in names and Event.SEARCHING in names
+    assert Event.HOLDING not in names
+    n0 = len(b.offboard_requests())
+    sp = b.setpoints(after=b.t - 0.3)
+    assert sp, "the search streams setpoints (OFFBOARD is kept, not asked for again)"
+    b.vision = True
+    b.run(0.5)
+    assert c.mode == "following"
+    assert any(Event.of(e) == Event.REACQUIRED for _t, e in c.events)
+    assert any(t.startswith("re-acquired") for t in b.texts())
+    assert len(b.offboard_requests()) == n0  # never re-asked
+
+
+def test_search_gives_up_after_its_timeout(sc_on, reference):
+    c, b = lose_and_find(sc_on, reference, 1.0 + 2.0 + 0.3)  # hold 1 s, timeout 2 s
+    assert c.mode == "stopped" and not c.streaming
+    assert any(Event.of(e) == Event.SEARCH_GAVE_UP for _t, e in c.events)
+    assert "Vision lost: stopping setpoints" in b.texts()
+
+
+def test_attempts_are_bounded(sc_on, reference):
+    c, b = lose_and_find(sc_on, reference, 1.3)
+    for _ in range(2):
+        b.vision = True
+        b.run(0.3)
+        assert c.mode == "following"
+        b.vision = False
+        b.run(1.3)
+    # the third loss: 2 of 2 searches used → the core's hold, then stop
+    assert c.mode == "holding"
+    assert sum(Event.of(e) == Event.SEARCHING for _t, e in c.events) == 2
+    b.run(2.0)
+    assert c.mode == "stopped"
+
+
+def test_the_pilot_wins_over_a_search(sc_on, reference):
+    """Issue 13: the pilot takes the vehicle during a search: preempted, never re-taken,
+    even when the pattern comes back."""
+    c, b = lose_and_find(sc_on, reference, 1.5)
+    assert c.mode == "searching"
+    n0 = len(b.offboard_requests())
+    b.pilot(LOITER)  # an RC switch: seen at the next heartbeat
+    b.run(1.2)
+    assert c.mode == "preempted" and not c.streaming
+    b.vision = True
+    b.run(2.0)
+    assert c.mode == "preempted" and len(b.offboard_requests()) == n0
+    t_pre = next(t for t, e in c.events if Event.of(e) == Event.PREEMPTED)
+    assert not b.setpoints(after=t_pre + 0.01)
+
+
+def test_no_search_before_offboard(sc_on, reference):
+    """Lost while still engaging (OFFBOARD never granted): the core's own rules, no
+    search."""
+    c = make(sc_on, reference)
+    b = Bench(c, grant=False)
+    assert c.command("follow").ok
+    b.run(0.5)
+    b.vision = False
+    b.run(1.5)
+    assert c.mode != "searching"
+    assert not any(Event.of(e) == Event.SEARCHING for _t, e in c.events)
+
+
+# --------------------------------------------------------------------------- a rung
+
+
+@pytest.mark.slow  # ~5 s of 1 kHz physics, twice (single process)
+def test_model_rung_leader_leaves_the_view_and_is_found_again():
+    """The model rung with the companion's loss rules (ladder/model_flight.py, loss=True):
+    15 m above a leader circling at 1 m/s, yawed 0.78 rad, the law as printed swings the
+    pattern out of view within ~2 s (issue 15's report).  Without re-acquire the follow
+    ends (stopped); with it the search finds the pattern again and the law re-engages."""
+    from vtrack.ladder.model_flight import _run_seed
+
+    base = scenario.load("leader-follow")
+    lp = dataclasses.replace(base.leader.path, radius_m=10.0, speed_m_s=1.0)
+    v = dataclasses.replace(base.vehicle, initial_position_m=[0.0, 0.0, -15.0],
+                            initial_rpy_rad=[0.0, 0.0, 0.78])
+    sc = dataclasses.replace(base, vehicle=v,
+                             leader=dataclasses.replace(base.leader, path=lp))
+    off = _run_seed(sc, 2.6, loss=True)
+    assert off.mode[-1] == 1 and not off.in_view[-1]  # holding (stops 2 s later)
+    on = _run_seed(with_options(sc, {"enabled": True}), 2.6, loss=True)
+    texts = [e[1] for e in on.events]
+    assert any(x.startswith("searching") for x in texts), texts
+    assert any(x.startswith("re-acquired") for x in texts), texts
+    assert 2 in on.mode and 0 in on.mode[list(on.mode).index(2):]  # following again
