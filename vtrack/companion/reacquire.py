@@ -20,7 +20,10 @@ hold becomes a **search**:
    ``max_tilt_rad``), and climb at ``climb_rate_m_s`` until ``max_climb_m`` above where
    the search began (a wider footprint of the same field of view), then hold height;
    the thrust and body rates are the vehicle's attitude-rate setpoint (commands.py);
-4. **re-engage** when a frame measures the pattern again: the vision restarts at the
+4. **re-engage** when a frame measures the pattern again and the follower has settled
+   (stopped climbing, moving with the predicted leader within ``settle_speed_m_s``, or
+   ``settle_s`` after the sighting; meanwhile the camera aims at the measured pattern):
+   the vision restarts at the
    search's start (its feature order from before the loss is stale: it mislabelled the
    features in SITL, e_θ of the wrong sign and the tilt rate at its limits) and the
    estimator restarts from the first frame that sees the pattern (a fresh one: the propagated estimate is stale by seconds, and its
@@ -75,6 +78,11 @@ class SearchLimits:
     gravity_m_s2: float = 9.81
     thrust_max_n: float = 20.0
     velocity_gain: float = 0.8  # 1/s: horizontal velocity damping and climb-rate loop
+    # re-engage once the follower moves with the leader again (the law as printed answers
+    # a 1 m/s climb with zero thrust and every rate at its limit: measured in SITL), or
+    # after settle_s at most
+    settle_speed_m_s: float = 0.25
+    settle_s: float = 1.5
     attitude_gain: float = 4.0  # 1/s: body rate per rad of tilt error
 
     @classmethod
@@ -117,14 +125,17 @@ def aim_pan_tilt(p_I, R_I_F, pan_limit, tilt_limit):
             max(-0.95 * tilt_limit, min(0.95 * tilt_limit, tilt)))
 
 
-def level_and_climb(R_I_F, v_I, climb_rate, lim: SearchLimits):
+def level_and_climb(R_I_F, v_I, climb_rate, lim: SearchLimits, v_ref=None):
     """(ω body rates, thrust N): the body's thrust axis −b3 steered to the specific
-    force m(a − g e3) of a = −k_v v_h + k_v (−climb_rate − v_z) e3 (NED, climb negative
-    z), its tilt at most ``max_tilt_rad``; ω = k_att R_F^I (b3 × b3_d), no yaw rate;
-    the thrust is the force's component on the current axis."""
+    force m(a − g e3) of a = k_v (v_ref,h − v_h) + k_v (−climb_rate − v_z) e3 (NED, climb
+    negative z; v_ref: the predicted leader's velocity, so the follower keeps pace and
+    re-engages with little relative motion; None: zero), its tilt at most
+    ``max_tilt_rad``; ω = k_att R_F^I (b3 × b3_d), no yaw rate; the thrust is the
+    force's component on the current axis."""
     R = np.asarray(R_I_F)
     k = lim.velocity_gain
-    a = np.array([-k * v_I[0], -k * v_I[1], k * (-climb_rate - v_I[2])])
+    vr = np.zeros(3) if v_ref is None else np.asarray(v_ref, float)
+    a = np.array([k * (vr[0] - v_I[0]), k * (vr[1] - v_I[1]), k * (-climb_rate - v_I[2])])
     f = lim.mass_kg * (a - lim.gravity_m_s2 * E3)  # thrust force wanted (points up: f_z < 0)
     b3d = -f / max(np.linalg.norm(f), 1e-9)  # desired body z (down)
     tilt = math.acos(max(-1.0, min(1.0, float(b3d[2]))))
@@ -151,6 +162,7 @@ class Search:
         self.p = self.v_L = None
         self.climbed = 0.0
         self.gave_up: str | None = None
+        self.seen_at = None  # the pattern is measured again: settling since
 
     def start(self, t, p_I, v_L_I) -> str | None:
         """A loss: start a search from the prediction; returns why not (gave up) or None."""
@@ -161,6 +173,7 @@ class Search:
         self.active, self.t0, self.t_prev = True, t, t
         self.p, self.v_L = np.array(p_I, float), np.array(v_L_I, float)
         self.climbed = 0.0
+        self.seen_at = None
         return None
 
     def bearing_deg(self) -> float:
@@ -171,7 +184,7 @@ class Search:
         """The search's command now (None: timed out, ``gave_up`` says so)."""
         if not self.active:
             return None
-        if t - self.t0 > self.lim.timeout_s:
+        if t - self.t0 > self.lim.timeout_s and self.seen_at is None:
             self.active = False
             self.gave_up = f"not found within {self.lim.timeout_s:g} s"
             return None
@@ -181,13 +194,30 @@ class Search:
         v_I = R @ np.asarray(v_F, float)
         self.p = self.p + (self.v_L - v_I) * dt
         self.climbed += -v_I[2] * dt
-        climb = self.lim.climb_rate_m_s if self.climbed < self.lim.max_climb_m else 0.0
-        rates, thrust = level_and_climb(R, v_I, climb, self.lim)
+        climb = self.lim.climb_rate_m_s if self.climbed < self.lim.max_climb_m and \
+            self.seen_at is None else 0.0
+        rates, thrust = level_and_climb(R, v_I, climb, self.lim, self.v_L)
         ap, at = aim_pan_tilt(self.p, R, self.lim.pan_limit_rad, self.lim.tilt_limit_rad)
         r = self.lim.gimbal_rate_rad_s
         pr = max(-r, min(r, self.lim.gimbal_gain * (ap - pan)))
         tr = max(-r, min(r, self.lim.gimbal_gain * (at - tilt)))
         return SearchCommand(rates, thrust, pr, tr)
+
+    def seen(self, t, p_I):
+        """A frame measured the pattern: aim at it (``p_I`` from the fresh estimate), stop
+        climbing, settle (:meth:`ready`)."""
+        self.p = np.array(p_I, float)
+        if self.seen_at is None:
+            self.seen_at = t
+
+    def ready(self, t, v_I) -> bool:
+        """Settled: the follower's velocity within ``settle_speed_m_s`` of the predicted
+        leader's (vertically: not climbing), or ``settle_s`` since the pattern came back."""
+        if self.seen_at is None:
+            return False
+        dv = np.asarray(v_I, float) - np.array([self.v_L[0], self.v_L[1], 0.0])
+        return bool(np.linalg.norm(dv) < self.lim.settle_speed_m_s or
+                    t - self.seen_at >= self.lim.settle_s)
 
     def found(self, t) -> float:
         """The pattern is measured again: the search ends; returns how long it took."""
@@ -222,14 +252,18 @@ def control(comp, t: float, lost_for: float):
     if s is None:
         return None
     fresh = comp.last_ok is not None and lost_for <= comp.cfg.loss_hold_s
-    if s.active and fresh:
+    if s.active and fresh and comp.est.valid and comp.att is not None:
+        Rb, xh = comp.est.estimate(t)
+        s.seen(t, predict_leader_I(Rb, xh, comp.est.d_star, comp.att, comp.gim[0],
+                                   comp.gim[1])[0])
+    if s.active and fresh and s.ready(t, np.asarray(comp.att) @ comp.odo[1]):
         took = s.found(t)
         comp.event(Event.REACQUIRED.text(f"after {took:.1f} s, attempt {s.attempts}"))
         comp.mission.on_engage()  # the feed-forward restarts: no stale velocity
         comp.mission.est = comp.est
         return None
-    if s.gave_up is not None or fresh or comp.last_ok is None:
-        return None
+    if not (s.active and fresh) and (s.gave_up is not None or fresh or comp.last_ok is None):
+        return None  # (seen but not settled: the search's command goes on below)
     if not s.active:
         # only while OFFBOARD is ours (never re-taken) and the estimator has a pose
         if not comp.eng.in_offboard or not comp.est.valid or comp.att is None:

@@ -320,6 +320,12 @@ class _LossRules:
         s = self.search
         if lost_for <= self.hold_s:
             if s is not None and s.active:
+                if rung.est.valid:  # settle first, as reacquire.control
+                    Rb, xh = rung.est.estimate(t)
+                    s.seen(t, predict_leader_I(Rb, xh, rung.est.d_star, q.R, gim.pan,
+                                               gim.tilt)[0])
+                if not s.ready(t, q.R @ q.v):
+                    return s.step(t, q.R, q.v, gim.pan, gim.tilt) or self._hold()
                 self.events.append((t, f"re-acquired after {s.found(t):.1f} s"))
                 self.restart_ff = True
             self.mode = "following"
