@@ -20,16 +20,17 @@ hold becomes a **search**:
    ``max_tilt_rad``), and climb at ``climb_rate_m_s`` until ``max_climb_m`` above where
    the search began (a wider footprint of the same field of view), then hold height;
    the thrust and body rates are the vehicle's attitude-rate setpoint (commands.py);
-4. **re-engage** when a frame measures the pattern again and the follower has settled
-   (stopped climbing, moving with the predicted leader within ``settle_speed_m_s``, or
-   ``settle_s`` after the sighting; meanwhile the camera aims at the measured pattern):
-   the vision restarts at the
-   search's start (its feature order from before the loss is stale: it mislabelled the
-   features in SITL, e_θ of the wrong sign and the tilt rate at its limits) and the
-   estimator restarts from the first frame that sees the pattern (a fresh one: the propagated estimate is stale by seconds, and its
-   correction gain would take many frames to pull it in), the feed-forward restarts
+4. **re-engage** when a frame measures the pattern again and the follower has settled:
+   meanwhile it flies (the same level-and-climb loop) toward d* straight above the
+   measured leader and the camera aims at it, until within ``settle_position_m`` and
+   moving with the predicted leader within ``settle_speed_m_s`` (or ``settle_s`` after
+   the sighting).  Then the estimator restarts from the first frame that sees the
+   pattern (a fresh one, made at the search's start: the propagated estimate is stale by
+   seconds and its correction gain would take many frames to pull it in), as does the
+   vision (its feature order from before the loss is stale), the feed-forward restarts
    (never a stale velocity), and the law runs again; or **give up** after ``timeout_s``
-   or when the session's ``max_attempts`` searches are used: streaming stops, the
+   without a sighting, or when the session's ``max_attempts`` searches are used:
+   streaming stops (at once, or after the core's own hold), the
    vehicle's failsafe takes over, as without the option.
 
 Events (``/companion/state`` mode and events, STATUSTEXT): ``Vision: leader lost``,
@@ -82,7 +83,9 @@ class SearchLimits:
     # a 1 m/s climb with zero thrust and every rate at its limit: measured in SITL), or
     # after settle_s at most
     settle_speed_m_s: float = 0.25
-    settle_s: float = 1.5
+    settle_s: float = 3.0
+    settle_position_m: float = 0.4  # and within this of the desired pose (d* above it)
+    position_gain: float = 0.6  # 1/s: the settling's approach to that pose
     attitude_gain: float = 4.0  # 1/s: body rate per rad of tilt error
 
     @classmethod
@@ -163,6 +166,7 @@ class Search:
         self.climbed = 0.0
         self.gave_up: str | None = None
         self.seen_at = None  # the pattern is measured again: settling since
+        self.d_star = None
 
     def start(self, t, p_I, v_L_I) -> str | None:
         """A loss: start a search from the prediction; returns why not (gave up) or None."""
@@ -194,29 +198,42 @@ class Search:
         v_I = R @ np.asarray(v_F, float)
         self.p = self.p + (self.v_L - v_I) * dt
         self.climbed += -v_I[2] * dt
-        climb = self.lim.climb_rate_m_s if self.climbed < self.lim.max_climb_m and \
-            self.seen_at is None else 0.0
-        rates, thrust = level_and_climb(R, v_I, climb, self.lim, self.v_L)
+        climb = self.lim.climb_rate_m_s if self.climbed < self.lim.max_climb_m else 0.0
+        v_ref = self.v_L
+        if self.seen_at is not None:  # settling: toward d* above the leader, keeping pace
+            e = self._pose_error()
+            c = self.lim.climb_rate_m_s
+            climb = max(-c, min(c, self.lim.position_gain * e[2]))
+            v_ref = self.v_L + np.clip(-self.lim.position_gain * e, -1.0, 1.0) * [1, 1, 0]
+        rates, thrust = level_and_climb(R, v_I, climb, self.lim, v_ref)
         ap, at = aim_pan_tilt(self.p, R, self.lim.pan_limit_rad, self.lim.tilt_limit_rad)
         r = self.lim.gimbal_rate_rad_s
         pr = max(-r, min(r, self.lim.gimbal_gain * (ap - pan)))
         tr = max(-r, min(r, self.lim.gimbal_gain * (at - tilt)))
         return SearchCommand(rates, thrust, pr, tr)
 
-    def seen(self, t, p_I):
-        """A frame measured the pattern: aim at it (``p_I`` from the fresh estimate), stop
-        climbing, settle (:meth:`ready`)."""
+    def seen(self, t, p_I, d_star):
+        """A frame measured the pattern: aim at it (``p_I`` from the fresh estimate) and
+        settle toward the desired pose, d* straight above the leader (:meth:`ready`)."""
         self.p = np.array(p_I, float)
+        self.d_star = float(d_star)
         if self.seen_at is None:
             self.seen_at = t
 
+    def _pose_error(self):
+        """The camera's position error from d* above the leader (m, I; −p + d* e3)."""
+        return -(self.p - self.d_star * E3)
+
     def ready(self, t, v_I) -> bool:
-        """Settled: the follower's velocity within ``settle_speed_m_s`` of the predicted
-        leader's (vertically: not climbing), or ``settle_s`` since the pattern came back."""
+        """Settled: within ``settle_position_m`` of the desired pose and moving with the
+        predicted leader within ``settle_speed_m_s``, or ``settle_s`` after the pattern
+        came back.  (The law as printed, k_r k_p = 200, saturates thrust and the tilt rate
+        for a 0.4 m height error: measured in SITL after a search had climbed.)"""
         if self.seen_at is None:
             return False
         dv = np.asarray(v_I, float) - np.array([self.v_L[0], self.v_L[1], 0.0])
-        return bool(np.linalg.norm(dv) < self.lim.settle_speed_m_s or
+        return bool(np.linalg.norm(dv) < self.lim.settle_speed_m_s and
+                    np.linalg.norm(self._pose_error()) < self.lim.settle_position_m or
                     t - self.seen_at >= self.lim.settle_s)
 
     def found(self, t) -> float:
@@ -255,7 +272,7 @@ def control(comp, t: float, lost_for: float):
     if s.active and fresh and comp.est.valid and comp.att is not None:
         Rb, xh = comp.est.estimate(t)
         s.seen(t, predict_leader_I(Rb, xh, comp.est.d_star, comp.att, comp.gim[0],
-                                   comp.gim[1])[0])
+                                   comp.gim[1])[0], comp.est.d_star)
     if s.active and fresh and s.ready(t, np.asarray(comp.att) @ comp.odo[1]):
         took = s.found(t)
         comp.event(Event.REACQUIRED.text(f"after {took:.1f} s, attempt {s.attempts}"))

@@ -323,7 +323,7 @@ class _LossRules:
                 if rung.est.valid:  # settle first, as reacquire.control
                     Rb, xh = rung.est.estimate(t)
                     s.seen(t, predict_leader_I(Rb, xh, rung.est.d_star, q.R, gim.pan,
-                                               gim.tilt)[0])
+                                               gim.tilt)[0], rung.est.d_star)
                 if not s.ready(t, q.R @ q.v):
                     return s.step(t, q.R, q.v, gim.pan, gim.tilt) or self._hold()
                 self.events.append((t, f"re-acquired after {s.found(t):.1f} s"))
