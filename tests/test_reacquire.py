@@ -7,14 +7,33 @@ import math
 import numpy as np
 import pytest
 
-from test_companion_core import LOITER, OFFBOARD, Bench, make  # noqa: F401 (the core's bench)
+from test_companion_core import LOITER, OFFBOARD, Bench, make  # the core's scripted vehicle
 from vtrack import config as scenario
 from vtrack.companion import reacquire
 from vtrack.companion.control.visibility import image_velocity, limit_rates, visibility_scale
 from vtrack.geometry.camera import Intrinsics, camera_pose, project
 from vtrack.geometry.pantilt import R_F_C
 from vtrack.geometry.so3 import exp_so3, rpy_to_R
+from vtrack.companion.vision.result import VisionResult
 from vtrack.wire.records import Event
+
+
+class AtGoal(Bench):
+    """test_companion_core's Bench, its vision measuring the desired pose (x̄_h = 0, so a
+    search that sees the pattern again has settled at once)."""
+
+    def step(self, deliver=True, control=True):
+        was, self.vision = self.vision, False
+        t = self.t
+        data = super().step(deliver, control=False)
+        self.vision = was
+        if deliver and self.vision and (self.k - 1) % 8 == 0:
+            self.c.on_vision(VisionResult(True, t_exposure_s=t, R_bar=np.eye(3),
+                                          xbar_h=np.zeros(3), features_used=8,
+                                          reproj_rms_px=0.1, path="detect"))
+        if deliver and control:
+            self.take(self.c.tick({"step": self.k - 1, "t_ns": int(round(t * 1e9))}))
+        return data
 
 
 def with_options(sc, reacq=None, vis=None):
@@ -176,7 +195,7 @@ def test_visibility_scale_bounds_the_rotation():
 
 def lose_and_find(sc_on, reference, lost_s, found=True):
     c = make(sc_on, reference)
-    b = Bench(c)
+    b = AtGoal(c)
     assert c.command("follow").ok
     b.run(3.0)
     assert c.mode == "following" and b.mode == OFFBOARD
@@ -244,7 +263,7 @@ def test_no_search_before_offboard(sc_on, reference):
     """Lost while still engaging (OFFBOARD never granted): the core's own rules, no
     search."""
     c = make(sc_on, reference)
-    b = Bench(c, grant=False)
+    b = AtGoal(c, grant=False)
     assert c.command("follow").ok
     b.run(0.5)
     b.vision = False
@@ -277,3 +296,12 @@ def test_model_rung_leader_leaves_the_view_and_is_found_again():
     assert any(x.startswith("searching") for x in texts), texts
     assert any(x.startswith("re-acquired") for x in texts), texts
     assert 2 in on.mode and 0 in on.mode[list(on.mode).index(2):]  # following again
+
+
+def test_leader_yaw_error():
+    """The leader's heading from R̄ (14): a leader yawed 0.3 rad from the body, seen by a
+    camera straight down."""
+    R_I_F = rpy_to_R([0.0, 0.0, 1.0])
+    R_I_L = rpy_to_R([0.0, 0.0, 1.3])
+    R_bar = (R_I_F @ R_F_C(0.0, 0.0)).T @ R_I_L  # R_L^C with R_L*^C = I
+    assert reacquire.leader_yaw_error(R_bar, R_I_F, 0.0, 0.0) == pytest.approx(0.3)

@@ -22,7 +22,7 @@ hold becomes a **search**:
    the thrust and body rates are the vehicle's attitude-rate setpoint (commands.py);
 4. **re-engage** when a frame measures the pattern again and the follower has settled:
    meanwhile it flies (the same level-and-climb loop) toward d* straight above the
-   measured leader and the camera aims at it, until within ``settle_position_m`` and
+   measured leader, yaws to its heading and the camera aims at it, until within ``settle_position_m`` and
    moving with the predicted leader within ``settle_speed_m_s`` (or ``settle_s`` after
    the sighting).  Then the estimator restarts from the first frame that sees the
    pattern (a fresh one, made at the search's start: the propagated estimate is stale by
@@ -57,7 +57,7 @@ import numpy as np
 from vtrack.geometry.pantilt import R_F_C
 
 __all__ = ["SearchLimits", "SearchCommand", "Search", "predict_leader_I", "aim_pan_tilt",
-           "level_and_climb", "new_session", "control"]
+           "level_and_climb", "leader_yaw_error", "new_session", "control"]
 
 E3 = np.array([0.0, 0.0, 1.0])
 
@@ -85,7 +85,9 @@ class SearchLimits:
     settle_speed_m_s: float = 0.25
     settle_s: float = 3.0
     settle_position_m: float = 0.4  # and within this of the desired pose (d* above it)
-    position_gain: float = 0.6  # 1/s: the settling's approach to that pose
+    position_gain: float = 1.0  # 1/s: the settling's approach to that pose
+    yaw_gain: float = 1.0  # 1/s: and to the leader's heading
+    settle_yaw_rad: float = 0.05
     attitude_gain: float = 4.0  # 1/s: body rate per rad of tilt error
 
     @classmethod
@@ -111,6 +113,16 @@ def predict_leader_I(R_bar, xbar_h, d_star, R_I_F, pan, tilt, x_drift=None):
     x_CL = d_star * np.asarray(xbar_h, float) + np.asarray(R_bar) @ (d_star * E3)
     v = np.zeros(3) if x_drift is None else R_I_C @ (d_star * np.asarray(x_drift, float))
     return R_I_C @ x_CL, v
+
+
+def leader_yaw_error(R_bar, R_I_F, pan, tilt) -> float:
+    """The leader's heading minus the body's (rad, wrapped): the desired view has C
+    aligned with L (R_L*^C = I), so R_I^L = R_I^C R̄ (14), and the body, level with the
+    camera straight down, is aligned with the leader when yaw(R_I^F) = yaw(R_I^C R̄)."""
+    RL = np.asarray(R_I_F) @ R_F_C(pan, tilt) @ np.asarray(R_bar)
+    R = np.asarray(R_I_F)
+    d = math.atan2(RL[1, 0], RL[0, 0]) - math.atan2(R[1, 0], R[0, 0])
+    return (d + math.pi) % (2 * math.pi) - math.pi
 
 
 def aim_pan_tilt(p_I, R_I_F, pan_limit, tilt_limit):
@@ -167,6 +179,7 @@ class Search:
         self.gave_up: str | None = None
         self.seen_at = None  # the pattern is measured again: settling since
         self.d_star = None
+        self.yaw_err = 0.0  # the leader's heading − the body's (rad), while settling
 
     def start(self, t, p_I, v_L_I) -> str | None:
         """A loss: start a search from the prediction; returns why not (gave up) or None."""
@@ -206,17 +219,21 @@ class Search:
             climb = max(-c, min(c, self.lim.position_gain * e[2]))
             v_ref = self.v_L + np.clip(-self.lim.position_gain * e, -1.0, 1.0) * [1, 1, 0]
         rates, thrust = level_and_climb(R, v_I, climb, self.lim, v_ref)
+        if self.seen_at is not None:
+            rates[2] = self.lim.yaw_gain * self.yaw_err
         ap, at = aim_pan_tilt(self.p, R, self.lim.pan_limit_rad, self.lim.tilt_limit_rad)
         r = self.lim.gimbal_rate_rad_s
         pr = max(-r, min(r, self.lim.gimbal_gain * (ap - pan)))
         tr = max(-r, min(r, self.lim.gimbal_gain * (at - tilt)))
         return SearchCommand(rates, thrust, pr, tr)
 
-    def seen(self, t, p_I, d_star):
+    def seen(self, t, p_I, d_star, yaw_err=0.0):
         """A frame measured the pattern: aim at it (``p_I`` from the fresh estimate) and
-        settle toward the desired pose, d* straight above the leader (:meth:`ready`)."""
+        settle toward the desired pose, d* straight above the leader and aligned with it
+        (``yaw_err``: :func:`leader_yaw_error`; :meth:`ready`)."""
         self.p = np.array(p_I, float)
         self.d_star = float(d_star)
+        self.yaw_err = float(yaw_err)
         if self.seen_at is None:
             self.seen_at = t
 
@@ -233,7 +250,8 @@ class Search:
             return False
         dv = np.asarray(v_I, float) - np.array([self.v_L[0], self.v_L[1], 0.0])
         return bool(np.linalg.norm(dv) < self.lim.settle_speed_m_s and
-                    np.linalg.norm(self._pose_error()) < self.lim.settle_position_m or
+                    np.linalg.norm(self._pose_error()) < self.lim.settle_position_m and
+                    abs(self.yaw_err) < self.lim.settle_yaw_rad or
                     t - self.seen_at >= self.lim.settle_s)
 
     def found(self, t) -> float:
@@ -272,7 +290,8 @@ def control(comp, t: float, lost_for: float):
     if s.active and fresh and comp.est.valid and comp.att is not None:
         Rb, xh = comp.est.estimate(t)
         s.seen(t, predict_leader_I(Rb, xh, comp.est.d_star, comp.att, comp.gim[0],
-                                   comp.gim[1])[0], comp.est.d_star)
+                                   comp.gim[1])[0], comp.est.d_star,
+               leader_yaw_error(Rb, comp.att, comp.gim[0], comp.gim[1]))
     if s.active and fresh and s.ready(t, np.asarray(comp.att) @ comp.odo[1]):
         took = s.found(t)
         comp.event(Event.REACQUIRED.text(f"after {took:.1f} s, attempt {s.attempts}"))

@@ -308,7 +308,7 @@ class _LossRules:
     def step(self, t, q, gim, rung):
         """The command while not following (None: the law runs)."""
         from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
-        from vtrack.companion.reacquire import predict_leader_I
+        from vtrack.companion.reacquire import leader_yaw_error, predict_leader_I
         res = rung.results
         for r in res[self.n_seen:]:
             if r.ok:
@@ -323,7 +323,8 @@ class _LossRules:
                 if rung.est.valid:  # settle first, as reacquire.control
                     Rb, xh = rung.est.estimate(t)
                     s.seen(t, predict_leader_I(Rb, xh, rung.est.d_star, q.R, gim.pan,
-                                               gim.tilt)[0], rung.est.d_star)
+                                               gim.tilt)[0], rung.est.d_star,
+                           leader_yaw_error(Rb, q.R, gim.pan, gim.tilt))
                 if not s.ready(t, q.R @ q.v):
                     return s.step(t, q.R, q.v, gim.pan, gim.tilt) or self._hold()
                 self.events.append((t, f"re-acquired after {s.found(t):.1f} s"))
