@@ -179,6 +179,8 @@ class Search:
         self.gave_up: str | None = None
         self.seen_at = None  # the pattern is measured again: settling since
         self.d_star = None
+        self.p_target = None
+        self.xh_ref = np.zeros(3)  # the x̄_h (30) the law held before the loss
         self.yaw_err = 0.0  # the leader's heading − the body's (rad), while settling
 
     def start(self, t, p_I, v_L_I) -> str | None:
@@ -227,19 +229,26 @@ class Search:
         tr = max(-r, min(r, self.lim.gimbal_gain * (at - tilt)))
         return SearchCommand(rates, thrust, pr, tr)
 
-    def seen(self, t, p_I, d_star, yaw_err=0.0):
+    def seen(self, t, p_I, d_star, yaw_err=0.0, p_target=None):
         """A frame measured the pattern: aim at it (``p_I`` from the fresh estimate) and
-        settle toward the desired pose, d* straight above the leader and aligned with it
-        (``yaw_err``: :func:`leader_yaw_error`; :meth:`ready`)."""
+        settle toward ``p_target`` (the leader's position relative to the camera wanted,
+        m, I; None: d* straight below) aligned with it (``yaw_err``:
+        :func:`leader_yaw_error`; :meth:`ready`).  The core's target is the law's own
+        equilibrium as it was before the loss, x̄_h,ref: the law as printed holds a
+        standing x̄_h of ≈ (0.02, 0, −0.07) and saturates thrust and the tilt rate when
+        engaged 0.02 away from it (measured: control_inputs at hover over the goal gives
+        u1 > 0, the pitch rate and tilt rate at their limits)."""
         self.p = np.array(p_I, float)
         self.d_star = float(d_star)
+        self.p_target = self.d_star * E3 if p_target is None else np.asarray(p_target, float)
         self.yaw_err = float(yaw_err)
         if self.seen_at is None:
             self.seen_at = t
 
     def _pose_error(self):
-        """The camera's position error from d* above the leader (m, I; −p + d* e3)."""
-        return -(self.p - self.d_star * E3)
+        """The camera's position error from the settling's target (m, I): −(p − p*),
+        p* = R_I^C d* (e3 + x̄_h,ref) (:meth:`seen`)."""
+        return -(self.p - self.p_target)
 
     def ready(self, t, v_I) -> bool:
         """Settled: within ``settle_position_m`` of the desired pose and moving with the
@@ -289,9 +298,11 @@ def control(comp, t: float, lost_for: float):
     fresh = comp.last_ok is not None and lost_for <= comp.cfg.loss_hold_s
     if s.active and fresh and comp.est.valid and comp.att is not None:
         Rb, xh = comp.est.estimate(t)
-        s.seen(t, predict_leader_I(Rb, xh, comp.est.d_star, comp.att, comp.gim[0],
-                                   comp.gim[1])[0], comp.est.d_star,
-               leader_yaw_error(Rb, comp.att, comp.gim[0], comp.gim[1]))
+        d = comp.est.d_star
+        R_I_C = np.asarray(comp.att) @ R_F_C(comp.gim[0], comp.gim[1])
+        s.seen(t, predict_leader_I(Rb, xh, d, comp.att, comp.gim[0], comp.gim[1])[0], d,
+               leader_yaw_error(Rb, comp.att, comp.gim[0], comp.gim[1]),
+               R_I_C @ (d * (E3 + s.xh_ref)))
     if s.active and fresh and s.ready(t, np.asarray(comp.att) @ comp.odo[1]):
         took = s.found(t)
         comp.event(Event.REACQUIRED.text(f"after {took:.1f} s, attempt {s.attempts}"))
@@ -310,6 +321,8 @@ def control(comp, t: float, lost_for: float):
                                 comp.est.x_drift if comp.est.drift_gain > 0 else None)
         comp.event(Event.LEADER_LOST.text(f"{lost_for:.1f} s without the pattern"))
         why = s.start(t, p, v)
+        # the law's equilibrium before the loss (not a transient's: then the goal itself)
+        s.xh_ref = np.array(xh, float) if np.linalg.norm(xh) < 0.15 else np.zeros(3)
         if why is not None:
             comp.event(Event.SEARCH_GAVE_UP.text(why))
             return None  # the core's hold, then stop

@@ -309,6 +309,7 @@ class _LossRules:
         """The command while not following (None: the law runs)."""
         from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
         from vtrack.companion.reacquire import leader_yaw_error, predict_leader_I
+        from vtrack.geometry.pantilt import R_F_C
         res = rung.results
         for r in res[self.n_seen:]:
             if r.ok:
@@ -322,9 +323,11 @@ class _LossRules:
             if s is not None and s.active:
                 if rung.est.valid:  # settle first, as reacquire.control
                     Rb, xh = rung.est.estimate(t)
-                    s.seen(t, predict_leader_I(Rb, xh, rung.est.d_star, q.R, gim.pan,
-                                               gim.tilt)[0], rung.est.d_star,
-                           leader_yaw_error(Rb, q.R, gim.pan, gim.tilt))
+                    dd = rung.est.d_star
+                    s.seen(t, predict_leader_I(Rb, xh, dd, q.R, gim.pan, gim.tilt)[0], dd,
+                           leader_yaw_error(Rb, q.R, gim.pan, gim.tilt),
+                           q.R @ R_F_C(gim.pan, gim.tilt) @ (dd * (np.array([0, 0, 1.0]) +
+                                                                 s.xh_ref)))
                 if not s.ready(t, q.R @ q.v):
                     return s.step(t, q.R, q.v, gim.pan, gim.tilt) or self._hold()
                 self.events.append((t, f"re-acquired after {s.found(t):.1f} s"))
@@ -342,6 +345,7 @@ class _LossRules:
                                           e.x_drift if e.drift_gain > 0 else None)
                 self.events.append((t, "Vision: leader lost"))
                 if s.start(t, p_I, v) is None:
+                    s.xh_ref = np.array(xh) if np.linalg.norm(xh) < 0.15 else np.zeros(3)
                     self.events.append((t, f"searching: attempt {s.attempts}"))
                     self.reset_vision = True
                     rung.est = RelativePoseEstimator(e.d_star, history_s=e.history_s,
