@@ -305,3 +305,46 @@ def test_leader_yaw_error():
     R_I_L = rpy_to_R([0.0, 0.0, 1.3])
     R_bar = (R_I_F @ R_F_C(0.0, 0.0)).T @ R_I_L  # R_L^C with R_L*^C = I
     assert reacquire.leader_yaw_error(R_bar, R_I_F, 0.0, 0.0) == pytest.approx(0.3)
+
+
+@pytest.mark.slow
+def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
+    """SITL rung, lockstep, short: following as in leader-follow with
+    controller.reacquire on; the camera delivers nothing (SIM_CAM_FAIL = 1) from 3.5 s to
+    5 s.  The companion reports the loss, searches while it keeps streaming (OFFBOARD
+    stays ours: the vehicle's offboard-loss failsafe never fires), sees the pattern
+    again and re-engages — without asking for OFFBOARD a second time.  (Convergence
+    after the re-engagement is not asserted: the law as printed re-diverged after it in
+    SITL, docs/REACQUIRE.md.)"""
+    import os
+    import subprocess
+    import sys
+
+    from vehicle_helpers import ROOT
+
+    t, _ = scenario.load_table("leader-follow")
+    t["name"] = "leader-follow-reacquire"
+    t["controller"]["reacquire"] = {"enabled": True, "timeout_s": 4.0}
+    t["run"]["steps"] += [{"at_s": 3.5, "gcs": "param set SIM_CAM_FAIL 1"},
+                          {"at_s": 5.0, "gcs": "param set SIM_CAM_FAIL 0"}]
+    path = tmp_path / "s.toml"
+    path.write_text(scenario.dumps(t))
+    run = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MAVLINK20="1")
+    p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", str(path), "--duration",
+                        "8.5", "--out", str(run), "--no-progress"], env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert (run / "summary.json").is_file(), p.stderr[-2000:]
+    import json
+    s = json.loads((run / "summary.json").read_text())
+    ev = s["companion_events"]
+    kinds = [Event.of(e[1]) for e in ev]
+    for k in (Event.LEADER_LOST, Event.SEARCHING, Event.REACQUIRED):
+        assert k in kinds, ev
+    t_lost = next(e[0] for e in ev if Event.of(e[1]) == Event.LEADER_LOST)
+    t_back = next(e[0] for e in ev if Event.of(e[1]) == Event.REACQUIRED)
+    assert 4.0 < t_lost < 5.0 < t_back
+    assert kinds.count(Event.OFFBOARD_REQUESTED) == 1  # asked once, at the start
+    assert Event.STOPPED_STREAMING not in kinds and Event.HOLDING not in kinds
+    assert not any("lost" in str(e).lower() for e in s["failsafe_events"]), \
+        s["failsafe_events"]
