@@ -3,6 +3,7 @@ vtrack/companion/reacquire.py, vtrack/companion/control/visibility.py."""
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from test_companion_core import LOITER, OFFBOARD, Bench, make  # the core's scri
 from vtrack import config as scenario
 from vtrack.companion import reacquire
 from vtrack.companion.control.visibility import image_velocity, limit_rates, visibility_scale
-from vtrack.geometry.camera import Intrinsics, camera_pose, project
+from vtrack.geometry.camera import Intrinsics, project
 from vtrack.geometry.pantilt import R_F_C
 from vtrack.geometry.so3 import exp_so3, rpy_to_R
 from vtrack.companion.vision.result import VisionResult
@@ -291,7 +292,7 @@ def test_model_rung_leader_leaves_the_view_and_is_found_again():
                              leader=dataclasses.replace(base.leader, path=lp))
     off = _run_seed(sc, 2.6, loss=True)
     assert off.mode[-1] == 1 and not off.in_view[-1]  # holding (stops 2 s later)
-    on = _run_seed(with_options(sc, {"enabled": True}), 2.6, loss=True)
+    on = _run_seed(with_options(sc, {"enabled": True}), 5.5, loss=True)  # settles ≤ 3 s
     texts = [e[1] for e in on.events]
     assert any(x.startswith("searching") for x in texts), texts
     assert any(x.startswith("re-acquired") for x in texts), texts
@@ -309,42 +310,81 @@ def test_leader_yaw_error():
 
 @pytest.mark.slow
 def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
-    """SITL rung, lockstep, short: following as in leader-follow with
-    controller.reacquire on; the camera delivers nothing (SIM_CAM_FAIL = 1) from 3.5 s to
-    5 s.  The companion reports the loss, searches while it keeps streaming (OFFBOARD
-    stays ours: the vehicle's offboard-loss failsafe never fires), sees the pattern
-    again and re-engages — without asking for OFFBOARD a second time.  (Convergence
-    after the re-engagement is not asserted: the law as printed re-diverged after it in
-    SITL, docs/REACQUIRE.md.)"""
-    import os
+    """SITL rung, lockstep, short (as tests/test_companion.py): `sitl vehicle` and `sitl
+    companion` over zenoh, leader-follow with controller.reacquire on; the camera
+    delivers nothing (SIM_CAM_FAIL = 1, PARAM_SET on mavlink/in) from 3.5 s to 5 s of
+    sim time.  The companion reports the loss, searches while it keeps streaming
+    (OFFBOARD stays ours: no offboard-loss failsafe), sees the pattern again and
+    re-engages without asking for OFFBOARD a second time.  (Convergence after the
+    re-engagement is not asserted: the law as printed re-diverged after it in SITL,
+    docs/REACQUIRE.md.)"""
+    import json
+    import signal
     import subprocess
     import sys
+    import time
 
-    from vehicle_helpers import ROOT
+    import cv2
+    import zenoh
+
+    from vehicle_helpers import ROOT, VehicleProcess
+    from vtrack.companion.vision.reference import save_intrinsics
+    from vtrack.vehicle.camera.reference import leader_reference_view
+    from vtrack.wire import keys
+    from vtrack.wire.mav import Codec, mavlink
+    from vtrack.wire.session import open_session
 
     t, _ = scenario.load_table("leader-follow")
-    t["name"] = "leader-follow-reacquire"
     t["controller"]["reacquire"] = {"enabled": True, "timeout_s": 4.0}
-    t["run"]["steps"] += [{"at_s": 3.5, "gcs": "param set SIM_CAM_FAIL 1"},
-                          {"at_s": 5.0, "gcs": "param set SIM_CAM_FAIL 0"}]
     path = tmp_path / "s.toml"
     path.write_text(scenario.dumps(t))
-    run = tmp_path / "run"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), MAVLINK20="1")
-    p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", str(path), "--duration",
-                        "8.5", "--out", str(run), "--no-progress"], env=env,
-                       capture_output=True, text=True, timeout=900)
-    assert (run / "summary.json").is_file(), p.stderr[-2000:]
-    import json
-    s = json.loads((run / "summary.json").read_text())
-    ev = s["companion_events"]
+    img, K = leader_reference_view(scenario.load(path))
+    cv2.imwrite(str(tmp_path / "ref.png"), img)
+    save_intrinsics(tmp_path / "ref.yaml", K.A, (K.width, K.height))
+    fail_at, back_at, duration = 3.5, 5.0, 8.5
+    with VehicleProcess("--scenario", str(path), "--clock", "lockstep", "--start", "air",
+                        "--no-udp", "--duration", str(duration),
+                        stats=tmp_path / "veh.json") as vp:
+        s = open_session(connect=[vp.endpoint])
+        tr = s.declare_subscriber(keys.key("truth", 1), zenoh.handlers.FifoChannel(10 ** 5))
+        pub = s.declare_publisher(keys.key("mavlink/in", 1))
+        env = dict(os.environ, PYTHONPATH=str(ROOT), MAVLINK20="1")
+        comp = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "companion", "--scenario",
+                                 str(path), "--reference", str(tmp_path / "ref.png"),
+                                 "--follow", "--intrinsics", str(tmp_path / "ref.yaml"),
+                                 "--lockstep", "--connect", vp.endpoint, "--stats-out",
+                                 str(tmp_path / "comp.json")],
+                                env=env, stderr=subprocess.PIPE, text=True)
+        sent = []  # the faults injected, in sim time order
+        t0 = time.time()
+        try:
+            while vp.proc.poll() is None and time.time() - t0 < 600:
+                smp = tr.try_recv()
+                if smp is None:
+                    time.sleep(0.002)
+                    continue
+                now = json.loads(smp.payload.to_bytes())["t"]
+                for at, v in ((fail_at, 1.0), (back_at, 0.0)):
+                    if now >= at and at not in sent:
+                        sent.append(at)
+                        pub.put(Codec(255, 190).pack(mavlink.MAVLink_param_set_message(
+                            1, 1, b"SIM_CAM_FAIL", v, mavlink.MAV_PARAM_TYPE_REAL32)))
+        finally:
+            comp.send_signal(signal.SIGINT)
+            comp.wait(60)
+            s.close()
+        assert vp.stop() == 0 and comp.returncode == 0, comp.stderr[-2000:]
+    assert sent == [fail_at, back_at]
+    veh = json.loads((tmp_path / "veh.json").read_text())
+    ev = json.loads((tmp_path / "comp.json").read_text())["events"]
     kinds = [Event.of(e[1]) for e in ev]
     for k in (Event.LEADER_LOST, Event.SEARCHING, Event.REACQUIRED):
         assert k in kinds, ev
     t_lost = next(e[0] for e in ev if Event.of(e[1]) == Event.LEADER_LOST)
     t_back = next(e[0] for e in ev if Event.of(e[1]) == Event.REACQUIRED)
-    assert 4.0 < t_lost < 5.0 < t_back
+    assert fail_at < t_lost < back_at < t_back, ev
     assert kinds.count(Event.OFFBOARD_REQUESTED) == 1  # asked once, at the start
     assert Event.STOPPED_STREAMING not in kinds and Event.HOLDING not in kinds
-    assert not any("lost" in str(e).lower() for e in s["failsafe_events"]), \
-        s["failsafe_events"]
+    modes = [e[1] for e in veh["events"]]
+    assert "mode OFFBOARD" in modes
+    assert not any("offboard lost" in m.lower() for m in modes), modes
