@@ -103,6 +103,15 @@ def test_ten_thousand_bad_frames_change_nothing_and_the_vehicle_still_flies(tmp_
                 sent += 1
                 if i % 500 == 0:
                     v.drain()
+            # Wait until the vehicle has taken everything sent: it answers in order, so the
+            # reply to a request no fuzz frame makes (a read of MPC_XY_VEL_MAX) comes after
+            # the replies to the flood's own commands.  Without this the checks below could
+            # read those: the flood's ARM_DISARM(NaN) is answered DENIED, and a COMMAND_ACK
+            # names only the command (the "mystery" of a byte-bounded mavlink/in queue,
+            # docs/MAVLINK.md "Bad input")
+            v.send(A.MAVLink_param_request_read_message(1, 1, b"MPC_XY_VEL_MAX", -1))
+            assert v.recv("PARAM_VALUE", 60, cond=lambda m: m.param_id == "MPC_XY_VEL_MAX") \
+                .param_value == pytest.approx(5.0)
             # nothing changed: still disarmed, in hold, on the ground, parameter unchanged
             v.drain()
             hb = v.wait_heartbeat(10)
@@ -122,6 +131,8 @@ def test_ten_thousand_bad_frames_change_nothing_and_the_vehicle_still_flies(tmp_
         assert vp.stop() == 0
     s = json.loads(stats.read_text())
     assert sent >= 10_000
-    assert s["mavlink_in_zenoh"] >= sent
+    # every sample was parsed, or dropped by the bounded queue and counted
+    dropped = s.get("dropped_queue_full", {}).get("mavlink/in", 0)
+    assert s["mavlink_in_zenoh"] + dropped >= sent
     assert s["parser_bad"] + s["parser_unknown"] > 5000
     assert s["rejected"] > 500 and s["foreign"] > 100

@@ -309,14 +309,23 @@ def main(argv=None) -> int:
                                               congestion_control=zenoh.CongestionControl.BLOCK)
         from vtrack.wire.wake import WakeChannel
 
-        # mavlink/in: zenoh's own FIFO, filled on the receiving thread in arrival order,
-        # so a client's MAVLink is queued before the ack it sends after it (the ack goes
-        # through a Python callback, which zenoh runs on a thread of its own: later).
-        # Bounded by count only (the byte-bounded Python queue, called directly, made the
-        # vehicle refuse to arm after a flood of 12000 fuzzed frames: test_vehicle_fuzz;
-        # not understood yet)
-        sub_in = session.declare_subscriber(k("mavlink/in"), zenoh.handlers.FifoChannel(100000))
-        acks = WakeChannel(100000, 1 << 20)  # woken at once by an ack: the lockstep hand-off
+        # mavlink/in: a byte-bounded queue called directly on zenoh's receiving thread
+        # (BoundedChannel.handler), so it is filled in arrival order and a client's MAVLink
+        # is queued before the ack it sends after it (the ack goes through a Python
+        # callback, which zenoh runs on a thread of its own: later).  Bounded by bytes and
+        # count: a flood the vehicle cannot parse as fast as it comes (pymavlink, ~0.1-0.6
+        # ms a sample) drops the oldest (counted: dropped_queue_full) instead of queueing
+        # 10^5 samples (zenoh's FifoChannel(100000): +25 MB of RSS a fuzz round).  A
+        # command sent after a flood still arrives; its COMMAND_ACK may follow those of
+        # the flood's own commands (test_vehicle_fuzz: why it once saw DENIED, docs/MAVLINK.md)
+        from vtrack.wire.bounded import BoundedChannel
+
+        sub_in = BoundedChannel(IN_SAMPLES, IN_BYTES)
+        in_sub = session.declare_subscriber(k("mavlink/in"), sub_in.handler())  # noqa: F841 (kept: declared)
+        # woken at once by an ack: the lockstep hand-off.  A few acks a tick (one per
+        # client, keep-alives): 1024 samples is ample, and unread in --clock free, a flood
+        # there held up to 10^5 samples' objects (~30 MB)
+        acks = WakeChannel(1024, 1 << 20)
         ack_sub = session.declare_subscriber(k("clock/ack"), acks.callback)  # noqa: F841 (kept: declared)
         return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
                     links)
@@ -477,6 +486,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     return result
 
 
+IN_SAMPLES = 4096  # mavlink/in samples queued at most (drained every physics step)
+IN_BYTES = 4 << 20  # and bytes of them
 MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: ~100)
 
 

@@ -28,6 +28,13 @@ class LinkTimeout(TimeoutError):
 
 
 class VehicleLink:
+    #: messages kept for :meth:`recv` (a ring: the oldest are forgotten).  ``sitl run`` in
+    #: real time pumps the link every 10 ms to read the vehicle's time and rarely pops:
+    #: unbounded, the queue held every telemetry message of the flight (+1.3 MB/s of RSS,
+    #: bench/soak.py).  10^4 is ~14 s of sitl vehicle's full stream.
+    QUEUE_MAX = 10000
+    SENT_MAX = 10000  # (wall time, bytes) of the last packets sent, kept for inspection
+
     def __init__(self, sysid: int, send_fn, poll_fn, close_fn, own_sysid=255, own_compid=190):
         self.sysid = sysid
         self._send = send_fn
@@ -35,9 +42,9 @@ class VehicleLink:
         self._close = close_fn
         self.codec = Codec(own_sysid, own_compid)
         self.parser = Parser()
-        self.queue: collections.deque = collections.deque()
+        self.queue: collections.deque = collections.deque(maxlen=self.QUEUE_MAX)
         self.latest: dict = {}  # type -> last message seen
-        self.sent_raw: list = []  # (wall time, bytes) of everything sent
+        self.sent_raw: collections.deque = collections.deque(maxlen=self.SENT_MAX)
 
     # ------------------------------------------------------------------ constructors
     @classmethod

@@ -23,8 +23,19 @@ class Services:
                                              names.index(name))
 
     def _on_param_request_list(self, msg, t, q, g, on_ground):
-        for n in self.params.names():
-            self.outbox.append((COMP_AUTOPILOT, self._param_value(n)))
+        """The whole list, once: a request while the previous list is still queued to go
+        out is answered by that list (PX4 restarts its one sweep, it never sends two).
+        Unbounded, a flood of 30,000 fuzzed frames held 6,648 requests = 200,000
+        PARAM_VALUE objects in the outbox at once (bench/zenoh_fuzz.py: +25 MB of RSS a
+        round)."""
+        last = getattr(self, "_param_list_last", None)
+        if last is not None and any(x is last for x in self.outbox):
+            return
+        names = self.params.names()
+        for i, n in enumerate(names):
+            self.outbox.append((COMP_AUTOPILOT, A.MAVLink_param_value_message(
+                n.encode(), self.params.get(n), A.MAV_PARAM_TYPE_REAL32, len(names), i)))
+        self._param_list_last = self.outbox[-1] if names else None
 
     def _on_param_request_read(self, msg, t, q, g, on_ground):
         names = self.params.names()
