@@ -126,7 +126,8 @@ def pct(xs, q):
 
 def window(samples, ages, t0, t1):
     """Figures of the samples with wall in [t0, t1]."""
-    ss = [s for s in samples if t0 <= s["wall"] <= t1 and s["sim_t"] is not None]
+    ss = [s for s in samples if t0 - 1.0 <= s["wall"] <= t1 + 1.0 and s["sim_t"] is not None
+          and s["rss"]]
     ag = [a for w, a in ages if t0 <= w <= t1]
     out = {"from_s": t0, "to_s": t1, "n": len(ss)}
     if len(ss) >= 2:
@@ -207,7 +208,10 @@ def main(argv=None) -> int:
                 sim_t, st = w.sim_t, w.state
                 recent = [x for t, x in w.ages if t > now - a.sample]
             mcap = out / "flight.mcap"
-            s = {"wall": now - wall0, "sim_t": sim_t, "rss": rss_tree(root),
+            rss = rss_tree(root)
+            if run.poll() is not None:
+                break  # the run ended while sampling: its RSS is gone
+            s = {"wall": now - wall0, "sim_t": sim_t, "rss": rss,
                  "load1": os.getloadavg()[0],
                  "mcap_MB": mcap.stat().st_size / 1e6 if mcap.exists() else 0.0,
                  "mode": (st or {}).get("mode"), "frames": (st or {}).get("frames"),

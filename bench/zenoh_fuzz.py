@@ -15,6 +15,16 @@ and sends ``--queries`` mutated companion/command queries (with and without
 attachments). Then: both processes alive? a HEARTBEAT arrives? a ``state`` query
 answers? RSS after. Prints the counts reached and the figures; exit status 1 if a process
 died or stopped answering.
+
+``--udp-frames N`` adds a UDP phase (the vehicle then runs with one UDP MAVLink link,
+``--mavlink-udp`` to a socket of this script, instead of ``--no-udp``): N datagrams from
+the same MAVLink pool sent to the vehicle's link at ``--udp-rate`` a second, the
+vehicle's RSS printed every 10^5; the vehicle's exit summary says how many it read
+(``mavlink_in_udp``; the kernel drops what overflows its socket buffer).  Memory flat:
+
+    python bench/zenoh_fuzz.py --per-key 50000 --rounds 3 --queries 100 --udp-frames 1000000
+
+``--per-key 0`` skips the zenoh rounds (a UDP-only run).
 """
 
 from __future__ import annotations
@@ -224,6 +234,10 @@ def main(argv=None) -> int:
                     help="repeat the whole fuzz: flat RSS after round 1 is a high-water mark "
                     "(queues), growth every round a leak")
     ap.add_argument("--sysid", type=int, default=1)
+    ap.add_argument("--udp-frames", type=int, default=0,
+                    help="then this many fuzz datagrams to the vehicle's UDP link (default 0)")
+    ap.add_argument("--udp-rate", type=float, default=5000.0,
+                    help="UDP datagrams a second (default 5000)")
     ap.add_argument("--settle", type=float, default=15.0,
                     help="seconds after the fuzz before the last RSS and liveness check")
     a = ap.parse_args(argv)
@@ -234,8 +248,18 @@ def main(argv=None) -> int:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     py = [sys.executable, "-m", "vtrack.cli"]
     logs = {n: open(os.path.join(tmp, f"{n}.log"), "w") for n in ("vehicle", "companion")}
+    udp = None
+    if a.udp_frames > 0:  # this script is the vehicle's UDP remote (as a ground station)
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        udp.bind(("127.0.0.1", 0))
+        udp.settimeout(0.5)
+        link = ["--mavlink-udp", f"127.0.0.1:{udp.getsockname()[1]}"]
+    else:
+        link = ["--no-udp"]
+    print(f"command: python bench/zenoh_fuzz.py {' '.join(argv if argv is not None else sys.argv[1:])}"
+          f"; load {os.getloadavg()}", flush=True)
     veh = subprocess.Popen([*py, "vehicle", "--listen", endpoint, "--clock", "free",
-                            "--no-camera", "--no-udp", "--sysid", str(a.sysid)],
+                            "--no-camera", *link, "--sysid", str(a.sysid)],
                            env=env, stdout=logs["vehicle"], stderr=subprocess.STDOUT)
     time.sleep(1.0)
     comp = subprocess.Popen([*py, "companion", "--connect", endpoint, "--sysid", str(a.sysid),
@@ -315,6 +339,10 @@ def main(argv=None) -> int:
                 if silent >= 5 or dead:
                     break
                 rss_rounds.append({n: rss_kb(p.pid) for n, p in procs.items()})
+            udp_rss = []
+            if udp is not None:
+                udp_rss = udp_phase(udp, veh, rng, a.udp_frames, a.udp_rate)
+                counts["udp"] = a.udp_frames
             time.sleep(3.0)
             for w in wsubs:
                 w.undeclare()
@@ -335,6 +363,14 @@ def main(argv=None) -> int:
               f"{'answers: ' + str((st1 or {}).get('state', st1))[:80] if st1 else 'NO ANSWER'}")
         for i, r in enumerate(rss_rounds, 1):
             print(f"RSS after round {i}: " + ", ".join(f"{n} {v} kB" for n, v in r.items()))
+        if udp_rss:
+            print("vehicle RSS during the UDP phase (kB, every 10^5 datagrams): "
+                  + ", ".join(str(r) for r in udp_rss)
+                  + f"; last vs first {100 * (udp_rss[-1] - udp_rss[0]) / udp_rss[0]:+.1f} %")
+        if len(rss_rounds) > 1:
+            v0, v1 = rss_rounds[0]["vehicle"], rss_rounds[-1]["vehicle"]
+            print(f"vehicle RSS over the zenoh rounds: after round 1 {v0} kB, after round "
+                  f"{len(rss_rounds)} {v1} kB: {100 * (v1 - v0) / v0:+.1f} %")
         for n in procs:
             print(f"RSS {n:9s} before {rss0[n]} kB, after {rss1[n]} kB, "
                   f"{a.settle:g} s later {rss2[n]} kB")
@@ -357,7 +393,63 @@ def main(argv=None) -> int:
                 p.wait()
         for f in logs.values():
             f.close()
+        if udp is not None:
+            udp.close()
+        summ = vehicle_summary(os.path.join(tmp, "vehicle.log"))
+        if summ:
+            print("vehicle exit summary: " + ", ".join(
+                f"{k} {summ.get(k)}" for k in ("mavlink_in_zenoh", "mavlink_in_udp", "parser_ok",
+                                               "parser_bad", "parser_unknown", "rejected",
+                                               "foreign", "armed", "mode",
+                                               "dropped_queue_full")))
     return status
+
+
+def vehicle_summary(path) -> dict | None:
+    """The vehicle's exit summary (its last ``sitl vehicle: {...}`` line)."""
+    try:
+        lines = [ln for ln in open(path) if ln.startswith("sitl vehicle: {")]
+        return json.loads(lines[-1][len("sitl vehicle: "):]) if lines else None
+    except (OSError, ValueError):
+        return None
+
+
+def udp_phase(sock, veh, rng, n, rate) -> list:
+    """Send ``n`` fuzz datagrams to the vehicle's UDP link, paced at ``rate``/s; returns
+    the vehicle's RSS (kB) after every 10^5."""
+    addr = None
+    end = time.monotonic() + 30
+    while addr is None and time.monotonic() < end:  # its telemetry tells its address
+        try:
+            _, addr = sock.recvfrom(65535)
+        except socket.timeout:
+            pass
+    if addr is None:
+        print("UDP: no datagram from the vehicle within 30 s", flush=True)
+        return []
+    sock.setblocking(False)
+    pool = mavlink_frames(rng)
+    out = []
+    t0 = time.monotonic()
+    for i in range(1, n + 1):
+        try:
+            sock.sendto(rng.choice(pool), addr)
+        except OSError:
+            pass  # ECONNREFUSED after a late ICMP, a full buffer: the fuzz goes on
+        if i % 1000 == 0:
+            while True:  # its telemetry to us: read and dropped (our buffer must not fill)
+                try:
+                    sock.recvfrom(65535)
+                except (BlockingIOError, OSError):
+                    break
+            ahead = t0 + i / rate - time.monotonic()
+            if ahead > 0:
+                time.sleep(ahead)
+        if i % 100_000 == 0:
+            out.append(rss_kb(veh.pid))
+            print(f"UDP {i:8d} datagrams in {time.monotonic() - t0:6.1f} s, vehicle RSS "
+                  f"{out[-1]} kB{'' if veh.poll() is None else '  DEAD'}", flush=True)
+    return out
 
 
 if __name__ == "__main__":
