@@ -234,6 +234,9 @@ def main(argv=None) -> int:
                     help="repeat the whole fuzz: flat RSS after round 1 is a high-water mark "
                     "(queues), growth every round a leak")
     ap.add_argument("--sysid", type=int, default=1)
+    ap.add_argument("--keys", default=None,
+                    help="comma-separated subset of the keys to fuzz, e.g. mavlink/in,clock/ack "
+                    "(the vehicle's); default all")
     ap.add_argument("--udp-frames", type=int, default=0,
                     help="then this many fuzz datagrams to the vehicle's UDP link (default 0)")
     ap.add_argument("--udp-rate", type=float, default=5000.0,
@@ -288,6 +291,9 @@ def main(argv=None) -> int:
             plan = [("mavlink/in", mav, None), ("clock/ack", ack, None), ("clock", clock, None),
                     ("mavlink/out", mav, None), ("camera/jpeg", jpegs, None),
                     ("camera/jpeg+attachment", jpegs, meta), ("truth", truth, None)]
+            if a.keys:
+                want = set(a.keys.split(","))
+                plan = [x for x in plan if x[0] in want]
             counts = {}
             # a witness in its own session counts what the network delivered (the
             # publisher blocks instead of dropping when its queue is full)
@@ -317,6 +323,9 @@ def main(argv=None) -> int:
                     dead = [pn for pn, p in procs.items() if p.poll() is not None]
                     print(f"{name:24s} {n:8d} samples in {time.monotonic() - t0:6.1f} s"
                           f"{'  DEAD: ' + ', '.join(dead) if dead else ''}", flush=True)
+                if a.queries <= 0:
+                    rss_rounds.append({n: rss_kb(p.pid) for n, p in procs.items()})
+                    continue
                 qk = keys.key("companion/command", a.sysid)
                 qs = command_queries(rng)
                 t0 = time.monotonic()
@@ -377,8 +386,9 @@ def main(argv=None) -> int:
         print(f"{a.settle:g} s later: " + ", ".join(
             f"{n} {'alive' if v else 'DEAD'}" for n, v in alive2.items())
               + f"; heartbeat {'yes' if hb2 else 'NO'}")
-        print(f"total samples {sum(v for k, v in counts.items() if k != 'companion/command')}"
-              f" + {counts['companion/command']} queries; logs in {tmp}")
+        print(f"total zenoh samples {sum(v for k, v in counts.items() if k not in ('companion/command', 'udp'))}"
+              f" + {counts.get('companion/command', 0)} queries + {counts.get('udp', 0)} UDP "
+              f"datagrams; logs in {tmp}")
         if not (all(alive.values()) and all(alive2.values()) and hb1 and hb2 and st1):
             status = 1
     finally:
