@@ -237,8 +237,39 @@ def endpoints_line(listen, remotes, video=None) -> str:
     return line
 
 
+def _check(a) -> str | None:
+    """Why the options cannot run (one line), or None (issue 13, the front door: as
+    ``sitl run`` and ``sitl fleet`` check theirs)."""
+    import math
+    import os
+
+    if not 1 <= a.sysid <= 255:
+        return f"--sysid {a.sysid}: a MAVLink system id is 1..255"
+    for flag in ("speed", "lockstep_period", "lockstep_timeout"):
+        v = getattr(a, flag)
+        if not math.isfinite(v) or v <= 0:
+            return f"--{flag.replace('_', '-')} {v:g}: must be a finite number > 0"
+    for flag in ("duration", "truth_rate"):
+        v = getattr(a, flag)
+        if not math.isfinite(v) or v < 0:
+            return f"--{flag.replace('_', '-')} {v:g}: must be a finite number >= 0"
+    if a.camera_rate is not None and not (math.isfinite(a.camera_rate) and a.camera_rate > 0):
+        return f"--camera-rate {a.camera_rate:g}: must be a finite number > 0"
+    if a.lockstep_clients < 1:
+        return f"--lockstep-clients {a.lockstep_clients}: at least 1"
+    if a.stats_out:
+        d = os.path.dirname(os.path.abspath(a.stats_out))
+        if not os.path.isdir(d) or os.path.isdir(a.stats_out):
+            return f"--stats-out {a.stats_out}: cannot write there (no such folder, or a folder)"
+    return None
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    why = _check(args)
+    if why:
+        print(f"sitl vehicle: {why}", file=sys.stderr)
+        return 2
     from vtrack import config as scn
     from vtrack.wire.mav import apply_signing_argument
     from .telemetry import Home

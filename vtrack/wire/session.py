@@ -92,9 +92,35 @@ def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = Fal
     return c
 
 
+MALLOC_ARENAS = 2  # glibc malloc arenas at most in a process with a zenoh session
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """glibc's ``mallopt(M_ARENA_MAX, n)``, before zenoh starts its threads (Linux/glibc
+    only; a ``MALLOC_ARENA_MAX`` in the environment wins).  glibc gives each thread that
+    allocates its own arena (up to 8 × cores); zenoh's runtime threads allocate the
+    received batches and Python frees the samples on another thread, and freed memory
+    scattered over many arenas is not returned: ``sitl run --realtime`` grew 131 → 430 MB
+    in 50 s on a loaded box (132 → 182 MB with 2 arenas; Python's own heap +16 MB),
+    ``bench/soak.py``.  Returns whether the limit was set."""
+    if os.environ.get("MALLOC_ARENA_MAX") or getattr(limit_malloc_arenas, "done", False):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        ok = bool(libc.mallopt(-8, int(n)))  # M_ARENA_MAX is -8 in glibc's malloc.h
+    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to do
+        ok = False
+    limit_malloc_arenas.done = True
+    return ok
+
+
 def open_session(listen=(), connect=(), mode: str = "peer", multicast: bool = False,
                  config_file: str | None = None) -> zenoh.Session:
-    """A zenoh session; SessionError (one line) when it cannot be opened."""
+    """A zenoh session; SessionError (one line) when it cannot be opened.  The process's
+    malloc arenas are limited first (:func:`limit_malloc_arenas`)."""
+    limit_malloc_arenas()
     c = make_config(listen, connect, mode, multicast, config_file)
     try:
         return zenoh.open(c)
