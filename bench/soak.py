@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import signal
 import socket
 import statistics
@@ -163,6 +164,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="leader-follow")
     ap.add_argument("--out", help="run folder (default: a fresh temporary one)")
     ap.add_argument("--json", help="write every sample and the figures here")
+    ap.add_argument("--run-args", default="",
+                    help="extra `sitl run` options, e.g. \"--companion-args '--vehicle-timeout "
+                    "30'\" (a loaded box stalls real-time processes for seconds)")
     a = ap.parse_args(argv)
     cmd_line = "python bench/soak.py " + " ".join(argv if argv is not None else sys.argv[1:])
     print(f"command: {cmd_line}")
@@ -173,7 +177,8 @@ def main(argv=None) -> int:
     log = open(out.parent / "sitl_run.log" if not a.out else Path(str(out) + ".log"), "w")
     run = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "run", a.scenario, "--realtime",
                             "--duration", f"{a.duration:g}", "--port", str(port), "--out",
-                            str(out), "--no-progress", "--no-report"],
+                            str(out), "--no-progress", "--no-report",
+                            *shlex.split(a.run_args)],
                            env=env, stdout=log, stderr=subprocess.STDOUT)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # still stop the run (finally)
     root = psutil.Process(run.pid)
@@ -227,6 +232,11 @@ def main(argv=None) -> int:
                   f"{s['mcap_MB']:8.1f}  " + ", ".join(
                       f"{n} {v / 1024:.1f}" for n, v in sorted(s["rss"].items())), flush=True)
         rc = run.wait()
+        # the flight: the samples while the vehicle ran (not sitl run's summary after it)
+        flight = [x for x in samples if "vehicle" in x["rss"]]
+        print(f"flight sampled {len(flight)} of {len(samples)} samples (the rest: sitl run "
+              "writing its summary)")
+        samples = flight
         total = samples[-1]["wall"] if samples else 0.0
         with w.lock:
             ages = list((t - wall0, x) for t, x in w.ages)
