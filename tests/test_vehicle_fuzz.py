@@ -136,3 +136,25 @@ def test_ten_thousand_bad_frames_change_nothing_and_the_vehicle_still_flies(tmp_
     assert s["mavlink_in_zenoh"] + dropped >= sent
     assert s["parser_bad"] + s["parser_unknown"] > 5000
     assert s["rejected"] > 500 and s["foreign"] > 100
+
+
+def test_a_statustext_claiming_to_be_the_autopilot_is_not_relayed_as_its_own():
+    """Issue 13 point 9: a STATUSTEXT from another component is routed on as it came (its
+    sender's ids in the header, as PX4 routes); one that claims the autopilot's own
+    identity (sysid 1, compid 1) is neither relayed nor taken."""
+    from vtrack import config as scn
+    from vtrack.vehicle.telemetry import Home
+    from vtrack.vehicle.vehicle_sim import VehicleSim
+    from vtrack.wire.mav import Parser
+
+    sim = VehicleSim(scn.load("leader-follow"), 1, "ground", Home(47.4, 8.5, 488.0), {},
+                     camera=False)
+    sim.replies()
+    spoof = Codec(1, 1).pack(A.MAVLink_statustext_message(2, b"Failsafe: battery empty", 0, 0))
+    other = Codec(1, 191).pack(A.MAVLink_statustext_message(6, b"companion says hi", 0, 0))
+    sim.receive(spoof)
+    sim.receive(other)
+    texts = [(m.get_srcSystem(), m.get_srcComponent(), m.text)
+             for b in sim.replies() for m in Parser().feed(b) if m.get_type() == "STATUSTEXT"]
+    assert (1, 191, "companion says hi") in texts
+    assert not any("battery empty" in t for _, _, t in texts)
