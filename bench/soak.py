@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shlex
 import signal
@@ -45,11 +46,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common  # noqa: F401,E402  (puts the repository on sys.path)
-import psutil  # noqa: E402
+import _common  # (puts the repository on sys.path)
+import psutil
 
-from vtrack.wire import keys  # noqa: E402
-from vtrack.wire.session import open_session  # noqa: E402
+from vtrack.wire import keys
+from vtrack.wire.session import open_session
 
 
 def free_port() -> int:
@@ -114,7 +115,7 @@ class Watch:
         with self.lock:
             self.state = st
             a = st.get("estimator_age_s")
-            if isinstance(a, (int, float)) and a == a and a < 1e6:
+            if isinstance(a, (int, float)) and math.isfinite(a):
                 self.ages.append((now, float(a)))
 
 
@@ -239,7 +240,7 @@ def main(argv=None) -> int:
         samples = flight
         total = samples[-1]["wall"] if samples else 0.0
         with w.lock:
-            ages = list((t - wall0, x) for t, x in w.ages)
+            ages = [(t - wall0, x) for t, x in w.ages]
         win = min(a.window, total / 2)
         first = window(samples, ages, 0.0, win)
         lastw = window(samples, ages, total - win, total)
