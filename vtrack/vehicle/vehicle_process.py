@@ -242,8 +242,39 @@ def endpoints_line(listen, remotes, video=None) -> str:
     return line
 
 
+def _check(a) -> str | None:
+    """Why the options cannot run (one line), or None (issue 13, the front door: as
+    ``sitl run`` and ``sitl fleet`` check theirs)."""
+    import math
+    import os
+
+    if not 1 <= a.sysid <= 255:
+        return f"--sysid {a.sysid}: a MAVLink system id is 1..255"
+    for flag in ("speed", "lockstep_period", "lockstep_timeout"):
+        v = getattr(a, flag)
+        if not math.isfinite(v) or v <= 0:
+            return f"--{flag.replace('_', '-')} {v:g}: must be a finite number > 0"
+    for flag in ("duration", "truth_rate"):
+        v = getattr(a, flag)
+        if not math.isfinite(v) or v < 0:
+            return f"--{flag.replace('_', '-')} {v:g}: must be a finite number >= 0"
+    if a.camera_rate is not None and not (math.isfinite(a.camera_rate) and a.camera_rate > 0):
+        return f"--camera-rate {a.camera_rate:g}: must be a finite number > 0"
+    if a.lockstep_clients < 1:
+        return f"--lockstep-clients {a.lockstep_clients}: at least 1"
+    if a.stats_out:
+        d = os.path.dirname(os.path.abspath(a.stats_out))
+        if not os.path.isdir(d) or os.path.isdir(a.stats_out):
+            return f"--stats-out {a.stats_out}: cannot write there (no such folder, or a folder)"
+    return None
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    why = _check(args)
+    if why:
+        print(f"sitl vehicle: {why}", file=sys.stderr)
+        return 2
     from vtrack import config as scn
     from vtrack.wire.mav import apply_signing_argument
     from .telemetry import Home
@@ -314,14 +345,23 @@ def main(argv=None) -> int:
                                               congestion_control=zenoh.CongestionControl.BLOCK)
         from vtrack.wire.wake import WakeChannel
 
-        # mavlink/in: zenoh's own FIFO, filled on the receiving thread in arrival order,
-        # so a client's MAVLink is queued before the ack it sends after it (the ack goes
-        # through a Python callback, which zenoh runs on a thread of its own: later).
-        # Bounded by count only (the byte-bounded Python queue, called directly, made the
-        # vehicle refuse to arm after a flood of 12000 fuzzed frames: test_vehicle_fuzz;
-        # not understood yet)
-        sub_in = session.declare_subscriber(k("mavlink/in"), zenoh.handlers.FifoChannel(100000))
-        acks = WakeChannel(100000, 1 << 20)  # woken at once by an ack: the lockstep hand-off
+        # mavlink/in: a byte-bounded queue called directly on zenoh's receiving thread
+        # (BoundedChannel.handler), so it is filled in arrival order and a client's MAVLink
+        # is queued before the ack it sends after it (the ack goes through a Python
+        # callback, which zenoh runs on a thread of its own: later).  Bounded by bytes and
+        # count: a flood the vehicle cannot parse as fast as it comes (pymavlink, ~0.1-0.6
+        # ms a sample) drops the oldest (counted: dropped_queue_full) instead of queueing
+        # 10^5 samples (zenoh's FifoChannel(100000): +25 MB of RSS a fuzz round).  A
+        # command sent after a flood still arrives; its COMMAND_ACK may follow those of
+        # the flood's own commands (test_vehicle_fuzz: why it once saw DENIED, docs/MAVLINK.md)
+        from vtrack.wire.bounded import BoundedChannel
+
+        sub_in = BoundedChannel(IN_SAMPLES, IN_BYTES)
+        in_sub = session.declare_subscriber(k("mavlink/in"), sub_in.handler())  # noqa: F841 (kept: declared)
+        # woken at once by an ack: the lockstep hand-off.  A few acks a tick (one per
+        # client, keep-alives): 1024 samples is ample, and unread in --clock free, a flood
+        # there held up to 10^5 samples' objects (~30 MB)
+        acks = WakeChannel(1024, 1 << 20)
         ack_sub = session.declare_subscriber(k("clock/ack"), acks.callback)  # noqa: F841 (kept: declared)
         return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
                     links)
@@ -520,6 +560,8 @@ def _wait_for_go(sub_ack, timeout, stop, serve) -> float:
     return time.perf_counter() - t0
 
 
+IN_SAMPLES = 4096  # mavlink/in samples queued at most (drained every physics step)
+IN_BYTES = 4 << 20  # and bytes of them
 MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: ~100)
 
 
