@@ -199,7 +199,11 @@ def _lockstep_run(tmp_path, name):
                                                              0, 1, 0, 0, 0, 0, 0, 0))
                     link.send(A.MAVLink_command_long_message(1, 1, A.MAV_CMD_NAV_TAKEOFF, 0, 0, 0,
                                                              0, 0, 0, 0, math.nan))
-                ack.put(json.dumps({"step": d["step"], "client": "test"}))
+                # a holder ("until" the next step): waited for at its own tick also in
+                # pipelined lockstep (the default), so what it sent on mavlink/in before
+                # this ack applies at this tick (docs/MAVLINK.md, Clock modes)
+                ack.put(json.dumps({"step": d["step"], "client": "test",
+                                    "until": d["step"] + 1}))
                 n += 1
             vp.stop()
             while (smp := sub_out.try_recv()) is not None:
