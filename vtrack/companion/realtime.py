@@ -101,6 +101,23 @@ class RealtimeStats:
     def period(self, deadline: float, now: float):
         self.late_ms.append(1e3 * (now - deadline))
 
+    def wait(self, deadline: float, period: float, results: queue.Queue, fresh: list):
+        """One turn of a real-time loop: asleep until ``deadline`` unless a vision result
+        comes first (appended to ``fresh``: a period runs at once for it, the deadline
+        stays).  Returns (next deadline, run a control period now?)."""
+        now = time.perf_counter()
+        if now < deadline:
+            try:
+                fresh.append(results.get(timeout=deadline - now))
+            except queue.Empty:
+                return deadline, False
+            self.extra += 1
+            return deadline, True
+        self.period(deadline, now)
+        deadline, skipped = next_deadline(deadline, period, now)
+        self.skipped += skipped
+        return deadline, True
+
     def telemetry(self, t_sim: float, arrival_wall: float):
         """A new vehicle time (ODOMETRY) seen at ``arrival_wall``: the sim → wall map."""
         if self._t_seen is None or t_sim > self._t_seen:
@@ -175,17 +192,9 @@ def run_realtime(comp, links, args, stop, stages):
     try:
         while not stop.is_set():
             links.serve_commands(comp)
-            now = time.perf_counter()
-            if now < deadline:
-                try:  # asleep until the deadline, unless a vision result comes first
-                    fresh.append(results.get(timeout=deadline - now))
-                except queue.Empty:
-                    continue
-                rts.extra += 1  # a period now, for the result; the deadline stays
-            else:
-                rts.period(deadline, now)
-                deadline, skipped = next_deadline(deadline, period, now)
-                rts.skipped += skipped
+            deadline, run = rts.wait(deadline, period, results, fresh)
+            if not run:
+                continue
             t_before = comp.t
             links.drain_tel(comp, stages)
             if comp.t > t_before:

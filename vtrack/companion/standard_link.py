@@ -680,7 +680,7 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
             if ok:                                                                # thread-safe)
                 to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
 
-    from vtrack.companion.realtime import RealtimeStats, next_deadline, tune_runtime
+    from vtrack.companion.realtime import RealtimeStats, tune_runtime
 
     worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
     worker.start()
@@ -691,17 +691,9 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
     fresh: list = []
     try:
         while not stop.is_set():
-            now = time.perf_counter()
-            if now < next_t:
-                try:  # asleep until the deadline, unless a vision result comes first
-                    fresh.append(results.get(timeout=next_t - now))
-                except queue.Empty:
-                    continue
-                rts.extra += 1  # a period now, for the result; the deadline stays
-            else:
-                rts.period(next_t, now)
-                next_t, skipped = next_deadline(next_t, period, now)
-                rts.skipped += skipped
+            next_t, run = rts.wait(next_t, period, results, fresh)
+            if not run:
+                continue
             link.pump(stages)
             link.housekeeping()
             if link.video is not None and link.video.error and link.video.frames == 0:

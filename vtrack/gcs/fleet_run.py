@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 from vtrack.gcs.run_support import (_KeepAlive, _preexec, finish,
-                                    _summary, _write_atomic)
+                                    _summary, _write_atomic, install_stop_handlers)
 
 __all__ = ["fly_fleet", "fleet_summary"]
 
@@ -104,14 +104,7 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
             c.append("--lockstep")
         ccmds[sysid] = c + shlex.split(a.companion_args)
     steps = sorted(sc.run.steps, key=lambda s: s.at_s)
-    stop = {"flag": False, "why": None, "count": 0}
-
-    def on_signal(signum, frame):
-        stop["count"] += 1
-        stop["flag"] = True
-        stop["why"] = stop["why"] or signal.Signals(signum).name
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop, old = install_stop_handlers()
     logs = {"fleet": open(run_dir / "fleet.log", "w")}
     logs.update({s: open(vdirs[s] / "companion.log", "w") for s in vdirs})
     children: dict = {}

@@ -40,7 +40,7 @@ import time
 from pathlib import Path
 
 from vtrack.gcs.run_support import (EXIT_DIVERGED, _child_env, _finish, _KeepAlive, _preexec,
-                                    _stop_children, _write_atomic)
+                                    _stop_children, _write_atomic, install_stop_handlers)
 
 __all__ = ["build_parser", "main", "EXIT_DIVERGED"]
 
@@ -457,16 +457,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     steps = sorted((s for s in sc.run.steps if not (
         standard and s.gcs.split()[:1] and s.gcs.split()[0] in _COMPANION_STEPS)),
         key=lambda s: s.at_s)
-    stop = {"flag": False, "why": None, "count": 0}
-
-    def on_signal(signum, frame):
-        # kept until summary.json is written: a second Ctrl-C hurries the shutdown
-        # (children killed rather than waited for) but never interrupts it
-        stop["count"] += 1
-        stop["flag"] = True
-        stop["why"] = stop["why"] or signal.Signals(signum).name
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop, old = install_stop_handlers()
     logs = {n: open(run_dir / f"{n}.log", "w") for n in ("vehicle", "companion")}
     children = {}
     wall0 = time.perf_counter()

@@ -276,3 +276,20 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
         "exit_codes": {n: p.returncode for n, p in children.items()},
         "files": sorted(p.name for p in run_dir.iterdir() if p.is_file()),
     }
+
+
+def install_stop_handlers():
+    """SIGINT/SIGTERM set ``stop`` (flag, the first signal's name, how many came) instead
+    of raising: kept until summary.json is written, so a second Ctrl-C hurries the
+    shutdown (children killed rather than waited for) but never interrupts it.  Returns
+    (stop, the previous handlers, to restore)."""
+    import signal
+
+    stop = {"flag": False, "why": None, "count": 0}
+
+    def on_signal(signum, frame):
+        stop["count"] += 1
+        stop["flag"] = True
+        stop["why"] = stop["why"] or signal.Signals(signum).name
+
+    return stop, {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
