@@ -21,7 +21,7 @@ __all__ = ["Links", "Liveness", "CommandWorker", "QUEUE_BYTES"]
 #: sends there at its highest rate (1 kHz telemetry ≈ 0.2 MB/s; 30 frames/s of ≈ 45 KB;
 #: a reference upload is at most 64 MiB, so the command queue holds one and a half)
 QUEUE_BYTES = {"mavlink/out": 8 << 20, "mavlink/in": 4 << 20, "truth": 4 << 20,
-               "clock": 1 << 20, "camera/jpeg": 48 << 20, "companion/command": 96 << 20}
+               "clock": 8 << 20, "camera/jpeg": 48 << 20, "companion/command": 96 << 20}
 
 
 class Liveness:
@@ -139,6 +139,8 @@ class Links:
             (lambda ch: zenoh.handlers.Callback(ch.callback, indirect=True))
         self._subs = [session.declare_subscriber(k(key), hd(ch))
                       for key, ch in self.queues.items() if key != "companion/command"]
+        self._tel_sub = self._subs[0]  # mavlink/out: undeclared once ticks carry it
+        self.tel_on_ticks = False
 
         if self.cam is None:  # real time: the newest frame only
             self.cam = session.declare_subscriber(k("camera/jpeg"),
@@ -203,6 +205,30 @@ class Links:
             comp.feed_mavlink(later.popleft()[1])
         if n:
             self.alive.heard()
+        stages.add("telemetry in", time.perf_counter() - t0)
+
+    def tick_telemetry(self, comp, stages, step: int, data: bytes | None):
+        """Lockstep, a tick that carries its telemetry (``"telemetry": true``,
+        vtrack.wire.lockstep): feed it.  At the first such tick ``mavlink/out`` is no
+        longer listened to (one zenoh delivery a tick saved); what had arrived there is
+        fed if it was stamped for an earlier tick and dropped if not (the ticks carry it)."""
+        from vtrack.wire.lockstep import parse_tel_stamp
+
+        t0 = time.perf_counter()
+        if not self.tel_on_ticks:
+            self.tel_on_ticks = True
+            self._subs.remove(self._tel_sub)
+            self._tel_sub.undeclare()
+            while (smp := self.tel.try_recv()) is not None:
+                att = smp.attachment
+                self._tel_later.append((parse_tel_stamp(att.to_bytes()) if att is not None
+                                        else None, smp.payload.to_bytes()))
+            for stamp, blob in self._tel_later:
+                if stamp is None or stamp < step:
+                    comp.feed_mavlink(blob)
+            self._tel_later.clear()
+        if data:
+            comp.feed_mavlink(data)
         stages.add("telemetry in", time.perf_counter() - t0)
 
     def drain_logged(self, comp):

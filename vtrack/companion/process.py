@@ -247,7 +247,14 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             links.ack(tick["step"])  # a re-published tick: its ack may have been lost
             continue
         last_tick = tick["step"]
-        links.drain_tel(comp, stages, upto=last_tick)  # the state at the tick, not later
+        # the state at the tick, not later: the tick's own attachment, or (a vehicle whose
+        # ticks do not carry it: the fleet's world) mavlink/out up to this tick
+        if tick.get("telemetry"):
+            att = smp.attachment
+            links.tick_telemetry(comp, stages, last_tick,
+                                 att.to_bytes() if att is not None else None)
+        else:
+            links.drain_tel(comp, stages, upto=last_tick)
         # every frame the vehicle has published before this tick, in order (the tick says
         # how many), so that a lockstep run is reproducible
         want = int(tick.get("frames", 0))

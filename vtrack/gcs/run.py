@@ -515,6 +515,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         i = 0
         paused = "--paused" in vcmd
         last_tick = -1
+        promised = -1  # the step this holder promised to acknowledge next ("until")
+        tel_paused = False
         while not stop["flag"]:
             if children["vehicle"].poll() is not None:
                 break
@@ -569,7 +571,15 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                     max(last_tick + 1, int(steps[i].at_s / period))
                 if mission is not None:
                     nxt = min(nxt, last_tick + mission.every_ticks(period))
-                ack.put(json.dumps({"step": last_tick, "client": "gcs", "until": nxt}))
+                # a holder is waited for only at the step it promised (AckGate): say it
+                # again when the clock reaches that step or the promise gets shorter,
+                # not every tick (one zenoh delivery and a JSON parse a tick saved)
+                if last_tick >= promised or nxt < promised:
+                    ack.put(json.dumps({"step": last_tick, "client": "gcs", "until": nxt}))
+                    promised = nxt
+                if i >= len(steps) and mission is None and not tel_paused:
+                    gs.link.pause()  # no command left: the vehicle's telemetry unheard
+                    tel_paused = True
             progress.update(sim_t)
     except GcsError as e:
         error = str(e)

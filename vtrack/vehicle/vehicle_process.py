@@ -424,6 +424,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     attached: dict = {}  # step -> MAVLink blobs attached to its acks
     stats["mavlink_in_attached"] = 0
     held: list = []  # lockstep: packets of the period's physics steps, sent with the tick
+    pending: list = []  # lockstep: replies sent while waiting at a tick, ride on the next
     released: dict = {}  # lockstep client -> first step it must acknowledge again
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
     n_max = int(round(args.duration / sim.dt)) if args.duration > 0 else None
@@ -442,16 +443,24 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 publish_frames(sim.take_frames(before_t=sim.t - args.lockstep_period + 1e-9))
             # the period's packets in one sample (a put costs ~80 µs, whatever its size),
             # then the state at the tick's time, before the tick
-            publish(held + sim.emit(), stamp=step_id)
+            tel = held + sim.emit()
+            publish(tel, stamp=step_id)
+            # and the same bytes on the tick itself, after the replies stamped for it: a
+            # client reads its telemetry there, one sample a tick (vtrack.wire.lockstep)
+            tel_bytes = b"".join(pending + tel) or None
             held.clear()
+            pending.clear()
             tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"],
-                        pipeline).to_json()
-            pub_clock.put(tick)
+                        pipeline, telemetry=True).to_json()
+            pub_clock.put(tick, attachment=tel_bytes)
+
             def while_waiting():
                 # answer commands while the clock is held (a ground station that holds
                 # the clock waits for its acks), at the current sim time
                 if drain_inputs():
-                    publish(sim.replies(), stamp=step_id + 1)  # after the tick: the next
+                    replies = sim.replies()
+                    publish(replies, stamp=step_id + 1)  # after the tick: the next
+                    pending.extend(replies)  # and on the next tick
 
             t_wait = time.perf_counter()
             # pipelined: wait for the previous tick's acks (their commands apply now),
@@ -463,6 +472,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             wait_for = step_id - lag
             ok = _await_acks(
                 sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout, stop,
+                # re-published for a client that joins late: without the telemetry, which
+                # such a client never had on mavlink/out either (the same run both ways)
                 while_waiting, lambda: pub_clock.put(tick), released, attached=attached,
                 lag=lag)
             if ok and wait_for >= 0:

@@ -59,10 +59,12 @@ class VehicleLink:
         from .bounded import BoundedChannel
 
         q = BoundedChannel(100000, 8 << 20)  # bounded by bytes too (wire/bounded.py)
-        sub = s.declare_subscriber(keys.key("mavlink/out", sysid, fleet), q.callback)
         pub = s.declare_publisher(keys.key("mavlink/in", sysid, fleet), express=True,
                                   priority=zenoh.Priority.INTERACTIVE_HIGH,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
+
+        key = keys.key("mavlink/out", sysid, fleet)
+        subs = [s.declare_subscriber(key, q.callback)]
 
         def poll():
             out = []
@@ -72,14 +74,21 @@ class VehicleLink:
                     return out
                 out.append(smp.payload.to_bytes())
 
+        def listen(on: bool):
+            if on and not subs:
+                subs.append(s.declare_subscriber(key, q.callback))
+            elif not on and subs:
+                subs.pop().undeclare()
+
         def close():
-            sub.undeclare()
+            listen(False)
             pub.undeclare()
             if own:
                 s.close()
 
         link = cls(sysid, pub.put, poll, close, **kw)
         link.session = s
+        link._listen = listen
         return link
 
     @classmethod
@@ -126,6 +135,19 @@ class VehicleLink:
     def send_raw(self, data: bytes):
         self.sent_raw.append((time.time(), data))
         self._send(data)
+
+    def pause(self):
+        """Stop receiving the vehicle's telemetry (zenoh: the subscriber undeclared, so the
+        vehicle sends it to no one here; ``sitl run`` once its last command is done);
+        :meth:`resume` takes it up again.  A UDP link keeps its socket."""
+        listen = getattr(self, "_listen", None)
+        if listen is not None:
+            listen(False)
+
+    def resume(self):
+        listen = getattr(self, "_listen", None)
+        if listen is not None:
+            listen(True)
 
     def discard(self) -> int:
         """Drop what has arrived, unparsed (a client that only needs the acks of the

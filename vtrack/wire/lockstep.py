@@ -5,7 +5,15 @@
 A tick (JSON): ``{"step": int ≥ 0, "t_ns": int ≥ 0 (sim time of the tick, ns),
 "frames": int ≥ 0 (camera frames the vehicle has published before this tick)}``.  The
 ``frames`` count is what makes a lockstep run reproducible: a client processes every
-frame published before the tick before it answers.
+frame published before the tick before it answers.  ``"telemetry": true`` (``sitl
+vehicle``): the tick's *attachment* holds the vehicle's MAVLink for this tick, exactly
+the bytes of every ``mavlink/out`` sample stamped with it (:func:`tel_stamp`), in order:
+the replies sent while it waited at the tick before, then the period's telemetry.  A
+client may read its telemetry from the ticks and not subscribe to ``mavlink/out`` (one
+zenoh delivery a tick fewer; the companion does, docs/MAVLINK.md); ``mavlink/out`` still
+carries all of it for everyone else.  A tick re-published for a client that joins late
+carries none (such a client missed the ``mavlink/out`` sample too): its state begins
+at the next tick.
 
 An ack (JSON): ``{"step": int, "client": str, "until": int (optional)}``.  ``until``
 (a *holder*'s promise, e.g. the ground station of ``sitl run`` that only holds the clock
@@ -86,6 +94,8 @@ class Tick:
     # and applies the commands the client attaches to its ack of ``step`` at the *next*
     # tick (one period later); otherwise it waits for the ack before integrating
     pipelined: bool = False
+    # the tick's attachment is the MAVLink stamped for it (module docstring)
+    telemetry: bool = False
 
     @property
     def t(self) -> float:
@@ -99,6 +109,8 @@ class Tick:
         d = {"step": self.step, "t_ns": self.t_ns, "frames": self.frames}
         if self.pipelined:
             d["pipelined"] = True
+        if self.telemetry:
+            d["telemetry"] = True
         return d
 
 
@@ -140,12 +152,13 @@ def keepalive_json(client: str) -> str:
 
 def parse_tick(payload: bytes | str) -> Tick:
     d = _json_object(payload, "clock tick")
-    pipelined = d.get("pipelined", False)
-    if not isinstance(pipelined, bool):
-        raise BadSample("clock tick: 'pipelined' must be true or false")
+    flags = [d.get(k, False) for k in ("pipelined", "telemetry")]
+    for k, v in zip(("pipelined", "telemetry"), flags):
+        if not isinstance(v, bool):
+            raise BadSample(f"clock tick: {k!r} must be true or false")
     return Tick(_int(d, "step", "clock tick", 0, MAX_STEP),
                 _int(d, "t_ns", "clock tick", 0, MAX_T_NS),
-                _int(d, "frames", "clock tick", 0, MAX_STEP, default=0), pipelined)
+                _int(d, "frames", "clock tick", 0, MAX_STEP, default=0), *flags)
 
 
 def parse_ack(payload: bytes | str) -> Ack:
