@@ -202,7 +202,7 @@ def child(folder, speed, profile, period):
     mm = mmap.mmap(fd, COUNTER.size)
     gen = stream(profile)
     rec = FlightRecorder(folder, metadata={"scenario": "leader-follow", "bench": "kill"},
-                         chunk_period_s=period)
+                         chunk_period_s=period, threaded=True)  # as the companion's
     n, t_max = 0, 0
     sys.stdout.write("ready\n")
     sys.stdout.flush()

@@ -307,3 +307,59 @@ def test_sitl_report_command(run, tmp_path, capsys):
     assert "no /truth" in capsys.readouterr().err
     assert main([str(tmp_path)]) == 2  # a folder without flight.mcap
     assert "without flight.mcap" in capsys.readouterr().err
+
+
+def _write_stream(rec, n=3000):
+    """A flight-like stream: MAVLink both ways, ticks, truth, frames, a bad time."""
+    from vtrack.wire.mav import Codec, mavlink
+
+    c = Codec(1, 1)
+    pkt = c.pack(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3))
+    for k in range(n):
+        t = k * 0.004
+        rec.mavlink("out", t, pkt)
+        rec.json("/clock", t, {"step": k, "t_ns": int(k * 4e6)})
+        if k % 2 == 0:
+            rec.mavlink("in", t, pkt)
+        if k % 8 == 0:
+            rec.frame(t, b"\xff\xd8" + bytes(k % 251 for _ in range(3000)) + b"\xff\xd9",
+                      b'{"t_exposure_s": %f}' % t)
+            rec.json("/truth", t, b'{"t": %f}' % t)
+    with pytest.raises(ValueError, match="out of range"):
+        rec.json("/truth", float("inf"), b"{}")  # refused at the call, not in the thread
+
+
+def test_a_threaded_recorder_writes_the_same_bytes(tmp_path):
+    """The companion's recorder writes on its own thread (record.start): what it writes,
+    in what order and in which chunks, is what the caller's own thread would have."""
+    a, b = FlightRecorder(tmp_path / "a", 1e9), FlightRecorder(tmp_path / "b", 1e9,
+                                                                 threaded=True)
+    for rec in (a, b):
+        _write_stream(rec)
+    b.drain()
+    assert b.counts == a.counts and b.counts["/mavlink/out"] == 3000
+    for rec in (a, b):
+        rec.close()
+    for name in ("flight.mcap", "flight.tlog"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+
+
+def test_a_threaded_recorder_never_queues_more_than_its_bound(tmp_path):
+    """A writer thread that cannot keep up (here: never runs) does not widen what a kill
+    loses: past QUEUE_S of sim time queued, the caller writes the oldest itself."""
+    from vtrack.logs import recorder as R
+
+    rec = FlightRecorder(tmp_path / "c", 1e9, threaded=True)
+    with rec._wlock:  # the writer thread is stuck behind this lock ...
+        pass
+    rec._thread, thread = None, rec._thread  # ... or gone: only the caller writes
+    rec._stopping = True
+    with rec._cv:
+        rec._cv.notify()
+    thread.join()
+    for k in range(2000):
+        rec.mavlink("out", k * 0.004, b"\xfd\x00")
+        assert rec._q[-1][0] - rec._q[0][0] <= R.QUEUE_S
+    assert rec.counts["/mavlink/out"] > 1900  # written by the caller, in order
+    rec.close()
+    assert rec.counts["/mavlink/out"] == 2000

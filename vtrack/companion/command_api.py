@@ -255,7 +255,8 @@ def _record_start(c, cmd):
             "companion_launch": json.dumps(c.launch, default=str),
             **cmd.args.get("metadata", {})}
     try:
-        c.recorder = FlightRecorder(folder, cmd.args.get("epoch_unix"), meta)
+        # its own writer thread: logging never delays a setpoint (vtrack/logs/recorder.py)
+        c.recorder = FlightRecorder(folder, cmd.args.get("epoch_unix"), meta, threaded=True)
     except OSError as e:
         return CompanionReply.refuse(_inside(c, f"record.start: {e.strerror or e}: "
                                                 f"{cmd.args.get('dir') or folder}"))
@@ -266,6 +267,7 @@ def _record_stop(c, cmd):
     if c.recorder is None:
         return CompanionReply.refuse("not recording")
     rec, c.recorder = c.recorder, None
+    rec.drain()  # the counts below are what is written
     c._recorder_closing = rec  # closed once this command is logged
     return CompanionReply.accept(dir=str(rec.folder), messages=rec.counts)
 
@@ -325,8 +327,8 @@ def dispatch(c, cmd, args: dict | None = None, blob: bytes | None = None,
             "reply": reply.to_dict(),
             "attachment": base64.b64encode(b).decode() if b else None})
     if c._recorder_closing is not None:
-        c.recorder_busy_s += c._recorder_closing.busy_s
         c._recorder_closing.close()
+        c.recorder_busy_s += c._recorder_closing.busy_s
         c._recorder_closing = None
     return reply
 

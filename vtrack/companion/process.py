@@ -312,8 +312,8 @@ def _publish_state(comp, links, last_state: float) -> float:
 
 def summary(comp, stages, links=None) -> dict:
     if comp.recorder is not None:
-        stages.add("recorder (inside the above)", comp.recorder.busy_s)
-    stages.add("recorder (inside the above)", comp.recorder_busy_s)
+        stages.add("recorder (its own thread)", comp.recorder.busy_s)
+    stages.add("recorder (its own thread)", comp.recorder_busy_s)
     if comp.vision_wait_s:
         stages.add("waiting for vision (inside control)", comp.vision_wait_s)
     s = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:],

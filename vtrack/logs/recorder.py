@@ -39,9 +39,11 @@ base64 in it), which the reader still reads; for benches and tests only.
 from __future__ import annotations
 
 import base64
+import collections
 import json
 import math
 import struct
+import threading
 import time
 from pathlib import Path
 
@@ -58,6 +60,7 @@ LOG_FORMAT = 2  # 1: all JSON, base64 bytes (before); 2: frames and MAVLink in p
 # bench/recorder_kill.py)
 CHUNK_PERIOD_S = 0.25
 CHUNK_BYTES = 1 << 20     # a chunk is also closed at this size (uncompressed)
+QUEUE_S = 0.2             # threaded: sim time queued at most before the caller writes
 _MESSAGE_RECORD = 31      # bytes of an MCAP Message record besides its data
 _MAX_T_S = 9.2e9           # log times below 2**63 ns (292 years)
 
@@ -113,7 +116,7 @@ class FlightRecorder:
 
     def __init__(self, folder, epoch_unix: float | None = None, metadata: dict | None = None,
                  chunk_period_s: float | None = CHUNK_PERIOD_S, chunk_bytes: int = CHUNK_BYTES,
-                 log_format: int = LOG_FORMAT):
+                 log_format: int = LOG_FORMAT, threaded: bool = False):
         from mcap.writer import CompressionType, Writer
 
         self.folder = Path(folder)
@@ -150,14 +153,74 @@ class FlightRecorder:
         self.seq = 0
         self.closed = False
         self.busy_s = 0.0  # wall time spent in the recorder
+        self.error: str | None = None  # why the writer thread stopped writing, if it did
+        # threaded: the calls below only queue their message (in call order) and a writer
+        # thread does the work; the caller writes the queue itself (in order) once it spans
+        # more than QUEUE_S of sim time, so a SIGKILL still loses ≤ QUEUE_S + the open
+        # chunk's CHUNK_PERIOD_S (≤ 0.5 s); drain() and close() write all of it
+        self.threaded = bool(threaded)
+        self._q: collections.deque = collections.deque()  # (t_s, fn, args)
+        self._wlock = threading.Lock()  # held while writing: the order is the queue's
+        self._cv = threading.Condition()
+        self._stopping = False
+        self._thread = None
+        if self.threaded:
+            self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
+            self._thread.start()
 
-    def _put(self, topic: str, t_s: float, obj, may_close: bool = True):
-        data = obj if isinstance(obj, bytes) else json.dumps(obj, separators=(",", ":")).encode()
+    # ----------------------------------------------------------------- threading
+    def _submit(self, t_s: float, fn, *args):
+        if not self.threaded:
+            t0 = time.perf_counter()
+            fn(*args)
+            self.busy_s += time.perf_counter() - t0
+            return
+        q = self._q
+        q.append((t_s, fn, args))
+        with self._cv:
+            self._cv.notify()
+        if t_s - q[0][0] > QUEUE_S:  # the writer fell behind: help, in order
+            self._write_queued(until_s=t_s - QUEUE_S / 2)
+
+    def _write_queued(self, until_s: float | None = None):
+        """Write queued messages in order (all, or while the oldest is before ``until_s``)."""
+        with self._wlock:
+            t0 = time.perf_counter()
+            q = self._q
+            while q and (until_s is None or q[0][0] < until_s):
+                _, fn, args = q.popleft()
+                if self.error is None:
+                    try:
+                        fn(*args)
+                    except Exception as e:  # a full disk: say so once, keep flying
+                        self.error = f"{type(e).__name__}: {e}"
+            self.busy_s += time.perf_counter() - t0
+
+    def _writer(self):
+        while True:
+            with self._cv:
+                while not self._q and not self._stopping:
+                    self._cv.wait()
+                if not self._q and self._stopping:
+                    return
+            self._write_queued()
+
+    def drain(self):
+        """Everything queued written (to the open chunk); counts are exact after this."""
+        if self.threaded:
+            self._write_queued()
+
+    @staticmethod
+    def _time(t_s) -> float:
         t = float(t_s)  # numpy scalars too
         if not (math.isfinite(t) and t < _MAX_T_S):
             # before the writer: a time mcap cannot store (a stranger's truth sample's
             # "t": 1e308) would leave its chunk half-written and the log unclosable
             raise ValueError(f"log time {t_s!r} s out of range")
+        return t
+
+    def _put(self, topic: str, t_s: float, obj, may_close: bool = True):
+        data = obj if isinstance(obj, bytes) else json.dumps(obj, separators=(",", ":")).encode()
         ns = max(0, int(round(t_s * 1e9)))
         if self._disk_t_ns is None:
             self._disk_t_ns = ns
@@ -191,9 +254,10 @@ class FlightRecorder:
     # ----------------------------------------------------------------- streams
     def mavlink(self, direction: str, t_s: float, data: bytes):
         """A raw MAVLink packet; ``direction`` "out" (from the vehicle) or "in"."""
-        if self.closed:
-            return
-        t0 = time.perf_counter()
+        if not self.closed:
+            self._submit(self._time(t_s), self._mavlink, direction, t_s, bytes(data))
+
+    def _mavlink(self, direction: str, t_s: float, data: bytes):
         msgid, sysid, compid = packet_header(data)
         topic = f"/mavlink/{direction}"
         if topic in self._pb:
@@ -202,14 +266,14 @@ class FlightRecorder:
             self._put(topic, t_s, {"msgid": msgid, "sysid": sysid, "compid": compid,
                                    "data": base64.b64encode(data).decode()})
         self._tlog.write(struct.pack(">Q", int(round((self.epoch + t_s) * 1e6))) + data)
-        self.busy_s += time.perf_counter() - t0
 
     def frame(self, t_s: float, jpeg: bytes, meta_json: bytes):
-        if self.closed:
-            return
-        t0 = time.perf_counter()
+        if not self.closed:
+            self._submit(self._time(t_s), self._frame, t_s, bytes(jpeg), bytes(meta_json))
+
+    def _frame(self, t_s: float, jpeg: bytes, meta_json: bytes):
         if "/camera/image" in self._pb:
-            img = pb.encode_image(t_s, bytes(jpeg))
+            img = pb.encode_image(t_s, jpeg)
         else:
             sec = int(t_s)
             img = {"timestamp": {"sec": sec, "nsec": int(round((t_s - sec) * 1e9))},
@@ -217,20 +281,28 @@ class FlightRecorder:
                    "data": base64.b64encode(jpeg).decode()}
         # an image and its metadata always land in the same chunk
         self._put("/camera/image", t_s, img, may_close=False)
-        self._put("/camera/meta", t_s, bytes(meta_json))
-        self.busy_s += time.perf_counter() - t0
+        self._put("/camera/meta", t_s, meta_json)
 
     def json(self, topic: str, t_s: float, obj):
-        """Truth, companion state, clock ticks, commands: JSON objects (or their bytes)."""
+        """Truth, companion state, clock ticks, commands: JSON objects (or their bytes;
+        an object is serialised here, so the caller may change it afterwards)."""
         if not self.closed:
-            t0 = time.perf_counter()
-            self._put(topic, t_s, obj)
-            self.busy_s += time.perf_counter() - t0
+            if topic not in self.ch:
+                raise KeyError(f"no channel {topic!r}")
+            data = bytes(obj) if isinstance(obj, (bytes, bytearray, memoryview)) else \
+                json.dumps(obj, separators=(",", ":")).encode()
+            self._submit(self._time(t_s), self._put, topic, t_s, data)
 
     def close(self):
         if self.closed:
             return
         self.closed = True
+        if self._thread is not None:
+            with self._cv:
+                self._stopping = True
+                self._cv.notify()
+            self._thread.join()
+        self._write_queued()
         try:
             if self._open_n:
                 self.chunks += 1
