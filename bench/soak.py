@@ -171,7 +171,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     cmd_line = "python bench/soak.py " + " ".join(argv if argv is not None else sys.argv[1:])
     print(f"command: {cmd_line}")
-    print(f"load at start: {os.getloadavg()}")
+    print(f"load at start: {os.getloadavg()}; uptime: "
+          f"{subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="vtrack-soak-")) / "run"
     port = free_port()
     env = {**os.environ, "PYTHONPATH": str(_common.ROOT)}
@@ -262,6 +263,16 @@ def main(argv=None) -> int:
               f"p50 change {fmt(d_age and 100 * d_age, '{:+.1f}')} % (target: within ±10 %)")
         ok &= d_rtf is not None and abs(d_rtf) <= 0.10
         ok &= d_age is not None and abs(d_age) <= 0.10
+        # the follow held: the companion "following" in every sample after the take-over
+        # (the first 10 wall s: reference, follow, OFFBOARD), and vision still succeeding
+        later = [x for x in samples if x["wall"] > 10.0]
+        modes: dict = {}
+        for x in later:
+            modes[str(x["mode"])] = modes.get(str(x["mode"]), 0) + 1
+        held = bool(later) and all(x["mode"] == "following" for x in later)
+        print(f"follow held: {'yes' if held else 'NO'} (companion mode in the {len(later)} "
+              f"samples after 10 s: {modes})")
+        ok &= held
         r0, r1 = first.get("rss_end_kB") or {}, lastw.get("rss_end_kB") or {}
         rs = samples[0]["rss"] if samples else {}
         for n in sorted(set(r0) | set(r1)):
@@ -280,7 +291,10 @@ def main(argv=None) -> int:
                   f"{fmt(sm.get('real_time_factor'), '{:.4f}')}, vision latency_ms "
                   f"{sm.get('vision', {}).get('latency_ms')}, exposure_to_command_ms "
                   f"{sm.get('vision', {}).get('exposure_to_command_ms')}, frames "
-                  f"{sm.get('frames')}, stop_reason {sm.get('stop_reason')!r}")
+                  f"{sm.get('frames')}, stop_reason {sm.get('stop_reason')!r}, diverged "
+                  f"{sm.get('diverged')}, tracking {sm.get('tracking')}, realtime "
+                  f"{sm.get('realtime')}")
+            ok &= not sm.get("diverged", True)
         print(f"run folder {out}")
         if a.json:
             Path(a.json).write_text(json.dumps({"command": cmd_line, "samples": samples,
