@@ -169,7 +169,7 @@ def main(argv=None) -> int:
                     help="extra `sitl run` options, e.g. \"--companion-args '--vehicle-timeout "
                     "30'\" (a loaded box stalls real-time processes for seconds)")
     a = ap.parse_args(argv)
-    cmd_line = "python bench/soak.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd_line = "python bench/soak.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     print(f"command: {cmd_line}")
     print(f"load at start: {os.getloadavg()}; uptime: "
           f"{subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")

@@ -71,6 +71,34 @@ def rss_kb(pid: int) -> int | None:
     return None
 
 
+def rss_parts(pid: int) -> dict | None:
+    """RSS (kB) of ``pid`` by kind of mapping, from /proc/PID/smaps: ``heap`` (the main
+    malloc arena, [heap]), ``anon`` (anonymous maps: the other threads' malloc arenas,
+    Rust's allocations in zenoh, large buffers), ``files`` (code and data of the
+    interpreter and extension modules, paged in on first use), ``stack``; and the
+    thread count."""
+    out = {"heap": 0, "anon": 0, "files": 0, "stack": 0}
+    name = None
+    try:
+        for line in open(f"/proc/{pid}/smaps"):
+            head = line.split(None, 1)[0]
+            if "-" in head and not head.endswith(":"):  # a mapping's first line
+                parts = line.split()
+                name = parts[5] if len(parts) > 5 else ""
+            elif head == "Rss:":
+                kb = int(line.split()[1])
+                kind = ("heap" if name == "[heap]" else "stack" if name.startswith("[stack")
+                        else "anon" if name == "" or name.startswith("[anon") else
+                        "files" if not name.startswith("[") else "anon")
+                out[kind] += kb
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("Threads:"):
+                out["threads"] = int(line.split()[1])
+    except OSError:
+        return None
+    return out
+
+
 # ------------------------------------------------------------------ payload pools
 def mavlink_frames(rng: random.Random) -> list[bytes]:
     mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
@@ -241,6 +269,10 @@ def main(argv=None) -> int:
                     help="then this many fuzz datagrams to the vehicle's UDP link (default 0)")
     ap.add_argument("--udp-rate", type=float, default=5000.0,
                     help="UDP datagrams a second (default 5000)")
+    ap.add_argument("--tracemalloc", type=int, default=0, metavar="FRAMES",
+                    help="run the vehicle under tracemalloc (FRAMES deep) and print what the "
+                    "Python heap gained in each round, by allocation site (slow: the vehicle "
+                    "runs 2-3x slower); default off")
     ap.add_argument("--settle", type=float, default=15.0,
                     help="seconds after the fuzz before the last RSS and liveness check")
     a = ap.parse_args(argv)
@@ -261,7 +293,11 @@ def main(argv=None) -> int:
         link = ["--no-udp"]
     print(f"command: python bench/zenoh_fuzz.py {' '.join(argv if argv is not None else sys.argv[1:])}"
           f"; load {os.getloadavg()}", flush=True)
-    veh = subprocess.Popen([*py, "vehicle", "--listen", endpoint, "--clock", "free",
+    vpy = py
+    if a.tracemalloc > 0:  # the vehicle dumps a snapshot on SIGUSR1 (tracemalloc_snapshots)
+        vpy = [sys.executable, "-c", TRACED_VEHICLE, str(a.tracemalloc),
+               os.path.join(tmp, "vehicle-heap")]
+    veh = subprocess.Popen([*vpy, "vehicle", "--listen", endpoint, "--clock", "free",
                             "--no-camera", *link, "--sysid", str(a.sysid)],
                            env=env, stdout=logs["vehicle"], stderr=subprocess.STDOUT)
     time.sleep(1.0)
@@ -305,6 +341,10 @@ def main(argv=None) -> int:
                            "truth")]
             time.sleep(1.0)
             rss_rounds = []
+            parts = [rss_parts(veh.pid)]  # before round 1, then after each
+            snaps = Snapshots(veh, os.path.join(tmp, "vehicle-heap")) if a.tracemalloc else None
+            if snaps:
+                snaps.take("before round 1")
             for rnd in range(1, a.rounds + 1):
                 if a.rounds > 1:
                     print(f"round {rnd}", flush=True)
@@ -323,6 +363,9 @@ def main(argv=None) -> int:
                     dead = [pn for pn, p in procs.items() if p.poll() is not None]
                     print(f"{name:24s} {n:8d} samples in {time.monotonic() - t0:6.1f} s"
                           f"{'  DEAD: ' + ', '.join(dead) if dead else ''}", flush=True)
+                if snaps:
+                    snaps.take(f"after round {rnd}")
+                parts.append(rss_parts(veh.pid))
                 if a.queries <= 0:
                     rss_rounds.append({n: rss_kb(p.pid) for n, p in procs.items()})
                     continue
@@ -372,6 +415,17 @@ def main(argv=None) -> int:
               f"{'answers: ' + str((st1 or {}).get('state', st1))[:80] if st1 else 'NO ANSWER'}")
         for i, r in enumerate(rss_rounds, 1):
             print(f"RSS after round {i}: " + ", ".join(f"{n} {v} kB" for n, v in r.items()))
+        if len(rss_rounds) > 2:  # after a warm-up round: the queues are full by then
+            v1, vn = rss_rounds[1]["vehicle"], rss_rounds[-1]["vehicle"]
+            print(f"vehicle RSS after the warm-up round (round 1): after round 2 {v1} kB, "
+                  f"after round {len(rss_rounds)} {vn} kB: {100 * (vn - v1) / v1:+.1f} % "
+                  "(target: flat, ≤ 5 %)")
+        for i, pp in enumerate(parts):
+            print(f"vehicle RSS by mapping {'before round 1' if i == 0 else f'after round {i}'}"
+                  ": " + (", ".join(f"{k} {v}" + ("" if k == "threads" else " kB")
+                                    for k, v in pp.items()) if pp else "?"))
+        if snaps:
+            snaps.report()
         if udp_rss:
             print("vehicle RSS during the UDP phase (kB, every 10^5 datagrams): "
                   + ", ".join(str(r) for r in udp_rss)
@@ -413,6 +467,76 @@ def main(argv=None) -> int:
                                                "foreign", "armed", "mode",
                                                "dropped_queue_full")))
     return status
+
+
+#: ``python -c`` for a vehicle under tracemalloc: argv = FRAMES PREFIX vehicle ARGS...;
+#: SIGUSR1 writes PREFIX-<k>.snap (a tracemalloc snapshot) and PREFIX-<k>.done
+TRACED_VEHICLE = """
+import signal, sys, tracemalloc
+frames, prefix = int(sys.argv[1]), sys.argv[2]
+tracemalloc.start(frames)
+k = [0]
+def dump(*_):
+    tracemalloc.take_snapshot().dump(f"{prefix}-{k[0]}.snap")
+    open(f"{prefix}-{k[0]}.done", "w").write(str(tracemalloc.get_traced_memory()))
+    k[0] += 1
+signal.signal(signal.SIGUSR1, dump)
+from vtrack.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+class Snapshots:
+    """tracemalloc snapshots of the vehicle (``--tracemalloc``), taken between rounds."""
+
+    def __init__(self, veh, prefix: str):
+        self.veh, self.prefix, self.names = veh, prefix, []
+
+    def take(self, name: str, timeout: float = 120.0) -> bool:
+        k = len(self.names)
+        self.veh.send_signal(signal.SIGUSR1)
+        end = time.monotonic() + timeout
+        while not os.path.exists(f"{self.prefix}-{k}.done") and time.monotonic() < end:
+            time.sleep(0.2)
+        ok = os.path.exists(f"{self.prefix}-{k}.done")
+        self.names.append(name if ok else None)
+        print(f"tracemalloc snapshot {k} ({name}): "
+              f"{open(f'{self.prefix}-{k}.done').read() if ok else 'NOT TAKEN'} "
+              "(traced bytes now, peak)", flush=True)
+        return ok
+
+    def report(self, top: int = 12):
+        import tracemalloc
+
+        snaps = [(n, tracemalloc.Snapshot.load(f"{self.prefix}-{k}.snap"))
+                 for k, n in enumerate(self.names) if n is not None]
+        filt = [tracemalloc.Filter(False, tracemalloc.__file__),
+                tracemalloc.Filter(False, "<frozen importlib._bootstrap*>")]
+        snaps = [(n, s.filter_traces(filt)) for n, s in snaps]
+        for (n0, s0), (n1, s1) in list(zip(snaps, snaps[1:])) + (
+                [(snaps[0], snaps[-1])] if len(snaps) > 2 else []):
+            diff = s1.compare_to(s0, "lineno")
+            total = sum(d.size_diff for d in diff)
+            print(f"\nPython heap of the vehicle, {n0} → {n1}: {total / 1e6:+.2f} MB "
+                  f"in all; the top {top} allocation sites:")
+            for d in diff[:top]:
+                fr = d.traceback[0]
+                print(f"  {d.size_diff / 1e6:+8.3f} MB {d.count_diff:+8d} blocks  "
+                      f"{_short(fr.filename)}:{fr.lineno}")
+        if len(snaps) >= 2:  # where the biggest growth of round 1 was allocated from
+            diff = snaps[1][1].compare_to(snaps[0][1], "traceback")
+            for d in diff[:3]:
+                print(f"\n{d.size_diff / 1e6:+.3f} MB in {d.count_diff:+d} blocks, "
+                      f"{snaps[0][0]} → {snaps[1][0]}, allocated from:")
+                for fr in list(d.traceback)[-8:]:
+                    print(f"    {_short(fr.filename)}:{fr.lineno}")
+
+
+def _short(path: str) -> str:
+    for mark in ("/site-packages/", "/vtrack/", "/lib/python"):
+        if mark in path:
+            return path[path.index(mark) + 1:]
+    return path
 
 
 def vehicle_summary(path) -> dict | None:

@@ -19,7 +19,7 @@ from vtrack.companion.estimator.relative_pose import (RelativePoseEstimator, Tel
                                                       propagate)
 from vtrack.companion.estimator.timing import (SIGMA_R_RAD, estimate_rates,
                                                timing_weight)
-from vtrack.companion.realtime import next_deadline
+from vtrack.companion.realtime import LogHistogram, RealtimeStats, compact_series, next_deadline
 from vtrack.geometry.so3 import exp_so3, log_so3
 
 PY = [sys.executable, "-m", "vtrack.cli"]
@@ -37,6 +37,33 @@ def test_next_deadline_on_time_and_after_a_stall():
 
 
 # ------------------------------------------------------------------ timing weight
+def test_per_period_figures_in_fixed_memory_keep_their_percentiles():
+    """A run of hours appends ~250 latenesses a second: the histogram keeps count, max and
+    percentiles within its bin width (0.5 %) of NumPy's, in a fixed number of bins."""
+    rng = np.random.default_rng(4)
+    x = np.concatenate([rng.exponential(0.3, 200_000), rng.uniform(20, 80, 300), [0.0, 1e-6]])
+    h = LogHistogram()
+    size = h.bins.nbytes
+    for v in x:
+        h.append(v)
+    assert h.bins.nbytes == size and len(h) == x.size and h.max == x.max()
+    for q in (50, 90, 99, 99.9):
+        want = np.percentile(x, q)
+        assert abs(h.percentile(q) - want) <= 0.006 * want + 1e-3, (q, h.percentile(q), want)
+    over = int((x > 50.0).sum())
+    assert abs(h.count_over(50.0) - over) <= 3  # to the bin holding 50 ms
+    rts = RealtimeStats()
+    for v in (1.0, 2.0, 60.0):
+        rts.period(0.0, v * 1e-3)
+    d = rts.as_dict()
+    assert d["control_late_ms"]["n"] == 3 and d["control_stalls_over_50ms"] == 1
+    assert d["control_late_ms"]["max"] == pytest.approx(60.0)
+    s = compact_series([1.5, 2.5])
+    s.append(3.5)
+    assert len(s) == 3 and s[-1] == 3.5 and np.percentile(np.asarray(s, float), 50) == 2.5
+    assert s.itemsize == 4  # 4 bytes a value, not a float object and a list slot
+
+
 def test_timing_weight_is_one_for_exact_times_or_a_still_view_and_falls_with_both():
     assert timing_weight(1.0, 0.5, 0.0) == (1.0, 1.0)
     assert timing_weight(0.0, 0.0, 0.05) == (1.0, 1.0)

@@ -438,6 +438,11 @@ def main_standard(args) -> int:
                     "--intrinsics)")
     if args.hover_thrust is not None and not 0.0 < args.hover_thrust < 1.0:
         return fail(f"--hover-thrust {args.hover_thrust:g}: must be in (0, 1)")
+    from vtrack.wire.mav import apply_signing_argument  # before any Codec/Parser is made
+
+    why = apply_signing_argument(args.signing_key)
+    if why:
+        return fail(why)
     try:
         check_mavlink_url(args.mavlink)
         calib = load_calibration(args.calibration) if args.calibration else None

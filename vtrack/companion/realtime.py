@@ -40,14 +40,68 @@ vision and the wait for the next period.  At ``--speed`` ≠ 1 the map does not 
 from __future__ import annotations
 
 import gc
+import math
 import queue
 import sys
 import threading
 import time
+from array import array
 
 import numpy as np
 
-__all__ = ["tune_runtime", "RealtimeStats", "run_realtime", "next_deadline"]
+__all__ = ["tune_runtime", "RealtimeStats", "run_realtime", "next_deadline", "LogHistogram",
+           "compact_series"]
+
+
+class LogHistogram:
+    """A fixed-memory record of a per-period figure (ms ≥ 0) over a run of any length: a
+    histogram of log-spaced bins (``rel`` relative width, 0.5 % by default: percentiles
+    within ±0.25 % of the value, exact below ``lo``), the exact count, max and last value.
+    A 1 h real-time flight appends ~900 000 control-period latenesses: as a list of floats
+    that is ~29 MB growing at 8 kB/s (bench/soak.py saw the companion's RSS climb); this
+    stays at ``8 · bins`` bytes."""
+
+    def __init__(self, lo: float = 1e-3, hi: float = 1e6, rel: float = 0.005):
+        self.lo, self.k = float(lo), 1.0 / math.log1p(rel)
+        self.bins = np.zeros(int(math.log(hi / lo) * self.k) + 2, dtype=np.int64)
+        self.n, self.max, self.last = 0, -math.inf, None
+
+    def append(self, x: float):
+        x = float(x)
+        i = 0 if x <= self.lo else min(len(self.bins) - 1,
+                                        1 + int(math.log(x / self.lo) * self.k))
+        self.bins[i] += 1
+        self.n += 1
+        self.last = x
+        if x > self.max:
+            self.max = x
+
+    def __len__(self):
+        return self.n
+
+    def count_over(self, x: float) -> int:
+        """Values above ``x`` (to the bin: exact for a bin edge)."""
+        i = 0 if x <= self.lo else 1 + int(math.log(x / self.lo) * self.k)
+        return int(self.bins[min(len(self.bins), i + 1):].sum())
+
+    def percentile(self, q: float) -> float:
+        """The q-th percentile (0..100), the geometric middle of its bin (≤ max)."""
+        if self.n == 0:
+            raise ValueError("no values")
+        rank = max(1, math.ceil(q / 100.0 * self.n))
+        i = int(np.searchsorted(np.cumsum(self.bins), rank))
+        if i == 0:
+            return min(self.lo, self.max)
+        mid = self.lo * math.exp((i - 0.5) / self.k)
+        return min(mid, self.max)
+
+
+def compact_series(xs) -> array:
+    """A per-frame series (vision ms, exposure → command ms) as float32 in an
+    ``array``: 4 bytes a value instead of a float object and a list slot (32), with the
+    list's append/len/[-1] and NumPy's buffer protocol (percentiles unchanged to float32's
+    7 digits).  A real-time loop swaps its companion's lists for these at its start."""
+    return xs if isinstance(xs, array) else array("f", xs)
 
 
 def tune_runtime(switch_interval_s: float = 0.001, gen0: int = 50_000) -> dict:
@@ -90,10 +144,10 @@ class RealtimeStats:
         from vtrack.companion.standard import StreamClock
 
         self.clock = StreamClock(window_s=window_s, jump_s=1.0)
-        self.late_ms: list = []
+        self.late_ms = LogHistogram()  # per period: fixed memory (a run may last hours)
         self.skipped = 0
         self.extra = 0  # periods run at once for a fresh vision result
-        self.e2c_wall_ms: list = []
+        self.e2c_wall_ms = compact_series([])
         self._t_seen = None
         self._n_e2c = 0
         self.tuning: dict = {}
@@ -142,12 +196,14 @@ class RealtimeStats:
                     "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)),
                     "max": float(a.max())}
 
-        late = np.asarray(self.late_ms, dtype=float)
+        h = self.late_ms
+        late = None if not h.n else {"n": h.n, **{f"p{q}": h.percentile(q) for q in (50, 90, 99)},
+                                     "max": h.max}
         return {"exposure_to_command_wall_ms": pct(self.e2c_wall_ms),
-                "control_late_ms": pct(self.late_ms),
+                "control_late_ms": late,
                 "control_periods_skipped": self.skipped,
                 "control_periods_for_vision": self.extra,
-                "control_stalls_over_50ms": int((late > 50.0).sum()) if late.size else 0,
+                "control_stalls_over_50ms": h.count_over(50.0) if h.n else 0,
                 "runtime": self.tuning}
 
 
@@ -162,6 +218,9 @@ def run_realtime(comp, links, args, stop, stages):
     results: queue.Queue = queue.Queue()
     to_log: queue.Queue = queue.Queue()  # frames for the recorder (control thread only)
     rts = comp.realtime = RealtimeStats()
+    # per-frame series in 4 bytes a value: a real-time run may last hours (bench/soak.py)
+    comp.vision_ms = compact_series(comp.vision_ms)
+    comp.exposure_to_command_ms = compact_series(comp.exposure_to_command_ms)
 
     def vision_loop():
         while not stop.is_set():

@@ -53,6 +53,7 @@ import numpy as np
 from vtrack.geometry.camera import Intrinsics
 
 __all__ = ["timesync_sample", "TimeSync", "StreamClock", "px4_thrust", "hover_from_airframe",
+           "HoverThrustEstimator",
            "load_calibration", "scale_intrinsics", "CalibrationError", "percentile",
            "parse_sdp", "rtp_header", "H264Depacketizer"]
 
@@ -246,6 +247,100 @@ def px4_thrust(u1_n: float, mass_kg: float, gravity: float, hover: float) -> flo
         raise ValueError(f"hover thrust {hover!r}: must be in (0, 1)")
     f = max(0.0, -float(u1_n))
     return min(1.0, hover * f / (mass_kg * gravity))
+
+
+class HoverThrustEstimator:
+    """PX4's hover-thrust estimator (``mc_hover_thrust_estimator``, a zero-order EKF of one
+    state) for the companion's standard link: the normalised thrust that holds the
+    airframe, learnt in flight from the thrust it commands and the specific force the
+    autopilot's IMU measures (HIGHRES_IMU ``zacc``, body FRD, m/s²).
+
+    Model, as PX4's own position controller assumes (:func:`px4_thrust`): thrust is linear
+    in the normalised command through (0, 0) and (hover, g), so the specific force along
+    the body's up axis is ``f = −zacc = g · T / T_h``, T the command and T_h the hover
+    thrust.  PX4's estimator uses the vertical acceleration of its local position with the
+    vertical thrust component; along the body axis the IMU gives the same without the
+    tilt (and without differentiating a velocity).
+
+    Per sample: predict ``P += q² dt²`` (random walk of T_h, PX4's HTE_HT_NOISE per s),
+    linearise ``H = −g T / T_h²``, innovation ``ν = f − g T / T_h`` of variance
+    ``S = H P H + R``; a sample whose test ratio ``ν² / (γ² S)`` exceeds 1 (γ = HTE_ACC_GATE,
+    3) is not fused (counted); else ``K = P H / S``, ``T_h += K ν``, ``P = (1 − K H) P``.
+    R, the accelerometer's noise as the filter sees it (vibration, drag, turbulence, the
+    thrust's own lag), is learnt from the residuals as PX4 does (a low-pass over
+    ``ν_post² + H P H`` with time constant ``noise_tau_s``, kept in [0.01, 400]).
+    A persistent bias (the low-passed signed test ratio beyond ±0.2: the hover thrust
+    changed, a payload dropped, a battery sagging) bumps P by 10³ q² dt² a sample, as
+    PX4's ``bumpStateVariance``, so the filter moves on instead of trusting its past.
+    ``valid`` once ``std`` ≤ ``valid_std`` after ``min_samples`` fused (PX4 publishes
+    ``valid`` on a variance bound too), as the position controller then uses it
+    (MPC_USE_HTE).  T_h stays in [0.05, 0.95].  Samples with a saturated or tiny command
+    (T outside [t_min, t_max]) say nothing of T_h and are skipped by :meth:`update`.
+    """
+
+    def __init__(self, hover0: float = 0.5, std0: float = 0.1, process_std_per_s: float = 0.0036,
+                 acc_var0: float = 5.0, gate: float = 3.0, noise_tau_s: float = 2.0,
+                 valid_std: float = 0.01, min_samples: int = 50, gravity: float = 9.81,
+                 t_min: float = 0.05, t_max: float = 0.95):
+        if not 0.0 < hover0 < 1.0:
+            raise ValueError(f"hover thrust {hover0!r}: must be in (0, 1)")
+        self.x, self.P = float(hover0), float(std0) ** 2
+        self.q2 = float(process_std_per_s) ** 2
+        self.R = float(acc_var0)
+        self.gate, self.tau, self.g = float(gate), float(noise_tau_s), float(gravity)
+        self.valid_std, self.min_samples = float(valid_std), int(min_samples)
+        self.t_min, self.t_max = float(t_min), float(t_max)
+        self.fused = self.rejected = self.skipped = self.bumps = 0
+        self.last_ratio = self.ratio_lpf = 0.0
+
+    @property
+    def std(self) -> float:
+        return math.sqrt(self.P)
+
+    @property
+    def valid(self) -> bool:
+        return self.fused >= self.min_samples and self.std <= self.valid_std
+
+    def update(self, thrust: float, f_up: float, dt: float) -> bool:
+        """One IMU sample: ``thrust`` the normalised command in force over it, ``f_up`` the
+        specific force along the body's up axis (−zacc, m/s²), ``dt`` since the last
+        sample (s).  Returns whether it was fused."""
+        if not (math.isfinite(thrust) and math.isfinite(f_up) and math.isfinite(dt)):
+            self.skipped += 1
+            return False
+        self.P += self.q2 * max(0.0, dt) ** 2
+        if not self.t_min <= thrust <= self.t_max:
+            self.skipped += 1
+            return False
+        x, g = self.x, self.g
+        H = -g * thrust / (x * x)
+        nu = f_up - g * thrust / x
+        S = H * self.P * H + self.R
+        self.last_ratio = nu * nu / (self.gate ** 2 * S)
+        b = max(0.0, dt) / (1.0 + max(0.0, dt))  # the signed ratio, low-passed over 1 s
+        self.ratio_lpf = (1 - b) * self.ratio_lpf + b * math.copysign(
+            min(self.last_ratio, 1.0), nu)
+        if abs(self.ratio_lpf) > 0.2:
+            self.P += 1e3 * self.q2 * max(0.0, dt) ** 2
+            self.bumps += 1
+        if self.last_ratio > 1.0:
+            self.rejected += 1
+            return False
+        K = self.P * H / S
+        self.x = min(0.95, max(0.05, x + K * nu))
+        self.P = max((1.0 - K * H) * self.P, 1e-10)
+        a = max(0.0, dt) / (self.tau + max(0.0, dt))  # the residual after the update
+        H = -g * thrust / (self.x * self.x)
+        res = f_up - g * thrust / self.x
+        self.R = min(400.0, max(0.01, (1 - a) * self.R + a * (res * res + H * self.P * H)))
+        self.fused += 1
+        return True
+
+    def stats(self) -> dict:
+        return {"hover_thrust": self.x, "std": self.std, "valid": self.valid,
+                "fused": self.fused, "rejected": self.rejected, "skipped": self.skipped,
+                "bumps": self.bumps,
+                "acc_noise_std_m_s2": math.sqrt(self.R)}
 
 
 def hover_from_airframe(mass_kg: float, gravity: float, thrust_max_n: float) -> float:

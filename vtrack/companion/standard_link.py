@@ -6,7 +6,9 @@
   ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, a serial device ``/dev/ttyX[,BAUD]`` (default
   57600, PX4's TELEM2).  The companion is component 191 (MAV_COMP_ID_ONBOARD_COMPUTER) of
   the vehicle's system ``--sysid``, and sends only what PX4 accepts: SET_ATTITUDE_TARGET
-  (body rates, PX4's normalised thrust from MPC_THR_HOVER, read with PARAM_REQUEST_READ),
+  (body rates, PX4's normalised thrust from MPC_THR_HOVER, read with PARAM_REQUEST_READ,
+  then estimated in flight from HIGHRES_IMU as PX4's hover-thrust estimator does and used
+  once its σ ≤ 0.01, unless ``--hover-thrust`` fixed it),
   GIMBAL_MANAGER_SET_ATTITUDE after taking primary control with
   DO_GIMBAL_MANAGER_CONFIGURE (released when streaming stops), COMMAND_LONG DO_SET_MODE
   for OFFBOARD, SET_MESSAGE_INTERVAL, TIMESYNC, PARAM_REQUEST_READ, STATUSTEXT, a 1 Hz
@@ -47,8 +49,9 @@ from collections import Counter, deque
 import numpy as np
 
 from vtrack.companion.core import COMP_COMPANION, Engagement
-from vtrack.companion.standard import (StreamClock, TimeSync, hover_from_airframe,
-                                       percentile, px4_thrust, scale_intrinsics)
+from vtrack.companion.standard import (HoverThrustEstimator, StreamClock, TimeSync,
+                                       hover_from_airframe, percentile, px4_thrust,
+                                       scale_intrinsics)
 from vtrack.wire.frame_meta import FrameMeta
 from vtrack.wire.mav import Codec, Parser, mavlink, packet_header, split_packets
 
@@ -62,7 +65,10 @@ SENT_IN_DRY_RUN = frozenset({A.MAVLINK_MSG_ID_HEARTBEAT, A.MAVLINK_MSG_ID_TIMESY
 _DRY_RUN_COMMANDS = frozenset({A.MAV_CMD_SET_MESSAGE_INTERVAL})
 #: parsed by the link itself (the core parses its own: ODOMETRY, HEARTBEAT, ...)
 _LINK_IDS = frozenset({A.MAVLINK_MSG_ID_TIMESYNC, A.MAVLINK_MSG_ID_PARAM_VALUE,
-                       A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS})
+                       A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
+                       A.MAVLINK_MSG_ID_HIGHRES_IMU})
+#: HIGHRES_IMU rate asked for (PX4's onboard link streams it at 50 Hz already)
+IMU_RATE_HZ = 50.0
 
 
 class LinkError(RuntimeError):
@@ -399,6 +405,14 @@ class StandardLink:
         self.withheld: Counter = Counter()
         self.hover = hover
         self.hover_source = "--hover-thrust" if hover is not None else None
+        # in-flight estimate (HoverThrustEstimator): used once valid unless --hover-thrust
+        # fixed the value (then only logged), as PX4's MPC_USE_HTE
+        self.hover_est: HoverThrustEstimator | None = None
+        self.hover_initial: tuple | None = None  # (value, source) before the estimate
+        self.use_hover_estimate = hover is None
+        self._last_thrust: float | None = None
+        self._imu_t: float | None = None
+        self._imu_requested = False
         self._param_timeout = param_timeout_s
         self._param_t0 = None
         self._next_param = self._next_ts = self._next_hb = 0.0
@@ -422,8 +436,36 @@ class StandardLink:
     def _set_hover(self, h: float, source: str):
         sc = self.comp.sc.vehicle
         self.hover, self.hover_source = float(h), source
-        self.comp.thrust_of = lambda u1: px4_thrust(u1, sc.mass_kg, sc.gravity_m_s2, self.hover)
+        if self.hover_est is None:
+            self.hover_initial = (float(h), source)
+            self.hover_est = HoverThrustEstimator(hover0=float(h), gravity=sc.gravity_m_s2)
+
+        def thrust_of(u1):
+            self._last_thrust = px4_thrust(u1, sc.mass_kg, sc.gravity_m_s2, self.hover)
+            return self._last_thrust
+
+        self.comp.thrust_of = thrust_of
         self.comp.events.append((self.comp.t, f"hover thrust {h:.3f} ({source})"))
+
+    def _on_imu(self, m):
+        """HIGHRES_IMU: the specific force the autopilot measures, with the thrust we
+        command, to the hover-thrust estimator — only while the vehicle flies our
+        setpoints (OFFBOARD, streaming, not a dry run: else the thrust is not ours)."""
+        t = m.time_usec * 1e-6
+        dt = 0.0 if self._imu_t is None else t - self._imu_t
+        if self._imu_t is not None and dt <= 0:
+            return  # a repeat or a reordered datagram
+        self._imu_t = t
+        comp, est = self.comp, self.hover_est
+        if est is None or self.dry_run or self._last_thrust is None or not comp.streaming                 or comp.eng is None or not comp.eng.in_offboard:
+            return
+        est.update(self._last_thrust, -float(m.zacc), min(dt, 0.1))
+        if self.use_hover_estimate and est.valid and abs(est.x - self.hover) > 0.002:
+            first = self.hover_source != "estimated"
+            self.hover, self.hover_source = est.x, "estimated"
+            if first:
+                comp.event(f"hover thrust estimated {est.x:.3f} ± {est.std:.3f} (was "
+                           f"{self.hover_initial[0]:.3f}, {self.hover_initial[1]})")
 
     @property
     def ready(self) -> bool:
@@ -461,6 +503,8 @@ class StandardLink:
             if name == "MPC_THR_HOVER" and self.hover_source is None and \
                     0.0 < m.param_value < 1.0:
                 self._set_hover(m.param_value, "MPC_THR_HOVER")
+        elif typ == "HIGHRES_IMU":
+            self._on_imu(m)
         elif typ == "GIMBAL_DEVICE_ATTITUDE_STATUS":
             from vtrack.companion.commands import pan_tilt_from_status
             p, tl, _, _ = pan_tilt_from_status(m)
@@ -491,6 +535,11 @@ class StandardLink:
             for k in [k for k, v in self._ts_pending.items() if now - v > 2.0]:
                 del self._ts_pending[k]
             out.append(self.codec.pack(A.MAVLink_timesync_message(0, ts1)))
+        if not self._imu_requested and self.alive.last is not None:
+            self._imu_requested = True  # the hover-thrust estimator's specific force
+            out.append(self.codec.pack(A.MAVLink_command_long_message(
+                self.comp.sysid, 1, A.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                A.MAVLINK_MSG_ID_HIGHRES_IMU, 1e6 / IMU_RATE_HZ, 0, 0, 0, 0, 0)))
         if self.hover_source is None and self.alive.last is not None and \
                 now >= self._next_param:  # (udpin: nowhere to send before it is heard)
             if self._param_t0 is None:
@@ -603,6 +652,10 @@ class StandardLink:
                 "withheld": dict(self.withheld), "received": self.mav.received,
                 "bad": self.mav.bad,
                 "hover_thrust": self.hover, "hover_source": self.hover_source,
+                "hover_initial": None if self.hover_initial is None else {
+                    "value": self.hover_initial[0], "source": self.hover_initial[1]},
+                "hover_estimate": None if self.hover_est is None else dict(
+                    self.hover_est.stats(), used=self.use_hover_estimate),
                 "vision_errors": self.vision_errors,
                 "clock": {"timesync": self.tsync.stats(),
                           "stream": {"frames": self.sclock.n, "resets": self.sclock.resets,
@@ -680,7 +733,10 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
             if ok:                                                                # thread-safe)
                 to_log.put((meta.t_exposure_s, jpg.tobytes(), meta.to_json()))
 
-    from vtrack.companion.realtime import RealtimeStats, tune_runtime
+    from vtrack.companion.realtime import RealtimeStats, compact_series, tune_runtime
+
+    comp.vision_ms = compact_series(comp.vision_ms)  # (a run may last hours)
+    comp.exposure_to_command_ms = compact_series(comp.exposure_to_command_ms)
 
     worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
     worker.start()

@@ -262,8 +262,6 @@ def _check_args(a) -> str | None:
             return (f"--nice {a.nice}: not permitted (needs root, CAP_SYS_NICE or "
                     "RLIMIT_NICE)")
     if a.companion_link == "standard":
-        if a.signing or a.signing_key:
-            return "--companion-link standard: MAVLink signing is not wired on that link"
         a.realtime = True  # no lockstep over standard interfaces
     return None
 
