@@ -393,7 +393,10 @@ class StandardLink:
 
         self.comp, self.mav, self.video, self.calib = comp, mav, video, calib
         self.dry_run = dry_run
-        self.codec = Codec(comp.sysid, COMP_COMPANION)
+        # the core's own codec: one MAVLink 2 signing stream per (sysid, compid, link), so
+        # the timestamps stay monotonic (a second codec's would lag or lead the core's,
+        # and a signed receiver refuses the lagging ones as replays)
+        self.codec = getattr(comp, "codec", None) or Codec(comp.sysid, COMP_COMPANION)
         self.parser = Parser()
         self.tsync = TimeSync()
         self.sclock = StreamClock(fixed_delay_s=video_delay_s)
@@ -561,14 +564,17 @@ class StandardLink:
         """The core's packets, with the gimbal manager's control around streaming; in a
         dry run only the harmless ones leave."""
         comp = self.comp
+        # the core's packets first: they were packed (and signed) before the configure
+        # below, and a signed receiver refuses a stream's timestamps out of order as
+        # replays (the gimbal manager takes the setpoints from the next period on)
+        for pkt in packets:
+            self._out(pkt)
         if comp.streaming and not self._gimbal_primary:
             self._gimbal_primary = True
             self._out(self._configure(comp.sysid, COMP_COMPANION))
         elif not comp.streaming and self._gimbal_primary:
             self._gimbal_primary = False
             self._out(self._configure(-3, -3))  # release control if we have it
-        for pkt in packets:
-            self._out(pkt)
 
     def _configure(self, sysid, compid) -> bytes:
         """DO_GIMBAL_MANAGER_CONFIGURE: primary control to (sysid, compid); −1 leaves the
