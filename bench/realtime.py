@@ -44,12 +44,29 @@ def load1() -> float:
     return os.getloadavg()[0]
 
 
-def fly(arm: str, seed: int, duration: float, root: Path, rep: int) -> dict:
+def overridden(table: dict, sets: list) -> dict:
+    """``--set section.key=VALUE`` (VALUE as TOML: 0.05, true, "x") on a scenario table."""
+    import tomllib
+
+    for item in sets:
+        path, _, val = item.partition("=")
+        *secs, key = path.split(".")
+        d = table
+        for sec in secs:
+            d = d.setdefault(sec, {})
+        d[key] = tomllib.loads(f"v = {val}")["v"]
+    return table
+
+
+def fly(arm: str, seed: int, duration: float, root: Path, rep: int, sets=(),
+        rt_priority: int = 10) -> dict:
     out = root / f"{arm}-{seed}-{rep}"
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
-        f.write(scenario.dumps(perturbed_table(seed)))
+        f.write(scenario.dumps(overridden(perturbed_table(seed), list(sets))))
     cmd = [sys.executable, "-m", "vtrack.cli", "run", f.name, "--duration", f"{duration:g}",
-           "--out", str(out), "--no-progress", "--no-report"] + ARMS[arm]
+           "--out", str(out), "--no-progress", "--no-report"] + [
+               str(rt_priority) if x == "10" and ARMS[arm][i - 1] == "--rt-priority" else x
+               for i, x in enumerate(ARMS[arm])]
     la0 = load1()
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
@@ -88,20 +105,26 @@ def main():
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--arms", default="lockstep,realtime,rt")
     ap.add_argument("--repeat", type=int, default=1, help="flights per start and arm")
+    ap.add_argument("--seeds", help="comma-separated starts to fly (default 0..starts-1)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="scenario override for every flight, e.g. "
+                    "controller.reacquire.enabled=true (repeatable)")
+    ap.add_argument("--rt-priority", type=int, default=10,
+                    help="the SCHED_RR priority of the rt arms (default 10)")
     a = ap.parse_args()
     arms = a.arms.split(",")
     bad = [x for x in arms if x not in ARMS]
     if bad:
         sys.exit(f"bench/realtime.py: unknown arm(s) {bad}; choose from {sorted(ARMS)}")
-    print(f"command: python bench/realtime.py --starts {a.starts} --duration {a.duration:g} "
-          f"--arms {a.arms} --repeat {a.repeat}")
+    print("command: python bench/realtime.py " + " ".join(sys.argv[1:]))
     print(f"load before: {uptime()}")
     root = Path(tempfile.mkdtemp(prefix="vtrack-realtime-"))
     rows = []
-    for seed in range(a.starts):
+    seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else range(a.starts)
+    for seed in seeds:
         for rep in range(a.repeat):
             for arm in arms:
-                r = fly(arm, seed, a.duration, root, rep)
+                r = fly(arm, seed, a.duration, root, rep, a.set, a.rt_priority)
                 rows.append(r)
                 print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
                                   for k, v in r.items()}), flush=True)

@@ -121,7 +121,9 @@ def test_standard_link_leader_follow_converges(tmp_path):
     assert summ["clock"] == "realtime"
     assert comp["zenoh_loaded"] is False and "--connect" not in log
     assert veh["mavlink_in_zenoh"] == 0 and veh["mavlink_in_types"]["SET_ATTITUDE_TARGET"] > 0
-    assert comp["standard_link"]["hover_source"] == "MPC_THR_HOVER"
+    sl = comp["standard_link"]
+    assert sl["hover_initial"]["source"] == "MPC_THR_HOVER"
+    assert sl["hover_source"] in ("MPC_THR_HOVER", "estimated")
     assert any("OFFBOARD" in str(e[1]) for e in veh["events"])
     clk = comp["standard_link"]["clock"]  # the clock mapping was measured and reported
     assert clk["timesync"]["samples"] > 50 and clk["uncertainty_ms"]["p50"] > 0
@@ -137,6 +139,10 @@ def test_standard_link_leader_follow_converges(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:] + log[-2000:]
     assert summ["diverged"] is False
     assert comp["exposure_to_command_ms"]["n"] > 100  # the law ran on mapped frames
+    # the hover thrust learnt in flight from HIGHRES_IMU: the airframe's m g / thrust_max
+    est = sl["hover_estimate"]
+    assert est["fused"] > 100 and est["valid"], est
+    assert abs(est["hover_thrust"] - 0.6 * 9.81 / 20.0) < 0.01, est
     truth = [o for _t, o in load(out / "flight.mcap", ["/truth"])["/truth"]]
     t, pe, _oe = error_series(truth, scn.load(str(out / "scenario.toml")))
     t, pe = np.asarray(t), np.asarray(pe)

@@ -280,7 +280,7 @@ class HoverThrustEstimator:
 
     def __init__(self, hover0: float = 0.5, std0: float = 0.1, process_std_per_s: float = 0.0036,
                  acc_var0: float = 5.0, gate: float = 3.0, noise_tau_s: float = 2.0,
-                 valid_std: float = 0.01, min_samples: int = 50, gravity: float = 9.81,
+                 valid_std: float = 0.005, min_samples: int = 100, gravity: float = 9.81,
                  t_min: float = 0.05, t_max: float = 0.95):
         if not 0.0 < hover0 < 1.0:
             raise ValueError(f"hover thrust {hover0!r}: must be in (0, 1)")

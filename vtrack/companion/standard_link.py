@@ -8,7 +8,7 @@
   the vehicle's system ``--sysid``, and sends only what PX4 accepts: SET_ATTITUDE_TARGET
   (body rates, PX4's normalised thrust from MPC_THR_HOVER, read with PARAM_REQUEST_READ,
   then estimated in flight from HIGHRES_IMU as PX4's hover-thrust estimator does and used
-  once its σ ≤ 0.01, unless ``--hover-thrust`` fixed it),
+  once its σ ≤ 0.005, unless ``--hover-thrust`` fixed it),
   GIMBAL_MANAGER_SET_ATTITUDE after taking primary control with
   DO_GIMBAL_MANAGER_CONFIGURE (released when streaming stops), COMMAND_LONG DO_SET_MODE
   for OFFBOARD, SET_MESSAGE_INTERVAL, TIMESYNC, PARAM_REQUEST_READ, STATUSTEXT, a 1 Hz
