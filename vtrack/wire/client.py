@@ -58,7 +58,11 @@ class VehicleLink:
         s = session or open_session(listen, connect)
         from .bounded import BoundedChannel
 
-        q = BoundedChannel(100000, 8 << 20)  # bounded by bytes too (wire/bounded.py)
+        # bounded by count and bytes (wire/bounded.py): 8192 samples is 8 s of the vehicle's
+        # real-time stream (a sample a physics step); the byte bound counts payloads only,
+        # and each queued sample also holds ~2-3 kB of zenoh and Python: 10^5 of them grew
+        # `sitl run` 357 → 678 MB in a soak on an overloaded box (bench/soak.py)
+        q = BoundedChannel(8192, 8 << 20)
         pub = s.declare_publisher(keys.key("mavlink/in", sysid, fleet), express=True,
                                   priority=zenoh.Priority.INTERACTIVE_HIGH,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
