@@ -39,6 +39,7 @@ class Mission:
         self.ff = None  # the feed-forward's sources (control/ff_sources.py), per session
         self.seen = None  # the last VisionResult that measured (controller.visibility reads it)
         self.visibility_scale = 1.0  # the last factor controller.visibility applied
+        self.engage_ramp = None  # reacquire.EngageRamp after a re-acquisition, while it runs
         c = sc.controller
         # the feed-forwards (not in the seed) need the attitude R_I^F from ODOMETRY
         self.wants_attitude = type(self).wants_attitude or c.feedforward != "none" or \
@@ -95,6 +96,7 @@ class Mission:
     def on_engage(self):
         """A follow/track command was accepted: a fresh start."""
         self.track_t0 = None
+        self.engage_ramp = None
 
     def reply_data(self) -> dict:
         return {}
@@ -143,6 +145,10 @@ class LeaderFollow(Mission):
         from vtrack.companion.control.leader_follower import LFState, control_inputs
         ff = self.ff.step(g, t, self.est, att, pan, tilt, v, w) if self.ff is not None \
             else None
+        if self.engage_ramp is not None:  # controller.reacquire.engage_ramp_s (reacquire.py)
+            Rb, xh, done = self.engage_ramp.apply(g, t, Rb, xh, v, pan, tilt, ff, att)
+            if done:
+                self.engage_ramp = None
         Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt, ff, att), g, False)  # (36'), (57')
         Un = self._visible(Un, Rb, xh, v, pan, tilt)
         self._applied(Un)

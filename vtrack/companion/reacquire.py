@@ -56,8 +56,9 @@ import numpy as np
 
 from vtrack.geometry.pantilt import R_F_C
 
-__all__ = ["SearchLimits", "SearchCommand", "Search", "predict_leader_I", "aim_pan_tilt",
-           "level_and_climb", "leader_yaw_error", "new_session", "control"]
+__all__ = ["SearchLimits", "SearchCommand", "Search", "EngageRamp", "predict_leader_I",
+           "aim_pan_tilt", "level_and_climb", "leader_yaw_error", "warm_start", "new_session",
+           "control"]
 
 E3 = np.array([0.0, 0.0, 1.0])
 
@@ -89,13 +90,18 @@ class SearchLimits:
     yaw_gain: float = 1.0  # 1/s: and to the leader's heading
     settle_yaw_rad: float = 0.05
     attitude_gain: float = 4.0  # 1/s: body rate per rad of tilt error
+    settle_frames: int = 10  # measured frames since the sighting, at least
+    engage_ramp_s: float = 3.0  # the law's error ramped in over this (EngageRamp; 0: none)
 
     @classmethod
     def from_scenario(cls, sc) -> "SearchLimits":
         r, g, v = sc.controller.reacquire, sc.gimbal, sc.vehicle
         return cls(r.timeout_s, r.max_climb_m, r.climb_rate_m_s, r.max_attempts,
                    r.gimbal_gain, r.max_tilt_rad, g.pan_limit_rad, g.tilt_limit_rad,
-                   g.rate_limit_rad_s, v.mass_kg, v.gravity_m_s2, v.thrust_max_n)
+                   g.rate_limit_rad_s, v.mass_kg, v.gravity_m_s2, v.thrust_max_n,
+                   settle_speed_m_s=r.settle_speed_m_s, settle_s=r.settle_s,
+                   settle_position_m=r.settle_position_m, settle_yaw_rad=r.settle_yaw_rad,
+                   settle_frames=r.settle_frames, engage_ramp_s=r.engage_ramp_s)
 
 
 @dataclass
@@ -182,6 +188,8 @@ class Search:
         self.p_target = None
         self.xh_ref = np.zeros(3)  # the x̄_h (30) the law held before the loss
         self.yaw_err = 0.0  # the leader's heading − the body's (rad), while settling
+        self.frames = 0  # frames that measured the pattern since the sighting
+        self.t_meas = None  # the last one's exposure time
 
     def start(self, t, p_I, v_L_I) -> str | None:
         """A loss: start a search from the prediction; returns why not (gave up) or None."""
@@ -193,6 +201,7 @@ class Search:
         self.p, self.v_L = np.array(p_I, float), np.array(v_L_I, float)
         self.climbed = 0.0
         self.seen_at = None
+        self.frames, self.t_meas = 0, None
         return None
 
     def bearing_deg(self) -> float:
@@ -229,7 +238,7 @@ class Search:
         tr = max(-r, min(r, self.lim.gimbal_gain * (at - tilt)))
         return SearchCommand(rates, thrust, pr, tr)
 
-    def seen(self, t, p_I, d_star, yaw_err=0.0, p_target=None):
+    def seen(self, t, p_I, d_star, yaw_err=0.0, p_target=None, t_meas=None):
         """A frame measured the pattern: aim at it (``p_I`` from the fresh estimate) and
         settle toward ``p_target`` (the leader's position relative to the camera wanted,
         m, I; None: d* straight below) aligned with it (``yaw_err``:
@@ -244,6 +253,9 @@ class Search:
         self.yaw_err = float(yaw_err)
         if self.seen_at is None:
             self.seen_at = t
+        if t_meas is None or t_meas != self.t_meas:  # a new frame (None: count each call)
+            self.frames += 1
+            self.t_meas = t_meas
 
     def _pose_error(self):
         """The camera's position error from the settling's target (m, I): −(p − p*),
@@ -257,16 +269,65 @@ class Search:
         for a 0.4 m height error: measured in SITL after a search had climbed.)"""
         if self.seen_at is None:
             return False
+        if t - self.seen_at >= self.lim.settle_s:
+            return True
         dv = np.asarray(v_I, float) - np.array([self.v_L[0], self.v_L[1], 0.0])
-        return bool(np.linalg.norm(dv) < self.lim.settle_speed_m_s and
+        return bool(self.frames >= self.lim.settle_frames and
+                    np.linalg.norm(dv) < self.lim.settle_speed_m_s and
                     np.linalg.norm(self._pose_error()) < self.lim.settle_position_m and
-                    abs(self.yaw_err) < self.lim.settle_yaw_rad or
-                    t - self.seen_at >= self.lim.settle_s)
+                    abs(self.yaw_err) < self.lim.settle_yaw_rad)
 
     def found(self, t) -> float:
         """The pattern is measured again: the search ends; returns how long it took."""
         self.active = False
         return t - self.t0
+
+
+class EngageRamp:
+    """The law's error ramped in after a re-engagement (``engage_ramp_s`` T > 0).
+
+    Why (measured in SITL, leader-follow-ff, camera failed 2 s, docs/REACQUIRE.md): the
+    law engaged 0.4 m and 0.2 m/s away from its equilibrium asks k_r k_p x̄_h / δ3 ≈
+    17 rad/s of pitch and zero thrust at once; ω_n and θ̇_c sit at their limits, the body
+    and the gimbal swing against each other (±1 rad/s, ±3 rad/s, 1.2 s period, ±8 m) and
+    the pattern is lost again.  And the feed-forward restarts from zero (never a stale
+    velocity), so a follower that keeps pace with the leader is itself 0.5 m/s of error in
+    r_p (36) for the law as it sees it then.
+
+    So at the first law period after re-engaging (t0) the law's inputs are shifted so that
+    r = [r_p; e_θ] of (35) is zero there, the shift fading linearly to none at t0 + T:
+
+        x̄_h' = x̄_h − (1 − λ) Δ,   Δ = x̄_h(t0) − y,  y = s(x̄_h(t0)) − r_p(t0)/k_p
+        R̄'  = exp(−(1 − λ) e_θ(t0)) R̄,   λ = (t − t0)/T ∈ [0, 1]
+
+    (s: ``position_error_limit``'s scaling, the identity without it, so k_p s(x̄_h') =
+    k_p s(x̄_h) − r_p(t0) at t0; r_p(t0) with the feed-forward as it is then).  The law
+    thus tracks a virtual goal that starts where the follower is and moves to the true
+    one at ‖Δ‖ d*/T m/s; its known rate Δ/T is left to the robust terms (a bounded
+    disturbance of (34) that is zero after T).  After T it is the law as configured."""
+
+    def __init__(self, t0: float, duration_s: float):
+        self.t0, self.T = float(t0), float(duration_s)
+        self.dx = self.e0 = None
+        self.started = None
+
+    def apply(self, g, t, Rb, xh, v, pan, tilt, ff, att=None):
+        """(R̄', x̄_h', done): the shifted inputs of the law at ``t``."""
+        if self.dx is None:
+            from vtrack.companion.control.leader_follower import LFState, auxiliary, seen_error
+            self.started = t
+            e, _L, _R, r_p, _r, _B = auxiliary(LFState(np.asarray(Rb), np.asarray(xh, float),
+                                                       np.asarray(v, float), np.zeros(3),
+                                                       pan, tilt, ff, att), g, False)
+            y = seen_error(np.asarray(xh, float), g) - r_p / g.kp
+            self.dx, self.e0 = np.asarray(xh, float) - y, np.asarray(e, float)
+        lam = (t - self.started) / self.T if self.T > 0 else 1.0
+        if lam >= 1.0:
+            return Rb, xh, True
+        from vtrack.geometry.so3 import exp_so3
+        k = 1.0 - max(0.0, lam)
+        return exp_so3(-k * self.e0) @ np.asarray(Rb), np.asarray(xh, float) - k * self.dx, \
+            False
 
 
 # --------------------------------------------------------------------------- the core's hook
@@ -275,6 +336,16 @@ class Search:
 def new_session(sc) -> Search | None:
     """A follow session's searches, or None without ``controller.reacquire.enabled``."""
     return Search(SearchLimits.from_scenario(sc)) if sc.controller.reacquire.enabled else None
+
+
+def warm_start(est, v_L_I, R_I_C):
+    """The fresh estimator's leader drift (34) from the search's predicted leader velocity
+    (m/s, I), in the camera frame of the sighting: x_drift = R_C^I v̂_L / d* (so the
+    propagation between the first frames does not run away at v_L/d*, and the
+    feed-forward's v̂_L starts from it, still faded in by its confidence).  Only when the
+    estimator learns drift rates (``companion.estimator_drift_gain`` > 0)."""
+    if est.drift_gain > 0 and v_L_I is not None:
+        est.x_drift = np.asarray(R_I_C).T @ np.asarray(v_L_I, float) / est.d_star
 
 
 def _fresh_estimator(comp):
@@ -297,17 +368,21 @@ def control(comp, t: float, lost_for: float):
         return None
     fresh = comp.last_ok is not None and lost_for <= comp.cfg.loss_hold_s
     if s.active and fresh and comp.est.valid and comp.att is not None:
-        Rb, xh = comp.est.estimate(t)
         d = comp.est.d_star
         R_I_C = np.asarray(comp.att) @ R_F_C(comp.gim[0], comp.gim[1])
+        if s.seen_at is None:
+            warm_start(comp.est, s.v_L, R_I_C)
+        Rb, xh = comp.est.estimate(t)
         s.seen(t, predict_leader_I(Rb, xh, d, comp.att, comp.gim[0], comp.gim[1])[0], d,
                leader_yaw_error(Rb, comp.att, comp.gim[0], comp.gim[1]),
-               R_I_C @ (d * (E3 + s.xh_ref)))
+               R_I_C @ (d * (E3 + s.xh_ref)), comp.est.t_meas)
     if s.active and fresh and s.ready(t, np.asarray(comp.att) @ comp.odo[1]):
         took = s.found(t)
         comp.event(Event.REACQUIRED.text(f"after {took:.1f} s, attempt {s.attempts}"))
         comp.mission.on_engage()  # the feed-forward restarts: no stale velocity
         comp.mission.est = comp.est
+        if s.lim.engage_ramp_s > 0:
+            comp.mission.engage_ramp = EngageRamp(t, s.lim.engage_ramp_s)
         return None
     if not (s.active and fresh) and (s.gave_up is not None or fresh or comp.last_ok is None):
         return None  # (seen but not settled: the search's command goes on below)

@@ -150,6 +150,18 @@ class Reacquire:
     max_attempts: int = _f(3, ge=1, le=100)  # searches per follow session
     gimbal_gain: float = _f(3.0, gt=0.0, le=50.0)  # 1/s: pan/tilt rate per rad of aim error
     max_tilt_rad: float = _f(0.3, gt=0.0, le=0.8)  # body tilt while damping its velocity
+    # settling, once the pattern is seen again: re-engage when within these of the law's
+    # pre-loss pose (d* x̄_h,ref, m), the leader's heading (rad) and its predicted velocity
+    # (m/s) after at least settle_frames measured frames, or settle_s after the sighting
+    settle_position_m: float = _f(0.4, gt=0.0, le=10.0)
+    settle_speed_m_s: float = _f(0.25, gt=0.0, le=5.0)
+    settle_yaw_rad: float = _f(0.05, gt=0.0, le=3.2)
+    settle_frames: int = _f(10, ge=1, le=1000)
+    settle_s: float = _f(3.0, gt=0.0, le=60.0)
+    # the law's error ramps in over this after re-engaging: it sees its error shifted so
+    # that r of (35) is zero at the re-engagement, the shift fading linearly to none
+    # (0: the law at once, as printed)
+    engage_ramp_s: float = _f(3.0, ge=0.0, le=30.0)
 
 
 @dataclass(frozen=True)
