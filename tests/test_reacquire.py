@@ -309,15 +309,17 @@ def test_leader_yaw_error():
 
 
 @pytest.mark.slow
-def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
-    """SITL rung, lockstep, short (as tests/test_companion.py): `sitl vehicle` and `sitl
-    companion` over zenoh, leader-follow with controller.reacquire on; the camera
-    delivers nothing (SIM_CAM_FAIL = 1, PARAM_SET on mavlink/in) from 3.5 s to 5 s of
-    sim time.  The companion reports the loss, searches while it keeps streaming
-    (OFFBOARD stays ours: no offboard-loss failsafe), sees the pattern again and
-    re-engages without asking for OFFBOARD a second time.  (Convergence after the
-    re-engagement is not asserted: the law as printed re-diverged after it in SITL,
-    docs/REACQUIRE.md.)"""
+def test_sitl_camera_lost_then_found_again_and_reconverges(tmp_path):
+    """SITL rung, lockstep, 16 s of sim (as tests/test_companion.py): `sitl vehicle` and
+    `sitl companion` over zenoh, leader-follow-ff (the leader circling at 0.5 m/s) with
+    controller.reacquire on; the camera delivers nothing (SIM_CAM_FAIL = 1, PARAM_SET on
+    mavlink/in) from 4 s to 6 s of sim time.  The companion reports the loss, searches
+    while it keeps streaming (OFFBOARD stays ours: no offboard-loss failsafe), sees the
+    pattern again, re-engages without asking for OFFBOARD a second time, and
+    **re-converges** (ground truth): ‖x_CL − x_CL*‖ never above 1.5 m after the
+    re-engagement and under 0.2 m from 5 s after it (the law as configured holds
+    0.02 m here, docs/FEEDFORWARD.md; before engage_ramp_s it re-diverged to > 8 m,
+    docs/REACQUIRE.md)."""
     import json
     import signal
     import subprocess
@@ -329,19 +331,22 @@ def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
 
     from vehicle_helpers import ROOT, VehicleProcess
     from vtrack.companion.vision.reference import save_intrinsics
+    from vtrack.ladder.summary import error_series
     from vtrack.vehicle.camera.reference import leader_reference_view
     from vtrack.wire import keys
     from vtrack.wire.mav import Codec, mavlink
     from vtrack.wire.session import open_session
 
-    t, _ = scenario.load_table("leader-follow")
+    t, _ = scenario.load_table("leader-follow-ff")
     t["controller"]["reacquire"] = {"enabled": True, "timeout_s": 4.0}
     path = tmp_path / "s.toml"
     path.write_text(scenario.dumps(t))
-    img, K = leader_reference_view(scenario.load(path))
+    sc = scenario.load(path)
+    img, K = leader_reference_view(sc)
     cv2.imwrite(str(tmp_path / "ref.png"), img)
     save_intrinsics(tmp_path / "ref.yaml", K.A, (K.width, K.height))
-    fail_at, back_at, duration = 3.5, 5.0, 8.5
+    fail_at, back_at, duration = 4.0, 6.0, 16.0
+    truth = []
     with VehicleProcess("--scenario", str(path), "--clock", "lockstep", "--start", "air",
                         "--no-udp", "--duration", str(duration),
                         stats=tmp_path / "veh.json") as vp:
@@ -353,7 +358,10 @@ def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
                                  str(path), "--reference", str(tmp_path / "ref.png"),
                                  "--follow", "--intrinsics", str(tmp_path / "ref.yaml"),
                                  "--lockstep", "--connect", vp.endpoint, "--stats-out",
-                                 str(tmp_path / "comp.json")],
+                                 str(tmp_path / "comp.json"),
+                                 # the vehicle ends first (--duration): not a lost vehicle
+                                 # however slow its exit on a busy machine
+                                 "--vehicle-timeout", "120"],
                                 env=env, stderr=subprocess.PIPE, text=True)
         sent = []  # the faults injected, in sim time order
         t0 = time.time()
@@ -363,17 +371,21 @@ def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
                 if smp is None:
                     time.sleep(0.002)
                     continue
-                now = json.loads(smp.payload.to_bytes())["t"]
+                truth.append(json.loads(smp.payload.to_bytes()))
+                now = truth[-1]["t"]
                 for at, v in ((fail_at, 1.0), (back_at, 0.0)):
                     if now >= at and at not in sent:
                         sent.append(at)
                         pub.put(Codec(255, 190).pack(mavlink.MAVLink_param_set_message(
                             1, 1, b"SIM_CAM_FAIL", v, mavlink.MAV_PARAM_TYPE_REAL32)))
+            while (smp := tr.try_recv()) is not None:
+                truth.append(json.loads(smp.payload.to_bytes()))
         finally:
             comp.send_signal(signal.SIGINT)
-            comp.wait(60)
+            _, err = comp.communicate(timeout=60)
             s.close()
-        assert vp.stop() == 0 and comp.returncode == 0, comp.stderr[-2000:]
+        assert vp.stop() == 0 and comp.returncode == 0, err[-2000:]
+    (tmp_path / "truth.json").write_text(json.dumps(truth))  # for a look when it fails
     assert sent == [fail_at, back_at]
     veh = json.loads((tmp_path / "veh.json").read_text())
     ev = json.loads((tmp_path / "comp.json").read_text())["events"]
@@ -384,7 +396,17 @@ def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
     t_back = next(e[0] for e in ev if Event.of(e[1]) == Event.REACQUIRED)
     assert fail_at < t_lost < back_at < t_back, ev
     assert kinds.count(Event.OFFBOARD_REQUESTED) == 1  # asked once, at the start
+    assert kinds.count(Event.LEADER_LOST) == 1, ev  # not lost again after re-engaging
     assert Event.STOPPED_STREAMING not in kinds and Event.HOLDING not in kinds
     modes = [e[1] for e in veh["events"]]
     assert "mode OFFBOARD" in modes
     assert not any("offboard lost" in m.lower() for m in modes), modes
+    # re-convergence, from ground truth
+    tt, pos, _ori = error_series(truth, sc)
+    assert tt[-1] >= duration - 0.5
+    after = pos[tt >= t_back]
+    late = pos[tt >= t_back + 5.0]
+    assert len(late) >= 10 and np.all(np.isfinite(after)), (len(late), after)
+    assert after.max() < 1.5, f"re-engaged, then {after.max():.2f} m away"
+    assert late.max() < 0.2, f"not re-converged: {late.max():.3f} m at the end"
+    print(f"re-engaged at {t_back:.2f} s; max after {after.max():.3f} m, late max {late.max():.3f} m")
