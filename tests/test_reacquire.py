@@ -233,7 +233,7 @@ def test_attempts_are_bounded(sc_on, reference):
     c, b = lose_and_find(sc_on, reference, 1.3)
     for _ in range(2):
         b.vision = True
-        b.run(0.3)
+        b.run(0.5)  # settle_frames (10) frames first
         assert c.mode == "following"
         b.vision = False
         b.run(1.3)

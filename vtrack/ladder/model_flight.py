@@ -237,6 +237,11 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
             if k % log_every == 0:
                 v_hat = ff_src.vel.v_L_I if st.ff is not None else np.zeros(3)
                 ff_log.append(np.concatenate(([ff_src.vel.weight], v_hat, L.v_IL_I)))
+        if loss_st is not None and loss_st.ramp is not None:  # reacquire.EngageRamp
+            st.R_bar, st.xbar_h, done = loss_st.ramp.apply(g, t, st.R_bar, st.xbar_h, st.v,
+                                                           st.pan, st.tilt, st.ff, st.R_I_F)
+            if done:
+                loss_st.ramp = None
         Un, U, r, Bbar = control_inputs(st, g)  # (50)
         if sc.controller.visibility.enabled:  # not in the seed: control/visibility.py
             uv_v, z_v = project(K, x_IC, R_I_C, L.x_IL_I + feats @ L.R_I_L.T)
@@ -297,6 +302,7 @@ class _LossRules:
         self.last_ok, self.n_seen = 0.0, 0
         self.mode, self.modes, self.events = "following", [], []
         self.restart_ff = self.reset_vision = False
+        self.ramp = None  # reacquire.EngageRamp after a re-acquisition, while it runs
 
     def log_mode(self):
         self.modes.append(LOSS_MODES.index(self.mode))
@@ -308,7 +314,8 @@ class _LossRules:
     def step(self, t, q, gim, rung):
         """The command while not following (None: the law runs)."""
         from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
-        from vtrack.companion.reacquire import leader_yaw_error, predict_leader_I
+        from vtrack.companion.reacquire import (EngageRamp, leader_yaw_error,
+                                                predict_leader_I, warm_start)
         from vtrack.geometry.pantilt import R_F_C
         res = rung.results
         for r in res[self.n_seen:]:
@@ -322,16 +329,20 @@ class _LossRules:
         if lost_for <= self.hold_s:
             if s is not None and s.active:
                 if rung.est.valid:  # settle first, as reacquire.control
+                    if s.seen_at is None:
+                        warm_start(rung.est, s.v_L, q.R @ R_F_C(gim.pan, gim.tilt))
                     Rb, xh = rung.est.estimate(t)
                     dd = rung.est.d_star
                     s.seen(t, predict_leader_I(Rb, xh, dd, q.R, gim.pan, gim.tilt)[0], dd,
                            leader_yaw_error(Rb, q.R, gim.pan, gim.tilt),
                            q.R @ R_F_C(gim.pan, gim.tilt) @ (dd * (np.array([0, 0, 1.0]) +
-                                                                 s.xh_ref)))
+                                                                 s.xh_ref)), rung.est.t_meas)
                 if not s.ready(t, q.R @ q.v):
                     return s.step(t, q.R, q.v, gim.pan, gim.tilt) or self._hold()
                 self.events.append((t, f"re-acquired after {s.found(t):.1f} s"))
                 self.restart_ff = True
+                if s.lim.engage_ramp_s > 0:
+                    self.ramp = EngageRamp(t, s.lim.engage_ramp_s)
             self.mode = "following"
             return None
         if s is not None and s.gave_up is None:
