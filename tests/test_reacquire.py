@@ -410,3 +410,79 @@ def test_sitl_camera_lost_then_found_again_and_reconverges(tmp_path):
     assert after.max() < 1.5, f"re-engaged, then {after.max():.2f} m away"
     assert late.max() < 0.2, f"not re-converged: {late.max():.3f} m at the end"
     print(f"re-engaged at {t_back:.2f} s; max after {after.max():.3f} m, late max {late.max():.3f} m")
+
+
+# --------------------------------------------------------------------------- re-engagement
+
+
+def test_engage_ramp_zeroes_r_then_fades_out():
+    """EngageRamp: the law's r = [r_p; e_θ] (35) is zero at the re-engagement, half the
+    true one halfway through the ramp (for a still state), the law's own inputs after."""
+    from vtrack.companion.control.leader_follower import Gains, LFState, auxiliary
+    g = Gains.from_scenario(scenario.load("leader-follow"))
+    Rb = exp_so3(np.array([0.01, -0.03, 0.05]))
+    xh, v, pan, tilt = np.array([0.04, 0.0, 0.03]), np.array([0.3, 0.05, -0.2]), 0.02, 0.05
+
+    def r_of(Rb_, xh_):
+        return auxiliary(LFState(Rb_, xh_, v, np.zeros(3), pan, tilt), g, False)[4]
+
+    ramp = reacquire.EngageRamp(10.0, 2.0)
+    Rb0, xh0, done = ramp.apply(g, 10.0, Rb, xh, v, pan, tilt, None)
+    assert not done
+    np.testing.assert_allclose(r_of(Rb0, xh0), 0.0, atol=1e-12)
+    Rb1, xh1, _ = ramp.apply(g, 11.0, Rb, xh, v, pan, tilt, None)
+    np.testing.assert_allclose(r_of(Rb1, xh1), 0.5 * r_of(Rb, xh), atol=2e-3)
+    Rb2, xh2, done = ramp.apply(g, 12.0, Rb, xh, v, pan, tilt, None)
+    assert done and Rb2 is Rb and xh2 is xh
+
+
+def test_engage_ramp_with_a_position_error_limit():
+    from vtrack.companion.control.leader_follower import Gains, LFState, auxiliary
+    g = dataclasses.replace(Gains.from_scenario(scenario.load("leader-follow")),
+                            position_error_limit=0.05)
+    xh, v = np.array([0.3, 0.0, -0.2]), np.array([0.2, 0.0, 0.0])
+    Rb, xh0, _ = reacquire.EngageRamp(0.0, 3.0).apply(g, 0.0, np.eye(3), xh, v, 0.0, 0.0, None)
+    r = auxiliary(LFState(Rb, xh0, v, np.zeros(3), 0.0, 0.0), g, False)[4]
+    np.testing.assert_allclose(r, 0.0, atol=1e-12)
+
+
+def test_warm_start_puts_the_predicted_leader_velocity_in_the_drift():
+    from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
+    est = RelativePoseEstimator(10.0, gain=0.04, drift_gain=0.005)
+    R_I_C = rpy_to_R([0.1, -0.05, 1.0]) @ R_F_C(0.2, -0.1)
+    v_L = np.array([0.5, -0.2, 0.0])
+    reacquire.warm_start(est, v_L, R_I_C)
+    np.testing.assert_allclose(R_I_C @ (est.d_star * est.x_drift), v_L, atol=1e-12)
+    off = RelativePoseEstimator(10.0, gain=0.04)  # no drift rates learnt: nothing to start
+    reacquire.warm_start(off, v_L, R_I_C)
+    assert not off.x_drift.any()
+
+
+def test_settle_needs_frames_and_the_keys_reach_the_limits():
+    t, _ = scenario.load_table("leader-follow")
+    t["controller"]["reacquire"] = {"enabled": True, "settle_frames": 4, "settle_s": 5.0,
+                                    "settle_position_m": 0.2, "engage_ramp_s": 1.5}
+    lim = reacquire.SearchLimits.from_scenario(scenario.parse(t))
+    assert (lim.settle_frames, lim.settle_s, lim.settle_position_m, lim.engage_ramp_s) == \
+        (4, 5.0, 0.2, 1.5)
+    s = reacquire.Search(lim)
+    s.start(0.0, np.array([0.0, 0.0, 10.0]), np.zeros(3))
+    for k in range(4):  # at the goal, still: ready once 4 distinct frames were measured
+        assert not s.ready(0.1 * k, np.zeros(3))
+        for _ in range(3):  # several control periods per frame count once
+            s.seen(0.1 * k, np.array([0.0, 0.0, 10.0]), 10.0, 0.0, None, t_meas=0.1 * k)
+    assert s.ready(0.35, np.zeros(3))
+    s2 = reacquire.Search(lim)
+    s2.start(0.0, np.array([0.0, 0.0, 10.0]), np.zeros(3))
+    s2.seen(1.0, np.array([3.0, 0.0, 10.0]), 10.0, 0.0, None, t_meas=1.0)  # 3 m off
+    assert not s2.ready(5.9, np.zeros(3)) and s2.ready(6.0, np.zeros(3))  # settle_s
+
+
+@pytest.mark.parametrize("key,value", [("settle_frames", 0), ("settle_s", 0.0),
+                                       ("engage_ramp_s", -1.0), ("settle_position_m", 0.0)])
+def test_settle_keys_are_validated(key, value):
+    t, _ = scenario.load_table("leader-follow")
+    t["controller"]["reacquire"] = {key: value}
+    with pytest.raises(scenario.ScenarioError) as e:
+        scenario.parse(t)
+    assert e.value.key == f"controller.reacquire.{key}"
