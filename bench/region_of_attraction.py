@@ -2,7 +2,7 @@
 leader paths, each start one that sees the whole pattern, classified converged / lost /
 diverged.
 
-    python bench/region_of_attraction.py [--rung model|vision] [--duration 30] [--quick]
+    python bench/region_of_attraction.py [--rung model|vision|sitl] [--duration 30] [--quick]
                                          [--scenario leader-follow|leader-follow-ff]
                                          [--heights 5,10,15] [--yaws 4] [--paths a,b]
                                          [--seeds 1] [--position-error-limit L]
@@ -24,6 +24,15 @@ sees the pattern when all eight ideal features are in view); ``--reacquire`` tur
 vtrack/companion/reacquire.py) and ``--visibility`` ``controller.visibility``
 (control/visibility.py).  With ``--loss`` a run whose follow ended (stopped, or the
 search gave up) is **lost**; the table also counts the re-acquisitions.
+
+``--rung sitl`` flies each start as ``sitl run`` does (vehicle and companion as separate
+processes over zenoh, lockstep; one TOML per start written from the scenario's table,
+``nice -n 19``), and classifies from its summary.json: **diverged** if ``diverged`` or
+the position error in the scoring window exceeds 5 m; **lost** if the companion stopped
+streaming, held, or its search gave up (and it did not converge); converged otherwise,
+with the window's position RMS (the window: ``sitl run``'s, after 20 s, or the second half
+of a shorter flight).  ``--ratio-to R``: also count the converged runs whose RMS is
+within 2 R (R: the circle's figure the issue compares with).
 
 Classes, from ground truth (the model rung has ideal features, so "lost" means the
 pattern left the image at some time after the first second — at the vision rung that is
@@ -88,7 +97,87 @@ def scenario_for(base, path_name, height, lateral, yaw_off, tilt):
     return sc, visible
 
 
+def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts, pel):
+    """The scenario table of one SITL start (as scenario_for), and the Scenario."""
+    t, _ = scenario.load_table(base_name)
+    t["seed"] = seed
+    lp = dict(t["leader"].get("path", {}))
+    for k in ("radius_m", "speed_m_s", "period_s", "waypoints"):
+        lp.pop(k, None)
+    lp.update(PATHS[path_name])
+    t["leader"]["path"] = lp
+    c = t.setdefault("controller", {})
+    if pel is not None:
+        c["position_error_limit"] = pel
+    if opts["reacquire"]:
+        c["reacquire"] = dict(c.get("reacquire", {}), enabled=True)
+    if opts["visibility"]:
+        c["visibility"] = dict(c.get("visibility", {}), enabled=True)
+    sc0 = scenario.parse(t)
+    sc, visible = scenario_for(sc0, path_name, height, lateral, yaw_off, tilt)
+    v = t["vehicle"]
+    v["initial_position_relative_to"] = "leader"
+    v["initial_position_m"] = list(sc.vehicle.initial_position_m)
+    v["initial_rpy_rad"] = list(sc.vehicle.initial_rpy_rad)
+    return t, sc, visible
+
+
+def _sitl(args):
+    """One start at the SITL rung: ``sitl run`` in a fresh folder, scored from its
+    summary.json."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    rung, path_name, height, lateral, yaw_off, tilt, duration, seed = args
+    if seed > 0:  # a perturbed start, as the ladder's
+        lateral = lateral + float(np.random.default_rng(seed).uniform(-0.3, 0.3))
+        height = height + float(np.random.default_rng(seed + 100).uniform(-0.3, 0.3))
+    t, sc, visible = sitl_table(args_scenario[0], path_name, height, lateral, yaw_off, tilt,
+                                seed + 1, args_scenario[2], args_scenario[1])
+    if not visible:
+        return args, "not in view", None, 0.0, 0
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory(prefix="roa-") as d:
+        toml = Path(d) / "start.toml"
+        toml.write_text(scenario.dumps(t))
+        t0 = time.perf_counter()
+        env = dict(os.environ, PYTHONPATH=str(root))
+        subprocess.run(["nice", "-n", "19", sys.executable, "-m", "vtrack.cli", "run",
+                        str(toml), "--duration", f"{duration:g}", "--out", f"{d}/run",
+                        "--no-progress", "--no-report"], env=env, cwd=d,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=3600)
+        wall = time.perf_counter() - t0
+        try:
+            s = json.loads((Path(d) / "run" / "summary.json").read_text())
+        except (OSError, ValueError):
+            return args, "error: no summary.json", None, wall, 0
+    if s.get("interrupted") and not s.get("diverged"):
+        return args, f"error: {s.get('stop_reason')}", None, wall, 0
+    tr = s.get("tracking") or {}
+    rms, mx = tr.get("position_error_rms_m"), tr.get("position_error_max_m")
+    ev = [str(e[1]) for e in s.get("companion_events", [])]
+    reacq = sum(e.startswith("re-acquired") for e in ev)
+    ended = any(e.startswith(("stopped streaming", "search gave up", "Vision lost"))
+                for e in ev) or any("holding" in e for e in ev)
+    if s.get("diverged") or mx is None or mx > 5.0:
+        cls = "diverged"
+    elif ended and mx > 2.0:
+        cls = "lost"
+    else:
+        cls = "converged"
+    return args, cls, rms, wall, reacq
+
+
 def one(args):
+    if args[0] == "sitl":
+        try:
+            return _sitl(args)
+        except Exception as e:
+            return args, f"error: {type(e).__name__}: {e}", None, 0.0, 0
     try:
         return _one(args)
     except Exception as e:  # reported as a row (an exception may not pickle back)
@@ -148,7 +237,7 @@ args_scenario = ["leader-follow", None, {"loss": False, "reacquire": False, "vis
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--rung", choices=("model", "vision"), default="model")
+    ap.add_argument("--rung", choices=("model", "vision", "sitl"), default="model")
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--quick", action="store_true", help="a coarser grid (heights 5, 10, "
                     "15; yaw 0, ±π/2, π; no lateral offset, no tilt)")
@@ -164,6 +253,8 @@ def main():
     ap.add_argument("--visibility", action="store_true", help="controller.visibility on")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
+    ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
+                    help="count converged runs with RMS within 2 R (m)")
     a = ap.parse_args()
     args_scenario[0] = a.scenario
     args_scenario[1] = a.position_error_limit
@@ -172,6 +263,8 @@ def main():
                     if k in ("heights", "yaws", "paths", "position_error_limit", "laterals",
                              "tilts") and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
+    extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"
+    extra += f" --jobs {a.jobs}"
     print(f"command: python bench/region_of_attraction.py --rung {a.rung} --duration "
           f"{a.duration:g}{' --quick' if a.quick else ''} --scenario {a.scenario} "
           f"--seeds {a.seeds}{extra}")
@@ -200,9 +293,10 @@ def main():
         res = pool.map(one, jobs)
     print(f"\n{len(jobs)} starts × paths, {a.rung} rung, {a.duration:g} s; position RMS "
           "after 20 s for the converged")
+    two = "" if a.ratio_to is None else f" within 2×{a.ratio_to:g} m |"
     print("| path | in view | converged | lost | diverged | position RMS median / max (m) "
-          "| re-acquisitions |")
-    print("|---|---|---|---|---|---|---|")
+          "| re-acquisitions |" + two)
+    print("|---|---|---|---|---|---|---|" + ("---|" if two else ""))
     for p in paths:
         rows = [r for r in res if r[0][1] == p and r[1] != "not in view"]
         c = [r for r in rows if r[1] == "converged"]
@@ -210,12 +304,21 @@ def main():
         print(f"| {p} | {len(rows)} | {len(c)} | {sum(r[1] == 'lost' for r in rows)} | "
               f"{sum(r[1] == 'diverged' for r in rows)} | "
               + (f"{np.median(rms):.3f} / {np.max(rms):.3f}" if rms else "–") +
-              f" | {sum(r[4] for r in rows)} |")
+              f" | {sum(r[4] for r in rows)} |" +
+              ("" if a.ratio_to is None else
+               f" {sum(x <= 2 * a.ratio_to for x in rms)} |"))
     print("\nnot converged (path, height m, lateral m, yaw offset rad, tilt rad, seed → class):")
     for r in res:
         if r[1] in ("lost", "diverged") or r[1].startswith("error"):
             _, p, h, lat, y, tl, _dur, sd = r[0]
-            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd} → {r[1]}")
+            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd} → {r[1]}"
+                  + (f" (RMS {r[2]:.3f} m)" if r[2] is not None else ""))
+    print("\nall runs (path, height, lateral, yaw, tilt, seed: class, RMS m, wall s):")
+    for r in res:
+        _, p, h, lat, y, tl, _dur, sd = r[0]
+        if r[1] != "not in view":
+            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd}: {r[1]}, "
+                  + (f"{r[2]:.3f}" if r[2] is not None else "–") + f", {r[3]:.0f}")
 
 
 if __name__ == "__main__":
