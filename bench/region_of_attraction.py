@@ -245,6 +245,9 @@ def main():
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--heights", default=None, help="comma list (m above the leader)")
     ap.add_argument("--yaws", type=int, default=None, help="yaw offsets: N evenly over ±π")
+    ap.add_argument("--yaw-values", default=None, help="comma list of yaw offsets (rad)")
+    ap.add_argument("--cells", default=None, help="instead of the grid: ';'-separated "
+                    "cells 'path,height,lateral,yaw,tilt' (each with --seeds starts)")
     ap.add_argument("--paths", default=None, help="comma list of: " + ", ".join(PATHS))
     ap.add_argument("--seeds", type=int, default=1, help="starts per grid point (0: as is)")
     ap.add_argument("--position-error-limit", type=float, default=None)
@@ -260,14 +263,14 @@ def main():
     args_scenario[1] = a.position_error_limit
     args_scenario[2] = {"loss": a.loss, "reacquire": a.reacquire, "visibility": a.visibility}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
-                    if k in ("heights", "yaws", "paths", "position_error_limit", "laterals",
-                             "tilts") and v is not None)
+                    if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
+                             "laterals", "tilts", "cells") and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
     extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"
     extra += f" --jobs {a.jobs}"
     print(f"command: python bench/region_of_attraction.py --rung {a.rung} --duration "
           f"{a.duration:g}{' --quick' if a.quick else ''} --scenario {a.scenario} "
-          f"--seeds {a.seeds}{extra}")
+          f"--seeds {a.seeds}{extra}", flush=True)
     heights = [5.0, 10.0, 15.0] if a.quick else [5.0, 7.5, 10.0, 12.5, 15.0]
     if a.heights:
         heights = [float(h) for h in a.heights.split(",")]
@@ -277,6 +280,8 @@ def main():
          -math.pi / 2, -math.pi / 4]
     if a.yaws:
         yaws = [-math.pi + 2 * math.pi * (k + 0.5) / a.yaws for k in range(a.yaws)]
+    if a.yaw_values:
+        yaws = [float(x) for x in a.yaw_values.split(",")]
     tilts = [0.0] if a.quick else [0.0, 0.2]
     if a.laterals:
         laterals = [float(x) for x in a.laterals.split(",")]
@@ -289,8 +294,22 @@ def main():
                          f"{', '.join(PATHS)})")
     jobs = [(a.rung, p, h, lat, y, tl, a.duration, s) for p in paths for h, lat, y, tl in
             itertools.product(heights, laterals, yaws, tilts) for s in range(a.seeds)]
+    if a.cells:
+        cells = [c.split(",") for c in a.cells.split(";")]
+        bad = [c[0] for c in cells if c[0] not in PATHS or len(c) != 5]
+        if bad:
+            raise SystemExit(f"region_of_attraction: bad cell for path {bad[0]!r}")
+        jobs = [(a.rung, c[0], float(c[1]), float(c[2]), float(c[3]), float(c[4]),
+                 a.duration, s) for c in cells for s in range(a.seeds)]
+        paths = list(dict.fromkeys(c[0] for c in cells))
+    res = []
     with mp.Pool(a.jobs) as pool:
-        res = pool.map(one, jobs)
+        for r in pool.imap_unordered(one, jobs):  # each as it ends (long SITL sweeps)
+            res.append(r)
+            _, p, h, lat, y, tl, _dur, sd = r[0]
+            print(f"  [{len(res)}/{len(jobs)}] {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd}: "
+                  f"{r[1]}" + (f", {r[2]:.3f} m" if r[2] is not None else "") +
+                  f", {r[3]:.0f} s wall", flush=True)
     print(f"\n{len(jobs)} starts × paths, {a.rung} rung, {a.duration:g} s; position RMS "
           "after 20 s for the converged")
     two = "" if a.ratio_to is None else f" within 2×{a.ratio_to:g} m |"
