@@ -28,8 +28,9 @@ search gave up) is **lost**; the table also counts the re-acquisitions.
 ``--rung sitl`` flies each start as ``sitl run`` does (vehicle and companion as separate
 processes over zenoh, lockstep; one TOML per start written from the scenario's table,
 ``nice -n 19``), and classifies from its summary.json: **diverged** if ``diverged`` or
-the position error in the scoring window exceeds 5 m; **lost** if the companion stopped
-streaming, held, or its search gave up (and it did not converge); converged otherwise,
+the position error in the scoring window exceeds 5 m; **lost** if it exceeds 2 m and the
+companion stopped streaming, held, searched or its search gave up (diverged if it did not);
+converged otherwise (at most 2 m in the window),
 with the window's position RMS (the window: ``sitl run``'s, after 20 s, or the second half
 of a shorter flight).  ``--ratio-to R``: also count the converged runs whose RMS is
 within 2 R (R: the circle's figure the issue compares with).
@@ -165,8 +166,8 @@ def _sitl(args):
                 for e in ev) or any("holding" in e for e in ev)
     if s.get("diverged") or mx is None or mx > 5.0:
         cls = "diverged"
-    elif ended and mx > 2.0:
-        cls = "lost"
+    elif mx > 2.0:  # neither converged nor far away: lost if the companion said so
+        cls = "lost" if ended or reacq else "diverged"
     else:
         cls = "converged"
     return args, cls, rms, wall, reacq
