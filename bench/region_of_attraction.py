@@ -2,7 +2,7 @@
 leader paths, each start one that sees the whole pattern, classified converged / lost /
 diverged.
 
-    python bench/region_of_attraction.py [--rung model|vision] [--duration 30] [--quick]
+    python bench/region_of_attraction.py [--rung model|vision|sitl] [--duration 30] [--quick]
                                          [--scenario leader-follow|leader-follow-ff]
                                          [--heights 5,10,15] [--yaws 4] [--paths a,b]
                                          [--seeds 1] [--position-error-limit L]
@@ -24,6 +24,16 @@ sees the pattern when all eight ideal features are in view); ``--reacquire`` tur
 vtrack/companion/reacquire.py) and ``--visibility`` ``controller.visibility``
 (control/visibility.py).  With ``--loss`` a run whose follow ended (stopped, or the
 search gave up) is **lost**; the table also counts the re-acquisitions.
+
+``--rung sitl`` flies each start as ``sitl run`` does (vehicle and companion as separate
+processes over zenoh, lockstep; one TOML per start written from the scenario's table,
+``nice -n 19``), and classifies from its summary.json: **diverged** if ``diverged`` or
+the position error in the scoring window exceeds 5 m; **lost** if it exceeds 2 m and the
+companion stopped streaming, held, searched or its search gave up (diverged if it did not);
+converged otherwise (at most 2 m in the window),
+with the window's position RMS (the window: ``sitl run``'s, after 20 s, or the second half
+of a shorter flight).  ``--ratio-to R``: also count the converged runs whose RMS is
+within 2 R (R: the circle's figure the issue compares with).
 
 Classes, from ground truth (the model rung has ideal features, so "lost" means the
 pattern left the image at some time after the first second — at the vision rung that is
@@ -88,7 +98,87 @@ def scenario_for(base, path_name, height, lateral, yaw_off, tilt):
     return sc, visible
 
 
+def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts, pel):
+    """The scenario table of one SITL start (as scenario_for), and the Scenario."""
+    t, _ = scenario.load_table(base_name)
+    t["seed"] = seed
+    lp = dict(t["leader"].get("path", {}))
+    for k in ("radius_m", "speed_m_s", "period_s", "waypoints"):
+        lp.pop(k, None)
+    lp.update(PATHS[path_name])
+    t["leader"]["path"] = lp
+    c = t.setdefault("controller", {})
+    if pel is not None:
+        c["position_error_limit"] = pel
+    if opts["reacquire"]:
+        c["reacquire"] = dict(c.get("reacquire", {}), enabled=True)
+    if opts["visibility"]:
+        c["visibility"] = dict(c.get("visibility", {}), enabled=True)
+    sc0 = scenario.parse(t)
+    sc, visible = scenario_for(sc0, path_name, height, lateral, yaw_off, tilt)
+    v = t["vehicle"]
+    v["initial_position_relative_to"] = "leader"
+    v["initial_position_m"] = list(sc.vehicle.initial_position_m)
+    v["initial_rpy_rad"] = list(sc.vehicle.initial_rpy_rad)
+    return t, sc, visible
+
+
+def _sitl(args):
+    """One start at the SITL rung: ``sitl run`` in a fresh folder, scored from its
+    summary.json."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    rung, path_name, height, lateral, yaw_off, tilt, duration, seed = args
+    if seed > 0:  # a perturbed start, as the ladder's
+        lateral = lateral + float(np.random.default_rng(seed).uniform(-0.3, 0.3))
+        height = height + float(np.random.default_rng(seed + 100).uniform(-0.3, 0.3))
+    t, sc, visible = sitl_table(args_scenario[0], path_name, height, lateral, yaw_off, tilt,
+                                seed + 1, args_scenario[2], args_scenario[1])
+    if not visible:
+        return args, "not in view", None, 0.0, 0
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory(prefix="roa-") as d:
+        toml = Path(d) / "start.toml"
+        toml.write_text(scenario.dumps(t))
+        t0 = time.perf_counter()
+        env = dict(os.environ, PYTHONPATH=str(root))
+        subprocess.run(["nice", "-n", "19", sys.executable, "-m", "vtrack.cli", "run",
+                        str(toml), "--duration", f"{duration:g}", "--out", f"{d}/run",
+                        "--no-progress", "--no-report"], env=env, cwd=d,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=3600)
+        wall = time.perf_counter() - t0
+        try:
+            s = json.loads((Path(d) / "run" / "summary.json").read_text())
+        except (OSError, ValueError):
+            return args, "error: no summary.json", None, wall, 0
+    if s.get("interrupted") and not s.get("diverged"):
+        return args, f"error: {s.get('stop_reason')}", None, wall, 0
+    tr = s.get("tracking") or {}
+    rms, mx = tr.get("position_error_rms_m"), tr.get("position_error_max_m")
+    ev = [str(e[1]) for e in s.get("companion_events", [])]
+    reacq = sum(e.startswith("re-acquired") for e in ev)
+    ended = any(e.startswith(("stopped streaming", "search gave up", "Vision lost"))
+                for e in ev) or any("holding" in e for e in ev)
+    if s.get("diverged") or mx is None or mx > 5.0:
+        cls = "diverged"
+    elif mx > 2.0:  # neither converged nor far away: lost if the companion said so
+        cls = "lost" if ended or reacq else "diverged"
+    else:
+        cls = "converged"
+    return args, cls, rms, wall, reacq
+
+
 def one(args):
+    if args[0] == "sitl":
+        try:
+            return _sitl(args)
+        except Exception as e:
+            return args, f"error: {type(e).__name__}: {e}", None, 0.0, 0
     try:
         return _one(args)
     except Exception as e:  # reported as a row (an exception may not pickle back)
@@ -148,7 +238,7 @@ args_scenario = ["leader-follow", None, {"loss": False, "reacquire": False, "vis
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--rung", choices=("model", "vision"), default="model")
+    ap.add_argument("--rung", choices=("model", "vision", "sitl"), default="model")
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--quick", action="store_true", help="a coarser grid (heights 5, 10, "
                     "15; yaw 0, ±π/2, π; no lateral offset, no tilt)")
@@ -156,6 +246,9 @@ def main():
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--heights", default=None, help="comma list (m above the leader)")
     ap.add_argument("--yaws", type=int, default=None, help="yaw offsets: N evenly over ±π")
+    ap.add_argument("--yaw-values", default=None, help="comma list of yaw offsets (rad)")
+    ap.add_argument("--cells", default=None, help="instead of the grid: ';'-separated "
+                    "cells 'path,height,lateral,yaw,tilt' (each with --seeds starts)")
     ap.add_argument("--paths", default=None, help="comma list of: " + ", ".join(PATHS))
     ap.add_argument("--seeds", type=int, default=1, help="starts per grid point (0: as is)")
     ap.add_argument("--position-error-limit", type=float, default=None)
@@ -164,17 +257,21 @@ def main():
     ap.add_argument("--visibility", action="store_true", help="controller.visibility on")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
+    ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
+                    help="count converged runs with RMS within 2 R (m)")
     a = ap.parse_args()
     args_scenario[0] = a.scenario
     args_scenario[1] = a.position_error_limit
     args_scenario[2] = {"loss": a.loss, "reacquire": a.reacquire, "visibility": a.visibility}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
-                    if k in ("heights", "yaws", "paths", "position_error_limit", "laterals",
-                             "tilts") and v is not None)
+                    if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
+                             "laterals", "tilts", "cells") and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
+    extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"
+    extra += f" --jobs {a.jobs}"
     print(f"command: python bench/region_of_attraction.py --rung {a.rung} --duration "
           f"{a.duration:g}{' --quick' if a.quick else ''} --scenario {a.scenario} "
-          f"--seeds {a.seeds}{extra}")
+          f"--seeds {a.seeds}{extra}", flush=True)
     heights = [5.0, 10.0, 15.0] if a.quick else [5.0, 7.5, 10.0, 12.5, 15.0]
     if a.heights:
         heights = [float(h) for h in a.heights.split(",")]
@@ -184,6 +281,8 @@ def main():
          -math.pi / 2, -math.pi / 4]
     if a.yaws:
         yaws = [-math.pi + 2 * math.pi * (k + 0.5) / a.yaws for k in range(a.yaws)]
+    if a.yaw_values:
+        yaws = [float(x) for x in a.yaw_values.split(",")]
     tilts = [0.0] if a.quick else [0.0, 0.2]
     if a.laterals:
         laterals = [float(x) for x in a.laterals.split(",")]
@@ -196,13 +295,28 @@ def main():
                          f"{', '.join(PATHS)})")
     jobs = [(a.rung, p, h, lat, y, tl, a.duration, s) for p in paths for h, lat, y, tl in
             itertools.product(heights, laterals, yaws, tilts) for s in range(a.seeds)]
+    if a.cells:
+        cells = [c.split(",") for c in a.cells.split(";")]
+        bad = [c[0] for c in cells if c[0] not in PATHS or len(c) != 5]
+        if bad:
+            raise SystemExit(f"region_of_attraction: bad cell for path {bad[0]!r}")
+        jobs = [(a.rung, c[0], float(c[1]), float(c[2]), float(c[3]), float(c[4]),
+                 a.duration, s) for c in cells for s in range(a.seeds)]
+        paths = list(dict.fromkeys(c[0] for c in cells))
+    res = []
     with mp.Pool(a.jobs) as pool:
-        res = pool.map(one, jobs)
+        for r in pool.imap_unordered(one, jobs):  # each as it ends (long SITL sweeps)
+            res.append(r)
+            _, p, h, lat, y, tl, _dur, sd = r[0]
+            print(f"  [{len(res)}/{len(jobs)}] {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd}: "
+                  f"{r[1]}" + (f", {r[2]:.3f} m" if r[2] is not None else "") +
+                  f", {r[3]:.0f} s wall", flush=True)
     print(f"\n{len(jobs)} starts × paths, {a.rung} rung, {a.duration:g} s; position RMS "
           "after 20 s for the converged")
+    two = "" if a.ratio_to is None else f" within 2×{a.ratio_to:g} m |"
     print("| path | in view | converged | lost | diverged | position RMS median / max (m) "
-          "| re-acquisitions |")
-    print("|---|---|---|---|---|---|---|")
+          "| re-acquisitions |" + two)
+    print("|---|---|---|---|---|---|---|" + ("---|" if two else ""))
     for p in paths:
         rows = [r for r in res if r[0][1] == p and r[1] != "not in view"]
         c = [r for r in rows if r[1] == "converged"]
@@ -210,12 +324,21 @@ def main():
         print(f"| {p} | {len(rows)} | {len(c)} | {sum(r[1] == 'lost' for r in rows)} | "
               f"{sum(r[1] == 'diverged' for r in rows)} | "
               + (f"{np.median(rms):.3f} / {np.max(rms):.3f}" if rms else "–") +
-              f" | {sum(r[4] for r in rows)} |")
+              f" | {sum(r[4] for r in rows)} |" +
+              ("" if a.ratio_to is None else
+               f" {sum(x <= 2 * a.ratio_to for x in rms)} |"))
     print("\nnot converged (path, height m, lateral m, yaw offset rad, tilt rad, seed → class):")
     for r in res:
         if r[1] in ("lost", "diverged") or r[1].startswith("error"):
             _, p, h, lat, y, tl, _dur, sd = r[0]
-            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd} → {r[1]}")
+            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd} → {r[1]}"
+                  + (f" (RMS {r[2]:.3f} m)" if r[2] is not None else ""))
+    print("\nall runs (path, height, lateral, yaw, tilt, seed: class, RMS m, wall s):")
+    for r in res:
+        _, p, h, lat, y, tl, _dur, sd = r[0]
+        if r[1] != "not in view":
+            print(f"  {p}, {h:g}, {lat:g}, {y:+.2f}, {tl:g}, {sd}: {r[1]}, "
+                  + (f"{r[2]:.3f}" if r[2] is not None else "–") + f", {r[3]:.0f}")
 
 
 if __name__ == "__main__":
