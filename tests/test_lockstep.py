@@ -1,6 +1,7 @@
 """The lockstep wire contract (vtrack.wire.lockstep): ticks and acks validated before use,
 and the ack logic (registered clients, holders' ``until``), in-process."""
 
+import math
 import json
 
 import pytest
@@ -115,3 +116,23 @@ def test_a_companion_command_may_carry_the_tick_it_was_issued_at():
     for bad in (-1, 1.5, True, "3", 2 ** 60):
         with pytest.raises(CommandError, match="step"):
             CompanionCommand.from_payload(json.dumps({"cmd": "follow", "step": bad}))
+
+
+def test_a_holding_ground_station_keeps_the_newest_heartbeat_of_what_it_discards():
+    """`sitl run` drops the telemetry it does not need between its steps; the autopilot's
+    newest HEARTBEAT is kept, so a MAVLink step (param set) issued while it holds the
+    clock (no fresh heartbeat can come) finds the vehicle (real bytes, pymavlink)."""
+    from vtrack.wire.client import VehicleLink
+    from vtrack.wire.mav import Codec, mavlink
+
+    ap, other = Codec(1, 1), Codec(1, 154)
+    hb = lambda c, s: c.pack(mavlink.MAVLink_heartbeat_message(2, 12, 0, s, 4, 3))  # noqa
+    odom = ap.pack(mavlink.MAVLink_odometry_message(
+        1, 1, 1, 0.1, 0.2, 0.3, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [math.nan] * 21,
+        [math.nan] * 21, 0, 0, 0))
+    samples = [hb(ap, 7) + odom, odom, hb(ap, 9), odom + hb(other, 5) + b"\xfd\x05junk"]
+    link = VehicleLink(1, lambda b: None, lambda: [samples.pop(0) for _ in list(samples)],
+                       lambda: None)
+    assert link.discard() == 4 and not link.queue
+    assert link.latest["HEARTBEAT"].custom_mode == 9  # the autopilot's, not the gimbal's
+    assert link.discard() == 0 and link.latest["HEARTBEAT"].custom_mode == 9

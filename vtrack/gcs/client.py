@@ -73,6 +73,11 @@ class GroundStation:
     # ------------------------------------------------------------------ vehicle
     def wait_vehicle(self, timeout: float | None = None):
         t = self.timeout if timeout is None else timeout
+        hb = self.link.latest.get("HEARTBEAT")
+        if self.lockstep_step is not None and hb is not None:
+            # a lockstep holder: the clock stands still while it waits, so no fresh
+            # HEARTBEAT comes; the vehicle ticks, it is there (sitl run's [[run.steps]])
+            return hb
         try:
             return self.link.wait_heartbeat(t)
         except LinkTimeout:

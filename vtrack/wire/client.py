@@ -18,7 +18,7 @@ import socket
 import time
 
 from . import keys
-from .mav import PX4, Codec, Parser, mavlink
+from .mav import PX4, Codec, Parser, mavlink, packet_header, split_packets
 
 __all__ = ["VehicleLink", "LinkTimeout"]
 
@@ -154,9 +154,17 @@ class VehicleLink:
             listen(True)
 
     def discard(self) -> int:
-        """Drop what has arrived, unparsed (a client that only needs the acks of the
-        commands it sends later: keeps the queue from growing); returns how many."""
-        return len(self._poll())
+        """Drop what has arrived, unparsed but for the autopilot's HEARTBEATs, the newest
+        kept in ``latest`` (a client that only needs the acks of the commands it sends
+        later: keeps the queue from growing); returns how many samples."""
+        got = self._poll()
+        for data in reversed(got):
+            hb = [p for p in split_packets(data) if packet_header(p) == (0, self.sysid, 1)]
+            if hb:
+                for m in self.parser.feed(hb[-1]):
+                    self.latest[m.get_type()] = m
+                break
+        return len(got)
 
     def pump(self):
         for data in self._poll():
