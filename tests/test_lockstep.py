@@ -1,8 +1,8 @@
 """The lockstep wire contract (vtrack.wire.lockstep): ticks and acks validated before use,
 and the ack logic (registered clients, holders' ``until``), in-process."""
 
-import math
 import json
+import math
 
 import pytest
 
