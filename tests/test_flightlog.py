@@ -363,3 +363,27 @@ def test_a_threaded_recorder_never_queues_more_than_its_bound(tmp_path):
     assert rec.counts["/mavlink/out"] > 1900  # written by the caller, in order
     rec.close()
     assert rec.counts["/mavlink/out"] == 2000
+
+
+def test_the_chunk_index_kept_for_the_summary_is_packed_and_the_file_the_same(tmp_path,
+                                                                             monkeypatch):
+    """A chunk every 0.25 s: the Writer's chunk indexes, kept until close, are held as
+    record bytes (≈ 25 MB an hour of Python objects otherwise); the file is unchanged
+    and its summary indexes every chunk."""
+    from mcap.reader import make_reader
+
+    from vtrack.logs import recorder as R
+
+    packed = FlightRecorder(tmp_path / "p", 1e9)
+    monkeypatch.setattr(R, "_pack_chunk_indexes", lambda w: False)
+    plain = FlightRecorder(tmp_path / "q", 1e9)
+    assert packed.packed_index and not plain.packed_index
+    for rec in (packed, plain):
+        _write_stream(rec, 800)
+        rec.close()
+    assert (tmp_path / "p" / "flight.mcap").read_bytes() == \
+        (tmp_path / "q" / "flight.mcap").read_bytes()
+    with open(tmp_path / "p" / "flight.mcap", "rb") as f:
+        summ = make_reader(f).get_summary()
+    assert len(summ.chunk_indexes) == packed.chunks >= 12
+    assert sum(summ.statistics.channel_message_counts.values()) == sum(packed.counts.values())

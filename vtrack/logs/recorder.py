@@ -107,6 +107,54 @@ TOPICS = {
 }
 
 
+class _PackedChunkIndexes:
+    """The mcap Writer's list of chunk indexes (kept for the summary written at close),
+    held as their own record bytes: ≈ 150 B a chunk instead of ≈ 1-1.8 kB of Python
+    objects, so a long flight's log costs the companion ≈ 2 MB an hour, not ≈ 25 MB (a
+    chunk every 0.25 s; bench/soak.py).  The Writer only appends and iterates; each
+    index comes back as the ChunkIndex it was (tested: the same file bytes)."""
+
+    def __init__(self):
+        self._data = bytearray()
+        self._n = 0
+
+    def append(self, index):
+        from mcap.data_stream import RecordBuilder
+
+        rb = RecordBuilder()
+        index.write(rb)
+        self._data += rb.end()
+        self._n += 1
+
+    def __len__(self):
+        return self._n
+
+    def __iter__(self):
+        import io
+
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import ChunkIndex
+
+        stream = ReadDataStream(io.BytesIO(bytes(self._data)))
+        for _ in range(self._n):
+            stream.read1()  # opcode
+            length = stream.read8()
+            start = stream.count
+            yield ChunkIndex.read(stream)
+            if stream.count != start + length:
+                raise ValueError("chunk index record: length mismatch")
+
+
+def _pack_chunk_indexes(writer) -> bool:
+    """Swap the Writer's chunk-index list for :class:`_PackedChunkIndexes` (mcap 1.x keeps
+    it as ``Writer.__chunk_indices``); False, and nothing changed, if this mcap has none."""
+    name = "_Writer__chunk_indices"
+    if not isinstance(getattr(writer, name, None), list) or getattr(writer, name):
+        return False
+    setattr(writer, name, _PackedChunkIndexes())
+    return True
+
+
 class FlightRecorder:
     """Writes one run's ``flight.mcap`` and ``flight.tlog``; :meth:`close` finishes both
     (the MCAP summary and index are written then; a closed log is complete).
@@ -127,6 +175,7 @@ class FlightRecorder:
         # zstd chunks: 40 % smaller than uncompressed for +0.1 s per minute of flight
         # chunks are closed here (_close_chunk), never by the Writer's own size test
         self.w = Writer(self._mcap_f, compression=CompressionType.ZSTD, chunk_size=1 << 62)
+        self.packed_index = _pack_chunk_indexes(self.w)
         self._period_ns = None if chunk_period_s is None else int(round(chunk_period_s * 1e9))
         self._chunk_max = int(chunk_bytes)
         self._open_bytes = 0         # uncompressed bytes of messages in the open chunk
