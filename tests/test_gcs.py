@@ -34,9 +34,11 @@ def stack(tmp_path_factory):
     cv2.imwrite(str(tmp / "ref.png"), img)
     save_intrinsics(tmp / "ref.yaml", K.A, (K.width, K.height))
     with VehicleProcess("--clock", "realtime", "--start", "ground", "--no-udp") as vp:
+        # stderr to a file: a pipe nobody reads fills (64 KiB) and blocks the companion
+        log = open(tmp / "companion.log", "w")
         comp = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "companion",
                                  "--connect", vp.endpoint, "--data-dir", str(tmp)], env=ENV,
-                                stderr=subprocess.PIPE, text=True)
+                                stderr=log, text=True)
         try:
             deadline = time.time() + 60
             while True:  # the companion answers once it is up
@@ -49,7 +51,8 @@ def stack(tmp_path_factory):
         finally:
             comp.send_signal(signal.SIGINT)
             comp.wait(30)
-        assert comp.returncode == 0, comp.stderr[-2000:]
+            log.close()
+        assert comp.returncode == 0, (tmp / "companion.log").read_text()[-2000:]
 
 
 def test_status_shows_vehicle_and_companion(stack):
