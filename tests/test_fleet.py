@@ -249,7 +249,9 @@ def test_fleet_lockstep_two_vehicles_own_sysids_same_bytes(tmp_path):
     scen = tmp_path / "pair.toml"
     scen.write_text(scn.dumps(_formation_table(2)))
     a, src, done = _fly_fleet_lockstep(scen)
-    assert done == {1: 149, 2: 149}  # every tick of both vehicles answered
+    # every tick of both vehicles answered (pipelined, the default: the last tick, 149,
+    # needs only the ack of 148, and the fleet may exit before this client reads it)
+    assert done[1] >= 148 and done[2] >= 148
     assert src == {1: {1}, 2: {2}}  # each key space carries only its own vehicle
     assert "HEARTBEAT" in a["1/types"] and "HEARTBEAT" in a["2/types"]
     # the request went to vehicle 2 only, and vehicle 2 answered it
@@ -307,6 +309,40 @@ def test_sitl_run_flies_and_scores_a_two_follower_fleet(tmp_path):
     assert sep["events"] and "closer than 7 m" in sep["events"][0][1]
     assert (run / "report.png").stat().st_size > 10000
     assert "2 followers" in p.stdout
+
+
+@pytest.mark.slow
+def test_sitl_run_of_the_formation_in_pipelined_lockstep_repeats_exactly(tmp_path):
+    """The formation (3 followers with vision, one world), twice from the same seed in
+    pipelined lockstep (the default): every follower's ground truth the same, sample for
+    sample, and the same figures (as test_sitl_run.py's one-follower test).  Each vehicle
+    runs a period ahead of its companion and up to a period ahead of the others
+    (--lockstep-lead 1): this catches a companion reading the next period's telemetry
+    early (unstamped mavlink/out), a vehicle taking an ack at the wrong tick, or the
+    ground station's commands landing while one vehicle is a tick behind."""
+    from vtrack.logs.reader import load
+
+    truths, summaries = [], []
+    for k in (1, 2):
+        run = tmp_path / f"run{k}"
+        p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "formation",
+                            "--duration", "2.5", "--seed", "2", "--out", str(run),
+                            "--no-progress", "--no-report"], env=ENV, capture_output=True,
+                           text=True, timeout=400)
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+        assert json.loads((run / "fleet.json").read_text())["lockstep_pipeline"] is True
+        per = {}
+        for s in (1, 2, 3):
+            truth = [o for _t, o in load(run / f"vehicle-{s}" / "flight.mcap",
+                                         ["/truth"])["/truth"]]
+            per[s] = [json.dumps(o, sort_keys=True) for o in truth if o["t"] <= 2.0]
+        truths.append(per)
+        summ = json.loads((run / "summary.json").read_text())
+        summaries.append({s: v["tracking"] for s, v in summ["vehicles"].items()})
+    for s in (1, 2, 3):
+        assert len(truths[0][s]) > 90 and truths[0][s] == truths[1][s], s
+    assert truths[0][2] != truths[0][3]  # three airframes, not one thrice
+    assert summaries[0] == summaries[1]
 
 
 @pytest.mark.slow

@@ -131,8 +131,12 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
             if lockstep:
                 keepalives.append(_KeepAlive(acks[s], "gcs"))
         first = next(iter(vdirs))
-        clk = session.declare_subscriber(keys.key("clock", first),
-                                         zenoh.handlers.RingChannel(64))
+        # every vehicle's clock: the fleet's time is its slowest vehicle's (with
+        # --lockstep-lead a vehicle may be a period ahead), so a step's commands go out
+        # once every vehicle holds at that tick, and apply there in every run
+        clks = {s: session.declare_subscriber(keys.key("clock", s),
+                                              zenoh.handlers.RingChannel(64)) for s in vdirs}
+        seen = {s: (-1, 0.0) for s in vdirs}  # sysid -> (latest tick, its sim time)
         deadline = time.monotonic() + 90
         for s, gs in stations.items():
             while gs.companion_state() is None:
@@ -158,18 +162,24 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                                f"({children[dead[0]].returncode}); see "
                                f"vehicle-{dead[0]}/companion.log")
             if lockstep:
-                smp = clk.try_recv()
-                if smp is None:
+                again = False  # a tick re-published (its ack may have been lost): re-ack
+                for s, clk in clks.items():
+                    while (smp := clk.try_recv()) is not None:
+                        try:
+                            tick = parse_tick(smp.payload.to_bytes())
+                        except BadSample:
+                            continue  # not a tick: a stranger's sample on the clock key
+                        if tick.step > seen[s][0]:
+                            seen[s] = (tick.step, tick.t_ns * 1e-9)
+                        elif tick.step == seen[s][0]:
+                            again = True
+                slowest = min(seen.values())
+                if slowest[0] < 0 or slowest[0] < last_tick or (
+                        slowest[0] == last_tick and not again):
                     time.sleep(0.002)
                     progress.update(sim_t)
                     continue
-                try:
-                    tick = parse_tick(smp.payload.to_bytes())
-                except BadSample:
-                    continue
-                if tick.step < last_tick:
-                    continue
-                last_tick, sim_t = tick.step, tick.t_ns * 1e-9
+                last_tick, sim_t = slowest
             else:
                 gs = stations[first]
                 st = gs.link.latest.get("ODOMETRY")

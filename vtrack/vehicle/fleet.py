@@ -18,7 +18,12 @@ Each airframe keeps its own identity, exactly as N ``sitl vehicle --sysid N`` wo
   vehicle's ``clock`` (with that vehicle's frame count) and waits until
   ``--lockstep-clients`` clients of *each* vehicle have acknowledged on its ``clock/ack``
   (its companion, and ``sitl run``'s ground station); then every airframe integrates the
-  period.  Pipelined lockstep is not offered here.
+  period.  **Pipelined** (``--lockstep-pipeline``, the default through the scenario's
+  ``run.lockstep_pipeline``), as ``sitl vehicle``: at tick S a vehicle waits only for its
+  computing clients' acks of S − 1 (a holder's of S) and integrates period S while its
+  companion computes S; every ``mavlink/out`` sample carries the first tick that may use
+  it (:func:`vtrack.wire.lockstep.tel_stamp`), so a companion computing S never reads the
+  state of S + 1 (docs/MAVLINK.md, Clock modes: the same three rules, the same bytes).
 
 Vehicles come from a fleet scenario's ``[[followers]]`` (vtrack/config/fleet.py) or, with
 ``--count N``, from N copies of a scenario's one follower (sysid ``--first-sysid`` + i,
@@ -40,7 +45,7 @@ import time
 from pathlib import Path
 
 from vtrack.wire import keys
-from vtrack.wire.lockstep import Tick
+from vtrack.wire.lockstep import Tick, tel_stamp
 
 from .vehicle_process import (MAX_ATTACHED, UdpLink, _await_acks, _param, _zenoh_error,
                               default_endpoint, endpoints_line)
@@ -188,6 +193,10 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
                     help="sim seconds between lockstep ticks (default 0.01)")
     ap.add_argument("--lockstep-timeout", type=float, default=30.0,
                     help="silence (wall s) of a vehicle's client before giving up (default 30)")
+    ap.add_argument("--lockstep-pipeline", action=argparse.BooleanOptionalAction, default=None,
+                    help="pipelined lockstep, as sitl vehicle's: each vehicle integrates a "
+                         "period while its clients compute; their commands apply one period "
+                         "later (default: the scenario's run.lockstep_pipeline)")
     ap.add_argument("--lockstep-lead", type=int, default=1, metavar="P",
                     help="lockstep: a vehicle whose clients have answered integrates its "
                          "period and ticks again while the others still compute, at most P "
@@ -329,9 +338,14 @@ class _Port:
                 n += 1
         return n
 
-    def publish(self, packets):
+    def publish(self, packets, stamp: int | None = None):
+        """One zenoh sample of ``packets`` (lockstep: stamped with the first tick that may
+        use it, vtrack.wire.lockstep.tel_stamp), one datagram a packet on UDP."""
         if packets:
-            self.pub_out.put(b"".join(packets))
+            if stamp is None:
+                self.pub_out.put(b"".join(packets))
+            else:
+                self.pub_out.put(b"".join(packets), attachment=tel_stamp(stamp))
         for pkt in packets:
             for link in self.links:
                 link.send(pkt)
@@ -351,28 +365,36 @@ class _Port:
         if truth_every and self.sim.k % truth_every == 0:
             self.pub_truth.put(self.sim.truth_json())
 
-    def open_tick(self, step_id: int, now: float):
-        """Lockstep: the period's packets and the state at the tick, then the tick."""
-        self.publish(self.held + self.sim.emit())
+    def open_tick(self, step_id: int, now: float, pipeline: bool = False):
+        """Lockstep: the period's packets and the state at the tick (stamped ``step_id``),
+        then the tick."""
+        self.publish(self.held + self.sim.emit(), stamp=step_id)
         self.held.clear()
-        self.tick = Tick(step_id, int(round(self.sim.t * 1e9)), self.stats["frames"]).to_json()
+        self.tick = Tick(step_id, int(round(self.sim.t * 1e9)), self.stats["frames"],
+                         pipeline).to_json()
         self.pub_clock.put(self.tick)
         self.step_id, self.wait0, self.next_pub = step_id, now, now + 0.25
 
     def apply_attached(self, step_id: int):
-        """The clients' MAVLink for ``step_id`` (on their acks), applied now."""
+        """The clients' MAVLink for ``step_id`` (on their acks), applied now (pipelined:
+        that of the tick before the current one)."""
+        if step_id < 0:
+            return
         for blob in self.attached.pop(step_id, []):
             self.stats["mavlink_in_attached"] = self.stats.get("mavlink_in_attached", 0) + 1
             self.sim.receive(blob)
 
-    def poll_acks(self, n_clients: int, timeout: float):
+    def poll_acks(self, n_clients: int, timeout: float, pipeline: bool = False):
         """Lockstep, without blocking: True once this vehicle's tick ``step_id`` is
         answered, False while waiting (the tick re-published every 0.25 s), None when a
         client it waits for has been silent for ``timeout`` s (as
-        vehicle_process._await_acks, whose gate rules these are)."""
+        vehicle_process._await_acks, whose gate rules these are).  ``pipeline``: after
+        tick 0 a computing client's ack of ``step_id`` − 1 answers it, a holder's must be
+        of ``step_id`` (:meth:`vtrack.wire.lockstep.AckGate.waiting_for`, ``lag`` = 1)."""
         from vtrack.wire.lockstep import AckGate, BadSample, parse_ack
 
         now = time.perf_counter()
+        lag = 1 if pipeline and self.step_id > 0 else 0
         if self.gate is None:
             self.gate = AckGate({}, admit=n_clients, started=now)
         while (smp := self.acks.try_recv()) is not None:
@@ -380,18 +402,18 @@ class _Port:
                 ack = parse_ack(smp.payload.to_bytes())
                 if self.gate.offer(ack, now) and ack.step is not None and \
                         smp.attachment is not None and \
-                        self.step_id <= ack.step <= self.step_id + 1:
+                        self.step_id - lag <= ack.step <= self.step_id + 1:
                     blob = smp.attachment.to_bytes()  # as vehicle_process._await_acks
                     if len(blob) <= MAX_ATTACHED:
                         self.attached.setdefault(ack.step, []).append(blob)
             except BadSample:
                 self.gate.ignored += 1
-        if self.gate.answered(self.step_id):
-            self.gate.forget_before(self.step_id - 1)
-            self.apply_attached(self.step_id)
+        if self.gate.answered(self.step_id, lag):
+            self.gate.forget_before(self.step_id - 1 - lag)
+            self.apply_attached(self.step_id - lag)
             self.sim.stages.add("lockstep wait", now - self.wait0)
             return True
-        if self.gate.silent_for(self.step_id, now, since=self.wait0) > timeout:
+        if self.gate.silent_for(self.step_id, now, since=self.wait0, lag=lag) > timeout:
             return None
         if now > self.next_pub:
             self.pub_clock.put(self.tick)
@@ -422,8 +444,11 @@ def main(argv=None) -> int:
         return 2
     try:
         vehicles = load_vehicles(a)
-        if not a.min_separation:
-            a.min_separation = float(scn.load(a.scenario).min_separation_m)
+        if not a.min_separation or a.lockstep_pipeline is None:
+            top = scn.load(a.scenario)
+            a.min_separation = a.min_separation or float(top.min_separation_m)
+            if a.lockstep_pipeline is None:
+                a.lockstep_pipeline = bool(top.run.lockstep_pipeline)
         lat, lon, alt = (float(v) for v in a.home.split(","))
         fleet = FleetSim(vehicles, a.start, Home(lat, lon, alt), dict(a.param),
                          camera=not a.no_camera, camera_rate=a.camera_rate)
@@ -492,8 +517,9 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
     those of the synchronous schedule; the separation check runs on the positions every
     vehicle had at the same step, once all have passed it."""
     now = time.perf_counter()
+    pipe = bool(a.lockstep_pipeline)
     for p in ports:
-        p.open_tick(0, now)
+        p.open_tick(0, now, pipe)
     boundary_pos: dict = {}  # step k (a multiple of sep_every) -> {sysid: x}
     lead = int(a.lockstep_lead)
     while not stop["flag"]:
@@ -505,7 +531,7 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
         for p in live:
             if p.step_id > slowest + lead:
                 continue
-            st = p.poll_acks(a.lockstep_clients, a.lockstep_timeout)
+            st = p.poll_acks(a.lockstep_clients, a.lockstep_timeout, pipe)
             if st is None:
                 p.stats["lockstep_timeouts"] += 1
                 print(f"sitl fleet: lockstep: vehicle {p.sim.sysid}: no ack for step "
@@ -526,7 +552,7 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
                 p.publish(p.held)
                 p.held.clear()
             else:
-                p.open_tick(p.step_id + 1, time.perf_counter())
+                p.open_tick(p.step_id + 1, time.perf_counter(), pipe)
         for k in sorted(boundary_pos):
             if len(boundary_pos[k]) < len(ports):
                 break
@@ -556,10 +582,12 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     socks = [ln.sock for p in ports for ln in p.links]
 
     def while_waiting():
+        # answer commands while the clock is held, at the current sim time; lockstep:
+        # stamped for the tick after the one the vehicle waits at (vehicle_process)
         ready = _readable(socks)
         for p in ports:
             if p.drain(ready):
-                p.publish(p.sim.replies())
+                p.publish(p.sim.replies(), stamp=p.step_id + 1 if lockstep else None)
 
     if lockstep and a.lockstep_lead > 0:
         result = _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep,
@@ -570,18 +598,21 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
             step_id = fleet.k // spt
             t_ns = int(round(fleet.t * 1e9))
             for p in ports:
-                p.publish(p.held + p.sim.emit())
+                p.publish(p.held + p.sim.emit(), stamp=step_id)
                 p.held.clear()
-                p.tick = Tick(step_id, t_ns, p.stats["frames"]).to_json()
+                p.step_id = step_id
+                p.tick = Tick(step_id, t_ns, p.stats["frames"],
+                              bool(a.lockstep_pipeline)).to_json()
                 p.pub_clock.put(p.tick)
+            lag = 1 if a.lockstep_pipeline and step_id > 0 else 0
             ok = True
             for p in ports:  # every vehicle's clients: the slowest sets the pace
                 t_wait = time.perf_counter()
                 ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
                                  stop, while_waiting, lambda p=p: p.pub_clock.put(p.tick),
-                                 p.released, attached=p.attached)
+                                 p.released, attached=p.attached, lag=lag)
                 if ok:
-                    p.apply_attached(step_id)
+                    p.apply_attached(step_id - lag)
                 p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
                 if not ok:
                     if not stop["flag"]:
@@ -621,6 +652,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                "clock": a.clock, "sim_time_s": fleet.t, "wall_time_s": wall,
                "real_time_factor": fleet.t / wall if wall > 0 else None,
                "camera": not a.no_camera, "separation": sep.as_dict(),
+               "lockstep_pipeline": bool(lockstep and a.lockstep_pipeline),
                # CPU seconds of this process (all threads): the cost, whatever the load
                "cpu_time_s": time.process_time() - cpu0}
     if a.clock == "realtime":
