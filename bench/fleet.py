@@ -130,12 +130,12 @@ def part_cost(a):
 SCENARIO = "leader-follow"  # what --count clones; --physics-rate writes a copy (main)
 
 
-def _fleet_rt(count, duration, first=1, free=False, extra=()):
+def _fleet_rt(count, duration, first=1, free=False, extra=(), rt=0):
     cmd = [sys.executable, "-m", "vtrack.cli", "fleet", "--scenario", SCENARIO,
            "--count", str(count), "--first-sysid", str(first), "--no-camera", "--start",
            "air", "--no-udp", "--duration", f"{duration:g}", "--listen",
            f"tcp/127.0.0.1:{_common_port()}", "--clock", "free" if free else "realtime",
-           *extra]
+           *(["--rt-priority", str(rt)] if rt else []), *extra]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
@@ -154,24 +154,35 @@ def _last_json(err: str, prefix: str) -> dict:
 
 
 def part_realtime(a):
-    for split in (1, 2):
-        for n in [int(x) for x in a.counts.split(",")]:
+    """Camera-less vehicles holding position at 1x: for each N, the world process's
+    lateness against the wall clock (p50 / p99 / max of every physics step, ms), the
+    steps later than 5 ms, its CPU per vehicle per simulated s, and the load, each
+    repeated --repeat times (the box is shared)."""
+    print(f"physics {a.physics_rate or 'scenario (1000)'} Hz, --rt-priority {a.rt_priority}, "
+          f"split over {a.split} process(es), {a.duration:g} s each")
+    for n in [int(x) for x in a.counts.split(",")]:
+        for rep in range(a.repeat):
+            split = a.split
             if n < split:
                 continue
             load = uptime()
             shares = [n // split + (1 if i < n % split else 0) for i in range(split)]
             procs, first = [], 1
             for c in shares:
-                procs.append(_fleet_rt(c, a.duration, first))
+                procs.append(_fleet_rt(c, a.duration, first, rt=a.rt_priority))
                 first += c
             res = [_last_json(p.communicate()[1], "sitl fleet: ") for p in procs]
             late = max(r["late_max_ms"] for r in res)
+            p50 = max(r["late_p50_ms"] for r in res)
+            p99 = max(r["late_p99_ms"] for r in res)
             over = sum(r["steps_late_over_5ms"] for r in res)
             cpu = sum(r["cpu_time_s"] for r in res) / (n * a.duration)
-            print(f"{n:2d} vehicles in {split} process{'es' if split > 1 else ''}: late max "
-                  f"{late:7.1f} ms, steps late > 5 ms {over} of {sum(r['steps'] for r in res)}, RTF "
-                  f"{min(r['real_time_factor'] for r in res):.3f}, CPU {cpu:.3f} s per "
-                  f"vehicle per simulated s   [{load}]")
+            ok = "OK " if late <= 5.0 and min(r["real_time_factor"] for r in res) > 0.99 \
+                else "LATE"
+            print(f"{ok} N = {n:2d} (run {rep + 1}): late p50 {p50:6.2f} p99 {p99:7.2f} max "
+                  f"{late:8.2f} ms, steps > 5 ms {over} of {sum(r['steps'] for r in res)}, "
+                  f"RTF {min(r['real_time_factor'] for r in res):.3f}, CPU {cpu:.3f} s per "
+                  f"vehicle per simulated s   [{load}]", flush=True)
 
 
 def part_layout(a):
@@ -207,6 +218,11 @@ def main():
     ap.add_argument("--lead", type=int, default=1, help="cost: sitl fleet --lockstep-lead")
     ap.add_argument("--counts", default="1,2,4,6,8,12,16")
     ap.add_argument("--count", type=int, default=4)
+    ap.add_argument("--repeat", type=int, default=1, help="realtime: runs per N")
+    ap.add_argument("--split", type=int, default=1,
+                    help="realtime: the N vehicles over this many `sitl fleet` processes")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                    help="realtime: sitl fleet --rt-priority P (SCHED_RR)")
     ap.add_argument("--physics-rate", type=float, default=None,
                     help="realtime/layout: vehicle.physics_rate_hz of the cloned scenario")
     a = ap.parse_args()

@@ -50,9 +50,52 @@ from vtrack.wire.lockstep import Tick, tel_stamp
 from .vehicle_process import (MAX_ATTACHED, UdpLink, _await_acks, _param, _zenoh_error,
                               default_endpoint, endpoints_line)
 
-__all__ = ["FleetSim", "build_parser", "main", "LATE_MS"]
+__all__ = ["FleetSim", "Lateness", "build_parser", "main", "LATE_MS"]
 
 LATE_MS = 5.0  # real time: a step later than this behind the wall clock is counted
+
+
+class Lateness:
+    """Real time: how late each physics step's result was against the wall clock, ms
+    (``wall − wall0 − t/speed`` once the step is done, 0 when it was early), as a
+    histogram of 0.05 ms bins up to 100 ms (one list index a step, no allocation in the
+    loop), so a run of any length gives its p50 / p99 and exact max."""
+
+    BIN_MS = 0.05
+    NBINS = 2000
+
+    def __init__(self):
+        self.hist = [0] * (self.NBINS + 1)  # the last bin: over 100 ms
+        self.n = 0
+        self.max_ms, self.at_s, self.over = 0.0, None, 0
+
+    def add(self, late_ms: float, t: float) -> None:
+        self.n += 1
+        if late_ms <= 0.0:
+            self.hist[0] += 1
+            return
+        self.hist[min(self.NBINS, int(late_ms / self.BIN_MS))] += 1
+        if late_ms > self.max_ms:
+            self.max_ms, self.at_s = late_ms, t
+        if late_ms > LATE_MS:
+            self.over += 1
+
+    def percentile(self, q: float) -> float | None:
+        """The upper edge of the bin holding the ``q``-th percentile, ms (0 if early)."""
+        if not self.n:
+            return None
+        want, acc = q / 100.0 * self.n, 0
+        for i, c in enumerate(self.hist):
+            acc += c
+            if acc >= want:
+                return 0.0 if i == 0 and c else min((i + 1) * self.BIN_MS, self.max_ms)
+        return self.max_ms
+
+    def as_dict(self) -> dict:
+        return {"late_max_ms": self.max_ms, "late_max_at_s": self.at_s,
+                "late_p50_ms": self.percentile(50), "late_p99_ms": self.percentile(99),
+                "late_p999_ms": self.percentile(99.9),
+                f"steps_late_over_{LATE_MS:g}ms": self.over, "steps": self.n}
 
 
 class FleetSim:
@@ -187,6 +230,11 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
     ap.add_argument("--clock", choices=("realtime", "lockstep", "free"), default="realtime")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time factor in realtime mode")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                    help="realtime: run this process (every thread) in the kernel's "
+                         "real-time class, SCHED_RR at priority 1..99 (as chrt -r P; needs "
+                         "root or CAP_SYS_NICE): the CPU a real-time world is promised on a "
+                         "shared machine (docs/FLEET.md); default 0 (off)")
     ap.add_argument("--lockstep-clients", type=int, default=1,
                     help="clients of *each* vehicle that acknowledge its ticks (default 1)")
     ap.add_argument("--lockstep-period", type=float, default=0.01,
@@ -232,7 +280,33 @@ def _check(a) -> str | None:
         return f"--count {a.count} from --first-sysid {a.first_sysid}: sysids are 1..255"
     if a.lockstep_clients < 1:
         return f"--lockstep-clients {a.lockstep_clients}: at least 1"
+    if a.rt_priority:
+        if not 1 <= a.rt_priority <= 99:
+            return f"--rt-priority {a.rt_priority}: must be 1..99"
+        if a.clock != "realtime":
+            return "--rt-priority goes with --clock realtime"
     return None
+
+
+def _realtime_setup(a) -> dict:
+    """Real time, once start-up is done: what keeps a Python loop on time (as the
+    real-time companion's tune_runtime, which this layer may not import): the start-up
+    objects frozen out of the collector's scans (a full collection otherwise walks
+    NumPy's, pymavlink's and zenoh's objects: milliseconds), fewer generation-0
+    collections, a 1 ms GIL switch interval.  (SCHED_RR, ``--rt-priority``, is set in
+    :func:`main` before any thread starts: zenoh's threads inherit it.)  Returns what it
+    set, for the exit summary."""
+    import gc
+
+    out = {"sched": f"SCHED_RR {a.rt_priority}" if a.rt_priority else "SCHED_OTHER"}
+    gc.collect()
+    gc.freeze()
+    _, g1, g2 = gc.get_threshold()
+    gc.set_threshold(50_000, g1, g2)
+    sys.setswitchinterval(0.001)
+    out.update({"gc_frozen_objects": gc.get_freeze_count(), "gc_gen0_threshold": 50_000,
+                "switch_interval_s": 0.001})
+    return out
 
 
 def load_vehicles(a):
@@ -462,6 +536,14 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if a.rt_priority:
+        try:
+            import os
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(a.rt_priority))
+        except OSError as e:
+            print(f"sitl fleet: --rt-priority {a.rt_priority}: {e.strerror} (needs root or "
+                  "CAP_SYS_NICE)", file=sys.stderr)
+            return 2
     from vtrack.wire.session import open_session
 
     # by default every vehicle's own endpoint (7447 + sysid − 1), as N `sitl vehicle`s:
@@ -575,7 +657,9 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     n_max = int(round(a.duration / fleet.dt)) if a.duration > 0 else None
     sep = SeparationMonitor(a.min_separation)
     sep_every = max(1, int(round(0.02 / fleet.dt)))  # 50 Hz of simulated time
-    late = {"max_ms": 0.0, "steps_over": 0, "at_s": None}
+    late = Lateness()
+    if a.clock == "realtime":
+        a.tuning = _realtime_setup(a)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     result = 0
 
@@ -633,10 +717,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                 print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
         if a.clock == "realtime":
             behind = (time.perf_counter() - wall0) - fleet.t / a.speed
-            if behind * 1e3 > late["max_ms"]:
-                late["max_ms"], late["at_s"] = behind * 1e3, fleet.t
-            if behind * 1e3 > LATE_MS:
-                late["steps_over"] += 1
+            late.add(behind * 1e3, fleet.t)
             while not stop["flag"]:
                 ahead = fleet.t / a.speed - (time.perf_counter() - wall0)
                 if ahead <= 0.0:
@@ -656,9 +737,9 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                # CPU seconds of this process (all threads): the cost, whatever the load
                "cpu_time_s": time.process_time() - cpu0}
     if a.clock == "realtime":
-        summary.update({"late_max_ms": late["max_ms"], "late_max_at_s": late["at_s"],
-                        f"steps_late_over_{LATE_MS:g}ms":
-                        late["steps_over"], "steps": fleet.k})
+        summary.update(late.as_dict())
+        summary["physics_rate_hz"] = 1.0 / fleet.dt
+        summary["runtime"] = getattr(a, "tuning", {})
     print("sitl fleet: " + json.dumps(summary), file=sys.stderr)
     if a.stats_out:
         Path(a.stats_out).write_text(json.dumps({**summary, "per_vehicle": per}, indent=2))
