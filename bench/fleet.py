@@ -8,6 +8,10 @@
     python bench/fleet.py realtime [--duration 10] [--counts 1,2,4,8,12,16] [--physics-rate HZ]
         camera-less vehicles holding position at 1x in one `sitl fleet` process (and split
         over two): how late the loop fell behind the wall clock (late_max_ms, steps late > 5 ms)
+    python bench/fleet.py hold [--duration 14] [--rates 1000,500,250]   what a coarser
+        physics step costs a camera-less vehicle in accuracy: in-process VehicleSims
+        holding, then a 5 m step of the held position at 2 s (+ 2 m up at 6 s), each rate's
+        trajectory against the 1 kHz one (position / attitude difference, hold error)
     python bench/fleet.py layout [--count 4] [--duration 5]   the physics' layout: N
         airframes in one `sitl fleet --clock free` against N `sitl vehicle --clock free`
         processes, simulated seconds per wall second
@@ -61,6 +65,9 @@ def run(table, out: Path, duration: float, fleet_args: str = "") -> dict:
     wall = time.perf_counter() - t0
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode not in (0, 3):
+        if KEEP:
+            import shutil
+            shutil.copytree(out, Path(KEEP) / f"failed-{out.name}-{int(time.time())}")
         raise SystemExit(f"sitl run failed ({p.returncode}): {p.stderr[-1500:]}")
     s = json.loads((out / "run" / "summary.json").read_text())
     s["bench_wall_s"] = wall
@@ -87,7 +94,7 @@ def busy_fraction(fp: dict) -> float | None:
 
 def part_formation(a):
     fl = followers(3)
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-", dir=a.keep) as d:
         print(f"load before: {uptime()}")
         s = run(fleet_table(fl), Path(d) / "fleet", a.duration)
         print(f"formation, 3 followers, lockstep, {a.duration:g} s: RTF "
@@ -109,7 +116,7 @@ def part_formation(a):
 
 def part_cost(a):
     print(f"sitl fleet --lockstep-lead {a.lead}")
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-", dir=a.keep) as d:
         base = None
         for n in range(1, a.max + 1):
             load = uptime()
@@ -127,6 +134,7 @@ def part_cost(a):
                   f"{s['fleet']['worst']['position_error_rms_m']:.3f} m   [{load}]")
 
 
+KEEP = None  # --keep DIR: failed run folders copied there
 SCENARIO = "leader-follow"  # what --count clones; --physics-rate writes a copy (main)
 
 
@@ -185,6 +193,57 @@ def part_realtime(a):
                   f"vehicle per simulated s   [{load}]", flush=True)
 
 
+def part_hold(a):
+    import numpy as np
+
+    from vtrack.geometry.so3 import R_to_rpy
+    from vtrack.vehicle.vehicle_sim import VehicleSim
+
+    rates = [float(x) for x in a.rates.split(",")]
+    base_sc = scn.load("leader-follow")
+    T = 0.004  # compare every 4 ms (a step of every rate)
+    traj = {}
+    for hz in rates:
+        import dataclasses
+        sc = dataclasses.replace(base_sc, vehicle=dataclasses.replace(base_sc.vehicle,
+                                                                      physics_rate_hz=hz))
+        sim = VehicleSim(sc, 1, "air", camera=False)
+        x0 = sim.q.x.copy()
+        every = int(round(T * hz))
+        xs, rpys, errs = [], [], []
+        t0 = time.process_time()
+        n = int(round(a.duration * hz))
+        for k in range(n):
+            t = k / hz
+            if k == int(round(2.0 * hz)):  # the held position steps 5 m north
+                sim.fc.hold_sp = x0 + np.array([5.0, 0.0, 0.0])
+            if k == int(round(6.0 * hz)):  # then 2 m up
+                sim.fc.hold_sp = x0 + np.array([5.0, 0.0, -2.0])
+            if k % every == 0:
+                xs.append(sim.q.x.copy())
+                rpys.append(R_to_rpy(sim.q.R))
+                errs.append((t, np.linalg.norm(sim.q.x - sim.fc.hold_sp)))
+            sim.step()
+        cpu = (time.process_time() - t0) / a.duration
+        traj[hz] = (np.array(xs), np.array(rpys), np.array(errs), cpu)
+    ref = max(rates)
+    xr, ar, _, _ = traj[ref]
+    print(f"hold, then a 5 m step at 2 s and 2 m up at 6 s; {a.duration:g} s; against "
+          f"{ref:g} Hz   [{uptime()}]")
+    for hz in rates:
+        x, att, err, cpu = traj[hz]
+        m = min(len(x), len(xr))
+        dx = np.linalg.norm(x[:m] - xr[:m], axis=1)
+        hold = max(e for t, e in err if t < 2.0)
+        settled = max(e for t, e in err if t > a.duration - 2.0)
+        da = np.abs(att[:m] - ar[:m]).max(axis=1)
+        print(f"  {hz:6g} Hz: position vs {ref:g} Hz RMS {np.sqrt(np.mean(dx ** 2)) * 100:.2f} "
+              f"cm, max {dx.max() * 100:.2f} cm; attitude max {np.degrees(da.max()):.3f} deg; "
+              f"hold error max {hold * 100:.3f} cm (t < 2 s), {settled * 100:.3f} cm (last 2 s); "
+              f"in-process "
+              f"CPU {cpu * 1e3:.0f} ms per simulated s")
+
+
 def part_layout(a):
     load = uptime()
     t0 = time.perf_counter()
@@ -212,7 +271,9 @@ def part_layout(a):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout"))
+    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout", "hold"))
+    ap.add_argument("--rates", default="1000,500,250", help="hold: physics rates, Hz")
+    ap.add_argument("--keep", metavar="DIR", help="formation/cost: copy a failed run here")
     ap.add_argument("--duration", type=float)
     ap.add_argument("--max", type=int, default=4)
     ap.add_argument("--lead", type=int, default=1, help="cost: sitl fleet --lockstep-lead")
@@ -226,6 +287,8 @@ def main():
     ap.add_argument("--physics-rate", type=float, default=None,
                     help="realtime/layout: vehicle.physics_rate_hz of the cloned scenario")
     a = ap.parse_args()
+    global KEEP
+    KEEP = a.keep
     if a.physics_rate:
         global SCENARIO
         table, _ = scn.load_table("leader-follow")
@@ -235,11 +298,11 @@ def main():
         f.close()
         SCENARIO = f.name
     a.duration = a.duration or {"formation": 60.0, "cost": 10.0, "realtime": 10.0,
-                                "layout": 5.0}[a.part]
+                                "layout": 5.0, "hold": 14.0}[a.part]
     print("command: python bench/fleet.py " + " ".join(sys.argv[1:]))
     os.environ.setdefault("MAVLINK20", "1")
     {"formation": part_formation, "cost": part_cost, "realtime": part_realtime,
-     "layout": part_layout}[a.part](a)
+     "layout": part_layout, "hold": part_hold}[a.part](a)
 
 
 if __name__ == "__main__":

@@ -494,6 +494,14 @@ class _Port:
             self.next_pub = now + 0.25
         return False
 
+    def keep_alive(self, now: float) -> None:
+        """A vehicle held back (a period ahead of the slowest): its tick re-published every
+        0.25 s as a waiting vehicle's is, so its companion, which has answered it, does
+        not take the silence for a lost vehicle (its 3 s liveness bound)."""
+        if self.tick is not None and now > self.next_pub:
+            self.pub_clock.put(self.tick)
+            self.next_pub = now + 0.25
+
     def summary(self, wall: float) -> dict:
         sim = self.sim
         return {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
@@ -612,6 +620,7 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
         moved = False
         for p in live:
             if p.step_id > slowest + lead:
+                p.keep_alive(time.perf_counter())
                 continue
             st = p.poll_acks(a.lockstep_clients, a.lockstep_timeout, pipe)
             if st is None:
