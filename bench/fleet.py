@@ -138,13 +138,18 @@ KEEP = None  # --keep DIR: failed run folders copied there
 SCENARIO = "leader-follow"  # what --count clones; --physics-rate writes a copy (main)
 
 
-def _fleet_rt(count, duration, first=1, free=False, extra=(), rt=0):
+def _fleet_rt(count, duration, first=1, free=False, extra=(), rt=0, nice=0):
     cmd = [sys.executable, "-m", "vtrack.cli", "fleet", "--scenario", SCENARIO,
            "--count", str(count), "--first-sysid", str(first), "--no-camera", "--start",
            "air", "--no-udp", "--duration", f"{duration:g}", "--listen",
            f"tcp/127.0.0.1:{_common_port()}", "--clock", "free" if free else "realtime",
            *(["--rt-priority", str(rt)] if rt else []), *extra]
-    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # --nice: as sitl run --nice (vtrack.gcs.run._with_nice): a session of its own and its
+    # autogroup's nice too (CFS autogroup weighs a task's nice only within its session)
+    from vtrack.gcs.run import _with_nice
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=bool(nice),
+                            preexec_fn=_with_nice(lambda: None, nice) if nice else None)
 
 
 def _common_port():
@@ -167,6 +172,7 @@ def part_realtime(a):
     steps later than 5 ms, its CPU per vehicle per simulated s, and the load, each
     repeated --repeat times (the box is shared)."""
     print(f"physics {a.physics_rate or 'scenario (1000)'} Hz, --rt-priority {a.rt_priority}, "
+          f"nice {a.nice}, "
           f"split over {a.split} process(es), {a.duration:g} s each")
     for n in [int(x) for x in a.counts.split(",")]:
         for rep in range(a.repeat):
@@ -177,7 +183,7 @@ def part_realtime(a):
             shares = [n // split + (1 if i < n % split else 0) for i in range(split)]
             procs, first = [], 1
             for c in shares:
-                procs.append(_fleet_rt(c, a.duration, first, rt=a.rt_priority))
+                procs.append(_fleet_rt(c, a.duration, first, rt=a.rt_priority, nice=a.nice))
                 first += c
             res = [_last_json(p.communicate()[1], "sitl fleet: ") for p in procs]
             late = max(r["late_max_ms"] for r in res)
@@ -187,8 +193,10 @@ def part_realtime(a):
             cpu = sum(r["cpu_time_s"] for r in res) / (n * a.duration)
             ok = "OK " if late <= 5.0 and min(r["real_time_factor"] for r in res) > 0.99 \
                 else "LATE"
+            at = max(res, key=lambda r: r["late_max_ms"])["late_max_at_s"]
             print(f"{ok} N = {n:2d} (run {rep + 1}): late p50 {p50:6.2f} p99 {p99:7.2f} max "
-                  f"{late:8.2f} ms, steps > 5 ms {over} of {sum(r['steps'] for r in res)}, "
+                  f"{late:8.2f} ms (at t = {at or 0:.2f} s), steps > 5 ms {over} of "
+                  f"{sum(r['steps'] for r in res)}, "
                   f"RTF {min(r['real_time_factor'] for r in res):.3f}, CPU {cpu:.3f} s per "
                   f"vehicle per simulated s   [{load}]", flush=True)
 
@@ -284,6 +292,7 @@ def main():
                     help="realtime: the N vehicles over this many `sitl fleet` processes")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
                     help="realtime: sitl fleet --rt-priority P (SCHED_RR)")
+    ap.add_argument("--nice", type=int, default=0, help="realtime: run sitl fleet at nice N")
     ap.add_argument("--physics-rate", type=float, default=None,
                     help="realtime/layout: vehicle.physics_rate_hz of the cloned scenario")
     a = ap.parse_args()

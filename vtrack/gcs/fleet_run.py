@@ -67,7 +67,7 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
     from vtrack.gcs.cli import build_parser as gcs_parser
     from vtrack.gcs.cli import run_command
     from vtrack.gcs.client import GcsError, GroundStation
-    from vtrack.gcs.run import _children_setup, _reference
+    from vtrack.gcs.run import _children_setup, _reference, _with_nice, _with_rt
     from vtrack.wire import keys
     from vtrack.wire.lockstep import BadSample, parse_tick
     from vtrack.wire.session import SessionError, open_session
@@ -114,13 +114,16 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
     session = None
     stations: dict = {}
     keepalives: list = []
+    # --realtime --nice N / --rt-priority P (checked by sitl run): the fleet process and
+    # every companion, as a one-follower run's vehicle and companion
+    pre = _with_rt(_with_nice(_preexec(), a.nice), a.rt_priority)
     try:
         children["fleet"] = subprocess.Popen(fcmd, env=env, stdout=logs["fleet"],
                                              stderr=subprocess.STDOUT, start_new_session=True,
-                                             preexec_fn=_preexec())
+                                             preexec_fn=pre)
         for s, c in ccmds.items():
             children[s] = subprocess.Popen(c, env=env, stdout=logs[s], stderr=subprocess.STDOUT,
-                                           start_new_session=True, preexec_fn=_preexec())
+                                           start_new_session=True, preexec_fn=pre)
         session = open_session(connect=[endpoint], config_file=a.zenoh_config)
         acks = {}
         for s in vdirs:
