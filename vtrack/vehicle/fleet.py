@@ -171,20 +171,30 @@ class SeparationMonitor:
 
         ids = sorted(positions)
         new = []
-        for i, a in enumerate(ids):
-            for b in ids[i + 1:]:
-                d = float(np.linalg.norm(positions[a] - positions[b]))
-                if d < self.closest[0]:
-                    self.closest = (d, (a, b), t)
-                if self.min_m <= 0:
-                    continue
-                if d < self.min_m and (a, b) not in self.below:
-                    self.below.add((a, b))
-                    new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart, "
-                                   f"closer than {self.min_m:g} m"])
-                elif d >= self.min_m and (a, b) in self.below:
-                    self.below.discard((a, b))
-                    new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart again"])
+        if len(ids) < 2:
+            return new
+        # every pair's distance at once (N airframes: N(N−1)/2 pairs, one NumPy call)
+        X = np.array([positions[s] for s in ids], dtype=float)
+        D = np.sqrt(((X[:, None, :] - X[None, :, :]) ** 2).sum(axis=2))
+        iu = np.triu_indices(len(ids), 1)
+        dist = D[iu]
+        j = int(np.argmin(dist))
+        if dist[j] < self.closest[0]:
+            self.closest = (float(dist[j]), (ids[iu[0][j]], ids[iu[1][j]]), t)
+        if self.min_m <= 0:
+            return new
+        # only the pairs below the bound, or that were: Python for a few pairs, not N²
+        near = {(ids[iu[0][n]], ids[iu[1][n]]) for n in np.nonzero(dist < self.min_m)[0]}
+        at = {s: n for n, s in enumerate(ids)}
+        for a, b in sorted(near | self.below):
+            d = float(D[at[a], at[b]]) if a in at and b in at else float("inf")
+            if d < self.min_m and (a, b) not in self.below:
+                self.below.add((a, b))
+                new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart, "
+                               f"closer than {self.min_m:g} m"])
+            elif d >= self.min_m and (a, b) in self.below:
+                self.below.discard((a, b))
+                new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart again"])
         self.events += new
         return new
 
@@ -731,8 +741,10 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                 ahead = fleet.t / a.speed - (time.perf_counter() - wall0)
                 if ahead <= 0.0:
                     break
+                # inputs every 1 ms while ahead (and at every physics step): polling
+                # 16 vehicles' queues every 0.3 ms cost ≈ 10 % of a core at 250 Hz
                 while_waiting()
-                time.sleep(min(ahead, 0.0003))
+                time.sleep(min(ahead, 0.001))
     for p in ports:
         if p.held:
             p.publish(p.held)
