@@ -135,6 +135,36 @@ def test_separation_events_when_a_pair_closes_in_and_when_it_opens_again():
     assert d["closest_at_s"] == 1.5 and len(d["events"]) == 2
 
 
+def test_real_time_lateness_percentiles_and_max_from_the_histogram():
+    from vtrack.vehicle.fleet import Lateness
+
+    late = Lateness()
+    for k in range(1000):  # 980 steps on time (early), 19 at 1-2 ms, one stall of 42 ms
+        late.add(-0.5 if k < 980 else (1.0 + (k - 980) * 0.05 if k < 999 else 42.0), k * 1e-3)
+    d = late.as_dict()
+    assert d["steps"] == 1000 and d["late_p50_ms"] == 0.0
+    assert 1.0 <= d["late_p99_ms"] <= 2.0  # the 990th step: one of the 1-2 ms ones
+    assert d["late_max_ms"] == 42.0 and d["late_max_at_s"] == pytest.approx(0.999)
+    assert d["steps_late_over_5ms"] == 1
+    late.add(250.0, 1.0)  # beyond the histogram's 100 ms: the max is still exact
+    assert late.as_dict()["late_max_ms"] == 250.0 and late.percentile(100) == 250.0
+    assert Lateness().as_dict()["late_p50_ms"] is None
+
+
+def test_separation_in_one_call_for_many_airframes_as_pair_by_pair():
+    from vtrack.vehicle.fleet import SeparationMonitor
+
+    rng = np.random.default_rng(3)
+    pos = {s: rng.uniform(-10, 10, 3) for s in range(1, 17)}
+    mon = SeparationMonitor(4.0)
+    mon.check(0.5, pos)
+    pairs = [(a, b, float(np.linalg.norm(pos[a] - pos[b]))) for a in pos for b in pos if a < b]
+    d, a, b = min((d, a, b) for a, b, d in pairs)
+    assert mon.closest[1] == (a, b) and mon.closest[0] == pytest.approx(d)
+    close = sorted((a, b) for a, b, d in pairs if d < 4.0)
+    assert sorted(mon.below) == close and len(mon.events) == len(close)
+
+
 def test_one_leader_for_every_airframe_and_each_its_own_identity():
     from vtrack.config.fleet import follower_scenarios
     from vtrack.vehicle.fleet import FleetSim
@@ -395,6 +425,8 @@ def test_each_vehicle_on_its_own_udp_ports_and_in_one_status_table():
     (["--count", "300"], "sysids are 1..255"),
     (["--scenario", "nonesuch"], "no scenario named"),
     (["--lockstep-period", "0"], "--lockstep-period 0"),
+    (["--count", "2", "--rt-priority", "5", "--clock", "lockstep"], "goes with --clock realtime"),
+    (["--count", "2", "--rt-priority", "100"], "must be 1..99"),
 ])
 def test_sitl_fleet_bad_input_is_one_line_and_exit_2(argv, words, capsys):
     from vtrack.vehicle.fleet import main

@@ -81,13 +81,16 @@ class Lateness:
             self.over += 1
 
     def percentile(self, q: float) -> float | None:
-        """The upper edge of the bin holding the ``q``-th percentile, ms (0 if early)."""
+        """The upper edge of the bin holding the ``q``-th percentile, ms (0 if early;
+        beyond 100 ms, the max: an upper bound)."""
         if not self.n:
             return None
         want, acc = q / 100.0 * self.n, 0
         for i, c in enumerate(self.hist):
             acc += c
             if acc >= want:
+                if i == self.NBINS:
+                    return self.max_ms
                 return 0.0 if i == 0 and c else min((i + 1) * self.BIN_MS, self.max_ms)
         return self.max_ms
 
