@@ -30,7 +30,9 @@ Vehicles come from a fleet scenario's ``[[followers]]`` (vtrack/config/fleet.py)
 each ``--spacing`` m further east): the camera-less benches.
 
 In real time (``--clock realtime``) the exit summary reports how late the loop fell behind
-the wall clock (``late_max_ms``, and the steps later than 5 ms).  Per-vehicle summaries (as
+the wall clock after each physics step (:class:`Lateness`: p50 / p99 / p99.9 / max, and the
+steps later than 5 ms); ``--rt-priority P`` runs the process in SCHED_RR (docs/FLEET.md,
+"Real time": what it takes to hold 16 and more camera-less vehicles at 1×).  Per-vehicle summaries (as
 ``sitl vehicle --stats-out``) go to ``--stats-dir``/vehicle-<sysid>.json.
 """
 
