@@ -135,6 +135,36 @@ def test_separation_events_when_a_pair_closes_in_and_when_it_opens_again():
     assert d["closest_at_s"] == 1.5 and len(d["events"]) == 2
 
 
+def test_real_time_lateness_percentiles_and_max_from_the_histogram():
+    from vtrack.vehicle.fleet import Lateness
+
+    late = Lateness()
+    for k in range(1000):  # 980 steps on time (early), 19 at 1-2 ms, one stall of 42 ms
+        late.add(-0.5 if k < 980 else (1.0 + (k - 980) * 0.05 if k < 999 else 42.0), k * 1e-3)
+    d = late.as_dict()
+    assert d["steps"] == 1000 and d["late_p50_ms"] == 0.0
+    assert 1.0 <= d["late_p99_ms"] <= 2.0  # the 990th step: one of the 1-2 ms ones
+    assert d["late_max_ms"] == 42.0 and d["late_max_at_s"] == pytest.approx(0.999)
+    assert d["steps_late_over_5ms"] == 1
+    late.add(250.0, 1.0)  # beyond the histogram's 100 ms: the max is still exact
+    assert late.as_dict()["late_max_ms"] == 250.0 and late.percentile(100) == 250.0
+    assert Lateness().as_dict()["late_p50_ms"] is None
+
+
+def test_separation_in_one_call_for_many_airframes_as_pair_by_pair():
+    from vtrack.vehicle.fleet import SeparationMonitor
+
+    rng = np.random.default_rng(3)
+    pos = {s: rng.uniform(-10, 10, 3) for s in range(1, 17)}
+    mon = SeparationMonitor(4.0)
+    mon.check(0.5, pos)
+    pairs = [(a, b, float(np.linalg.norm(pos[a] - pos[b]))) for a in pos for b in pos if a < b]
+    d, a, b = min((d, a, b) for a, b, d in pairs)
+    assert mon.closest[1] == (a, b) and mon.closest[0] == pytest.approx(d)
+    close = sorted((a, b) for a, b, d in pairs if d < 4.0)
+    assert sorted(mon.below) == close and len(mon.events) == len(close)
+
+
 def test_one_leader_for_every_airframe_and_each_its_own_identity():
     from vtrack.config.fleet import follower_scenarios
     from vtrack.vehicle.fleet import FleetSim
@@ -249,7 +279,9 @@ def test_fleet_lockstep_two_vehicles_own_sysids_same_bytes(tmp_path):
     scen = tmp_path / "pair.toml"
     scen.write_text(scn.dumps(_formation_table(2)))
     a, src, done = _fly_fleet_lockstep(scen)
-    assert done == {1: 149, 2: 149}  # every tick of both vehicles answered
+    # every tick of both vehicles answered (pipelined, the default: the last tick, 149,
+    # needs only the ack of 148, and the fleet may exit before this client reads it)
+    assert done[1] >= 148 and done[2] >= 148
     assert src == {1: {1}, 2: {2}}  # each key space carries only its own vehicle
     assert "HEARTBEAT" in a["1/types"] and "HEARTBEAT" in a["2/types"]
     # the request went to vehicle 2 only, and vehicle 2 answered it
@@ -310,6 +342,40 @@ def test_sitl_run_flies_and_scores_a_two_follower_fleet(tmp_path):
 
 
 @pytest.mark.slow
+def test_sitl_run_of_the_formation_in_pipelined_lockstep_repeats_exactly(tmp_path):
+    """The formation (3 followers with vision, one world), twice from the same seed in
+    pipelined lockstep (the default): every follower's ground truth the same, sample for
+    sample, and the same figures (as test_sitl_run.py's one-follower test).  Each vehicle
+    runs a period ahead of its companion and up to a period ahead of the others
+    (--lockstep-lead 1): this catches a companion reading the next period's telemetry
+    early (unstamped mavlink/out), a vehicle taking an ack at the wrong tick, or the
+    ground station's commands landing while one vehicle is a tick behind."""
+    from vtrack.logs.reader import load
+
+    truths, summaries = [], []
+    for k in (1, 2):
+        run = tmp_path / f"run{k}"
+        p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "formation",
+                            "--duration", "2.5", "--seed", "2", "--out", str(run),
+                            "--no-progress", "--no-report"], env=ENV, capture_output=True,
+                           text=True, timeout=400)
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+        assert json.loads((run / "fleet.json").read_text())["lockstep_pipeline"] is True
+        per = {}
+        for s in (1, 2, 3):
+            truth = [o for _t, o in load(run / f"vehicle-{s}" / "flight.mcap",
+                                         ["/truth"])["/truth"]]
+            per[s] = [json.dumps(o, sort_keys=True) for o in truth if o["t"] <= 2.0]
+        truths.append(per)
+        summ = json.loads((run / "summary.json").read_text())
+        summaries.append({s: v["tracking"] for s, v in summ["vehicles"].items()})
+    for s in (1, 2, 3):
+        assert len(truths[0][s]) > 90 and truths[0][s] == truths[1][s], s
+    assert truths[0][2] != truths[0][3]  # three airframes, not one thrice
+    assert summaries[0] == summaries[1]
+
+
+@pytest.mark.slow
 def test_each_vehicle_on_its_own_udp_ports_and_in_one_status_table():
     """PX4's multi-instance ports (instance i = sysid − 1 → 14550 + i and 14540 + i, as
     MAVProxy and MAVSDK expect) and ``gcs status --all`` / ``gcs --sysid N`` on a fleet.
@@ -359,6 +425,8 @@ def test_each_vehicle_on_its_own_udp_ports_and_in_one_status_table():
     (["--count", "300"], "sysids are 1..255"),
     (["--scenario", "nonesuch"], "no scenario named"),
     (["--lockstep-period", "0"], "--lockstep-period 0"),
+    (["--count", "2", "--rt-priority", "5", "--clock", "lockstep"], "goes with --clock realtime"),
+    (["--count", "2", "--rt-priority", "100"], "must be 1..99"),
 ])
 def test_sitl_fleet_bad_input_is_one_line_and_exit_2(argv, words, capsys):
     from vtrack.vehicle.fleet import main

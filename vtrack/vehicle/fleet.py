@@ -18,14 +18,21 @@ Each airframe keeps its own identity, exactly as N ``sitl vehicle --sysid N`` wo
   vehicle's ``clock`` (with that vehicle's frame count) and waits until
   ``--lockstep-clients`` clients of *each* vehicle have acknowledged on its ``clock/ack``
   (its companion, and ``sitl run``'s ground station); then every airframe integrates the
-  period.  Pipelined lockstep is not offered here.
+  period.  **Pipelined** (``--lockstep-pipeline``, the default through the scenario's
+  ``run.lockstep_pipeline``), as ``sitl vehicle``: at tick S a vehicle waits only for its
+  computing clients' acks of S − 1 (a holder's of S) and integrates period S while its
+  companion computes S; every ``mavlink/out`` sample carries the first tick that may use
+  it (:func:`vtrack.wire.lockstep.tel_stamp`), so a companion computing S never reads the
+  state of S + 1 (docs/MAVLINK.md, Clock modes: the same three rules, the same bytes).
 
 Vehicles come from a fleet scenario's ``[[followers]]`` (vtrack/config/fleet.py) or, with
 ``--count N``, from N copies of a scenario's one follower (sysid ``--first-sysid`` + i,
 each ``--spacing`` m further east): the camera-less benches.
 
 In real time (``--clock realtime``) the exit summary reports how late the loop fell behind
-the wall clock (``late_max_ms``, and the steps later than 5 ms).  Per-vehicle summaries (as
+the wall clock after each physics step (:class:`Lateness`: p50 / p99 / p99.9 / max, and the
+steps later than 5 ms); ``--rt-priority P`` runs the process in SCHED_RR (docs/FLEET.md,
+"Real time": what it takes to hold 16 and more camera-less vehicles at 1×).  Per-vehicle summaries (as
 ``sitl vehicle --stats-out``) go to ``--stats-dir``/vehicle-<sysid>.json.
 """
 
@@ -40,14 +47,60 @@ import time
 from pathlib import Path
 
 from vtrack.wire import keys
-from vtrack.wire.lockstep import Tick
+from vtrack.wire.lockstep import Tick, tel_stamp
 
 from .vehicle_process import (MAX_ATTACHED, UdpLink, _await_acks, _param, _zenoh_error,
                               default_endpoint, endpoints_line)
 
-__all__ = ["FleetSim", "build_parser", "main", "LATE_MS"]
+__all__ = ["FleetSim", "Lateness", "build_parser", "main", "LATE_MS"]
 
 LATE_MS = 5.0  # real time: a step later than this behind the wall clock is counted
+
+
+class Lateness:
+    """Real time: how late each physics step's result was against the wall clock, ms
+    (``wall − wall0 − t/speed`` once the step is done, 0 when it was early), as a
+    histogram of 0.05 ms bins up to 100 ms (one list index a step, no allocation in the
+    loop), so a run of any length gives its p50 / p99 and exact max."""
+
+    BIN_MS = 0.05
+    NBINS = 2000
+
+    def __init__(self):
+        self.hist = [0] * (self.NBINS + 1)  # the last bin: over 100 ms
+        self.n = 0
+        self.max_ms, self.at_s, self.over = 0.0, None, 0
+
+    def add(self, late_ms: float, t: float) -> None:
+        self.n += 1
+        if late_ms <= 0.0:
+            self.hist[0] += 1
+            return
+        self.hist[min(self.NBINS, int(late_ms / self.BIN_MS))] += 1
+        if late_ms > self.max_ms:
+            self.max_ms, self.at_s = late_ms, t
+        if late_ms > LATE_MS:
+            self.over += 1
+
+    def percentile(self, q: float) -> float | None:
+        """The upper edge of the bin holding the ``q``-th percentile, ms (0 if early;
+        beyond 100 ms, the max: an upper bound)."""
+        if not self.n:
+            return None
+        want, acc = q / 100.0 * self.n, 0
+        for i, c in enumerate(self.hist):
+            acc += c
+            if acc >= want:
+                if i == self.NBINS:
+                    return self.max_ms
+                return 0.0 if i == 0 and c else min((i + 1) * self.BIN_MS, self.max_ms)
+        return self.max_ms
+
+    def as_dict(self) -> dict:
+        return {"late_max_ms": self.max_ms, "late_max_at_s": self.at_s,
+                "late_p50_ms": self.percentile(50), "late_p99_ms": self.percentile(99),
+                "late_p999_ms": self.percentile(99.9),
+                f"steps_late_over_{LATE_MS:g}ms": self.over, "steps": self.n}
 
 
 class FleetSim:
@@ -123,20 +176,30 @@ class SeparationMonitor:
 
         ids = sorted(positions)
         new = []
-        for i, a in enumerate(ids):
-            for b in ids[i + 1:]:
-                d = float(np.linalg.norm(positions[a] - positions[b]))
-                if d < self.closest[0]:
-                    self.closest = (d, (a, b), t)
-                if self.min_m <= 0:
-                    continue
-                if d < self.min_m and (a, b) not in self.below:
-                    self.below.add((a, b))
-                    new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart, "
-                                   f"closer than {self.min_m:g} m"])
-                elif d >= self.min_m and (a, b) in self.below:
-                    self.below.discard((a, b))
-                    new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart again"])
+        if len(ids) < 2:
+            return new
+        # every pair's distance at once (N airframes: N(N−1)/2 pairs, one NumPy call)
+        X = np.array([positions[s] for s in ids], dtype=float)
+        D = np.sqrt(((X[:, None, :] - X[None, :, :]) ** 2).sum(axis=2))
+        iu = np.triu_indices(len(ids), 1)
+        dist = D[iu]
+        j = int(np.argmin(dist))
+        if dist[j] < self.closest[0]:
+            self.closest = (float(dist[j]), (ids[iu[0][j]], ids[iu[1][j]]), t)
+        if self.min_m <= 0:
+            return new
+        # only the pairs below the bound, or that were: Python for a few pairs, not N²
+        near = {(ids[iu[0][n]], ids[iu[1][n]]) for n in np.nonzero(dist < self.min_m)[0]}
+        at = {s: n for n, s in enumerate(ids)}
+        for a, b in sorted(near | self.below):
+            d = float(D[at[a], at[b]]) if a in at and b in at else float("inf")
+            if d < self.min_m and (a, b) not in self.below:
+                self.below.add((a, b))
+                new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart, "
+                               f"closer than {self.min_m:g} m"])
+            elif d >= self.min_m and (a, b) in self.below:
+                self.below.discard((a, b))
+                new.append([t, f"separation: vehicles {a} and {b} {d:.2f} m apart again"])
         self.events += new
         return new
 
@@ -182,12 +245,21 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file")
     ap.add_argument("--clock", choices=("realtime", "lockstep", "free"), default="realtime")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time factor in realtime mode")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                    help="realtime: run this process (every thread) in the kernel's "
+                         "real-time class, SCHED_RR at priority 1..99 (as chrt -r P; needs "
+                         "root or CAP_SYS_NICE): the CPU a real-time world is promised on a "
+                         "shared machine (docs/FLEET.md); default 0 (off)")
     ap.add_argument("--lockstep-clients", type=int, default=1,
                     help="clients of *each* vehicle that acknowledge its ticks (default 1)")
     ap.add_argument("--lockstep-period", type=float, default=0.01,
                     help="sim seconds between lockstep ticks (default 0.01)")
     ap.add_argument("--lockstep-timeout", type=float, default=30.0,
                     help="silence (wall s) of a vehicle's client before giving up (default 30)")
+    ap.add_argument("--lockstep-pipeline", action=argparse.BooleanOptionalAction, default=None,
+                    help="pipelined lockstep, as sitl vehicle's: each vehicle integrates a "
+                         "period while its clients compute; their commands apply one period "
+                         "later (default: the scenario's run.lockstep_pipeline)")
     ap.add_argument("--lockstep-lead", type=int, default=1, metavar="P",
                     help="lockstep: a vehicle whose clients have answered integrates its "
                          "period and ticks again while the others still compute, at most P "
@@ -223,7 +295,33 @@ def _check(a) -> str | None:
         return f"--count {a.count} from --first-sysid {a.first_sysid}: sysids are 1..255"
     if a.lockstep_clients < 1:
         return f"--lockstep-clients {a.lockstep_clients}: at least 1"
+    if a.rt_priority:
+        if not 1 <= a.rt_priority <= 99:
+            return f"--rt-priority {a.rt_priority}: must be 1..99"
+        if a.clock != "realtime":
+            return "--rt-priority goes with --clock realtime"
     return None
+
+
+def _realtime_setup(a) -> dict:
+    """Real time, once start-up is done: what keeps a Python loop on time (as the
+    real-time companion's tune_runtime, which this layer may not import): the start-up
+    objects frozen out of the collector's scans (a full collection otherwise walks
+    NumPy's, pymavlink's and zenoh's objects: milliseconds), fewer generation-0
+    collections, a 1 ms GIL switch interval.  (SCHED_RR, ``--rt-priority``, is set in
+    :func:`main` before any thread starts: zenoh's threads inherit it.)  Returns what it
+    set, for the exit summary."""
+    import gc
+
+    out = {"sched": f"SCHED_RR {a.rt_priority}" if a.rt_priority else "SCHED_OTHER"}
+    gc.collect()
+    gc.freeze()
+    _, g1, g2 = gc.get_threshold()
+    gc.set_threshold(50_000, g1, g2)
+    sys.setswitchinterval(0.001)
+    out.update({"gc_frozen_objects": gc.get_freeze_count(), "gc_gen0_threshold": 50_000,
+                "switch_interval_s": 0.001})
+    return out
 
 
 def load_vehicles(a):
@@ -329,9 +427,14 @@ class _Port:
                 n += 1
         return n
 
-    def publish(self, packets):
+    def publish(self, packets, stamp: int | None = None):
+        """One zenoh sample of ``packets`` (lockstep: stamped with the first tick that may
+        use it, vtrack.wire.lockstep.tel_stamp), one datagram a packet on UDP."""
         if packets:
-            self.pub_out.put(b"".join(packets))
+            if stamp is None:
+                self.pub_out.put(b"".join(packets))
+            else:
+                self.pub_out.put(b"".join(packets), attachment=tel_stamp(stamp))
         for pkt in packets:
             for link in self.links:
                 link.send(pkt)
@@ -351,28 +454,36 @@ class _Port:
         if truth_every and self.sim.k % truth_every == 0:
             self.pub_truth.put(self.sim.truth_json())
 
-    def open_tick(self, step_id: int, now: float):
-        """Lockstep: the period's packets and the state at the tick, then the tick."""
-        self.publish(self.held + self.sim.emit())
+    def open_tick(self, step_id: int, now: float, pipeline: bool = False):
+        """Lockstep: the period's packets and the state at the tick (stamped ``step_id``),
+        then the tick."""
+        self.publish(self.held + self.sim.emit(), stamp=step_id)
         self.held.clear()
-        self.tick = Tick(step_id, int(round(self.sim.t * 1e9)), self.stats["frames"]).to_json()
+        self.tick = Tick(step_id, int(round(self.sim.t * 1e9)), self.stats["frames"],
+                         pipeline).to_json()
         self.pub_clock.put(self.tick)
         self.step_id, self.wait0, self.next_pub = step_id, now, now + 0.25
 
     def apply_attached(self, step_id: int):
-        """The clients' MAVLink for ``step_id`` (on their acks), applied now."""
+        """The clients' MAVLink for ``step_id`` (on their acks), applied now (pipelined:
+        that of the tick before the current one)."""
+        if step_id < 0:
+            return
         for blob in self.attached.pop(step_id, []):
             self.stats["mavlink_in_attached"] = self.stats.get("mavlink_in_attached", 0) + 1
             self.sim.receive(blob)
 
-    def poll_acks(self, n_clients: int, timeout: float):
+    def poll_acks(self, n_clients: int, timeout: float, pipeline: bool = False):
         """Lockstep, without blocking: True once this vehicle's tick ``step_id`` is
         answered, False while waiting (the tick re-published every 0.25 s), None when a
         client it waits for has been silent for ``timeout`` s (as
-        vehicle_process._await_acks, whose gate rules these are)."""
+        vehicle_process._await_acks, whose gate rules these are).  ``pipeline``: after
+        tick 0 a computing client's ack of ``step_id`` − 1 answers it, a holder's must be
+        of ``step_id`` (:meth:`vtrack.wire.lockstep.AckGate.waiting_for`, ``lag`` = 1)."""
         from vtrack.wire.lockstep import AckGate, BadSample, parse_ack
 
         now = time.perf_counter()
+        lag = 1 if pipeline and self.step_id > 0 else 0
         if self.gate is None:
             self.gate = AckGate({}, admit=n_clients, started=now)
         while (smp := self.acks.try_recv()) is not None:
@@ -380,23 +491,31 @@ class _Port:
                 ack = parse_ack(smp.payload.to_bytes())
                 if self.gate.offer(ack, now) and ack.step is not None and \
                         smp.attachment is not None and \
-                        self.step_id <= ack.step <= self.step_id + 1:
+                        self.step_id - lag <= ack.step <= self.step_id + 1:
                     blob = smp.attachment.to_bytes()  # as vehicle_process._await_acks
                     if len(blob) <= MAX_ATTACHED:
                         self.attached.setdefault(ack.step, []).append(blob)
             except BadSample:
                 self.gate.ignored += 1
-        if self.gate.answered(self.step_id):
-            self.gate.forget_before(self.step_id - 1)
-            self.apply_attached(self.step_id)
+        if self.gate.answered(self.step_id, lag):
+            self.gate.forget_before(self.step_id - 1 - lag)
+            self.apply_attached(self.step_id - lag)
             self.sim.stages.add("lockstep wait", now - self.wait0)
             return True
-        if self.gate.silent_for(self.step_id, now, since=self.wait0) > timeout:
+        if self.gate.silent_for(self.step_id, now, since=self.wait0, lag=lag) > timeout:
             return None
         if now > self.next_pub:
             self.pub_clock.put(self.tick)
             self.next_pub = now + 0.25
         return False
+
+    def keep_alive(self, now: float) -> None:
+        """A vehicle held back (a period ahead of the slowest): its tick re-published every
+        0.25 s as a waiting vehicle's is, so its companion, which has answered it, does
+        not take the silence for a lost vehicle (its 3 s liveness bound)."""
+        if self.tick is not None and now > self.next_pub:
+            self.pub_clock.put(self.tick)
+            self.next_pub = now + 0.25
 
     def summary(self, wall: float) -> dict:
         sim = self.sim
@@ -422,8 +541,11 @@ def main(argv=None) -> int:
         return 2
     try:
         vehicles = load_vehicles(a)
-        if not a.min_separation:
-            a.min_separation = float(scn.load(a.scenario).min_separation_m)
+        if not a.min_separation or a.lockstep_pipeline is None:
+            top = scn.load(a.scenario)
+            a.min_separation = a.min_separation or float(top.min_separation_m)
+            if a.lockstep_pipeline is None:
+                a.lockstep_pipeline = bool(top.run.lockstep_pipeline)
         lat, lon, alt = (float(v) for v in a.home.split(","))
         fleet = FleetSim(vehicles, a.start, Home(lat, lon, alt), dict(a.param),
                          camera=not a.no_camera, camera_rate=a.camera_rate)
@@ -437,6 +559,14 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if a.rt_priority:
+        try:
+            import os
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(a.rt_priority))
+        except OSError as e:
+            print(f"sitl fleet: --rt-priority {a.rt_priority}: {e.strerror} (needs root or "
+                  "CAP_SYS_NICE)", file=sys.stderr)
+            return 2
     from vtrack.wire.session import open_session
 
     # by default every vehicle's own endpoint (7447 + sysid − 1), as N `sitl vehicle`s:
@@ -492,8 +622,9 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
     those of the synchronous schedule; the separation check runs on the positions every
     vehicle had at the same step, once all have passed it."""
     now = time.perf_counter()
+    pipe = bool(a.lockstep_pipeline)
     for p in ports:
-        p.open_tick(0, now)
+        p.open_tick(0, now, pipe)
     boundary_pos: dict = {}  # step k (a multiple of sep_every) -> {sysid: x}
     lead = int(a.lockstep_lead)
     while not stop["flag"]:
@@ -504,8 +635,9 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
         moved = False
         for p in live:
             if p.step_id > slowest + lead:
+                p.keep_alive(time.perf_counter())
                 continue
-            st = p.poll_acks(a.lockstep_clients, a.lockstep_timeout)
+            st = p.poll_acks(a.lockstep_clients, a.lockstep_timeout, pipe)
             if st is None:
                 p.stats["lockstep_timeouts"] += 1
                 print(f"sitl fleet: lockstep: vehicle {p.sim.sysid}: no ack for step "
@@ -526,7 +658,7 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
                 p.publish(p.held)
                 p.held.clear()
             else:
-                p.open_tick(p.step_id + 1, time.perf_counter())
+                p.open_tick(p.step_id + 1, time.perf_counter(), pipe)
         for k in sorted(boundary_pos):
             if len(boundary_pos[k]) < len(ports):
                 break
@@ -549,17 +681,21 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     n_max = int(round(a.duration / fleet.dt)) if a.duration > 0 else None
     sep = SeparationMonitor(a.min_separation)
     sep_every = max(1, int(round(0.02 / fleet.dt)))  # 50 Hz of simulated time
-    late = {"max_ms": 0.0, "steps_over": 0, "at_s": None}
+    late = Lateness()
+    if a.clock == "realtime":
+        a.tuning = _realtime_setup(a)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     result = 0
 
     socks = [ln.sock for p in ports for ln in p.links]
 
     def while_waiting():
+        # answer commands while the clock is held, at the current sim time; lockstep:
+        # stamped for the tick after the one the vehicle waits at (vehicle_process)
         ready = _readable(socks)
         for p in ports:
             if p.drain(ready):
-                p.publish(p.sim.replies())
+                p.publish(p.sim.replies(), stamp=p.step_id + 1 if lockstep else None)
 
     if lockstep and a.lockstep_lead > 0:
         result = _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep,
@@ -570,18 +706,21 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
             step_id = fleet.k // spt
             t_ns = int(round(fleet.t * 1e9))
             for p in ports:
-                p.publish(p.held + p.sim.emit())
+                p.publish(p.held + p.sim.emit(), stamp=step_id)
                 p.held.clear()
-                p.tick = Tick(step_id, t_ns, p.stats["frames"]).to_json()
+                p.step_id = step_id
+                p.tick = Tick(step_id, t_ns, p.stats["frames"],
+                              bool(a.lockstep_pipeline)).to_json()
                 p.pub_clock.put(p.tick)
+            lag = 1 if a.lockstep_pipeline and step_id > 0 else 0
             ok = True
             for p in ports:  # every vehicle's clients: the slowest sets the pace
                 t_wait = time.perf_counter()
                 ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
                                  stop, while_waiting, lambda p=p: p.pub_clock.put(p.tick),
-                                 p.released, attached=p.attached)
+                                 p.released, attached=p.attached, lag=lag)
                 if ok:
-                    p.apply_attached(step_id)
+                    p.apply_attached(step_id - lag)
                 p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
                 if not ok:
                     if not stop["flag"]:
@@ -602,16 +741,15 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                 print(f"sitl fleet: t={ev[0]:.2f} s: {ev[1]}", file=sys.stderr, flush=True)
         if a.clock == "realtime":
             behind = (time.perf_counter() - wall0) - fleet.t / a.speed
-            if behind * 1e3 > late["max_ms"]:
-                late["max_ms"], late["at_s"] = behind * 1e3, fleet.t
-            if behind * 1e3 > LATE_MS:
-                late["steps_over"] += 1
+            late.add(behind * 1e3, fleet.t)
             while not stop["flag"]:
                 ahead = fleet.t / a.speed - (time.perf_counter() - wall0)
                 if ahead <= 0.0:
                     break
+                # inputs every 1 ms while ahead (and at every physics step): polling
+                # 16 vehicles' queues every 0.3 ms cost ≈ 10 % of a core at 250 Hz
                 while_waiting()
-                time.sleep(min(ahead, 0.0003))
+                time.sleep(min(ahead, 0.001))
     for p in ports:
         if p.held:
             p.publish(p.held)
@@ -621,12 +759,13 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                "clock": a.clock, "sim_time_s": fleet.t, "wall_time_s": wall,
                "real_time_factor": fleet.t / wall if wall > 0 else None,
                "camera": not a.no_camera, "separation": sep.as_dict(),
+               "lockstep_pipeline": bool(lockstep and a.lockstep_pipeline),
                # CPU seconds of this process (all threads): the cost, whatever the load
                "cpu_time_s": time.process_time() - cpu0}
     if a.clock == "realtime":
-        summary.update({"late_max_ms": late["max_ms"], "late_max_at_s": late["at_s"],
-                        f"steps_late_over_{LATE_MS:g}ms":
-                        late["steps_over"], "steps": fleet.k})
+        summary.update(late.as_dict())
+        summary["physics_rate_hz"] = 1.0 / fleet.dt
+        summary["runtime"] = getattr(a, "tuning", {})
     print("sitl fleet: " + json.dumps(summary), file=sys.stderr)
     if a.stats_out:
         Path(a.stats_out).write_text(json.dumps({**summary, "per_vehicle": per}, indent=2))
