@@ -160,6 +160,7 @@ class Links:
         self.rejected_frames = 0  # camera frames refused by their header (size bounds)
         self.lost: str | None = None  # why the vehicle was lost, once it was
         self.taken = 0  # camera samples received, valid or not (lockstep's frame count)
+        self.frames_missing = 0  # lockstep: frames a tick counted that never arrived
         self.alive = Liveness(vehicle_timeout)
         self.worker: CommandWorker | None = None  # real time: heavy commands off-thread
         self._keepalive_stop = threading.Event()

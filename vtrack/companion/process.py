@@ -267,6 +267,14 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
                 time.sleep(0.0002)
             frames_seen += links.taken - before
             new_frames += got
+        if frames_seen < want:
+            # a frame the tick counts never came (5 s): count it lost and go on from the
+            # tick's count, or every later tick would wait out this deadline again
+            links.frames_missing += want - frames_seen
+            print(f"sitl companion: tick {last_tick}: {want - frames_seen} camera frame(s) "
+                  f"the vehicle published never arrived; counted lost", file=sys.stderr,
+                  flush=True)
+            frames_seen = want
         with stages("control"):
             packets = comp.tick(tick)
         # the period's packets ride on the ack: one zenoh sample a tick (a put costs
@@ -327,6 +335,8 @@ def summary(comp, stages, links=None) -> dict:
         s["bad_samples"] = links.bad
     if links is not None and links.rejected_frames:
         s["rejected_frames"] = links.rejected_frames
+    if links is not None and links.frames_missing:
+        s["frames_missing"] = links.frames_missing  # counted by a tick, never received
     full = {} if links is None else {k: q.dropped for k, q in links.queues.items() if q.dropped}
     if full:
         s["dropped_queue_full"] = full  # samples dropped by a full inbound queue, per key
