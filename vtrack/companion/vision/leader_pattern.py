@@ -35,6 +35,7 @@ from .result import Reason, VisionError
 __all__ = ["PatternDetection", "detect_pattern", "signed_area", "refine_quad", "refine_quads"]
 
 SMOOTH = True
+_POLARITY = np.array([True, False])  # outer square dark inside, inner light
 
 
 @dataclass
@@ -87,16 +88,18 @@ def refine_quad(img, quad, dark_inside: bool, n_samples=24, band=0.12, step=0.5)
     return c[0], float(rms[0])
 
 
-def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.5,
+def refine_quads(img, quads, dark_inside, n_samples=24, band=0.12, step=0.5,
                  half_px: float | None = None, dither: bool = False):
     """:func:`refine_quad` for N quads at once (image coordinates, px, u right / v down;
     each quad's corners in positive orientation, N×4×2).
 
-    Quads whose search half-width (5 % of the shortest side, 2.5-10 px) spans the same
-    number of samples share one ``remap`` and one vectorised line fit, so the result for
-    each quad is exactly :func:`refine_quad`'s.  ``half_px`` fixes the search half-width
-    instead (for quads already known to within a pixel or two: fewer samples, one
-    group).  ``dither``: the samples across each edge start at a phase that runs through
+    ``dark_inside``: one bool for all quads, or one per quad (the leader's outer and
+    inner squares are refined together).  Each quad's search half-width is 5 % of its
+    shortest side (2.5-10 px), or ``half_px`` (for quads already known to within a pixel
+    or two).  All quads share one ``remap`` and one vectorised line fit, each with its
+    own number of samples across its edges (a quad's samples beyond its own half-width
+    are masked out of its peak search), so the result for each quad is exactly
+    :func:`refine_quad`'s.  ``dither``: the samples across each edge start at a phase that runs through
     one sample step along the side, so that the sub-pixel peak's bias, which depends on
     where the edge falls between two samples (peak locking), averages out in the line
     fit instead of repeating when the starting quad is already on the edges (measured on
@@ -116,27 +119,33 @@ def refine_quads(img, quads, dark_inside: bool, n_samples=24, band=0.12, step=0.
     Lmin = L.min(axis=1)
     half = np.clip(0.05 * Lmin, 2.5, 10.0) if half_px is None else np.full(n, float(half_px))
     K = np.ceil((2 * half + 1e-9) / step).astype(int)  # len(arange(-h, h + 1e-9, step))
-    for i in np.flatnonzero(Lmin < 8):
+    dark = np.broadcast_to(np.asarray(dark_inside, bool), (n,))
+    small = Lmin < 8
+    for i in np.flatnonzero(small):
         why[i] = (Reason.TOO_SMALL, f"side of {Lmin[i]:.1f} px")
-    for k in np.unique(K[Lmin >= 8]):
-        idx = np.flatnonzero((K == k) & (Lmin >= 8))
-        c, r, w = _refine_group(img, quads[idx], d[idx], L[idx], half[idx], int(k),
-                                dark_inside, n_samples, band, step, dither)
-        out[idx], rms[idx] = c, r
-        for j in np.flatnonzero(w):
-            why[idx[j]] = (Reason.OCCLUDED, "an edge of the pattern is not visible") \
-                if w[j] == 1 else (Reason.COLLINEAR, "neighbouring sides are parallel")
+    idx = np.flatnonzero(~small)
+    if len(idx) == 0:
+        return out, rms, why
+    if len(idx) < n:
+        quads, d, L, half, K, dark = quads[idx], d[idx], L[idx], half[idx], K[idx], dark[idx]
+    c, r, w = _refine_group(img, quads, d, L, half, K, dark, n_samples, band, step, dither)
+    out[idx], rms[idx] = c, r
+    for j in np.flatnonzero(w):
+        why[idx[j]] = (Reason.OCCLUDED, "an edge of the pattern is not visible") \
+            if w[j] == 1 else (Reason.COLLINEAR, "neighbouring sides are parallel")
     return out, rms, why
 
 
-def _refine_group(img, a, d, L, half, K, dark_inside, n_samples, band, step, dither=False):
-    """The body of :func:`refine_quads` for M quads with K samples across each edge.
-    Returns (corners M×4×2, edge RMS (M,), code (M,): 0 refined, 1 occluded, 2 parallel)."""
+def _refine_group(img, a, d, L, half, K, dark, n_samples, band, step, dither=False):
+    """The body of :func:`refine_quads` for M quads with K[m] samples across each edge
+    and polarity ``dark[m]``.  Returns (corners M×4×2, edge RMS (M,), code (M,): 0
+    refined, 1 occluded, 2 parallel)."""
     M, S = len(a), n_samples
+    Kmax = int(K.max())
     t_hat = d / L[..., None]
     n_in = np.stack((-t_hat[..., 1], t_hat[..., 0]), axis=-1)  # positive orientation: inside
     fr = np.linspace(band, 1.0 - band, S)
-    offs = -half[:, None] + step * np.arange(K)[None, :]  # M×K, as arange(-half, half, step)
+    offs = -half[:, None] + step * np.arange(Kmax)[None, :]  # M×K, as arange(-half, half, step)
     base = a[:, :, None, :] + fr[None, None, :, None] * d[:, :, None, :]  # M×4×S×2
     o = offs[:, None, None, :]
     if dither:  # sample s of a side starts (s + 0.5)/S − 0.5 of a step further in
@@ -147,16 +156,26 @@ def _refine_group(img, a, d, L, half, K, dark_inside, n_samples, band, step, dit
     # The profiles are whole grey levels (remap of a uint8 image), so the gradient and
     # its [1 2 1] smoothing are computed exactly in integers, scaled by 4: every use
     # below (peak position, parabolic offset, the 25 % threshold) is scale-free.
-    prof = cv2.remap(img, mx.reshape(M * 4 * S, K), my.reshape(M * 4 * S, K), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE).astype(np.int16)
-    g = prof[:, :-1] - prof[:, 1:] if dark_inside else prof[:, 1:] - prof[:, :-1]
-    # (dark inside: white → black going inward, made a positive peak)
+    prof = cv2.remap(img, mx.reshape(M * 4 * S, Kmax), my.reshape(M * 4 * S, Kmax),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.int16)
+    g = prof[:, :-1] - prof[:, 1:]  # dark inside: white → black going inward, a positive peak
+    for m in np.flatnonzero(~dark):  # light inside: black → white going inward
+        g[m * 4 * S:(m + 1) * 4 * S] *= -1
     if SMOOTH:  # [1 2 1]/4: JPEG ringing is finer than an edge
         g = np.concatenate((4 * g[:, :1], g[:, :-2] + 2 * g[:, 1:-1] + g[:, 2:], 4 * g[:, -1:]),
                            axis=1)
     else:
         g = 4 * g
-    k = np.clip(np.argmax(g, axis=1), 1, g.shape[1] - 2)
+    hi = Kmax - 3  # the last sample a parabola can centre on
+    if K.min() < Kmax:  # a quad's own end of its profile, and nothing beyond it
+        rows_q = 4 * S  # each quad's profiles are consecutive rows
+        for m in np.flatnonzero(K < Kmax):
+            r, km = slice(m * rows_q, (m + 1) * rows_q), int(K[m])
+            if SMOOTH:
+                g[r, km - 2] = 4 * (prof[r, km - 2] - prof[r, km - 1]) * (1 if dark[m] else -1)
+            g[r, km - 1:] = np.iinfo(np.int16).min
+        hi = np.repeat(K - 3, rows_q)
+    k = np.clip(np.argmax(g, axis=1), 1, hi)
     rows = np.arange(len(k))
     g0, g1, g2 = (g[rows, k - 1].astype(np.float64), g[rows, k].astype(np.float64),
                   g[rows, k + 1].astype(np.float64))
@@ -339,8 +358,13 @@ def _assemble(img, cpts, quad, holes, prev, inner_ratio, window):
                     cue = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
     if inner_q is None:
         raise VisionError(Reason.OCCLUDED, "the inner square is not a clean hole of the outer")
-    outer, rms_o = refine_quad(img, quad, dark_inside=True)
-    inner, rms_i = refine_quad(img, inner_q, dark_inside=False)
+    # both squares' edges in one fit: the outer is dark inside, the inner light
+    (outer, inner), (rms_o, rms_i), why = refine_quads(img, np.stack((quad, inner_q)),
+                                                       _POLARITY)
+    for w in why:
+        if w is not None:
+            raise VisionError(*w)
+    rms_o, rms_i = float(rms_o), float(rms_i)
     # geometry sanity: inner centred in outer, in the expected proportion
     side = float(np.mean([np.hypot(*(outer[i] - outer[(i + 1) % 4])) for i in range(4)]))
     ratio = math.sqrt(abs(signed_area(inner)) / abs(signed_area(outer)))
