@@ -537,6 +537,11 @@ class NoiseBank:
     A few noise fields are drawn once, slightly larger than the image; each frame adds a
     randomly chosen field at a random offset.  Spatially it is white Gaussian noise of
     the given σ; temporally, frames draw from a finite set of shifted fields.
+
+    Each field n (whole DN) is kept as its positive and negative parts, n⁺ = max(n, 0)
+    and n⁻ = max(−n, 0) in uint8, so a frame is two saturating uint8 operations in place,
+    sat(sat(img + n⁺) − n⁻), which equals sat(img + n) exactly (only one part is non-zero
+    at a pixel, and a part beyond 255 saturates either way): no int16 image.
     """
 
     def __init__(self, shape, sigma: float, rng: np.random.Generator, count: int = 4,
@@ -546,18 +551,25 @@ class NoiseBank:
         self.rng = rng
         h, w = shape[:2]
         c = shape[2] if len(shape) > 2 else 1
-        self.fields = [np.round(rng.standard_normal((h + pad, w + pad, c)) * sigma)
-                       .astype(np.int16) for _ in range(count)] if sigma > 0 else []
+        self.fields = []  # (n⁺, n⁻), each (h + pad)×(w + pad)×c uint8
+        for _ in range(count if sigma > 0 else 0):
+            n = np.round(rng.standard_normal((h + pad, w + pad, c)) * sigma)
+            self.fields.append((np.clip(n, 0, 255).astype(np.uint8),
+                                np.clip(-n, 0, 255).astype(np.uint8)))
 
     def apply(self, img: np.ndarray) -> np.ndarray:
+        """``img`` (H×W or H×W×c uint8) plus noise, in place; returns it."""
         if not self.fields:
             return img
+        if not img.flags.c_contiguous:
+            img = np.ascontiguousarray(img)
         h, w = img.shape[:2]
-        f = self.fields[int(self.rng.integers(len(self.fields)))]
+        c = 1 if img.ndim == 2 else img.shape[2]
+        pos, neg = self.fields[int(self.rng.integers(len(self.fields)))]
         dy, dx = (int(v) for v in self.rng.integers(0, self.pad, size=2))
-        n = f[dy:dy + h, dx:dx + w]
-        if img.ndim == 2:
-            n = n[..., 0]
-        elif img.shape[2] == 1:
-            return cv2.add(img[..., 0], n[..., 0], dtype=cv2.CV_8U)[..., None]
-        return cv2.add(img, n, dtype=cv2.CV_8U)
+        view = img.reshape(h, w * c)  # a view (contiguous): the channels side by side
+        p = pos[dy:dy + h, dx:dx + w].reshape(h, w * c)  # rows strided, each contiguous
+        n = neg[dy:dy + h, dx:dx + w].reshape(h, w * c)
+        cv2.add(view, p, dst=view)
+        cv2.subtract(view, n, dst=view)
+        return img
