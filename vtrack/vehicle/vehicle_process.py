@@ -8,7 +8,8 @@ It wires the simulation to
   link answering whoever last sent to it;
 - a clock: ``realtime`` (``--speed`` × wall time), ``lockstep`` (after each
   ``--lockstep-period`` of sim time the vehicle publishes a tick on ``clock`` — with the
-  number of frames published so far, so clients can wait for them — and waits
+  number of frames it counts, so clients can wait for them: with the render thread,
+  those still rendering at the tick are published as they finish — and waits
   until ``--lockstep-clients`` clients have acknowledged it on ``clock/ack``: a client's
   MAVLink for the period rides on its ack as the sample's attachment, applied as the ack
   is taken, so the run is reproducible; MAVLink on ``mavlink/in`` is applied too), or
@@ -423,6 +424,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     pipeline = lockstep and bool(getattr(args, "lockstep_pipeline", False))
     attached: dict = {}  # step -> MAVLink blobs attached to its acks
     stats["mavlink_in_attached"] = 0
+    due_t = None  # lockstep, render thread: the last tick counts the frames exposed before
     held: list = []  # lockstep: packets of the period's physics steps, sent with the tick
     released: dict = {}  # lockstep client -> first step it must acknowledge again
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
@@ -435,16 +437,22 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
             step_id = sim.k // steps_per_tick
+            n_due = 0
             if sim.render_pool is not None:
-                # render thread: the frames exposed in the period before last (their
-                # renders overlapped a whole period of physics), before this tick counts
-                # them; a frame reaches the companion one period later than inline
-                publish_frames(sim.take_frames(before_t=sim.t - args.lockstep_period + 1e-9))
+                # render thread: this tick counts the frames exposed in the period before
+                # last (a frame reaches the companion one period later than inline).  The
+                # last tick's frames still rendering are waited for; this tick's are
+                # published as their renders finish, while the physics steps on (below)
+                if due_t is not None:
+                    publish_frames(sim.take_frames(before_t=due_t))
+                due_t = sim.t - args.lockstep_period + 1e-9
+                publish_frames(sim.take_frames(before_t=due_t, wait=False))
+                n_due = sim.frames_before(due_t)
             # the period's packets in one sample (a put costs ~80 µs, whatever its size),
             # then the state at the tick's time, before the tick
             publish(held + sim.emit(), stamp=step_id)
             held.clear()
-            tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"],
+            tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"] + n_due,
                         pipeline).to_json()
             pub_clock.put(tick)
             def while_waiting():
@@ -461,6 +469,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             # while it holds the clock applies here (vtrack.wire.lockstep.AckGate)
             lag = 1 if pipeline and step_id > 0 else 0
             wait_for = step_id - lag
+            if n_due and lag == 0:  # the clients take this tick's frames before they ack it
+                publish_frames(sim.take_frames(before_t=due_t))
             ok = _await_acks(
                 sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout, stop,
                 while_waiting, lambda: pub_clock.put(tick), released, attached=attached,
@@ -491,6 +501,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         else:
             publish(out)
         publish_frames(frames)
+        if due_t is not None:  # the last tick's frames whose renders have finished
+            publish_frames(sim.take_frames(before_t=due_t, wait=False))
         if truth_every and sim.k % truth_every == 0:
             pub_truth.put(sim.truth_json())
         sim.stages.add("publish", time.perf_counter() - t_pub)

@@ -118,6 +118,11 @@ class VehicleSim:
                 out.append(fr)
         return out
 
+    def frames_before(self, before_t: float) -> int:
+        """How many frames exposed before ``before_t`` are rendering or rendered, not yet
+        taken (:meth:`take_frames`)."""
+        return sum(1 for t, _ in self._in_flight if t < before_t)
+
     def _capture(self, t, x, R, g, ls, fault):
         t0 = time.perf_counter()
         fr = self.camera.capture(t, x, R, g, ls)
