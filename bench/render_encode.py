@@ -11,6 +11,7 @@ consumer pays anyway, with the ratio from the same run.
 
 import argparse
 import math
+import time
 
 import _common
 import cv2
@@ -68,8 +69,12 @@ def bench(name, sc, poses, color):
         x, R, ls = next(it)
         frames.append(cam.capture(0.0, x, R, GimbalState(), ls).jpeg)
 
+    c0 = time.process_time()
     t = _common.timed(one, len(poses) - 5)
+    cpu = (time.process_time() - c0) / len(poses) * 1e3
     med = _common.report(f"{name} render+noise+encode", t)
+    print(f"{'':<44} process CPU {cpu:.3f} ms a frame (all threads; less sensitive to the "
+          f"machine's load than the wall-clock median)")
     flag = cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE
     jp = iter(frames * 2)
     d = _common.timed(lambda: cv2.imdecode(np.frombuffer(next(jp), np.uint8), flag), len(frames) - 5)

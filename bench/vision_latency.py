@@ -10,6 +10,7 @@ path, camera 7-13 m above the leader, gently rolling and yawing, leader turning.
 
 import argparse
 import math
+import time
 
 import _common
 import cv2
@@ -58,6 +59,7 @@ def main():
     for name, track in (("tracking path", True), ("re-detection path", False)):
         vis = LeaderVision(ref, inner_ratio=L.pattern_inner_m / L.pattern_outer_m, track=track)
         ts, paths, lost = [], [], 0
+        c0 = time.process_time()
         for f in fs:
             r = vis.process(f.jpeg, f.meta)
             if not r.ok:
@@ -65,10 +67,13 @@ def main():
                 continue
             paths.append(r.path)
             ts.append(r.timing_ms["total"] * 1e-3)
+        cpu = (time.process_time() - c0) / len(fs) * 1e3
         res[name] = ts
         share = paths.count("track" if track else "detect") / max(1, len(paths))
         _common.report(f"{name} (decode..decomposition)", ts)
-        print(f"{'':<44} {100 * share:.0f}% of frames on this path, {lost} lost")
+        print(f"{'':<44} {100 * share:.0f}% of frames on this path, {lost} lost; "
+              f"process CPU {cpu:.3f} ms a frame (all threads; less sensitive to the "
+              f"machine's load than the wall-clock median)")
     dm = _common.report("JPEG decode alone (baseline)", dec)
     for name, ts in res.items():
         import statistics
