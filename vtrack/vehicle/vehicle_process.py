@@ -420,7 +420,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     steps_per_tick = max(1, int(round(args.lockstep_period / sim.dt)))
     lockstep = args.clock == "lockstep"
     if getattr(args, "render_thread", False) and sim.camera is not None:
-        sim.start_render_thread(hold=lockstep)  # lockstep: frames published at ticks (below)
+        sim.start_render_thread(hold=lockstep)  # lockstep: the ticks count them (below)
     pipeline = lockstep and bool(getattr(args, "lockstep_pipeline", False))
     attached: dict = {}  # step -> MAVLink blobs attached to its acks
     stats["mavlink_in_attached"] = 0
