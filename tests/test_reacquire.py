@@ -233,7 +233,7 @@ def test_attempts_are_bounded(sc_on, reference):
     c, b = lose_and_find(sc_on, reference, 1.3)
     for _ in range(2):
         b.vision = True
-        b.run(0.3)
+        b.run(0.5)  # settle_frames (10) frames first
         assert c.mode == "following"
         b.vision = False
         b.run(1.3)
@@ -309,15 +309,17 @@ def test_leader_yaw_error():
 
 
 @pytest.mark.slow
-def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
-    """SITL rung, lockstep, short (as tests/test_companion.py): `sitl vehicle` and `sitl
-    companion` over zenoh, leader-follow with controller.reacquire on; the camera
-    delivers nothing (SIM_CAM_FAIL = 1, PARAM_SET on mavlink/in) from 3.5 s to 5 s of
-    sim time.  The companion reports the loss, searches while it keeps streaming
-    (OFFBOARD stays ours: no offboard-loss failsafe), sees the pattern again and
-    re-engages without asking for OFFBOARD a second time.  (Convergence after the
-    re-engagement is not asserted: the law as printed re-diverged after it in SITL,
-    docs/REACQUIRE.md.)"""
+def test_sitl_camera_lost_then_found_again_and_reconverges(tmp_path):
+    """SITL rung, lockstep, 16 s of sim (as tests/test_companion.py): `sitl vehicle` and
+    `sitl companion` over zenoh, leader-follow-ff (the leader circling at 0.5 m/s) with
+    controller.reacquire on; the camera delivers nothing (SIM_CAM_FAIL = 1, PARAM_SET on
+    mavlink/in) from 4 s to 6 s of sim time.  The companion reports the loss, searches
+    while it keeps streaming (OFFBOARD stays ours: no offboard-loss failsafe), sees the
+    pattern again, re-engages without asking for OFFBOARD a second time, and
+    **re-converges** (ground truth): ‖x_CL − x_CL*‖ never above 1.5 m after the
+    re-engagement and under 0.2 m from 5 s after it (the law as configured holds
+    0.02 m here, docs/FEEDFORWARD.md; before engage_ramp_s it re-diverged to > 8 m,
+    docs/REACQUIRE.md)."""
     import json
     import signal
     import subprocess
@@ -329,19 +331,22 @@ def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
 
     from vehicle_helpers import ROOT, VehicleProcess
     from vtrack.companion.vision.reference import save_intrinsics
+    from vtrack.ladder.summary import error_series
     from vtrack.vehicle.camera.reference import leader_reference_view
     from vtrack.wire import keys
     from vtrack.wire.mav import Codec, mavlink
     from vtrack.wire.session import open_session
 
-    t, _ = scenario.load_table("leader-follow")
+    t, _ = scenario.load_table("leader-follow-ff")
     t["controller"]["reacquire"] = {"enabled": True, "timeout_s": 4.0}
     path = tmp_path / "s.toml"
     path.write_text(scenario.dumps(t))
-    img, K = leader_reference_view(scenario.load(path))
+    sc = scenario.load(path)
+    img, K = leader_reference_view(sc)
     cv2.imwrite(str(tmp_path / "ref.png"), img)
     save_intrinsics(tmp_path / "ref.yaml", K.A, (K.width, K.height))
-    fail_at, back_at, duration = 3.5, 5.0, 8.5
+    fail_at, back_at, duration = 4.0, 6.0, 16.0
+    truth = []
     with VehicleProcess("--scenario", str(path), "--clock", "lockstep", "--start", "air",
                         "--no-udp", "--duration", str(duration),
                         stats=tmp_path / "veh.json") as vp:
@@ -353,7 +358,10 @@ def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
                                  str(path), "--reference", str(tmp_path / "ref.png"),
                                  "--follow", "--intrinsics", str(tmp_path / "ref.yaml"),
                                  "--lockstep", "--connect", vp.endpoint, "--stats-out",
-                                 str(tmp_path / "comp.json")],
+                                 str(tmp_path / "comp.json"),
+                                 # the vehicle ends first (--duration): not a lost vehicle
+                                 # however slow its exit on a busy machine
+                                 "--vehicle-timeout", "120"],
                                 env=env, stderr=subprocess.PIPE, text=True)
         sent = []  # the faults injected, in sim time order
         t0 = time.time()
@@ -363,17 +371,21 @@ def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
                 if smp is None:
                     time.sleep(0.002)
                     continue
-                now = json.loads(smp.payload.to_bytes())["t"]
+                truth.append(json.loads(smp.payload.to_bytes()))
+                now = truth[-1]["t"]
                 for at, v in ((fail_at, 1.0), (back_at, 0.0)):
                     if now >= at and at not in sent:
                         sent.append(at)
                         pub.put(Codec(255, 190).pack(mavlink.MAVLink_param_set_message(
                             1, 1, b"SIM_CAM_FAIL", v, mavlink.MAV_PARAM_TYPE_REAL32)))
+            while (smp := tr.try_recv()) is not None:
+                truth.append(json.loads(smp.payload.to_bytes()))
         finally:
             comp.send_signal(signal.SIGINT)
-            comp.wait(60)
+            _, err = comp.communicate(timeout=60)
             s.close()
-        assert vp.stop() == 0 and comp.returncode == 0, comp.stderr[-2000:]
+        assert vp.stop() == 0 and comp.returncode == 0, err[-2000:]
+    (tmp_path / "truth.json").write_text(json.dumps(truth))  # for a look when it fails
     assert sent == [fail_at, back_at]
     veh = json.loads((tmp_path / "veh.json").read_text())
     ev = json.loads((tmp_path / "comp.json").read_text())["events"]
@@ -384,7 +396,93 @@ def test_sitl_camera_lost_then_found_again_without_retaking_offboard(tmp_path):
     t_back = next(e[0] for e in ev if Event.of(e[1]) == Event.REACQUIRED)
     assert fail_at < t_lost < back_at < t_back, ev
     assert kinds.count(Event.OFFBOARD_REQUESTED) == 1  # asked once, at the start
+    assert kinds.count(Event.LEADER_LOST) == 1, ev  # not lost again after re-engaging
     assert Event.STOPPED_STREAMING not in kinds and Event.HOLDING not in kinds
     modes = [e[1] for e in veh["events"]]
     assert "mode OFFBOARD" in modes
     assert not any("offboard lost" in m.lower() for m in modes), modes
+    # re-convergence, from ground truth
+    tt, pos, _ori = error_series(truth, sc)
+    assert tt[-1] >= duration - 0.5
+    after = pos[tt >= t_back]
+    late = pos[tt >= t_back + 5.0]
+    assert len(late) >= 10 and np.all(np.isfinite(after)), (len(late), after)
+    assert after.max() < 1.5, f"re-engaged, then {after.max():.2f} m away"
+    assert late.max() < 0.2, f"not re-converged: {late.max():.3f} m at the end"
+    print(f"re-engaged at {t_back:.2f} s; max after {after.max():.3f} m, late max {late.max():.3f} m")
+
+
+# --------------------------------------------------------------------------- re-engagement
+
+
+def test_engage_ramp_zeroes_r_then_fades_out():
+    """EngageRamp: the law's r = [r_p; e_θ] (35) is zero at the re-engagement, half the
+    true one halfway through the ramp (for a still state), the law's own inputs after."""
+    from vtrack.companion.control.leader_follower import Gains, LFState, auxiliary
+    g = Gains.from_scenario(scenario.load("leader-follow"))
+    Rb = exp_so3(np.array([0.01, -0.03, 0.05]))
+    xh, v, pan, tilt = np.array([0.04, 0.0, 0.03]), np.array([0.3, 0.05, -0.2]), 0.02, 0.05
+
+    def r_of(Rb_, xh_):
+        return auxiliary(LFState(Rb_, xh_, v, np.zeros(3), pan, tilt), g, False)[4]
+
+    ramp = reacquire.EngageRamp(10.0, 2.0)
+    Rb0, xh0, done = ramp.apply(g, 10.0, Rb, xh, v, pan, tilt, None)
+    assert not done
+    np.testing.assert_allclose(r_of(Rb0, xh0), 0.0, atol=1e-12)
+    Rb1, xh1, _ = ramp.apply(g, 11.0, Rb, xh, v, pan, tilt, None)
+    np.testing.assert_allclose(r_of(Rb1, xh1), 0.5 * r_of(Rb, xh), atol=2e-3)
+    Rb2, xh2, done = ramp.apply(g, 12.0, Rb, xh, v, pan, tilt, None)
+    assert done and Rb2 is Rb and xh2 is xh
+
+
+def test_engage_ramp_with_a_position_error_limit():
+    from vtrack.companion.control.leader_follower import Gains, LFState, auxiliary
+    g = dataclasses.replace(Gains.from_scenario(scenario.load("leader-follow")),
+                            position_error_limit=0.05)
+    xh, v = np.array([0.3, 0.0, -0.2]), np.array([0.2, 0.0, 0.0])
+    Rb, xh0, _ = reacquire.EngageRamp(0.0, 3.0).apply(g, 0.0, np.eye(3), xh, v, 0.0, 0.0, None)
+    r = auxiliary(LFState(Rb, xh0, v, np.zeros(3), 0.0, 0.0), g, False)[4]
+    np.testing.assert_allclose(r, 0.0, atol=1e-12)
+
+
+def test_warm_start_puts_the_predicted_leader_velocity_in_the_drift():
+    from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
+    est = RelativePoseEstimator(10.0, gain=0.04, drift_gain=0.005)
+    R_I_C = rpy_to_R([0.1, -0.05, 1.0]) @ R_F_C(0.2, -0.1)
+    v_L = np.array([0.5, -0.2, 0.0])
+    reacquire.warm_start(est, v_L, R_I_C)
+    np.testing.assert_allclose(R_I_C @ (est.d_star * est.x_drift), v_L, atol=1e-12)
+    off = RelativePoseEstimator(10.0, gain=0.04)  # no drift rates learnt: nothing to start
+    reacquire.warm_start(off, v_L, R_I_C)
+    assert not off.x_drift.any()
+
+
+def test_settle_needs_frames_and_the_keys_reach_the_limits():
+    t, _ = scenario.load_table("leader-follow")
+    t["controller"]["reacquire"] = {"enabled": True, "settle_frames": 4, "settle_s": 5.0,
+                                    "settle_position_m": 0.2, "engage_ramp_s": 1.5}
+    lim = reacquire.SearchLimits.from_scenario(scenario.parse(t))
+    assert (lim.settle_frames, lim.settle_s, lim.settle_position_m, lim.engage_ramp_s) == \
+        (4, 5.0, 0.2, 1.5)
+    s = reacquire.Search(lim)
+    s.start(0.0, np.array([0.0, 0.0, 10.0]), np.zeros(3))
+    for k in range(4):  # at the goal, still: ready once 4 distinct frames were measured
+        assert not s.ready(0.1 * k, np.zeros(3))
+        for _ in range(3):  # several control periods per frame count once
+            s.seen(0.1 * k, np.array([0.0, 0.0, 10.0]), 10.0, 0.0, None, t_meas=0.1 * k)
+    assert s.ready(0.35, np.zeros(3))
+    s2 = reacquire.Search(lim)
+    s2.start(0.0, np.array([0.0, 0.0, 10.0]), np.zeros(3))
+    s2.seen(1.0, np.array([3.0, 0.0, 10.0]), 10.0, 0.0, None, t_meas=1.0)  # 3 m off
+    assert not s2.ready(5.9, np.zeros(3)) and s2.ready(6.0, np.zeros(3))  # settle_s
+
+
+@pytest.mark.parametrize("key,value", [("settle_frames", 0), ("settle_s", 0.0),
+                                       ("engage_ramp_s", -1.0), ("settle_position_m", 0.0)])
+def test_settle_keys_are_validated(key, value):
+    t, _ = scenario.load_table("leader-follow")
+    t["controller"]["reacquire"] = {key: value}
+    with pytest.raises(scenario.ScenarioError) as e:
+        scenario.parse(t)
+    assert e.value.key == f"controller.reacquire.{key}"

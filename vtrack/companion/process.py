@@ -247,7 +247,14 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             links.ack(tick["step"])  # a re-published tick: its ack may have been lost
             continue
         last_tick = tick["step"]
-        links.drain_tel(comp, stages, upto=last_tick)  # the state at the tick, not later
+        # the state at the tick, not later: the tick's own attachment, or (a vehicle whose
+        # ticks do not carry it: the fleet's world) mavlink/out up to this tick
+        if tick.get("telemetry"):
+            att = smp.attachment
+            links.tick_telemetry(comp, stages, last_tick,
+                                 att.to_bytes() if att is not None else None)
+        else:
+            links.drain_tel(comp, stages, upto=last_tick)
         # every frame the vehicle has published before this tick, in order (the tick says
         # how many), so that a lockstep run is reproducible
         want = int(tick.get("frames", 0))
@@ -305,8 +312,8 @@ def _publish_state(comp, links, last_state: float) -> float:
 
 def summary(comp, stages, links=None) -> dict:
     if comp.recorder is not None:
-        stages.add("recorder (inside the above)", comp.recorder.busy_s)
-    stages.add("recorder (inside the above)", comp.recorder_busy_s)
+        stages.add("recorder (its own thread)", comp.recorder.busy_s)
+    stages.add("recorder (its own thread)", comp.recorder_busy_s)
     if comp.vision_wait_s:
         stages.add("waiting for vision (inside control)", comp.vision_wait_s)
     s = {"t": comp.t, **comp.counts, "mode": comp.mode, "events": comp.events[-30:],
@@ -438,6 +445,11 @@ def main_standard(args) -> int:
                     "--intrinsics)")
     if args.hover_thrust is not None and not 0.0 < args.hover_thrust < 1.0:
         return fail(f"--hover-thrust {args.hover_thrust:g}: must be in (0, 1)")
+    from vtrack.wire.mav import apply_signing_argument  # before any Codec/Parser is made
+
+    why = apply_signing_argument(args.signing_key)
+    if why:
+        return fail(why)
     try:
         check_mavlink_url(args.mavlink)
         calib = load_calibration(args.calibration) if args.calibration else None

@@ -18,7 +18,7 @@ import socket
 import time
 
 from . import keys
-from .mav import PX4, Codec, Parser, mavlink
+from .mav import PX4, Codec, Parser, mavlink, packet_header, split_packets
 
 __all__ = ["VehicleLink", "LinkTimeout"]
 
@@ -58,11 +58,17 @@ class VehicleLink:
         s = session or open_session(listen, connect)
         from .bounded import BoundedChannel
 
-        q = BoundedChannel(100000, 8 << 20)  # bounded by bytes too (wire/bounded.py)
-        sub = s.declare_subscriber(keys.key("mavlink/out", sysid, fleet), q.callback)
+        # bounded by count and bytes (wire/bounded.py): 8192 samples is 8 s of the vehicle's
+        # real-time stream (a sample a physics step); the byte bound counts payloads only,
+        # and each queued sample also holds ~2-3 kB of zenoh and Python: 10^5 of them grew
+        # `sitl run` 357 → 678 MB in a soak on an overloaded box (bench/soak.py)
+        q = BoundedChannel(8192, 8 << 20)
         pub = s.declare_publisher(keys.key("mavlink/in", sysid, fleet), express=True,
                                   priority=zenoh.Priority.INTERACTIVE_HIGH,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
+
+        key = keys.key("mavlink/out", sysid, fleet)
+        subs = [s.declare_subscriber(key, q.callback)]
 
         def poll():
             out = []
@@ -72,14 +78,21 @@ class VehicleLink:
                     return out
                 out.append(smp.payload.to_bytes())
 
+        def listen(on: bool):
+            if on and not subs:
+                subs.append(s.declare_subscriber(key, q.callback))
+            elif not on and subs:
+                subs.pop().undeclare()
+
         def close():
-            sub.undeclare()
+            listen(False)
             pub.undeclare()
             if own:
                 s.close()
 
         link = cls(sysid, pub.put, poll, close, **kw)
         link.session = s
+        link._listen = listen
         return link
 
     @classmethod
@@ -127,10 +140,31 @@ class VehicleLink:
         self.sent_raw.append((time.time(), data))
         self._send(data)
 
+    def pause(self):
+        """Stop receiving the vehicle's telemetry (zenoh: the subscriber undeclared, so the
+        vehicle sends it to no one here; ``sitl run`` once its last command is done);
+        :meth:`resume` takes it up again.  A UDP link keeps its socket."""
+        listen = getattr(self, "_listen", None)
+        if listen is not None:
+            listen(False)
+
+    def resume(self):
+        listen = getattr(self, "_listen", None)
+        if listen is not None:
+            listen(True)
+
     def discard(self) -> int:
-        """Drop what has arrived, unparsed (a client that only needs the acks of the
-        commands it sends later: keeps the queue from growing); returns how many."""
-        return len(self._poll())
+        """Drop what has arrived, unparsed but for the autopilot's HEARTBEATs, the newest
+        kept in ``latest`` (a client that only needs the acks of the commands it sends
+        later: keeps the queue from growing); returns how many samples."""
+        got = self._poll()
+        for data in reversed(got):
+            hb = [p for p in split_packets(data) if packet_header(p) == (0, self.sysid, 1)]
+            if hb:
+                for m in self.parser.feed(hb[-1]):
+                    self.latest[m.get_type()] = m
+                break
+        return len(got)
 
     def pump(self):
         for data in self._poll():
