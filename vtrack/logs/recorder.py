@@ -179,7 +179,11 @@ class FlightRecorder:
         q.append((t_s, fn, args))
         with self._cv:
             self._cv.notify()
-        if t_s - q[0][0] > QUEUE_S:  # the writer fell behind: help, in order
+        try:
+            oldest = q[0][0]
+        except IndexError:  # the writer took everything since the append above
+            return
+        if t_s - oldest > QUEUE_S:  # the writer fell behind: help, in order
             self._write_queued(until_s=t_s - QUEUE_S / 2)
 
     def _write_queued(self, until_s: float | None = None):
