@@ -264,14 +264,15 @@ def main(argv=None) -> int:
         ok &= d_rtf is not None and abs(d_rtf) <= 0.10
         ok &= d_age is not None and abs(d_age) <= 0.10
         # the follow held: the companion "following" in every sample after the take-over
-        # (the first 10 wall s: reference, follow, OFFBOARD), and vision still succeeding
-        later = [x for x in samples if x["wall"] > 10.0]
+        # (the first 10 simulated s: reference, follow, OFFBOARD; by sim time, since the
+        # start-up before the clock runs can itself take 10 wall s on a loaded box)
+        later = [x for x in samples if x.get("sim_t") is not None and x["sim_t"] > 10.0]
         modes: dict = {}
         for x in later:
             modes[str(x["mode"])] = modes.get(str(x["mode"]), 0) + 1
         held = bool(later) and all(x["mode"] == "following" for x in later)
         print(f"follow held: {'yes' if held else 'NO'} (companion mode in the {len(later)} "
-              f"samples after 10 s: {modes})")
+              f"samples after 10 simulated s: {modes})")
         ok &= held
         r0, r1 = first.get("rss_end_kB") or {}, lastw.get("rss_end_kB") or {}
         rs = samples[0]["rss"] if samples else {}
