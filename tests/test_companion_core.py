@@ -33,9 +33,11 @@ def sc():
     return scenario.load("leader-follow")
 
 
-@pytest.fixture(scope="module")
-def reference(sc):
-    """The scenario's own reference view F* as the file pair a user uploads."""
+def reference_upload(sc):
+    """The scenario's own reference view F* as the file pair a user uploads:
+    (PNG bytes, reference.load arguments)."""
+    import tempfile
+
     import cv2
 
     from vtrack.companion.vision.reference import save_intrinsics
@@ -44,12 +46,16 @@ def reference(sc):
     img, K = leader_reference_view(sc)
     ok, png = cv2.imencode(".png", img)
     assert ok
-    import tempfile
     with tempfile.TemporaryDirectory() as d:
         save_intrinsics(f"{d}/ref.yaml", K.A, (K.width, K.height))
         intr = open(f"{d}/ref.yaml").read()
     return png.tobytes(), {"intrinsics": intr, "image_name": "ref.png",
                            "intrinsics_name": "ref.yaml"}
+
+
+@pytest.fixture(scope="module")
+def reference(sc):
+    return reference_upload(sc)
 
 
 def make(sc, reference=None, **cfg):

@@ -8,7 +8,8 @@ import os
 import numpy as np
 import pytest
 
-from test_companion_core import LOITER, OFFBOARD, Bench, make  # the core's scripted vehicle
+from test_companion_core import (LOITER, OFFBOARD, Bench, make,  # the core's scripted vehicle
+                                 reference_upload)
 from vtrack import config as scenario
 from vtrack.companion import reacquire
 from vtrack.companion.control.visibility import image_velocity, limit_rates, visibility_scale
@@ -52,21 +53,7 @@ def sc_on():
 
 @pytest.fixture(scope="module")
 def reference(sc_on):
-    import tempfile
-
-    import cv2
-
-    from vtrack.companion.vision.reference import save_intrinsics
-    from vtrack.vehicle.camera.reference import leader_reference_view
-
-    img, K = leader_reference_view(sc_on)
-    ok, png = cv2.imencode(".png", img)
-    assert ok
-    with tempfile.TemporaryDirectory() as d:
-        save_intrinsics(f"{d}/ref.yaml", K.A, (K.width, K.height))
-        intr = open(f"{d}/ref.yaml").read()
-    return png.tobytes(), {"intrinsics": intr, "image_name": "ref.png",
-                           "intrinsics_name": "ref.yaml"}
+    return reference_upload(sc_on)
 
 
 def test_off_in_every_seed_scenario():
