@@ -2,13 +2,18 @@
 non-editably into a fresh venv, flies ``sitl run leader-follow --duration 5`` from an
 empty directory elsewhere and writes its four files; ``--version`` on both commands.
 
-Slow: builds a wheel and installs its dependencies into a new venv (from pip's cache or
-PyPI)."""
+Slow: builds a wheel and installs it, without its dependencies, into a new venv that
+sees the test interpreter's site-packages through a ``.pth`` line (a plain path line: the
+``.pth`` files there, the checkout's editable finder among them, are not run), then
+``pip check`` proves every dependency the wheel declares resolves. Installing the
+dependencies afresh (≈ 70 s) is what CI's own ``pip install -e '.[test]'`` already does
+on its fresh machine."""
 
 import json
 import os
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import pytest
@@ -29,8 +34,15 @@ def test_wheel_installs_and_flies_outside_the_checkout(tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     vpy = venv / "bin" / "python"
-    subprocess.run([str(vpy), "-m", "pip", "install", "-q", str(wheels[0])], check=True,
-                   env=env, timeout=900)
+    subprocess.run([str(vpy), "-m", "pip", "install", "-q", "--no-deps", str(wheels[0])],
+                   check=True, env=env, timeout=300)
+    own = subprocess.run([str(vpy), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                         env=env, capture_output=True, text=True, check=True).stdout.strip()
+    deps = sysconfig.get_paths()["purelib"]
+    Path(own, "vtrack-test-deps.pth").write_text(deps + "\n")
+    check = subprocess.run([str(vpy), "-m", "pip", "check"], env=env, capture_output=True,
+                           text=True, timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr
     work = tmp_path / "elsewhere"
     work.mkdir()
     # the installed package, not the checkout
