@@ -7,6 +7,7 @@ diverged.
                                          [--heights 5,10,15] [--yaws 4] [--paths a,b]
                                          [--seeds 1] [--position-error-limit L]
                                          [--loss] [--reacquire] [--visibility]
+                                         [--limit-speed V] [--search-after S]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -114,6 +115,10 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["reacquire"] = dict(c.get("reacquire", {}), enabled=True)
     if opts["visibility"]:
         c["visibility"] = dict(c.get("visibility", {}), enabled=True)
+    if opts.get("limit_speed"):
+        c["position_error_limit_speed_m_s"] = opts["limit_speed"]
+    if opts.get("search_after") and opts["reacquire"]:
+        c["reacquire"] = dict(c.get("reacquire", {}), search_after_s=opts["search_after"])
     sc0 = scenario.parse(t)
     sc, visible = scenario_for(sc0, path_name, height, lateral, yaw_off, tilt)
     v = t["vehicle"]
@@ -199,6 +204,13 @@ def _one(args):
                                          opts["reacquire"]),
         visibility=dataclasses.replace(c.visibility, enabled=c.visibility.enabled or
                                        opts["visibility"])))
+    c = base.controller
+    if opts.get("limit_speed"):
+        c = dataclasses.replace(c, position_error_limit_speed_m_s=opts["limit_speed"])
+    if opts.get("search_after"):
+        c = dataclasses.replace(c, reacquire=dataclasses.replace(
+            c.reacquire, search_after_s=opts["search_after"]))
+    base = dataclasses.replace(base, controller=c)
     loss = opts["loss"] or base.controller.reacquire.enabled
     if seed > 0:  # a perturbed start, as the ladder's
         lateral = lateral + float(np.random.default_rng(seed).uniform(-0.3, 0.3))
@@ -255,6 +267,12 @@ def main():
     ap.add_argument("--loss", action="store_true", help="the companion's hold/stop rules")
     ap.add_argument("--reacquire", action="store_true", help="controller.reacquire on")
     ap.add_argument("--visibility", action="store_true", help="controller.visibility on")
+    ap.add_argument("--limit-speed", type=float, default=None, metavar="V",
+                    help="controller.position_error_limit_speed_m_s (the limit widened "
+                    "while the feed-forward is faded)")
+    ap.add_argument("--search-after", type=float, default=None, metavar="S",
+                    help="controller.reacquire.search_after_s (the search starts after S "
+                    "s lost instead of companion.loss_hold_s)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -262,10 +280,12 @@ def main():
     a = ap.parse_args()
     args_scenario[0] = a.scenario
     args_scenario[1] = a.position_error_limit
-    args_scenario[2] = {"loss": a.loss, "reacquire": a.reacquire, "visibility": a.visibility}
+    args_scenario[2] = {"loss": a.loss, "reacquire": a.reacquire, "visibility": a.visibility,
+                        "limit_speed": a.limit_speed, "search_after": a.search_after}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
-                             "laterals", "tilts", "cells") and v is not None)
+                             "limit_speed", "search_after", "laterals", "tilts", "cells")
+                    and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
     extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"
     extra += f" --jobs {a.jobs}"

@@ -322,3 +322,31 @@ def test_position_error_limit_clips_what_the_law_sees_and_is_off_by_default():
     assert np.linalg.norm(r_p - R_F_C(0.0, 0.0).T @ np.asarray(g.delta)) == \
         pytest.approx(g.kp * 0.05)  # approached at ≤ k_p L
     assert scenario.load("leader-follow-ff").controller.position_error_limit == 0.0
+
+
+def test_position_error_limit_widens_while_the_feedforward_is_faded():
+    """controller.position_error_limit_speed_m_s V: L' = L + (1 − c) V / k_p, so a faded
+    (or absent) leader velocity no longer caps the follower's own speed at k_p L."""
+    from vtrack.companion.control.feedforward import FeedForward
+    from vtrack.companion.control.leader_follower import fed_weight, seen_error
+    x = np.array([0.0, 0.3, 0.4])
+    g = Gains(position_error_limit=0.05, position_error_limit_speed=1.0,
+              feedforward="velocity+delta")
+    L = lambda c: float(np.linalg.norm(seen_error(x, g, c)))  # noqa: E731
+    assert L(1.0) == pytest.approx(0.05)
+    assert L(0.0) == pytest.approx(0.05 + 1.0 / g.kp)
+    assert L(0.5) == pytest.approx(0.05 + 0.5 / g.kp)
+    assert np.array_equal(seen_error(0.01 * x, g, 0.0), 0.01 * x)  # inside: unchanged
+    off = dataclasses.replace(g, position_error_limit_speed=0.0)  # the default: as before
+    assert float(np.linalg.norm(seen_error(x, off, 0.0))) == pytest.approx(0.05)
+    s = LFState(np.eye(3), x, np.zeros(3), np.zeros(3), 0.0, 0.0,
+                FeedForward(weight=0.25))
+    assert fed_weight(s, g) == 0.25
+    assert fed_weight(s, dataclasses.replace(g, feedforward="none")) == 0.0
+    assert fed_weight(dataclasses.replace(s, ff=None), g) == 0.0
+    r_p = auxiliary(s, g)[3]  # the law sees it: k_p L' of relative velocity
+    assert np.linalg.norm(r_p - R_F_C(0.0, 0.0).T @ np.asarray(g.delta) - s.ff.a) == \
+        pytest.approx(g.kp * 0.05 + 0.75)
+    sc = scenario.load("leader-follow-ff")
+    assert sc.controller.position_error_limit_speed_m_s == 0.0
+    assert Gains.from_scenario(sc).position_error_limit_speed == 0.0

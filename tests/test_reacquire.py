@@ -473,3 +473,33 @@ def test_settle_keys_are_validated(key, value):
     with pytest.raises(scenario.ScenarioError) as e:
         scenario.parse(t)
     assert e.value.key == f"controller.reacquire.{key}"
+
+
+def test_search_after_s_starts_the_search_before_the_core_would_hold(sc_on, reference):
+    """controller.reacquire.search_after_s: the search takes over 0.3 s after the last
+    measured frame instead of after companion.loss_hold_s (1 s), so the law does not run
+    blind on the propagated estimate for a second; 0 keeps loss_hold_s."""
+    assert reacquire.SearchLimits(search_after_s=0.0).lost_after(1.0) == 1.0
+    assert reacquire.SearchLimits(search_after_s=0.3).lost_after(1.0) == 0.3
+    assert reacquire.SearchLimits(search_after_s=5.0).lost_after(1.0) == 1.0  # ≤ hold
+    early = with_options(sc_on, {"search_after_s": 0.3})
+    assert reacquire.SearchLimits.from_scenario(early).search_after_s == 0.3
+    c, b = lose_and_find(early, reference, 0.5)
+    assert c.mode == "searching"
+    t_lost = next(t for t, e in c.events if Event.of(e) == Event.LEADER_LOST)
+    t_last = c.last_ok
+    assert 0.3 <= t_lost - t_last <= 0.3 + 0.02  # one control period late at most
+    b.vision = True
+    b.run(0.5)
+    assert c.mode == "following"
+    c2, _ = lose_and_find(sc_on, reference, 0.5)  # the default: still following, blind
+    assert c2.mode == "following"
+    assert not any(Event.of(e) == Event.LEADER_LOST for _t, e in c2.events)
+
+
+@pytest.mark.parametrize("value", [-0.1, 11.0])
+def test_search_after_s_is_validated(value):
+    t, _ = scenario.load_table("leader-follow")
+    t.setdefault("controller", {})["reacquire"] = {"search_after_s": value}
+    with pytest.raises(scenario.ScenarioError, match="search_after_s"):
+        scenario.parse(t)

@@ -92,6 +92,7 @@ class SearchLimits:
     attitude_gain: float = 4.0  # 1/s: body rate per rad of tilt error
     settle_frames: int = 10  # measured frames since the sighting, at least
     engage_ramp_s: float = 3.0  # the law's error ramped in over this (EngageRamp; 0: none)
+    search_after_s: float = 0.0  # the search starts after this long lost (0: loss_hold_s)
 
     @classmethod
     def from_scenario(cls, sc) -> "SearchLimits":
@@ -101,7 +102,15 @@ class SearchLimits:
                    g.rate_limit_rad_s, v.mass_kg, v.gravity_m_s2, v.thrust_max_n,
                    settle_speed_m_s=r.settle_speed_m_s, settle_s=r.settle_s,
                    settle_position_m=r.settle_position_m, settle_yaw_rad=r.settle_yaw_rad,
-                   settle_frames=r.settle_frames, engage_ramp_s=r.engage_ramp_s)
+                   settle_frames=r.settle_frames, engage_ramp_s=r.engage_ramp_s,
+                   search_after_s=r.search_after_s)
+
+    def lost_after(self, loss_hold_s: float) -> float:
+        """How long without a measured frame before the search takes over: ``search_after_s``
+        (at most ``loss_hold_s``), or ``loss_hold_s`` when 0.  Until then the law runs on
+        the estimator's propagation, blind."""
+        a = self.search_after_s
+        return min(a, loss_hold_s) if a > 0 else loss_hold_s
 
 
 @dataclass
@@ -314,12 +323,13 @@ class EngageRamp:
     def apply(self, g, t, Rb, xh, v, pan, tilt, ff, att=None):
         """(R̄', x̄_h', done): the shifted inputs of the law at ``t``."""
         if self.dx is None:
-            from vtrack.companion.control.leader_follower import LFState, auxiliary, seen_error
+            from vtrack.companion.control.leader_follower import (LFState, auxiliary,
+                                                                  fed_weight, seen_error)
             self.started = t
-            e, _L, _R, r_p, _r, _B = auxiliary(LFState(np.asarray(Rb), np.asarray(xh, float),
-                                                       np.asarray(v, float), np.zeros(3),
-                                                       pan, tilt, ff, att), g, False)
-            y = seen_error(np.asarray(xh, float), g) - r_p / g.kp
+            st = LFState(np.asarray(Rb), np.asarray(xh, float), np.asarray(v, float),
+                         np.zeros(3), pan, tilt, ff, att)
+            e, _L, _R, r_p, _r, _B = auxiliary(st, g, False)
+            y = seen_error(np.asarray(xh, float), g, fed_weight(st, g)) - r_p / g.kp
             self.dx, self.e0 = np.asarray(xh, float) - y, np.asarray(e, float)
         lam = (t - self.started) / self.T if self.T > 0 else 1.0
         if lam >= 1.0:
@@ -366,7 +376,7 @@ def control(comp, t: float, lost_for: float):
     s: Search | None = comp.search
     if s is None:
         return None
-    fresh = comp.last_ok is not None and lost_for <= comp.cfg.loss_hold_s
+    fresh = comp.last_ok is not None and lost_for <= s.lim.lost_after(comp.cfg.loss_hold_s)
     if s.active and fresh and comp.est.valid and comp.att is not None:
         d = comp.est.d_star
         R_I_C = np.asarray(comp.att) @ R_F_C(comp.gim[0], comp.gim[1])

@@ -162,6 +162,10 @@ class Reacquire:
     # that r of (35) is zero at the re-engagement, the shift fading linearly to none
     # (0: the law at once, as printed)
     engage_ramp_s: float = _f(3.0, ge=0.0, le=30.0)
+    # the search starts after this long without a measured frame instead of after
+    # companion.loss_hold_s (0: loss_hold_s, as before): the law otherwise runs blind on a
+    # propagated estimate for loss_hold_s (1 s swung the follower ±1.5 m at ±5 N·m)
+    search_after_s: float = _f(0.0, ge=0.0, le=10.0)
 
 
 @dataclass(frozen=True)
@@ -213,6 +217,14 @@ class Controller:
     # losing the pattern; it must exceed the law's standing offset (0.074 as printed, ≈ 0
     # with the feed-forward).  vtrack/companion/control/leader_follower.py seen_error.
     position_error_limit: float = _f(0.0, ge=0.0)
+    # Not in the seed (issue 15), with position_error_limit > 0: the limit widened by
+    # (1 − c)·V/k_p while the leader's velocity is fed at confidence c < 1 (none at all
+    # with feedforward = "none": c = 0), V = this (m/s; 0 = off).  The limit bounds the
+    # velocity the law asks relative to what it feeds, k_p·L; without the leader's velocity
+    # (the pattern just found, the leader starting, stopping or turning: the fade) that
+    # capped the follower's own speed at k_p·L = 1 m/s for the defaults and a leader at
+    # 0.9 m/s was never caught.  leader_follower.py seen_error.
+    position_error_limit_speed_m_s: float = _f(0.0, ge=0.0, le=20.0)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)

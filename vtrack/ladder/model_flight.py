@@ -168,11 +168,14 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
     if g.feedforward != "none" or g.disturbance_observer_tau > 0:
         from vtrack.companion.control.ff_sources import LeaderFeedForward
         ff_src = LeaderFeedForward(dob_tau=g.disturbance_observer_tau)
-        if not vision:  # the model rung: the same estimator, fed ideal frames (in view)
-            c = sc.companion
+        if not vision and loss_st is None:  # the model rung: the companion's estimator,
+            c = sc.companion                  # fed ideal frames (in view)
             ff_rung = VisionRung(d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
                                  c.estimator_gain, c.estimator_drift_gain,
                                  c.estimator_spread_frames)
+        # with the loss rules the feed-forward reads their estimator, the one a search
+        # restarts and warm-starts, as the SITL companion's one estimator (a second one,
+        # not fed telemetry during a search, came back with a drift of 10^3 m/s)
     for k in range(n_steps + 1):
         t = k * dt
         L = leader.state(t)
@@ -232,7 +235,8 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
             if ff_rung is not None:
                 ff_rung.step(k, t, q, gim, lambda: _ideal_result(K, x_IC, R_I_C, L, feats,
                                                                  Rb, xh, t))
-            est = ff_rung.est if ff_rung is not None else rung.est
+            est = ff_rung.est if ff_rung is not None else \
+                rung.est if vision else loss_st.rung.est
             st.ff = ff_src.step(g, t, est, q.R, gim.pan, gim.tilt, q.v, q.w)  # (36'), (57')
             if k % log_every == 0:
                 v_hat = ff_src.vel.v_L_I if st.ff is not None else np.zeros(3)
@@ -326,7 +330,8 @@ class _LossRules:
             return self._hold()
         lost_for = t - self.last_ok
         s = self.search
-        if lost_for <= self.hold_s:
+        if lost_for <= (self.hold_s if s is None or s.gave_up is not None else
+                        s.lim.lost_after(self.hold_s)):
             if s is not None and s.active:
                 if rung.est.valid:  # settle first, as reacquire.control
                     if s.seen_at is None:

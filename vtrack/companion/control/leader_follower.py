@@ -59,6 +59,9 @@ class Gains:
     feedforward: str = "none"  # controller.feedforward: feedforward.py (not in the seed)
     disturbance_observer_tau: float = 0.0  # controller.disturbance_observer_tau_s (0 = off)
     position_error_limit: float = 0.0  # controller.position_error_limit: ‖x̄_h‖ seen (0 = none)
+    # controller.position_error_limit_speed_m_s: the limit widened while the feed-forward
+    # is faded (seen_error; 0 = off)
+    position_error_limit_speed: float = 0.0
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -68,7 +71,8 @@ class Gains:
                    c.body_rate_limit_rad_s,
                    sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0,
                    c.gravity_feedforward, v.gravity_m_s2, c.feedforward,
-                   c.disturbance_observer_tau_s, c.position_error_limit)
+                   c.disturbance_observer_tau_s, c.position_error_limit,
+                   c.position_error_limit_speed_m_s)
 
 
 def _sinc(x):
@@ -150,7 +154,7 @@ def auxiliary(s: LFState, g: Gains, with_B: bool = True):
     L = L_omega(e)  # (26)
     R_FC = R_F_C(s.pan, s.tilt).T  # R_F^C = (R_C^F)ᵀ: body → camera
     delta = np.asarray(g.delta, dtype=float)
-    r_p = g.kp * seen_error(s.xbar_h, g) + R_FC @ (delta - s.v)  # (36)
+    r_p = g.kp * seen_error(s.xbar_h, g, fed_weight(s, g)) + R_FC @ (delta - s.v)  # (36)
     if s.ff is not None:
         r_p = r_p + s.ff.a  # (36'): the known leader velocity (and δ̄), feedforward.py
     r = np.concatenate((r_p, e))  # (35)
@@ -189,18 +193,38 @@ def solve_Bbar(U, R_FC, e_theta, delta, pan: float, mass: float, upper=None) -> 
     return solve_B2(np.concatenate((top, bot)), delta, pan, mass)
 
 
-def seen_error(pos_err: np.ndarray, g: Gains) -> np.ndarray:
+def fed_weight(s: "LFState", g: Gains) -> float:
+    """c ∈ [0, 1]: how much of the leader's velocity the law is fed now (the feed-forward's
+    confidence; 0 with ``feedforward = "none"`` or before it runs)."""
+    if g.feedforward == "none" or s.ff is None:
+        return 0.0
+    return float(min(1.0, max(0.0, s.ff.weight)))
+
+
+def seen_error(pos_err: np.ndarray, g: Gains, fed: float = 1.0) -> np.ndarray:
     """The position error the law acts on: x̄_h (or e_p) itself, or, with
     ``controller.position_error_limit`` L > 0 (not in the seed, issue 15), scaled down to
     ‖·‖ ≤ L.  Far from the goal the seed's k_p x̄_h in r_p (36) asks for k_p ‖x̄_h‖ of
     relative velocity at once (5 m of a 10 m d* at k_p = 20: 10 m/s through k_r/δ3 into
     ω_n and θ̇_c): the rates saturate, the gimbal swings to its stop and the pattern leaves
     the view within 0.5 s (the 15 m starts of bench/region_of_attraction.py).  Limited,
-    the far start is approached at ≤ k_p L d* m/s; within L the law is the seed's."""
-    if g.position_error_limit <= 0:
+    the far start is approached at ≤ k_p L d* m/s; within L the law is the seed's.
+
+    ``fed`` (c of :func:`fed_weight`) with ``controller.position_error_limit_speed_m_s``
+    V > 0: L' = L + (1 − c) V / k_p.  The law's r_p → 0 asks a follower velocity of
+    ≈ k_p s(x̄_h) + (the fed leader velocity); unfed, L alone capped the follower's own
+    speed at k_p L (1 m/s for the defaults), so a leader at 0.9 m/s whose velocity was
+    faded out (a start, a stop, a turn, a fresh estimate after a search) was never caught
+    (model rung, figure-eight: x̄_h,x at 0.1-0.28 for 15 s).  L' keeps the relative ask at
+    ≤ k_p L beyond a leader up to V.  Still a bounded, continuous scaling of x̄_h: the
+    argument of docs/FEEDFORWARD.md is unchanged (L' ∈ [L, L + V/k_p])."""
+    L = g.position_error_limit
+    if L <= 0:
         return pos_err
+    if g.position_error_limit_speed > 0:
+        L = L + (1.0 - min(1.0, max(0.0, fed))) * g.position_error_limit_speed / g.kp
     n = float(np.linalg.norm(pos_err))
-    return pos_err * (g.position_error_limit / n) if n > g.position_error_limit else pos_err
+    return pos_err * (L / n) if n > L else pos_err
 
 
 def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.ndarray:
@@ -214,7 +238,7 @@ def control_inputs(s: LFState, g: Gains, with_B: bool = True):
     """Ū_n = B̄⁻¹ U of (50), with U of (57).  Returns (Ū_n, U, r, B̄); B̄ is None unless
     ``with_B`` (only (58)'s −Π B̄ᵀ r needs the matrix)."""
     e, L, R_FC, r_p, r, Bbar = auxiliary(s, g, with_B)
-    U = robust_U(r, seen_error(s.xbar_h, g), s.v, g)  # (57)
+    U = robust_U(r, seen_error(s.xbar_h, g, fed_weight(s, g)), s.v, g)  # (57)
     if g.gravity_feedforward and s.R_I_F is not None:
         # not in the seed (issue 15, as the tracker's): N11 of (39) carries −(1/m) R_F^C N1,
         # whose known part is gravity, −g R_F^C R_I^F e3; cancelled here.  Without it the
