@@ -8,6 +8,7 @@ diverged.
                                          [--seeds 1] [--position-error-limit L]
                                          [--loss] [--reacquire] [--visibility]
                                          [--limit-speed V] [--search-after S]
+                                         [--fade-mismatch FULL,ZERO]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -71,6 +72,10 @@ PATHS = {
     "line stops": dict(kind="waypoints", waypoints=[[0, 0, -10], [12, 0, -0.4], [16, 0, -0.4],
                                                      [28, 9.6, -0.4], [32, 9.6, -0.4],
                                                      [44, 9.6, 9.2]]),
+    # the same stops on one straight line north: the path model's heading at a stop is 0
+    # (north), so the staircase above turns the leader by ±90° in no time at every stop
+    "line stops straight": dict(kind="waypoints", waypoints=[
+        [0, -6, 0], [12, 3.6, 0], [16, 3.6, 0], [28, 13.2, 0], [32, 13.2, 0], [44, 22.8, 0]]),
 }
 
 
@@ -117,6 +122,8 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["visibility"] = dict(c.get("visibility", {}), enabled=True)
     if opts.get("limit_speed"):
         c["position_error_limit_speed_m_s"] = opts["limit_speed"]
+    if opts.get("fade_mismatch"):
+        c["feedforward_fade_mismatch_m_s"] = list(opts["fade_mismatch"])
     if opts.get("search_after") and opts["reacquire"]:
         c["reacquire"] = dict(c.get("reacquire", {}), search_after_s=opts["search_after"])
     sc0 = scenario.parse(t)
@@ -207,6 +214,8 @@ def _one(args):
     c = base.controller
     if opts.get("limit_speed"):
         c = dataclasses.replace(c, position_error_limit_speed_m_s=opts["limit_speed"])
+    if opts.get("fade_mismatch"):
+        c = dataclasses.replace(c, feedforward_fade_mismatch_m_s=list(opts["fade_mismatch"]))
     if opts.get("search_after"):
         c = dataclasses.replace(c, reacquire=dataclasses.replace(
             c.reacquire, search_after_s=opts["search_after"]))
@@ -270,6 +279,8 @@ def main():
     ap.add_argument("--limit-speed", type=float, default=None, metavar="V",
                     help="controller.position_error_limit_speed_m_s (the limit widened "
                     "while the feed-forward is faded)")
+    ap.add_argument("--fade-mismatch", default=None, metavar="FULL,ZERO",
+                    help="controller.feedforward_fade_mismatch_m_s (m/s)")
     ap.add_argument("--search-after", type=float, default=None, metavar="S",
                     help="controller.reacquire.search_after_s (the search starts after S "
                     "s lost instead of companion.loss_hold_s)")
@@ -281,10 +292,13 @@ def main():
     args_scenario[0] = a.scenario
     args_scenario[1] = a.position_error_limit
     args_scenario[2] = {"loss": a.loss, "reacquire": a.reacquire, "visibility": a.visibility,
-                        "limit_speed": a.limit_speed, "search_after": a.search_after}
+                        "limit_speed": a.limit_speed, "search_after": a.search_after,
+                        "fade_mismatch": None if a.fade_mismatch is None else
+                        [float(x) for x in a.fade_mismatch.split(",")]}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
-                             "limit_speed", "search_after", "laterals", "tilts", "cells")
+                             "limit_speed", "search_after", "fade_mismatch", "laterals",
+                             "tilts", "cells")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
     extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"

@@ -350,3 +350,22 @@ def test_position_error_limit_widens_while_the_feedforward_is_faded():
     sc = scenario.load("leader-follow-ff")
     assert sc.controller.position_error_limit_speed_m_s == 0.0
     assert Gains.from_scenario(sc).position_error_limit_speed == 0.0
+
+
+def test_fade_mismatch_key_reaches_the_confidence_and_is_validated():
+    """controller.feedforward_fade_mismatch_m_s [full, zero]: the mismatch ramp of the
+    leader velocity's confidence (FadeLimits); the default is the one measured before."""
+    sc = scenario.load("leader-follow-ff")
+    assert sc.controller.feedforward_fade_mismatch_m_s == [0.05, 0.25]
+    g = dataclasses.replace(Gains.from_scenario(sc), fade_mismatch=(0.2, 0.6))
+    ff = LeaderFeedForward()
+    est = RelativePoseEstimator(10.0, gain=0.04, drift_gain=0.005)
+    ff.step(g, 0.0, est, np.eye(3), 0.0, 0.0)
+    assert (ff.vel.lim.mismatch_full_m_s, ff.vel.lim.mismatch_zero_m_s) == (0.2, 0.6)
+    assert ffm.confidence(0.0, 30, 0.3, ff.vel.lim) == pytest.approx(0.75)
+    assert ffm.confidence(0.0, 30, 0.3) == 0.0  # the default fades it out there
+    t, _ = scenario.load_table("leader-follow-ff")
+    for bad in ([0.3, 0.2], [-0.1, 0.2]):
+        t["controller"]["feedforward_fade_mismatch_m_s"] = bad
+        with pytest.raises(scenario.ScenarioError, match="feedforward_fade_mismatch_m_s"):
+            scenario.parse(t)

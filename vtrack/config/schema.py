@@ -225,6 +225,13 @@ class Controller:
     # capped the follower's own speed at k_p·L = 1 m/s for the defaults and a leader at
     # 0.9 m/s was never caught.  leader_follower.py seen_error.
     position_error_limit_speed_m_s: float = _f(0.0, ge=0.0, le=20.0)
+    # Not in the seed (issue 15), with feedforward ≠ "none": the relative speed the frames
+    # show and the estimate does not explain (m/s, leader_velocity.py) at which the fed
+    # leader velocity starts to fade and is gone ([full, zero]; feedforward.FadeLimits).
+    # The defaults fade it through every transient of the follower itself (0.15-0.25 m/s of
+    # "mismatch" with v̂_L within 0.05 m/s of the truth, model rung figure-eight), and
+    # then the law lags the leader and loses it; [0.2, 0.6] kept it (docs/REACQUIRE.md).
+    feedforward_fade_mismatch_m_s: list[float] = _f([0.05, 0.25], length=2)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)
@@ -508,6 +515,10 @@ def _cross_checks(obj, prefix):
         # det B2 = δ3 α1 / m (43), (121): δ3 = 0 makes B̄ singular at every pan angle (the
         # pan-dependent condition α1 ≠ 0 is checked with the gimbal's range, see
         # autopilot/control/leader_follower.check_remark6).
+        lo, hi = obj.feedforward_fade_mismatch_m_s
+        if not 0.0 <= lo < hi:
+            raise ScenarioError(k("feedforward_fade_mismatch_m_s"), "needs 0 <= full < zero "
+                                f"(m/s), got {obj.feedforward_fade_mismatch_m_s}")
         if obj.delta[2] == 0.0:
             raise ScenarioError(k("delta"), "B̄ of (41)-(43) is singular: Remark 6 needs "
                                 f"δ3 ≠ 0, got {obj.delta}")

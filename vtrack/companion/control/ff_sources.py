@@ -100,6 +100,11 @@ class LeaderFeedForward:
         telemetry v_IF^F, ω_IF^F, for the disturbance observer."""
         if R_I_F is None:
             return None
+        fm = tuple(getattr(g, "fade_mismatch", ()))  # controller.feedforward_fade_mismatch_m_s
+        if len(fm) == 2 and fm != (self.lim.mismatch_full_m_s, self.lim.mismatch_zero_m_s):
+            self.lim = dataclasses.replace(self.lim, mismatch_full_m_s=float(fm[0]),
+                                           mismatch_zero_m_s=float(fm[1]))
+            self.vel.lim = self.fed.lim = self.lim
         d = self.dob.step(g, t, v, w_body, R_I_F) if v is not None else None
         R_I_C = np.asarray(R_I_F, float) @ R_F_C(pan, tilt)  # camera → inertial
         v, w, c = self.vel.update(est, t, R_I_C)

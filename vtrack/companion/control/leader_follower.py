@@ -62,6 +62,8 @@ class Gains:
     # controller.position_error_limit_speed_m_s: the limit widened while the feed-forward
     # is faded (seen_error; 0 = off)
     position_error_limit_speed: float = 0.0
+    # controller.feedforward_fade_mismatch_m_s: [full, zero] of the fade on the mismatch
+    fade_mismatch: tuple = (0.05, 0.25)
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -72,7 +74,8 @@ class Gains:
                    sc.gimbal.rate_limit_rad_s if c.body_rate_limit_rad_s > 0 else 0.0,
                    c.gravity_feedforward, v.gravity_m_s2, c.feedforward,
                    c.disturbance_observer_tau_s, c.position_error_limit,
-                   c.position_error_limit_speed_m_s)
+                   c.position_error_limit_speed_m_s,
+                   tuple(c.feedforward_fade_mismatch_m_s))
 
 
 def _sinc(x):
