@@ -58,7 +58,7 @@ from vtrack.geometry.pantilt import R_F_C
 
 __all__ = ["SearchLimits", "SearchCommand", "Search", "EngageRamp", "predict_leader_I",
            "aim_pan_tilt", "level_and_climb", "leader_yaw_error", "warm_start", "new_session",
-           "control"]
+           "fresh_estimator", "control"]
 
 E3 = np.array([0.0, 0.0, 1.0])
 
@@ -286,6 +286,31 @@ class Search:
                     np.linalg.norm(self._pose_error()) < self.lim.settle_position_m and
                     abs(self.yaw_err) < self.lim.settle_yaw_rad)
 
+    def observe(self, t, est, R_I_F, pan, tilt):
+        """A frame measured the pattern during the search (``est``: the fresh estimator,
+        valid): warm-start its drift at the first one (:func:`warm_start`) and settle toward
+        the law's pre-loss equilibrium d* (e3 + x̄_h,ref) (:meth:`seen`).  The companion's
+        and the rungs' one call (reacquire.control, ladder/model_flight._LossRules)."""
+        d = est.d_star
+        R_I_C = np.asarray(R_I_F) @ R_F_C(pan, tilt)
+        if self.seen_at is None:
+            warm_start(est, self.v_L, R_I_C)
+        Rb, xh = est.estimate(t)
+        self.seen(t, predict_leader_I(Rb, xh, d, R_I_F, pan, tilt)[0], d,
+                  leader_yaw_error(Rb, R_I_F, pan, tilt), R_I_C @ (d * (E3 + self.xh_ref)),
+                  est.t_meas)
+
+    def begin(self, t, est, R_I_F, pan, tilt):
+        """A loss: start a search from ``est``'s propagated pose (valid); returns (why not —
+        gave up — or None, the predicted leader position p in I).  The law's equilibrium
+        before the loss becomes the settling target (not a transient's: then the goal)."""
+        Rb, xh = est.estimate(t)
+        p, v = predict_leader_I(Rb, xh, est.d_star, R_I_F, pan, tilt,
+                                est.x_drift if est.drift_gain > 0 else None)
+        why = self.start(t, p, v)
+        self.xh_ref = np.array(xh, float) if np.linalg.norm(xh) < 0.15 else np.zeros(3)
+        return why, p
+
     def found(self, t) -> float:
         """The pattern is measured again: the search ends; returns how long it took."""
         self.active = False
@@ -358,11 +383,16 @@ def warm_start(est, v_L_I, R_I_C):
         est.x_drift = np.asarray(R_I_C).T @ np.asarray(v_L_I, float) / est.d_star
 
 
-def _fresh_estimator(comp):
+def fresh_estimator(e):
+    """A new relative-pose estimator with ``e``'s tuning: a search's (the propagated
+    estimate is seconds stale; the next frame that sees the pattern sets the new one)."""
     from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
-    e = comp.est
-    comp.est = RelativePoseEstimator(e.d_star, history_s=e.history_s, gain=e.gain,
-                                     drift_gain=e.drift_gain, spread_s=e.spread_s)
+    return RelativePoseEstimator(e.d_star, history_s=e.history_s, gain=e.gain,
+                                 drift_gain=e.drift_gain, spread_s=e.spread_s)
+
+
+def _fresh_estimator(comp):
+    comp.est = fresh_estimator(comp.est)
     comp.mission.est = comp.est
 
 
@@ -378,14 +408,7 @@ def control(comp, t: float, lost_for: float):
         return None
     fresh = comp.last_ok is not None and lost_for <= s.lim.lost_after(comp.cfg.loss_hold_s)
     if s.active and fresh and comp.est.valid and comp.att is not None:
-        d = comp.est.d_star
-        R_I_C = np.asarray(comp.att) @ R_F_C(comp.gim[0], comp.gim[1])
-        if s.seen_at is None:
-            warm_start(comp.est, s.v_L, R_I_C)
-        Rb, xh = comp.est.estimate(t)
-        s.seen(t, predict_leader_I(Rb, xh, d, comp.att, comp.gim[0], comp.gim[1])[0], d,
-               leader_yaw_error(Rb, comp.att, comp.gim[0], comp.gim[1]),
-               R_I_C @ (d * (E3 + s.xh_ref)), comp.est.t_meas)
+        s.observe(t, comp.est, comp.att, comp.gim[0], comp.gim[1])
     if s.active and fresh and s.ready(t, np.asarray(comp.att) @ comp.odo[1]):
         took = s.found(t)
         comp.event(Event.REACQUIRED.text(f"after {took:.1f} s, attempt {s.attempts}"))
@@ -400,14 +423,8 @@ def control(comp, t: float, lost_for: float):
         # only while OFFBOARD is ours (never re-taken) and the estimator has a pose
         if not comp.eng.in_offboard or not comp.est.valid or comp.att is None:
             return None
-        Rb, xh = comp.est.estimate(t)
-        pan, tilt = comp.gim[0], comp.gim[1]
-        p, v = predict_leader_I(Rb, xh, comp.est.d_star, comp.att, pan, tilt,
-                                comp.est.x_drift if comp.est.drift_gain > 0 else None)
         comp.event(Event.LEADER_LOST.text(f"{lost_for:.1f} s without the pattern"))
-        why = s.start(t, p, v)
-        # the law's equilibrium before the loss (not a transient's: then the goal itself)
-        s.xh_ref = np.array(xh, float) if np.linalg.norm(xh) < 0.15 else np.zeros(3)
+        why, p = s.begin(t, comp.est, comp.att, comp.gim[0], comp.gim[1])
         if why is not None:
             comp.event(Event.SEARCH_GAVE_UP.text(why))
             return None  # the core's hold, then stop

@@ -317,10 +317,7 @@ class _LossRules:
 
     def step(self, t, q, gim, rung):
         """The command while not following (None: the law runs)."""
-        from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
-        from vtrack.companion.reacquire import (EngageRamp, leader_yaw_error,
-                                                predict_leader_I, warm_start)
-        from vtrack.geometry.pantilt import R_F_C
+        from vtrack.companion.reacquire import EngageRamp, fresh_estimator
         res = rung.results
         for r in res[self.n_seen:]:
             if r.ok:
@@ -334,14 +331,7 @@ class _LossRules:
                         s.lim.lost_after(self.hold_s)):
             if s is not None and s.active:
                 if rung.est.valid:  # settle first, as reacquire.control
-                    if s.seen_at is None:
-                        warm_start(rung.est, s.v_L, q.R @ R_F_C(gim.pan, gim.tilt))
-                    Rb, xh = rung.est.estimate(t)
-                    dd = rung.est.d_star
-                    s.seen(t, predict_leader_I(Rb, xh, dd, q.R, gim.pan, gim.tilt)[0], dd,
-                           leader_yaw_error(Rb, q.R, gim.pan, gim.tilt),
-                           q.R @ R_F_C(gim.pan, gim.tilt) @ (dd * (np.array([0, 0, 1.0]) +
-                                                                 s.xh_ref)), rung.est.t_meas)
+                    s.observe(t, rung.est, q.R, gim.pan, gim.tilt)
                 if not s.ready(t, q.R @ q.v):
                     return s.step(t, q.R, q.v, gim.pan, gim.tilt) or self._hold()
                 self.events.append((t, f"re-acquired after {s.found(t):.1f} s"))
@@ -356,17 +346,11 @@ class _LossRules:
                 if not e.valid:
                     self.mode = "holding"
                     return self._hold()
-                Rb, xh = e.estimate(t)
-                p_I, v = predict_leader_I(Rb, xh, e.d_star, q.R, gim.pan, gim.tilt,
-                                          e.x_drift if e.drift_gain > 0 else None)
                 self.events.append((t, "Vision: leader lost"))
-                if s.start(t, p_I, v) is None:
-                    s.xh_ref = np.array(xh) if np.linalg.norm(xh) < 0.15 else np.zeros(3)
+                if s.begin(t, e, q.R, gim.pan, gim.tilt)[0] is None:
                     self.events.append((t, f"searching: attempt {s.attempts}"))
                     self.reset_vision = True
-                    rung.est = RelativePoseEstimator(e.d_star, history_s=e.history_s,
-                                                     gain=e.gain, drift_gain=e.drift_gain,
-                                                     spread_s=e.spread_s)
+                    rung.est = fresh_estimator(e)
             if s.active:
                 cmd = s.step(t, q.R, q.v, gim.pan, gim.tilt)
                 if cmd is not None:
