@@ -168,11 +168,14 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
     if g.feedforward != "none" or g.disturbance_observer_tau > 0:
         from vtrack.companion.control.ff_sources import LeaderFeedForward
         ff_src = LeaderFeedForward(dob_tau=g.disturbance_observer_tau)
-        if not vision:  # the model rung: the same estimator, fed ideal frames (in view)
-            c = sc.companion
+        if not vision and loss_st is None:  # the model rung: the companion's estimator,
+            c = sc.companion                  # fed ideal frames (in view)
             ff_rung = VisionRung(d_star, sc.camera.rate_hz, dt, latency, telemetry_hz,
                                  c.estimator_gain, c.estimator_drift_gain,
                                  c.estimator_spread_frames)
+        # with the loss rules the feed-forward reads their estimator, the one a search
+        # restarts and warm-starts, as the SITL companion's one estimator (a second one,
+        # not fed telemetry during a search, came back with a drift of 10^3 m/s)
     for k in range(n_steps + 1):
         t = k * dt
         L = leader.state(t)
@@ -232,7 +235,8 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
             if ff_rung is not None:
                 ff_rung.step(k, t, q, gim, lambda: _ideal_result(K, x_IC, R_I_C, L, feats,
                                                                  Rb, xh, t))
-            est = ff_rung.est if ff_rung is not None else rung.est
+            est = ff_rung.est if ff_rung is not None else \
+                rung.est if vision else loss_st.rung.est
             st.ff = ff_src.step(g, t, est, q.R, gim.pan, gim.tilt, q.v, q.w)  # (36'), (57')
             if k % log_every == 0:
                 v_hat = ff_src.vel.v_L_I if st.ff is not None else np.zeros(3)
@@ -313,10 +317,7 @@ class _LossRules:
 
     def step(self, t, q, gim, rung):
         """The command while not following (None: the law runs)."""
-        from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
-        from vtrack.companion.reacquire import (EngageRamp, leader_yaw_error,
-                                                predict_leader_I, warm_start)
-        from vtrack.geometry.pantilt import R_F_C
+        from vtrack.companion.reacquire import EngageRamp, fresh_estimator
         res = rung.results
         for r in res[self.n_seen:]:
             if r.ok:
@@ -326,17 +327,11 @@ class _LossRules:
             return self._hold()
         lost_for = t - self.last_ok
         s = self.search
-        if lost_for <= self.hold_s:
+        if lost_for <= (self.hold_s if s is None or s.gave_up is not None else
+                        s.lim.lost_after(self.hold_s)):
             if s is not None and s.active:
                 if rung.est.valid:  # settle first, as reacquire.control
-                    if s.seen_at is None:
-                        warm_start(rung.est, s.v_L, q.R @ R_F_C(gim.pan, gim.tilt))
-                    Rb, xh = rung.est.estimate(t)
-                    dd = rung.est.d_star
-                    s.seen(t, predict_leader_I(Rb, xh, dd, q.R, gim.pan, gim.tilt)[0], dd,
-                           leader_yaw_error(Rb, q.R, gim.pan, gim.tilt),
-                           q.R @ R_F_C(gim.pan, gim.tilt) @ (dd * (np.array([0, 0, 1.0]) +
-                                                                 s.xh_ref)), rung.est.t_meas)
+                    s.observe(t, rung.est, q.R, gim.pan, gim.tilt)
                 if not s.ready(t, q.R @ q.v):
                     return s.step(t, q.R, q.v, gim.pan, gim.tilt) or self._hold()
                 self.events.append((t, f"re-acquired after {s.found(t):.1f} s"))
@@ -351,17 +346,11 @@ class _LossRules:
                 if not e.valid:
                     self.mode = "holding"
                     return self._hold()
-                Rb, xh = e.estimate(t)
-                p_I, v = predict_leader_I(Rb, xh, e.d_star, q.R, gim.pan, gim.tilt,
-                                          e.x_drift if e.drift_gain > 0 else None)
                 self.events.append((t, "Vision: leader lost"))
-                if s.start(t, p_I, v) is None:
-                    s.xh_ref = np.array(xh) if np.linalg.norm(xh) < 0.15 else np.zeros(3)
+                if s.begin(t, e, q.R, gim.pan, gim.tilt)[0] is None:
                     self.events.append((t, f"searching: attempt {s.attempts}"))
                     self.reset_vision = True
-                    rung.est = RelativePoseEstimator(e.d_star, history_s=e.history_s,
-                                                     gain=e.gain, drift_gain=e.drift_gain,
-                                                     spread_s=e.spread_s)
+                    rung.est = fresh_estimator(e)
             if s.active:
                 cmd = s.step(t, q.R, q.v, gim.pan, gim.tilt)
                 if cmd is not None:
