@@ -119,6 +119,14 @@ def test_standard_link_leader_follow_converges(tmp_path):
     comp = json.loads((out / "companion.json").read_text())
     # the wiring, whatever the machine's load: standard interfaces only
     assert summ["clock"] == "realtime"
+    # the paused start (as the zenoh path's real time): the companion's link came up
+    # against a stopped clock, and the clock ran from play, once
+    vlog = (out / "vehicle.log").read_text()
+    assert "no start within" not in vlog
+    assert any("clock started" in e[1] for e in summ["gcs_events"]), summ["gcs_events"]
+    ts = comp["standard_link"]["clock"]["timesync"]
+    assert ts["stopped_answers"] >= 1 and ts["starts"] == 1, ts
+    assert "link ready" in log
     assert comp["zenoh_loaded"] is False and "--connect" not in log
     assert veh["mavlink_in_zenoh"] == 0 and veh["mavlink_in_types"]["SET_ATTITUDE_TARGET"] > 0
     sl = comp["standard_link"]
@@ -150,3 +158,53 @@ def test_standard_link_leader_follow_converges(tmp_path):
     assert np.all(np.isfinite(pe)) and pe[late].max() < 1.5, pe[late].max()
     assert np.sqrt(np.mean(pe[late] ** 2)) < 1.2
     assert _oe[late].mean() < 0.5 * _oe[early].mean(), (_oe[early].mean(), _oe[late].mean())
+
+
+@pytest.mark.slow
+def test_a_paused_vehicle_heartbeats_and_answers_timesync_with_its_stopped_time():
+    """``sitl vehicle --paused`` on UDP, as a ``udpin:`` companion meets it: it sends its
+    HEARTBEAT while paused (nothing else is scheduled: no ODOMETRY), answers TIMESYNC as
+    PX4's mavlink_timesync does with tc1 = its time in ns, ≥ 1 at t = 0 (0 would read as
+    a request) and the same while paused; once played (an ack of step 0 on clock/ack),
+    its answers run with its clock."""
+    from pymavlink import mavutil
+
+    from vtrack.wire import keys
+    from vtrack.wire.session import open_session
+    from vehicle_helpers import VehicleProcess
+
+    mport = free_port(__import__("socket").SOCK_DGRAM)
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{mport}", source_system=1,
+                                   source_component=191)
+    with VehicleProcess("--scenario", "leader-follow", "--no-camera", "--mavlink-udp",
+                        f"127.0.0.1:{mport}", "--paused", "--lockstep-timeout", "60",
+                        "--duration", "3") as vp:
+        seen: dict = {}
+        wait_until(lambda: (msg := m.recv_match(blocking=True, timeout=0.1)) is not None
+                   and seen.setdefault(msg.get_type(), msg) is not None
+                   and "HEARTBEAT" in seen, 60, "a HEARTBEAT from the paused vehicle")
+        answers = []
+
+        def answer():
+            m.mav.timesync_send(0, len(answers) + 1000)
+            a = m.recv_match(type="TIMESYNC", blocking=True, timeout=0.5)
+            if a is not None and a.ts1 == len(answers) + 1000:
+                answers.append(a.tc1)
+            return len(answers) >= 3
+        wait_until(answer, 30, "three TIMESYNC answers while paused", step=0.05)
+        assert answers[0] >= 1 and len(set(answers)) == 1, answers  # t = 0, stopped
+        assert "ODOMETRY" not in seen and "ATTITUDE" not in seen, sorted(seen)
+        s = open_session(connect=[vp.endpoint])
+        try:
+            ack = s.declare_publisher(keys.key("clock/ack", 1))
+
+            def played():
+                ack.put('{"step": 0, "client": "gcs"}')  # (until the session is matched)
+                return m.recv_match(type="ODOMETRY", blocking=True, timeout=0.2)
+            odo = wait_until(played, 30, "the clock to run after play")
+            assert odo is not None
+            wait_until(lambda: answer() and answers[-1] > answers[0], 30,
+                       "an answer after play with the clock running", step=0.05)
+        finally:
+            s.close()
+        assert vp.proc.wait(timeout=60) == 0

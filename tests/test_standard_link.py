@@ -76,6 +76,32 @@ def test_timesync_follows_an_autopilot_clock_at_another_rate():
     assert max(errs) < 3e6 and ts.resets == 0 and ts.outliers == 0
 
 
+def test_timesync_waits_out_a_stopped_clock_then_locks_on_its_first_running_answer():
+    """A paused autopilot (``sitl vehicle --paused``; PX4 in lockstep with the sim
+    paused) answers with one time, ≥ 1 ns (PX4: tc1 = its boot time; 0 would be a
+    request): no map while it stands (a rate −1 line through those answers would place
+    every frame seconds off after play), then the first running answer locks it, with
+    no outlier or reset from the seconds of pause."""
+    ts = TimeSync()
+    t = 10**12
+    for k in range(40):  # 2 s paused at 50 Hz, 2 ms round trips
+        ts.add(t, 1, t + 2_000_000)
+        t += 20_000_000
+    assert ts.answered and ts.stopped and not ts.locked and ts.to_ap(t * 1e-9) is None
+    assert ts.stopped_answers == 39 and ts.stats()["stopped"] is True
+    run0 = t + 1_000_000  # play: the autopilot's clock runs from 1 ns at local run0
+    remote = lambda local: 1 + (local - run0)  # noqa: E731
+    for k in range(30):
+        t += 100_000_000
+        ts.add(t, remote(t + 1_000_000), t + 2_000_000)
+        assert ts.locked and not ts.stopped
+        assert abs(ts.to_ap((t + 2_000_000) * 1e-9) * 1e9 - remote(t + 2_000_000)) < 2e6
+    # two answers stamped in one step of a stalled autopilot arrive together: no stop
+    ts.add(t + 10, remote(t + 1_000_000), t + 2_000_100)
+    assert ts.locked and ts.starts == 1 and ts.outliers == 0 and ts.resets == 0
+    assert ts.last_remote_s == pytest.approx(remote(t + 1_000_000) * 1e-9)
+
+
 # ------------------------------------------------------------------ stream clock
 def test_stream_clock_maps_pts_to_exposure_within_the_measured_jitter():
     rng = np.random.default_rng(7)

@@ -16,7 +16,11 @@ FFmpeg's RTP demuxer unwraps it, relative to the first packet received).
   :class:`TimeSync` fits the offset and its rate through the answers of least round trip
   among the recent ones (as NTP's clock filter), so a late answer never spoils the
   estimate and a clock at another rate (a SITL slower than real time) is followed; it
-  re-locks on a jump.
+  re-locks on a jump.  A *stopped* autopilot clock (a paused simulator: ``sitl vehicle
+  --paused``, gz sim without ``-r``; PX4's lockstep time does not advance either) answers
+  with the same tc1 twice: the map is then unknown, not a line of rate −1, so the
+  samples are dropped and the map stays unlocked until an answer shows the clock running
+  (``stopped``, ``starts``).
 - pts → ap: the stream has no sender report with a wall clock (a camera's RTCP SR
   would give one in *its* clock), so the map is learnt from arrivals, each stamped in the
   autopilot's time through TIMESYNC: each decoded frame gives ``d = arrival − pts``, the
@@ -83,7 +87,11 @@ class TimeSync:
     (``jump_s`` beyond its own and the line's bound) is an outlier (an answer stamped
     late: no clock) and is set aside (``outliers``); ``confirm`` outliers in a row that
     agree with each other are a jump (the autopilot rebooted, the sim restarted): the
-    filter starts over from them (``resets``)."""
+    filter starts over from them (``resets``).  Two answers with the same tc1 mean a
+    stopped clock (module docstring): unlocked until it runs, then started over from its
+    first running answer (``starts``)."""
+
+    STOP_APART_NS = 5_000_000  # same tc1 in answers ≥ 5 ms apart: a stopped clock
 
     def __init__(self, window_s: float = 2.0, jump_s: float = 0.5, confirm: int = 3,
                  rtt_slack: float = 2.0):
@@ -97,10 +105,25 @@ class TimeSync:
         self._fit = None  # (t0 ns, offset at t0 ns, rate ns/s, bound ns)
         self._fitted = False
         self.rtts_ns: deque = deque(maxlen=1000)  # for the summary
+        self._last_tc1: int | None = None
+        self._last_now = 0
+        self.stopped = False  # the autopilot's clock answered twice with one time
+        self.starts = 0  # times it was seen to run again after a stop
+        self.stopped_answers = 0
 
     @property
     def locked(self) -> bool:
-        return self._fit is not None
+        return self._fit is not None and not self.stopped
+
+    @property
+    def last_remote_s(self) -> float | None:
+        """The autopilot's time in the newest answer (s)."""
+        return None if self._last_tc1 is None else self._last_tc1 * 1e-9
+
+    @property
+    def answered(self) -> bool:
+        """The autopilot answers TIMESYNC (its clock may still be stopped)."""
+        return self._last_tc1 is not None
 
     def add(self, ts1_local_ns: int, tc1_remote_ns: int, now_local_ns: int) -> bool:
         """An answer; False if refused (negative round trip)."""
@@ -110,6 +133,22 @@ class TimeSync:
             return False
         self.n += 1
         self.rtts_ns.append(2 * half)
+        prev, prev_now = self._last_tc1, self._last_now
+        self._last_tc1, self._last_now = int(tc1_remote_ns), int(now_local_ns)
+        # the same time in answers received apart (two answered in one step of a stalled
+        # autopilot arrive together: not a stop)
+        if prev == self._last_tc1:
+            if now_local_ns - prev_now < self.STOP_APART_NS:
+                self._last_now = prev_now
+                return True  # the same instant again: nothing new
+            self.stopped = True  # paused: no map until it runs (nothing to place anyway)
+            self.stopped_answers += 1
+            self.samples.clear()
+            self._odd, self._fit, self._fitted = [], None, False
+            return True
+        if self.stopped:  # it runs again: start over from this answer
+            self.stopped = False
+            self.starts += 1
         smp = (int(now_local_ns), off, half)
         if self._fit is not None:
             pred, bound = self._predict(smp[0])
@@ -186,6 +225,8 @@ class TimeSync:
     def stats(self) -> dict:
         r = np.asarray(self.rtts_ns, dtype=float) * 1e-6
         return {"samples": self.n, "resets": self.resets, "outliers": self.outliers,
+                "stopped": self.stopped, "stopped_answers": self.stopped_answers,
+                "starts": self.starts,
                 "offset_s": None if self.offset_ns is None else self.offset_ns * 1e-9,
                 "rate": self.rate,
                 "bound_ms": None if self.bound_ns is None else self.bound_ns * 1e-6,

@@ -428,6 +428,7 @@ class StandardLink:
         self.uncertainty_ms: deque = deque(maxlen=20000)
         self.timing_weights: deque = deque(maxlen=20000)  # (w_R, w_x) per frame used
         self.latest_clock: dict = {}
+        self._said_ready = False
         if dry_run:
             comp.engagement_factory = DryRunEngagement
             if comp.eng is not None:  # --follow: the session started with the core
@@ -474,6 +475,17 @@ class StandardLink:
     def ready(self) -> bool:
         """Setpoints may flow: the hover thrust is known (read, given or defaulted)."""
         return self.hover is not None
+
+    def say_ready(self):
+        """Once: the link is up (the hover thrust known, TIMESYNC answered, the clock
+        running or stopped), on stderr — ``sitl run`` plays a paused vehicle after it."""
+        if self._said_ready or not (self.ready and self.tsync.answered):
+            return
+        self._said_ready = True
+        print(f"sitl companion: link ready: hover thrust {self.hover:.4f} "
+              f"({self.hover_source}), TIMESYNC answered at the autopilot's "
+              f"{self.tsync.last_remote_s:.3f} s",
+              file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------ MAVLink in
     def pump(self, stages=None):
@@ -532,7 +544,9 @@ class StandardLink:
                 A.MAV_TYPE_ONBOARD_CONTROLLER, A.MAV_AUTOPILOT_INVALID, 0, 0,
                 A.MAV_STATE_ACTIVE, 3)))
         if now >= self._next_ts:
-            self._next_ts = now + 0.1
+            # 10 Hz; 50 Hz while the map is not locked (a paused autopilot: the first
+            # answer after play locks it, before the first frame needs placing)
+            self._next_ts = now + (0.1 if self.tsync.locked else 0.02)
             ts1 = time.monotonic_ns()
             self._ts_pending[ts1] = now
             for k in [k for k, v in self._ts_pending.items() if now - v > 2.0]:
@@ -758,6 +772,7 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
                 continue
             link.pump(stages)
             link.housekeeping()
+            link.say_ready()
             if link.video is not None and link.video.error and link.video.frames == 0:
                 raise LinkError(link.video.error)
             if link.alive.lost(time.perf_counter()):

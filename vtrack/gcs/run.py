@@ -436,10 +436,11 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     vcmd += (["--clock", "lockstep", "--lockstep-clients", "2", "--lockstep-period",
               f"{a.lockstep_period:g}"] if lockstep else
              ["--clock", "realtime", "--speed", f"{a.speed:g}"])
-    if not lockstep and a.companion_link != "standard":
+    if not lockstep:
         # real time starts paused (as gz sim without -r): the clock runs once the
-        # scenario's t = 0 steps are done (companion up, reference loaded, following), so a
-        # real-time flight starts where a lockstep one does, not seconds into it
+        # scenario's t = 0 steps are done (companion up, reference loaded, following; on
+        # the standard link: its link ready), so a real-time flight starts where a
+        # lockstep one does, not seconds into it
         vcmd += ["--paused", "--lockstep-timeout", "90"]  # (the companion comes up in 60)
     ccmd = py + ["companion", "--scenario", str(scen_path), "--sysid", str(a.sysid),
                  "--connect", endpoint, "--stats-out", str(run_dir / "companion.json"),
@@ -509,9 +510,13 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         if not standard:
             gs.companion("record.start", {"dir": str(run_dir), "epoch_unix": time.time(),
                                           "metadata": meta})
+        paused = "--paused" in vcmd
+        if standard and paused and not _wait_line(
+                run_dir / "companion.log", "sitl companion: link ready",
+                children["companion"]):  # (hover thrust read, TIMESYNC answered)
+            raise GcsError("the companion's link did not come up (see companion.log)")
         parser = gcs_parser()
         i = 0
-        paused = "--paused" in vcmd
         last_tick = -1
         promised = -1  # the step this holder promised to acknowledge next ("until")
         tel_paused = False
@@ -563,6 +568,11 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 ack.put(json.dumps({"step": 0, "client": "gcs"}))  # play (vehicle --paused)
                 events.append([sim_t, "gcs: clock started"])
                 paused = False
+                replay = time.monotonic() + 0.25
+            elif standard and "--paused" in vcmd and sim_t == 0.0 and \
+                    time.monotonic() > replay:  # not heard yet (this session had only
+                ack.put(json.dumps({"step": 0, "client": "gcs"}))  # just connected):
+                replay = time.monotonic() + 0.25                   # again until it runs
             if lockstep:
                 period = a.lockstep_period
                 nxt = FOREVER if i >= len(steps) else \

@@ -431,8 +431,17 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
     n_max = int(round(args.duration / sim.dt)) if args.duration > 0 else None
     if args.clock == "realtime" and getattr(args, "paused", False):
+        hb = [0.0]  # paused: HEARTBEAT at 1 Hz of wall time (nothing else is scheduled)
+
+        def serve_paused():
+            if drain_inputs():
+                publish(sim.replies())
+            if time.perf_counter() >= hb[0]:
+                hb[0] = time.perf_counter() + 1.0
+                publish(sim.heartbeat())
+
         stats["paused_wall_s"] = _wait_for_go(sub_ack, args.lockstep_timeout, stop,
-                                              lambda: drain_inputs() and publish(sim.replies()))
+                                              serve_paused)
     wall0 = time.perf_counter()
     result = 0
     while not stop["flag"] and (n_max is None or sim.k < n_max):

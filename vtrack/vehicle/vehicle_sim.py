@@ -194,6 +194,14 @@ class VehicleSim:
     def _pack(self, pairs) -> list[bytes]:
         return [self.codecs[c].pack(m) for c, m in pairs]
 
+    def heartbeat(self) -> list[bytes]:
+        """The autopilot's HEARTBEAT now, outside the telemetry schedule (a paused
+        vehicle sends it at 1 Hz of wall time: a ``udpin:`` peer finds it by it, as it
+        finds PX4 before any stream is asked for)."""
+        self.telemetry.pending.append((mavlink.MAVLINK_MSG_ID_HEARTBEAT, None))
+        return self._pack(self.telemetry.due(self.t, self.q, self.g, self.on_ground,
+                                             scheduled=False))
+
     def replies(self) -> list[bytes]:
         """Packets answering what was received since the last step (acks, values...)."""
         if not self.fc.outbox and not self.forward:

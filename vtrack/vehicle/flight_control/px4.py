@@ -369,9 +369,11 @@ class FlightController(AutoModes, GimbalManager, Services):
         self._note_setpoint(Setpoint("position", t, pos=pos, vel=vel, yaw=yaw), t)
 
     def _on_timesync(self, msg, t, q, g, on_ground):
+        # a request (tc1 = 0) answered as PX4's mavlink_timesync: tc1 = our time in ns,
+        # never 0 (at t = 0, paused, a 0 would read as a request and the sync never end)
         if msg.tc1 == 0:
-            self.outbox.append((COMP_AUTOPILOT, A.MAVLink_timesync_message(int(t * 1e9),
-                                                                          msg.ts1)))
+            self.outbox.append((COMP_AUTOPILOT, A.MAVLink_timesync_message(
+                max(1, int(t * 1e9)), msg.ts1)))
 
     def _on_ping(self, msg, t, q, g, on_ground):
         if msg.target_system == 0:
