@@ -244,6 +244,8 @@ def companion_trial(kind: str, tmp: Path, a) -> dict:
                 comp.kill()
                 _o, err = comp.communicate()
             tap.close()
+    (tmp / "companion.log").write_text(err or "")
+    (tmp / "vehicle.log").write_text(getattr(vp, "stderr", None) or "")
     r["companion_exit"] = "running" if exited is None else exited
     r["companion_said"] = next((line[len("sitl companion: "):] for line in
                                 reversed((err or "").splitlines())
@@ -351,6 +353,9 @@ def veh_kill_trial(tmp: Path, a) -> dict:
             if comp.poll() is None:
                 comp.kill()
             tap.close()
+    (tmp / "companion.log").write_text("\n".join(f"{t - t_kill:+.3f} {line}"
+                                                 for t, line in lines))
+    (tmp / "vehicle.log").write_text(getattr(vp, "stderr", None) or "")
     lost = next((t for t, line in lines if "vehicle lost" in line), None)
     r["lost_after_s"] = None if lost is None else lost - t_kill
     r["exit_after_s"] = t_exit
@@ -460,6 +465,8 @@ def main():
     ap.add_argument("--timeout", type=float, default=120.0, help="wall s to wait for a follow")
     ap.add_argument("--json", help="write every trial's figures to this file")
     ap.add_argument("--summarize", metavar="JSON", help="only print the table of a --json file")
+    ap.add_argument("--keep", metavar="DIR",
+                    help="copy each missed trial's folder (its processes' logs) here")
     a = ap.parse_args()
     if a.summarize:
         try:
@@ -496,6 +503,8 @@ def main():
                     r = {"kind": kind, "ok": False, "error": f"{type(e).__name__}: {e}"}
                 r["trial"] = i
                 r["load1"] = os.getloadavg()[0]
+                if a.keep and not r["ok"]:
+                    shutil.copytree(tmp, Path(a.keep) / tmp.name, dirs_exist_ok=True)
                 rows.append(r)
                 if a.json:  # after every trial: a cut-short run keeps what it measured
                     Path(a.json).write_text(json.dumps(rows, indent=1, default=str))

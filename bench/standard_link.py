@@ -55,16 +55,16 @@ def perturbed_table(seed: int):
     return table
 
 
-def fly(path: str, seed: int, duration: float, root: Path) -> dict:
+def fly(path: str, seed: int, duration: float, root: Path, extra=()) -> dict:
     out = root / f"{path}-{seed}"
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(scenario.dumps(perturbed_table(seed)))
     cmd = [sys.executable, "-m", "vtrack.cli", "run", f.name, "--duration", f"{duration:g}",
            "--out", str(out), "--no-progress", "--no-report"]
     if path == "standard":
-        cmd += ["--companion-link", "standard"]
+        cmd += ["--companion-link", "standard", *extra]
     elif path == "zenoh-rt":  # the zenoh path in real time: what real time alone costs
-        cmd += ["--realtime"]
+        cmd += ["--realtime", *extra]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -116,15 +116,20 @@ def main():
     ap.add_argument("--starts", type=int, default=5)
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--paths", default="standard,zenoh")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="real-time paths: sitl run --rt-priority N (SCHED_RR children)")
     a = ap.parse_args()
+    extra = ["--rt-priority", str(a.rt_priority)] if a.rt_priority else []
     print(f"command: python bench/standard_link.py --starts {a.starts} --duration "
-          f"{a.duration:g} --paths {a.paths}")
+          f"{a.duration:g} --paths {a.paths}"
+          + (f" --rt-priority {a.rt_priority}" if a.rt_priority else "")
+          + f" (scheduler: {os.sched_getscheduler(0)}, 0 = normal, 2 = SCHED_RR)")
     print(f"load before: {uptime()}")
     root = Path(tempfile.mkdtemp(prefix="vtrack-standard-"))
     rows = []
     for seed in range(a.starts):
         for path in a.paths.split(","):
-            r = fly(path, seed, a.duration, root)
+            r = fly(path, seed, a.duration, root, extra)
             rows.append(r)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
                               for k, v in r.items()}), flush=True)
