@@ -58,6 +58,36 @@ def test_the_gate_times_out_on_silence_not_on_work():
     assert g.silent_for(100, 201.0, since=200.0) == pytest.approx(1.0)
 
 
+def test_our_own_sleep_is_not_the_vehicles_silence():
+    """A companion SIGSTOPped for 8 s (issue 13's trial) finds, on SIGCONT, the vehicle
+    unheard for 8 s while its samples wait unread in the queues: that gap is its own, so
+    the silence count starts again at the first check after it; a vehicle that stays
+    silent from there is lost one bound later, as one killed while we run."""
+    from vtrack.companion.links import Liveness
+
+    a = Liveness(3.0)
+    t = 0.0
+    assert not a.lost(t)  # never heard: never lost
+    a.heard(t)
+    while t < 2.0:  # heard every period
+        t += 0.01
+        a.heard(t)
+        assert not a.lost(t)
+    t += 8.0  # stopped: no check for 8 s
+    assert not a.lost(t) and a.asleep == 1
+    while t < 12.9:  # the vehicle really is gone now: checked every period
+        t += 0.01
+        assert not a.lost(t)
+    t += 0.2
+    assert a.lost(t) and a.asleep == 1  # 3 s after we woke
+    b = Liveness(3.0)  # checked all along: lost 3 s after the last sample
+    b.heard(0.0)
+    t = 0.0
+    while not b.lost(t):
+        t += 0.01
+    assert t == pytest.approx(3.0, abs=0.011) and b.asleep == 0
+
+
 # ------------------------------------------------------------------ real processes
 
 

@@ -27,10 +27,17 @@ QUEUE_BYTES = {"mavlink/out": 8 << 20, "mavlink/in": 4 << 20, "truth": 4 << 20,
 class Liveness:
     """Is the vehicle still there?  ``heard()`` on every telemetry sample or clock tick,
     ``busy_until(now)`` after work of our own (a synchronous command); ``lost(now)`` once
-    it has been heard and then silent for ``bound`` wall seconds."""
+    it has been heard and then silent for ``bound`` wall seconds.  A gap of more than
+    ``ASLEEP_S`` between two ``lost`` checks (the loop checks every period) is *our*
+    silence, not the vehicle's (SIGSTOP, a suspended VM, a starved process): what the
+    vehicle sent meanwhile is still queued, unread, so the count starts again then."""
+
+    ASLEEP_S = 0.5
 
     def __init__(self, bound: float):
         self.bound, self.last = bound, None
+        self._checked: float | None = None
+        self.asleep = 0  # gaps of our own seen
 
     def heard(self, now: float | None = None):
         self.last = time.perf_counter() if now is None else now
@@ -40,6 +47,11 @@ class Liveness:
             self.last = max(self.last, now)
 
     def lost(self, now: float) -> bool:
+        if self._checked is not None and now - self._checked > self.ASLEEP_S and \
+                self.last is not None:
+            self.asleep += 1
+            self.last = max(self.last, now)
+        self._checked = now
         return self.last is not None and now - self.last > self.bound
 
 
