@@ -86,6 +86,13 @@ def test_our_own_sleep_is_not_the_vehicles_silence():
     while not b.lost(t):
         t += 0.01
     assert t == pytest.approx(3.0, abs=0.011) and b.asleep == 0
+    c = Liveness(3.0)  # a loop starved all the time (checks 0.6 s apart), vehicle dead
+    c.heard(0.0)
+    t = 0.0
+    while not c.lost(t):
+        t += 0.6
+        assert t < 2 * 3.0 + 0.6 + 1e-9
+    assert c.asleep == 1
 
 
 # ------------------------------------------------------------------ real processes

@@ -30,13 +30,16 @@ class Liveness:
     it has been heard and then silent for ``bound`` wall seconds.  A gap of more than
     ``ASLEEP_S`` between two ``lost`` checks (the loop checks every period) is *our*
     silence, not the vehicle's (SIGSTOP, a suspended VM, a starved process): what the
-    vehicle sent meanwhile is still queued, unread, so the count starts again then."""
+    vehicle sent meanwhile is still queued, unread, so the count starts again then —
+    at most once in two bounds, so that a loop starved all the time still finds a dead
+    vehicle (within two bounds and a gap)."""
 
     ASLEEP_S = 0.5
 
     def __init__(self, bound: float):
         self.bound, self.last = bound, None
         self._checked: float | None = None
+        self._woke: float | None = None
         self.asleep = 0  # gaps of our own seen
 
     def heard(self, now: float | None = None):
@@ -48,8 +51,10 @@ class Liveness:
 
     def lost(self, now: float) -> bool:
         if self._checked is not None and now - self._checked > self.ASLEEP_S and \
-                self.last is not None:
+                self.last is not None and (self._woke is None or
+                                           now - self._woke > 2 * self.bound):
             self.asleep += 1
+            self._woke = now
             self.last = max(self.last, now)
         self._checked = now
         return self.last is not None and now - self.last > self.bound
