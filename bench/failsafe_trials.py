@@ -115,10 +115,23 @@ class Tap:
         from vtrack.wire.mav import Parser
         from vtrack.wire.session import open_session
 
+        from vtrack.wire.mav import mavlink, packet_header, split_packets
+
         self.s = open_session(connect=[endpoint])
         self.lock = threading.Lock()
         self.inb, self.out, self.states = [], [], []
         self._pin, self._pout = Parser(), Parser()
+        # only what the figures read is parsed (all of mavlink/out at 250 Hz, parsed by
+        # pymavlink and kept for a trial, cost this script half a core and, in a trial
+        # whose vehicle ran on, a GB: session 7)
+        want = {"in": {mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
+                       mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+                       mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_SET_MODE},
+                "out": {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_STATUSTEXT,
+                        mavlink.MAVLINK_MSG_ID_COMMAND_ACK, mavlink.MAVLINK_MSG_ID_ODOMETRY}}
+
+        def wanted(kind, data):
+            return b"".join(p for p in split_packets(data) if packet_header(p)[0] in want[kind])
 
         def on(kind):
             def cb(smp):
@@ -131,9 +144,9 @@ class Tap:
                         except ValueError:
                             pass
                     elif kind == "in":
-                        self.inb += [(now, m) for m in self._pin.feed(data)]
+                        self.inb += [(now, m) for m in self._pin.feed(wanted(kind, data))]
                     else:
-                        self.out += [(now, m) for m in self._pout.feed(data)]
+                        self.out += [(now, m) for m in self._pout.feed(wanted(kind, data))]
             return cb
 
         self.subs = [self.s.declare_subscriber(keys.key("mavlink/in", 1), on("in")),
@@ -161,10 +174,21 @@ class Tap:
         with self.lock:
             return list(self.inb), list(self.out), list(self.states)
 
-    def close(self):
-        for s in self.subs:
-            s.undeclare()
-        self.s.close()
+    def close(self, timeout: float = 20.0):
+        """Undeclare and close on a thread of its own, waited for ``timeout`` s: a close
+        that never returned (a zenoh session spinning in its close, seen once at load
+        100+) hung a whole run for 25 min; it is left behind, and said."""
+        def run():
+            for s in self.subs:
+                s.undeclare()
+            self.s.close()
+
+        th = threading.Thread(target=run, daemon=True)
+        th.start()
+        th.join(timeout)
+        if th.is_alive():
+            print(f"(the tap's zenoh session did not close in {timeout:g} s: left)",
+                  flush=True)
 
 
 def _wait(cond, timeout, what, proc=None):
