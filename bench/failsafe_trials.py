@@ -122,8 +122,8 @@ class Tap:
         self.inb, self.out, self.states = [], [], []
         self._pin, self._pout = Parser(), Parser()
         # only what the figures read is parsed (all of mavlink/out at 250 Hz, parsed by
-        # pymavlink and kept for a trial, cost this script half a core and, in a trial
-        # whose vehicle ran on, a GB: session 7)
+        # pymavlink and kept for a trial, cost this script half a core, and a GB in a
+        # trial that hung 25 min: session 7)
         want = {"in": {mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
                        mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
                        mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_SET_MODE},
@@ -174,21 +174,10 @@ class Tap:
         with self.lock:
             return list(self.inb), list(self.out), list(self.states)
 
-    def close(self, timeout: float = 20.0):
-        """Undeclare and close on a thread of its own, waited for ``timeout`` s: a close
-        that never returned (a zenoh session spinning in its close, seen once at load
-        100+) hung a whole run for 25 min; it is left behind, and said."""
-        def run():
-            for s in self.subs:
-                s.undeclare()
-            self.s.close()
-
-        th = threading.Thread(target=run, daemon=True)
-        th.start()
-        th.join(timeout)
-        if th.is_alive():
-            print(f"(the tap's zenoh session did not close in {timeout:g} s: left)",
-                  flush=True)
+    def close(self):
+        for s in self.subs:
+            s.undeclare()
+        self.s.close()
 
 
 def _wait(cond, timeout, what, proc=None):
