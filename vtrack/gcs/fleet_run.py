@@ -69,7 +69,7 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
     from vtrack.gcs.client import GcsError, GroundStation
     from vtrack.gcs.run import _children_setup, _reference, _with_nice, _with_rt
     from vtrack.wire import keys
-    from vtrack.wire.lockstep import BadSample, parse_tick
+    from vtrack.wire.lockstep import BadSample, holder_ack_due, parse_tick
     from vtrack.wire.session import SessionError, open_session
 
     followers = follower_scenarios(table, str(scen_path))
@@ -156,6 +156,11 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                                                        else "realtime"}})
         parser = gcs_parser()
         i, last_tick = 0, -1
+        # each vehicle: the step this holder promised to acknowledge next ("until") and
+        # the last step it acknowledged (a re-published tick of it: said again)
+        promised = {s: -1 for s in vdirs}
+        acked = {s: -1 for s in vdirs}
+        tel_paused = False
         while not stop["flag"]:
             if children["fleet"].poll() is not None:
                 break
@@ -165,7 +170,9 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                                f"({children[dead[0]].returncode}); see "
                                f"vehicle-{dead[0]}/companion.log")
             if lockstep:
-                again = False  # a tick re-published (its ack may have been lost): re-ack
+                # a tick of a vehicle re-published at the step acknowledged last (that
+                # ack may have been lost): acknowledged again
+                again = set()
                 for s, clk in clks.items():
                     while (smp := clk.try_recv()) is not None:
                         try:
@@ -174,11 +181,14 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                             continue  # not a tick: a stranger's sample on the clock key
                         if tick.step > seen[s][0]:
                             seen[s] = (tick.step, tick.t_ns * 1e-9)
-                        elif tick.step == seen[s][0]:
-                            again = True
+                        elif tick.step == seen[s][0] == acked[s]:
+                            again.add(s)
                 slowest = min(seen.values())
                 if slowest[0] < 0 or slowest[0] < last_tick or (
                         slowest[0] == last_tick and not again):
+                    if not tel_paused:
+                        for gs in stations.values():
+                            gs.link.discard()  # telemetry only matters to a command's acks
                     time.sleep(0.002)
                     progress.update(sim_t)
                     continue
@@ -199,9 +209,18 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
             if lockstep:
                 nxt = FOREVER if i >= len(steps) else \
                     max(last_tick + 1, int(steps[i].at_s / a.lockstep_period))
+                # a holder is waited for only at the step it promised: answered when the
+                # slowest vehicle's clock reaches it (every vehicle then holds there) or
+                # the promise gets shorter, as a one-follower run's (gcs/run.py)
                 for s in vdirs:
-                    acks[s].put(json.dumps({"step": last_tick, "client": "gcs",
-                                            "until": nxt}))
+                    if holder_ack_due(last_tick, promised[s], nxt) or s in again:
+                        acks[s].put(json.dumps({"step": last_tick, "client": "gcs",
+                                                "until": nxt}))
+                        promised[s], acked[s] = nxt, last_tick
+                if i >= len(steps) and not tel_paused:
+                    for gs in stations.values():
+                        gs.link.pause()  # no command left: the vehicles' telemetry unheard
+                    tel_paused = True
             progress.update(sim_t)
     except (GcsError, SessionError) as e:
         error = str(e)

@@ -47,7 +47,7 @@ import time
 from pathlib import Path
 
 from vtrack.wire import keys
-from vtrack.wire.lockstep import Tick, tel_stamp
+from vtrack.wire.lockstep import Tick, TickTelemetry, tel_stamp
 
 from .vehicle_process import (MAX_ATTACHED, UdpLink, _await_acks, _param, _zenoh_error,
                               default_endpoint, endpoints_line)
@@ -270,6 +270,11 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=0.0,
                     help="stop after this many simulated seconds (default 0: until stopped)")
     ap.add_argument("--no-camera", action="store_true", help="do not render camera frames")
+    ap.add_argument("--render-thread", action=argparse.BooleanOptionalAction, default=True,
+                    help="render and encode each vehicle's frames on a worker thread of its "
+                         "own while the physics steps on, as sitl vehicle's (default on; in "
+                         "lockstep a frame is published one tick later than inline, before "
+                         "the tick that counts it)")
     ap.add_argument("--camera-rate", type=float, help="frames per second (default: scenario's)")
     ap.add_argument("--truth-rate", type=float, default=50.0,
                     help="ground-truth samples per second per vehicle (default 50, 0 = off)")
@@ -397,6 +402,10 @@ class _Port:
         self.stats = {"mavlink_in_zenoh": 0, "mavlink_in_udp": 0, "mavlink_out": 0,
                       "frames": 0, "lockstep_ticks": 0, "lockstep_timeouts": 0}
         self.held: list = []
+        # lockstep: the tick carries its telemetry (vtrack.wire.lockstep, as sitl vehicle)
+        self.tel_ticks = TickTelemetry()
+        # lockstep with the render thread: the last tick counts the frames exposed before
+        self.due_t: float | None = None
         self.released: dict = {}
         self.tick = None
         self.gate = None  # overlapped lockstep: this vehicle's AckGate
@@ -440,6 +449,17 @@ class _Port:
                 link.send(pkt)
         self.stats["mavlink_out"] += len(packets)
 
+    def publish_frames(self, frames) -> None:
+        for fr in frames:
+            self.pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
+            self.stats["frames"] += 1
+
+    def frames_done(self) -> None:
+        """Render thread, lockstep: the frames the last tick counts whose renders have
+        finished, published now (they reach the companion before it needs them)."""
+        if self.due_t is not None:
+            self.publish_frames(self.sim.take_frames(before_t=self.due_t, wait=False))
+
     def step_once(self, lockstep: bool, truth_every: int, readable=None):
         """Inputs, one physics step, its outputs (held until the tick in lockstep)."""
         self.drain(readable)
@@ -448,21 +468,48 @@ class _Port:
             self.held.extend(out)
         else:
             self.publish(out)
-        for fr in frames:
-            self.pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
-            self.stats["frames"] += 1
+        self.publish_frames(frames)
+        self.frames_done()
         if truth_every and self.sim.k % truth_every == 0:
             self.pub_truth.put(self.sim.truth_json())
 
-    def open_tick(self, step_id: int, now: float, pipeline: bool = False):
-        """Lockstep: the period's packets and the state at the tick (stamped ``step_id``),
-        then the tick."""
-        self.publish(self.held + self.sim.emit(), stamp=step_id)
+    def open_tick(self, step_id: int, now: float, pipeline: bool = False,
+                  period: float = 0.0):
+        """Lockstep tick ``step_id``, as ``sitl vehicle`` publishes it (vehicle_process):
+        the frames it counts, the period's packets and the state at the tick (stamped
+        ``step_id``), then the tick, carrying exactly those bytes after the replies
+        stamped for it (:class:`vtrack.wire.lockstep.TickTelemetry`).  With the render
+        thread the tick counts the frames exposed in the period before last (``period``
+        s of sim time a period): those still rendering are published as they finish
+        while the physics steps on, and waited for at the next tick."""
+        sim, n_due = self.sim, 0
+        if sim.render_pool is not None:
+            if self.due_t is not None:
+                self.publish_frames(sim.take_frames(before_t=self.due_t))
+            self.due_t = sim.t - period + 1e-9
+            self.publish_frames(sim.take_frames(before_t=self.due_t, wait=False))
+            n_due = sim.frames_before(self.due_t)
+        tel = self.held + sim.emit()
+        self.publish(tel, stamp=step_id)
         self.held.clear()
-        self.tick = Tick(step_id, int(round(self.sim.t * 1e9)), self.stats["frames"],
-                         pipeline).to_json()
-        self.pub_clock.put(self.tick)
+        self.tick = Tick(step_id, int(round(sim.t * 1e9)), self.stats["frames"] + n_due,
+                         pipeline, telemetry=True).to_json()
+        self.pub_clock.put(self.tick, attachment=self.tel_ticks.attachment(tel))
         self.step_id, self.wait0, self.next_pub = step_id, now, now + 0.25
+        if n_due and not (pipeline and step_id > 0):
+            # waited for at once (not pipelined, or the first tick): the clients take
+            # this tick's frames before they answer it
+            self.publish_frames(sim.take_frames(before_t=self.due_t))
+
+    def replies_while_waiting(self, lockstep: bool) -> None:
+        """Answer inputs that came while the clock is held at ``step_id`` (at its sim
+        time); lockstep: stamped for the next tick and carried by it (vehicle_process)."""
+        replies = self.sim.replies()
+        if lockstep:
+            self.publish(replies, stamp=self.step_id + 1)
+            self.tel_ticks.replied(replies)
+        else:
+            self.publish(replies)
 
     def apply_attached(self, step_id: int):
         """The clients' MAVLink for ``step_id`` (on their acks), applied now (pipelined:
@@ -623,8 +670,9 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
     vehicle had at the same step, once all have passed it."""
     now = time.perf_counter()
     pipe = bool(a.lockstep_pipeline)
+    period = spt * fleet.dt
     for p in ports:
-        p.open_tick(0, now, pipe)
+        p.open_tick(0, now, pipe, period)
     boundary_pos: dict = {}  # step k (a multiple of sep_every) -> {sysid: x}
     lead = int(a.lockstep_lead)
     while not stop["flag"]:
@@ -658,7 +706,7 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
                 p.publish(p.held)
                 p.held.clear()
             else:
-                p.open_tick(p.step_id + 1, time.perf_counter(), pipe)
+                p.open_tick(p.step_id + 1, time.perf_counter(), pipe, period)
         for k in sorted(boundary_pos):
             if len(boundary_pos[k]) < len(ports):
                 break
@@ -689,13 +737,18 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
 
     socks = [ln.sock for p in ports for ln in p.links]
 
+    if a.render_thread and not a.no_camera:
+        for p in ports:  # lockstep: the ticks count the frames (_Port.open_tick)
+            p.sim.start_render_thread(hold=lockstep)
+
     def while_waiting():
         # answer commands while the clock is held, at the current sim time; lockstep:
         # stamped for the tick after the one the vehicle waits at (vehicle_process)
         ready = _readable(socks)
         for p in ports:
             if p.drain(ready):
-                p.publish(p.sim.replies(), stamp=p.step_id + 1 if lockstep else None)
+                p.replies_while_waiting(lockstep)
+            p.frames_done()
 
     if lockstep and a.lockstep_lead > 0:
         result = _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep,
@@ -704,14 +757,9 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
             (n_max is None or fleet.k < n_max):
         if lockstep and fleet.k % spt == 0:
             step_id = fleet.k // spt
-            t_ns = int(round(fleet.t * 1e9))
             for p in ports:
-                p.publish(p.held + p.sim.emit(), stamp=step_id)
-                p.held.clear()
-                p.step_id = step_id
-                p.tick = Tick(step_id, t_ns, p.stats["frames"],
-                              bool(a.lockstep_pipeline)).to_json()
-                p.pub_clock.put(p.tick)
+                p.open_tick(step_id, time.perf_counter(), bool(a.lockstep_pipeline),
+                            spt * fleet.dt)
             lag = 1 if a.lockstep_pipeline and step_id > 0 else 0
             ok = True
             for p in ports:  # every vehicle's clients: the slowest sets the pace
@@ -753,6 +801,8 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     for p in ports:
         if p.held:
             p.publish(p.held)
+        p.publish_frames(p.sim.take_frames())  # renders still in flight
+        p.sim.stop_render_thread()
     wall = time.perf_counter() - wall0
     per = [p.summary(wall) for p in ports]
     summary = {"vehicles": len(ports), "sysids": [p.sim.sysid for p in ports],

@@ -38,7 +38,8 @@ import math
 from dataclasses import dataclass, field
 
 __all__ = ["Tick", "Ack", "BadSample", "parse_tick", "parse_ack", "AckGate", "MAX_STEP",
-           "KEEPALIVE_S", "keepalive_json", "tel_stamp", "parse_tel_stamp"]
+           "KEEPALIVE_S", "keepalive_json", "tel_stamp", "parse_tel_stamp", "TickTelemetry",
+           "holder_ack_due"]
 
 KEEPALIVE_S = 0.5  # wall seconds between a client's keep-alives
 
@@ -144,6 +145,34 @@ def parse_tel_stamp(attachment: bytes | None) -> int | None:
     if not attachment or len(attachment) > 16 or not attachment.isdigit():
         return None
     return int(attachment)
+
+
+class TickTelemetry:
+    """A vehicle's side of ``"telemetry": true`` (module docstring): what tick S's
+    attachment holds.  :meth:`replied` takes the replies sent while the vehicle waits at
+    tick S − 1 (stamped S, :func:`tel_stamp`); :meth:`attachment` at tick S adds the
+    period's telemetry (the sample stamped S) after them and starts over.  A tick
+    re-published for a late joiner goes without it."""
+
+    def __init__(self):
+        self.pending: list = []
+
+    def replied(self, packets) -> None:
+        self.pending.extend(packets)
+
+    def attachment(self, telemetry) -> bytes | None:
+        """The bytes for tick S's attachment (None when there are none)."""
+        data = b"".join(self.pending + list(telemetry)) or None
+        self.pending.clear()
+        return data
+
+
+def holder_ack_due(last_tick: int, promised: int, nxt: int) -> bool:
+    """A holder (``sitl run``'s ground station) at tick ``last_tick``, which promised to
+    acknowledge ``promised`` next and now would promise ``nxt``: answer now?  Only when
+    the clock has reached the promised step or the promise gets shorter (the vehicle
+    waits for it nowhere else: :meth:`AckGate.waiting_for`), not at every tick."""
+    return last_tick >= promised or nxt < promised
 
 
 def keepalive_json(client: str) -> str:
