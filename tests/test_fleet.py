@@ -206,7 +206,7 @@ def _fly_fleet_lockstep(scen, ticks=150):
     import zenoh
 
     from vtrack.wire import keys
-    from vtrack.wire.lockstep import parse_tick
+    from vtrack.wire.lockstep import parse_tel_stamp, parse_tick
     from vtrack.wire.mav import Codec, Parser, mavlink
     from vtrack.wire.session import open_session
 
@@ -217,6 +217,9 @@ def _fly_fleet_lockstep(scen, ticks=150):
                           "--listen", ep, "--duration", f"{ticks * 0.01:g}"],
                          env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     got = {k: [] for k in ("1/truth", "2/truth", "1/out", "2/out")}
+    # lockstep: each tick's attachment and each mavlink/out sample's stamp, by step
+    on_tick = {1: {}, 2: {}}
+    stamped = {1: {}, 2: {}}
     try:
         s = open_session(connect=[ep])
         clocks = {i: s.declare_subscriber(keys.key("clock", i), zenoh.handlers.FifoChannel(10000))
@@ -235,6 +238,9 @@ def _fly_fleet_lockstep(scen, ticks=150):
             for i in (1, 2):
                 while (m := outs[i].try_recv()) is not None:
                     got[f"{i}/out"].append(m.payload.to_bytes())
+                    st = parse_tel_stamp(m.attachment.to_bytes() if m.attachment else None)
+                    if st is not None:
+                        stamped[i][st] = stamped[i].get(st, b"") + m.payload.to_bytes()
                 while (m := truths[i].try_recv()) is not None:
                     got[f"{i}/truth"].append(m.payload.to_bytes())
 
@@ -247,6 +253,8 @@ def _fly_fleet_lockstep(scen, ticks=150):
                 tick = parse_tick(m.payload.to_bytes())
                 if tick.step <= done[i]:
                     continue  # a republished tick already answered
+                assert tick.telemetry
+                on_tick[i][tick.step] = m.attachment.to_bytes() if m.attachment else b""
                 if i == 2 and tick.step == 20 and not asked:
                     cmd_in.put(gcs.pack(mavlink.MAVLink_command_long_message(
                         2, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
@@ -269,6 +277,7 @@ def _fly_fleet_lockstep(scen, ticks=150):
         msgs = [m for b in got[f"{i}/out"] for m in parser.feed(b)]
         src[i] = {m.get_srcSystem() for m in msgs}
         got[f"{i}/types"] = [m.get_type() for m in msgs]
+        got[f"{i}/on_tick"], got[f"{i}/stamped"] = on_tick[i], stamped[i]
     return got, src, done
 
 
@@ -287,6 +296,16 @@ def test_fleet_lockstep_two_vehicles_own_sysids_same_bytes(tmp_path):
     # the request went to vehicle 2 only, and vehicle 2 answered it
     assert "AUTOPILOT_VERSION" in a["2/types"] and "AUTOPILOT_VERSION" not in a["1/types"]
     assert "COMMAND_ACK" in a["2/types"]
+    # each tick carries exactly the MAVLink stamped for it, as sitl vehicle's (the reply
+    # to the request among them: a client may read its telemetry from the ticks alone)
+    for i in (1, 2):
+        # (tick 0 may be seen only re-published for this late joiner: without it)
+        ticks = {k: v for k, v in a[f"{i}/on_tick"].items() if k > 0}
+        assert len(ticks) >= 147 and all(ticks.values())
+        assert ticks == {k: v for k, v in a[f"{i}/stamped"].items() if k in ticks}
+    from vtrack.wire.mav import Parser
+    tick_msgs = [m.get_type() for b in a["2/on_tick"].values() for m in Parser().feed(b)]
+    assert "AUTOPILOT_VERSION" in tick_msgs and "HEARTBEAT" in tick_msgs
     t1 = [json.loads(b) for b in a["1/truth"]]
     t2 = [json.loads(b) for b in a["2/truth"]]
     assert len(t1) == len(t2) >= 70 and t1[-1]["t"] == pytest.approx(1.5)
