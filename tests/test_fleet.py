@@ -252,7 +252,11 @@ def _fly_fleet_lockstep(scen, ticks=150):
                     continue
                 tick = parse_tick(m.payload.to_bytes())
                 if tick.step <= done[i]:
-                    continue  # a republished tick already answered
+                    # a republished tick already answered: the same telemetry on it
+                    att = m.attachment.to_bytes() if m.attachment else b""
+                    if tick.step in on_tick[i]:
+                        assert att == on_tick[i][tick.step], (i, tick.step)
+                    continue
                 assert tick.telemetry
                 on_tick[i][tick.step] = m.attachment.to_bytes() if m.attachment else b""
                 if i == 2 and tick.step == 20 and not asked:
@@ -299,9 +303,11 @@ def test_fleet_lockstep_two_vehicles_own_sysids_same_bytes(tmp_path):
     # each tick carries exactly the MAVLink stamped for it, as sitl vehicle's (the reply
     # to the request among them: a client may read its telemetry from the ticks alone)
     for i in (1, 2):
-        # (tick 0 may be seen only re-published for this late joiner: without it)
-        ticks = {k: v for k, v in a[f"{i}/on_tick"].items() if k > 0}
-        assert len(ticks) >= 147 and all(ticks.values())
+        # (this client may join after tick 0's first publication: its re-publication
+        # carries the same bytes, and no mavlink/out sample is stamped 0 for it)
+        ticks = a[f"{i}/on_tick"]
+        assert len(ticks) >= 148 and all(ticks.values())
+        ticks = {k: v for k, v in ticks.items() if k > 0}
         assert ticks == {k: v for k, v in a[f"{i}/stamped"].items() if k in ticks}
     from vtrack.wire.mav import Parser
     tick_msgs = [m.get_type() for b in a["2/on_tick"].values() for m in Parser().feed(b)]

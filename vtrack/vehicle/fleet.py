@@ -408,6 +408,7 @@ class _Port:
         self.due_t: float | None = None
         self.released: dict = {}
         self.tick = None
+        self.tick_att: bytes | None = None  # the tick's telemetry, re-published with it
         self.gate = None  # overlapped lockstep: this vehicle's AckGate
         self.attached: dict = {}  # step -> its clients' MAVLink, riding on their acks
         self.step_id = 0
@@ -494,7 +495,8 @@ class _Port:
         self.held.clear()
         self.tick = Tick(step_id, int(round(sim.t * 1e9)), self.stats["frames"] + n_due,
                          pipeline, telemetry=True).to_json()
-        self.pub_clock.put(self.tick, attachment=self.tel_ticks.attachment(tel))
+        self.tick_att = self.tel_ticks.attachment(tel)
+        self.pub_clock.put(self.tick, attachment=self.tick_att)
         self.step_id, self.wait0, self.next_pub = step_id, now, now + 0.25
         if n_due and not (pipeline and step_id > 0):
             # waited for at once (not pipelined, or the first tick): the clients take
@@ -552,16 +554,21 @@ class _Port:
         if self.gate.silent_for(self.step_id, now, since=self.wait0, lag=lag) > timeout:
             return None
         if now > self.next_pub:
-            self.pub_clock.put(self.tick)
+            self.republish()
             self.next_pub = now + 0.25
         return False
+
+    def republish(self) -> None:
+        """The tick again, with its telemetry (vtrack.wire.lockstep: a client that joins
+        late, at tick 0 above all, reads the same bytes as one that was there)."""
+        self.pub_clock.put(self.tick, attachment=self.tick_att)
 
     def keep_alive(self, now: float) -> None:
         """A vehicle held back (a period ahead of the slowest): its tick re-published every
         0.25 s as a waiting vehicle's is, so its companion, which has answered it, does
         not take the silence for a lost vehicle (its 3 s liveness bound)."""
         if self.tick is not None and now > self.next_pub:
-            self.pub_clock.put(self.tick)
+            self.republish()
             self.next_pub = now + 0.25
 
     def summary(self, wall: float) -> dict:
@@ -765,7 +772,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
             for p in ports:  # every vehicle's clients: the slowest sets the pace
                 t_wait = time.perf_counter()
                 ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
-                                 stop, while_waiting, lambda p=p: p.pub_clock.put(p.tick),
+                                 stop, while_waiting, p.republish,
                                  p.released, attached=p.attached, lag=lag)
                 if ok:
                     p.apply_attached(step_id - lag)

@@ -482,9 +482,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 publish_frames(sim.take_frames(before_t=due_t))
             ok = _await_acks(
                 sub_ack, step_id, args.lockstep_clients, args.lockstep_timeout, stop,
-                # re-published for a client that joins late: without the telemetry, which
-                # such a client never had on mavlink/out either (the same run both ways)
-                while_waiting, lambda: pub_clock.put(tick), released, attached=attached,
+                # re-published with its telemetry for a client that joins late (at tick
+                # 0 it may have subscribed after the tick: the same bytes either way)
+                while_waiting, lambda: pub_clock.put(tick, attachment=tel_bytes), released,
+                attached=attached,
                 lag=lag)
             if ok and wait_for >= 0:
                 # the period's MAVLink of each client rides on its ack (one sample a tick):

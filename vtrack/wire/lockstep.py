@@ -11,9 +11,11 @@ the bytes of every ``mavlink/out`` sample stamped with it (:func:`tel_stamp`), i
 the replies sent while it waited at the tick before, then the period's telemetry.  A
 client may read its telemetry from the ticks and not subscribe to ``mavlink/out`` (one
 zenoh delivery a tick fewer; the companion does, docs/MAVLINK.md); ``mavlink/out`` still
-carries all of it for everyone else.  A tick re-published for a client that joins late
-carries none (such a client missed the ``mavlink/out`` sample too): its state begins
-at the next tick.
+carries all of it for everyone else.  A tick re-published (every 0.25 s while the
+vehicle waits) carries the same attachment: a client that subscribed after the tick was
+first published — at tick 0 a companion starting beside its vehicle, whichever comes up
+first — reads the same bytes as one that was there (it missed the ``mavlink/out``
+samples; a run that depended on that race was not reproducible, issue 16).
 
 An ack (JSON): ``{"step": int, "client": str, "until": int (optional)}``.  ``until``
 (a *holder*'s promise, e.g. the ground station of ``sitl run`` that only holds the clock
@@ -151,8 +153,8 @@ class TickTelemetry:
     """A vehicle's side of ``"telemetry": true`` (module docstring): what tick S's
     attachment holds.  :meth:`replied` takes the replies sent while the vehicle waits at
     tick S − 1 (stamped S, :func:`tel_stamp`); :meth:`attachment` at tick S adds the
-    period's telemetry (the sample stamped S) after them and starts over.  A tick
-    re-published for a late joiner goes without it."""
+    period's telemetry (the sample stamped S) after them and starts over; the tick is
+    re-published with the same bytes."""
 
     def __init__(self):
         self.pending: list = []
