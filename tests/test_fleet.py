@@ -374,7 +374,10 @@ def test_sitl_run_of_the_formation_in_pipelined_lockstep_repeats_exactly(tmp_pat
     runs a period ahead of its companion and up to a period ahead of the others
     (--lockstep-lead 1): this catches a companion reading the next period's telemetry
     early (unstamped mavlink/out), a vehicle taking an ack at the wrong tick, or the
-    ground station's commands landing while one vehicle is a tick behind."""
+    ground station's commands landing while one vehicle is a tick behind.  It once split
+    under load (one follower from the OFFBOARD switch at 1.22 s on): a companion that
+    came up before its vehicle's first tick had the t = 0 telemetry, one that came up
+    after did not; re-published ticks now carry it (docs/FLEET.md)."""
     from vtrack.logs.reader import load
 
     truths, summaries = [], []

@@ -24,6 +24,10 @@ Each airframe keeps its own identity, exactly as N ``sitl vehicle --sysid N`` wo
   companion computes S; every ``mavlink/out`` sample carries the first tick that may use
   it (:func:`vtrack.wire.lockstep.tel_stamp`), so a companion computing S never reads the
   state of S + 1 (docs/MAVLINK.md, Clock modes: the same three rules, the same bytes).
+  Each tick carries its telemetry (``"telemetry": true``,
+  :class:`vtrack.wire.lockstep.TickTelemetry`), re-published ticks too, and each
+  vehicle renders on a worker thread (``--render-thread``): a tick counts the frames
+  exposed in the period before last, as ``sitl vehicle``'s.
 
 Vehicles come from a fleet scenario's ``[[followers]]`` (vtrack/config/fleet.py) or, with
 ``--count N``, from N copies of a scenario's one follower (sysid ``--first-sysid`` + i,
