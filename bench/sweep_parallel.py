@@ -24,15 +24,22 @@ def sweep(out: Path, seeds: int, duration: float, jobs: int) -> dict:
     return json.loads((out / "sweep.json").read_text())
 
 
+def uptime() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--duration", type=float, default=60.0)
     a = ap.parse_args()
     print(f"command: python bench/sweep_parallel.py --seeds {a.seeds} --duration {a.duration:g}")
+    print(f"load before: {uptime()}", flush=True)
     with tempfile.TemporaryDirectory() as d:
         one = sweep(Path(d) / "j1", a.seeds, a.duration, 1)
+        print(f"load after --jobs 1: {uptime()}", flush=True)
         two = sweep(Path(d) / "j2", a.seeds, a.duration, 2)
+        print(f"load after --jobs 2: {uptime()}", flush=True)
     for name, s in (("--jobs 1", one), ("--jobs 2", two)):
         pos = sorted(r["position_rms_m"] for r in s["runs"] if r.get("position_rms_m") is not None)
         print(f"{name}: {len(s['runs'])} runs in {s['wall_time_s']:.1f} s; position RMS "
