@@ -60,7 +60,9 @@ def run(table, out: Path, duration: float, fleet_args: str = "") -> dict:
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", str(scen), "--duration",
                         f"{duration:g}", "--out", str(out / "run"), "--no-progress",
-                        "--no-report", "--fleet-args", fleet_args], capture_output=True,
+                        "--no-report", "--fleet-args", fleet_args]
+                       + (["--zenoh-config", ZENOH_CONFIG] if ZENOH_CONFIG else []),
+                       capture_output=True,
                        text=True)
     wall = time.perf_counter() - t0
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -135,6 +137,7 @@ def part_cost(a):
 
 
 KEEP = None  # --keep DIR: failed run folders copied there
+ZENOH_CONFIG = None  # --zenoh-config FILE, handed to sitl run
 SCENARIO = "leader-follow"  # what --count clones; --physics-rate writes a copy (main)
 
 
@@ -282,6 +285,10 @@ def main():
     ap.add_argument("part", choices=("formation", "cost", "realtime", "layout", "hold"))
     ap.add_argument("--rates", default="1000,500,250", help="hold: physics rates, Hz")
     ap.add_argument("--keep", metavar="DIR", help="formation/cost: copy a failed run here")
+    ap.add_argument("--zenoh-config", metavar="FILE",
+                    help="formation/cost: sitl run --zenoh-config FILE (e.g. zenoh's shared "
+                         "memory off: its watchdog threads run at SCHED_FIFO 1 and, on a box "
+                         "busy with SCHED_RR benches, a finished process could not exit)")
     ap.add_argument("--duration", type=float)
     ap.add_argument("--max", type=int, default=4)
     ap.add_argument("--lead", type=int, default=1, help="cost: sitl fleet --lockstep-lead")
@@ -296,8 +303,9 @@ def main():
     ap.add_argument("--physics-rate", type=float, default=None,
                     help="realtime/layout: vehicle.physics_rate_hz of the cloned scenario")
     a = ap.parse_args()
-    global KEEP
+    global KEEP, ZENOH_CONFIG
     KEEP = a.keep
+    ZENOH_CONFIG = a.zenoh_config
     if a.physics_rate:
         global SCENARIO
         table, _ = scn.load_table("leader-follow")

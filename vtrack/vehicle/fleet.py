@@ -756,10 +756,17 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
         # answer commands while the clock is held, at the current sim time; lockstep:
         # stamped for the tick after the one the vehicle waits at (vehicle_process)
         ready = _readable(socks)
+        now = time.perf_counter()
         for p in ports:
             if p.drain(ready):
                 p.replies_while_waiting(lockstep)
             p.frames_done()
+            if lockstep and not p.done:
+                # every vehicle's tick re-published every 0.25 s, not only the one waited
+                # for: a client that subscribed after a tick (sitl run's ground station,
+                # which waits until it has seen every vehicle's) must see it again, or
+                # the fleet waits for a holder that waits for a tick (--lockstep-lead 0)
+                p.keep_alive(now)
 
     if lockstep and a.lockstep_lead > 0:
         result = _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep,
