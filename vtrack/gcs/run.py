@@ -423,7 +423,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     from vtrack.gcs.client import GcsError, GroundStation
     from vtrack.wire import keys
     from vtrack.wire.session import SessionError, open_session
-    from vtrack.wire.lockstep import BadSample, parse_tick
+    from vtrack.wire.lockstep import BadSample, holder_ack_due, parse_tick
 
     if sc.mode in ("leader-follow", "track"):
         _reference(sc, run_dir)
@@ -572,7 +572,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 # a holder is waited for only at the step it promised (AckGate): say it
                 # again when the clock reaches that step or the promise gets shorter,
                 # not every tick (one zenoh delivery and a JSON parse a tick saved)
-                if last_tick >= promised or nxt < promised:
+                if holder_ack_due(last_tick, promised, nxt):
                     ack.put(json.dumps({"step": last_tick, "client": "gcs", "until": nxt}))
                     promised = nxt
                 if i >= len(steps) and mission is None and not tel_paused:
