@@ -11,9 +11,11 @@ the bytes of every ``mavlink/out`` sample stamped with it (:func:`tel_stamp`), i
 the replies sent while it waited at the tick before, then the period's telemetry.  A
 client may read its telemetry from the ticks and not subscribe to ``mavlink/out`` (one
 zenoh delivery a tick fewer; the companion does, docs/MAVLINK.md); ``mavlink/out`` still
-carries all of it for everyone else.  A tick re-published for a client that joins late
-carries none (such a client missed the ``mavlink/out`` sample too): its state begins
-at the next tick.
+carries all of it for everyone else.  A tick re-published (every 0.25 s while the
+vehicle waits) carries the same attachment: a client that subscribed after the tick was
+first published — at tick 0 a companion starting beside its vehicle, whichever comes up
+first — reads the same bytes as one that was there (it missed the ``mavlink/out``
+samples; a run that depended on that race was not reproducible, issue 16).
 
 An ack (JSON): ``{"step": int, "client": str, "until": int (optional)}``.  ``until``
 (a *holder*'s promise, e.g. the ground station of ``sitl run`` that only holds the clock
@@ -38,7 +40,8 @@ import math
 from dataclasses import dataclass, field
 
 __all__ = ["Tick", "Ack", "BadSample", "parse_tick", "parse_ack", "AckGate", "MAX_STEP",
-           "KEEPALIVE_S", "keepalive_json", "tel_stamp", "parse_tel_stamp"]
+           "KEEPALIVE_S", "keepalive_json", "tel_stamp", "parse_tel_stamp", "TickTelemetry",
+           "holder_ack_due"]
 
 KEEPALIVE_S = 0.5  # wall seconds between a client's keep-alives
 
@@ -144,6 +147,34 @@ def parse_tel_stamp(attachment: bytes | None) -> int | None:
     if not attachment or len(attachment) > 16 or not attachment.isdigit():
         return None
     return int(attachment)
+
+
+class TickTelemetry:
+    """A vehicle's side of ``"telemetry": true`` (module docstring): what tick S's
+    attachment holds.  :meth:`replied` takes the replies sent while the vehicle waits at
+    tick S − 1 (stamped S, :func:`tel_stamp`); :meth:`attachment` at tick S adds the
+    period's telemetry (the sample stamped S) after them and starts over; the tick is
+    re-published with the same bytes."""
+
+    def __init__(self):
+        self.pending: list = []
+
+    def replied(self, packets) -> None:
+        self.pending.extend(packets)
+
+    def attachment(self, telemetry) -> bytes | None:
+        """The bytes for tick S's attachment (None when there are none)."""
+        data = b"".join(self.pending + list(telemetry)) or None
+        self.pending.clear()
+        return data
+
+
+def holder_ack_due(last_tick: int, promised: int, nxt: int) -> bool:
+    """A holder (``sitl run``'s ground station) at tick ``last_tick``, which promised to
+    acknowledge ``promised`` next and now would promise ``nxt``: answer now?  Only when
+    the clock has reached the promised step or the promise gets shorter (the vehicle
+    waits for it nowhere else: :meth:`AckGate.waiting_for`), not at every tick."""
+    return last_tick >= promised or nxt < promised
 
 
 def keepalive_json(client: str) -> str:
