@@ -6,17 +6,31 @@ module sets it, so import MAVLink through here.
 ``Codec(sysid, compid)`` packs messages as one component (its own sequence numbers) and
 ``Parser`` turns arbitrary bytes into messages, counting what it had to drop: bad CRCs,
 unknown message ids, garbage between frames.  Neither raises on bad input.
+
+Both take pymavlink's own pieces on their hot paths (issue 12: ~700 packets a simulated
+second each way in a lockstep flight).  ``Codec.pack`` runs the message's generated
+``pack`` (pymavlink's field order and ``struct`` packing of the payload), but frames the
+payload with one precompiled header ``struct`` and pymavlink's CRC function (``fastcrc``'s
+MCRF4XX, the one pymavlink's ``x25crc`` calls) instead of ``MAVLink_message._pack``'s
+header object, bytearrays and CRC object: the same bytes (tests/test_fast_paths.py), ~3x
+less CPU a packet.  Signed or MAVLink 1 packing, or no ``fastcrc``, goes through
+pymavlink's ``_pack`` unchanged.  ``Parser.feed`` of a datagram that is a run of whole
+MAVLink 2 frames hands each frame to pymavlink's ``MAVLink.decode`` (CRC, signature,
+payload) without the byte-by-byte ``parse_char`` state machine; anything else (garbage,
+a cut frame, MAVLink 1) still goes through ``parse_buffer``, counted as before.
 """
 
 from __future__ import annotations
 
 import os
+import struct
+import types
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-__all__ = ["mavlink", "Codec", "Parser", "PX4", "split_packets", "packet_header",
+__all__ = ["mavlink", "Codec", "Parser", "PX4", "split_packets", "packet_header", "decode_unsigned",
            "SigningError", "load_signing_key", "set_signing", "signing_key",
            "UNSIGNED_ALLOWED"]
 
@@ -80,7 +94,34 @@ class Codec:
             self.mav.signing.timestamp = _now_10us()
 
     def pack(self, msg) -> bytes:
+        # the message's own generated pack() builds the payload and calls self._pack:
+        # an instance attribute shadows the class's, so it calls _fast_pack instead
+        msg._pack = types.MethodType(_fast_pack, msg)
         return msg.pack(self.mav)
+
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")  # MAVLink_header.pack's layout for MAVLink 2
+_CRC = struct.Struct("<H")
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None)  # fastcrc's, as pymavlink's x25crc uses
+_SLOW_PACK = mavlink.MAVLink_message._pack
+
+
+def _fast_pack(msg, mav, crc_extra: int, payload: bytes, force_mavlink1: bool = False) -> bytes:
+    """``MAVLink_message._pack`` for an unsigned MAVLink 2 packet, the same bytes: the
+    payload's trailing zeros cut (at least one byte kept), header, CRC-16/MCRF4XX over
+    header[1:] + payload + CRC_EXTRA.  Sets what ``_pack`` sets but ``_header`` (the
+    message keeps the header it was built with)."""
+    if force_mavlink1 or _MCRF4XX is None or mav.signing.sign_outgoing:
+        return _SLOW_PACK(msg, mav, crc_extra, payload, force_mavlink1)
+    body = payload.rstrip(b"\0") or payload[:1]
+    mid = msg._header.msgId
+    head = _HEADER_V2.pack(253, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                           mid & 0xFFFF, mid >> 16)
+    frame = head + body
+    crc = _MCRF4XX(frame[1:] + bytes((crc_extra,)), 0xFFFF)
+    frame += _CRC.pack(crc)
+    msg._payload, msg._crc, msg._msgbuf = body, crc, frame
+    return frame
 
 
 class Parser:
@@ -89,6 +130,7 @@ class Parser:
     def __init__(self):
         self.mav = mavlink.MAVLink(None)
         self.mav.robust_parsing = True
+        self.fast = True  # False: every datagram through parse_buffer (the reference)
         self.received = 0
         self.bad = 0  # frames dropped: bad CRC, bad length, garbage, truncation
         self.unknown = 0  # frames with a message id this dialect does not know (dropped:
@@ -108,6 +150,10 @@ class Parser:
     def feed(self, data: bytes) -> list:
         """Parse one datagram (a zenoh sample or a UDP packet): whole frames only, so the
         parse state starts fresh and garbage in one sample cannot eat the next."""
+        data = bytes(data)
+        frames = _whole_v2_frames(data) if self.fast else None
+        if frames is not None:
+            return self._decode_frames(frames)
         out = []
         self.mav.buf = bytearray()
         self.mav.buf_index = 0
@@ -130,6 +176,114 @@ class Parser:
         if len(self.mav.buf) - self.mav.buf_index > 0:
             self.bad += 1  # a truncated frame at the end of the datagram
         return out
+
+
+    def _decode_frames(self, frames) -> list:
+        """Whole MAVLink 2 frames (:func:`_whole_v2_frames`), each decoded as pymavlink's
+        ``decode`` does (:func:`decode_unsigned` when it can, else ``decode`` itself); the
+        counts as ``parse_buffer``'s robust mode gives them."""
+        out = []
+        mav = self.mav
+        fast = mav.signing.secret_key is None
+        for f in frames:
+            try:
+                m = decode_unsigned(f) if fast and not f[2] else None
+                if m is None:
+                    m = mav.decode(bytearray(f))
+            except Exception:  # MAVError: bad CRC, refused signature, bad payload
+                self.bad += 1
+                continue
+            if m.get_type().startswith("UNKNOWN_"):
+                self.unknown += 1
+            else:
+                self.received += 1
+                out.append(m)
+        return out
+
+
+class _Plan:
+    """How pymavlink's ``decode`` turns one message type's unpacked payload into its
+    constructor's arguments, worked out once: the struct tuple's index and length of
+    each field in declaration order, and which fields are strings."""
+
+    __slots__ = ("cls", "crc_extra", "size", "unpack", "fields", "strings")
+
+    def __init__(self, cls):
+        self.cls, self.crc_extra = cls, cls.crc_extra
+        self.size, self.unpack = cls.unpacker.size, cls.unpacker.unpack
+        lens = cls.lengths
+        zero = self.unpack(bytes(self.size))
+        self.fields = []
+        for order in cls.orders:
+            tip, n = sum(lens[:order]), lens[order]
+            # as decode: an array field is a list unless struct gave one bytes object
+            self.fields.append((tip, 0 if n == 1 or isinstance(zero[tip], bytes) else n))
+        self.strings = [i for i, (tip, n) in enumerate(self.fields)
+                        if n == 0 and isinstance(zero[tip], bytes)]
+
+
+_PLANS: dict = {}
+_HEADER_UNPACK = struct.Struct("<cBBBBBBHB").unpack  # pymavlink's mav20_unpacker
+
+
+def decode_unsigned(frame: bytes):
+    """pymavlink's ``MAVLink.decode`` of one whole, unsigned MAVLink 2 frame of a known
+    message, on a plan made once per message type (:class:`_Plan`): the same message
+    object, fields and attributes (tests/test_fast_paths.py compares every message of
+    the dialect).  None when it is not that case (the caller uses ``decode``);
+    ``MAVError`` on a bad CRC, as ``decode``."""
+    if _MCRF4XX is None:
+        return None
+    magic, mlen, incompat, compat, seq, sysid, compid, lo, hi = _HEADER_UNPACK(frame[:10])
+    msgid = lo | hi << 16
+    plan = _PLANS.get(msgid)
+    if plan is None:
+        cls = mavlink.mavlink_map.get(msgid)
+        if cls is None:
+            return None
+        plan = _PLANS[msgid] = _Plan(cls)
+    crc = frame[-2] | frame[-1] << 8
+    if _MCRF4XX(frame[1:-2] + bytes((plan.crc_extra,)), 0xFFFF) != crc and \
+            not mavlink.MAVLINK_IGNORE_CRC:
+        raise mavlink.MAVError("invalid MAVLink CRC in msgID %u 0x%04x" % (msgid, crc))
+    body = frame[10:-2]
+    if len(body) < plan.size:
+        body += bytes(plan.size - len(body))
+    t = plan.unpack(body[:plan.size])
+    args = [t[tip] if n == 0 else list(t[tip:tip + n]) for tip, n in plan.fields]
+    for i in plan.strings:
+        args[i] = args[i].rstrip(b"\x00")
+    try:
+        m = plan.cls(*args)
+    except Exception as e:
+        raise mavlink.MAVError(f"Unable to instantiate MAVLink message of type {plan.cls}: "
+                               f"{e}") from None
+    m._signed = False
+    msgbuf = bytearray(frame)
+    m._msgbuf = msgbuf
+    m._payload = msgbuf[6:-2]  # sic: decode's slice
+    m._crc = crc
+    m._header = mavlink.MAVLink_header(msgid, incompat, compat, mlen, seq, sysid, compid)
+    return m
+
+
+def _whole_v2_frames(data: bytes):
+    """``data`` cut into MAVLink 2 frames by their length fields, if it is exactly a run
+    of them with valid incompat flags (only 'signed' defined); else None (then the
+    byte-by-byte parser deals with it)."""
+    out, i, n = [], 0, len(data)
+    while i < n:
+        if data[i] != 0xFD or i + 3 > n:
+            return None
+        flags = data[i + 2]
+        if flags & ~0x01:
+            return None
+        size = 12 + data[i + 1] + (13 if flags else 0)
+        if i + size > n:
+            return None
+        out.append(data[i:i + size] if i or size != n else data)
+        i += size
+    return out if out else None
 
 
 class PX4:
