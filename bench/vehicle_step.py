@@ -1,6 +1,7 @@
 """CPU of one simulated vehicle per simulated second, in-process (no zenoh, no camera):
 what `sitl vehicle` spends in VehicleSim per lockstep period, with the companion's
-traffic replayed (SET_ATTITUDE_TARGET body rates + GIMBAL_MANAGER_SET_ATTITUDE each
+traffic replayed (its SET_MESSAGE_INTERVAL requests of ODOMETRY and the gimbal status at
+the control rate, then SET_ATTITUDE_TARGET body rates + GIMBAL_MANAGER_SET_ATTITUDE each
 control period, as vtrack/companion/commands.py packs them).
 
     python bench/vehicle_step.py [--duration 20] [--rate 1000] [--profile]
@@ -54,6 +55,7 @@ def main():
     blob = struct.pack("<18d4d", *st.x, *st.v, *st.R.ravel(), *st.w, sim.g.pan, sim.g.tilt,
                        sim.fc.battery.charge_mah, sim.u1)
     print("state digest", hashlib.sha1(blob).hexdigest()[:16], "x", st.x.tolist())
+    print("packets digest", sim.packets_digest, "(every packet sent, in order)")
     if a.profile:
         pstats.Stats(pr).sort_stats("tottime").print_stats(35)
 
@@ -76,6 +78,11 @@ def one_run(a):
             1, 1, 0, 0, [math.nan] * 4, 0.0, 0.2 * math.sin(t), 0.1 * math.cos(t))
         return gcs.pack(m1) + gcs.pack(m2)
 
+    # the companion's SET_MESSAGE_INTERVAL requests (companion/core.py): ODOMETRY and the
+    # gimbal's attitude status at its control rate, 1 / period
+    for mid in (A.MAVLINK_MSG_ID_ODOMETRY, A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS):
+        sim.receive(gcs.pack(A.MAVLink_command_long_message(
+            1, 1, A.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, a.period * 1e6, 0, 0, 0, 0, 0)))
     if not a.hold:
         sim.receive(setpoints(0.0))
         sim.receive(gcs.pack(A.MAVLink_command_long_message(
@@ -86,13 +93,16 @@ def one_run(a):
     n_ticks = int(round(a.duration / a.period))
     parts = {"tick emit": 0.0, "receive": 0.0, "step": 0.0, "truth json": 0.0}
     npk = 0
+    digest = hashlib.sha1()  # of every packet the vehicle sent, in order
 
     def run():
         nonlocal npk
         pc = time.thread_time  # CPU of this thread: the box is shared
         for _ in range(n_ticks):
             t0 = pc()
-            npk += len(sim.emit())
+            tel = sim.emit()
+            npk += len(tel)
+            digest.update(b"".join(tel))
             t1 = pc()
             if not a.hold:
                 sim.receive(setpoints(sim.t))
@@ -101,6 +111,7 @@ def one_run(a):
             for _ in range(steps):
                 out, _fr = sim.step()
                 npk += len(out)
+                digest.update(b"".join(out))
                 if sim.k % truth_every == 0:
                     t4 = pc()
                     sim.truth_json()
@@ -119,6 +130,7 @@ def one_run(a):
     else:
         run()
     cpu = time.process_time() - c0
+    sim.packets_digest = digest.hexdigest()[:16]
     return cpu, sim.t, sim, steps, npk, parts, pr
 
 

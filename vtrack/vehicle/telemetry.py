@@ -207,9 +207,11 @@ class Telemetry:
                 A.MAV_VTOL_STATE_UNDEFINED, ls))]
         d = self._derived(q)  # what several messages share, once per state (lazily)
         if msg_id == A.MAVLINK_MSG_ID_ODOMETRY:  # the 250 Hz one first
+            # the vectors as Python floats (the same values; struct packs them faster)
             return [(COMP_AUTOPILOT, A.MAVLink_odometry_message(
-                us, A.MAV_FRAME_LOCAL_NED, A.MAV_FRAME_BODY_FRD, *q.x, d.qa, *q.v, *q.w,
-                _NAN21, _NAN21, 0, A.MAV_ESTIMATOR_TYPE_NAIVE, 100))]
+                us, A.MAV_FRAME_LOCAL_NED, A.MAV_FRAME_BODY_FRD, *q.x.tolist(), d.qa.tolist(),
+                *q.v.tolist(), *q.w.tolist(), _NAN21, _NAN21, 0, A.MAV_ESTIMATOR_TYPE_NAIVE,
+                100))]
         if msg_id == A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS:
             w = g.omega_FC_F
             flags = A.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | A.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
