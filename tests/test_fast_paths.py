@@ -155,3 +155,13 @@ class _SlowParser(Parser):
     def __init__(self):
         super().__init__()
         self.fast = False
+
+
+def test_tick_json_is_json_dumps_of_its_dict_and_parses_back():
+    import json
+
+    from vtrack.wire.lockstep import Tick, parse_tick
+    for t in (Tick(0, 0), Tick(7, 28_000_000, 3, True), Tick(2 ** 40, 10 ** 15, 99, True, True),
+              Tick(5, 1, 0, False, True)):
+        assert t.to_json() == json.dumps(t.as_dict())
+        assert parse_tick(t.to_json().encode()) == t

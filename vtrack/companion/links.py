@@ -258,6 +258,8 @@ class Links:
         produced (a mode change, STATUSTEXT) go out with the next control period, which
         logs them.  With a worker (real time), heavy commands go to it and their results
         are applied here, at the next call."""
+        if self.worker is None and not self.deferred and not len(self.qbl):
+            return 0  # nothing queued (every loop of the lockstep companion): no more work
         from vtrack.companion.command_api import HEAVY, dispatch, parse
 
         n = self.worker.apply_done() if self.worker is not None else 0
@@ -324,7 +326,7 @@ class Links:
     def ack(self, step: int, attach: bytes | None = None):
         """Answer tick ``step``; in pipelined lockstep the period's MAVLink rides on the ack
         (``attach``) so the vehicle applies exactly it, one period later."""
-        msg = json.dumps({"step": step, "client": "companion"})
+        msg = f'{{"step": {int(step)}, "client": "companion"}}'  # json.dumps's bytes, faster
         if attach:
             self.pub_ack.put(msg, attachment=attach)
         else:

@@ -103,7 +103,13 @@ class Tick:
         return self.t_ns * 1e-9
 
     def to_json(self) -> str:
-        return json.dumps(self.as_dict())
+        """``json.dumps(self.as_dict())``, formatted directly (one a tick: 10 → 1 µs)."""
+        s = f'{{"step": {int(self.step)}, "t_ns": {int(self.t_ns)}, "frames": {int(self.frames)}'
+        if self.pipelined:
+            s += ', "pipelined": true'
+        if self.telemetry:
+            s += ', "telemetry": true'
+        return s + "}"
 
     def as_dict(self) -> dict:
         d = {"step": self.step, "t_ns": self.t_ns, "frames": self.frames}
