@@ -46,6 +46,13 @@ def main():
     print(f"tracking after {tr['window_s'][0]:g} s: position RMS {tr['position_error_rms_m']:.3f} "
           f"m, orientation RMS {tr['orientation_error_rms_rad']:.4f} rad; frames "
           f"{s['frames']}; vision latency ms {s['vision']['latency_ms']}")
+    ef = s.get("effort") or {}
+    if ef:
+        rms = ", ".join(f"{v:.3f}" for v in ef["torque_rms_n_m"])
+        sc = ", ".join(f"{v:.1f}" for v in ef["torque_sign_changes_per_s"])
+        print(f"effort over {ef['window_s'][0]:g}-{ef['window_s'][1]:g} s: any torque at a limit "
+              f"{100 * ef['any_torque_at_limit_fraction']:.1f} % of samples; torque RMS "
+              f"{rms} N·m; sign changes {sc} per s")
     print(f"CPU of the whole command, every process (user+sys): {cpu_all:.1f} s = "
           f"{cpu_all / s['sim_time_s'] * 1e3:.0f} ms per simulated second; 2 cores bound the "
           f"real-time factor by {2 * s['sim_time_s'] / cpu_all:.2f}")
