@@ -165,3 +165,21 @@ def test_tick_json_is_json_dumps_of_its_dict_and_parses_back():
               Tick(5, 1, 0, False, True)):
         assert t.to_json() == json.dumps(t.as_dict())
         assert parse_tick(t.to_json().encode()) == t
+
+
+def test_parse_tick_fast_form_equals_the_json_path():
+    """The regex read of Tick.to_json's own form gives what the validated JSON read gives,
+    and every other form still goes through (and is refused by) the JSON path."""
+    from vtrack.wire.lockstep import MAX_STEP, BadSample, Tick, parse_tick
+    for t in (Tick(0, 0), Tick(7, 28_000_000, 3, True), Tick(MAX_STEP, 2 ** 63 - 1, 9, False,
+                                                             True)):
+        b = t.to_json().encode()
+        assert parse_tick(b) == parse_tick(b.decode()) == t  # str: the JSON path
+    for bad in (b'{"step": 01, "t_ns": 0, "frames": 0}', b'{"step": -1, "t_ns": 0}',
+                b'{"step": %d, "t_ns": 0, "frames": 0}' % (MAX_STEP + 1),
+                b'{"step": 1, "t_ns": 0, "frames": 0, "pipelined": 1}', b'[1]', b'{"step":'):
+        with pytest.raises(BadSample):
+            parse_tick(bad)
+    # other spacing is still a tick
+    assert parse_tick(b'{"step":3,"t_ns":12,"frames":1,"telemetry":true}') == \
+        Tick(3, 12, 1, False, True)

@@ -192,6 +192,8 @@ class Links:
         """Feed the vehicle's MAVLink to the companion.  Lockstep (``upto`` = the tick
         being computed, or the last one): only the samples stamped for a tick ≤ ``upto``
         (vtrack.wire.lockstep.tel_stamp); later ones wait, in order, for their tick."""
+        if self.tel_on_ticks and not self._tel_later and not len(self.tel):
+            return  # the ticks carry the telemetry and nothing is queued: every idle loop
         from vtrack.wire.lockstep import parse_tel_stamp
 
         t0 = time.perf_counter()

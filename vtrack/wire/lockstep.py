@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 
 __all__ = ["Tick", "Ack", "BadSample", "parse_tick", "parse_ack", "AckGate", "MAX_STEP",
@@ -156,7 +157,20 @@ def keepalive_json(client: str) -> str:
     return json.dumps({"client": client, "alive": True})
 
 
+# the exact form Tick.to_json writes (one a tick, 250 a second): read without json.loads;
+# anything else (other spacing, keys, order, leading zeros) takes the validated JSON path
+_TICK_RE = re.compile(rb'\{"step": (0|[1-9][0-9]{0,18}), "t_ns": (0|[1-9][0-9]{0,18}), '
+                      rb'"frames": (0|[1-9][0-9]{0,18})(, "pipelined": true)?'
+                      rb'(, "telemetry": true)?\}')
+
+
 def parse_tick(payload: bytes | str) -> Tick:
+    if isinstance(payload, bytes):
+        m = _TICK_RE.fullmatch(payload)
+        if m is not None:
+            step, t_ns, frames = int(m[1]), int(m[2]), int(m[3])
+            if step <= MAX_STEP and t_ns <= MAX_T_NS and frames <= MAX_STEP:
+                return Tick(step, t_ns, frames, m[4] is not None, m[5] is not None)
     d = _json_object(payload, "clock tick")
     flags = [d.get(k, False) for k in ("pipelined", "telemetry")]
     for k, v in zip(("pipelined", "telemetry"), flags):
