@@ -102,6 +102,7 @@ def test_codec_pack_gives_pymavlink_bytes():
             assert got == b.pack(ref), a.get_type()
             assert c.pack(a) == got  # packing again: the same bytes
             assert a.get_msgbuf() == got
+            assert "_pack" not in vars(a)  # nothing left on the message (no cycle to collect)
     # and pymavlink decodes them
     p = Parser()
     msgs = p.feed(b"".join(c.pack(m) for m in _sample_messages()))

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import os
 import struct
-import types
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -94,25 +93,33 @@ class Codec:
             self.mav.signing.timestamp = _now_10us()
 
     def pack(self, msg) -> bytes:
-        # the message's own generated pack() builds the payload and calls self._pack:
-        # an instance attribute shadows the class's, so it calls _fast_pack instead
-        msg._pack = types.MethodType(_fast_pack, msg)
-        return msg.pack(self.mav)
+        mav = self.mav
+        if _MCRF4XX is None or mav.signing.sign_outgoing:
+            return msg.pack(mav)  # pymavlink's framing (signing, or no fastcrc)
+        # the message's generated pack() builds the payload and hands it to self._pack: an
+        # instance attribute shadows the class's method for this one call and returns it
+        msg._pack = _payload_of
+        try:
+            crc_extra, payload = msg.pack(mav)
+        finally:
+            del msg._pack
+        return _frame_v2(msg, mav, crc_extra, payload)
 
 
 _HEADER_V2 = struct.Struct("<BBBBBBBHB")  # MAVLink_header.pack's layout for MAVLink 2
 _CRC = struct.Struct("<H")
 _MCRF4XX = getattr(mavlink, "mcrf4xx", None)  # fastcrc's, as pymavlink's x25crc uses
-_SLOW_PACK = mavlink.MAVLink_message._pack
 
 
-def _fast_pack(msg, mav, crc_extra: int, payload: bytes, force_mavlink1: bool = False) -> bytes:
+def _payload_of(mav, crc_extra: int, payload: bytes, force_mavlink1: bool = False):
+    return crc_extra, payload
+
+
+def _frame_v2(msg, mav, crc_extra: int, payload: bytes) -> bytes:
     """``MAVLink_message._pack`` for an unsigned MAVLink 2 packet, the same bytes: the
     payload's trailing zeros cut (at least one byte kept), header, CRC-16/MCRF4XX over
     header[1:] + payload + CRC_EXTRA.  Sets what ``_pack`` sets but ``_header`` (the
     message keeps the header it was built with)."""
-    if force_mavlink1 or _MCRF4XX is None or mav.signing.sign_outgoing:
-        return _SLOW_PACK(msg, mav, crc_extra, payload, force_mavlink1)
     body = payload.rstrip(b"\0") or payload[:1]
     mid = msg._header.msgId
     head = _HEADER_V2.pack(253, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
