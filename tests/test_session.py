@@ -49,3 +49,23 @@ def test_an_explicit_listen_endpoint_is_honoured():
         assert any(addr == "0100007F" for fam, addr in _listening_addresses_of_this_process())
     finally:
         s.close()
+
+
+def test_shared_memory_is_off_unless_a_config_file_turns_it_on(tmp_path):
+    """Zenoh's shared-memory transport starts SCHED_FIFO-1 watchdog threads that a
+    real-time run starves (vtrack/wire/session.py): off by default and with a file that
+    does not mention it, on when a file asks for it."""
+    import json
+
+    from vtrack.wire.session import make_config
+
+    def shm(c):
+        return json.loads(c.get_json("transport/shared_memory/enabled"))
+
+    assert shm(make_config()) is False
+    plain = tmp_path / "plain.json5"
+    plain.write_text('{ mode: "peer" }')
+    assert shm(make_config(config_file=str(plain))) is False
+    on = tmp_path / "shm.json5"
+    on.write_text('{ transport: { shared_memory: { enabled: true } } }')
+    assert shm(make_config(config_file=str(on))) is True

@@ -347,6 +347,20 @@ def summary(comp, stages, links=None) -> dict:
     return s
 
 
+def _record_args(args, comp) -> dict:
+    """``record.start``'s arguments for ``--record``: the metadata ``sitl run`` used to
+    send with the command (scenario file, name, seed, clock), so that a run can record from
+    the companion's start — before its first tick, whose telemetry the estimator takes —
+    and ``sitl replay`` feeds a fresh companion every input the live one had."""
+    import time as _time
+
+    return {"dir": args.record, "epoch_unix": _time.time(),
+            "metadata": {"scenario": str(args.scenario), "scenario_name": comp.sc.name,
+                         "seed": comp.sc.seed,
+                         "clock": "lockstep" if getattr(args, "lockstep", False)
+                         else "realtime"}}
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.mavlink or args.video or args.calibration or args.dry_run:
@@ -386,8 +400,8 @@ def main(argv=None) -> int:
     try:
         links = Links(session, args.sysid, args.fleet, args.lockstep, args.vehicle_timeout)
         stages = Stages()
-        if args.record:
-            r = comp.command("record.start", {"dir": args.record})
+        if args.record:  # before the first tick is read: the log holds every input
+            r = comp.command("record.start", _record_args(args, comp))
             if not r.ok:
                 print(f"sitl companion: --record: {r.reason}", file=sys.stderr)
                 return 2
@@ -489,7 +503,7 @@ def main_standard(args) -> int:
               + (", DRY RUN (no setpoint, mode or gimbal command is sent)"
                  if args.dry_run else ""), file=sys.stderr, flush=True)
         if args.record:
-            r = comp.command("record.start", {"dir": args.record})
+            r = comp.command("record.start", _record_args(args, comp))
             if not r.ok:
                 return fail(f"--record: {r.reason}")
         stages = Stages()

@@ -104,6 +104,7 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                   "--data-dir", str(vdirs[sysid])] + zc
         if lockstep:
             c.append("--lockstep")
+        c += ["--record", str(vdirs[sysid])]  # from its start, before its first tick
         ccmds[sysid] = c + shlex.split(a.companion_args)
     steps = sorted(sc.run.steps, key=lambda s: s.at_s)
     stop, old = install_stop_handlers()
@@ -149,13 +150,6 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                         any(p.poll() is not None for p in children.values()):
                     raise GcsError(f"the companion of vehicle {s} did not come up (see "
                                    f"vehicle-{s}/companion.log)")
-            gs.companion("record.start", {"dir": str(vdirs[s]), "epoch_unix": time.time(),
-                                          "metadata": {"scenario": str(vdirs[s] /
-                                                                       "scenario.toml"),
-                                                       "scenario_name": sc.name,
-                                                       "seed": sc.seed, "sysid": s,
-                                                       "clock": "lockstep" if lockstep
-                                                       else "realtime"}})
         parser = gcs_parser()
         i, last_tick = 0, -1
         # each vehicle: the step this holder promised to acknowledge next ("until") and

@@ -449,6 +449,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                  "--data-dir", str(run_dir)] + zc
     if lockstep:
         ccmd.append("--lockstep")
+    if a.companion_link != "standard":  # (the standard link records to companion/ itself)
+        ccmd += ["--record", str(run_dir)]  # from its start: replay gets every input
     ccmd += shlex.split(a.companion_args)
     standard = a.companion_link == "standard"
     if standard:  # (leader-follow only: checked in main)
@@ -507,9 +509,6 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
             if stop["flag"] or time.monotonic() > deadline or \
                     any(p.poll() is not None for p in children.values()):
                 raise GcsError("the companion did not come up (see companion.log)")
-        if not standard:
-            gs.companion("record.start", {"dir": str(run_dir), "epoch_unix": time.time(),
-                                          "metadata": meta})
         paused = "--paused" in vcmd
         if standard and paused and not _wait_line(
                 run_dir / "companion.log", "sitl companion: link ready",

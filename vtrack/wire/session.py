@@ -15,6 +15,16 @@ a file that sets no ``listen/endpoints`` gets the same loopback default, and a f
 router — is kept).
 It still listens on loopback because peers on one machine connect to each other directly
 (the ground station reaches the companion's command API that way).
+
+Zenoh's shared-memory transport is off unless a config file turns it on
+(``transport/shared_memory/enabled``).  Its default (on, lazy) copies every sample over
+3 kB — each camera frame — into a shared segment for a peer on the same host, and starts
+two watchdog threads at SCHED_FIFO priority 1 in each process.  Under ``--rt-priority``
+(SCHED_RR above 1) or any busier real-time process those threads get no CPU, and a
+process that exits cannot finish: it stays a zombie with two runnable threads, and its
+parent's ``wait`` spins in the kernel (seen on this project's 2-core machines: ``sitl run``
+and benches hung for good, load 100+; docs/DESIGN.md, turn 7).  Loopback TCP carries a
+30 Hz stream of 40 kB frames for a fraction of a millisecond each.
 """
 
 from __future__ import annotations
@@ -87,9 +97,21 @@ def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = Fal
                 [LOOPBACK_LISTEN] if mode != "router" else ["tcp/127.0.0.1:7447"]))
         if connect:
             c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if not config_file or (c.get_json("transport/shared_memory/enabled")
+                               == default.get_json("transport/shared_memory/enabled")
+                               and "shared_memory" not in _file_text(config_file)):
+            c.insert_json5("transport/shared_memory/enabled", "false")  # module docstring
     except Exception as e:  # zenoh.ZError: a malformed endpoint
         raise SessionError(f"zenoh endpoint: {_clean(e)}") from None
     return c
+
+
+def _file_text(path: str) -> str:
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            return f.read()
+    except OSError:
+        return ""
 
 
 MALLOC_ARENAS = 2  # glibc malloc arenas at most in a process with a zenoh session
