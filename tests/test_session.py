@@ -51,10 +51,11 @@ def test_an_explicit_listen_endpoint_is_honoured():
         s.close()
 
 
-def test_shared_memory_is_off_unless_a_config_file_turns_it_on(tmp_path):
+def test_shared_memory_is_off_in_a_real_time_process_unless_a_file_turns_it_on(tmp_path):
     """Zenoh's shared-memory transport starts SCHED_FIFO-1 watchdog threads that a
-    real-time run starves (vtrack/wire/session.py): off by default and with a file that
-    does not mention it, on when a file asks for it."""
+    real-time run starves (vtrack/wire/session.py): off in a SCHED_RR/FIFO process, with
+    or without a file that does not mention it; on when a file asks for it, and at normal
+    priority (zenoh's default)."""
     import json
 
     from vtrack.wire.session import make_config
@@ -62,10 +63,11 @@ def test_shared_memory_is_off_unless_a_config_file_turns_it_on(tmp_path):
     def shm(c):
         return json.loads(c.get_json("transport/shared_memory/enabled"))
 
-    assert shm(make_config()) is False
+    assert shm(make_config(realtime=True)) is False
+    assert shm(make_config(realtime=False)) is True
     plain = tmp_path / "plain.json5"
     plain.write_text('{ mode: "peer" }')
-    assert shm(make_config(config_file=str(plain))) is False
+    assert shm(make_config(config_file=str(plain), realtime=True)) is False
     on = tmp_path / "shm.json5"
     on.write_text('{ transport: { shared_memory: { enabled: true } } }')
-    assert shm(make_config(config_file=str(on))) is True
+    assert shm(make_config(config_file=str(on), realtime=True)) is True

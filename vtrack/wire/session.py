@@ -16,15 +16,15 @@ router — is kept).
 It still listens on loopback because peers on one machine connect to each other directly
 (the ground station reaches the companion's command API that way).
 
-Zenoh's shared-memory transport is off unless a config file turns it on
-(``transport/shared_memory/enabled``).  Its default (on, lazy) copies every sample over
-3 kB — each camera frame — into a shared segment for a peer on the same host, and starts
-two watchdog threads at SCHED_FIFO priority 1 in each process.  Under ``--rt-priority``
-(SCHED_RR above 1) or any busier real-time process those threads get no CPU, and a
-process that exits cannot finish: it stays a zombie with two runnable threads, and its
-parent's ``wait`` spins in the kernel (seen on this project's 2-core machines: ``sitl run``
-and benches hung for good, load 100+; docs/DESIGN.md, turn 7).  Loopback TCP carries a
-30 Hz stream of 40 kB frames for a fraction of a millisecond each.
+Zenoh's shared-memory transport is off in a process running in a real-time scheduling
+class (SCHED_RR or SCHED_FIFO: ``sitl run --rt-priority``, ``chrt``) unless a config file
+turns it on (``transport/shared_memory/enabled``).  Its default (on, lazy) copies every
+sample over 3 kB — each camera frame — into a shared segment for a peer on the same host,
+and starts two watchdog threads at SCHED_FIFO priority 1 in each process.  SCHED_RR
+processes above that which keep the cores busy starve those threads, and a process that
+exits cannot finish: it stays a zombie with two runnable threads, and its parent's ``wait``
+spins in the kernel (seen on this project's 2-core machines: ``sitl run`` and benches hung
+for good, load 100+; docs/DESIGN.md).  At normal priority it stays on (zenoh's default).
 """
 
 from __future__ import annotations
@@ -75,8 +75,13 @@ LOOPBACK_LISTEN = "tcp/127.0.0.1:0"  # any free port, loopback only
 
 
 def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = False,
-                config_file: str | None = None) -> zenoh.Config:
-    """Raises SessionError for a bad config file or endpoint."""
+                config_file: str | None = None,
+                realtime: bool | None = None) -> zenoh.Config:
+    """Raises SessionError for a bad config file or endpoint.  ``realtime``: this process
+    runs in a real-time scheduling class (None: ask the kernel); then shared memory is off
+    unless the file turns it on (module docstring)."""
+    if realtime is None:
+        realtime = _realtime_policy()
     if config_file:
         check_config_file(config_file)
     c = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
@@ -97,13 +102,18 @@ def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = Fal
                 [LOOPBACK_LISTEN] if mode != "router" else ["tcp/127.0.0.1:7447"]))
         if connect:
             c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        if not config_file or (c.get_json("transport/shared_memory/enabled")
-                               == default.get_json("transport/shared_memory/enabled")
-                               and "shared_memory" not in _file_text(config_file)):
+        if realtime and (not config_file or "shared_memory" not in _file_text(config_file)):
             c.insert_json5("transport/shared_memory/enabled", "false")  # module docstring
     except Exception as e:  # zenoh.ZError: a malformed endpoint
         raise SessionError(f"zenoh endpoint: {_clean(e)}") from None
     return c
+
+
+def _realtime_policy() -> bool:
+    try:
+        return os.sched_getscheduler(0) in (os.SCHED_RR, os.SCHED_FIFO)
+    except (AttributeError, OSError):  # not Linux
+        return False
 
 
 def _file_text(path: str) -> str:
