@@ -286,9 +286,9 @@ def main():
     ap.add_argument("--rates", default="1000,500,250", help="hold: physics rates, Hz")
     ap.add_argument("--keep", metavar="DIR", help="formation/cost: copy a failed run here")
     ap.add_argument("--zenoh-config", metavar="FILE",
-                    help="formation/cost: sitl run --zenoh-config FILE (e.g. zenoh's shared "
-                         "memory off: its watchdog threads run at SCHED_FIFO 1 and, on a box "
-                         "busy with SCHED_RR benches, a finished process could not exit)")
+                    help="formation/cost: sitl run --zenoh-config FILE (vtrack turns zenoh's "
+                         "shared memory off itself in a SCHED_RR/FIFO process: "
+                         "vtrack/wire/session.py)")
     ap.add_argument("--duration", type=float)
     ap.add_argument("--max", type=int, default=4)
     ap.add_argument("--lead", type=int, default=1, help="cost: sitl fleet --lockstep-lead")

@@ -36,7 +36,7 @@ import sys
 import time
 
 from vtrack.wire import keys
-from vtrack.wire.lockstep import Tick, tel_stamp
+from vtrack.wire.lockstep import Tick, TickTelemetry, tel_stamp
 from vtrack.wire.session import DEFAULT_ENDPOINT
 
 __all__ = ["main", "build_parser", "default_endpoint"]
@@ -426,7 +426,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     stats["mavlink_in_attached"] = 0
     due_t = None  # lockstep, render thread: the last tick counts the frames exposed before
     held: list = []  # lockstep: packets of the period's physics steps, sent with the tick
-    pending: list = []  # lockstep: replies sent while waiting at a tick, ride on the next
+    tick_tel = TickTelemetry()  # lockstep: replies sent while waiting ride on the next tick
     released: dict = {}  # lockstep client -> first step it must acknowledge again
     truth_every = int(round(1.0 / (args.truth_rate * sim.dt))) if args.truth_rate > 0 else 0
     n_max = int(round(args.duration / sim.dt)) if args.duration > 0 else None
@@ -464,9 +464,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             publish(tel, stamp=step_id)
             # and the same bytes on the tick itself, after the replies stamped for it: a
             # client reads its telemetry there, one sample a tick (vtrack.wire.lockstep)
-            tel_bytes = b"".join(pending + tel) or None
+            tel_bytes = tick_tel.attachment(tel)
             held.clear()
-            pending.clear()
             tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"] + n_due,
                         pipeline, telemetry=True).to_json()
             pub_clock.put(tick, attachment=tel_bytes)
@@ -477,7 +476,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 if drain_inputs():
                     replies = sim.replies()
                     publish(replies, stamp=step_id + 1)  # after the tick: the next
-                    pending.extend(replies)  # and on the next tick
+                    tick_tel.replied(replies)  # and on the next tick
 
             t_wait = time.perf_counter()
             # pipelined: wait for the previous tick's acks (their commands apply now),
