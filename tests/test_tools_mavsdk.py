@@ -7,6 +7,7 @@ The vehicle runs at ``--speed 3``; every wait polls with a generous wall-clock d
 and nothing asserts a wall time."""
 
 import asyncio
+import gc
 import math
 import time
 
@@ -35,10 +36,18 @@ def run_with_drone(body, *params, timeout=240.0):
     async def main():
         cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         async with Mavsdk(cfg) as m:
-            await m.add_any_connection(f"udpin://127.0.0.1:{port}")
-            system = await m.first_autopilot(timeout_s=30.0)
-            assert system is not None, "MAVSDK found no autopilot"
-            await body(system)
+            try:
+                await m.add_any_connection(f"udpin://127.0.0.1:{port}")
+                system = await m.first_autopilot(timeout_s=30.0)
+                assert system is not None, "MAVSDK found no autopilot"
+                await body(system)
+            finally:
+                # MAVSDK 4.1's async plugins destroy their native plugin in __del__, which
+                # can run on an executor thread (its last job held the plugin) while
+                # Mavsdk.destroy runs here: the native core aborted the whole test
+                # process once (CI, turn 7).  Their jobs end, and they go, first.
+                await asyncio.get_running_loop().shutdown_default_executor()
+                gc.collect()
 
     with VehicleProcess(*args) as v:
         try:
