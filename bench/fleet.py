@@ -12,6 +12,12 @@
         physics step costs a camera-less vehicle in accuracy: in-process VehicleSims
         holding, then a 5 m step of the held position at 2 s (+ 2 m up at 6 s), each rate's
         trajectory against the 1 kHz one (position / attitude difference, hold error)
+    python bench/fleet.py where [--durations 4,14] [--repeat 1]   where the CPU goes: the
+        formation and one `sitl run leader-follow`, each flown for both durations, every
+        process's and thread's CPU read from /proc while it runs; the difference of the two
+        flights over the difference of their simulated time is the CPU per simulated s with
+        start-up removed (per process: its main thread, zenoh's threads, its other Python
+        threads: render / vision / recorder), and how idle the box's cores were meanwhile
     python bench/fleet.py layout [--count 4] [--duration 5]   the physics' layout: N
         airframes in one `sitl fleet --clock free` against N `sitl vehicle --clock free`
         processes, simulated seconds per wall second
@@ -255,6 +261,167 @@ def part_hold(a):
               f"CPU {cpu * 1e3:.0f} ms per simulated s")
 
 
+ZENOH_THREADS = ("rx-", "tx-", "net-", "acc-", "app-", "Watchdog")
+
+
+class _ThreadCpu:
+    """Every thread of a process tree, its CPU seconds (utime + stime) as last read from
+    /proc, polled on a thread of this process every ``every`` s until :meth:`stop`: a
+    thread's figure is its total when last seen alive (≤ ``every`` s short)."""
+
+    def __init__(self, root_pid: int, every: float = 0.25):
+        import threading
+        self.root, self.every = root_pid, every
+        self.cpu: dict = {}  # (pid, tid) -> (role, comm, cpu s)
+        self.tick = os.sysconf("SC_CLK_TCK")
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._loop, daemon=True)
+        self._t.start()
+
+    def _tree(self):
+        kids: dict = {}
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    with open(f"/proc/{d}/stat") as f:
+                        ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+                except (OSError, ValueError, IndexError):
+                    continue
+                kids.setdefault(ppid, []).append(int(d))
+        out, todo = [], [self.root]
+        while todo:
+            p = todo.pop()
+            out.append(p)
+            todo += kids.get(p, [])
+        return out
+
+    @staticmethod
+    def _role(pid: int) -> str:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                argv = f.read().split(b"\0")
+        except OSError:
+            return "?"
+        for i, x in enumerate(argv):
+            if x == b"vtrack.cli" and i + 1 < len(argv):
+                role = argv[i + 1].decode()
+                if role == "companion" and b"--sysid" in argv:
+                    role += " " + argv[argv.index(b"--sysid") + 1].decode()
+                return role
+        return "?"
+
+    def _loop(self):
+        roles: dict = {}
+        while not self._stop.wait(self.every):
+            for pid in self._tree():
+                role = roles.get(pid) or roles.setdefault(pid, self._role(pid))
+                try:
+                    tids = os.listdir(f"/proc/{pid}/task")
+                except OSError:
+                    continue
+                for tid in tids:
+                    try:
+                        with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                            st = f.read()
+                    except OSError:
+                        continue
+                    comm = st[st.index("(") + 1:st.rindex(")")]
+                    f = st.rsplit(")", 1)[1].split()
+                    self.cpu[(pid, int(tid))] = (role, comm,
+                                                 (int(f[11]) + int(f[12])) / self.tick)
+
+    def stop(self) -> dict:
+        """{role: {"main", "zenoh", "other python", "all"}: CPU s} of the run."""
+        self._stop.set()
+        self._t.join()
+        out: dict = {}
+        for (pid, tid), (role, comm, cpu) in self.cpu.items():
+            kind = "main" if pid == tid else "zenoh" if comm.startswith(ZENOH_THREADS) \
+                else "other python"
+            r = out.setdefault(role, {"main": 0.0, "zenoh": 0.0, "other python": 0.0,
+                                      "all": 0.0})
+            r[kind] += cpu
+            r["all"] += cpu
+        return out
+
+
+def _cpu_idle():
+    """(idle + iowait, all) jiffies of the whole machine, from /proc/stat."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    return v[3] + v[4], sum(v[:8])
+
+
+def _flight_where(table_or_name, out: Path, duration: float) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    if isinstance(table_or_name, dict):
+        scen = out / "fleet.toml"
+        scen.write_text(scn.dumps(table_or_name))
+        scen = str(scen)
+    else:
+        scen = table_or_name
+    i0, a0 = _cpu_idle()
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    p = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "run", scen, "--duration",
+                          f"{duration:g}", "--out", str(out / "run"), "--no-progress",
+                          "--no-report"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True)
+    tc = _ThreadCpu(p.pid)
+    err = p.communicate()[1]
+    i1, a1 = _cpu_idle()
+    per = tc.stop()
+    if p.returncode not in (0, 3):
+        raise SystemExit(f"sitl run failed ({p.returncode}): {err[-1500:]}")
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    s = json.loads((out / "run" / "summary.json").read_text())
+    # each process's exact total from its own exit summary (the polled figures miss what
+    # a thread did after its last reading), split over its threads as the polling saw it
+    r = out / "run"
+    exact = {}
+    for role, f, key in [("fleet", r / "fleet.json", "cpu_time_s"),
+                         ("vehicle", r / "vehicle.json", "cpu_s"),
+                         ("companion 1", r / "companion.json", "cpu_s")] + \
+            [(f"companion {v.name.split('-')[1]}", v / "companion.json", "cpu_s")
+             for v in sorted(r.glob("vehicle-*")) if v.is_dir()]:
+        if f.is_file():
+            exact[role] = float(json.loads(f.read_text())[key])
+    allcpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    exact["run"] = allcpu - sum(exact.values())
+    for role, cpu in exact.items():
+        t = per.setdefault(role, {"main": cpu, "zenoh": 0.0, "other python": 0.0, "all": cpu})
+        k = cpu / t["all"] if t["all"] > 0 else 1.0
+        for key in ("main", "zenoh", "other python"):
+            t[key] *= k
+        t["all"] = cpu
+    return {"sim": s["sim_time_s"], "wall": s["wall_time_s"], "per": per,
+            "idle": (i1 - i0) / max(1, a1 - a0), "rtf": s["real_time_factor"]}
+
+
+def part_where(a):
+    d1, d2 = (float(x) for x in a.durations.split(","))
+    cases = [("formation (3 followers)", fleet_table(followers(3))),
+             ("leader-follow (one sitl run)", "leader-follow")]
+    cases = [c for c, k in zip(cases, ("formation", "single")) if k in a.cases.split(",")]
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-", dir=a.keep) as d:
+        for rep in range(a.repeat):
+            for name, what in cases:
+                load = uptime()
+                short = _flight_where(what, Path(d) / f"s{rep}", d1)
+                long = _flight_where(what, Path(d) / f"l{rep}", d2)
+                dt = long["sim"] - short["sim"]
+                print(f"{name}: CPU s per simulated s, {d1:g} s and {d2:g} s flights' "
+                      f"difference (RTF {long['rtf']:.2f}; the box's cores idle "
+                      f"{100 * long['idle']:.0f} % of the long flight)   [{load}]")
+                total = 0.0
+                for role in sorted(long["per"]):
+                    L, S = long["per"][role], short["per"].get(role, {})
+                    f = {k: (L[k] - S.get(k, 0.0)) / dt for k in L}
+                    total += f["all"]
+                    print(f"  {role:12s} {f['all']:.3f}  (main thread {f['main']:.3f}, zenoh "
+                          f"{f['zenoh']:.3f}, other Python threads {f['other python']:.3f})")
+                print(f"  {'all':12s} {total:.3f}", flush=True)
+
+
 def part_layout(a):
     load = uptime()
     t0 = time.perf_counter()
@@ -282,7 +449,10 @@ def part_layout(a):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout", "hold"))
+    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout", "hold", "where"))
+    ap.add_argument("--durations", default="4,14", help="where: the two flights, simulated s")
+    ap.add_argument("--cases", default="formation,single",
+                    help="where: formation, single (one sitl run leader-follow) or both")
     ap.add_argument("--rates", default="1000,500,250", help="hold: physics rates, Hz")
     ap.add_argument("--keep", metavar="DIR", help="formation/cost: copy a failed run here")
     ap.add_argument("--zenoh-config", metavar="FILE",
@@ -315,11 +485,11 @@ def main():
         f.close()
         SCENARIO = f.name
     a.duration = a.duration or {"formation": 60.0, "cost": 10.0, "realtime": 10.0,
-                                "layout": 5.0, "hold": 14.0}[a.part]
+                                "layout": 5.0, "hold": 14.0, "where": 0.0}[a.part]
     print("command: python bench/fleet.py " + " ".join(sys.argv[1:]))
     os.environ.setdefault("MAVLINK20", "1")
     {"formation": part_formation, "cost": part_cost, "realtime": part_realtime,
-     "layout": part_layout, "hold": part_hold}[a.part](a)
+     "layout": part_layout, "hold": part_hold, "where": part_where}[a.part](a)
 
 
 if __name__ == "__main__":

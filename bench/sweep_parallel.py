@@ -9,6 +9,7 @@ two sweeps' figures must agree exactly)."""
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -18,10 +19,16 @@ import _common  # noqa: F401
 
 
 def sweep(out: Path, seeds: int, duration: float, jobs: int) -> dict:
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     subprocess.run([sys.executable, "-m", "vtrack.cli", "sweep", "leader-follow", "--seeds",
                     str(seeds), "--duration", f"{duration:g}", "--jobs", str(jobs), "--out",
                     str(out)], check=True, capture_output=True)
-    return json.loads((out / "sweep.json").read_text())
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    s = json.loads((out / "sweep.json").read_text())
+    # every process of the sweep (pool workers, their sitl runs' vehicles and companions):
+    # what the grid cost, whatever else the machine ran meanwhile
+    s["cpu_s"] = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+    return s
 
 
 def uptime() -> str:
@@ -42,7 +49,9 @@ def main():
         print(f"load after --jobs 2: {uptime()}", flush=True)
     for name, s in (("--jobs 1", one), ("--jobs 2", two)):
         pos = sorted(r["position_rms_m"] for r in s["runs"] if r.get("position_rms_m") is not None)
-        print(f"{name}: {len(s['runs'])} runs in {s['wall_time_s']:.1f} s; position RMS "
+        print(f"{name}: {len(s['runs'])} runs in {s['wall_time_s']:.1f} s wall, "
+              f"{s['cpu_s']:.1f} CPU s ({s['cpu_s'] / s['wall_time_s']:.2f} cores busy); "
+              f"position RMS "
               f"per run {', '.join(f'{p:.3f}' for p in pos)} m")
     print(f"wall time --jobs 2 / --jobs 1 = {two['wall_time_s'] / one['wall_time_s']:.2f} "
           "(target <= 0.6)")

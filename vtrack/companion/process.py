@@ -198,6 +198,14 @@ def _data_dir(path: str):
     return d
 
 
+#: Lockstep: the longest the companion sleeps between ticks with nothing queued, s.  A
+#: tick wakes it at once (the clock channel's event); this bounds only how late a ground
+#: command, the log's truth samples and the vehicle-lost check (3 s) are looked at.  It
+#: was 1 ms: three companions of a fleet waiting on one world woke ≈ 8 times a tick for
+#: nothing, ≈ 40 µs of Python each (docs/FLEET.md, "Where the CPU goes").
+IDLE_WAIT_S = 0.01
+
+
 def _tick_of(smp) -> dict | None:
     """A validated tick (vtrack.wire.lockstep), as the dict Companion.tick takes."""
     from vtrack.wire.lockstep import BadSample, parse_tick
@@ -235,7 +243,7 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
                 if not _vehicle_lost(comp, links, args):
                     return
             t0 = time.perf_counter()
-            links.clk.wait(0.001)  # woken by the tick; telemetry and logs every 1 ms
+            links.clk.wait(IDLE_WAIT_S)  # woken by the tick at once
             stages.add("waiting for the clock", time.perf_counter() - t0)
             continue
         tick = _tick_of(smp)

@@ -185,7 +185,10 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                     if not tel_paused:
                         for gs in stations.values():
                             gs.link.discard()  # telemetry only matters to a command's acks
-                    time.sleep(0.002)
+                    # after the last command nothing here is due at a tick (every
+                    # vehicle was promised FOREVER): only a re-published tick, a child's
+                    # exit and the progress line, so 50 Hz; was 500 Hz throughout
+                    time.sleep(0.02 if tel_paused else 0.002)
                     progress.update(sim_t)
                     continue
                 last_tick, sim_t = slowest
