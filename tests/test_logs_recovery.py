@@ -1,7 +1,7 @@
 """Logs that survive a crash (issue 13): the reader recovers a footerless or truncated
 flight.mcap with one warning saying what was lost, refuses garbage with a LogReadError
 naming the file, and the recorder keeps what a kill can take to ≤ CHUNK_PERIOD_S
-(0.25 s; the issue asks ≤ 0.5 s) of sim time.  No test here looks at a wall clock."""
+(0.15 s; the issue asks ≤ 0.5 s) of sim time.  No test here looks at a wall clock."""
 
 import mmap
 import os
@@ -61,17 +61,20 @@ def good(tmp_path_factory):
     return folder / "flight.mcap"
 
 
-def _chunk_ends(path):
-    """[(end offset of the chunk record, messages in chunks up to it)], from mcap directly."""
+def _chunk_ends(path, starts=False):
+    """[(end offset of the chunk record, messages in chunks up to it)], from mcap directly
+    (``starts``: also the offset where each chunk record begins)."""
     from mcap.records import Chunk, Message
     from mcap.stream_reader import StreamReader, breakup_chunk
 
     out, n = [], 0
     with open(path, "rb") as f:
+        begin = f.tell()
         for r in StreamReader(f, emit_chunks=True).records:
             if isinstance(r, Chunk):
                 n += sum(isinstance(x, Message) for x in breakup_chunk(r))
-                out.append((f.tell(), n))
+                out.append((f.tell(), n, begin) if starts else (f.tell(), n))
+            begin = f.tell()
     return out
 
 
@@ -99,13 +102,14 @@ def test_a_good_file_loads_without_a_warning(good):
 def test_a_truncated_copy_loads_with_one_warning(good, tmp_path, where):
     ends = _chunk_ends(good)
     assert len(ends) >= 8  # the time bound makes ≥ 24 chunks of 6 s
+    first_start = _chunk_ends(good, starts=True)[0][2]
     full, _ = _read_all(good)
     size = good.stat().st_size
     cut, expect = {
         "mid-chunk": (ends[4][0] - 300, ends[3][1]),
         "chunk end": (ends[5][0], ends[5][1]),
         "in the last chunk": (ends[-1][0] - 100, ends[-2][1]),
-        "before the first chunk": (ends[0][0] - 5000, 0),
+        "before the first chunk": ((first_start + ends[0][0]) // 2, 0),  # inside it
         "in the summary": (size - 40, ends[-1][1]),
     }[where]
     p = tmp_path / "flight.mcap"

@@ -17,8 +17,8 @@ rest in JSON (message encoding ``json``, schema encoding ``jsonschema``):
     /clock               vtrack.ClockTick           lockstep ticks as the companion took them
     /companion/command   vtrack.Command             ground-station commands and the replies
 
-**A killed recorder loses at most the last** :data:`CHUNK_PERIOD_S` **(0.25 s) of sim
-time.**  Messages go to disk a zstd chunk at a time; a chunk is closed, written and
+**A killed recorder loses at most the last** :data:`CHUNK_PERIOD_S` **(0.15 s) of sim
+time** (threaded, as in the companion: plus :data:`QUEUE_S`, 0.1 s, still queued).  Messages go to disk a zstd chunk at a time; a chunk is closed, written and
 flushed to the OS when it reaches :data:`CHUNK_BYTES` (uncompressed) and, before any
 message whose time is more than :data:`CHUNK_PERIOD_S` past the newest message already
 on disk, so the open chunk (all a SIGKILL can take) never spans more than that.  Without
@@ -55,12 +55,13 @@ __all__ = ["FlightRecorder", "SCHEMAS", "TOPICS", "PROTOBUF_TOPICS", "CHUNK_PERI
 
 LOG_FORMAT = 2  # 1: all JSON, base64 bytes (before); 2: frames and MAVLink in protobuf
 
-# the most sim time a killed recorder may lose (the bound is ≤ 0.5 s; 0.25 s keeps a kill
-# after 25 s of a leader-follow flight under 1 % of its messages, for +0.5 % of file size:
-# bench/recorder_kill.py)
-CHUNK_PERIOD_S = 0.25
+# the most sim time a killed recorder may lose (the bound is ≤ 0.5 s).  Threaded, a kill
+# loses up to QUEUE_S + CHUNK_PERIOD_S = 0.25 s, under 1 % of a leader-follow flight's
+# messages from 25 s on, for +1 % of file size.  0.25 + 0.2 s before: a kill at 30-36 s
+# under load lost 0.39-0.43 s, 98.6-98.9 %, 2 of 20 (bench/recorder_kill.py)
+CHUNK_PERIOD_S = 0.15
 CHUNK_BYTES = 1 << 20     # a chunk is also closed at this size (uncompressed)
-QUEUE_S = 0.2             # threaded: sim time queued at most before the caller writes
+QUEUE_S = 0.1             # threaded: sim time queued at most before the caller writes
 _MESSAGE_RECORD = 31      # bytes of an MCAP Message record besides its data
 _MAX_T_S = 9.2e9           # log times below 2**63 ns (292 years)
 
@@ -110,8 +111,8 @@ TOPICS = {
 class _PackedChunkIndexes:
     """The mcap Writer's list of chunk indexes (kept for the summary written at close),
     held as their own record bytes: ≈ 150 B a chunk instead of ≈ 1-1.8 kB of Python
-    objects, so a long flight's log costs the companion ≈ 2 MB an hour, not ≈ 25 MB (a
-    chunk every 0.25 s; bench/soak.py).  The Writer only appends and iterates; each
+    objects, so a long flight's log costs the companion ≈ 3.6 MB an hour, not ≈ 40 MB (a
+    chunk every 0.15 s; ≈ 2 and 25 MB measured at 0.25 s with bench/soak.py).  The Writer only appends and iterates; each
     index comes back as the ChunkIndex it was (tested: the same file bytes)."""
 
     def __init__(self):
