@@ -8,7 +8,8 @@ overruled by the pilot mid-follow; the vehicle killed mid-flight; ``sitl run`` k
 Kinds, each trial with fresh processes:
 
 * ``comp-kill``, ``comp-stop3``, ``comp-stop8``, ``hold``, ``land``: a real-time
-  ``sitl vehicle --start air`` and ``sitl companion --follow`` (``--control-rate 100
+  ``sitl vehicle --start air --paused`` (its clock started once the companion answers,
+  as ``sitl run`` does) and ``sitl companion --follow`` (``--control-rate 100
   --telemetry-rate 250``, as tests/test_companion_preemption.py); once the companion has
   been "following" for ``--settle`` s, it is SIGKILLed, SIGSTOPped for 3 or 8 s (then
   SIGCONT), or this script, as the pilot (sysid 255, compid 190), sends DO_SET_MODE
@@ -98,6 +99,11 @@ def _reference(tmp: Path):
         save_intrinsics(tmp / "ref.yaml", K.A, (K.width, K.height))
 
 
+# the vehicle starts paused, its clock started by Tap.play_when_up (the wall bound on its
+# wait for that: the companion's start-up under load)
+PAUSED = ("--paused", "--lockstep-timeout", "120")
+
+
 def _companion(tmp: Path, endpoint: str, *extra) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "vtrack.cli", "companion", "--reference", str(tmp / "ref.png"),
@@ -153,6 +159,22 @@ class Tap:
                      self.s.declare_subscriber(keys.key("mavlink/out", 1), on("out")),
                      self.s.declare_subscriber(keys.key("companion/state", 1), on("state"))]
         self.pub = self.s.declare_publisher(keys.key("mavlink/in", 1))
+
+    def play_when_up(self, timeout: float, proc=None):
+        """Start the paused vehicle's clock once the companion answers a ``state`` query
+        (as ``sitl run`` does in real time): a companion slow to come up on a loaded
+        machine would otherwise meet a leader already out of view and give up."""
+        from vtrack.wire import keys
+        from vtrack.wire.records import CompanionCommand
+
+        req = CompanionCommand("state", {}, None, None).payload()
+
+        def up():
+            return any(r.ok is not None for r in self.s.get(
+                keys.key("companion/command", 1), payload=req, timeout=1.0))
+
+        _wait(up, timeout, "the companion never came up", proc)
+        self.s.put(keys.key("clock/ack", 1), json.dumps({"step": 0, "client": "gcs"}))
 
     def mode(self) -> str | None:
         with self.lock:
@@ -217,11 +239,12 @@ def companion_trial(kind: str, tmp: Path, a) -> dict:
 
     _reference(tmp)
     r = {"kind": kind}
-    with VehicleProcess("--clock", "realtime", "--start", "air", "--no-udp",
+    with VehicleProcess("--clock", "realtime", "--start", "air", "--no-udp", *PAUSED,
                         stats=tmp / "veh.json") as vp:
         tap = Tap(vp.endpoint)
         comp = _companion(tmp, vp.endpoint, "--loss-stop", "20")
         try:
+            tap.play_when_up(a.timeout, comp)
             _wait(tap.following, a.timeout, "the companion never followed",
                   comp)
             time.sleep(a.settle)
@@ -337,7 +360,7 @@ def veh_kill_trial(tmp: Path, a) -> dict:
     _reference(tmp)
     log = tmp / "log"
     r = {"kind": "veh-kill"}
-    with VehicleProcess("--clock", "realtime", "--start", "air", "--no-udp") as vp:
+    with VehicleProcess("--clock", "realtime", "--start", "air", "--no-udp", *PAUSED) as vp:
         tap = Tap(vp.endpoint)
         comp = _companion(tmp, vp.endpoint, "--record", "log", "--vehicle-timeout",
                           f"{VEHICLE_TIMEOUT:g}")
@@ -350,6 +373,7 @@ def veh_kill_trial(tmp: Path, a) -> dict:
         th = threading.Thread(target=read_err, daemon=True)
         th.start()
         try:
+            tap.play_when_up(a.timeout, comp)
             _wait(tap.following, a.timeout, "the companion never followed")
             time.sleep(a.settle)
             vp.proc.kill()
