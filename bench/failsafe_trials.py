@@ -328,7 +328,14 @@ def companion_trial(kind: str, tmp: Path, a) -> dict:
                      and t > t_sim_ev - 0.05), None)
     except (OSError, ValueError, KeyError):
         r["vehicle_offboard_after"] = None  # no summary: counted as re-engaged below
-        t_fs = None
+        t_fs, ev = None, []
+    # the vehicle held before the fault (a companion starved on a loaded machine stopped
+    # streaming first): its failsafe is judged from its own record, but this is no trial
+    # of the fault; counted apart
+    t_early = next((t for t, e in (ev if t_sim_ev is not None else ())
+                    if "offboard lost" in e and t <= t_sim_ev - 0.05), None)
+    if kind not in ("hold", "land") and t_fs is None and t_early is not None:
+        r["held_before_fault_sim_s"] = t_early
     silence = next((float(e.split("offboard lost, ")[1].split(" s after")[0])
                     for t, e in (ev if t_fs is not None else ())
                     if t == t_fs and "s after the last setpoint" in e), None)
@@ -465,16 +472,21 @@ def summarize(rows, kinds):
     print("\nper kind:")
     for kind in kinds:
         allr = [r for r in rows if r["kind"] == kind]
-        rs = [r for r in allr if "never followed" not in r.get("error", "")]
+        rs = [r for r in allr if "never followed" not in r.get("error", "")
+              and "held_before_fault_sim_s" not in r]
+        early = [r for r in allr if "held_before_fault_sim_s" in r]
         for r in rs:  # the verdict again from the figures (files of older versions too)
             if kind.startswith("comp-") and "hold_delay_sim_s" in r:
                 r["ok"] = (r["hold_delay_sim_s"] is not None and not r.get("reengaged")
                            and r["hold_delay_sim_s"] <= LOSS_T + TOL)
         ok = sum(bool(r["ok"]) for r in rs)
-        setup = len(allr) - len(rs)
+        setup = len(allr) - len(rs) - len(early)
         print(f"\n{kind}: {ok}/{len(rs)} pass" +
               (f" ({setup} more never got to the fault: the follow did not start)"
-               if setup else ""))
+               if setup else "") +
+              (f" ({len(early)} more where the vehicle held before the fault, the companion "
+               f"having stopped streaming: re-engaged {sum(bool(r.get('reengaged')) for r in early)})"
+               if early else ""))
         keys = {"comp-kill": ["hold_delay_s", "hold_delay_sim_s"],
                 "comp-stop3": ["hold_delay_s", "hold_delay_sim_s"],
                 "comp-stop8": ["hold_delay_s", "hold_delay_sim_s"],

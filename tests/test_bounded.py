@@ -75,3 +75,24 @@ def test_a_query_dropped_from_a_full_queue_is_answered_at_once(session):
     held.reply(held.key_expr, b"ok")
     held.drop()
     assert [r.ok.payload.to_bytes() for r in second] == [b"ok"]
+
+
+def test_drain_takes_only_what_was_queued_when_called(session):
+    """A reader under a flood that refills the queue as fast as it reads it still gets
+    out of its loop: ``drain()`` yields the samples queued when called, and those that
+    arrive meanwhile wait, in order, for the next call (a fuzzed companion's control
+    loop stayed in ``while try_recv()`` for 21 s)."""
+    ch = BoundedChannel(maxlen=1000, max_bytes=1 << 20)
+    sub = session.declare_subscriber("vtrack/test/drain", ch.callback)  # noqa: F841
+    pub = session.declare_publisher("vtrack/test/drain")
+    for i in range(10):
+        pub.put(b"%d" % i)
+    _until(lambda: len(ch) == 10)
+    first = []
+    for s in ch.drain():
+        first.append(int(s.payload.to_bytes()))
+        pub.put(b"%d" % (100 + len(first)))  # the flood goes on while we read
+    assert first == list(range(10))
+    _until(lambda: len(ch) == 10)
+    assert [int(s.payload.to_bytes()) for s in ch.drain()] == list(range(101, 111))
+    assert list(ch.drain()) == []

@@ -184,3 +184,34 @@ def test_parse_tick_fast_form_equals_the_json_path():
     # other spacing is still a tick
     assert parse_tick(b'{"step":3,"t_ns":12,"frames":1,"telemetry":true}') == \
         Tick(3, 12, 1, False, True)
+
+
+def test_a_datagram_that_is_not_whole_frames_is_resynced_by_start_bytes():
+    """Garbage, truncation and MAVLink 1 go through a bounded resync (start bytes found
+    by a regex, each candidate frame decoded whole): the same messages as pymavlink's
+    byte-by-byte robust parser on a seeded fuzz pool of mutated and random datagrams."""
+    import random
+
+    c = Codec(1, 1)
+    rng = random.Random(5)
+    valid = [c.pack(m) for m in _sample_messages()]
+    pool = [b"\xfd" * 5000, rng.randbytes(65000), bytes(60000)]
+    for _ in range(400):
+        f = bytearray(b"".join(rng.choice(valid) for _ in range(rng.randint(1, 6))))
+        r = rng.random()
+        if r < 0.3:
+            f[rng.randrange(len(f))] ^= 1 << rng.randrange(8)
+        elif r < 0.5:
+            f = f[:rng.randrange(len(f))]
+        elif r < 0.7:
+            f = bytearray(rng.randbytes(rng.randint(1, 40))) + f
+        else:
+            f = f + rng.randbytes(rng.randint(1, 300))
+        pool.append(bytes(f))
+    for data in pool:
+        a, b = Parser(), _SlowParser()
+        got, ref = a.feed(data), b.feed(data)
+        assert [(m.get_type(), m.get_msgbuf()) for m in got] == \
+            [(m.get_type(), m.get_msgbuf()) for m in ref], data[:16]
+        assert a.received == b.received
+        assert (a.bad + a.unknown > 0) == (b.bad + b.unknown > 0)  # something was refused

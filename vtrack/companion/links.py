@@ -216,7 +216,7 @@ class Links:
         t0 = time.perf_counter()
         n = 0
         later = self._tel_later
-        while (smp := self.tel.try_recv()) is not None:
+        for smp in self.tel.drain():  # what is queued now: a flood cannot hold the loop
             n += 1
             att = smp.attachment
             later.append((parse_tel_stamp(att.to_bytes()) if att is not None else None,
@@ -253,14 +253,14 @@ class Links:
 
     def drain_logged(self, comp):
         rec = comp.recorder
-        while (smp := self.truth.try_recv()) is not None:
+        for smp in self.truth.drain():
             if rec is not None:
                 data = smp.payload.to_bytes()
                 try:
                     rec.json("/truth", float(json.loads(data)["t"]), data)
                 except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
                     self.bad += 1
-        while (smp := self.others.try_recv()) is not None:
+        for smp in self.others.drain():
             data = smp.payload.to_bytes()
             n = self.own.get(data, 0)
             if n:  # our own packet coming back: logged once already, when sent
@@ -286,7 +286,7 @@ class Links:
         if self.deferred and self.last_tick is not None:
             due = [d for d in self.deferred if d[1].step <= self.last_tick]
             self.deferred = [d for d in self.deferred if d[1].step > self.last_tick]
-        while (q := self.qbl.try_recv()) is not None:
+        for q in self.qbl.drain():
             payload = q.payload.to_bytes() if q.payload is not None else None
             blob = q.attachment.to_bytes() if q.attachment is not None else None
             cmd = parse(payload, blob)

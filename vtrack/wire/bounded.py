@@ -18,6 +18,7 @@ in a zenoh callback, docs/DESIGN.md).  Same reading interface as zenoh's channel
     ch = BoundedChannel(max_bytes=8 << 20)
     sub = session.declare_subscriber(key, ch.handler())  # keep ``sub`` referenced
     while (s := ch.try_recv()) is not None: ...
+    for s in ch.drain(): ...   # only what was queued when called (bounded per call)
 
 Sizes are those of the payload and attachment as zenoh received them; what a queued
 sample costs in memory is about that plus ~200 bytes of objects, so ``maxlen`` still
@@ -107,6 +108,17 @@ class BoundedChannel:
                 return s
             self._ev.clear()
             return None
+
+    def drain(self):
+        """The samples queued when called, oldest first; those that arrive meanwhile wait
+        for the next call.  Bounded work for the reader: under a flood that refills the
+        queue as fast as it is read, ``while try_recv()`` never ends (a fuzzed companion's
+        control loop stayed in it for 21 s; bench/zenoh_fuzz.py)."""
+        for _ in range(len(self._q)):
+            s = self.try_recv()
+            if s is None:
+                return
+            yield s
 
     def wait(self, timeout: float) -> bool:
         """Block until a sample is queued (True) or ``timeout`` s pass (False)."""

@@ -23,6 +23,7 @@ a cut frame, MAVLink 1) still goes through ``parse_buffer``, counted as before.
 from __future__ import annotations
 
 import os
+import re
 import struct
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -158,8 +159,11 @@ class Parser:
         """Parse one datagram (a zenoh sample or a UDP packet): whole frames only, so the
         parse state starts fresh and garbage in one sample cannot eat the next."""
         data = bytes(data)
-        frames = _whole_v2_frames(data) if self.fast else None
-        if frames is not None:
+        if self.fast:
+            frames = _whole_v2_frames(data)
+            if frames is None:  # garbage, truncation, MAVLink 1: bounded resync
+                frames, bad = _resync_frames(data)
+                self.bad += bad
             return self._decode_frames(frames)
         out = []
         self.mav.buf = bytearray()
@@ -194,7 +198,7 @@ class Parser:
         fast = mav.signing.secret_key is None
         for f in frames:
             try:
-                m = decode_unsigned(f) if fast and not f[2] else None
+                m = decode_unsigned(f) if fast and f[0] == 0xFD and not f[2] else None
                 if m is None:
                     m = mav.decode(bytearray(f))
             except Exception:  # MAVError: bad CRC, refused signature, bad payload
@@ -291,6 +295,42 @@ def _whole_v2_frames(data: bytes):
         out.append(data[i:i + size] if i or size != n else data)
         i += size
     return out if out else None
+
+
+_MAGIC = re.compile(rb"[\xfd\xfe]")
+
+
+def _resync_frames(data: bytes) -> tuple[list, int]:
+    """``data`` that is not a clean run of MAVLink 2 frames, cut into candidate frames
+    (MAVLink 2 or 1, by their length fields) and a count of what is not one, as
+    pymavlink's robust ``parse_buffer`` counts it: a run of bytes before a start byte is
+    one bad, a frame cut short at the end is one bad (a candidate that fails its CRC is
+    the decoder's bad).  The start bytes are found by a regex, not byte by byte in
+    Python: 64 kB of random bytes cost pymavlink ≈ 0.1 s, a fuzz flood of them stalled a
+    companion for 21 s (bench/zenoh_fuzz.py); here ≈ 1 ms."""
+    frames, bad, i, n = [], 0, 0, len(data)
+    while i < n:
+        b = data[i]
+        if b == 0xFD:
+            if i + 3 > n:
+                return frames, bad + 1
+            size = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        elif b == 0xFE:
+            if i + 2 > n:
+                return frames, bad + 1
+            size = 8 + data[i + 1]
+        else:
+            m = _MAGIC.search(data, i)
+            bad += 1
+            if m is None:
+                return frames, bad
+            i = m.start()
+            continue
+        if i + size > n:
+            return frames, bad + 1
+        frames.append(data[i:i + size])
+        i += size
+    return frames, bad
 
 
 class PX4:
