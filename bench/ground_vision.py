@@ -117,6 +117,7 @@ def bench_flight(sc, ref, xs, Rs, duration):
     A = cam.K.A
     old, det, trk = OldGroundVision(ref), GroundVision(ref, track=False), GroundVision(ref)
     ms = {"old": [], "detect": [], "track": []}
+    cpu = {"old": [], "detect": [], "track": []}  # this thread's CPU, ms (load barely moves it)
     err = {"old": [], "detect": [], "track": []}
     lost = {"old": 0, "detect": 0, "track": 0}
     paths, diff = [], []
@@ -125,13 +126,14 @@ def bench_flight(sc, ref, xs, Rs, duration):
         order = order[k % 3:] + order[:k % 3]  # interleave: no path always runs first
         out = {}
         for name, v in order:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             try:
                 img = decode_grey(f.jpeg, f.meta.width, f.meta.height)
                 r = v.process_image(img, A)
             except VisionError:
                 r = None
             ms[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.thread_time() - c0) * 1e3)
             if r is None:
                 lost[name] += 1
                 continue
@@ -154,6 +156,12 @@ def bench_flight(sc, ref, xs, Rs, duration):
     print(f"  ratios: old/track median {res['old'][0] / res['track'][0]:.2f}x, p90 "
           f"{res['old'][1] / res['track'][1]:.2f}x; detect/track median "
           f"{res['detect'][0] / res['track'][0]:.2f}x")
+    print("  CPU of this thread per frame (what the machine's load barely moves; the targets "
+          "are wall-clock, which on a quiet machine is about this):")
+    for name in cpu:
+        c = np.asarray(cpu[name])
+        print(f"  {name:<8} CPU median {np.median(c):6.2f} ms   p90 {np.percentile(c, 90):6.2f} ms"
+              f"   mean {c.mean():6.2f} ms")
     print("accuracy against ground truth:")
     for name in err:
         err_line(name, err[name])
@@ -203,9 +211,13 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--sequence", default=None, help="a recorded run folder or .mcap")
+    ap.add_argument("--opencv-threads", type=int, default=1,
+                    help="cv2.setNumThreads (default 1: what the companion uses)")
     a = ap.parse_args()
+    cv2.setNumThreads(a.opencv_threads)
     print(f"command: python bench/ground_vision.py --duration {a.duration:g}"
-          + (f" --sequence {a.sequence}" if a.sequence else ""))
+          + (f" --sequence {a.sequence}" if a.sequence else "")
+          + f" --opencv-threads {a.opencv_threads}")
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start "
           "(shared: timings are noisy, compare paths within this run)")
     sc = scenario.load("track-circle")

@@ -87,9 +87,13 @@ def bench(name, sc, poses, color):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--opencv-threads", type=int, default=1,
+                    help="cv2.setNumThreads (default 1: what the vehicle uses)")
     args = ap.parse_args()
+    cv2.setNumThreads(args.opencv_threads)
     rng = np.random.default_rng(0)
-    print(f"command: python bench/render_encode.py --frames {args.frames}")
+    print(f"command: python bench/render_encode.py --frames {args.frames} "
+          f"--opencv-threads {args.opencv_threads}")
     print(f"OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}")
     lf = scenario.load("leader-follow")
     tc = scenario.load("track-circle")

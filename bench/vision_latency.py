@@ -45,8 +45,12 @@ def frames(n, sc, scene):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=400)
+    ap.add_argument("--opencv-threads", type=int, default=1,
+                    help="cv2.setNumThreads (default 1: what the companion uses)")
     a = ap.parse_args()
-    print(f"command: python bench/vision_latency.py --frames {a.frames}")
+    cv2.setNumThreads(a.opencv_threads)
+    print(f"command: python bench/vision_latency.py --frames {a.frames} "
+          f"--opencv-threads {a.opencv_threads} (OpenCV threads {cv2.getNumThreads()})")
     sc = scenario.load("leader-follow")
     L = sc.leader
     scene = Scene.from_scenario(sc)
