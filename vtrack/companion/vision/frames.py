@@ -70,9 +70,10 @@ def _jpeg_components(data: bytes):
 def check_exposure(img: np.ndarray, min_std: float = 3.0, sat_level: int = 250,
                    sat_fraction: float = 0.6) -> None:
     """A blank (no contrast) or saturated (mostly clipped) image carries no pattern."""
-    small = img[::8, ::8]
-    clipped = float(np.mean(small >= sat_level))
+    small = np.ascontiguousarray(img[::8, ::8])
+    clipped = np.count_nonzero(small >= sat_level) / small.size
     if clipped > sat_fraction:
         raise VisionError(Reason.SATURATED, f"{100 * clipped:.0f}% of pixels clipped")
-    if float(small.std()) < min_std:
-        raise VisionError(Reason.BLANK, f"contrast σ = {float(small.std()):.1f} DN")
+    sd = float(cv2.meanStdDev(small)[1][0, 0])  # NumPy's std to ~1e-12, 10× cheaper
+    if sd < min_std:
+        raise VisionError(Reason.BLANK, f"contrast σ = {sd:.1f} DN")

@@ -138,13 +138,32 @@ def known_normal_solution(H: np.ndarray, n_star: np.ndarray):
     for any u ⊥ n*, H u = R̄ u, so R̄ = [Hu, Hv, Hu × Hv] [u, v, n*]ᵀ (projected onto
     SO(3)) and x̄/d* = H n* − R̄ n*.  Unique, and well defined even at the goal, where
     the plane normal cannot be recovered from H itself."""
-    n = n_star / np.linalg.norm(n_star)
-    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u /= np.linalg.norm(u)
-    v = np.cross(n, u)
+    u, v, n, B = _normal_basis(n_star)
     a, b = H @ u, H @ v
-    R = project_to_SO3(np.column_stack((a, b, np.cross(a, b))) @ np.column_stack((u, v, n)).T)
+    R = project_to_SO3(np.column_stack((a, b, np.cross(a, b))) @ B)
     return R, H @ n - R @ n
+
+
+_BASES: dict = {}
+
+
+def _normal_basis(n_star: np.ndarray):
+    """(u, v, n, [u, v, n]ᵀ) for n* (fixed once per reference, so worked out once: the
+    same arithmetic, the same bits)."""
+    key = np.asarray(n_star, dtype=float).tobytes()
+    hit = _BASES.get(key)
+    if hit is None:
+        n = n_star / np.linalg.norm(n_star)
+        u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(n, u)
+        hit = (u, v, n, np.column_stack((u, v, n)).T)
+        for x in hit:
+            x.flags.writeable = False
+        if len(_BASES) > 64:  # a process measures against a handful of references
+            _BASES.clear()
+        _BASES[key] = hit
+    return hit
 
 
 def choose_solution(sols, n_star: np.ndarray, H: np.ndarray | None = None,
