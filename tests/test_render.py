@@ -166,3 +166,18 @@ def test_colour_frames_and_metadata_round_trip():
     assert m.intrinsics == K and m.channels == 3 and m.jpeg_quality == 80
     img = cv2.imdecode(np.frombuffer(f0.jpeg, np.uint8), cv2.IMREAD_UNCHANGED)
     assert img.shape == (480, 640, 3)
+
+
+@pytest.mark.parametrize("cells,n", [(16, 2048), (64, 2048), (256, 2048), (6, 40)])
+def test_periodic_cubic_equals_the_middle_of_a_3x3_tiling(cells, n):
+    """The ground tile's octaves: resizing the tile with two wrapped cells around it gives
+    the same bits as resizing a 3×3 tiling and cropping its middle (what it replaced);
+    (6, 40) is not a whole number of texels per cell and takes the tiling itself."""
+    from vtrack.vehicle.camera.render import _periodic_cubic
+
+    lo = np.random.default_rng(cells).standard_normal((cells, cells)).astype(np.float32)
+    want = cv2.resize(np.tile(lo, (3, 3)), (3 * n, 3 * n),
+                      interpolation=cv2.INTER_CUBIC)[n:2 * n, n:2 * n]
+    got = _periodic_cubic(lo, n)
+    assert got.shape == (n, n) and float(np.abs(got).max()) > 0.1
+    assert np.array_equal(got, want)

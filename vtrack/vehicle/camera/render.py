@@ -151,6 +151,23 @@ def marker_texture(dictionary, marker_id: int, size_m: float, dict_name: str,
     return Texture.from_image(tex, size_m / (m * TEXELS_PER_MODULE))
 
 
+def _periodic_cubic(lowres: np.ndarray, n: int, m: int = 2) -> np.ndarray:
+    """``lowres`` (c×c, one period) upsampled bicubically to n×n as one period of its
+    periodic extension: the middle tile of a 3×3 tiling resized to 3n×3n, computed from
+    the tile with ``m`` cells of its wrapped neighbours around it (bicubic reaches two
+    cells), resized to (c + 2m)·n/c.  The scale is the same, n/c, a power of two here, so
+    every output pixel's source coordinate and taps are the same and so are the bits
+    (tests/test_render.py), at 1/10 of the pixels (≈ 1 s less at each scene's start)."""
+    c = lowres.shape[0]
+    r = n // c
+    if r * c != n:  # not a whole number of texels per cell: the 3×3 tiling itself
+        up = cv2.resize(np.tile(lowres, (3, 3)), (3 * n, 3 * n), interpolation=cv2.INTER_CUBIC)
+        return up[n:2 * n, n:2 * n]
+    s = (c + 2 * m) * r
+    up = cv2.resize(np.pad(lowres, m, mode="wrap"), (s, s), interpolation=cv2.INTER_CUBIC)
+    return up[m * r:m * r + n, m * r:m * r + n]
+
+
 def ground_tile_texture(seed: int, texel: float, channels: int = 3) -> Texture:
     """A periodic grass-and-soil tile of GROUND_TILE_TEXELS², drawn with BORDER_WRAP."""
     rng = np.random.default_rng(seed)
@@ -158,9 +175,7 @@ def ground_tile_texture(seed: int, texel: float, channels: int = 3) -> Texture:
     acc = np.zeros((n, n), dtype=np.float32)
     for cells, amp in ((16, 22.0), (64, 12.0), (256, 8.0)):
         lowres = rng.standard_normal((cells, cells)).astype(np.float32)
-        tiled = np.tile(lowres, (3, 3))
-        up = cv2.resize(tiled, (3 * n, 3 * n), interpolation=cv2.INTER_CUBIC)[n:2 * n, n:2 * n]
-        acc += amp * up
+        acc += amp * _periodic_cubic(lowres, n)
     acc += 6.0 * rng.standard_normal((n, n)).astype(np.float32)
     # Blur with wrap-around by padding periodically (GaussianBlur has no BORDER_WRAP).
     p = 8
