@@ -50,7 +50,10 @@ def _preexec():
 
 
 def _child_env() -> dict:
-    return dict(os.environ, VTRACK_PARENT_PID=str(os.getpid()))
+    # one OpenBLAS thread in the children unless the caller chose: their only big matrix
+    # products are the vehicle's marker atlas at start-up (track-circle scene 1.1-1.3 ->
+    # 0.6 CPU s, same bits), and an idle BLAS pool beside the render thread helps nothing
+    return {"OPENBLAS_NUM_THREADS": "1", **os.environ, "VTRACK_PARENT_PID": str(os.getpid())}
 
 
 def _write_atomic(path: Path, text: str):
