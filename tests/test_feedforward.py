@@ -186,8 +186,37 @@ def test_pattern_lost_the_velocity_fades_and_is_not_fed_stale_after_reacquisitio
 def test_a_leader_that_stops_fades_the_feed_forward():
     out = _fly(lambda t: V if t < 10 else np.zeros(3), lambda t: True, 16.0)
     assert _max_fed(out, 9.5, 10.0) > 0.5
-    assert _max_fed(out, 10.5, 16.0) < 0.2  # of the 0.54 m/s the stop made stale
+    # in view, the fade runs at accel_down_seen (the law acts on each change of it): of the
+    # 0.54 m/s the stop made stale, < 0.2 once the mismatch has shown the stop (≈ 0.2 s)
+    # and the slew has taken the rest
+    lim = ffm.FadeLimits()
+    t_02 = 10.0 + 0.2 + (float(np.linalg.norm(V)) - 0.2) / lim.accel_down_seen_m_s2
+    assert _max_fed(out, t_02, 16.0) < 0.2
     assert _max_fed(out, 14.0, 16.0) < 0.1
+    # and never faster than that while the frames are fresh
+    fed = np.array([np.linalg.norm(v) for _t, v, _c, _vt in out])
+    assert np.min(np.diff(fed)) >= -lim.accel_down_seen_m_s2 / 250 - 1e-9
+
+
+def test_a_dithering_confidence_moves_the_fed_velocity_at_most_at_the_seen_rate():
+    """The SITL re-acquire flight's τ_y burst (issue 15): with fresh frames, c dipping
+    1 → 0.88 and back (the mismatch ramp on the innovations' noise) moved the fed velocity
+    at the fast 2 m/s² (0.4 rad/s of ω_n per 10 ms tick through k_r/δ3, where 5 N·m gives
+    0.125).  Fresh frames: at most ``accel_down_seen_m_s2``; ageing frames (the pattern
+    being lost): the fast fade still."""
+    from vtrack.companion.control.ff_sources import _Fed
+    lim = ffm.FadeLimits()
+    dt, v = 0.01, np.array([0.5, 0.0, 0.0])
+    for seen, rate in ((True, lim.accel_down_seen_m_s2), (False, lim.accel_down_m_s2)):
+        f = _Fed(lim)
+        f.v = v.copy()
+        f.t = 0.0
+        out = [f.step(k * dt, v, np.zeros(3), 0.88 if k % 7 < 3 else 1.0, seen)[0][0]
+               for k in range(1, 60)]
+        steps = np.diff([v[0]] + out)
+        assert np.min(steps) == pytest.approx(-rate * dt)  # the dips hit the limit ...
+        assert np.min(steps) >= -rate * dt - 1e-12  # ... and no more
+    assert lim.accel_down_seen_m_s2 < lim.accel_down_m_s2
 
 
 # ------------------------------------------------------------------ desired rates
@@ -368,4 +397,22 @@ def test_fade_mismatch_key_reaches_the_confidence_and_is_validated():
     for bad in ([0.3, 0.2], [-0.1, 0.2]):
         t["controller"]["feedforward_fade_mismatch_m_s"] = bad
         with pytest.raises(scenario.ScenarioError, match="feedforward_fade_mismatch_m_s"):
+            scenario.parse(t)
+
+
+def test_fade_down_key_reaches_the_slew_and_is_validated():
+    """controller.feedforward_fade_down_m_s2: the fed velocity's fade while frames are
+    fresh (FadeLimits.accel_down_seen_m_s2), default 0.5; 2.0 is the behaviour before."""
+    sc = scenario.load("leader-follow-ff")
+    assert sc.controller.feedforward_fade_down_m_s2 == 0.5
+    assert Gains.from_scenario(sc).fade_down_seen == 0.5
+    g = dataclasses.replace(Gains.from_scenario(sc), fade_down_seen=2.0)
+    ff = LeaderFeedForward()
+    est = RelativePoseEstimator(10.0, gain=0.04, drift_gain=0.005)
+    ff.step(g, 0.0, est, np.eye(3), 0.0, 0.0)
+    assert ff.fed.lim.accel_down_seen_m_s2 == 2.0 and ff.vel.lim.accel_down_seen_m_s2 == 2.0
+    t, _ = scenario.load_table("leader-follow-ff")
+    for bad in (0.0, -1.0):
+        t["controller"]["feedforward_fade_down_m_s2"] = bad
+        with pytest.raises(scenario.ScenarioError, match="feedforward_fade_down_m_s2"):
             scenario.parse(t)

@@ -413,14 +413,11 @@ def test_sitl_camera_lost_then_found_again_and_reconverges(tmp_path):
     late = pos[tt >= t_back + 5.0]
     assert len(late) >= 10 and np.all(np.isfinite(after)), (len(late), after)
     assert after.max() < 1.5, f"re-engaged, then {after.max():.2f} m away"
-    if late.max() >= 0.2:
-        # Known (turn 7, issue 15): with the faults at exact ticks this flight re-engages at
-        # 9.06 s, is at 0.02-0.06 m by 12.5 s, then a burst of τ_y at ±5 N·m at 14.0-14.3 s
-        # tilts the camera (0.8 m of x_CL error in its frame; the airframe's position is
-        # smooth) and it settles again by 14.5 s.  Not waved through as converged: reported
-        # here as an expected failure until the burst's cause is found.
-        pytest.xfail(f"not re-converged: {late.max():.3f} m in [{t_back + 5:.1f}, "
-                     f"{tt[-1]:.1f}] s (the τ_y burst at ≈ 14 s, issue 15)")
+    # the τ_y burst that once came at ≈ 14 s (±5 N·m, 0.8 m of x_CL error in the camera
+    # frame) was the feed-forward's fade dithering with fresh frames at 2 m/s²
+    # (FadeLimits.accel_down_seen_m_s2, docs/FEEDFORWARD.md); measured since: 0.036 m
+    assert late.max() < 0.2, (f"not re-converged: {late.max():.3f} m in "
+                              f"[{t_back + 5:.1f}, {tt[-1]:.1f}] s")
     print(f"re-engaged at {t_back:.2f} s; max after {after.max():.3f} m, late max {late.max():.3f} m")
 
 

@@ -232,6 +232,12 @@ class Controller:
     # "mismatch" with v̂_L within 0.05 m/s of the truth, model rung figure-eight), and
     # then the law lags the leader and loses it; [0.2, 0.6] kept it (docs/REACQUIRE.md).
     feedforward_fade_mismatch_m_s: list[float] = _f([0.05, 0.25], length=2)
+    # Not in the seed (issue 15), with feedforward ≠ "none": how fast the fed leader velocity
+    # may fade out (m/s²) while the frames are fresh (the law acting on each change; once
+    # they age, the pattern being lost, it goes at 2 m/s²).  0.5 keeps the law's ω_n ask
+    # (k_r/δ3 = 20 s/m) within what 5 N·m gives; 2.0 is the behaviour before, whose fades
+    # saturated τ_y after a re-acquisition (docs/FEEDFORWARD.md, feedforward.FadeLimits).
+    feedforward_fade_down_m_s2: float = _f(0.5, gt=0.0, le=20.0)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)

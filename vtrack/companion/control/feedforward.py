@@ -93,6 +93,16 @@ class FadeLimits:
     # Fading out is faster: a stale velocity goes within ≈ 0.3 s.
     accel_up_m_s2: float = 0.25
     accel_down_m_s2: float = 2.0
+    # ... but only once the frames are ageing (the pattern is being lost, ``age_full_s``):
+    # while they are fresh the law acts on every change of what is fed, and a fade (the
+    # mismatch ramp dithering with the innovations' noise, a stop) moves at most this fast
+    # (m/s², ``controller.feedforward_fade_down_m_s2``).  At 2 m/s² each dip of c was a
+    # 0.02 m/s step of r_p per 10 ms tick, 0.4 rad/s of ω_n through k_r/δ3 = 20 s/m, where
+    # 5 N·m on 0.4 kg·m² follows 0.125: τ_y saturated, the body lagged its ω_n, the
+    # gimbal (following its own command) turned the camera by −η, the innovations and so
+    # the mismatch grew, c dipped again (SITL re-acquire flight, 13.8-14.3 s, issue 15).
+    # 0.5 m/s² asks ≤ 10 rad/s² of ω_n, inside the 12.5 the torque gives.
+    accel_down_seen_m_s2: float = 0.5
     rate_up_rad_s2: float = 0.05  # the same for the fed angular velocity
     rate_down_rad_s2: float = 0.5
 

@@ -74,12 +74,16 @@ class _Fed:
     def __init__(self, lim: FadeLimits):
         self.lim, self.v, self.w, self.t = lim, None, None, None
 
-    def step(self, t, v_I, w_I, c):
+    def step(self, t, v_I, w_I, c, seen: bool = False):
+        """``seen``: the frames are fresh (the law acts on every change): fade out at
+        ``accel_down_seen_m_s2``, else at ``accel_down_m_s2`` (FadeLimits)."""
         lim = self.lim
         dt = 0.0 if self.t is None else t - self.t
         self.t = t
+        down = min(lim.accel_down_m_s2, lim.accel_down_seen_m_s2) if seen \
+            else lim.accel_down_m_s2
         self.v = slew(self.v, c * clip_norm(v_I, lim.max_speed_m_s), dt, lim.accel_up_m_s2,
-                      lim.accel_down_m_s2)
+                      down)
         self.w = slew(self.w, c * clip_norm(w_I, lim.max_rate_rad_s), dt, lim.rate_up_rad_s2,
                       lim.rate_down_rad_s2)
         return self.v, self.w
@@ -101,14 +105,19 @@ class LeaderFeedForward:
         if R_I_F is None:
             return None
         fm = tuple(getattr(g, "fade_mismatch", ()))  # controller.feedforward_fade_mismatch_m_s
-        if len(fm) == 2 and fm != (self.lim.mismatch_full_m_s, self.lim.mismatch_zero_m_s):
+        fd = float(getattr(g, "fade_down_seen", self.lim.accel_down_seen_m_s2))
+        if len(fm) == 2 and (fm, fd) != ((self.lim.mismatch_full_m_s,
+                                          self.lim.mismatch_zero_m_s),
+                                         self.lim.accel_down_seen_m_s2):
             self.lim = dataclasses.replace(self.lim, mismatch_full_m_s=float(fm[0]),
-                                           mismatch_zero_m_s=float(fm[1]))
+                                           mismatch_zero_m_s=float(fm[1]),
+                                           accel_down_seen_m_s2=fd)
             self.vel.lim = self.fed.lim = self.lim
         d = self.dob.step(g, t, v, w_body, R_I_F) if v is not None else None
         R_I_C = np.asarray(R_I_F, float) @ R_F_C(pan, tilt)  # camera → inertial
         v, w, c = self.vel.update(est, t, R_I_C)
-        v, w = self.fed.step(t, v, w, c)
+        seen = est is not None and est.valid and est.age(t) <= self.lim.age_full_s
+        v, w = self.fed.step(t, v, w, c, seen)
         dbar = self.dbar.step(t, R_I_F, g.delta)
         ff = leader_follow_terms(g.feedforward, v, w, 1.0, R_I_C, dbar, self.lim)
         lead = (R_I_C.T @ v, float(est.d_star)) if g.feedforward != "none" and est is not None \

@@ -64,6 +64,8 @@ class Gains:
     position_error_limit_speed: float = 0.0
     # controller.feedforward_fade_mismatch_m_s: [full, zero] of the fade on the mismatch
     fade_mismatch: tuple = (0.05, 0.25)
+    # controller.feedforward_fade_down_m_s2: the fed velocity's fade while frames are fresh
+    fade_down_seen: float = 0.5
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -75,7 +77,7 @@ class Gains:
                    c.gravity_feedforward, v.gravity_m_s2, c.feedforward,
                    c.disturbance_observer_tau_s, c.position_error_limit,
                    c.position_error_limit_speed_m_s,
-                   tuple(c.feedforward_fade_mismatch_m_s))
+                   tuple(c.feedforward_fade_mismatch_m_s), c.feedforward_fade_down_m_s2)
 
 
 def _sinc(x):
