@@ -9,6 +9,7 @@ diverged.
                                          [--loss] [--reacquire] [--visibility]
                                          [--limit-speed V] [--search-after S]
                                          [--fade-mismatch FULL,ZERO]
+                                         [--settle-law XBAR,ETHETA] [--fade-down A]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -124,8 +125,13 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["position_error_limit_speed_m_s"] = opts["limit_speed"]
     if opts.get("fade_mismatch"):
         c["feedforward_fade_mismatch_m_s"] = list(opts["fade_mismatch"])
+    if opts.get("fade_down"):
+        c["feedforward_fade_down_m_s2"] = opts["fade_down"]
     if opts.get("search_after") and opts["reacquire"]:
         c["reacquire"] = dict(c.get("reacquire", {}), search_after_s=opts["search_after"])
+    if opts.get("settle_law") and opts["reacquire"]:
+        xb, et = opts["settle_law"]
+        c["reacquire"] = dict(c.get("reacquire", {}), settle_xbar_h=xb, settle_e_theta_rad=et)
     sc0 = scenario.parse(t)
     sc, visible = scenario_for(sc0, path_name, height, lateral, yaw_off, tilt)
     v = t["vehicle"]
@@ -216,9 +222,15 @@ def _one(args):
         c = dataclasses.replace(c, position_error_limit_speed_m_s=opts["limit_speed"])
     if opts.get("fade_mismatch"):
         c = dataclasses.replace(c, feedforward_fade_mismatch_m_s=list(opts["fade_mismatch"]))
+    if opts.get("fade_down"):
+        c = dataclasses.replace(c, feedforward_fade_down_m_s2=opts["fade_down"])
     if opts.get("search_after"):
         c = dataclasses.replace(c, reacquire=dataclasses.replace(
             c.reacquire, search_after_s=opts["search_after"]))
+    if opts.get("settle_law"):
+        c = dataclasses.replace(c, reacquire=dataclasses.replace(
+            c.reacquire, settle_xbar_h=opts["settle_law"][0],
+            settle_e_theta_rad=opts["settle_law"][1]))
     base = dataclasses.replace(base, controller=c)
     loss = opts["loss"] or base.controller.reacquire.enabled
     if seed > 0:  # a perturbed start, as the ladder's
@@ -284,6 +296,11 @@ def main():
     ap.add_argument("--search-after", type=float, default=None, metavar="S",
                     help="controller.reacquire.search_after_s (the search starts after S "
                     "s lost instead of companion.loss_hold_s)")
+    ap.add_argument("--settle-law", default=None, metavar="XBAR,ETHETA",
+                    help="controller.reacquire.settle_xbar_h, settle_e_theta_rad (re-engage "
+                    "on the law's own errors too)")
+    ap.add_argument("--fade-down", type=float, default=None, metavar="A",
+                    help="controller.feedforward_fade_down_m_s2 (m/s²)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -294,10 +311,14 @@ def main():
     args_scenario[2] = {"loss": a.loss, "reacquire": a.reacquire, "visibility": a.visibility,
                         "limit_speed": a.limit_speed, "search_after": a.search_after,
                         "fade_mismatch": None if a.fade_mismatch is None else
-                        [float(x) for x in a.fade_mismatch.split(",")]}
+                        [float(x) for x in a.fade_mismatch.split(",")],
+                        "settle_law": None if a.settle_law is None else
+                        [float(x) for x in a.settle_law.split(",")],
+                        "fade_down": a.fade_down}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
+                             "settle_law", "fade_down",
                              "tilts", "cells")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))

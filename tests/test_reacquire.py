@@ -487,8 +487,39 @@ def test_settle_needs_frames_and_the_keys_reach_the_limits():
     assert not s2.ready(5.9, np.zeros(3)) and s2.ready(6.0, np.zeros(3))  # settle_s
 
 
+def test_settle_on_the_law_errors_waits_for_x_bar_h_and_e_theta():
+    """controller.reacquire.settle_xbar_h / settle_e_theta_rad (0 = off): the camera at
+    the settling target is not enough while the law's own errors are large (a camera turned
+    0.3 rad with x̄_h making up for it, roa7's model-rung figure); settle_s still ends it."""
+    t, _ = scenario.load_table("leader-follow")
+    t["controller"]["reacquire"] = {"enabled": True, "settle_frames": 2, "settle_s": 3.0,
+                                    "settle_xbar_h": 0.02, "settle_e_theta_rad": 0.05}
+    lim = reacquire.SearchLimits.from_scenario(scenario.parse(t))
+    assert (lim.settle_xbar_h, lim.settle_e_theta_rad) == (0.02, 0.05)
+    off = dataclasses.replace(lim, settle_xbar_h=0.0, settle_e_theta_rad=0.0)
+    p = np.array([0.0, 0.0, 10.0])  # the leader d* straight below: the camera at its target
+    turned = (exp_so3(np.array([0.3, 0.0, 0.0])), np.array([0.0, -0.3, 0.0]))
+    for lims, ready_when_turned in ((lim, False), (off, True)):
+        s = reacquire.Search(lims)
+        s.start(0.0, p, np.zeros(3))
+        for k in range(3):
+            assert s.law_errors(*turned)[1] == pytest.approx(0.3)
+            s.seen(0.1 * k, p, 10.0, 0.0, None, t_meas=0.1 * k)
+        assert s.ready(0.25, np.zeros(3)) is ready_when_turned
+        assert s.ready(3.0, np.zeros(3))  # settle_s after the sighting, either way
+    s = reacquire.Search(lim)
+    s.start(0.0, p, np.zeros(3))
+    for k in range(3):
+        s.law_errors(exp_so3(np.array([0.01, 0.0, 0.0])), np.array([0.005, 0.0, 0.0]))
+        s.seen(0.1 * k, p, 10.0, 0.0, None, t_meas=0.1 * k)
+    assert s.ready(0.25, np.zeros(3))  # both within their keys
+    s.law_errors(np.eye(3), np.array([0.03, 0.0, 0.0]))
+    assert not s.ready(0.26, np.zeros(3))  # x̄_h 0.03 from x̄_h,ref = 0
+
+
 @pytest.mark.parametrize("key,value", [("settle_frames", 0), ("settle_s", 0.0),
-                                       ("engage_ramp_s", -1.0), ("settle_position_m", 0.0)])
+                                       ("engage_ramp_s", -1.0), ("settle_position_m", 0.0),
+                                       ("settle_xbar_h", -0.1), ("settle_e_theta_rad", 4.0)])
 def test_settle_keys_are_validated(key, value):
     t, _ = scenario.load_table("leader-follow")
     t["controller"]["reacquire"] = {key: value}

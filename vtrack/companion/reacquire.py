@@ -93,6 +93,9 @@ class SearchLimits:
     settle_frames: int = 10  # measured frames since the sighting, at least
     engage_ramp_s: float = 3.0  # the law's error ramped in over this (EngageRamp; 0: none)
     search_after_s: float = 0.0  # the search starts after this long lost (0: loss_hold_s)
+    # and, > 0, on the law's own errors: ‖x̄_h − x̄_h,ref‖ and ‖e_θ‖ (rad) below these
+    settle_xbar_h: float = 0.0
+    settle_e_theta_rad: float = 0.0
 
     @classmethod
     def from_scenario(cls, sc) -> "SearchLimits":
@@ -103,7 +106,8 @@ class SearchLimits:
                    settle_speed_m_s=r.settle_speed_m_s, settle_s=r.settle_s,
                    settle_position_m=r.settle_position_m, settle_yaw_rad=r.settle_yaw_rad,
                    settle_frames=r.settle_frames, engage_ramp_s=r.engage_ramp_s,
-                   search_after_s=r.search_after_s)
+                   search_after_s=r.search_after_s, settle_xbar_h=r.settle_xbar_h,
+                   settle_e_theta_rad=r.settle_e_theta_rad)
 
     def lost_after(self, loss_hold_s: float) -> float:
         """How long without a measured frame before the search takes over: ``search_after_s``
@@ -199,6 +203,7 @@ class Search:
         self.yaw_err = 0.0  # the leader's heading − the body's (rad), while settling
         self.frames = 0  # frames that measured the pattern since the sighting
         self.t_meas = None  # the last one's exposure time
+        self.law_err = (math.inf, math.inf)  # (‖x̄_h − x̄_h,ref‖, ‖e_θ‖) of the last frame
 
     def start(self, t, p_I, v_L_I) -> str | None:
         """A loss: start a search from the prediction; returns why not (gave up) or None."""
@@ -211,6 +216,7 @@ class Search:
         self.climbed = 0.0
         self.seen_at = None
         self.frames, self.t_meas = 0, None
+        self.law_err = (math.inf, math.inf)
         return None
 
     def bearing_deg(self) -> float:
@@ -281,10 +287,21 @@ class Search:
         if t - self.seen_at >= self.lim.settle_s:
             return True
         dv = np.asarray(v_I, float) - np.array([self.v_L[0], self.v_L[1], 0.0])
-        return bool(self.frames >= self.lim.settle_frames and
-                    np.linalg.norm(dv) < self.lim.settle_speed_m_s and
-                    np.linalg.norm(self._pose_error()) < self.lim.settle_position_m and
-                    abs(self.yaw_err) < self.lim.settle_yaw_rad)
+        lim = self.lim
+        law = ((lim.settle_xbar_h <= 0 or self.law_err[0] < lim.settle_xbar_h) and
+               (lim.settle_e_theta_rad <= 0 or self.law_err[1] < lim.settle_e_theta_rad))
+        return bool(self.frames >= lim.settle_frames and law and
+                    np.linalg.norm(dv) < lim.settle_speed_m_s and
+                    np.linalg.norm(self._pose_error()) < lim.settle_position_m and
+                    abs(self.yaw_err) < lim.settle_yaw_rad)
+
+    def law_errors(self, R_bar, xbar_h):
+        """The law's own errors now, for ``settle_xbar_h`` / ``settle_e_theta_rad``:
+        (‖x̄_h − x̄_h,ref‖ of (30), ‖e_θ‖ = ‖log R̄‖ of (23), rad)."""
+        from vtrack.geometry.so3 import log_so3
+        self.law_err = (float(np.linalg.norm(np.asarray(xbar_h, float) - self.xh_ref)),
+                        float(np.linalg.norm(log_so3(np.asarray(R_bar)))))
+        return self.law_err
 
     def observe(self, t, est, R_I_F, pan, tilt):
         """A frame measured the pattern during the search (``est``: the fresh estimator,
@@ -296,6 +313,7 @@ class Search:
         if self.seen_at is None:
             warm_start(est, self.v_L, R_I_C)
         Rb, xh = est.estimate(t)
+        self.law_errors(Rb, xh)
         self.seen(t, predict_leader_I(Rb, xh, d, R_I_F, pan, tilt)[0], d,
                   leader_yaw_error(Rb, R_I_F, pan, tilt), R_I_C @ (d * (E3 + self.xh_ref)),
                   est.t_meas)

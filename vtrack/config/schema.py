@@ -166,6 +166,14 @@ class Reacquire:
     # companion.loss_hold_s (0: loss_hold_s, as before): the law otherwise runs blind on a
     # propagated estimate for loss_hold_s (1 s swung the follower ±1.5 m at ±5 N·m)
     search_after_s: float = _f(0.0, ge=0.0, le=10.0)
+    # settle on the law's own errors too (0: off, as before): re-engage only once
+    # ‖x̄_h − x̄_h,ref‖ (30) is below settle_xbar_h and ‖e_θ‖ = ‖log R̄‖ (23) below
+    # settle_e_theta_rad (or settle_s after the sighting).  The camera's position can be
+    # within settle_position_m while x̄_h and R̄ are far apart (a camera turned 0.3 rad with
+    # x̄_h making up for it), and the law's coupled x̄_h / e_θ convergence from there
+    # swung the body away (SITL figure-eight, roa7).  docs/REACQUIRE.md
+    settle_xbar_h: float = _f(0.0, ge=0.0, le=1.0)
+    settle_e_theta_rad: float = _f(0.0, ge=0.0, le=3.2)
 
 
 @dataclass(frozen=True)
