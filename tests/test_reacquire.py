@@ -556,27 +556,3 @@ def test_search_after_s_is_validated(value):
     t.setdefault("controller", {})["reacquire"] = {"search_after_s": value}
     with pytest.raises(scenario.ScenarioError, match="search_after_s"):
         scenario.parse(t)
-
-
-def test_visibility_axis_first_spares_the_tilt_and_scales_the_turn():
-    """controller.visibility.axis_first: near the image's edge a turn about the optical
-    axis pushes the corners out; scaled first and alone, it leaves the rest of the rotation
-    (here a tilt that re-centres the pattern) as the law asked, where one factor on
-    everything froze both (model rung, line with stops from 5 m, e_θ,z = π)."""
-    K = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
-    uv = np.array([[320.0 + 150, 240.0 + 200], [320.0 - 150, 240.0 + 200],
-                   [320.0 + 150, 240.0 - 60], [320.0 - 150, 240.0 - 60]])  # low in the image
-    Z = np.full(4, 10.0)
-    Un = np.array([5.9, 0.0, 0.0, 1.0, 0.0, 0.0])  # the body yawing at 1 rad/s, level
-    Un[1] = -0.3  # and rolling: with pan = tilt = 0, ω_C = ω_n
-    args = (uv, Z, K.fx, (K.cx, K.cy), (K.width, K.height), 0.0, 0.0, np.zeros(3), 0.2, 10.0)
-    one, s1 = limit_rates(Un, *args)
-    first, s2 = limit_rates(Un, *args, axis_first=True)
-    assert s1 < 0.9 and one[1] == pytest.approx(Un[1] * s1)  # everything scaled
-    assert first[1] == pytest.approx(Un[1])  # the roll kept ...
-    assert 0.0 <= first[3] < Un[3] and first[3] == pytest.approx(s2 * Un[3])  # the yaw scaled
-    w_C = first[1:4]
-    assert visibility_scale(uv, Z, K.fx, (K.cx, K.cy), (K.width, K.height), np.zeros(3), w_C,
-                            0.2, 10.0) >= 1.0 - 1e-6  # and the features stay in view
-    t, _ = scenario.load_table("leader-follow-ff")
-    assert scenario.parse(t).controller.visibility.axis_first is False  # off by default

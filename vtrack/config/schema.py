@@ -185,9 +185,6 @@ class Visibility:
     enabled: bool = _f(False)
     horizon_s: float = _f(0.2, gt=0.0, le=2.0)
     margin_px: float = _f(10.0, ge=0.0, le=200.0)
-    # scale the camera's rotation about its optical axis first, the whole rotation only if
-    # that is not enough (false: one factor on every rate, as before); visibility.py
-    axis_first: bool = _f(False)
 
 
 @dataclass(frozen=True)

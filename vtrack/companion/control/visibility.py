@@ -68,38 +68,14 @@ def visibility_scale(uv, Z, f, c, size, v_C, w_C, horizon_s, margin_px) -> float
     return float(min(1.0, max(0.0, s)))
 
 
-def limit_rates(Un, uv, Z, f, c, size, pan, tilt, v_F, horizon_s, margin_px,
-                axis_first: bool = False):
+def limit_rates(Un, uv, Z, f, c, size, pan, tilt, v_F, horizon_s, margin_px):
     """Ū_n (50) with ω_n and θ̇_c scaled by :func:`visibility_scale`; returns (Ū_n, s).
-    ``v_F`` is the body's velocity in F.
-
-    ``axis_first`` (``controller.visibility.axis_first``; not in the seed): the camera's
-    rotation about its optical axis, ω_C,z, is scaled first, alone (taken out of ω_n, the
-    body's rate, as R_C^F (s_z − 1) ω_C,z e3); the whole rotation is scaled only if that
-    cannot keep the features in view.  Why (model rung, line with stops from 5 m with the
-    leader behind, e_θ,z = π): near the image's edge the yaw turn is what pushes the
-    corners out, and one factor on everything froze the law's turn *and* the tilt that
-    would re-centre the pattern (s = 0 for 7 s, e_θ,z stuck at 2.6-2.8 rad, the pattern
-    lost at 7.4 s)."""
+    ``v_F`` is the body's velocity in F."""
     Un = np.array(Un, float)
     R_FC = R_F_C(pan, tilt)
     w_C = R_FC.T @ (Un[1:4] + J_c(pan) @ Un[4:6])
     v_C = R_FC.T @ np.asarray(v_F, float)
     s = visibility_scale(uv, Z, f, c, size, v_C, w_C, horizon_s, margin_px)
-    if s < 1.0 and axis_first:
-        e3 = np.array([0.0, 0.0, 1.0])
-        w_xy = w_C - w_C[2] * e3  # the rotation without its optical-axis part
-        if visibility_scale(uv, Z, f, c, size, v_C, w_xy, horizon_s, margin_px) >= 1.0:
-            # the largest s_z: uv moved by (w_xy + s_z w_z e3) stays in; the rotational
-            # image motion is linear in s_z, so bisect on the monotone feasibility
-            lo, hi = 0.0, 1.0
-            for _ in range(20):
-                mid = 0.5 * (lo + hi)
-                ok = visibility_scale(uv, Z, f, c, size, v_C, w_xy + mid * w_C[2] * e3,
-                                      horizon_s, margin_px) >= 1.0
-                lo, hi = (mid, hi) if ok else (lo, mid)
-            Un[1:4] += R_FC @ ((lo - 1.0) * w_C[2] * e3)
-            return Un, lo
     if s < 1.0:
         Un[1:6] *= s
     return Un, s
