@@ -34,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 import _common  # noqa: F401
@@ -42,10 +43,18 @@ import numpy as np
 from vtrack import config as scenario
 
 
-def perturbed_table(seed: int):
-    """The leader-follow table with bench/ladder_leader_follow.py's perturbed start."""
+def perturbed_table(seed: int, sets=()):
+    """The leader-follow table with bench/ladder_leader_follow.py's perturbed start, and
+    ``sets`` ("controller.visibility.enabled=true", ...) applied to every arm alike."""
     rng = np.random.default_rng(seed)
     table, _ = scenario.load_table("leader-follow")
+    for kv in sets:
+        key, _, val = kv.partition("=")
+        *parents, leaf = key.split(".")
+        node = table
+        for k in parents:
+            node = node.setdefault(k, {})
+        node[leaf] = tomllib.loads(f"v = {val}")["v"]
     v = table["vehicle"]
     table["seed"] = seed
     v["initial_position_m"] = [float(x) for x in np.array(v["initial_position_m"]) +
@@ -55,14 +64,16 @@ def perturbed_table(seed: int):
     return table
 
 
-def fly(path: str, seed: int, duration: float, root: Path, extra=()) -> dict:
+def fly(path: str, seed: int, duration: float, root: Path, extra=(), sets=()) -> dict:
     out = root / f"{path}-{seed}"
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
-        f.write(scenario.dumps(perturbed_table(seed)))
+        f.write(scenario.dumps(perturbed_table(seed, sets)))
     cmd = [sys.executable, "-m", "vtrack.cli", "run", f.name, "--duration", f"{duration:g}",
            "--out", str(out), "--no-progress", "--no-report"]
     if path == "standard":
         cmd += ["--companion-link", "standard", *extra]
+    elif path == "standard-clock":  # the standard link on a wall-clock grid (as before)
+        cmd += ["--companion-link", "standard", "--companion-args", "--pace clock", *extra]
     elif path == "zenoh-rt":  # the zenoh path in real time: what real time alone costs
         cmd += ["--realtime", *extra]
     t0 = time.perf_counter()
@@ -87,6 +98,7 @@ def fly(path: str, seed: int, duration: float, root: Path, extra=()) -> dict:
     sl = c.get("standard_link")
     if sl:
         clk = sl["clock"]
+        r["pace"] = sl.get("pace")
         t_first = (v.get("video") or {}).get("t_first")
         pts0 = clk["stream"].get("pts0_ap_s")
         bias_ms = None if t_first is None or pts0 is None else 1e3 * (pts0 - t_first)
@@ -118,24 +130,32 @@ def main():
     ap.add_argument("--paths", default="standard,zenoh")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="real-time paths: sitl run --rt-priority N (SCHED_RR children)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a scenario key for every arm alike (TOML value), e.g. "
+                         "controller.visibility.enabled=true; repeatable")
+    ap.add_argument("--seeds", help="the starts to fly, e.g. 3 or 1,3 (default "
+                                    "0..starts-1)")
     a = ap.parse_args()
     extra = ["--rt-priority", str(a.rt_priority)] if a.rt_priority else []
     print(f"command: python bench/standard_link.py --starts {a.starts} --duration "
           f"{a.duration:g} --paths {a.paths}"
           + (f" --rt-priority {a.rt_priority}" if a.rt_priority else "")
+          + "".join(f" --set {kv}" for kv in a.set)
+          + (f" --seeds {a.seeds}" if a.seeds else "")
           + f" (scheduler: {os.sched_getscheduler(0)}, 0 = normal, 2 = SCHED_RR)")
     print(f"load before: {uptime()}")
     root = Path(tempfile.mkdtemp(prefix="vtrack-standard-"))
     rows = []
-    for seed in range(a.starts):
+    seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else range(a.starts)
+    for seed in seeds:
         for path in a.paths.split(","):
-            r = fly(path, seed, a.duration, root, extra)
+            r = fly(path, seed, a.duration, root, extra, a.set)
             rows.append(r)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
                               for k, v in r.items()}), flush=True)
     print(f"load after: {uptime()}")
     print(f"\nrun folders: {root}")
-    print(f"\n{'path':9} {'conv':>5} {'pos RMS m':>10} {'ori RMS':>8} {'τ RMS N·m':>20} "
+    print(f"\n{'path':14} {'conv':>5} {'pos RMS m':>10} {'ori RMS':>8} {'τ RMS N·m':>20} "
           f"{'at lim':>7} {'e→c p50/p99 ms (measured)':>26} {'true p50/p99':>14} "
           f"{'vehicle RTF':>11}")
     summ = {}
@@ -146,17 +166,27 @@ def main():
         summ[path] = float(np.mean(pos)) if pos else None
         for r in rs:
             tq = r.get("torque_rms")
-            print(f"{path:9} {('yes' if r['ok'] else 'NO'):>5} {fmt(r.get('pos_rms')):>10} "
+            print(f"{path:14} {('yes' if r['ok'] else 'NO'):>5} {fmt(r.get('pos_rms')):>10} "
                   f"{fmt(r.get('ori_rms'), '{:.4f}'):>8} "
                   f"{('-' if not tq else ' '.join(f'{x:.2f}' for x in tq)):>20} "
                   f"{fmt(r.get('at_limit'), '{:.3f}'):>7} "
                   f"{fmt(r.get('e2c_p50'), '{:.1f}') + ' / ' + fmt(r.get('e2c_p99'), '{:.1f}'):>26} "
                   f"{fmt(r.get('true_p50'), '{:.1f}') + ' / ' + fmt(r.get('true_p99'), '{:.1f}'):>14} "
                   f"{fmt(r.get('vehicle_rtf'), '{:.2f}'):>11}")
-        print(f"{path:9} {len(ok)}/{len(rs)} converged; mean position RMS {fmt(summ[path])} m")
+        print(f"{path:14} {len(ok)}/{len(rs)} converged; mean position RMS {fmt(summ[path])} m")
     if summ.get("standard") and summ.get("zenoh"):
         print(f"\nstandard / zenoh position RMS: {summ['standard'] / summ['zenoh']:.3f} "
               "(target ≤ 1.2)")
+    zen = {r["seed"]: r for r in rows if r["path"] == "zenoh" and r.get("torque_rms")}
+    for path in a.paths.split(","):
+        pair = [(r["torque_rms"], zen[r["seed"]]["torque_rms"]) for r in rows
+                if r["path"] == path and path != "zenoh" and r.get("torque_rms")
+                and r["seed"] in zen]
+        if pair:  # the same start's lockstep flight: τ differs from start to start
+            q = np.array([[x[0] / y[0], x[1] / y[1]] for x, y in pair])
+            print(f"{path} / zenoh τ RMS, same start, roll / pitch: mean "
+                  f"{q[:, 0].mean():.2f} / {q[:, 1].mean():.2f} (range "
+                  f"{q.min():.2f}-{q.max():.2f}, {len(pair)} starts)")
     std = [r for r in rows if r["path"] == "standard" and r.get("true_p50") is not None]
     if std:
         print("standard link exposure → command, true (bias-corrected), pooled medians: p50 "

@@ -148,6 +148,11 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     s.add_argument("--hover-thrust", type=float, metavar="T",
                    help="PX4's normalised hover thrust (default: MPC_THR_HOVER read from "
                         "the autopilot, else the airframe's m g / thrust_max)")
+    s.add_argument("--pace", choices=("telemetry", "clock"), default="telemetry",
+                   help="a control period per new autopilot state (ODOMETRY and its "
+                        "gimbal status, as lockstep's ticks: default) or on a wall-clock "
+                        "grid at control_rate_hz, a vision result running one at once "
+                        "(clock, as before)")
     s.add_argument("--dry-run", action="store_true",
                    help="compute and log every command but send no setpoint, mode change "
                         "or gimbal command (ground checks, props off)")

@@ -428,6 +428,8 @@ class StandardLink:
         self.uncertainty_ms: deque = deque(maxlen=20000)
         self.timing_weights: deque = deque(maxlen=20000)  # (w_R, w_x) per frame used
         self.latest_clock: dict = {}
+        self.pace = "clock"  # run_standard's --pace
+        self.stale_periods = 0  # telemetry pace: periods run without a new state
         self._said_ready = False
         if dry_run:
             comp.engagement_factory = DryRunEngagement
@@ -665,10 +667,54 @@ class StandardLink:
                 break
         return best if best is not None else (self.comp.gim[0], self.comp.gim[1])
 
+    def wait_state(self, timeout: float, stages=None, grace: float = 1e-3) -> bool:
+        """``--pace telemetry``: block on the MAVLink link until the autopilot's next state
+        is in — a new ODOMETRY and the gimbal status of the same step (its
+        ``time_boot_ms``, whole ms, within 1.5 ms of the ODOMETRY's time), or ``grace`` s after the
+        ODOMETRY if no such status comes (a gimbal streaming at its own rate) — pumping
+        what arrives.  True if a new state came within ``timeout`` s (wall).
+
+        Why: on a wall-clock grid of the same rate as the telemetry, a period often took
+        the same ODOMETRY as the one before it (12-17 % of periods at 250 + 250 Hz) and
+        the next one skipped a sample, and a vision result ran an extra period at once;
+        the setpoints then changed in uneven steps, which the vehicle's rate loop (58)
+        turns into torque (k_η = 100 N·m·s/rad): τ RMS 0.18-0.25 N·m against lockstep's
+        0.14-0.16, where every tick computes once on its own state (docs/REAL_DRONE.md)."""
+        import select
+
+        comp = self.comp
+        fd = getattr(self.mav.conn, "fd", None)
+        t_old = comp.odo[0] if comp.odo is not None else None
+        now = time.perf_counter()
+        end = now + timeout
+        got = None  # wall time the new ODOMETRY was seen
+        while True:
+            if got is None and comp.odo is not None and comp.odo[0] != t_old:
+                got = now
+            if got is not None:
+                g = self.gimbal_hist[-1][0] if self.gimbal_hist else None
+                if (g is not None and g >= comp.odo[0] - 1.5e-3) or now - got >= grace:
+                    return True
+                wait = min(got + grace, end) - now
+            else:
+                wait = end - now
+            if wait <= 0:
+                return got is not None
+            if fd is None:  # (a connection without a file descriptor: poll)
+                time.sleep(min(wait, 2e-4))
+            else:
+                try:
+                    select.select([fd], [], [], wait)
+                except (OSError, ValueError):
+                    time.sleep(min(wait, 2e-4))
+            self.pump(stages)
+            now = time.perf_counter()
+
     def stats(self) -> dict:
         u = list(self.uncertainty_ms)
         return {"mavlink": self.mav.url, "video": None if self.video is None else self.video.url,
-                "dry_run": self.dry_run, "sent": dict(self.mav.sent),
+                "dry_run": self.dry_run, "pace": self.pace,
+                "stale_periods": self.stale_periods, "sent": dict(self.mav.sent),
                 "withheld": dict(self.withheld), "received": self.mav.received,
                 "bad": self.mav.bad,
                 "hover_thrust": self.hover, "hover_source": self.hover_source,
@@ -765,11 +811,28 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
     period = 1.0 / comp.cfg.control_rate_hz
     next_t, last_state = time.perf_counter(), -1.0
     fresh: list = []
+    pace = getattr(args, "pace", "clock")
+    link.pace = pace
+    # telemetry pace: a period per new state; none within this, one anyway (the stream
+    # must not stop: PX4 leaves OFFBOARD after COM_OF_LOSS_T without setpoints)
+    stale_after = 2.5 / min(comp.cfg.control_rate_hz, comp.cfg.telemetry_rate_hz)
+    t_prev = None
     try:
         while not stop.is_set():
-            next_t, run = rts.wait(next_t, period, results, fresh)
-            if not run:
-                continue
+            if pace == "telemetry":
+                t_wait = time.perf_counter()
+                if not link.wait_state(stale_after, stages) and comp.odo is not None:
+                    link.stale_periods += 1
+                now = time.perf_counter()
+                rts.period(t_wait, now)  # (lateness: the wait for the state)
+                if comp.odo is not None and t_prev is not None and \
+                        comp.odo[0] - t_prev > 1.5 / comp.cfg.telemetry_rate_hz:
+                    rts.skipped += 1  # a state missed (arrived together with the next)
+                t_prev = None if comp.odo is None else comp.odo[0]
+            else:
+                next_t, run = rts.wait(next_t, period, results, fresh)
+                if not run:
+                    continue
             link.pump(stages)
             link.housekeeping()
             link.say_ready()
