@@ -200,6 +200,10 @@ class Controller:
     # Per-axis limit on the body-rate command ω_n of (50) (rad/s); 0 = none (the seed's
     # law as printed).  Not in the seed: see autopilot/control/leader_follower.py.
     body_rate_limit_rad_s: float = _f(0.0, ge=0.0)
+    # Not in the seed (issue 17): how that limit and the gimbal's rate limit bind: "axis"
+    # clips each of ω_n, θ̇_c alone (as before), "vector" scales all five by one factor
+    # (the camera turns the way the law asks).  leader_follower.py command_limits.
+    rate_limit_shape: str = _f("axis", choices=("axis", "vector"))
     # Trajectory tracker: cancel gravity's known part g R_I^F e3 in U of (103) (attitude
     # from telemetry).  Not in the seed: autopilot/control/trajectory_tracker.py says why.
     gravity_feedforward: bool = _f(False)

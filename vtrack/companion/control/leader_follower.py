@@ -64,6 +64,8 @@ class Gains:
     position_error_limit_speed: float = 0.0
     # controller.feedforward_fade_mismatch_m_s: [full, zero] of the fade on the mismatch
     fade_mismatch: tuple = (0.05, 0.25)
+    # controller.rate_limit_shape == "vector": command_limits scales ω_n and θ̇_c together
+    rate_limit_vector: bool = False
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -75,7 +77,7 @@ class Gains:
                    c.gravity_feedforward, v.gravity_m_s2, c.feedforward,
                    c.disturbance_observer_tau_s, c.position_error_limit,
                    c.position_error_limit_speed_m_s,
-                   tuple(c.feedforward_fade_mismatch_m_s))
+                   tuple(c.feedforward_fade_mismatch_m_s), c.rate_limit_shape == "vector")
 
 
 def _sinc(x):
@@ -267,10 +269,29 @@ def command_limits(Un: np.ndarray, g: Gains) -> np.ndarray:
     frames.  With ω_n clipped to ±1 rad/s (reached in 0.08 s) all five converge.  Near
     the goal the commands are far inside the limits, so the law there is the seed's.
     U̇_n1 (Un_dot_known) differentiates this clipped Ū_n, so (58) stays consistent.
+
+    ``controller.rate_limit_shape = "vector"`` (``g.rate_limit_vector``; not in the seed,
+    issue 17): ω_n and θ̇_c are scaled by one factor, the largest that keeps every axis
+    within its limit, instead of each axis clipped alone.  Clipping per axis turns the
+    5-vector: the camera's rate ω_C = R_C^F (ω_n + J_c θ̇_c) of (8)-(9) is then not the
+    one the law asked, the body and the gimbal no longer cancel where the law has them
+    cancel, and at a saturated start (5 m below d*, 90° off in yaw, the pattern filling
+    400 of 480 px) the view swings off the pattern in 0.1 s.  Scaled together, the camera
+    turns the way the law asks, slower.  Inside the limits both are the seed's law.
     """
     if g.body_rate_limit <= 0 and g.gimbal_rate_limit <= 0:
         return Un
     u = Un.tolist()
+    if g.rate_limit_vector:
+        k = 1.0
+        for i, lim in ((1, g.body_rate_limit), (2, g.body_rate_limit), (3, g.body_rate_limit),
+                       (4, g.gimbal_rate_limit), (5, g.gimbal_rate_limit)):
+            if lim > 0 and abs(u[i]) * k > lim:
+                k = lim / abs(u[i])
+        if k < 1.0:
+            for i in range(1, 6):
+                u[i] *= k
+        return np.array(u)
     for i, lim in ((1, g.body_rate_limit), (2, g.body_rate_limit), (3, g.body_rate_limit),
                    (4, g.gimbal_rate_limit), (5, g.gimbal_rate_limit)):
         if lim > 0:
