@@ -136,6 +136,11 @@ def test_standard_link_leader_follow_converges(tmp_path):
     clk = comp["standard_link"]["clock"]  # the clock mapping was measured and reported
     assert clk["timesync"]["samples"] > 50 and clk["uncertainty_ms"]["p50"] > 0
     assert comp["exposure_to_command_ms"]["n"] > 0
+    # a control period per new autopilot state (--pace telemetry): none run early for a
+    # vision result, and few without a new state (the fallback keeps the stream alive)
+    assert sl["pace"] == "telemetry"
+    assert comp["realtime"]["control_periods_for_vision"] == 0
+    assert sl["stale_periods"] < 0.1 * comp["ticks"], (sl["stale_periods"], comp["ticks"])
     if r.returncode != 0 or summ["diverged"]:
         # a real-time flight on a machine that cannot keep real time says nothing about
         # the link: the vehicle ran slow, or the box is far above its two cores' worth
