@@ -64,12 +64,13 @@ def perturbed_table(seed: int, sets=()):
     return table
 
 
-def fly(path: str, seed: int, duration: float, root: Path, extra=(), sets=()) -> dict:
+def fly(path: str, seed: int, duration: float, root: Path, extra=(), sets=(),
+        common=()) -> dict:
     out = root / f"{path}-{seed}"
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(scenario.dumps(perturbed_table(seed, sets)))
     cmd = [sys.executable, "-m", "vtrack.cli", "run", f.name, "--duration", f"{duration:g}",
-           "--out", str(out), "--no-progress", "--no-report"]
+           "--out", str(out), "--no-progress", "--no-report", *common]
     if path == "standard":
         cmd += ["--companion-link", "standard", *extra]
     elif path == "standard-clock":  # the standard link on a wall-clock grid (as before)
@@ -133,15 +134,23 @@ def main():
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a scenario key for every arm alike (TOML value), e.g. "
                          "controller.visibility.enabled=true; repeatable")
+    ap.add_argument("--truth-rate", type=float, default=0.0, metavar="HZ",
+                    help="ground truth at this rate on every arm (sitl vehicle --truth-rate; "
+                         "default its 50 Hz).  The effort block is computed from it: at 50 Hz "
+                         "lockstep samples the torque always 0 ms after a setpoint lands, at "
+                         "the bottom of its 250 Hz sawtooth (0.15 N·m where the step-by-step "
+                         "RMS is 0.21), real time at random phases; 1000 compares them fairly")
     ap.add_argument("--seeds", help="the starts to fly, e.g. 3 or 1,3 (default "
                                     "0..starts-1)")
     a = ap.parse_args()
     extra = ["--rt-priority", str(a.rt_priority)] if a.rt_priority else []
+    common = ["--vehicle-args", f"--truth-rate {a.truth_rate:g}"] if a.truth_rate else []
     print(f"command: python bench/standard_link.py --starts {a.starts} --duration "
           f"{a.duration:g} --paths {a.paths}"
           + (f" --rt-priority {a.rt_priority}" if a.rt_priority else "")
           + "".join(f" --set {kv}" for kv in a.set)
           + (f" --seeds {a.seeds}" if a.seeds else "")
+          + (f" --truth-rate {a.truth_rate:g}" if a.truth_rate else "")
           + f" (scheduler: {os.sched_getscheduler(0)}, 0 = normal, 2 = SCHED_RR)")
     print(f"load before: {uptime()}")
     root = Path(tempfile.mkdtemp(prefix="vtrack-standard-"))
@@ -149,7 +158,7 @@ def main():
     seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else range(a.starts)
     for seed in seeds:
         for path in a.paths.split(","):
-            r = fly(path, seed, a.duration, root, extra, a.set)
+            r = fly(path, seed, a.duration, root, extra, a.set, common)
             rows.append(r)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
                               for k, v in r.items()}), flush=True)

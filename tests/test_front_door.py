@@ -66,6 +66,7 @@ def _in_process(main, argv, capsys):
     (["--zenoh-config", "{f}/missing.json5"], 2, "no such file"),
     (["--port", "{tcp}"], 2, "Address already in use"),
     (["--companion-args", "'unbalanced"], 2, "--companion-args"),
+    (["--vehicle-args", "'unbalanced"], 2, "--vehicle-args"),
 ])
 def test_sitl_run_edges(argv, code, want, files, busy_port, capsys):
     from vtrack.gcs.run import main

@@ -88,6 +88,8 @@ def build_parser(prog="sitl run") -> argparse.ArgumentParser:
                          "signing.key, 64 hex characters, mode 0600), handed to the children")
     ap.add_argument("--companion-args", default="", metavar="'ARGS'",
                     help="extra `sitl companion` options, e.g. '--loss-hold 2'")
+    ap.add_argument("--vehicle-args", default="", metavar="'ARGS'",
+                    help="extra `sitl vehicle` options, e.g. '--truth-rate 1000'")
     ap.add_argument("--udp", action="store_true",
                     help="open the vehicles' UDP MAVLink links as PX4 SITL does (instance "
                          "i = sysid − 1: 127.0.0.1:14550 + i for QGroundControl/MAVProxy, "
@@ -239,7 +241,7 @@ def _check_args(a) -> str | None:
         except SessionError as e:
             return str(e)
         a.zenoh_config = str(Path(a.zenoh_config).resolve())
-    for flag in ("companion_args", "fleet_args"):
+    for flag in ("companion_args", "vehicle_args", "fleet_args"):
         try:
             shlex.split(getattr(a, flag))
         except ValueError as e:
@@ -452,6 +454,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     if a.companion_link != "standard":  # (the standard link records to companion/ itself)
         ccmd += ["--record", str(run_dir)]  # from its start: replay gets every input
     ccmd += shlex.split(a.companion_args)
+    vcmd += shlex.split(a.vehicle_args)
     standard = a.companion_link == "standard"
     if standard:  # (leader-follow only: checked in main)
         vcmd, ccmd = _standard_link(a, sc, run_dir, vcmd, ccmd)
