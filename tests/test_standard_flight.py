@@ -136,11 +136,8 @@ def test_standard_link_leader_follow_converges(tmp_path):
     clk = comp["standard_link"]["clock"]  # the clock mapping was measured and reported
     assert clk["timesync"]["samples"] > 50 and clk["uncertainty_ms"]["p50"] > 0
     assert comp["exposure_to_command_ms"]["n"] > 0
-    # a control period per new autopilot state (--pace telemetry): none run early for a
-    # vision result, and few without a new state (the fallback keeps the stream alive)
-    assert sl["pace"] == "telemetry"
-    assert comp["realtime"]["control_periods_for_vision"] == 0
-    assert sl["stale_periods"] < 0.1 * comp["ticks"], (sl["stale_periods"], comp["ticks"])
+    assert sl["pace"] == "telemetry"  # a control period per new autopilot state
+    assert comp["realtime"]["control_periods_for_vision"] == 0  # none early for a frame
     if r.returncode != 0 or summ["diverged"]:
         # a real-time flight on a machine that cannot keep real time says nothing about
         # the link: the vehicle ran slow, or the box is far above its two cores' worth
@@ -151,6 +148,9 @@ def test_standard_link_leader_follow_converges(tmp_path):
             pytest.skip(f"real time not kept: vehicle at {rtf:.2f}x, load average {load1:.1f}")
     assert r.returncode == 0, r.stderr[-3000:] + log[-2000:]
     assert summ["diverged"] is False
+    # real time kept: few periods without a new state (the fallback that keeps the
+    # stream alive runs only when the vehicle's telemetry is late)
+    assert sl["stale_periods"] < 0.1 * comp["ticks"], (sl["stale_periods"], comp["ticks"])
     assert comp["exposure_to_command_ms"]["n"] > 100  # the law ran on mapped frames
     # the hover thrust learnt in flight from HIGHRES_IMU: the airframe's m g / thrust_max
     est = sl["hover_estimate"]

@@ -667,12 +667,13 @@ class StandardLink:
                 break
         return best if best is not None else (self.comp.gim[0], self.comp.gim[1])
 
-    def wait_state(self, timeout: float, stages=None, grace: float = 1e-3) -> bool:
+    def wait_state(self, timeout: float, stages=None, grace: float = 1e-3) -> float | None:
         """``--pace telemetry``: block on the MAVLink link until the autopilot's next state
         is in — a new ODOMETRY and the gimbal status of the same step (its
         ``time_boot_ms``, whole ms, within 1.5 ms of the ODOMETRY's time), or ``grace`` s after the
         ODOMETRY if no such status comes (a gimbal streaming at its own rate) — pumping
-        what arrives.  True if a new state came within ``timeout`` s (wall).
+        what arrives.  The wall time (``perf_counter``) the new ODOMETRY was seen, or None
+        if none came within ``timeout`` s.
 
         Why: on a wall-clock grid of the same rate as the telemetry, a period often took
         the same ODOMETRY as the one before it (12-17 % of periods at 250 + 250 Hz) and
@@ -694,12 +695,12 @@ class StandardLink:
             if got is not None:
                 g = self.gimbal_hist[-1][0] if self.gimbal_hist else None
                 if (g is not None and g >= comp.odo[0] - 1.5e-3) or now - got >= grace:
-                    return True
+                    return got
                 wait = min(got + grace, end) - now
             else:
                 wait = end - now
             if wait <= 0:
-                return got is not None
+                return got
             if fd is None:  # (a connection without a file descriptor: poll)
                 time.sleep(min(wait, 2e-4))
             else:
@@ -820,11 +821,12 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
     try:
         while not stop.is_set():
             if pace == "telemetry":
-                t_wait = time.perf_counter()
-                if not link.wait_state(stale_after, stages) and comp.odo is not None:
-                    link.stale_periods += 1
-                now = time.perf_counter()
-                rts.period(t_wait, now)  # (lateness: the wait for the state)
+                seen = link.wait_state(stale_after, stages)
+                if seen is None:
+                    if comp.odo is not None:
+                        link.stale_periods += 1
+                else:  # lateness: from the state's arrival to the period's start
+                    rts.period(seen, time.perf_counter())
                 if comp.odo is not None and t_prev is not None and \
                         comp.odo[0] - t_prev > 1.5 / comp.cfg.telemetry_rate_hz:
                     rts.skipped += 1  # a state missed (arrived together with the next)
