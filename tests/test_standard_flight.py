@@ -125,7 +125,9 @@ def test_standard_link_leader_follow_converges(tmp_path):
     assert "no start within" not in vlog
     assert any("clock started" in e[1] for e in summ["gcs_events"]), summ["gcs_events"]
     ts = comp["standard_link"]["clock"]["timesync"]
-    assert ts["stopped_answers"] >= 1 and ts["starts"] == 1, ts
+    # (≥ 1 here: a vehicle starved by the box's load stalls > 5 ms and reads as stopped
+    # again; once only, asserted below, when real time was kept)
+    assert ts["stopped_answers"] >= 1 and ts["starts"] >= 1, ts
     assert "link ready" in log
     assert comp["zenoh_loaded"] is False and "--connect" not in log
     assert veh["mavlink_in_zenoh"] == 0 and veh["mavlink_in_types"]["SET_ATTITUDE_TARGET"] > 0
@@ -151,6 +153,7 @@ def test_standard_link_leader_follow_converges(tmp_path):
     # real time kept: few periods without a new state (the fallback that keeps the
     # stream alive runs only when the vehicle's telemetry is late)
     assert sl["stale_periods"] < 0.1 * comp["ticks"], (sl["stale_periods"], comp["ticks"])
+    assert ts["starts"] == 1, ts  # the clock ran from play, once
     assert comp["exposure_to_command_ms"]["n"] > 100  # the law ran on mapped frames
     # the hover thrust learnt in flight from HIGHRES_IMU: the airframe's m g / thrust_max
     est = sl["hover_estimate"]
