@@ -97,7 +97,6 @@ class Mission:
         """A follow/track command was accepted: a fresh start."""
         self.track_t0 = None
         self.engage_ramp = None
-        self.law_t0 = None  # the law's first step of the session (controller.visibility)
 
     def reply_data(self) -> dict:
         return {}
@@ -151,9 +150,7 @@ class LeaderFollow(Mission):
             if done:
                 self.engage_ramp = None
         Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt, ff, att), g, False)  # (36'), (57')
-        if getattr(self, "law_t0", None) is None:
-            self.law_t0 = t
-        Un = self._visible(Un, Rb, xh, v, pan, tilt, t - self.law_t0)
+        Un = self._visible(Un, Rb, xh, v, pan, tilt)
         self._applied(Un)
         return Un, None
 
@@ -161,15 +158,13 @@ class LeaderFollow(Mission):
         self.A = getattr(getattr(vision, "ref", None), "A", None)
         self.size = getattr(getattr(vision, "ref", None), "size", None)
 
-    def _visible(self, Un, Rb, xh, v, pan, tilt, since: float = 0.0):
+    def _visible(self, Un, Rb, xh, v, pan, tilt):
         """controller.visibility (not in the seed, issue 15): ω_n and θ̇_c scaled so the
         last measured features, moved by their predicted image motion, stay in view
-        (control/visibility.py); depth from the estimate, x_CL^C = d* x̄_h + R̄ [0,0,d*].
-        With ``engage_s`` > 0 only while ``since`` (s since the law's first step) < it."""
+        (control/visibility.py); depth from the estimate, x_CL^C = d* x̄_h + R̄ [0,0,d*]."""
         vis = self.sc.controller.visibility
         r = self.seen
-        if not vis.enabled or r is None or r.points is None or getattr(self, "A", None) is None \
-                or 0.0 < vis.engage_s <= since:
+        if not vis.enabled or r is None or r.points is None or getattr(self, "A", None) is None:
             return Un
         import numpy as np
 

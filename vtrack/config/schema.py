@@ -177,10 +177,6 @@ class Visibility:
     enabled: bool = _f(False)
     horizon_s: float = _f(0.2, gt=0.0, le=2.0)
     margin_px: float = _f(10.0, ge=0.0, le=200.0)
-    # applied only for this long after the law's first step of a session (s; 0 = always):
-    # the start transient (issue 17: 5 m below d*, 90° off in yaw, the pattern filling 400
-    # of 480 px, every command at its limit), not the tracking after it
-    engage_s: float = _f(0.0, ge=0.0, le=60.0)
 
 
 @dataclass(frozen=True)
