@@ -413,14 +413,11 @@ def test_sitl_camera_lost_then_found_again_and_reconverges(tmp_path):
     late = pos[tt >= t_back + 5.0]
     assert len(late) >= 10 and np.all(np.isfinite(after)), (len(late), after)
     assert after.max() < 1.5, f"re-engaged, then {after.max():.2f} m away"
-    if late.max() >= 0.2:
-        # Known (turn 7, issue 15): with the faults at exact ticks this flight re-engages at
-        # 9.06 s, is at 0.02-0.06 m by 12.5 s, then a burst of τ_y at ±5 N·m at 14.0-14.3 s
-        # tilts the camera (0.8 m of x_CL error in its frame; the airframe's position is
-        # smooth) and it settles again by 14.5 s.  Not waved through as converged: reported
-        # here as an expected failure until the burst's cause is found.
-        pytest.xfail(f"not re-converged: {late.max():.3f} m in [{t_back + 5:.1f}, "
-                     f"{tt[-1]:.1f}] s (the τ_y burst at ≈ 14 s, issue 15)")
+    # the τ_y burst that once came at ≈ 14 s (±5 N·m, 0.8 m of x_CL error in the camera
+    # frame) was the feed-forward's fade dithering with fresh frames at 2 m/s²
+    # (FadeLimits.accel_down_seen_m_s2, docs/FEEDFORWARD.md); measured since: 0.036 m
+    assert late.max() < 0.2, (f"not re-converged: {late.max():.3f} m in "
+                              f"[{t_back + 5:.1f}, {tt[-1]:.1f}] s")
     print(f"re-engaged at {t_back:.2f} s; max after {after.max():.3f} m, late max {late.max():.3f} m")
 
 
@@ -490,8 +487,39 @@ def test_settle_needs_frames_and_the_keys_reach_the_limits():
     assert not s2.ready(5.9, np.zeros(3)) and s2.ready(6.0, np.zeros(3))  # settle_s
 
 
+def test_settle_on_the_law_errors_waits_for_x_bar_h_and_e_theta():
+    """controller.reacquire.settle_xbar_h / settle_e_theta_rad (0 = off): the camera at
+    the settling target is not enough while the law's own errors are large (a camera turned
+    0.3 rad with x̄_h making up for it, roa7's model-rung figure); settle_s still ends it."""
+    t, _ = scenario.load_table("leader-follow")
+    t["controller"]["reacquire"] = {"enabled": True, "settle_frames": 2, "settle_s": 3.0,
+                                    "settle_xbar_h": 0.02, "settle_e_theta_rad": 0.05}
+    lim = reacquire.SearchLimits.from_scenario(scenario.parse(t))
+    assert (lim.settle_xbar_h, lim.settle_e_theta_rad) == (0.02, 0.05)
+    off = dataclasses.replace(lim, settle_xbar_h=0.0, settle_e_theta_rad=0.0)
+    p = np.array([0.0, 0.0, 10.0])  # the leader d* straight below: the camera at its target
+    turned = (exp_so3(np.array([0.3, 0.0, 0.0])), np.array([0.0, -0.3, 0.0]))
+    for lims, ready_when_turned in ((lim, False), (off, True)):
+        s = reacquire.Search(lims)
+        s.start(0.0, p, np.zeros(3))
+        for k in range(3):
+            assert s.law_errors(*turned)[1] == pytest.approx(0.3)
+            s.seen(0.1 * k, p, 10.0, 0.0, None, t_meas=0.1 * k)
+        assert s.ready(0.25, np.zeros(3)) is ready_when_turned
+        assert s.ready(3.0, np.zeros(3))  # settle_s after the sighting, either way
+    s = reacquire.Search(lim)
+    s.start(0.0, p, np.zeros(3))
+    for k in range(3):
+        s.law_errors(exp_so3(np.array([0.01, 0.0, 0.0])), np.array([0.005, 0.0, 0.0]))
+        s.seen(0.1 * k, p, 10.0, 0.0, None, t_meas=0.1 * k)
+    assert s.ready(0.25, np.zeros(3))  # both within their keys
+    s.law_errors(np.eye(3), np.array([0.03, 0.0, 0.0]))
+    assert not s.ready(0.26, np.zeros(3))  # x̄_h 0.03 from x̄_h,ref = 0
+
+
 @pytest.mark.parametrize("key,value", [("settle_frames", 0), ("settle_s", 0.0),
-                                       ("engage_ramp_s", -1.0), ("settle_position_m", 0.0)])
+                                       ("engage_ramp_s", -1.0), ("settle_position_m", 0.0),
+                                       ("settle_xbar_h", -0.1), ("settle_e_theta_rad", 4.0)])
 def test_settle_keys_are_validated(key, value):
     t, _ = scenario.load_table("leader-follow")
     t["controller"]["reacquire"] = {key: value}

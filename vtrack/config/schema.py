@@ -166,6 +166,14 @@ class Reacquire:
     # companion.loss_hold_s (0: loss_hold_s, as before): the law otherwise runs blind on a
     # propagated estimate for loss_hold_s (1 s swung the follower ±1.5 m at ±5 N·m)
     search_after_s: float = _f(0.0, ge=0.0, le=10.0)
+    # settle on the law's own errors too (0: off, as before): re-engage only once
+    # ‖x̄_h − x̄_h,ref‖ (30) is below settle_xbar_h and ‖e_θ‖ = ‖log R̄‖ (23) below
+    # settle_e_theta_rad (or settle_s after the sighting).  The camera's position can be
+    # within settle_position_m while x̄_h and R̄ are far apart (a camera turned 0.3 rad with
+    # x̄_h making up for it), and the law's coupled x̄_h / e_θ convergence from there
+    # swung the body away (SITL figure-eight, roa7).  docs/REACQUIRE.md
+    settle_xbar_h: float = _f(0.0, ge=0.0, le=1.0)
+    settle_e_theta_rad: float = _f(0.0, ge=0.0, le=3.2)
 
 
 @dataclass(frozen=True)
@@ -196,6 +204,10 @@ class Controller:
     # Per-axis limit on the body-rate command ω_n of (50) (rad/s); 0 = none (the seed's
     # law as printed).  Not in the seed: see autopilot/control/leader_follower.py.
     body_rate_limit_rad_s: float = _f(0.0, ge=0.0)
+    # Not in the seed (issue 17): how that limit and the gimbal's rate limit bind: "axis"
+    # clips each of ω_n, θ̇_c alone (as before), "vector" scales all five by one factor
+    # (the camera turns the way the law asks).  leader_follower.py command_limits.
+    rate_limit_shape: str = _f("axis", choices=("axis", "vector"))
     # Trajectory tracker: cancel gravity's known part g R_I^F e3 in U of (103) (attitude
     # from telemetry).  Not in the seed: autopilot/control/trajectory_tracker.py says why.
     gravity_feedforward: bool = _f(False)
@@ -232,6 +244,12 @@ class Controller:
     # "mismatch" with v̂_L within 0.05 m/s of the truth, model rung figure-eight), and
     # then the law lags the leader and loses it; [0.2, 0.6] kept it (docs/REACQUIRE.md).
     feedforward_fade_mismatch_m_s: list[float] = _f([0.05, 0.25], length=2)
+    # Not in the seed (issue 15), with feedforward ≠ "none": how fast the fed leader velocity
+    # may fade out (m/s²) while the frames are fresh (the law acting on each change; once
+    # they age, the pattern being lost, it goes at 2 m/s²).  0.5 keeps the law's ω_n ask
+    # (k_r/δ3 = 20 s/m) within what 5 N·m gives; 2.0 is the behaviour before, whose fades
+    # saturated τ_y after a re-acquisition (docs/FEEDFORWARD.md, feedforward.FadeLimits).
+    feedforward_fade_down_m_s2: float = _f(0.5, gt=0.0, le=20.0)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)
