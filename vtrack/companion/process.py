@@ -94,9 +94,11 @@ def build_parser(prog="sitl companion") -> argparse.ArgumentParser:
     ap.add_argument("--vision-thread", action=argparse.BooleanOptionalAction, default=True,
                     help="lockstep: run each frame's vision on a worker thread, joined at the "
                          "tick its result is due at (default on; the results are the same)")
-    ap.add_argument("--vehicle-timeout", type=float, default=3.0, metavar="S",
+    ap.add_argument("--vehicle-timeout", type=float, default=None, metavar="S",
                     help="wall seconds without telemetry or a clock tick after which the "
-                         "vehicle is lost (default 3)")
+                         "vehicle is lost (default 3; with --lockstep 30, the vehicle's own "
+                         "ack timeout: a lockstep pair goes at the slower one's pace, and "
+                         "on a loaded machine a starved vehicle is slow, not gone)")
     ap.add_argument("--on-vehicle-loss", choices=("exit", "idle"), default="exit",
                     help="a lost vehicle: stop streaming, close the log and exit 3 "
                          "(default), or stop streaming and idle until it is back")
@@ -168,6 +170,8 @@ def make_companion(args) -> Companion:
 
     if not 1 <= args.sysid <= 255:
         raise ValueError(f"--sysid {args.sysid}: a MAVLink system id is 1..255")
+    if args.vehicle_timeout is None:
+        args.vehicle_timeout = LOCKSTEP_VEHICLE_TIMEOUT_S if args.lockstep else 3.0
     for flag in ("duration", "vehicle_timeout"):
         v = getattr(args, flag)
         if not (math.isfinite(v) and (v > 0 or (flag == "duration" and v == 0))):
@@ -209,6 +213,10 @@ def _data_dir(path: str):
 #: was 1 ms: three companions of a fleet waiting on one world woke ≈ 8 times a tick for
 #: nothing, ≈ 40 µs of Python each (docs/FLEET.md, "Where the CPU goes").
 IDLE_WAIT_S = 0.01
+# --vehicle-timeout's default in lockstep (sitl vehicle's --lockstep-timeout default): under
+# a full test suite beside two CPU hogs and other benches (load 20-30), 3 s of a starved
+# vehicle's silence ended 7 lockstep flights with "vehicle lost" (make test-under-load)
+LOCKSTEP_VEHICLE_TIMEOUT_S = 30.0
 
 
 def _tick_of(smp) -> dict | None:
