@@ -136,3 +136,17 @@ def test_a_holding_ground_station_keeps_the_newest_heartbeat_of_what_it_discards
     assert link.discard() == 4 and not link.queue
     assert link.latest["HEARTBEAT"].custom_mode == 9  # the autopilot's, not the gimbal's
     assert link.discard() == 0 and link.latest["HEARTBEAT"].custom_mode == 9
+
+
+def test_a_later_steps_ack_answers_a_lost_earlier_one():
+    """One ack lost on the way (a loaded machine): the client, past that step, answers
+    each re-published tick with the later step.  That answers the earlier one too (it
+    cannot have computed step 113 without 112), so the clock goes on, and it is counted."""
+    g = AckGate({"companion": False, "gcs": True})
+    g.offer(Ack(None, "gcs", until=10 ** 9))          # the holder promised far ahead
+    g.offer(Ack(111, "companion"))
+    assert g.answered(112, lag=1) and g.late_answers == 0
+    assert not g.answered(113, lag=1)                  # waits for 112 ...
+    g.offer(Ack(113, "companion"))                     # ... whose ack was lost
+    assert g.answered(113, lag=1) and g.late_answers == 1
+    assert not g.answered(115, lag=1)                  # nothing later is assumed

@@ -255,6 +255,13 @@ class AckGate:
     admit: int = 0
     started: float = 0.0
     last_alive: dict[str, float] = field(default_factory=dict)  # client -> time last heard
+    # client -> the latest step it acknowledged: a client that has answered a later step
+    # has computed the earlier ones, so that answers them too.  Without it, one ack lost
+    # on a loaded machine (seen once in make test-under-load: the vehicle waited for step
+    # 112 while the companion, past it, re-acknowledged each re-published tick 113) held
+    # the clock for ever, since the client's keep-alives kept the silence bound from firing
+    latest: dict[str, int] = field(default_factory=dict)
+    late_answers: int = 0  # steps answered only by a later step's ack (an ack was lost)
     _seen: dict[int, set] = field(default_factory=dict)
 
     def offer(self, ack: Ack, now: float | None = None) -> bool:
@@ -275,6 +282,8 @@ class AckGate:
                 return False
             self.released[ack.client] = ack.until
         self._seen.setdefault(ack.step, set()).add(ack.client)
+        if ack.step is not None and ack.step > self.latest.get(ack.client, -1):
+            self.latest[ack.client] = ack.step
         return True
 
     def waiting_for(self, step: int, lag: int = 0) -> list[str]:
@@ -290,12 +299,20 @@ class AckGate:
         out = []
         for c in self.clients:
             s = step if c in self.released else max(0, step - lag)
-            if c not in self._seen.get(s, ()) and self.released.get(c, -1) <= s:
+            if c not in self._seen.get(s, ()) and self.released.get(c, -1) <= s and \
+                    self.latest.get(c, -1) <= s:
                 out.append(c)
         return out + ["?"] * max(0, self.admit - len(self.clients))
 
     def answered(self, step: int, lag: int = 0) -> bool:
-        return not self.waiting_for(step, lag)
+        if self.waiting_for(step, lag):
+            return False
+        for c in self.clients:  # answered only through a later step's ack: counted
+            s = step if c in self.released else max(0, step - lag)
+            if c not in self._seen.get(s, ()) and self.released.get(c, -1) <= s:
+                self.late_answers += 1
+                break
+        return True
 
     def silent_for(self, step: int, now: float, since: float | None = None,
                    lag: int = 0) -> float:
