@@ -232,12 +232,9 @@ def _tick_of(smp) -> dict | None:
 def run_lockstep(comp, links, args, stop, stages):
     """One control period per tick, until ``stop`` or ``--duration``."""
     frames_seen, last_tick, last_state = 0, -1, -1.0
-    import os
+    from vtrack.wire.session import one_opencv_thread
 
-    if "OPENCV_FOR_THREADS_NUM" not in os.environ:  # as the vehicle (vehicle_process.py)
-        import cv2
-
-        cv2.setNumThreads(1)  # and as the real-time companion's tune_runtime
+    one_opencv_thread()  # as the vehicle and the real-time companion (tune_runtime)
     if getattr(args, "vision_thread", False):
         from concurrent.futures import ThreadPoolExecutor
 

@@ -114,13 +114,12 @@ def tune_runtime(switch_interval_s: float = 0.001, gen0: int = 50_000) -> dict:
     _, g1, g2 = gc.get_threshold()
     gc.set_threshold(gen0, g1, g2)
     sys.setswitchinterval(switch_interval_s)
-    try:
-        import cv2
+    import cv2
 
-        cv2.setNumThreads(1)
-        out["opencv_threads"] = cv2.getNumThreads()
-    except ImportError:  # pragma: no cover (OpenCV is a dependency)
-        pass
+    from vtrack.wire.session import one_opencv_thread
+
+    one_opencv_thread()
+    out["opencv_threads"] = cv2.getNumThreads()
     return out
 
 

@@ -42,20 +42,6 @@ from vtrack.wire.session import DEFAULT_ENDPOINT
 __all__ = ["main", "build_parser", "default_endpoint"]
 
 
-def _opencv_threads() -> None:
-    """One OpenCV thread unless ``OPENCV_FOR_THREADS_NUM`` says otherwise.  The render
-    already runs on its own thread beside the physics, and the companion beside it needs
-    the other core: OpenCV's pool (one worker per core) only added CPU here, ≈ 30 % on
-    every warp, encode and decode (bench/render_encode.py's process CPU, 1 vs 2 threads).
-    The pixels are the same either way (OpenCV splits rows, not arithmetic)."""
-    import os
-
-    if "OPENCV_FOR_THREADS_NUM" not in os.environ:
-        import cv2
-
-        cv2.setNumThreads(1)
-
-
 def default_endpoint(sysid: int) -> str:
     """tcp/127.0.0.1:7447 for vehicle 1, shifted by sysid − 1 for the others."""
     host, port = DEFAULT_ENDPOINT.rsplit(":", 1)
@@ -300,7 +286,9 @@ def main(argv=None) -> int:
         return 2
     from .vehicle_sim import VehicleSim
 
-    _opencv_threads()
+    from vtrack.wire.session import one_opencv_thread
+
+    one_opencv_thread()
     try:
         sc = scn.load(args.scenario)
         lat, lon, alt = (float(v) for v in args.home.split(","))

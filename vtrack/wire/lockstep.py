@@ -296,23 +296,25 @@ class AckGate:
         ``until``: a ground station issuing commands at its own steps) ``step`` itself, so
         that what it sends while the clock is held at ``step`` applies at ``step`` in both
         modes (the same run, sample for sample)."""
-        out = []
-        for c in self.clients:
-            s = step if c in self.released else max(0, step - lag)
-            if c not in self._seen.get(s, ()) and self.released.get(c, -1) <= s and \
-                    self.latest.get(c, -1) <= s:
-                out.append(c)
+        out = [c for c in self.clients if not self._answers(c, step, lag)
+               and self.latest.get(c, -1) <= self._due(c, step, lag)]
         return out + ["?"] * max(0, self.admit - len(self.clients))
 
     def answered(self, step: int, lag: int = 0) -> bool:
         if self.waiting_for(step, lag):
             return False
-        for c in self.clients:  # answered only through a later step's ack: counted
-            s = step if c in self.released else max(0, step - lag)
-            if c not in self._seen.get(s, ()) and self.released.get(c, -1) <= s:
-                self.late_answers += 1
-                break
+        if not all(self._answers(c, step, lag) for c in self.clients):
+            self.late_answers += 1  # answered only through a later step's ack
         return True
+
+    def _due(self, c: str, step: int, lag: int) -> int:
+        """The step client ``c`` must have answered at tick ``step`` (waiting_for)."""
+        return step if c in self.released else max(0, step - lag)
+
+    def _answers(self, c: str, step: int, lag: int) -> bool:
+        """``c`` acknowledged its due step itself, or promised past it."""
+        s = self._due(c, step, lag)
+        return c in self._seen.get(s, ()) or self.released.get(c, -1) > s
 
     def silent_for(self, step: int, now: float, since: float | None = None,
                    lag: int = 0) -> float:
