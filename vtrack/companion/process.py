@@ -232,7 +232,7 @@ def _tick_of(smp) -> dict | None:
 def run_lockstep(comp, links, args, stop, stages):
     """One control period per tick, until ``stop`` or ``--duration``."""
     frames_seen, last_tick, last_state = 0, -1, -1.0
-    from vtrack.wire.session import one_opencv_thread
+    from vtrack.wire.images import one_opencv_thread
 
     one_opencv_thread()  # as the vehicle and the real-time companion (tune_runtime)
     if getattr(args, "vision_thread", False):

@@ -116,7 +116,7 @@ def tune_runtime(switch_interval_s: float = 0.001, gen0: int = 50_000) -> dict:
     sys.setswitchinterval(switch_interval_s)
     import cv2
 
-    from vtrack.wire.session import one_opencv_thread
+    from vtrack.wire.images import one_opencv_thread
 
     one_opencv_thread()
     out["opencv_threads"] = cv2.getNumThreads()

@@ -286,7 +286,7 @@ def main(argv=None) -> int:
         return 2
     from .vehicle_sim import VehicleSim
 
-    from vtrack.wire.session import one_opencv_thread
+    from vtrack.wire.images import one_opencv_thread
 
     one_opencv_thread()
     try:

@@ -9,14 +9,18 @@ before OpenCV would allocate gigabytes for it.
 Anything that is not a PNG or a baseline/progressive JPEG with a frame header, or that is
 truncated before its header ends, is refused: :class:`ImageRejected` (a ``ValueError``)
 whose message is the reason to show.  Pure: bytes in, no I/O.
+(:func:`one_opencv_thread`, the image work's thread setting shared by the vehicle and
+the companion, is the one process setting here.)
 """
 
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 
-__all__ = ["ImageHeader", "ImageRejected", "header", "check", "MAX_PIXELS", "MAX_BYTES"]
+__all__ = ["ImageHeader", "ImageRejected", "header", "check", "MAX_PIXELS", "MAX_BYTES",
+           "one_opencv_thread"]
 
 MAX_PIXELS = 4096 * 4096
 MAX_BYTES = 64 * 2 ** 20
@@ -121,3 +125,17 @@ def check(data: bytes, max_pixels: int = MAX_PIXELS, max_bytes: int = MAX_BYTES,
         raise ImageRejected(f"{what} of {h.width}×{h.height} pixels: over the "
                             f"{max_pixels}-pixel bound")
     return h
+
+
+def one_opencv_thread() -> None:
+    """One OpenCV thread in this process unless ``OPENCV_FOR_THREADS_NUM`` says otherwise
+    (the vehicle, and the companion in lockstep and real time).  The vehicle renders on a
+    thread of its own beside the physics and the companion needs the other core: OpenCV's
+    pool (a worker per core) only added CPU, ≈ 30 % on every warp, encode and decode
+    (bench/render_encode.py's process CPU, 1 vs 2 threads).  The pixels are the same
+    either way: OpenCV splits rows, not arithmetic (tests/test_opencv_threads.py).
+    Here, not in wire/session.py: the standard-link companion runs without zenoh."""
+    if "OPENCV_FOR_THREADS_NUM" not in os.environ:
+        import cv2
+
+        cv2.setNumThreads(1)

@@ -41,7 +41,6 @@ __all__ = [
     "SessionError",
     "check_config_file",
     "make_config",
-    "one_opencv_thread",
     "open_session",
 ]
 
@@ -123,19 +122,6 @@ def _file_text(path: str) -> str:
             return f.read()
     except OSError:
         return ""
-
-
-def one_opencv_thread() -> None:
-    """One OpenCV thread in this process unless ``OPENCV_FOR_THREADS_NUM`` says otherwise
-    (the vehicle, and the companion in lockstep and real time).  The vehicle renders on a
-    thread of its own beside the physics and the companion needs the other core: OpenCV's
-    pool (a worker per core) only added CPU, ≈ 30 % on every warp, encode and decode
-    (bench/render_encode.py's process CPU, 1 vs 2 threads).  The pixels are the same
-    either way: OpenCV splits rows, not arithmetic (tests/test_opencv_threads.py)."""
-    if "OPENCV_FOR_THREADS_NUM" not in os.environ:
-        import cv2
-
-        cv2.setNumThreads(1)
 
 
 MALLOC_ARENAS = 2  # glibc malloc arenas at most in a process with a zenoh session
