@@ -35,6 +35,12 @@ def _true_errors(d):
     return float(np.linalg.norm(x_CL - [0.0, 0.0, 10.0])), float(np.linalg.norm(log_so3(R_LC)))
 
 
+def _drain(channel):
+    """Every sample waiting in a zenoh FIFO channel."""
+    while (smp := channel.try_recv()) is not None:
+        yield smp
+
+
 @pytest.mark.slow
 def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_failsafe(tmp_path):
     """SITL rung, short: from the seed's start the companion takes OFFBOARD and the
@@ -49,13 +55,19 @@ def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_fails
     cv2.imwrite(str(tmp_path / "ref.png"), img)
     save_intrinsics(tmp_path / "ref.yaml", K.A, (K.width, K.height))
     fail_at, duration = 9.0, 14.5
+    # the fault goes in at an exact tick: this test is a lockstep client of the vehicle
+    # (as tests/test_reacquire.py), its PARAM_SET riding on its ack of the first tick at
+    # or after fail_at; sent on seeing the truth it landed wherever the wall clock put it
     with VehicleProcess("--clock", "lockstep", "--start", "air", "--no-udp", "--duration",
-                        str(duration), stats=tmp_path / "veh.json") as vp:
+                        str(duration), "--lockstep-clients", "2",
+                        stats=tmp_path / "veh.json") as vp:
         s = open_session(connect=[vp.endpoint])
         sub = s.declare_subscriber(keys.key("mavlink/out", 1), zenoh.handlers.FifoChannel(10 ** 6))
         st = s.declare_subscriber(keys.key("companion/state", 1), zenoh.handlers.FifoChannel(10 ** 4))
         tr = s.declare_subscriber(keys.key("truth", 1), zenoh.handlers.FifoChannel(10 ** 5))
-        pub = s.declare_publisher(keys.key("mavlink/in", 1))
+        clk = s.declare_subscriber(keys.key("clock", 1), zenoh.handlers.FifoChannel(10 ** 5))
+        ack = s.declare_publisher(keys.key("clock/ack", 1), express=True,
+                                  congestion_control=zenoh.CongestionControl.BLOCK)
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         comp = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "companion",
                                  "--reference", str(tmp_path / "ref.png"), "--follow", "--intrinsics",
@@ -64,34 +76,46 @@ def test_companion_follows_over_mavlink_then_hands_a_camera_failure_to_the_fails
                                 env=env, stderr=subprocess.PIPE, text=True)
         msgs, states, truth = [], [], []
         p = Parser()
-        failed = False
+        failed_at = None  # the sim time of the tick whose ack carried the fault
         t0 = time.time()
         try:
-            while vp.proc.poll() is None and time.time() - t0 < 240:
-                while (smp := tr.try_recv()) is not None:
+            last = -1
+            while vp.proc.poll() is None and time.time() - t0 < 600:
+                for smp in _drain(tr):
                     truth.append(json.loads(smp.payload.to_bytes()))
-                if not failed and truth and truth[-1]["t"] >= fail_at:
-                    failed = True
-                    pub.put(Codec(255, 190).pack(mavlink.MAVLink_param_set_message(
-                        1, 1, b"SIM_CAM_FAIL", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)))
-                smp = sub.try_recv()
+                for smp in _drain(sub):
+                    msgs += p.feed(smp.payload.to_bytes())
+                smp = clk.try_recv() if failed_at is None else None
                 if smp is None:
                     time.sleep(0.001)
                     continue
+                tick = json.loads(smp.payload.to_bytes())
+                if tick["step"] <= last:
+                    continue  # a tick re-published while the vehicle waits
+                last, now = tick["step"], tick["t_ns"] * 1e-9
+                packet = None
+                if now >= fail_at - 1e-9:
+                    failed_at = now
+                    packet = Codec(255, 190).pack(mavlink.MAVLink_param_set_message(
+                        1, 1, b"SIM_CAM_FAIL", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+                # applied as the ack is taken; after the fault the clock is released
+                ack.put(json.dumps({"step": last, "client": "test"} |
+                                   ({"until": 2 ** 62} if failed_at is not None else {})),
+                        attachment=packet)
+            for smp in _drain(sub):
                 msgs += p.feed(smp.payload.to_bytes())
-            while (smp := sub.try_recv()) is not None:
-                msgs += p.feed(smp.payload.to_bytes())
-            while (smp := st.try_recv()) is not None:
+            for smp in _drain(st):
                 states.append(json.loads(smp.payload.to_bytes()))
-            while (smp := tr.try_recv()) is not None:
+            for smp in _drain(tr):
                 truth.append(json.loads(smp.payload.to_bytes()))
         finally:
             comp.send_signal(signal.SIGINT)
-            comp.wait(30)
+            comp.wait(60)
             s.close()
         assert vp.stop() == 0 and comp.returncode == 0, comp.stderr[-2000:]
     veh = json.loads((tmp_path / "veh.json").read_text())
     cst = json.loads((tmp_path / "comp.json").read_text())
+    assert failed_at == pytest.approx(fail_at)
     assert veh["lockstep_timeouts"] == 0 and veh["sim_time_s"] == pytest.approx(duration)
     modes = [e[1] for e in veh["events"]]
     assert "mode OFFBOARD" in modes

@@ -60,6 +60,12 @@ def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
     assert s["frames"]["published"] == 150 and s["frames"]["dropped"] == 0
     assert s["tracking"]["window_s"] == [2.5, 5.0]
     assert s["tracking"]["orientation_error_rms_rad"] < 0.5
+    # every 4 ms tick of the 5 s acknowledged, none refused (late_answers, an ack lost
+    # on the way, is seen under heavy load only: counted, not asserted)
+    lk = s["lockstep"]
+    assert s["clock"] == "lockstep" and set(lk) == {"ticks", "timeouts", "late_answers",
+                                                    "acks_ignored"}, lk
+    assert lk["ticks"] == 1250 and lk["timeouts"] == 0 and lk["acks_ignored"] == 0, lk
     # replay: a fresh companion, no vehicle, the same commands byte for byte
     p = subprocess.run([sys.executable, "-m", "vtrack.cli", "replay", str(run), "--json"],
                        env=ENV, capture_output=True, text=True, timeout=300)

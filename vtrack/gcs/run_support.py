@@ -272,6 +272,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
         "tracking": tracking,
         "effort": effort,
         "estimator": estimator,
+        "lockstep": _lockstep_block(veh) if comp_lockstep(children) else None,
         "failsafe_events": failsafe,
         "companion_events": comp.get("events", []),
         "gcs_events": events,
@@ -279,6 +280,15 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
         "exit_codes": {n: p.returncode for n, p in children.items()},
         "files": sorted(p.name for p in run_dir.iterdir() if p.is_file()),
     }
+
+
+def _lockstep_block(veh: dict) -> dict:
+    """summary.json's ``lockstep`` block from the vehicle's exit stats (zeros if it wrote
+    none, e.g. killed)."""
+    return {"ticks": int(veh.get("lockstep_ticks", 0)),
+            "timeouts": int(veh.get("lockstep_timeouts", 0)),
+            "late_answers": int(veh.get("lockstep_late_answers", 0)),
+            "acks_ignored": int(veh.get("lockstep_acks_ignored", 0))}
 
 
 def install_stop_handlers():

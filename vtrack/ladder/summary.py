@@ -363,6 +363,11 @@ FIELDS: dict[str, str] = {
     "estimator.velocity_error_max_m_s": "maximum of ‖v̂ − v‖ over the window (m/s); null if not computed",
     "estimator.samples": "/companion/state samples compared (10 Hz)",
     "estimator.note": "present when the figures are not computed, and why (e.g. no estimate: companion.estimator_drift_gain = 0)",
+    "lockstep": "the vehicle's lockstep clock (object; null in real time)",
+    "lockstep.ticks": "ticks the vehicle published and had acknowledged",
+    "lockstep.timeouts": "waits for acks that ran out (--lockstep-timeout of silence): the vehicle stopped there",
+    "lockstep.late_answers": "ticks answered only by a later tick's ack (an ack lost on the way; vtrack.wire.lockstep.AckGate.latest)",
+    "lockstep.acks_ignored": "acks refused (malformed, or from a name beyond the --lockstep-clients first heard)",
     "failsafe_events": "failsafe and mode events as [t_s, text] pairs, in time order",
     "interrupted": "true if the run was stopped early (Ctrl-C, a process died, timeout)",
     "files": "the files written in the run folder (names relative to it)",
@@ -415,6 +420,8 @@ _TYPES = {
     "estimator.velocity_error_rms_m_s": (_NUM, _NULL),
     "estimator.velocity_error_max_m_s": (_NUM, _NULL), "estimator.samples": (_INT,),
     "estimator.note": (_STR,),
+    "lockstep": (_OBJ, _NULL), "lockstep.ticks": (_INT,), "lockstep.timeouts": (_INT,),
+    "lockstep.late_answers": (_INT,), "lockstep.acks_ignored": (_INT,),
 }
 assert set(_TYPES) == set(FIELDS)
 

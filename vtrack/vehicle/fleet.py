@@ -576,9 +576,11 @@ class _Port:
             self.next_pub = now + 0.25
 
     def summary(self, wall: float) -> dict:
-        sim = self.sim
+        sim, gate = self.sim, self.gate
+        acks = {} if gate is None else {"lockstep_late_answers": gate.late_answers,
+                                        "lockstep_acks_ignored": gate.ignored}
         return {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
-                "real_time_factor": sim.t / wall if wall > 0 else None, **self.stats,
+                "real_time_factor": sim.t / wall if wall > 0 else None, **self.stats, **acks,
                 "parser_bad": sim.parser.bad, "parser_unknown": sim.parser.unknown,
                 "parser_ok": sim.parser.received, "rejected": sim.fc.rejected,
                 "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),

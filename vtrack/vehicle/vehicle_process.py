@@ -544,6 +544,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     publish_frames(sim.take_frames())  # renders still in flight
     sim.stop_render_thread()
     wall = time.perf_counter() - wall0
+    gate = released.get("gate")
+    if gate is not None:  # acks lost on the way (a later one answered) and acks refused
+        stats["lockstep_late_answers"], stats["lockstep_acks_ignored"] = \
+            gate.late_answers, gate.ignored
     summary = {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
                "real_time_factor": sim.t / wall if wall > 0 else None, **stats,
                "parser_bad": sim.parser.bad, "parser_unknown": sim.parser.unknown,
