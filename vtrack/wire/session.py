@@ -74,6 +74,10 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"  # any free port, loopback only
 
 
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+SCOUTING_DELAY_MS = 50  # zenoh's default is 500 ms
+
+
 def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = False,
                 config_file: str | None = None,
                 realtime: bool | None = None) -> zenoh.Config:
@@ -102,6 +106,16 @@ def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = Fal
                 [LOOPBACK_LISTEN] if mode != "router" else ["tcp/127.0.0.1:7447"]))
         if connect:
             c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        # A peer started beside the one it connects to (sitl run starts both at once)
+        # retries every 50 ms, not zenoh's default 1 s doubling to 4 s, and zenoh.open
+        # waits 50 ms for it, not 500: those idle waits were ≈ 1.5 s of every run's
+        # start-up.  Our processes wait for their peers by query, never by this delay.
+        # A config file's own values win.
+        if c.get_json("connect/retry") == "null":
+            c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+        if c.get_json("scouting/delay") == default.get_json("scouting/delay") and not (
+                config_file and "delay" in _file_text(config_file)):
+            c.insert_json5("scouting/delay", json.dumps(SCOUTING_DELAY_MS))
         if realtime and (not config_file or "shared_memory" not in _file_text(config_file)):
             c.insert_json5("transport/shared_memory/enabled", "false")  # module docstring
     except Exception as e:  # zenoh.ZError: a malformed endpoint
