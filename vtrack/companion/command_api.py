@@ -198,6 +198,7 @@ def _sequence_load(c, cmd):
         data = {"frames": len(seq), "duration_s": seq.duration_s}
         if c.mission.desired is not None:
             data["measured"] = len(c.mission.desired.t_s)
+            data["cached"] = bool(c.mission.desired.cached)  # read from the sequence's cache
         return CompanionReply.accept(**data)
     return apply
 

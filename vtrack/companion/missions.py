@@ -231,8 +231,8 @@ class Track(Mission):
     def measure(self, seq, vision):
         if vision is None or seq is None:
             return None
-        from vtrack.companion.vision.sequence import desired_track
-        return desired_track(seq, vision)
+        from vtrack.companion.vision.sequence import desired_track_cached
+        return desired_track_cached(seq, vision)  # a second load reads it (TRACKING.md)
 
     def set_sequence(self, seq, vision, desired=None):
         """Measured first, so a sequence the vision cannot read changes nothing."""

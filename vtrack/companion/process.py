@@ -217,6 +217,9 @@ IDLE_WAIT_S = 0.01
 # a full test suite beside two CPU hogs and other benches (load 20-30), 3 s of a starved
 # vehicle's silence ended 7 lockstep flights with "vehicle lost" (make test-under-load)
 LOCKSTEP_VEHICLE_TIMEOUT_S = 30.0
+#: Lockstep with a vision thread: sys.setswitchinterval (CPython's default 5 ms), the
+#: longest the control thread waits for the GIL once it asks for it back
+SWITCH_INTERVAL_S = float(__import__("os").environ.get("VTRACK_SWITCH_INTERVAL_S", "0.0005"))
 
 
 def _tick_of(smp) -> dict | None:
@@ -237,6 +240,11 @@ def run_lockstep(comp, links, args, stop, stages):
     one_opencv_thread()  # as the vehicle and the real-time companion (tune_runtime)
     if getattr(args, "vision_thread", False):
         from concurrent.futures import ThreadPoolExecutor
+
+        # the control thread gives the GIL up many times a tick (each zenoh put, a lock,
+        # a wait) and then queues behind the vision thread's Python for up to the switch
+        # interval: 5 ms by default, a tick's budget 4 ms of sim time
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
 
         comp.vision_pool = ThreadPoolExecutor(1, thread_name_prefix="vision")
     try:
@@ -288,7 +296,9 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             before = links.taken
             got = links.take_frames(limit=links.taken + want - frames_seen)
             if links.taken == before:
-                time.sleep(0.0002)
+                # woken by the frame's arrival (a 0.2 ms sleep polled: ≈ 0.47 ms a call
+                # in cProfile, the GIL taken back from the vision thread each time)
+                links.cam.wait(0.002)
             frames_seen += links.taken - before
             new_frames += got
         if frames_seen < want:

@@ -324,9 +324,41 @@ def _copy_sequence(seq: str, run_dir: Path) -> str:
     elif (src / "flight.mcap").is_file():
         dst.mkdir()
         shutil.copy2(src / "flight.mcap", dst / "flight.mcap")
-    else:  # a folder with index.csv: its files, links resolved
+    else:  # a folder with index.csv: its files, links resolved (its measurement cache too)
         shutil.copytree(src, dst, symlinks=False)
+        return str(dst)
+    cache = _sequence_cache(src)  # the desired frames' measurements (docs/TRACKING.md)
+    if cache.is_file():
+        shutil.copy2(cache, _sequence_cache(dst))
     return str(dst)
+
+
+def _sequence_cache(seq: Path) -> Path:
+    """The measurement cache of a sequence (vtrack/companion/vision/sequence.py)."""
+    from vtrack.companion.vision.sequence import CACHE_SUFFIX
+
+    if seq.is_dir() and (seq / "flight.mcap").is_file():
+        seq = seq / "flight.mcap"
+    return seq.with_name(f"{seq.stem}.{CACHE_SUFFIX}") if seq.suffix == ".mcap" \
+        else seq / CACHE_SUFFIX
+
+
+def _return_sequence_cache(src: str, dst: str):
+    """The copy's measurement cache, written by this flight's companion, kept beside the
+    original too (best effort: a read-only source is measured again next time), so that
+    the next ``sitl run --sequence`` of it skips measuring."""
+    import shutil
+
+    new, old = _sequence_cache(Path(dst)), _sequence_cache(Path(src).resolve())
+    if Path(src).resolve() == Path(dst).resolve() or not new.is_file():
+        return
+    try:
+        if not old.is_file() or old.read_bytes() != new.read_bytes():
+            tmp = old.with_name("." + old.name + ".tmp")
+            shutil.copyfile(new, tmp)
+            os.replace(tmp, old)
+    except OSError:
+        pass
 
 
 def main(argv=None) -> int:
@@ -390,7 +422,15 @@ def main(argv=None) -> int:
             return 1
         a.sequence = str(rec)
     elif a.sequence is not None:
+        given = a.sequence
         a.sequence = _copy_sequence(a.sequence, run_dir)
+        rc = _run_flight(a, table, sc, scen_path, run_dir)
+        _return_sequence_cache(given, a.sequence)
+        return rc
+    return _run_flight(a, table, sc, scen_path, run_dir)
+
+
+def _run_flight(a, table, sc, scen_path: Path, run_dir: Path) -> int:
     if sc.followers:  # a fleet: one world, one vehicle process, a companion per follower
         from vtrack.gcs.fleet_run import fly_fleet
         if a.sysid != 1:

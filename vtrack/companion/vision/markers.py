@@ -154,6 +154,21 @@ class GroundVision:
                                           np.ones(4 * len(self._ids)))).T).T.reshape(-1, 4, 3)
         self.reset()
 
+    def cache_key(self) -> bytes:
+        """What this vision's measurements depend on besides the frames and the code
+        (vision/sequence.py's measurement cache): its class, parameters and F*."""
+        import hashlib
+
+        r = self.ref
+        h = hashlib.blake2b(digest_size=16)
+        h.update(repr((type(self).__module__, type(self).__qualname__, self.min_side,
+                       self.min_markers, self.max_rms, self.track, self.redetect_every,
+                       self.track_max_rms, self.min_verified, self.track_search,
+                       tuple(r.size) if r.size is not None else None, r.d_star)).encode())
+        for a in (self.det.dictionary.bytesList, self._ids, self._ref_quads, r.A, r.n_star):
+            h.update(np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes())
+        return h.digest()
+
     def reset(self):
         """Forget the last frame: the next one is searched by a full detection."""
         self._prev_small = None  # last grey image at half resolution (LK's first frame)

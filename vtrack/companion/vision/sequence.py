@@ -8,6 +8,17 @@ Two sources are accepted:
   intrinsics as an OpenCV calibration file ``intrinsics.yaml`` (or ``.yml``/``.json``).
 
 Every problem is a :class:`SequenceError` naming the file and the row.
+
+**Measurement cache** (:func:`desired_track_cached`, docs/TRACKING.md): measuring every
+desired frame against F* at ``sequence load`` takes seconds (≈ 1,950 frames of a
+track-circle recording).  Its result is kept beside the sequence (``<log
+stem>.desired-cache.npz`` beside the ``.mcap``, ``desired-cache.npz`` in a folder
+sequence), keyed by a hash of the sequence's content (times, intrinsics, every image's
+bytes), of the measuring vision (its parameters and F*: ``GroundVision.cache_key``) and
+of the measurement's code (:data:`MEASURE_VERSION`, the sources of this package,
+OpenCV's and NumPy's versions).  A key that differs, a damaged or unreadable file: it is
+measured again and the file replaced; a folder that cannot be written to: measured
+every time, as before.
 """
 
 from __future__ import annotations
@@ -18,7 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["SequenceError", "DesiredSequence", "load_sequence", "DesiredTrack", "desired_track"]
+__all__ = ["SequenceError", "DesiredSequence", "load_sequence", "DesiredTrack", "desired_track",
+           "desired_track_cached", "cache_path", "measurement_key", "MEASURE_VERSION"]
+
+#: bump when desired_track's or GroundVision's results change in a way the hash of the
+#: package's sources would not show (a dependency's behaviour, say)
+MEASURE_VERSION = 1
+CACHE_SUFFIX = "desired-cache.npz"
 
 INTRINSICS_NAMES = ("intrinsics.yaml", "intrinsics.yml", "intrinsics.json")
 
@@ -34,6 +51,9 @@ class DesiredSequence:
     A: np.ndarray  # 3×3 intrinsics
     size: tuple  # (width, height)
     images: list = field(repr=False, default_factory=list)  # paths (folder) or JPEG bytes (log)
+    # the .mcap or folder it was loaded from (where its measurement cache lives); None:
+    # built in memory, never cached
+    origin: str | None = None
 
     def __len__(self):
         return len(self.t_s)
@@ -76,7 +96,8 @@ def _from_log(path: Path) -> DesiredSequence:
         raise SequenceError(f"{path}: frame times are not increasing")
     m0 = metas[0]
     A = np.array([[m0["fx"], 0.0, m0["cx"]], [0.0, m0["fy"], m0["cy"]], [0.0, 0.0, 1.0]])
-    return DesiredSequence(str(path), t - t[0], A, (m0["width"], m0["height"]), images)
+    return DesiredSequence(str(path), t - t[0], A, (m0["width"], m0["height"]), images,
+                           origin=str(Path(path).resolve()))
 
 
 def _from_folder(folder: Path) -> DesiredSequence:
@@ -129,7 +150,8 @@ def _from_folder(folder: Path) -> DesiredSequence:
     if len(times) < 2:
         raise SequenceError(f"{index}: {len(times)} frames; a sequence needs at least 2")
     t = np.array(times)
-    return DesiredSequence(str(folder), t - t[0], A, tuple(size), files)
+    return DesiredSequence(str(folder), t - t[0], A, tuple(size), files,
+                           origin=str(Path(folder).resolve()))
 
 
 @dataclass
@@ -149,6 +171,7 @@ class DesiredTrack:
     R_bar_d: np.ndarray  # (N,3,3)
     xbar_dh: np.ndarray  # (N,3)
     dropped: int = 0  # frames vision could not measure (left out)
+    cached: bool = False  # read from the measurement cache (desired_track_cached)
 
     def at(self, t: float):
         from vtrack.geometry.so3 import exp_so3, log_so3
@@ -205,3 +228,108 @@ def desired_track(seq: DesiredSequence, vision) -> DesiredTrack:
         raise SequenceError(f"{seq.source}: only {len(ts)} of {len(seq)} frames share markers "
                             "with the reference image")
     return DesiredTrack(np.array(ts), np.array(Rs), np.array(xs), len(seq) - len(ts))
+
+
+# ------------------------------------------------------------------ measurement cache
+def cache_path(seq: DesiredSequence) -> Path | None:
+    """Where ``seq``'s measurement cache lives: beside its ``.mcap`` (``flight.mcap`` →
+    ``flight.desired-cache.npz``) or inside its folder; None for an in-memory sequence."""
+    if not seq.origin:
+        return None
+    o = Path(seq.origin)
+    return o.with_name(f"{o.stem}.{CACHE_SUFFIX}") if o.suffix == ".mcap" else o / CACHE_SUFFIX
+
+
+def _code_hash() -> str:
+    """The measurement's code: MEASURE_VERSION, this package's sources, OpenCV, NumPy."""
+    import hashlib
+
+    import cv2
+
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{MEASURE_VERSION}|{cv2.__version__}|{np.__version__}".encode())
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def measurement_key(seq: DesiredSequence, vision) -> str | None:
+    """The cache key of measuring ``seq`` with ``vision``: a hex digest of the sequence's
+    content, the vision's ``cache_key()`` and the code (None: ``vision`` has no key, or an
+    image cannot be read: not cached)."""
+    import hashlib
+
+    key = getattr(vision, "cache_key", None)
+    if key is None:
+        return None
+    h = hashlib.blake2b(digest_size=20)
+    h.update(_code_hash().encode())
+    h.update(key())
+    h.update(np.ascontiguousarray(seq.t_s, float).tobytes())
+    h.update(np.ascontiguousarray(seq.A, float).tobytes())
+    h.update(repr(tuple(seq.size)).encode())
+    for im in seq.images:
+        try:
+            b = bytes(im) if isinstance(im, (bytes, bytearray, memoryview)) else \
+                Path(im).read_bytes()
+        except OSError:
+            return None
+        h.update(len(b).to_bytes(8, "little"))
+        h.update(b)
+    return h.hexdigest()
+
+
+def _read_cache(path: Path, key: str) -> DesiredTrack | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["key"]) != key:
+                return None
+            t, R, x, dropped = z["t_s"], z["R_bar_d"], z["xbar_dh"], int(z["dropped"])
+    except Exception:  # missing, truncated, not an npz, a field missing: measure again
+        return None
+    n = len(t)
+    if n < 2 or R.shape != (n, 3, 3) or x.shape != (n, 3) or not (
+            np.all(np.isfinite(t)) and np.all(np.isfinite(R)) and np.all(np.isfinite(x))):
+        return None
+    return DesiredTrack(t.astype(float), R.astype(float), x.astype(float), dropped, cached=True)
+
+
+def _write_cache(path: Path, key: str, d: DesiredTrack) -> bool:
+    """Atomically (a temporary file renamed); False if the folder cannot be written."""
+    import os
+    import tempfile
+
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".desired-", suffix=".npz", dir=path.parent)
+    except OSError:
+        return False
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, key=np.array(key), t_s=d.t_s, R_bar_d=d.R_bar_d, xbar_dh=d.xbar_dh,
+                     dropped=np.array(d.dropped))
+        os.chmod(tmp, 0o644)  # as the log beside it (mkstemp makes it 0600)
+        os.replace(tmp, path)
+        return True
+    except OSError:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        return False
+
+
+def desired_track_cached(seq: DesiredSequence, vision) -> DesiredTrack:
+    """:func:`desired_track`, read from the sequence's measurement cache when its key
+    matches (``cached`` True), else measured and the cache (re)written.  The same arrays
+    either way (saved and read as float64)."""
+    path = cache_path(seq)
+    key = measurement_key(seq, vision) if path is not None else None
+    if key is not None:
+        d = _read_cache(path, key)
+        if d is not None:
+            return d
+    d = desired_track(seq, vision)
+    if key is not None:
+        _write_cache(path, key, d)
+    return d
