@@ -62,6 +62,12 @@ LOG_FORMAT = 2  # 1: all JSON, base64 bytes (before); 2: frames and MAVLink in p
 CHUNK_PERIOD_S = 0.15
 CHUNK_BYTES = 1 << 20     # a chunk is also closed at this size (uncompressed)
 QUEUE_S = 0.1             # threaded: sim time queued at most before the caller writes
+# threaded: the writer is woken once the queue spans this much sim time (a batch of ≈ 35
+# messages of a 250 Hz lockstep flight), or after WAKE_WALL_S of wall time, not for every
+# message: one wake-up a message (≈ 1,500 a simulated second) was a thread switch and a
+# GIL hand-off each
+WAKE_S = 0.02
+WAKE_WALL_S = 0.05
 _MESSAGE_RECORD = 31      # bytes of an MCAP Message record besides its data
 _MAX_T_S = 9.2e9           # log times below 2**63 ns (292 years)
 
@@ -213,6 +219,7 @@ class FlightRecorder:
         self._wlock = threading.Lock()  # held while writing: the order is the queue's
         self._cv = threading.Condition()
         self._stopping = False
+        self._woken = False  # the writer has been notified of a batch and not yet woken
         self._thread = None
         if self.threaded:
             self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
@@ -227,12 +234,14 @@ class FlightRecorder:
             return
         q = self._q
         q.append((t_s, fn, args))
-        with self._cv:
-            self._cv.notify()
         try:
             oldest = q[0][0]
         except IndexError:  # the writer has taken everything meanwhile
             return
+        if t_s - oldest >= WAKE_S and not self._woken:
+            self._woken = True
+            with self._cv:
+                self._cv.notify()
         if t_s - oldest > QUEUE_S:  # the writer fell behind: help, in order
             self._write_queued(until_s=t_s - QUEUE_S / 2)
 
@@ -253,11 +262,13 @@ class FlightRecorder:
     def _writer(self):
         while True:
             with self._cv:
-                while not self._q and not self._stopping:
-                    self._cv.wait()
+                if not self._woken and not self._stopping:
+                    self._cv.wait(WAKE_WALL_S)  # woken by a batch, or writes what is there
+                self._woken = False
                 if not self._q and self._stopping:
                     return
-            self._write_queued()
+            if self._q:
+                self._write_queued()
 
     def drain(self):
         """Everything queued written (to the open chunk); counts are exact after this."""

@@ -36,6 +36,7 @@ __all__ = ["Gains", "L_omega", "L_omega_inv", "B2_matrix", "check_remark6", "LFS
 
 PI = np.zeros((3, 6))
 PI[0, 1] = PI[1, 2] = PI[2, 3] = 1.0  # (49)
+_I3 = np.eye(3)  # read only (np.eye costs ≈ 6 µs a call on the control thread)
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ def L_omega(e_theta: np.ndarray) -> np.ndarray:
         c = 1.0 / 12.0 + phi * phi / 720.0
     else:
         c = (1.0 - _sinc(phi) / _sinc(phi / 2) ** 2) / (phi * phi)
-    return np.eye(3) - 0.5 * S + c * (S @ S)
+    return _I3 - 0.5 * S + c * (S @ S)
 
 
 def L_omega_inv(e_theta: np.ndarray) -> np.ndarray:
@@ -112,7 +113,7 @@ def L_omega_inv(e_theta: np.ndarray) -> np.ndarray:
     S = skew(e_theta)
     a = 0.5 * _sinc(phi / 2) ** 2
     b = 1.0 / 6.0 - phi * phi / 120.0 if phi < 1e-3 else (1.0 - _sinc(phi)) / (phi * phi)
-    return np.eye(3) + a * S + b * (S @ S)
+    return _I3 + a * S + b * (S @ S)
 
 
 def B2_matrix(delta, pan: float, mass: float) -> np.ndarray:
