@@ -135,7 +135,8 @@ class GroundVision:
     def __init__(self, reference: MarkerReference, dictionary="DICT_4X4_250",
                  min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0,
                  track: bool = True, redetect_every: int = 60, track_max_rms_px: float = 1.0,
-                 min_verified: float = 0.6, track_search_px: float | None = 3.0):
+                 min_verified: float = 0.6, track_search_px: float | None = 3.0,
+                 track_edge_samples: int = int(__import__("os").environ.get("GV_S", "24"))):
         self.ref = reference
         self.det = MarkerDetector(dictionary, min_side_px)
         self.min_side = min_side_px
@@ -146,6 +147,7 @@ class GroundVision:
         self.track_max_rms = track_max_rms_px
         self.min_verified = min_verified
         self.track_search = track_search_px
+        self.track_samples = int(track_edge_samples)
         self._ids = np.array(sorted(reference.markers), dtype=int)
         self._ref_quads = np.array([reference.markers[i] for i in self._ids]).reshape(-1, 4, 2)
         self._codes = marker_codes(self.det.dictionary, self._ids)
@@ -164,6 +166,7 @@ class GroundVision:
         h.update(repr((type(self).__module__, type(self).__qualname__, self.min_side,
                        self.min_markers, self.max_rms, self.track, self.redetect_every,
                        self.track_max_rms, self.min_verified, self.track_search,
+                       self.track_samples,
                        tuple(r.size) if r.size is not None else None, r.d_star)).encode())
         for a in (self.det.dictionary.bytesList, self._ids, self._ref_quads, r.A, r.n_star):
             h.update(np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes())
@@ -241,6 +244,7 @@ class GroundVision:
         cand = np.flatnonzero(quads_in_view(quads, w, (img.shape[1], img.shape[0]),
                                             0.9 * self.min_side))
         refined, _rms, why = refine_quads(img, quads[cand], dark_inside=True,
+                                          n_samples=self.track_samples,
                                           half_px=self.track_search, dither=True)
         ok = np.array([y is None for y in why], bool)
         side = np.mean(np.linalg.norm(refined - np.roll(refined, -1, axis=1), axis=2), axis=1) \
