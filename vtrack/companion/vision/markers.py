@@ -126,7 +126,11 @@ class GroundVision:
     and whenever the tracked measurement is doubtful: fewer than ``min_markers``
     markers, less than ``min_verified`` of the predicted ones confirmed by their code, or
     the collineation's reprojection RMS above ``track_max_rms_px``.  ``track=False``:
-    full detection in every frame (the path before tracking).
+    full detection in every frame (the path before tracking).  ``track_edge_samples``:
+    edge points along each side of a tracked marker (16; a full detection's refinement
+    keeps 24): with ~60 markers in view 16 suffice, 8 % less CPU a frame for the same
+    accuracy against truth (bench/ground_vision.py, docs/TRACKING.md); 12 was 12 % less
+    but its worst frames worse than a full detection's.
 
     The result's ``path`` says which ran: "track" or "detect".  State is kept between
     calls: frames must come in flight order; :meth:`reset` forgets it (e.g. before a
@@ -136,7 +140,7 @@ class GroundVision:
                  min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0,
                  track: bool = True, redetect_every: int = 60, track_max_rms_px: float = 1.0,
                  min_verified: float = 0.6, track_search_px: float | None = 3.0,
-                 track_edge_samples: int = int(__import__("os").environ.get("GV_S", "24"))):
+                 track_edge_samples: int = 16):
         self.ref = reference
         self.det = MarkerDetector(dictionary, min_side_px)
         self.min_side = min_side_px
