@@ -249,9 +249,10 @@ class Companion:
     def feed_mavlink(self, data: bytes):
         """Raw MAVLink bytes from the vehicle (a zenoh ``mavlink/out`` sample: a physics
         step's packets), logged and handled packet by packet."""
-        for pkt in split_packets(data):
-            if self.recorder is not None:
-                self.recorder.mavlink("out", self.t, pkt)
+        pkts = split_packets(data)
+        if self.recorder is not None:
+            self.recorder.mavlink_many("out", self.t, pkts)  # one queued job, same bytes
+        for pkt in pkts:
             if packet_header(pkt)[0] not in _USED_IDS:
                 continue  # a message the companion does not use: not parsed
             for m in self.parser.feed(pkt):
@@ -378,8 +379,7 @@ class Companion:
         """One control period: the packets to send (logged as ``/mavlink/in``)."""
         out = self._control()
         if self.recorder is not None:
-            for pkt in out:
-                self.recorder.mavlink("in", self.t, pkt)
+            self.recorder.mavlink_many("in", self.t, out)
         return out
 
     def _request_intervals(self) -> list[bytes]:

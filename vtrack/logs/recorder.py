@@ -322,6 +322,17 @@ class FlightRecorder:
         if not self.closed:
             self._submit(self._time(t_s), self._mavlink, direction, t_s, bytes(data))
 
+    def mavlink_many(self, direction: str, t_s: float, packets):
+        """:meth:`mavlink` for each of ``packets`` (one time): one queued job for all of
+        them (a tick's telemetry, a control period's setpoints), the same bytes written."""
+        if not self.closed and packets:
+            self._submit(self._time(t_s), self._mavlink_many, direction, t_s,
+                         [bytes(p) for p in packets])
+
+    def _mavlink_many(self, direction: str, t_s: float, packets):
+        for data in packets:
+            self._mavlink(direction, t_s, data)
+
     def _mavlink(self, direction: str, t_s: float, data: bytes):
         msgid, sysid, compid = packet_header(data)
         topic = f"/mavlink/{direction}"
