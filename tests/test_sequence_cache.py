@@ -121,3 +121,31 @@ def test_sequence_load_says_when_it_read_the_cache(field, tmp_path):
     assert [r["cached"] for r in replies] == [False, True]
     assert replies[0]["measured"] == replies[1]["measured"] == 8
     assert (run / "flight.desired-cache.npz").is_file()
+
+
+def test_sitl_run_carries_the_cache_to_its_copy_and_back(tmp_path):
+    """`sitl run --sequence DIR` copies the sequence into the run folder: its cache goes
+    along, and the one the flight's companion wrote comes back beside the original."""
+    from vtrack.gcs.run import _copy_sequence, _return_sequence_cache
+
+    src = tmp_path / "rec"
+    src.mkdir()
+    (src / "flight.mcap").write_bytes(b"mcap bytes")
+    (src / "flight.desired-cache.npz").write_bytes(b"old cache")
+    run = tmp_path / "run"
+    run.mkdir()
+    dst = _copy_sequence(str(src), run)
+    assert (run / "sequence" / "flight.desired-cache.npz").read_bytes() == b"old cache"
+    (run / "sequence" / "flight.desired-cache.npz").write_bytes(b"new cache")
+    _return_sequence_cache(str(src), dst)
+    assert (src / "flight.desired-cache.npz").read_bytes() == b"new cache"
+    assert sorted(p.name for p in src.iterdir()) == ["flight.desired-cache.npz", "flight.mcap"]
+    # a bare .mcap: its cache is <stem>.desired-cache.npz beside it
+    one = tmp_path / "one.mcap"
+    one.write_bytes(b"mcap")
+    run2 = tmp_path / "run2"
+    run2.mkdir()
+    dst2 = _copy_sequence(str(one), run2)
+    (run2 / "sequence" / "flight.desired-cache.npz").write_bytes(b"c")
+    _return_sequence_cache(str(one), dst2)
+    assert (tmp_path / "one.desired-cache.npz").read_bytes() == b"c"
