@@ -218,7 +218,9 @@ IDLE_WAIT_S = 0.01
 # vehicle's silence ended 7 lockstep flights with "vehicle lost" (make test-under-load)
 LOCKSTEP_VEHICLE_TIMEOUT_S = 30.0
 #: Lockstep with a vision thread: sys.setswitchinterval (CPython's default 5 ms), the
-#: longest the control thread waits for the GIL once it asks for it back
+#: longest the control thread waits for the GIL once it asks for it back.  A/B of
+#: bench/sitl_run.py --duration 30, two rounds (load 9-12), companion CPU per simulated s:
+#: 5 ms 347, 316; 0.5 ms 300, 301; 0.1 ms 350, 294 (env VTRACK_SWITCH_INTERVAL_S, benches)
 SWITCH_INTERVAL_S = float(__import__("os").environ.get("VTRACK_SWITCH_INTERVAL_S", "0.0005"))
 
 
