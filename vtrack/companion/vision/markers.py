@@ -126,7 +126,11 @@ class GroundVision:
     and whenever the tracked measurement is doubtful: fewer than ``min_markers``
     markers, less than ``min_verified`` of the predicted ones confirmed by their code, or
     the collineation's reprojection RMS above ``track_max_rms_px``.  ``track=False``:
-    full detection in every frame (the path before tracking).
+    full detection in every frame (the path before tracking).  ``track_edge_samples``:
+    edge points along each side of a tracked marker (16; a full detection's refinement
+    keeps 24): with ~60 markers in view 16 suffice, 8 % less CPU a frame for the same
+    accuracy against truth (bench/ground_vision.py, docs/TRACKING.md); 12 was 12 % less
+    but its worst frames worse than a full detection's.
 
     The result's ``path`` says which ran: "track" or "detect".  State is kept between
     calls: frames must come in flight order; :meth:`reset` forgets it (e.g. before a
@@ -135,7 +139,8 @@ class GroundVision:
     def __init__(self, reference: MarkerReference, dictionary="DICT_4X4_250",
                  min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0,
                  track: bool = True, redetect_every: int = 60, track_max_rms_px: float = 1.0,
-                 min_verified: float = 0.6, track_search_px: float | None = 3.0):
+                 min_verified: float = 0.6, track_search_px: float | None = 3.0,
+                 track_edge_samples: int = 16):
         self.ref = reference
         self.det = MarkerDetector(dictionary, min_side_px)
         self.min_side = min_side_px
@@ -146,6 +151,7 @@ class GroundVision:
         self.track_max_rms = track_max_rms_px
         self.min_verified = min_verified
         self.track_search = track_search_px
+        self.track_samples = int(track_edge_samples)
         self._ids = np.array(sorted(reference.markers), dtype=int)
         self._ref_quads = np.array([reference.markers[i] for i in self._ids]).reshape(-1, 4, 2)
         self._codes = marker_codes(self.det.dictionary, self._ids)
@@ -153,6 +159,22 @@ class GroundVision:
             reference.A, np.column_stack((self._ref_quads.reshape(-1, 2),
                                           np.ones(4 * len(self._ids)))).T).T.reshape(-1, 4, 3)
         self.reset()
+
+    def cache_key(self) -> bytes:
+        """What this vision's measurements depend on besides the frames and the code
+        (vision/sequence.py's measurement cache): its class, parameters and F*."""
+        import hashlib
+
+        r = self.ref
+        h = hashlib.blake2b(digest_size=16)
+        h.update(repr((type(self).__module__, type(self).__qualname__, self.min_side,
+                       self.min_markers, self.max_rms, self.track, self.redetect_every,
+                       self.track_max_rms, self.min_verified, self.track_search,
+                       self.track_samples,
+                       tuple(r.size) if r.size is not None else None, r.d_star)).encode())
+        for a in (self.det.dictionary.bytesList, self._ids, self._ref_quads, r.A, r.n_star):
+            h.update(np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes())
+        return h.digest()
 
     def reset(self):
         """Forget the last frame: the next one is searched by a full detection."""
@@ -226,6 +248,7 @@ class GroundVision:
         cand = np.flatnonzero(quads_in_view(quads, w, (img.shape[1], img.shape[0]),
                                             0.9 * self.min_side))
         refined, _rms, why = refine_quads(img, quads[cand], dark_inside=True,
+                                          n_samples=self.track_samples,
                                           half_px=self.track_search, dither=True)
         ok = np.array([y is None for y in why], bool)
         side = np.mean(np.linalg.norm(refined - np.roll(refined, -1, axis=1), axis=2), axis=1) \
