@@ -56,6 +56,13 @@ def main():
     print(f"CPU of the whole command, every process (user+sys): {cpu_all:.1f} s = "
           f"{cpu_all / s['sim_time_s'] * 1e3:.0f} ms per simulated second; 2 cores bound the "
           f"real-time factor by {2 * s['sim_time_s'] / cpu_all:.2f}")
+    cpu = s.get("cpu_s") or {}
+    if cpu:
+        sim = s["sim_time_s"]
+        per = {k: (1e3 * v / sim if v is not None else None) for k, v in cpu.items()}
+        print("CPU per process, ms per simulated second: " + ", ".join(
+            f"{k} {v:.0f}" for k, v in per.items() if v is not None)
+            + " (sitl_run: in flight; sitl_run_summary: reading flight.mcap after it)")
     for name in ("vehicle", "companion"):
         d = json.loads((out / f"{name}.json").read_text())
         st = d.get("stages", {})
@@ -65,6 +72,11 @@ def main():
             print(f"  {k:36s} {v['s']:7.2f} s  {100 * v['s'] / s['wall_time_s']:5.1f} %  "
                   f"{1e3 * v['s'] / max(1, v['n']):8.3f} ms x {v['n']}")
         print(f"  {'(sum)':36s} {total:7.2f} s")
+        th = d.get("thread_cpu_s")
+        if th:
+            print("  flight loop CPU per thread, ms per simulated second: " + ", ".join(
+                f"{k} {1e3 * v / s['sim_time_s']:.0f}" for k, v in th.items()
+                if v >= 0.005 * s["sim_time_s"]))
         if "cpu_s" in d:
             print(f"  process CPU (all threads, user+sys): {d['cpu_s']:.2f} s = "
                   f"{d['cpu_s'] / s['sim_time_s'] * 1e3:.0f} ms per simulated second "

@@ -465,6 +465,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     logs = {n: open(run_dir / f"{n}.log", "w") for n in ("vehicle", "companion")}
     children = {}
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()  # this process's CPU in flight (summary.json "cpu_s")
     progress = _Progress(sc.duration_s, not a.no_progress)
     events, error = [], None
     sim_t = 0.0
@@ -522,6 +523,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         last_tick = -1
         promised = -1  # the step this holder promised to acknowledge next ("until")
         tel_paused = False
+        truth_ring = None  # the progress line's sim time once the clock is not heard
         while not stop["flag"]:
             if children["vehicle"].poll() is not None:
                 break
@@ -536,6 +538,16 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                         truth_rec.json("/truth", float(json.loads(data)["t"]), data)
                     except (ValueError, KeyError, TypeError):
                         pass
+            if clk is None:
+                # nothing left to do at any tick (no command, no mission): the clock and
+                # the telemetry are not listened to (250 ticks a second, each with its
+                # telemetry attached, were most of this process's CPU in flight); only
+                # the progress line reads the sim time, from the 50 Hz ground truth
+                if truth_ring is not None and (ts := truth_ring.try_recv()) is not None:
+                    sim_t = _truth_t(ts.payload.to_bytes(), sim_t)
+                progress.update(sim_t)
+                time.sleep(0.05)
+                continue
             smp = clk.try_recv() if lockstep else None
             if lockstep and smp is None:
                 if mission is None:
@@ -590,6 +602,11 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 if i >= len(steps) and mission is None and not tel_paused:
                     gs.link.pause()  # no command left: the vehicle's telemetry unheard
                     tel_paused = True
+                    clk.undeclare()  # and its clock: this holder promised FOREVER
+                    clk = None
+                    if progress.enabled:
+                        truth_ring = session.declare_subscriber(
+                            keys.key("truth", a.sysid), zenoh.handlers.RingChannel(1))
             progress.update(sim_t)
     except GcsError as e:
         error = str(e)
@@ -617,7 +634,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 f.close()
     try:
         return _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop,
-                       error, children)
+                       error, children, cpu_flight=time.process_time() - cpu0)
     finally:
         if stop["flag"]:
             # interrupted: a late Ctrl-C while exiting stays harmless.  Ignored, not a
@@ -628,6 +645,14 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         else:
             for s, h in old.items():
                 signal.signal(s, h)
+
+
+def _truth_t(data: bytes, default: float) -> float:
+    """The sim time ``t`` of a ground-truth sample (``default`` if it has none)."""
+    try:
+        return float(json.loads(data)["t"])
+    except (ValueError, KeyError, TypeError):
+        return default
 
 
 class _Mission:

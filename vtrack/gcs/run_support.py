@@ -63,12 +63,14 @@ def _write_atomic(path: Path, text: str):
 
 
 def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, error,
-            children) -> int:
+            children, cpu_flight: float | None = None) -> int:
     """The summary, the report and the exit status (the signal handlers still ours)."""
     wall = time.perf_counter() - wall0
     progress.update(sim_t, final=True)
+    cpu_sum0 = time.process_time()
     summary = _summary(sc, run_dir, wall, events, interrupted, stop["why"] or error,
                        children, a.sequence)
+    summary["cpu_s"] = _cpu_block(run_dir, cpu_flight, time.process_time() - cpu_sum0)
     _write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     if not a.no_report and (run_dir / "flight.mcap").is_file():
         try:
@@ -92,6 +94,24 @@ def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, e
              if tr.get("position_error_rms_m") is not None else "")
           + ("; DIVERGED" if summary.get("diverged") else ""))
     return finish(run_dir, summary, error, failed, stop, _diverged_why(summary))
+
+
+def _cpu_block(run_dir: Path, cpu_flight, cpu_summary: float) -> dict:
+    """summary.json's ``cpu_s``: CPU seconds (user + sys, all threads) of each process —
+    the vehicle's and the companion's whole run (their exit summaries' ``cpu_s``), this
+    process's from the children's start to their end (``sitl_run``) and for this summary
+    (``sitl_run_summary``: reading flight.mcap).  Per simulated second it is the figure
+    that the machine's load moves least (bench/sitl_run.py prints it)."""
+    out = {}
+    for name in ("vehicle", "companion"):
+        try:
+            v = json.loads((run_dir / f"{name}.json").read_text()).get("cpu_s")
+        except (OSError, ValueError, AttributeError):
+            v = None
+        out[name] = round(float(v), 3) if isinstance(v, (int, float)) else None
+    out["sitl_run"] = None if cpu_flight is None else round(cpu_flight, 3)
+    out["sitl_run_summary"] = round(cpu_summary, 3)
+    return out
 
 
 def finish(run_dir, summary: dict, error, failed, stop, diverged_why: str) -> int:
@@ -188,13 +208,12 @@ def comp_lockstep(children) -> bool:
     return p is not None and "--lockstep" in p.args
 
 
-def _estimator_block(run_dir: Path, truth, sc, comp, sequence) -> dict:
-    """summary.json's ``estimator`` block (vtrack.ladder.summary.velocity_estimate)."""
+def _estimator_block(states, truth, sc, comp, sequence) -> dict:
+    """summary.json's ``estimator`` block (vtrack.ladder.summary.velocity_estimate);
+    ``states``: the log's /companion/state objects."""
     from vtrack.logs.reader import load
     from vtrack.ladder.summary import velocity_estimate
     from vtrack.wire.records import Event
-    states = [o for _t, o in load(run_dir / "flight.mcap", ["/companion/state"]).get(
-        "/companion/state", [])]
     des, t0 = None, None
     if sc.mode == "track" and sequence:
         seq = Path(sequence)
@@ -225,7 +244,12 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
         try:
             from vtrack.logs.reader import load
             from vtrack.ladder.summary import tracking as tracking_fn
-            truth = [o for _t, o in load(run_dir / "flight.mcap", ["/truth"]).get("/truth", [])]
+            # one pass over the log for both topics (each pass parses every record of
+            # the file, frames included: 1.6 s for 20 s of leader-follow on a busy box)
+            log = load(run_dir / "flight.mcap", ["/truth", "/companion/state"])
+            truth = [o for _t, o in log.get("/truth", [])]
+            states = [o for _t, o in log.get("/companion/state", [])]
+            del log
             if truth and sc.mode == "track" and sequence:
                 from vtrack.ladder.summary import tracking_track
                 from vtrack.wire.records import Event
@@ -248,7 +272,7 @@ def _summary(sc, run_dir: Path, wall: float, events, interrupted, why, children,
                 from vtrack.ladder.summary import effort as effort_fn
                 win = tracking.get("window_s")
                 effort = effort_fn(truth, sc, t_from=win[0] if win else None)
-                estimator = _estimator_block(run_dir, truth, sc, comp, sequence)
+                estimator = _estimator_block(states, truth, sc, comp, sequence)
         except Exception as e:
             tracking["note"] = f"not computed: {type(e).__name__}: {e}"
             effort["note"] = estimator["note"] = tracking["note"]

@@ -371,6 +371,10 @@ FIELDS: dict[str, str] = {
     "gcs_events": "the ground-station steps sitl run issued, as [t_s, 'gcs <command>: <answer>']",
     "stop_reason": "why the run stopped early (the signal, or the error); null if it did not",
     "exit_codes": "exit status of each child process ({vehicle, companion})",
+    "cpu_s": "CPU seconds (user + sys, all threads) per process: {vehicle, companion} their "
+             "whole run, sitl_run this process from the children's start to their end, "
+             "sitl_run_summary this summary (reading flight.mcap); per simulated second the "
+             "figure the machine's load moves least (bench/sitl_run.py)",
 }
 
 REQUIRED = ("scenario", "seed", "sim_time_s", "wall_time_s", "real_time_factor", "diverged",
@@ -405,6 +409,7 @@ _TYPES = {
     "tracking.note": (_STR,), "failsafe_events": (_LIST,), "interrupted": (_BOOL,),
     "files": (_LIST,), "clock": (_STR,), "companion_events": (_LIST,),
     "gcs_events": (_LIST,), "stop_reason": (_STR, _NULL), "exit_codes": (_OBJ,),
+    "cpu_s": (_OBJ,),
     "tracking.engaged_at_s": (_NUM, _NULL),
     "effort": (_OBJ,), "effort.window_s": (_LIST, _NULL), "effort.samples": (_INT,),
     "effort.at_limit_fraction": (_OBJ, _NULL), "effort.any_torque_at_limit_fraction": (_NUM, _NULL),

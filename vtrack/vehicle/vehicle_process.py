@@ -365,8 +365,13 @@ def main(argv=None) -> int:
         # woken at once by an ack: the lockstep hand-off.  A few acks a tick (one per
         # client, keep-alives): 1024 samples is ample, and unread in --clock free, a flood
         # there held up to 10^5 samples' objects (~30 MB)
+        # Called directly on zenoh's receiving thread (handler(), as mavlink/in): zenoh-
+        # python's default ran it on a thread of its own, one more wake-up between the
+        # client's ack and this loop at every hand-off (≈ 11 ms CPU per simulated s, and
+        # its scheduling latency on a busy box).  A client's mavlink/in sent before its
+        # ack still comes first: the same link, the ack at no higher priority
         acks = WakeChannel(1024, 1 << 20)
-        ack_sub = session.declare_subscriber(k("clock/ack"), acks.callback)  # noqa: F841 (kept: declared)
+        ack_sub = session.declare_subscriber(k("clock/ack"), acks.handler())  # noqa: F841 (kept: declared)
         return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
                     links)
     finally:
@@ -446,6 +451,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         stats["paused_wall_s"] = _wait_for_go(sub_ack, args.lockstep_timeout, stop,
                                               serve_paused)
     wall0 = time.perf_counter()
+    cpu0 = thread_cpu()
     result = 0
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
@@ -542,6 +548,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     if held:
         publish(held)
     publish_frames(sim.take_frames())  # renders still in flight
+    cpu1 = thread_cpu()  # (before the render thread ends)
     sim.stop_render_thread()
     wall = time.perf_counter() - wall0
     summary = {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
@@ -551,7 +558,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
                "events": sim.fc.events[-50:], "stages": sim.stages.as_dict(),
                "mavlink_in_types": dict(sorted(sim.received_types.items())),
-               "cpu_s": time.process_time()}  # this process, all threads, user + sys
+               "cpu_s": time.process_time(),  # this process, all threads, user + sys
+               # the flight loop's CPU per thread (main, render, zenoh's rx/tx/...), s
+               "thread_cpu_s": {n: round(v - cpu0.get(n, 0.0), 3)
+                                for n, v in sorted(cpu1.items(), key=lambda kv: -kv[1])}}
     full = {key: q.dropped for key, q in (("mavlink/in", sub_in), ("clock/ack", sub_ack))
             if getattr(q, "dropped", 0)}
     if full:
@@ -566,6 +576,37 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         with open(args.stats_out, "w") as f:
             json.dump(summary, f, indent=2)
     return result
+
+
+def thread_cpu() -> dict:
+    """CPU seconds (user + sys) of each thread of this process by name, from
+    ``/proc/self/task/*/stat`` (Linux; {} elsewhere): ``main``, Python threads by their
+    ``threading`` name (``render_0``), others (zenoh's ``rx-0``, ``tx-0``, ...) by the
+    kernel's; threads of one name summed."""
+    import os
+    import threading
+
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    names[threading.main_thread().native_id] = "main"
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    out: dict = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat", "rb") as f:
+                stat = f.read()
+            # the name is in parentheses and may hold spaces: fields after the last ')'
+            comm = stat[stat.index(b"(") + 1:stat.rindex(b")")].decode(errors="replace")
+            fields = stat[stat.rindex(b")") + 2:].split()
+            cpu = (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        except (OSError, ValueError, IndexError):
+            continue
+        name = names.get(int(tid), comm)
+        out[name] = out.get(name, 0.0) + cpu
+    return out
 
 
 def _wait_for_go(sub_ack, timeout, stop, serve) -> float:
