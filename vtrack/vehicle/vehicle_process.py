@@ -470,6 +470,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             # the period's packets in one sample (a put costs ~80 µs, whatever its size),
             # then the state at the tick's time, before the tick
             tel = held + sim.emit()
+            t_tick = time.perf_counter()
             publish(tel, stamp=step_id)
             # and the same bytes on the tick itself, after the replies stamped for it: a
             # client reads its telemetry there, one sample a tick (vtrack.wire.lockstep)
@@ -478,6 +479,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"] + n_due,
                         pipeline, telemetry=True).to_json()
             pub_clock.put(tick, attachment=tel_bytes)
+            sim.stages.add("tick publish", time.perf_counter() - t_tick)
 
             def while_waiting():
                 # answer commands while the clock is held (a ground station that holds
