@@ -60,6 +60,15 @@ def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
     assert s["frames"]["published"] == 150 and s["frames"]["dropped"] == 0
     assert s["tracking"]["window_s"] == [2.5, 5.0]
     assert s["tracking"]["orientation_error_rms_rad"] < 0.5
+    # CPU per process (bench/sitl_run.py's figure); the vehicle's per thread in flight
+    cpu = s["cpu_s"]
+    assert set(cpu) == {"vehicle", "companion", "sitl_run", "sitl_run_summary"}, cpu
+    assert cpu["vehicle"] > 0 and cpu["companion"] > 0 and cpu["sitl_run"] >= 0, cpu
+    th = json.loads((run / "vehicle.json").read_text())["thread_cpu_s"]
+    assert th["main"] > 0 and sum(th.values()) <= cpu["vehicle"] + 0.15, th
+    # the progress line reaches the end although sitl run stopped reading the clock
+    # after its t = 0 commands (the sim time then comes from the ground truth)
+    assert "sitl run: 5.0/5.0 s simulated" in p.stderr, p.stderr[-2000:]
     # replay: a fresh companion, no vehicle, the same commands byte for byte
     p = subprocess.run([sys.executable, "-m", "vtrack.cli", "replay", str(run), "--json"],
                        env=ENV, capture_output=True, text=True, timeout=300)

@@ -66,11 +66,13 @@ def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, e
             children, cpu_flight: float | None = None) -> int:
     """The summary, the report and the exit status (the signal handlers still ours)."""
     wall = time.perf_counter() - wall0
-    progress.update(sim_t, final=True)
     cpu_sum0 = time.process_time()
     summary = _summary(sc, run_dir, wall, events, interrupted, stop["why"] or error,
                        children, a.sequence)
     summary["cpu_s"] = _cpu_block(run_dir, cpu_flight, time.process_time() - cpu_sum0)
+    # the vehicle's own last sim time (this process stops reading the clock once its last
+    # command is done: sim_t is then the last ground-truth sample it read, if any)
+    progress.update(max(sim_t, float(summary.get("sim_time_s") or 0.0)), final=True)
     _write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     if not a.no_report and (run_dir / "flight.mcap").is_file():
         try:
