@@ -360,8 +360,15 @@ def main(argv=None) -> int:
         # the flood's own commands (test_vehicle_fuzz: why it once saw DENIED, docs/MAVLINK.md)
         from vtrack.wire.bounded import BoundedChannel
 
-        sub_in = BoundedChannel(IN_SAMPLES, IN_BYTES)
-        in_sub = session.declare_subscriber(k("mavlink/in"), sub_in.handler())  # noqa: F841 (kept: declared)
+        class _InWakesAcks(BoundedChannel):
+            # a mavlink/in sample wakes the lockstep wait for acks as an ack does, so the
+            # wait needs no 1 ms timeout to read its input (a wake-up and a poll of every
+            # queue each time: 2-4 a tick)
+            def callback(self, sample) -> None:
+                super().callback(sample)
+                acks.wake()
+
+        sub_in = _InWakesAcks(IN_SAMPLES, IN_BYTES)
         # woken at once by an ack: the lockstep hand-off.  A few acks a tick (one per
         # client, keep-alives): 1024 samples is ample, and unread in --clock free, a flood
         # there held up to 10^5 samples' objects (~30 MB)
@@ -372,6 +379,7 @@ def main(argv=None) -> int:
         # ack still comes first: the same link, the ack at no higher priority
         acks = WakeChannel(1024, 1 << 20)
         ack_sub = session.declare_subscriber(k("clock/ack"), acks.handler())  # noqa: F841 (kept: declared)
+        in_sub = session.declare_subscriber(k("mavlink/in"), sub_in.handler())  # noqa: F841 (kept: declared)
         return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
                     links)
     finally:
@@ -505,7 +513,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 # 0 it may have subscribed after the tick: the same bytes either way)
                 while_waiting, lambda: pub_clock.put(tick, attachment=tel_bytes), released,
                 attached=attached,
-                lag=lag)
+                lag=lag,
+                # woken by an ack or a mavlink/in sample (_InWakesAcks); UDP sockets are
+                # not, so with UDP links they are read every 1 ms as before
+                poll_s=0.001 if links else 0.02)
             if ok and wait_for >= 0:
                 # the period's MAVLink of each client rides on its ack (one sample a tick):
                 # applied now, at the tick's time (pipelined: one period late)
@@ -551,6 +562,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         publish(held)
     publish_frames(sim.take_frames())  # renders still in flight
     cpu1 = thread_cpu()  # (before the render thread ends)
+    stats["lockstep_polls"] = released.get("polls", 0)  # wake-ups of the waits for acks
     sim.stop_render_thread()
     wall = time.perf_counter() - wall0
     summary = {"sysid": sim.sysid, "sim_time_s": sim.t, "wall_time_s": wall,
@@ -644,7 +656,8 @@ MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: 
 
 
 def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
-                released=None, republish_every=0.25, attached=None, lag=0) -> bool:
+                released=None, republish_every=0.25, attached=None, lag=0,
+                poll_s=0.001) -> bool:
     """Wait for ``n_clients`` acks of ``step_id`` (``lag`` = 1, pipelined: of
     ``step_id − 1``, but a holder's of ``step_id``: :meth:`AckGate.waiting_for`).
     The tick is re-published every
@@ -677,8 +690,9 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
                 republish()
                 next_pub = now + republish_every
             while_waiting()
+            state["polls"] = state.get("polls", 0) + 1
             if hasattr(sub_ack, "wait"):
-                sub_ack.wait(0.001)  # an ack wakes it at once; inputs every 1 ms
+                sub_ack.wait(poll_s)  # an ack wakes it at once; inputs every poll_s
             else:
                 time.sleep(0.0002)
             continue

@@ -27,3 +27,9 @@ __all__ = ["WakeChannel"]
 class WakeChannel(BoundedChannel):
     def __init__(self, maxlen: int = 100000, max_bytes: int = 16 << 20):
         super().__init__(maxlen, max_bytes)
+
+    def wake(self) -> None:
+        """Wake a reader blocked in :meth:`wait` although nothing was queued here: another
+        input it serves arrived (``sitl vehicle``: a ``mavlink/in`` sample while it waits
+        for acks).  Its next :meth:`try_recv` finds nothing and re-arms the wait."""
+        self._ev.set()
