@@ -396,7 +396,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
     def drain_inputs() -> int:
         n = 0
-        while True:
+        while len(sub_in):  # (a deque's length: no lock, most physics steps have none)
             s = sub_in.try_recv()
             if s is None:
                 break
