@@ -358,17 +358,7 @@ def main(argv=None) -> int:
         # 10^5 samples (zenoh's FifoChannel(100000): +25 MB of RSS a fuzz round).  A
         # command sent after a flood still arrives; its COMMAND_ACK may follow those of
         # the flood's own commands (test_vehicle_fuzz: why it once saw DENIED, docs/MAVLINK.md)
-        from vtrack.wire.bounded import BoundedChannel
-
-        class _InWakesAcks(BoundedChannel):
-            # a mavlink/in sample wakes the lockstep wait for acks as an ack does, so the
-            # wait needs no 1 ms timeout to read its input (a wake-up and a poll of every
-            # queue each time: 2-4 a tick)
-            def callback(self, sample) -> None:
-                super().callback(sample)
-                acks.wake()
-
-        sub_in = _InWakesAcks(IN_SAMPLES, IN_BYTES)
+        sub_in = _in_channel(IN_SAMPLES, IN_BYTES, lambda: acks.wake())
         # woken at once by an ack: the lockstep hand-off.  A few acks a tick (one per
         # client, keep-alives): 1024 samples is ample, and unread in --clock free, a flood
         # there held up to 10^5 samples' objects (~30 MB)
@@ -514,7 +504,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 while_waiting, lambda: pub_clock.put(tick, attachment=tel_bytes), released,
                 attached=attached,
                 lag=lag,
-                # woken by an ack or a mavlink/in sample (_InWakesAcks); UDP sockets are
+                # woken by an ack or a mavlink/in sample (_in_channel); UDP sockets are
                 # not, so with UDP links they are read every 1 ms as before
                 poll_s=0.001 if links else 0.02)
             if ok and wait_for >= 0:
@@ -648,6 +638,21 @@ def _wait_for_go(sub_ack, timeout, stop, serve) -> float:
         serve()
         sub_ack.wait(0.002)
     return time.perf_counter() - t0
+
+
+def _in_channel(maxlen: int, max_bytes: int, wake):
+    """The ``mavlink/in`` queue (:class:`vtrack.wire.bounded.BoundedChannel`) whose every
+    sample also calls ``wake`` (the ack channel's :meth:`WakeChannel.wake`): the lockstep
+    wait for acks is woken by input as by an ack, so it needs no 1 ms timeout to read its
+    input (a wake-up and a poll of every queue each time, 2-4 a tick before)."""
+    from vtrack.wire.bounded import BoundedChannel
+
+    class InputChannel(BoundedChannel):
+        def callback(self, sample) -> None:
+            super().callback(sample)
+            wake()
+
+    return InputChannel(maxlen, max_bytes)
 
 
 IN_SAMPLES = 4096  # mavlink/in samples queued at most (drained every physics step)
