@@ -3,10 +3,16 @@ where the wall time goes, per process and per stage (the exit summaries' ``stage
 
     python bench/sitl_run.py [--duration 60] [--scenario leader-follow]
 
-Target (issue 6): at least 5x real time, the whole pipeline included.  In lockstep the
-two processes mostly take turns (the vehicle waits for the companion's ack each 10 ms
-tick; the companion waits for the next tick), so the real-time factor is about
-sim time / (vehicle work + companion work not overlapped).
+Target (issue 12): at least 5x real time, the whole pipeline included.  Pipelined
+lockstep overlaps the two processes' work (the vehicle integrates period S while the
+companion computes S), so a tick takes about (round trip + vehicle work) / 2, where the
+round trip is tick put → companion's zenoh rx thread → its main thread → its compute →
+ack put → vehicle's rx thread → its main thread.  Measured on a 2-core box at load 3-8
+(branch speed9v, per-tick timestamps): the four hand-offs took 0.15-0.5 ms each at the
+median, 0.7-1.2 ms in the mean, more than the two computations together.  Printed: the
+real-time factor, the CPU per process per simulated second (summary.json ``cpu_s``, the
+figure load moves least), the vehicle's flight-loop CPU per thread and each process's
+stage timers (wall).
 """
 
 import argparse
