@@ -358,15 +358,18 @@ def main(argv=None) -> int:
         # 10^5 samples (zenoh's FifoChannel(100000): +25 MB of RSS a fuzz round).  A
         # command sent after a flood still arrives; its COMMAND_ACK may follow those of
         # the flood's own commands (test_vehicle_fuzz: why it once saw DENIED, docs/MAVLINK.md)
-        from vtrack.wire.bounded import BoundedChannel
-
-        sub_in = BoundedChannel(IN_SAMPLES, IN_BYTES)
-        in_sub = session.declare_subscriber(k("mavlink/in"), sub_in.handler())  # noqa: F841 (kept: declared)
+        sub_in = _in_channel(IN_SAMPLES, IN_BYTES, lambda: acks.wake())
         # woken at once by an ack: the lockstep hand-off.  A few acks a tick (one per
         # client, keep-alives): 1024 samples is ample, and unread in --clock free, a flood
         # there held up to 10^5 samples' objects (~30 MB)
+        # Called directly on zenoh's receiving thread (handler(), as mavlink/in): zenoh-
+        # python's default ran it on a thread of its own, one more wake-up between the
+        # client's ack and this loop at every hand-off (≈ 11 ms CPU per simulated s, and
+        # its scheduling latency on a busy box).  A client's mavlink/in sent before its
+        # ack still comes first: the same link, the ack at no higher priority
         acks = WakeChannel(1024, 1 << 20)
-        ack_sub = session.declare_subscriber(k("clock/ack"), acks.callback)  # noqa: F841 (kept: declared)
+        ack_sub = session.declare_subscriber(k("clock/ack"), acks.handler())  # noqa: F841 (kept: declared)
+        in_sub = session.declare_subscriber(k("mavlink/in"), sub_in.handler())  # noqa: F841 (kept: declared)
         return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
                     links)
     finally:
@@ -383,7 +386,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
     def drain_inputs() -> int:
         n = 0
-        while True:
+        while len(sub_in):  # (a deque's length: no lock, most physics steps have none)
             s = sub_in.try_recv()
             if s is None:
                 break
@@ -446,6 +449,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         stats["paused_wall_s"] = _wait_for_go(sub_ack, args.lockstep_timeout, stop,
                                               serve_paused)
     wall0 = time.perf_counter()
+    cpu0 = thread_cpu()
     result = 0
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
@@ -464,6 +468,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             # the period's packets in one sample (a put costs ~80 µs, whatever its size),
             # then the state at the tick's time, before the tick
             tel = held + sim.emit()
+            t_tick = time.perf_counter()
             publish(tel, stamp=step_id)
             # and the same bytes on the tick itself, after the replies stamped for it: a
             # client reads its telemetry there, one sample a tick (vtrack.wire.lockstep)
@@ -472,6 +477,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"] + n_due,
                         pipeline, telemetry=True).to_json()
             pub_clock.put(tick, attachment=tel_bytes)
+            sim.stages.add("tick publish", time.perf_counter() - t_tick)
 
             def while_waiting():
                 # answer commands while the clock is held (a ground station that holds
@@ -497,7 +503,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 # 0 it may have subscribed after the tick: the same bytes either way)
                 while_waiting, lambda: pub_clock.put(tick, attachment=tel_bytes), released,
                 attached=attached,
-                lag=lag)
+                lag=lag,
+                # woken by an ack or a mavlink/in sample (_in_channel); UDP sockets are
+                # not, so with UDP links they are read every 1 ms as before
+                poll_s=0.001 if links else 0.02)
             if ok and wait_for >= 0:
                 # the period's MAVLink of each client rides on its ack (one sample a tick):
                 # applied now, at the tick's time (pipelined: one period late)
@@ -542,6 +551,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     if held:
         publish(held)
     publish_frames(sim.take_frames())  # renders still in flight
+    cpu1 = thread_cpu()  # (before the render thread ends)
+    stats["lockstep_polls"] = released.get("polls", 0)  # wake-ups of the waits for acks
     sim.stop_render_thread()
     wall = time.perf_counter() - wall0
     gate = released.get("gate")
@@ -555,7 +566,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                "foreign": sim.fc.foreign, "armed": sim.fc.armed, "mode": sim.fc.mode_name(),
                "events": sim.fc.events[-50:], "stages": sim.stages.as_dict(),
                "mavlink_in_types": dict(sorted(sim.received_types.items())),
-               "cpu_s": time.process_time()}  # this process, all threads, user + sys
+               "cpu_s": time.process_time(),  # this process, all threads, user + sys
+               # the flight loop's CPU per thread (main, render, zenoh's rx/tx/...), s
+               "thread_cpu_s": {n: round(v - cpu0.get(n, 0.0), 3)
+                                for n, v in sorted(cpu1.items(), key=lambda kv: -kv[1])}}
     full = {key: q.dropped for key, q in (("mavlink/in", sub_in), ("clock/ack", sub_ack))
             if getattr(q, "dropped", 0)}
     if full:
@@ -570,6 +584,37 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         with open(args.stats_out, "w") as f:
             json.dump(summary, f, indent=2)
     return result
+
+
+def thread_cpu() -> dict:
+    """CPU seconds (user + sys) of each thread of this process by name, from
+    ``/proc/self/task/*/stat`` (Linux; {} elsewhere): ``main``, Python threads by their
+    ``threading`` name (``render_0``), others (zenoh's ``rx-0``, ``tx-0``, ...) by the
+    kernel's; threads of one name summed."""
+    import os
+    import threading
+
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    names[threading.main_thread().native_id] = "main"
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    out: dict = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat", "rb") as f:
+                stat = f.read()
+            # the name is in parentheses and may hold spaces: fields after the last ')'
+            comm = stat[stat.index(b"(") + 1:stat.rindex(b")")].decode(errors="replace")
+            fields = stat[stat.rindex(b")") + 2:].split()
+            cpu = (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        except (OSError, ValueError, IndexError):
+            continue
+        name = names.get(int(tid), comm)
+        out[name] = out.get(name, 0.0) + cpu
+    return out
 
 
 def _wait_for_go(sub_ack, timeout, stop, serve) -> float:
@@ -599,13 +644,29 @@ def _wait_for_go(sub_ack, timeout, stop, serve) -> float:
     return time.perf_counter() - t0
 
 
+def _in_channel(maxlen: int, max_bytes: int, wake):
+    """The ``mavlink/in`` queue (:class:`vtrack.wire.bounded.BoundedChannel`) whose every
+    sample also calls ``wake`` (the ack channel's :meth:`WakeChannel.wake`): the lockstep
+    wait for acks is woken by input as by an ack, so it needs no 1 ms timeout to read its
+    input (a wake-up and a poll of every queue each time, 2-4 a tick before)."""
+    from vtrack.wire.bounded import BoundedChannel
+
+    class InputChannel(BoundedChannel):
+        def callback(self, sample) -> None:
+            super().callback(sample)
+            wake()
+
+    return InputChannel(maxlen, max_bytes)
+
+
 IN_SAMPLES = 4096  # mavlink/in samples queued at most (drained every physics step)
 IN_BYTES = 4 << 20  # and bytes of them
 MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: ~100)
 
 
 def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
-                released=None, republish_every=0.25, attached=None, lag=0) -> bool:
+                released=None, republish_every=0.25, attached=None, lag=0,
+                poll_s=0.001) -> bool:
     """Wait for ``n_clients`` acks of ``step_id`` (``lag`` = 1, pipelined: of
     ``step_id − 1``, but a holder's of ``step_id``: :meth:`AckGate.waiting_for`).
     The tick is re-published every
@@ -638,8 +699,9 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
                 republish()
                 next_pub = now + republish_every
             while_waiting()
+            state["polls"] = state.get("polls", 0) + 1
             if hasattr(sub_ack, "wait"):
-                sub_ack.wait(0.001)  # an ack wakes it at once; inputs every 1 ms
+                sub_ack.wait(poll_s)  # an ack wakes it at once; inputs every poll_s
             else:
                 time.sleep(0.0002)
             continue
