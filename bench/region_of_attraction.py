@@ -10,6 +10,7 @@ diverged.
                                          [--limit-speed V] [--search-after S]
                                          [--fade-mismatch FULL,ZERO]
                                          [--settle-law XBAR,ETHETA] [--fade-down A]
+                                         [--limiter project|scale]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -25,7 +26,8 @@ Leader paths: circles of r 10 m at 0.3, 0.5 (the default) and 1.0 m/s, a sharper
 sees the pattern when all eight ideal features are in view); ``--reacquire`` turns on
 ``controller.reacquire`` (it implies ``--loss``: the search replaces the hold,
 vtrack/companion/reacquire.py) and ``--visibility`` ``controller.visibility``
-(control/visibility.py).  With ``--loss`` a run whose follow ended (stopped, or the
+(control/visibility.py; ``--limiter`` its ``limiter``, "project" by default, "scale" the
+roa8 single factor).  With ``--loss`` a run whose follow ended (stopped, or the
 search gave up) is **lost**; the table also counts the re-acquisitions.
 
 ``--rung sitl`` flies each start as ``sitl run`` does (vehicle and companion as separate
@@ -121,6 +123,8 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["reacquire"] = dict(c.get("reacquire", {}), enabled=True)
     if opts["visibility"]:
         c["visibility"] = dict(c.get("visibility", {}), enabled=True)
+    if opts.get("limiter"):
+        c["visibility"] = dict(c.get("visibility", {}), limiter=opts["limiter"])
     if opts.get("limit_speed"):
         c["position_error_limit_speed_m_s"] = opts["limit_speed"]
     if opts.get("fade_mismatch"):
@@ -216,7 +220,8 @@ def _one(args):
         c, reacquire=dataclasses.replace(c.reacquire, enabled=c.reacquire.enabled or
                                          opts["reacquire"]),
         visibility=dataclasses.replace(c.visibility, enabled=c.visibility.enabled or
-                                       opts["visibility"])))
+                                       opts["visibility"],
+                                       limiter=opts.get("limiter") or c.visibility.limiter)))
     c = base.controller
     if opts.get("limit_speed"):
         c = dataclasses.replace(c, position_error_limit_speed_m_s=opts["limit_speed"])
@@ -301,6 +306,8 @@ def main():
                     "on the law's own errors too)")
     ap.add_argument("--fade-down", type=float, default=None, metavar="A",
                     help="controller.feedforward_fade_down_m_s2 (m/s²)")
+    ap.add_argument("--limiter", choices=("project", "scale"), default=None,
+                    help="controller.visibility.limiter (with --visibility)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -314,11 +321,11 @@ def main():
                         [float(x) for x in a.fade_mismatch.split(",")],
                         "settle_law": None if a.settle_law is None else
                         [float(x) for x in a.settle_law.split(",")],
-                        "fade_down": a.fade_down}
+                        "fade_down": a.fade_down, "limiter": a.limiter}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
-                             "settle_law", "fade_down",
+                             "settle_law", "fade_down", "limiter",
                              "tilts", "cells")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))

@@ -175,7 +175,8 @@ class LeaderFollow(Mission):
         size = self.size or (2 * A[0, 2] + 1, 2 * A[1, 2] + 1)
         Un, self.visibility_scale = limit_rates(Un, r.points, np.full(len(r.points), Z),
                                                 A[0, 0], (A[0, 2], A[1, 2]), size, pan, tilt,
-                                                v, vis.horizon_s, vis.margin_px)
+                                                v, vis.horizon_s, vis.margin_px,
+                                                vis.limiter)
         return Un
 
     def feedforward_state(self, t, pan, tilt, att):

@@ -178,13 +178,17 @@ class Reacquire:
 
 @dataclass(frozen=True)
 class Visibility:
-    """Not in the seed (issue 15; docs/REACQUIRE.md): scale ω_n and θ̇_c of (50) down so
-    the pattern's corners, moved by the predicted image motion over ``horizon_s``, stay
-    ``margin_px`` inside the image.  vtrack/companion/control/visibility.py."""
+    """Not in the seed (issue 15; docs/REACQUIRE.md): limit ω_n and θ̇_c of (50) so the
+    pattern's corners, moved by the predicted image motion over ``horizon_s``, stay
+    ``margin_px`` inside the image.  ``limiter``: "project" = the rates closest to the
+    law's ask with only the outward image motion of the features at an edge bounded
+    (roa9); "scale" = one factor on all of them (roa8: froze a yaw-π turn).
+    vtrack/companion/control/visibility.py."""
 
     enabled: bool = _f(False)
     horizon_s: float = _f(0.2, gt=0.0, le=2.0)
     margin_px: float = _f(10.0, ge=0.0, le=200.0)
+    limiter: str = _f("project", choices=("project", "scale"))
 
 
 @dataclass(frozen=True)

@@ -255,7 +255,8 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
             Un, _s = limit_rates(Un, uv_v, np.full(len(uv_v), max(float(np.mean(z_v)), 0.1)),
                                  K.fx, (K.cx, K.cy), (K.width, K.height), gim.pan, gim.tilt,
                                  q.v, sc.controller.visibility.horizon_s,
-                                 sc.controller.visibility.margin_px)
+                                 sc.controller.visibility.margin_px,
+                                 sc.controller.visibility.limiter)
         Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
         u1s, taus = saturate(Un[0], Ft, p)
         if ff_src is not None:

@@ -2,9 +2,28 @@
 
 The seed's law (50) knows nothing of the field of view: far from the goal it asks for
 rates that swing the pattern out of the image.  With ``controller.visibility.enabled``
-the rotational commands are scaled by one factor s ∈ [0, 1], the largest for which every
-feature, moved by its predicted image motion over ``horizon_s``, stays ``margin_px``
-inside the image.
+the rotational commands u = (ω_n, θ̇_c) ∈ R⁵ of Ū_n are limited so that no feature,
+moved by its predicted image motion over ``horizon_s``, crosses the line ``margin_px``
+inside the image edge because of the rotation.  Two limiters
+(``controller.visibility.limiter``):
+
+* ``"project"`` (the default, :func:`project_rates`): u is the point closest to the
+  law's ask u₀ (Euclidean in R⁵) subject to one linear constraint per feature and edge,
+
+      n·(h u̇_rot,i(u)) ≤ max(room_i − n·(h u̇_trans,i), 0),
+
+  with n = ±1 the outward direction of that edge, room_i the pixels between the feature
+  and the margin line: the rotation may use what the translation leaves of the room,
+  and a feature already in the margin band (or pushed there by the translation) may not
+  be moved further out by the rotation — but every rotation that moves it back in, or
+  moves it along the edge, passes.  u = 0 satisfies every constraint, so the set is never
+  empty.  A least-distance programme solved by NNLS (Lawson & Hanson 1974, ch. 23;
+  scipy.optimize.nnls); the unconstrained case (u₀ feasible) returns u₀ itself.  Since
+  ω_C = R_C^F (ω_n + J_c θ̇_c) has a 2-D null space in u, the body's roll/pitch rates
+  (which the law needs to translate) can stay while the gimbal takes the correction.
+* ``"scale"`` (roa8, :func:`visibility_scale`): one factor s ∈ [0, 1] on all of u, the
+  largest for which no feature is moved out; it freezes every rotation as soon as one
+  feature in the band would move outward (docs/REACQUIRE.md, the yaw-π turn from 5 m).
 
 Prediction (the point-feature interaction matrix, e.g. Chaumette & Hutchinson 2006, as
 OpenCV/ViSP write it): a feature at normalised image coordinates (x, y) = ((u − c_x)/f,
@@ -18,16 +37,21 @@ u̇ = f ẋ, v̇ = f ẏ.  The camera's angular velocity in C is
 body's velocity; the leader's is left out).  The rotational part is linear in s, so the
 bound is one division per feature and axis (:func:`visibility_scale`).  A feature
 already outside the margin, or pushed out by the translation alone, constrains s only
-if the rotation moves it further out.
+if the rotation moves it further out.  For :func:`project_rates` it is linear in u,
+u̇_rot,i = f L_ω(x_i, y_i) R_C^F [I₃  J_c(θ_p)] u.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import nnls
 
 from vtrack.geometry.pantilt import J_c, R_F_C
 
-__all__ = ["image_velocity", "visibility_scale", "limit_rates"]
+__all__ = ["image_velocity", "visibility_scale", "rotation_jacobian", "project_rates",
+           "limit_rates", "LIMITERS"]
+
+LIMITERS = ("project", "scale")
 
 
 def image_velocity(uv, Z, f, c, v_C, w_C):
@@ -68,13 +92,79 @@ def visibility_scale(uv, Z, f, c, size, v_C, w_C, horizon_s, margin_px) -> float
     return float(min(1.0, max(0.0, s)))
 
 
-def limit_rates(Un, uv, Z, f, c, size, pan, tilt, v_F, horizon_s, margin_px):
-    """Ū_n (50) with ω_n and θ̇_c scaled by :func:`visibility_scale`; returns (Ū_n, s).
-    ``v_F`` is the body's velocity in F."""
+def rotation_jacobian(uv, f, c):
+    """The rotational block of the interaction matrix, f L_ω (N×2×3, px/s per rad/s of
+    ω_C in C) at the features ``uv`` (px); module docstring."""
+    uv = np.asarray(uv, float)
+    x = (uv[:, 0] - c[0]) / f
+    y = (uv[:, 1] - c[1]) / f
+    Lu = np.column_stack((x * y, -(1 + x * x), y))
+    Lv = np.column_stack((1 + y * y, -x * y, -x))
+    return f * np.stack((Lu, Lv), axis=1)
+
+
+def _ldp(E, g):
+    """min ‖z‖ s.t. E z ≥ g (least-distance programming via NNLS, Lawson & Hanson
+    1974, ch. 23, alg. LDP).  None if NNLS calls it infeasible (a vanishing residual),
+    which cannot happen here (u = 0 is feasible) but for round-off."""
+    m, n = E.shape
+    A = np.vstack((E.T, g[None, :]))  # (n+1) × m
+    b = np.zeros(n + 1)
+    b[n] = 1.0
+    lam, _ = nnls(A, b, maxiter=50 * m)
+    r = A @ lam - b
+    if abs(r[n]) < 1e-12:
+        return None
+    return -r[:n] / r[n]
+
+
+def project_rates(u0, uv, Z, f, c, size, M, v_C, horizon_s, margin_px):
+    """The rates u ∈ R^k closest to the ask ``u0`` for which no feature's rotational
+    image motion over ``horizon_s`` (ω_C = M u, rad/s in C) goes past the room the
+    translation ``v_C`` leaves it to the margin line (module docstring, "project").
+    Returns (u, active) with ``active`` the number of constraints that bind."""
+    u0 = np.asarray(u0, float)
+    uv = np.asarray(uv, float)
+    if uv.size == 0:
+        return u0.copy(), 0
+    tr, _ = image_velocity(uv, Z, f, c, v_C, np.zeros(3))
+    Jr = rotation_jacobian(uv, f, c)  # N×2×3
+    lo = margin_px
+    hi = np.asarray(size, float) - 1.0 - margin_px  # (u_max, v_max)
+    # rows: outward (+) and inward-edge (−) for each feature and axis
+    room_hi = hi[None, :] - uv - horizon_s * tr  # ≥ 0: pixels left toward the high edge
+    room_lo = uv - lo + horizon_s * tr           # toward the low edge
+    G = horizon_s * np.concatenate((Jr.reshape(-1, 3), -Jr.reshape(-1, 3))) @ M
+    b = np.maximum(np.concatenate((room_hi.ravel(), room_lo.ravel())), 0.0)
+    viol = G @ u0 - b
+    if np.all(viol <= 1e-9):
+        return u0.copy(), 0  # the unconstrained case: the ask itself
+    # G (u0 + z) ≤ b  ⇔  (−G) z ≥ G u0 − b
+    z = _ldp(-G, viol)
+    u = np.zeros_like(u0) if z is None else u0 + z  # round-off: no rotation is safe
+    return u, int(np.sum(G @ u - b > -1e-6 * (1.0 + np.abs(b))))
+
+
+def limit_rates(Un, uv, Z, f, c, size, pan, tilt, v_F, horizon_s, margin_px,
+                limiter="project"):
+    """Ū_n (50) with ω_n and θ̇_c limited (module docstring): ``limiter`` "project"
+    (:func:`project_rates`) or "scale" (:func:`visibility_scale`).  Returns (Ū_n, s),
+    s = 1 − ‖u − u₀‖/‖u₀‖ ∈ [0, 1] (how much of the ask passed; for "scale" the factor
+    itself).  ``v_F`` is the body's velocity in F."""
     Un = np.array(Un, float)
     R_FC = R_F_C(pan, tilt)
-    w_C = R_FC.T @ (Un[1:4] + J_c(pan) @ Un[4:6])
     v_C = R_FC.T @ np.asarray(v_F, float)
+    if limiter == "project":
+        M = R_FC.T @ np.hstack((np.eye(3), J_c(pan)))  # ω_C = M u, (8)-(9)
+        u0 = Un[1:6].copy()
+        u, _n = project_rates(u0, uv, Z, f, c, size, M, v_C, horizon_s, margin_px)
+        Un[1:6] = u
+        n0 = float(np.linalg.norm(u0))
+        s = 1.0 if n0 == 0.0 else float(np.clip(1.0 - np.linalg.norm(u - u0) / n0, 0.0, 1.0))
+        return Un, s
+    if limiter != "scale":
+        raise ValueError(f"controller.visibility.limiter: {limiter!r} not in {LIMITERS}")
+    w_C = R_FC.T @ (Un[1:4] + J_c(pan) @ Un[4:6])
     s = visibility_scale(uv, Z, f, c, size, v_C, w_C, horizon_s, margin_px)
     if s < 1.0:
         Un[1:6] *= s
