@@ -160,6 +160,7 @@ def test_image_velocity_matches_the_projection():
 
 
 def test_visibility_scale_bounds_the_rotation():
+    """controller.visibility.limiter = "scale" (roa8); "project": test_visibility_limiter.py."""
     uv = np.array([[600.0, 240.0], [320.0, 240.0]])
     Z = np.full(2, 10.0)
     f, c, size = 500.0, (319.5, 239.5), (640, 480)
@@ -173,7 +174,7 @@ def test_visibility_scale_bounds_the_rotation():
     assert uv[0, 0] + 0.2 * s * rot[0, 0] == pytest.approx(640 - 1 - 10)
     # the scaled command, through (8)-(9): Ū_n's rotational part only
     Un = np.array([-6.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # tilt rate: C rotates about x_F
-    out, s2 = limit_rates(Un, uv, Z, f, c, size, 0.0, 0.0, np.zeros(3), 0.2, 10)
+    out, s2 = limit_rates(Un, uv, Z, f, c, size, 0.0, 0.0, np.zeros(3), 0.2, 10, "scale")
     assert out[0] == Un[0] and s2 <= 1.0
     np.testing.assert_allclose(out[1:], s2 * Un[1:])
 
