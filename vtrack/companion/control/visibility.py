@@ -44,7 +44,6 @@ u̇_rot,i = f L_ω(x_i, y_i) R_C^F [I₃  J_c(θ_p)] u.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import nnls
 
 from vtrack.geometry.pantilt import J_c, R_F_C
 
@@ -107,6 +106,8 @@ def _ldp(E, g):
     """min ‖z‖ s.t. E z ≥ g (least-distance programming via NNLS, Lawson & Hanson
     1974, ch. 23, alg. LDP).  None if NNLS calls it infeasible (a vanishing residual),
     which cannot happen here (u = 0 is feasible) but for round-off."""
+    from scipy.optimize import nnls  # only when a constraint binds (import time)
+
     m, n = E.shape
     A = np.vstack((E.T, g[None, :]))  # (n+1) × m
     b = np.zeros(n + 1)
