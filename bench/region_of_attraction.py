@@ -10,7 +10,7 @@ diverged.
                                          [--limit-speed V] [--search-after S]
                                          [--fade-mismatch FULL,ZERO]
                                          [--settle-law XBAR,ETHETA] [--fade-down A]
-                                         [--limiter project|scale]
+                                         [--limiter project|scale] [--vis-margin PX]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -125,6 +125,8 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["visibility"] = dict(c.get("visibility", {}), enabled=True)
     if opts.get("limiter"):
         c["visibility"] = dict(c.get("visibility", {}), limiter=opts["limiter"])
+    if opts.get("vis_margin") is not None:
+        c["visibility"] = dict(c.get("visibility", {}), margin_px=opts["vis_margin"])
     if opts.get("limit_speed"):
         c["position_error_limit_speed_m_s"] = opts["limit_speed"]
     if opts.get("fade_mismatch"):
@@ -221,7 +223,9 @@ def _one(args):
                                          opts["reacquire"]),
         visibility=dataclasses.replace(c.visibility, enabled=c.visibility.enabled or
                                        opts["visibility"],
-                                       limiter=opts.get("limiter") or c.visibility.limiter)))
+                                       limiter=opts.get("limiter") or c.visibility.limiter,
+                                       margin_px=c.visibility.margin_px if
+                                       opts.get("vis_margin") is None else opts["vis_margin"])))
     c = base.controller
     if opts.get("limit_speed"):
         c = dataclasses.replace(c, position_error_limit_speed_m_s=opts["limit_speed"])
@@ -308,6 +312,8 @@ def main():
                     help="controller.feedforward_fade_down_m_s2 (m/s²)")
     ap.add_argument("--limiter", choices=("project", "scale"), default=None,
                     help="controller.visibility.limiter (with --visibility)")
+    ap.add_argument("--vis-margin", type=float, default=None, metavar="PX",
+                    help="controller.visibility.margin_px (with --visibility)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -321,11 +327,12 @@ def main():
                         [float(x) for x in a.fade_mismatch.split(",")],
                         "settle_law": None if a.settle_law is None else
                         [float(x) for x in a.settle_law.split(",")],
-                        "fade_down": a.fade_down, "limiter": a.limiter}
+                        "fade_down": a.fade_down, "limiter": a.limiter,
+                        "vis_margin": a.vis_margin}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
-                             "settle_law", "fade_down", "limiter",
+                             "settle_law", "fade_down", "limiter", "vis_margin",
                              "tilts", "cells")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
