@@ -75,13 +75,17 @@ def sitl_one(seed, duration, limit, out_root, name="leader-follow", physics_rate
     summ = __import__("json").loads((out / "summary.json").read_text())
     n = summ["frames"]["processed"]
     vis = summ["vision"]["ok"] / n if n else 0.0
-    return "sitl", seed, pos[late], ori[late], vis, wall
+    ef = summ.get("effort") or {}
+    lim = ef.get("any_torque_at_limit_fraction")
+    return "sitl", seed, pos[late], ori[late], vis, wall, lim
 
 
 def one(args):
     rung, seed, duration, limit, dscale, name, prate = args
     if rung == "sitl":
-        return sitl_one(seed, duration, limit, f"/tmp/vtrack-ladder-{name}-{prate or 0:g}",
+        lag = __import__("os").environ.get("VTRACK_LOCKSTEP_LAG", "1")
+        return sitl_one(seed, duration, limit,
+                        f"/tmp/vtrack-ladder-{name}-{prate or 0:g}-lag{lag}",
                         name, prate)
     sc = perturbed(scenario.load(name), seed, limit)
     t0 = time.perf_counter()
@@ -116,11 +120,17 @@ def main():
                     help="leader-follow (the seed's law) or leader-follow-ff (issue 15)")
     ap.add_argument("--physics-rate", type=float, default=None,
                     help="sitl rung: vehicle.physics_rate_hz (default: the scenario's)")
+    ap.add_argument("--lockstep-lag", type=int, choices=(1, 2), default=None,
+                    help="sitl rung: the vehicle's --lockstep-lag (handed on as "
+                         "VTRACK_LOCKSTEP_LAG; default: the vehicle's, 1)")
     a = ap.parse_args()
+    if a.lockstep_lag is not None:
+        __import__("os").environ["VTRACK_LOCKSTEP_LAG"] = str(a.lockstep_lag)
     lim = "" if a.d_star_scale == 1.0 else f" --d-star-scale {a.d_star_scale:g}"
     lim += "" if a.scenario == "leader-follow" else f" --scenario {a.scenario}"
     lim += "" if a.body_rate_limit is None else f" --body-rate-limit {a.body_rate_limit:g}"
     lim += "" if a.physics_rate is None else f" --physics-rate {a.physics_rate:g}"
+    lim += "" if a.lockstep_lag is None else f" --lockstep-lag {a.lockstep_lag}"
     print(f"command: python bench/ladder_leader_follow.py --duration {a.duration:g} "
           f"--seeds {a.seeds} --rungs {a.rungs}{lim}")
     jobs = [(r, s, a.duration, a.body_rate_limit, a.d_star_scale, a.scenario, None)
@@ -133,12 +143,14 @@ def main():
     for rung in a.rungs.split(","):
         rows = [r for r in res if r[0] == rung]
         print(f"\n{rung} rung ({a.duration:g} s simulated, figures after 20 s):")
-        for _, seed, pos, ori, vis, wall in rows:
+        for _, seed, pos, ori, vis, wall, *more in rows:
             div = pos.max() > 5.0
+            eff = (f" | torque at a limit {100 * more[0]:.1f} % (summary.json's effort "
+                   f"window)" if more and more[0] is not None else "")
             print(f"  seed {seed}: position RMS {np.sqrt(np.mean(pos ** 2)):.3f} m max "
                   f"{pos.max():.3f} m | orientation RMS {np.sqrt(np.mean(ori ** 2)):.4f} rad "
                   f"max {ori.max():.4f} | vision ok {100 * vis:.0f}% | "
-                  f"{'DIVERGED' if div else 'ok'} | wall {wall:.0f} s")
+                  f"{'DIVERGED' if div else 'ok'} | wall {wall:.0f} s{eff}")
         allpos = np.concatenate([r[2] for r in rows])
         allori = np.concatenate([r[3] for r in rows])
         summary[rung] = (np.sqrt(np.mean(allpos ** 2)), allpos.max(),

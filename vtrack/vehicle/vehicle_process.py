@@ -151,6 +151,11 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
                     help="pipelined lockstep: integrate a period while the clients compute; "
                          "their commands, attached to their acks, apply one period later "
                          "(default: the scenario's run.lockstep_pipeline)")
+    ap.add_argument("--lockstep-lag", type=int, default=None, metavar="N",
+                    help="pipelined lockstep's depth: at tick S wait for the acks of S - N, "
+                         "so a client's commands apply N periods late (1 or 2; default: "
+                         "$VTRACK_LOCKSTEP_LAG, else 1).  2 hides the hand-off's latency "
+                         "behind a second period of integration")
     ap.add_argument("--lockstep-timeout", type=float, default=30.0,
                     help="wall seconds to wait for a tick's acks before giving up and exiting "
                          "(default 30)")
@@ -261,6 +266,14 @@ def _check(a) -> str | None:
             return f"--{flag.replace('_', '-')} {v:g}: must be a finite number >= 0"
     if a.camera_rate is not None and not (math.isfinite(a.camera_rate) and a.camera_rate > 0):
         return f"--camera-rate {a.camera_rate:g}: must be a finite number > 0"
+    if a.lockstep_lag is None:
+        env = os.environ.get("VTRACK_LOCKSTEP_LAG", "").strip()
+        try:
+            a.lockstep_lag = int(env) if env else 1
+        except ValueError:
+            return f"VTRACK_LOCKSTEP_LAG={env!r}: must be 1 or 2"
+    if a.lockstep_lag not in (1, 2):
+        return f"--lockstep-lag {a.lockstep_lag}: must be 1 or 2"
     if a.lockstep_clients < 1:
         return f"--lockstep-clients {a.lockstep_clients}: at least 1"
     if a.stats_out:
@@ -428,6 +441,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     if getattr(args, "render_thread", False) and sim.camera is not None:
         sim.start_render_thread(hold=lockstep)  # lockstep: the ticks count them (below)
     pipeline = lockstep and bool(getattr(args, "lockstep_pipeline", False))
+    if lockstep:  # periods a client's commands apply late (0: not pipelined)
+        stats["lockstep_lag"] = int(getattr(args, "lockstep_lag", 1) or 1) if pipeline else 0
     attached: dict = {}  # step -> MAVLink blobs attached to its acks
     stats["mavlink_in_attached"] = 0
     due_t = None  # lockstep, render thread: the last tick counts the frames exposed before
@@ -493,7 +508,9 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             # clients join there), so its commands apply at once.  A holder (sitl run's
             # ground station) is waited for at this tick in both modes: what it sends
             # while it holds the clock applies here (vtrack.wire.lockstep.AckGate)
-            lag = 1 if pipeline and step_id > 0 else 0
+            # --lockstep-lag 2: wait for S − 2 (the clients have two periods of this
+            # loop's integration to answer in; their commands apply two periods late)
+            lag = min(int(getattr(args, "lockstep_lag", 1) or 1), step_id) if pipeline else 0
             wait_for = step_id - lag
             if n_due and lag == 0:  # the clients take this tick's frames before they ack it
                 publish_frames(sim.take_frames(before_t=due_t))
