@@ -38,6 +38,8 @@ def test_lag_two_waits_for_the_step_before_last_but_a_holder_at_its_step():
     (["--lockstep-lag", "0"], {}, "--lockstep-lag 0: must be 1 or 2"),
     ([], {"VTRACK_LOCKSTEP_LAG": "two"}, "VTRACK_LOCKSTEP_LAG='two': must be 1 or 2"),
     ([], {"VTRACK_LOCKSTEP_LAG": "5"}, "--lockstep-lag 5: must be 1 or 2"),
+    (["--lockstep-frame-lag", "3"], {}, "--lockstep-frame-lag 3: must be 1 or 2"),
+    ([], {"VTRACK_LOCKSTEP_FRAME_LAG": "x"}, "VTRACK_LOCKSTEP_FRAME_LAG='x': must be 1 or 2"),
 ])
 def test_a_bad_lag_is_one_line_and_exit_2(argv, env, want):
     p = subprocess.run([sys.executable, "-m", "vtrack.cli", "vehicle", "--no-udp", "--no-camera",
@@ -49,10 +51,12 @@ def test_a_bad_lag_is_one_line_and_exit_2(argv, env, want):
 
 
 @pytest.mark.slow
-def test_sitl_run_with_lag_two_repeats_exactly(tmp_path):
+def test_sitl_run_with_lag_two_repeats_exactly_whatever_the_frame_lag(tmp_path):
     """Two lockstep flights with ``VTRACK_LOCKSTEP_LAG=2`` (handed on by ``sitl run`` to
-    its vehicle) from the same seed: the same ground truth, byte for byte, and the
-    vehicle says it ran at lag 2."""
+    its vehicle) from the same seed, the second with ``VTRACK_LOCKSTEP_FRAME_LAG=2`` (its
+    frames counted one tick later): the same ground truth, byte for byte — a lag-2 run
+    repeats, and counting frames later changes only when vision starts, not what it
+    computes (vision_latency_s 20 ms ≥ 3 periods of 4 ms)."""
     from vtrack.logs.reader import load
 
     truths, summaries = [], []
@@ -61,10 +65,13 @@ def test_sitl_run_with_lag_two_repeats_exactly(tmp_path):
         p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "leader-follow",
                             "--duration", "3", "--seed", "2", "--out", str(run),
                             "--no-progress", "--no-report"],
-                           env=dict(ENV, VTRACK_LOCKSTEP_LAG="2"), capture_output=True,
-                           text=True, timeout=300)
+                           env=dict(ENV, VTRACK_LOCKSTEP_LAG="2",
+                                    VTRACK_LOCKSTEP_FRAME_LAG=str(k)),
+                           capture_output=True, text=True, timeout=300)
         assert p.returncode == 0, p.stderr[-3000:]
-        assert json.loads((run / "vehicle.json").read_text())["lockstep_lag"] == 2
+        veh = json.loads((run / "vehicle.json").read_text())
+        assert veh["lockstep_lag"] == 2 and veh["lockstep_frame_lag"] == k
+        assert veh["frames"] > 80
         truth = [o for _t, o in load(run / "flight.mcap", ["/truth"])["/truth"]]
         truths.append([json.dumps(o, sort_keys=True) for o in truth if o["t"] <= 2.5])
         s = json.loads((run / "summary.json").read_text())

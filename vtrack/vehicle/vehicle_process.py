@@ -156,6 +156,12 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
                          "so a client's commands apply N periods late (1 or 2; default: "
                          "$VTRACK_LOCKSTEP_LAG, else 1).  2 hides the hand-off's latency "
                          "behind a second period of integration")
+    ap.add_argument("--lockstep-frame-lag", type=int, default=None, metavar="N",
+                    help="lockstep with the render thread: a frame exposed in period P is "
+                         "counted (and so published) by tick P + 1 + N (1 or 2; default: "
+                         "$VTRACK_LOCKSTEP_FRAME_LAG, else 1).  2 gives a render two periods; "
+                         "the run is the same as long as the companion's vision_latency_s "
+                         "is at least N + 1 periods")
     ap.add_argument("--lockstep-timeout", type=float, default=30.0,
                     help="wall seconds to wait for a tick's acks before giving up and exiting "
                          "(default 30)")
@@ -274,6 +280,14 @@ def _check(a) -> str | None:
             return f"VTRACK_LOCKSTEP_LAG={env!r}: must be 1 or 2"
     if a.lockstep_lag not in (1, 2):
         return f"--lockstep-lag {a.lockstep_lag}: must be 1 or 2"
+    if a.lockstep_frame_lag is None:
+        env = os.environ.get("VTRACK_LOCKSTEP_FRAME_LAG", "").strip()
+        try:
+            a.lockstep_frame_lag = int(env) if env else 1
+        except ValueError:
+            return f"VTRACK_LOCKSTEP_FRAME_LAG={env!r}: must be 1 or 2"
+    if a.lockstep_frame_lag not in (1, 2):
+        return f"--lockstep-frame-lag {a.lockstep_frame_lag}: must be 1 or 2"
     if a.lockstep_clients < 1:
         return f"--lockstep-clients {a.lockstep_clients}: at least 1"
     if a.stats_out:
@@ -443,6 +457,9 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     pipeline = lockstep and bool(getattr(args, "lockstep_pipeline", False))
     if lockstep:  # periods a client's commands apply late (0: not pipelined)
         stats["lockstep_lag"] = int(getattr(args, "lockstep_lag", 1) or 1) if pipeline else 0
+    frame_lag = int(getattr(args, "lockstep_frame_lag", 1) or 1)
+    if lockstep and sim.render_pool is not None:
+        stats["lockstep_frame_lag"] = frame_lag
     attached: dict = {}  # step -> MAVLink blobs attached to its acks
     stats["mavlink_in_attached"] = 0
     due_t = None  # lockstep, render thread: the last tick counts the frames exposed before
@@ -477,7 +494,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 # published as their renders finish, while the physics steps on (below)
                 if due_t is not None:
                     publish_frames(sim.take_frames(before_t=due_t))
-                due_t = sim.t - args.lockstep_period + 1e-9
+                # --lockstep-frame-lag 2: one period later (the render gets two periods)
+                due_t = sim.t - frame_lag * args.lockstep_period + 1e-9
                 publish_frames(sim.take_frames(before_t=due_t, wait=False))
                 n_due = sim.frames_before(due_t)
             # the period's packets in one sample (a put costs ~80 µs, whatever its size),
