@@ -31,8 +31,21 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--scenario", default="leader-follow")
+    ap.add_argument("--lockstep-lag", type=int, choices=(1, 2), default=None,
+                    help="the vehicle's --lockstep-lag (as VTRACK_LOCKSTEP_LAG)")
+    ap.add_argument("--lockstep-frame-lag", type=int, choices=(1, 2), default=None,
+                    help="the vehicle's --lockstep-frame-lag (as VTRACK_LOCKSTEP_FRAME_LAG)")
     a = ap.parse_args()
-    print(f"command: python bench/sitl_run.py --duration {a.duration:g} --scenario {a.scenario}")
+    import os
+
+    extra = ""
+    for flag, env in (("lockstep_lag", "VTRACK_LOCKSTEP_LAG"),
+                      ("lockstep_frame_lag", "VTRACK_LOCKSTEP_FRAME_LAG")):
+        if getattr(a, flag) is not None:
+            os.environ[env] = str(getattr(a, flag))  # sitl run hands it on to its vehicle
+            extra += f" --{flag.replace('_', '-')} {getattr(a, flag)}"
+    print(f"command: python bench/sitl_run.py --duration {a.duration:g} --scenario {a.scenario}"
+          f"{extra}")
     out = Path(tempfile.mkdtemp(prefix="vtrack-bench-")) / "run"
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", a.scenario, "--duration",
