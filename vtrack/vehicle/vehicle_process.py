@@ -327,6 +327,15 @@ def main(argv=None) -> int:
 
     if args.lockstep_pipeline is None:
         args.lockstep_pipeline = bool(sc.run.lockstep_pipeline)
+    lat = getattr(getattr(sc, "companion", None), "vision_latency_s", None)
+    if args.clock == "lockstep" and args.lockstep_frame_lag > 1 and lat is not None and \
+            lat < (1 + args.lockstep_frame_lag) * args.lockstep_period - 1e-9:
+        # a frame counted that late reaches the companion after its result is due: the
+        # run is still reproducible, but not the same as with --lockstep-frame-lag 1
+        print(f"sitl vehicle: --lockstep-frame-lag {args.lockstep_frame_lag}: the scenario's "
+              f"vision_latency_s {lat:g} is under {1 + args.lockstep_frame_lag} periods "
+              f"({(1 + args.lockstep_frame_lag) * args.lockstep_period:g} s); frames will "
+              f"be used later than their latency says", file=sys.stderr)
     stop = {"flag": False}
 
     def on_signal(signum, frame):
