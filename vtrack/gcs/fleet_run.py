@@ -157,6 +157,8 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
         promised = {s: -1 for s in vdirs}
         acked = {s: -1 for s in vdirs}
         tel_paused = False
+        truth_rings: dict = {}  # once the clocks are not heard: each vehicle's truth
+        t_of: dict = {}  # and its latest sim time (the progress line's)
         while not stop["flag"]:
             if children["fleet"].poll() is not None:
                 break
@@ -165,6 +167,20 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                 raise GcsError(f"the companion of vehicle {dead[0]} exited "
                                f"({children[dead[0]].returncode}); see "
                                f"vehicle-{dead[0]}/companion.log")
+            if lockstep and clks is None:
+                # nothing left to do at any tick (every vehicle was promised FOREVER, no
+                # command left): the clocks are not listened to (each vehicle's 100 ticks
+                # a simulated second, each with its telemetry attached, woke this process
+                # to the end), as a one-follower run's (gcs/run.py); the progress line
+                # reads the slowest vehicle's sim time from the 50 Hz ground truth
+                for s, ring in truth_rings.items():
+                    if (ts := ring.try_recv()) is not None:
+                        t_of[s] = _truth_t(ts.payload.to_bytes(), t_of[s])
+                if t_of:
+                    sim_t = max(sim_t, min(t_of.values()))
+                progress.update(sim_t)
+                time.sleep(0.05)
+                continue
             if lockstep:
                 # a tick of a vehicle re-published at the step acknowledged last (that
                 # ack may have been lost): acknowledged again
@@ -220,6 +236,14 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
                     for gs in stations.values():
                         gs.link.pause()  # no command left: the vehicles' telemetry unheard
                     tel_paused = True
+                    for clk in clks.values():
+                        clk.undeclare()  # and their clocks: this holder promised FOREVER
+                    clks = None
+                    if progress.enabled:
+                        truth_rings = {s: session.declare_subscriber(
+                            keys.key("truth", s), zenoh.handlers.RingChannel(1))
+                            for s in vdirs}
+                        t_of = {s: sim_t for s in vdirs}
             progress.update(sim_t)
     except (GcsError, SessionError) as e:
         error = str(e)
@@ -247,6 +271,14 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
     finally:
         for s_, h in old.items():
             signal.signal(s_, signal.SIG_IGN if stop["flag"] else h)
+
+
+def _truth_t(data: bytes, default: float) -> float:
+    """The sim time ``t`` of a ground-truth sample (``default`` if it has none)."""
+    try:
+        return float(json.loads(data)["t"])
+    except (ValueError, KeyError, TypeError):
+        return default
 
 
 def _tables(table):

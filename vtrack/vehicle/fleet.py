@@ -53,8 +53,9 @@ from pathlib import Path
 from vtrack.wire import keys
 from vtrack.wire.lockstep import Tick, TickTelemetry, tel_stamp
 
-from .vehicle_process import (MAX_ATTACHED, UdpLink, _await_acks, _param, _zenoh_error,
-                              default_endpoint, endpoints_line)
+from .vehicle_process import (IN_BYTES, IN_SAMPLES, MAX_ATTACHED, UdpLink, _await_acks,
+                              _in_channel, _param, _zenoh_error, default_endpoint,
+                              endpoints_line)
 
 __all__ = ["FleetSim", "Lateness", "build_parser", "main", "LATE_MS"]
 
@@ -363,6 +364,16 @@ class _SharedWake:
         self._q.append(sample)
         self._ev.set()
 
+    def handler(self):
+        """The zenoh handler: :meth:`callback` called directly on zenoh's receiving thread
+        (``Callback(..., indirect=False)``, as ``sitl vehicle``'s ack channel): zenoh-
+        python's default ran it on a Python thread of its own, one more wake-up between a
+        companion's ack and the world's loop at every hand-off.  The callback is a deque
+        append and an event set."""
+        import zenoh
+
+        return zenoh.handlers.Callback(self.callback, indirect=False)
+
     def try_recv(self):
         try:
             return self._q.popleft()
@@ -399,10 +410,15 @@ class _Port:
         self.pub_clock = session.declare_publisher(
             k("clock"), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH,
             congestion_control=zenoh.CongestionControl.BLOCK)
-        self.sub_in = session.declare_subscriber(k("mavlink/in"),
-                                                 zenoh.handlers.FifoChannel(100000))
         self.acks = _SharedWake(wake) if wake is not None else WakeChannel()
-        self.ack_sub = session.declare_subscriber(k("clock/ack"), self.acks.callback)
+        # on zenoh's receiving thread (no Python thread per ack), as sitl vehicle's
+        self.ack_sub = session.declare_subscriber(k("clock/ack"), self.acks.handler())
+        # mavlink/in, bounded as sitl vehicle's; each sample wakes the wait for acks as
+        # an ack does (vehicle_process._in_channel), so that wait need not poll every 1 ms
+        # for input (only the UDP sockets are not woken: 1 ms with UDP links)
+        self.sub_in = _in_channel(IN_SAMPLES, IN_BYTES,
+                                  wake.set if wake is not None else self.acks.wake)
+        self.in_sub = session.declare_subscriber(k("mavlink/in"), self.sub_in.handler())
         self.stats = {"mavlink_in_zenoh": 0, "mavlink_in_udp": 0, "mavlink_out": 0,
                       "frames": 0, "lockstep_ticks": 0, "lockstep_timeouts": 0}
         self.held: list = []
@@ -424,7 +440,7 @@ class _Port:
         (one syscall for every link of the fleet instead of a failing recvfrom on each,
         ≈ 20 µs apiece), None to try every link."""
         n = 0
-        while True:
+        while len(self.sub_in):  # (a deque's length: no lock; most steps have none)
             s = self.sub_in.try_recv()
             if s is None:
                 break
@@ -464,6 +480,12 @@ class _Port:
         finished, published now (they reach the companion before it needs them)."""
         if self.due_t is not None:
             self.publish_frames(self.sim.take_frames(before_t=self.due_t, wait=False))
+
+    def frames_due(self) -> int:
+        """Render thread, lockstep: frames the last tick counts not yet published."""
+        if self.due_t is None or self.sim.render_pool is None:
+            return 0
+        return self.sim.frames_before(self.due_t)
 
     def step_once(self, lockstep: bool, truth_every: int, readable=None):
         """Inputs, one physics step, its outputs (held until the tick in lockstep)."""
@@ -686,8 +708,10 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
     period = spt * fleet.dt
     for p in ports:
         p.open_tick(0, now, pipe, period)
-    boundary_pos: dict = {}  # step k (a multiple of sep_every) -> {sysid: x}
     lead = int(a.lockstep_lead)
+    poll_s = 0.001 if any(p.links for p in ports) else 0.02
+    polls = 0
+    boundary_pos: dict = {}  # step k (a multiple of sep_every) -> {sysid: x}
     while not stop["flag"]:
         live = [p for p in ports if not p.done]
         if not live:
@@ -728,8 +752,14 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
         if not moved:
             while_waiting()
             if wake is not None:
-                wake.wait(0.001)  # any vehicle's ack wakes it at once; inputs every 1 ms
+                # any vehicle's ack or mavlink/in sample wakes it at once; UDP sockets
+                # and finished renders do not, so with UDP links, or while a frame a tick
+                # counts is still rendering (published as it finishes), every 1 ms; else
+                # every 20 ms (was 1 ms throughout: ≈ 2-8 empty wake-ups a tick)
+                wake.wait(poll_s if not any(p.frames_due() for p in live) else 0.001)
                 wake.clear()
+                polls += 1
+                a.lockstep_polls = polls  # the exit summary's: waits woken or timed out
             else:
                 time.sleep(0.0002)
     return 0
@@ -786,7 +816,8 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                 t_wait = time.perf_counter()
                 ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
                                  stop, while_waiting, p.republish,
-                                 p.released, attached=p.attached, lag=lag)
+                                 p.released, attached=p.attached, lag=lag,
+                                 poll_s=0.001 if socks or p.frames_due() else 0.02)
                 if ok:
                     p.apply_attached(step_id - lag)
                 p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
@@ -830,6 +861,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                "real_time_factor": fleet.t / wall if wall > 0 else None,
                "camera": not a.no_camera, "separation": sep.as_dict(),
                "lockstep_pipeline": bool(lockstep and a.lockstep_pipeline),
+               "lockstep_polls": getattr(a, "lockstep_polls", 0),
                # CPU seconds of this process (all threads): the cost, whatever the load
                "cpu_time_s": time.process_time() - cpu0}
     if a.clock == "realtime":
