@@ -82,7 +82,7 @@ def quat_from_R(R: np.ndarray):
         s = math.sqrt(1.0 + r22 - r00 - r11) * 2
         q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
     q = np.array(q)
-    q /= np.linalg.norm(q)
+    q /= math.sqrt(float(q @ q))  # np.linalg.norm's ddot, without its GIL release
     return q if q[0] >= 0 else -q
 
 

@@ -59,6 +59,8 @@ from .vehicle_process import (IN_BYTES, IN_SAMPLES, MAX_ATTACHED, UdpLink, _awai
 
 __all__ = ["FleetSim", "Lateness", "build_parser", "main", "LATE_MS"]
 
+#: lockstep with render threads: sys.setswitchinterval (CPython's default 5 ms)
+SWITCH_INTERVAL_S = 0.0005
 LATE_MS = 5.0  # real time: a step later than this behind the wall clock is counted
 
 
@@ -783,6 +785,13 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     if a.render_thread and not a.no_camera:
         for p in ports:  # lockstep: the ticks count the frames (_Port.open_tick)
             p.sim.start_render_thread(hold=lockstep)
+        if lockstep:
+            # the world's main thread (every airframe's physics, the hand-offs) is the
+            # lockstep's critical path; N render threads beside it take the GIL whenever
+            # it lets go (a zenoh put, a NumPy call) and CPython hands it back only after
+            # the switch interval, 5 ms by default: 0.5 ms here, as the lockstep
+            # companion's with its vision thread (companion/process.py)
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
 
     def while_waiting():
         # answer commands while the clock is held, at the current sim time; lockstep:
@@ -862,6 +871,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                "camera": not a.no_camera, "separation": sep.as_dict(),
                "lockstep_pipeline": bool(lockstep and a.lockstep_pipeline),
                "lockstep_polls": getattr(a, "lockstep_polls", 0),
+               "switch_interval_s": sys.getswitchinterval(),
                # CPU seconds of this process (all threads): the cost, whatever the load
                "cpu_time_s": time.process_time() - cpu0}
     if a.clock == "realtime":
