@@ -462,3 +462,48 @@ def test_sitl_fleet_bad_input_is_one_line_and_exit_2(argv, words, capsys):
     assert main(argv + ["--no-udp"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("sitl fleet: ") and words in err[0], err
+
+
+def test_a_vehicles_input_and_acks_wake_the_worlds_wait_and_are_served():
+    """The world's one wait (the shared event of every vehicle's ack channel) is woken by
+    a vehicle's ``clock/ack`` and by its ``mavlink/in`` (so it need not poll every 1 ms),
+    both delivered by zenoh's receiving thread; the input is then drained and applied."""
+    import threading
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from vtrack.config.fleet import follower_scenarios
+    from vtrack.vehicle.fleet import FleetSim, _Port
+    from vtrack.wire import keys
+    from vtrack.wire.session import open_session
+
+    fl = FleetSim(follower_scenarios(_formation_table(2)), start="air", camera=False)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    world = open_session([ep])
+    client = open_session(connect=[ep])
+    try:
+        wake = threading.Event()
+        ports = [_Port(world, sim, keys.DEFAULT_FLEET, [], wake) for sim in fl.sims]
+        assert all(p.frames_due() == 0 for p in ports)
+        ports[1].open_tick(0, time.perf_counter())
+        pub_in = client.declare_publisher(keys.key("mavlink/in", 2))
+        pub_ack = client.declare_publisher(keys.key("clock/ack", 2))
+        mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        ping = mav.command_long_encode(2, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                       mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                       0, 0, 0, 0, 0, 0).pack(mav)
+        for _ in range(200):  # until the client's route to the world is up (sim-free)
+            pub_in.put(ping)
+            if wake.wait(0.05):
+                break
+        assert wake.is_set(), "a mavlink/in sample did not wake the world's wait"
+        wake.clear()
+        assert ports[1].drain() >= 1 and ports[0].drain() == 0
+        assert ports[1].stats["mavlink_in_zenoh"] >= 1
+        assert any(b"\xfd" == r[:1] for r in fl.sims[1].replies())  # answered (COMMAND_ACK)
+        pub_ack.put(json.dumps({"step": 0, "client": "companion"}))
+        assert wake.wait(10.0), "an ack did not wake the world's wait"
+        assert ports[1].poll_acks(1, 30.0) is True  # tick 0 answered by its one client
+    finally:
+        client.close()
+        world.close()
