@@ -5,8 +5,8 @@ and one ``sitl companion`` per follower, all over one zenoh endpoint; this proce
 ground station of every vehicle (a ``GroundStation`` per sysid on one session) and, in
 lockstep, a lockstep client of each (its acks carry ``"until"``, as in
 :mod:`vtrack.gcs.run`: it answers a vehicle only when the slowest vehicle's clock reaches
-the step it promised, and stops listening to the vehicles' telemetry after its last
-scheduled command).  The scenario's ``[[run.steps]]`` are issued to every vehicle at
+the step it promised, and stops listening to the vehicles' telemetry and clocks after
+its last scheduled command: the progress line then reads the 50 Hz ground truth).  The scenario's ``[[run.steps]]`` are issued to every vehicle at
 their simulated times, ``{run_dir}`` being that vehicle's folder.
 
 The run folder::
