@@ -59,8 +59,6 @@ from .vehicle_process import (IN_BYTES, IN_SAMPLES, MAX_ATTACHED, UdpLink, _awai
 
 __all__ = ["FleetSim", "Lateness", "build_parser", "main", "LATE_MS"]
 
-#: lockstep with render threads: sys.setswitchinterval (CPython's default 5 ms)
-SWITCH_INTERVAL_S = 0.0005
 LATE_MS = 5.0  # real time: a step later than this behind the wall clock is counted
 
 
@@ -785,13 +783,6 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     if a.render_thread and not a.no_camera:
         for p in ports:  # lockstep: the ticks count the frames (_Port.open_tick)
             p.sim.start_render_thread(hold=lockstep)
-        if lockstep:
-            # the world's main thread (every airframe's physics, the hand-offs) is the
-            # lockstep's critical path; N render threads beside it take the GIL whenever
-            # it lets go (a zenoh put, a NumPy call) and CPython hands it back only after
-            # the switch interval, 5 ms by default: 0.5 ms here, as the lockstep
-            # companion's with its vision thread (companion/process.py)
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
 
     def while_waiting():
         # answer commands while the clock is held, at the current sim time; lockstep:
