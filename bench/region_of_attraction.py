@@ -11,6 +11,7 @@ diverged.
                                          [--fade-mismatch FULL,ZERO]
                                          [--settle-law XBAR,ETHETA] [--fade-down A]
                                          [--limiter project|scale] [--vis-margin PX]
+                                         [--leader-motion none|fed|estimate]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -127,6 +128,8 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["visibility"] = dict(c.get("visibility", {}), limiter=opts["limiter"])
     if opts.get("vis_margin") is not None:
         c["visibility"] = dict(c.get("visibility", {}), margin_px=opts["vis_margin"])
+    if opts.get("leader_motion"):
+        c["visibility"] = dict(c.get("visibility", {}), leader_motion=opts["leader_motion"])
     if opts.get("limit_speed"):
         c["position_error_limit_speed_m_s"] = opts["limit_speed"]
     if opts.get("fade_mismatch"):
@@ -225,7 +228,9 @@ def _one(args):
                                        opts["visibility"],
                                        limiter=opts.get("limiter") or c.visibility.limiter,
                                        margin_px=c.visibility.margin_px if
-                                       opts.get("vis_margin") is None else opts["vis_margin"])))
+                                       opts.get("vis_margin") is None else opts["vis_margin"],
+                                       leader_motion=opts.get("leader_motion") or
+                                       c.visibility.leader_motion)))
     c = base.controller
     if opts.get("limit_speed"):
         c = dataclasses.replace(c, position_error_limit_speed_m_s=opts["limit_speed"])
@@ -314,6 +319,9 @@ def main():
                     help="controller.visibility.limiter (with --visibility)")
     ap.add_argument("--vis-margin", type=float, default=None, metavar="PX",
                     help="controller.visibility.margin_px (with --visibility)")
+    ap.add_argument("--leader-motion", choices=("none", "fed", "estimate"), default=None,
+                    help="controller.visibility.leader_motion (with --visibility): the "
+                    "leader's predicted image motion in the limiter (roa10)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -328,11 +336,11 @@ def main():
                         "settle_law": None if a.settle_law is None else
                         [float(x) for x in a.settle_law.split(",")],
                         "fade_down": a.fade_down, "limiter": a.limiter,
-                        "vis_margin": a.vis_margin}
+                        "vis_margin": a.vis_margin, "leader_motion": a.leader_motion}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
-                             "settle_law", "fade_down", "limiter", "vis_margin",
+                             "settle_law", "fade_down", "limiter", "vis_margin", "leader_motion",
                              "tilts", "cells")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))

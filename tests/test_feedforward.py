@@ -131,7 +131,7 @@ def test_disturbance_observer_follows_a_constant_force():
 
 # ------------------------------------------------------------------ the leader's velocity
 
-def _fly(v_of_t, frames_ok, T, d=10.0):
+def _fly(v_of_t, frames_ok, T, d=10.0, probe=None):
     """A hovering follower (level, gimbal at zero) over a leader moving at v_of_t(t) in I;
     frames at 30 Hz when frames_ok(t); the estimator and the feed-forward's sources as
     the companion runs them.  Returns (t, fed v (I), c, true v) per 4 ms."""
@@ -152,6 +152,8 @@ def _fly(v_of_t, frames_ok, T, d=10.0):
                 est.on_measurement(t, np.eye(3), xh)
         f = src.step(g, t, est, R_I_F, 0.0, 0.0)
         out.append((t, src.fed.v.copy(), f.weight, np.asarray(v_of_t(t), float)))
+        if probe is not None:
+            probe(t, src, R_I_C)
         x_L = x_L + np.asarray(v_of_t(t), float) * dt
     return out
 
@@ -181,6 +183,29 @@ def test_pattern_lost_the_velocity_fades_and_is_not_fed_stale_after_reacquisitio
     # re-acquired: never the stale 0.54 m/s (the drift rates ring while they re-learn)
     assert _max_fed(out, 12.0, 20.0) < 0.2
     assert _max_fed(out, 18.0, 20.0) < 0.1
+
+
+def test_leader_velocity_for_the_visibility_limiter_is_in_C_and_never_stale():
+    """controller.visibility.leader_motion (roa10): "estimate" is v̂_L unfaded, in C, while
+    the frames are fresh, and None from age_zero_s after the last frame; "fed" is what
+    the feed-forward feeds, in C; "none" is None."""
+    seen = []
+    _fly(lambda t: V, lambda t: t < 8.0, 9.0,
+         probe=lambda t, src, R: seen.append((t, src.leader_velocity_C("estimate", R),
+                                              src.leader_velocity_C("fed", R),
+                                              src.leader_velocity_C("none", R),
+                                              R.T @ src.fed.v, R.T @ V)))
+    lim = ffm.FadeLimits()
+    for t, est_C, fed_C, none_C, fed_ref, v_C in seen:
+        assert none_C is None
+        np.testing.assert_allclose(fed_C, fed_ref)
+        if 6.0 <= t < 8.0:  # learnt: the estimate is the leader's velocity in C
+            assert np.linalg.norm(est_C - v_C) < 0.03
+        if t > 8.0 + lim.age_zero_s + 0.04:  # frames gone: no stale velocity
+            assert est_C is None
+    # early on the estimate leads the fed velocity (which slews up at accel_up_m_s2)
+    early = [(t, e, f) for t, e, f, *_ in seen if 1.0 <= t < 1.5 and e is not None]
+    assert early and all(np.linalg.norm(e) > np.linalg.norm(f) for _t, e, f in early)
 
 
 def test_a_leader_that_stops_fades_the_feed_forward():

@@ -162,3 +162,51 @@ def test_model_rung_yaw_pi_turn_from_5_m():
     assert np.linalg.norm(on.xbar_h[-1]) < 0.1
     old = _run_seed(line_stops_yaw_pi("scale"), 4.0, loss=True)
     assert abs(old.e_theta[-1][2]) > 2.0
+
+
+def _moved(uv, Z, v_L_C, w_C, h):
+    """The features after h s, from the geometry (no interaction matrix): points on the
+    leader at depth Z moving at v_L_C in C, the camera turning at ω_C (Ṗ = v_L − ω × P),
+    projected through the pinhole."""
+    from vtrack.geometry.so3 import exp_so3
+    x = (uv[:, 0] - C[0]) / F
+    y = (uv[:, 1] - C[1]) / F
+    P = np.column_stack((x * Z, y * Z, np.full(len(uv), Z)))
+    P = P @ exp_so3(-np.asarray(w_C) * h).T + np.asarray(v_L_C) * h
+    return np.column_stack((F * P[:, 0] / P[:, 2] + C[0], F * P[:, 1] / P[:, 2] + C[1]))
+
+
+def test_the_leaders_own_motion_is_budgeted_against_the_rotation():
+    """roa10, controller.visibility.leader_motion: the 400 px pattern 19 px from the
+    margin line at the right edge, the leader moving right at 0.8 m/s (16 px over the
+    horizon at 5 m) and an ask that pans the features 10 px right.  Without the leader's
+    motion the ask passes and the corners, moved by the true geometry, cross the line;
+    with it the rotation is cut to the 3 px the leader leaves, the corners stay inside
+    (to second order), and the part of the ask that moves nothing outward stays."""
+    uv = PATTERN + np.array([90.0, 0.0])  # right corners at u = 610, line at 629
+    Z = np.full(len(uv), 5.0)
+    M = M_of(0.0, 0.0)
+    w_C = np.array([0.0, -10.0 / (H * F * (1 + (290.5 / F) ** 2)), 0.0])  # +10 px at u=610
+    u_ask = np.linalg.lstsq(M, w_C, rcond=None)[0]
+    Un = np.concatenate(([-6.0], u_ask))
+    v_L = np.array([0.8, 0.0, 0.0])
+    hi = SIZE[0] - 1 - MARGIN
+    out0, s0 = limit_rates(Un, uv, Z, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN)
+    assert s0 == 1.0  # the roa9 limiter: the leader left out, the ask passes ...
+    assert _moved(uv, Z, v_L, M @ out0[1:6], H)[:, 0].max() > hi + 5  # ... and crosses
+    out1, s1 = limit_rates(Un, uv, Z, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN,
+                           v_L_C=v_L)
+    assert s1 < 1.0
+    new = _moved(uv, Z, v_L, M @ out1[1:6], H)
+    assert new[:, 0].max() <= hi + 0.5  # px: the first-order prediction's error
+    assert out1[0] == Un[0]  # thrust untouched
+    # the leader's motion toward the centre leaves more room, never less
+    out2, s2 = limit_rates(Un, uv, Z, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN,
+                           v_L_C=-v_L)
+    assert s2 == 1.0
+    # and the same limiter is the roa9 one with the relative velocity (v − v_L) for v
+    R = R_F_C(0.3, -0.2)
+    v_F = np.array([0.1, -0.2, 0.05])
+    a, _ = limit_rates(Un, uv, Z, F, C, SIZE, 0.3, -0.2, v_F, H, MARGIN, v_L_C=v_L)
+    b, _ = limit_rates(Un, uv, Z, F, C, SIZE, 0.3, -0.2, v_F - R @ v_L, H, MARGIN)
+    np.testing.assert_allclose(a, b)

@@ -150,7 +150,7 @@ class LeaderFollow(Mission):
             if done:
                 self.engage_ramp = None
         Un, *_ = control_inputs(LFState(Rb, xh, v, w, pan, tilt, ff, att), g, False)  # (36'), (57')
-        Un = self._visible(Un, Rb, xh, v, pan, tilt)
+        Un = self._visible(Un, Rb, xh, v, pan, tilt, att)
         self._applied(Un)
         return Un, None
 
@@ -158,7 +158,7 @@ class LeaderFollow(Mission):
         self.A = getattr(getattr(vision, "ref", None), "A", None)
         self.size = getattr(getattr(vision, "ref", None), "size", None)
 
-    def _visible(self, Un, Rb, xh, v, pan, tilt):
+    def _visible(self, Un, Rb, xh, v, pan, tilt, att=None):
         """controller.visibility (not in the seed, issue 15): ω_n and θ̇_c scaled so the
         last measured features, moved by their predicted image motion, stay in view
         (control/visibility.py); depth from the estimate, x_CL^C = d* x̄_h + R̄ [0,0,d*]."""
@@ -173,10 +173,16 @@ class LeaderFollow(Mission):
         Z = float((d * np.asarray(xh) + np.asarray(Rb) @ np.array([0.0, 0.0, d]))[2])
         A = self.A
         size = self.size or (2 * A[0, 2] + 1, 2 * A[1, 2] + 1)
+        v_L_C = None  # controller.visibility.leader_motion (roa10): the leader's own motion
+        ff = getattr(self, "ff", None)
+        if vis.leader_motion != "none" and ff is not None and att is not None and \
+                hasattr(ff, "leader_velocity_C"):
+            from vtrack.geometry.pantilt import R_F_C
+            v_L_C = ff.leader_velocity_C(vis.leader_motion, np.asarray(att) @ R_F_C(pan, tilt))
         Un, self.visibility_scale = limit_rates(Un, r.points, np.full(len(r.points), Z),
                                                 A[0, 0], (A[0, 2], A[1, 2]), size, pan, tilt,
                                                 v, vis.horizon_s, vis.margin_px,
-                                                vis.limiter)
+                                                vis.limiter, v_L_C)
         return Un
 
     def feedforward_state(self, t, pan, tilt, att):

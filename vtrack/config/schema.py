@@ -189,6 +189,11 @@ class Visibility:
     horizon_s: float = _f(0.2, gt=0.0, le=2.0)
     margin_px: float = _f(10.0, ge=0.0, le=200.0)
     limiter: str = _f("project", choices=("project", "scale"))
+    # roa10: the leader's own predicted image motion in the translation part: "none" =
+    # only the follower's velocity (roa9); "fed" = the velocity the feed-forward feeds
+    # (slew-limited, faded by its confidence); "estimate" = the estimator's v̂_L
+    # unfaded (clipped to the feed-forward's max speed).  Needs controller.feedforward.
+    leader_motion: str = _f("none", choices=("none", "fed", "estimate"))
 
 
 @dataclass(frozen=True)

@@ -97,6 +97,17 @@ class LeaderFeedForward:
         self.dbar = _DeltaBar()
         self.fed = _Fed(lim)
         self.last: FeedForward | None = None
+        self.v_est_I = None  # v̂_L^I unfaded (clipped), while the frames are fresh
+
+    def leader_velocity_C(self, mode: str, R_I_C):
+        """The leader's predicted velocity in C (m/s) for controller.visibility's
+        ``leader_motion`` (control/visibility.py): "fed" = what the feed-forward feeds
+        (c·v̂ slew-limited, in I), "estimate" = v̂_L unfaded while the last frame is younger
+        than ``age_zero_s`` (never a stale one); None for "none" or nothing yet."""
+        v = self.fed.v if mode == "fed" else self.v_est_I if mode == "estimate" else None
+        if v is None or R_I_C is None:
+            return None
+        return np.asarray(R_I_C, float).T @ np.asarray(v, float)
 
     def step(self, g, t: float, est, R_I_F, pan: float, tilt: float, v=None,
              w_body=None) -> FeedForward | None:
@@ -116,6 +127,9 @@ class LeaderFeedForward:
         d = self.dob.step(g, t, v, w_body, R_I_F) if v is not None else None
         R_I_C = np.asarray(R_I_F, float) @ R_F_C(pan, tilt)  # camera → inertial
         v, w, c = self.vel.update(est, t, R_I_C)
+        fresh = est is not None and est.valid and est.age(t) <= self.lim.age_zero_s
+        self.v_est_I = clip_norm(v, self.lim.max_speed_m_s) if fresh and v is not None \
+            else None
         seen = est is not None and est.valid and est.age(t) <= self.lim.age_full_s
         v, w = self.fed.step(t, v, w, c, seen)
         dbar = self.dbar.step(t, R_I_F, g.delta)

@@ -34,7 +34,11 @@ OpenCV/ViSP write it): a feature at normalised image coordinates (x, y) = ((u �
 
 u̇ = f ẋ, v̇ = f ẏ.  The camera's angular velocity in C is
 ω_C = R_C^F (ω_n + J_c(θ_p) θ̇_c), (8)-(9), and its translation v_C = R_C^F v (the
-body's velocity; the leader's is left out).  The rotational part is linear in s, so the
+body's velocity).  With ``controller.visibility.leader_motion`` (roa10) the leader's own
+velocity v̂_L^C (the feed-forward's estimate, in C) is taken out of it: the features sit
+on the leader, so what moves them is the camera's velocity relative to the leader,
+v_C − v̂_L^C (the leader's rotation ω_IL, ≈ 0.1 rad/s on the bench's paths, is left out:
+it moves the corners 0.5 m off its centre by < 0.05 m/s).  The rotational part is linear in s, so the
 bound is one division per feature and axis (:func:`visibility_scale`).  A feature
 already outside the margin, or pushed out by the translation alone, constrains s only
 if the rotation moves it further out.  For :func:`project_rates` it is linear in u,
@@ -147,14 +151,18 @@ def project_rates(u0, uv, Z, f, c, size, M, v_C, horizon_s, margin_px):
 
 
 def limit_rates(Un, uv, Z, f, c, size, pan, tilt, v_F, horizon_s, margin_px,
-                limiter="project"):
+                limiter="project", v_L_C=None):
     """Ū_n (50) with ω_n and θ̇_c limited (module docstring): ``limiter`` "project"
     (:func:`project_rates`) or "scale" (:func:`visibility_scale`).  Returns (Ū_n, s),
     s = 1 − ‖u − u₀‖/‖u₀‖ ∈ [0, 1] (how much of the ask passed; for "scale" the factor
-    itself).  ``v_F`` is the body's velocity in F."""
+    itself).  ``v_F`` is the body's velocity in F (m/s); ``v_L_C`` the leader's predicted
+    velocity in C (m/s, None: left out), subtracted from the camera's: the translation
+    part of the prediction is the relative motion (module docstring)."""
     Un = np.array(Un, float)
     R_FC = R_F_C(pan, tilt)
     v_C = R_FC.T @ np.asarray(v_F, float)
+    if v_L_C is not None:
+        v_C = v_C - np.asarray(v_L_C, float)
     if limiter == "project":
         M = R_FC.T @ np.hstack((np.eye(3), J_c(pan)))  # ω_C = M u, (8)-(9)
         u0 = Un[1:6].copy()
