@@ -12,6 +12,7 @@ diverged.
                                          [--settle-law XBAR,ETHETA] [--fade-down A]
                                          [--limiter project|scale] [--vis-margin PX]
                                          [--leader-motion none|fed|estimate]
+                                         [--leader-speed-max V]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -130,6 +131,9 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["visibility"] = dict(c.get("visibility", {}), margin_px=opts["vis_margin"])
     if opts.get("leader_motion"):
         c["visibility"] = dict(c.get("visibility", {}), leader_motion=opts["leader_motion"])
+    if opts.get("leader_speed_max") is not None:
+        c["visibility"] = dict(c.get("visibility", {}),
+                               leader_speed_max_m_s=opts["leader_speed_max"])
     if opts.get("limit_speed"):
         c["position_error_limit_speed_m_s"] = opts["limit_speed"]
     if opts.get("fade_mismatch"):
@@ -230,7 +234,10 @@ def _one(args):
                                        margin_px=c.visibility.margin_px if
                                        opts.get("vis_margin") is None else opts["vis_margin"],
                                        leader_motion=opts.get("leader_motion") or
-                                       c.visibility.leader_motion)))
+                                       c.visibility.leader_motion,
+                                       leader_speed_max_m_s=c.visibility.leader_speed_max_m_s
+                                       if opts.get("leader_speed_max") is None else
+                                       opts["leader_speed_max"])))
     c = base.controller
     if opts.get("limit_speed"):
         c = dataclasses.replace(c, position_error_limit_speed_m_s=opts["limit_speed"])
@@ -259,6 +266,7 @@ def _one(args):
     except (FloatingPointError, ValueError, np.linalg.LinAlgError):
         return args, "diverged", None, time.perf_counter() - t0, 0
     wall = time.perf_counter() - t0
+    LAST.update(log=log, sc=sc)  # for a diagnostic script (bench/line_stops.py)
     d = sc.follow.desired_height_m
     x_s = np.array([0.0, 0.0, d])
     pos = np.array([np.linalg.norm(d * xh + (exp_so3(e) - np.eye(3)) @ x_s)
@@ -278,6 +286,8 @@ def _one(args):
     rms = float(np.sqrt(np.mean(pos[late] ** 2))) if np.all(np.isfinite(pos)) else None
     return args, cls, rms, wall, reacq
 
+
+LAST: dict = {}  # the last _one's ModelLog and Scenario
 
 # scenario, position_error_limit override, options
 args_scenario = ["leader-follow", None, {"loss": False, "reacquire": False, "visibility": False}]
@@ -322,6 +332,9 @@ def main():
     ap.add_argument("--leader-motion", choices=("none", "fed", "estimate"), default=None,
                     help="controller.visibility.leader_motion (with --visibility): the "
                     "leader's predicted image motion in the limiter (roa10)")
+    ap.add_argument("--leader-speed-max", type=float, default=None, metavar="V",
+                    help="controller.visibility.leader_speed_max_m_s (with --visibility): "
+                    "the unknown part of a leader speed ≤ V as a margin reserve (roa10)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -336,11 +349,12 @@ def main():
                         "settle_law": None if a.settle_law is None else
                         [float(x) for x in a.settle_law.split(",")],
                         "fade_down": a.fade_down, "limiter": a.limiter,
-                        "vis_margin": a.vis_margin, "leader_motion": a.leader_motion}
+                        "vis_margin": a.vis_margin, "leader_motion": a.leader_motion,
+                        "leader_speed_max": a.leader_speed_max}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
-                             "settle_law", "fade_down", "limiter", "vis_margin", "leader_motion",
+                             "settle_law", "fade_down", "limiter", "vis_margin", "leader_motion", "leader_speed_max",
                              "tilts", "cells")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))

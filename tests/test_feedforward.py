@@ -194,10 +194,17 @@ def test_leader_velocity_for_the_visibility_limiter_is_in_C_and_never_stale():
          probe=lambda t, src, R: seen.append((t, src.leader_velocity_C("estimate", R),
                                               src.leader_velocity_C("fed", R),
                                               src.leader_velocity_C("none", R),
-                                              R.T @ src.fed.v, R.T @ V)))
+                                              R.T @ src.fed.v, R.T @ V,
+                                              src.reserve_m_s("estimate", 1.0),
+                                              src.reserve_m_s("none", 1.0))))
     lim = ffm.FadeLimits()
-    for t, est_C, fed_C, none_C, fed_ref, v_C in seen:
+    for t, est_C, fed_C, none_C, fed_ref, v_C, res, res_none in seen:
         assert none_C is None
+        assert res_none == 1.0  # "none": the whole bound is a reserve
+        if t < 0.15:  # the first frames: nothing known, all of it
+            assert res == 1.0
+        if 7.0 <= t < 8.0:  # learnt and confident: (almost) nothing left to reserve
+            assert res < 0.05
         np.testing.assert_allclose(fed_C, fed_ref)
         if 6.0 <= t < 8.0:  # learnt: the estimate is the leader's velocity in C
             assert np.linalg.norm(est_C - v_C) < 0.03

@@ -210,3 +210,33 @@ def test_the_leaders_own_motion_is_budgeted_against_the_rotation():
     a, _ = limit_rates(Un, uv, Z, F, C, SIZE, 0.3, -0.2, v_F, H, MARGIN, v_L_C=v_L)
     b, _ = limit_rates(Un, uv, Z, F, C, SIZE, 0.3, -0.2, v_F - R @ v_L, H, MARGIN)
     np.testing.assert_allclose(a, b)
+
+
+def test_the_unknown_leader_speed_is_a_reserve_that_shrinks_with_height():
+    """roa10, controller.visibility.leader_speed_max_m_s: the margin line moves inward by
+    f h V/Z — 20 px at 5 m for 1 m/s, 6.7 px at 15 m — the same limiter as a wider
+    margin, and an outward ask that the 10 px margin passes is cut where the leader could
+    move the corners past the line before the estimate knows it."""
+    uv = PATTERN + np.array([90.0, 0.0])  # right corners 19 px from the 10 px line
+    M = M_of(0.0, 0.0)
+    w_C = np.array([0.0, -10.0 / (H * F * (1 + (290.5 / F) ** 2)), 0.0])  # +10 px
+    Un = np.concatenate(([-6.0], np.linalg.lstsq(M, w_C, rcond=None)[0]))
+    for Z, extra in ((5.0, 20.0), (15.0, 20.0 / 3)):
+        Zs = np.full(len(uv), Z)
+        a, sa = limit_rates(Un, uv, Zs, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN,
+                            reserve_m_s=1.0)
+        b, sb = limit_rates(Un, uv, Zs, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN + extra)
+        np.testing.assert_allclose(a, b)
+        assert sa == pytest.approx(sb)
+    _, s_plain = limit_rates(Un, uv, np.full(len(uv), 5.0), F, C, SIZE, 0.0, 0.0,
+                             np.zeros(3), H, MARGIN)
+    out, s_res = limit_rates(Un, uv, np.full(len(uv), 5.0), F, C, SIZE, 0.0, 0.0,
+                             np.zeros(3), H, MARGIN, reserve_m_s=1.0)
+    assert s_plain == 1.0 and s_res < 0.5
+    # whatever the leader does at ≤ 1 m/s over the horizon, the rotation takes the
+    # corners no further out than the leader alone does (here they start inside the
+    # reserve band: the rotation outward is cut to nothing)
+    Z5 = np.full(len(uv), 5.0)
+    for v_L in ([1.0, 0, 0], [0.7, 0.7, 0], [0, 0, -1.0]):
+        alone = _moved(uv, Z5, v_L, np.zeros(3), H)[:, 0].max()
+        assert _moved(uv, Z5, v_L, M @ out[1:6], H)[:, 0].max() <= alone + 0.5

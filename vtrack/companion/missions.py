@@ -174,15 +174,16 @@ class LeaderFollow(Mission):
         A = self.A
         size = self.size or (2 * A[0, 2] + 1, 2 * A[1, 2] + 1)
         v_L_C = None  # controller.visibility.leader_motion (roa10): the leader's own motion
+        reserve = vis.leader_speed_max_m_s  # and what of it is not known (no feed-forward: all)
         ff = getattr(self, "ff", None)
-        if vis.leader_motion != "none" and ff is not None and att is not None and \
-                hasattr(ff, "leader_velocity_C"):
+        if ff is not None and att is not None and hasattr(ff, "leader_velocity_C"):
             from vtrack.geometry.pantilt import R_F_C
             v_L_C = ff.leader_velocity_C(vis.leader_motion, np.asarray(att) @ R_F_C(pan, tilt))
+            reserve = ff.reserve_m_s(vis.leader_motion, vis.leader_speed_max_m_s)
         Un, self.visibility_scale = limit_rates(Un, r.points, np.full(len(r.points), Z),
                                                 A[0, 0], (A[0, 2], A[1, 2]), size, pan, tilt,
                                                 v, vis.horizon_s, vis.margin_px,
-                                                vis.limiter, v_L_C)
+                                                vis.limiter, v_L_C, reserve)
         return Un
 
     def feedforward_state(self, t, pan, tilt, att):

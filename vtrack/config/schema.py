@@ -194,6 +194,10 @@ class Visibility:
     # (slew-limited, faded by its confidence); "estimate" = the estimator's v̂_L
     # unfaded (clipped to the feed-forward's max speed).  Needs controller.feedforward.
     leader_motion: str = _f("none", choices=("none", "fed", "estimate"))
+    # roa10: a leader speed bound V (m/s; 0 = off) budgeted as a reserve: the margin line
+    # moves inward by f·horizon·V·(1 − c)/Z px, c the feed-forward's confidence in v̂_L
+    # (0 without feed-forward or with leader_motion "none")
+    leader_speed_max_m_s: float = _f(0.0, ge=0.0, le=5.0)
 
 
 @dataclass(frozen=True)

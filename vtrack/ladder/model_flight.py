@@ -255,9 +255,12 @@ def _run_seed(sc, duration, vision: bool = False, latency: float = 0.02,
             vis_c = sc.controller.visibility
             v_L_C = None if ff_src is None or vis_c.leader_motion == "none" else \
                 ff_src.leader_velocity_C(vis_c.leader_motion, q.R @ gim.R_F_C)
+            reserve = vis_c.leader_speed_max_m_s if ff_src is None else \
+                ff_src.reserve_m_s(vis_c.leader_motion, vis_c.leader_speed_max_m_s)
             Un, _s = limit_rates(Un, uv_v, np.full(len(uv_v), max(float(np.mean(z_v)), 0.1)),
                                  K.fx, (K.cx, K.cy), (K.width, K.height), gim.pan, gim.tilt,
-                                 q.v, vis_c.horizon_s, vis_c.margin_px, vis_c.limiter, v_L_C)
+                                 q.v, vis_c.horizon_s, vis_c.margin_px, vis_c.limiter, v_L_C,
+                                 reserve)
         Ft, _ = torque(st, g, Un, Bbar, r)  # (58)
         u1s, taus = saturate(Un[0], Ft, p)
         if ff_src is not None:

@@ -109,6 +109,13 @@ class LeaderFeedForward:
             return None
         return np.asarray(R_I_C, float).T @ np.asarray(v, float)
 
+    def reserve_m_s(self, mode: str, v_max: float) -> float:
+        """The leader speed (m/s) controller.visibility must budget beyond the velocity
+        :meth:`leader_velocity_C` gives it: v_max (1 − c), c the confidence in v̂_L (0 for
+        ``mode`` "none")."""
+        c = 0.0 if mode == "none" else float(np.clip(self.vel.weight, 0.0, 1.0))
+        return float(v_max) * (1.0 - c)
+
     def step(self, g, t: float, est, R_I_F, pan: float, tilt: float, v=None,
              w_body=None) -> FeedForward | None:
         """The FeedForward of (36'), (57') now, or None (no attitude yet); ``v``, ``w_body``:

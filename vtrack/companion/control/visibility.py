@@ -38,7 +38,11 @@ body's velocity).  With ``controller.visibility.leader_motion`` (roa10) the lead
 velocity v̂_L^C (the feed-forward's estimate, in C) is taken out of it: the features sit
 on the leader, so what moves them is the camera's velocity relative to the leader,
 v_C − v̂_L^C (the leader's rotation ω_IL, ≈ 0.1 rad/s on the bench's paths, is left out:
-it moves the corners 0.5 m off its centre by < 0.05 m/s).  The rotational part is linear in s, so the
+it moves the corners 0.5 m off its centre by < 0.05 m/s).  What the estimate does not
+know yet (the leader starting off before v̂_L is learnt: ≈ 1 s of frames) is budgeted as
+a reserve: with ``leader_speed_max_m_s`` = V > 0 the margin line moves inward by
+f h V (1 − c)/Z px, c ∈ [0, 1] the feed-forward's confidence in v̂_L (0 without one), the
+most a leader at speed ≤ V can move a feature over the horizon beyond its estimate.  The rotational part is linear in s, so the
 bound is one division per feature and axis (:func:`visibility_scale`).  A feature
 already outside the margin, or pushed out by the translation alone, constrains s only
 if the rotation moves it further out.  For :func:`project_rates` it is linear in u,
@@ -151,18 +155,23 @@ def project_rates(u0, uv, Z, f, c, size, M, v_C, horizon_s, margin_px):
 
 
 def limit_rates(Un, uv, Z, f, c, size, pan, tilt, v_F, horizon_s, margin_px,
-                limiter="project", v_L_C=None):
+                limiter="project", v_L_C=None, reserve_m_s=0.0):
     """Ū_n (50) with ω_n and θ̇_c limited (module docstring): ``limiter`` "project"
     (:func:`project_rates`) or "scale" (:func:`visibility_scale`).  Returns (Ū_n, s),
     s = 1 − ‖u − u₀‖/‖u₀‖ ∈ [0, 1] (how much of the ask passed; for "scale" the factor
     itself).  ``v_F`` is the body's velocity in F (m/s); ``v_L_C`` the leader's predicted
     velocity in C (m/s, None: left out), subtracted from the camera's: the translation
-    part of the prediction is the relative motion (module docstring)."""
+    part of the prediction is the relative motion; ``reserve_m_s`` the leader speed not
+    covered by it (m/s), which moves the margin line inward by f h reserve/Z (px; module
+    docstring)."""
     Un = np.array(Un, float)
     R_FC = R_F_C(pan, tilt)
     v_C = R_FC.T @ np.asarray(v_F, float)
     if v_L_C is not None:
         v_C = v_C - np.asarray(v_L_C, float)
+    if reserve_m_s > 0.0 and np.size(Z):
+        margin_px = margin_px + f * horizon_s * reserve_m_s / max(float(np.mean(Z)), 1e-3)
+        margin_px = min(margin_px, 0.45 * min(size))  # never past the image's middle
     if limiter == "project":
         M = R_FC.T @ np.hstack((np.eye(3), J_c(pan)))  # ω_C = M u, (8)-(9)
         u0 = Un[1:6].copy()

@@ -1,0 +1,132 @@
+"""What holds the error on the lines with stops (issue 15, roa10; docs/REACQUIRE.md).
+
+    python bench/line_stops.py [--duration 24] [--scenario leader-follow-ff]
+                               [--paths 'line stops,line stops straight,...'] [--every 1.0]
+
+The model rung (ideal frames, the companion's loss rules, the ff+ options of the sweep:
+``--position-error-limit 0.05 --reacquire --visibility --limit-speed 1.0 --search-after 0.3
+--fade-mismatch 0.2,0.6``), one start (5 m, yaw π, no lateral offset or tilt), per path:
+the position error ‖x_CL − x_CL*‖ per ``--every`` s beside the leader's speed, the
+feed-forward's weight c and ‖v̂_L − v_L‖, and the window's RMS/max ([0.6 T, T]) split into
+"the leader moving at constant velocity for ≥ 3 s" and the rest (the stops and the
+re-starts).  Besides the bench's two step paths (the staircase and the straight line: the
+leader's velocity jumps 0.8 → 0 m/s in no time, and on the staircase its heading jumps by
+90° at every stop, the waypoint model's heading 0 of a stationary leader), the same paths
+as a real ground vehicle drives them (``... real``): ±``ACCEL`` m/s² ramps into and out of
+each stop and, on the staircase, the 90° turn made in place during the stop at ≤ 0.6
+rad/s (sampled every 0.1 s as timed waypoints that creep 0.1 mm/s in the heading while
+stopped, so the waypoint model's heading is the turning one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import region_of_attraction as roa  # noqa: E402
+
+ACCEL = 0.5  # m/s², a ground robot's gentle stop
+V = 0.8
+
+
+def real_path(start, legs, stop_s=4.0, dt=0.1, accel=ACCEL, v=V):
+    """Timed waypoints [(t, x, y)] for ``legs`` [(heading rad, length m), ...] with a stop
+    of ``stop_s`` between legs: trapezoidal speed (±accel), the heading turned in place
+    during each stop (a half-cosine over the middle 3 s)."""
+    t_r = v / accel
+    out, t, p = [], 0.0, np.asarray(start, float)
+    out.append((0.0, *p))
+    for i, (psi, L) in enumerate(legs):
+        d = np.array([math.cos(psi), math.sin(psi)])
+        cruise = (L - v * t_r) / v
+        T = 2 * t_r + cruise
+        for tau in np.arange(dt, T + 1e-9, dt):
+            if tau < t_r:
+                s = 0.5 * accel * tau ** 2
+            elif tau < t_r + cruise:
+                s = 0.5 * v * t_r + v * (tau - t_r)
+            else:
+                r = T - tau
+                s = L - 0.5 * accel * r ** 2
+            out.append((t + tau, *(p + d * s)))
+        t += T
+        p = p + d * L
+        if i + 1 < len(legs):
+            psi_b = legs[i + 1][0]
+            for tau in np.arange(dt, stop_s + 1e-9, dt):
+                f = min(max((tau - 0.5) / (stop_s - 1.0), 0.0), 1.0)
+                h = psi + (psi_b - psi) * 0.5 * (1 - math.cos(math.pi * f))
+                p = p + 1e-4 * dt * np.array([math.cos(h), math.sin(h)])
+                out.append((t + tau, *p))
+            t += stop_s
+    return [[float(a) for a in row] for row in out]
+
+
+roa.PATHS["line stops real"] = dict(kind="waypoints", waypoints=real_path(
+    (0.0, -10.0), [(math.pi / 2, 9.6), (0.0, 9.6), (math.pi / 2, 9.6)]))
+roa.PATHS["line stops straight real"] = dict(kind="waypoints", waypoints=real_path(
+    (-6.0, 0.0), [(0.0, 9.6)] * 3))  # the bench's straight line: 9.6 m north per leg
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=24.0)
+    ap.add_argument("--scenario", default="leader-follow-ff")
+    ap.add_argument("--paths", default="line stops,line stops real,line stops straight,"
+                    "line stops straight real")
+    ap.add_argument("--every", type=float, default=1.0)
+    ap.add_argument("--plain", action="store_true", help="without the ff+ options")
+    a = ap.parse_args()
+    print(f"command: python bench/line_stops.py --duration {a.duration:g} --scenario "
+          f"{a.scenario} --paths '{a.paths}' --every {a.every:g}{' --plain' if a.plain else ''}")
+    roa.args_scenario[0] = a.scenario
+    roa.args_scenario[1] = None if a.plain else 0.05
+    roa.args_scenario[2] = {"loss": True, "reacquire": not a.plain, "visibility": not a.plain,
+                            "limit_speed": None if a.plain else 1.0,
+                            "search_after": None if a.plain else 0.3,
+                            "fade_mismatch": None if a.plain else [0.2, 0.6],
+                            "settle_law": None, "fade_down": None, "limiter": None,
+                            "vis_margin": None, "leader_motion": None,
+                            "leader_speed_max": None}
+    for name in a.paths.split(","):
+        _args, cls, rms, wall, _r = roa._one(("model", name, 5.0, 0.0, math.pi, 0.0,
+                                              a.duration, 0))
+        log, sc = roa.LAST["log"], roa.LAST["sc"]
+        d = sc.follow.desired_height_m
+        x_s = np.array([0.0, 0.0, d])
+        pos = np.array([np.linalg.norm(d * xh + (roa.exp_so3(e) - np.eye(3)) @ x_s)
+                        for xh, e in zip(log.xbar_h, log.e_theta)])
+        eth = np.linalg.norm(log.e_theta, axis=1)
+        t = log.t
+        vL = np.gradient(log.x_L[:, :2], t, axis=0)
+        spd = np.linalg.norm(vL, axis=1)
+        ff = log.feedforward
+        c = ff[:, 0] if ff is not None and len(ff) == len(t) else np.full(len(t), np.nan)
+        verr = (np.linalg.norm(ff[:, 1:4] - ff[:, 4:7], axis=1)
+                if ff is not None and len(ff) == len(t) else np.full(len(t), np.nan))
+        print(f"\n{name}: {cls}, window RMS {rms:.3f} m, {wall:.0f} s wall")
+        print("   t    |v_L|  pos err  |e_θ|   c    |v̂−v|")
+        for tk in np.arange(0.0, a.duration + 1e-9, a.every):
+            i = int(np.argmin(np.abs(t - tk)))
+            print(f"  {t[i]:5.1f}  {spd[i]:4.2f}  {pos[i]:6.3f}  {eth[i]:6.3f}  "
+                  f"{c[i]:4.2f}  {verr[i]:5.3f}")
+        win = t >= 0.6 * a.duration
+        # steady: the leader's velocity constant (within 0.02 m/s) for the 3 s before
+        steady = np.zeros(len(t), bool)
+        for i in range(len(t)):
+            j = t >= t[i] - 3.0
+            j &= t <= t[i]
+            steady[i] = t[i] >= 3.0 and np.ptp(vL[j], axis=0).max() < 0.02
+        for lab, m in (("steady", win & steady), ("stops/re-starts", win & ~steady)):
+            if m.any():
+                print(f"  window, {lab}: {m.sum() / win.sum():.0%} of it, RMS "
+                      f"{np.sqrt(np.mean(pos[m] ** 2)):.3f} m, max {pos[m].max():.3f} m")
+
+
+if __name__ == "__main__":
+    main()
