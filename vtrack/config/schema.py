@@ -183,6 +183,8 @@ class Visibility:
     ``margin_px`` inside the image.  ``limiter``: "project" = the rates closest to the
     law's ask with only the outward image motion of the features at an edge bounded
     (roa9); "scale" = one factor on all of them (roa8: froze a yaw-π turn).
+    ``leader_motion`` / ``leader_speed_max_m_s`` (roa10): the leader's estimated velocity in
+    the prediction, and the unknown rest of a leader speed bound as a margin reserve.
     vtrack/companion/control/visibility.py."""
 
     enabled: bool = _f(False)
