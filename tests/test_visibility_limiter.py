@@ -240,3 +240,21 @@ def test_the_unknown_leader_speed_is_a_reserve_that_shrinks_with_height():
     for v_L in ([1.0, 0, 0], [0.7, 0.7, 0], [0, 0, -1.0]):
         alone = _moved(uv, Z5, v_L, np.zeros(3), H)[:, 0].max()
         assert _moved(uv, Z5, v_L, M @ out[1:6], H)[:, 0].max() <= alone + 0.5
+
+
+def test_leader_motion_keys_default_off_and_validated():
+    """roa10's keys: off in every scenario as shipped (the seed's and the -ff ones), and
+    a bad value is a ScenarioError naming the key."""
+    for name in ("leader-follow", "leader-follow-ff"):
+        v = scenario.load(name).controller.visibility
+        assert (v.leader_motion, v.leader_speed_max_m_s) == ("none", 0.0)
+    t, _ = scenario.load_table("leader-follow-ff")
+    t.setdefault("controller", {})["visibility"] = {"leader_motion": "estimate",
+                                                    "leader_speed_max_m_s": 1.0}
+    v = scenario.parse(t).controller.visibility
+    assert (v.leader_motion, v.leader_speed_max_m_s) == ("estimate", 1.0)
+    for bad in ({"leader_motion": "truth"}, {"leader_speed_max_m_s": -1.0}):
+        t["controller"]["visibility"] = bad
+        with pytest.raises(scenario.ScenarioError) as e:
+            scenario.parse(t)
+        assert e.value.key == "controller.visibility." + next(iter(bad))
