@@ -29,7 +29,8 @@ sees the pattern when all eight ideal features are in view); ``--reacquire`` tur
 ``controller.reacquire`` (it implies ``--loss``: the search replaces the hold,
 vtrack/companion/reacquire.py) and ``--visibility`` ``controller.visibility``
 (control/visibility.py; ``--limiter`` its ``limiter``, "project" by default, "scale" the
-roa8 single factor).  With ``--loss`` a run whose follow ended (stopped, or the
+roa8 single factor; ``--vis-margin`` its ``margin_px``; ``--leader-motion`` and
+``--leader-speed-max`` its roa10 ``leader_motion`` and ``leader_speed_max_m_s``).  With ``--loss`` a run whose follow ended (stopped, or the
 search gave up) is **lost**; the table also counts the re-acquisitions.
 
 ``--rung sitl`` flies each start as ``sitl run`` does (vehicle and companion as separate
