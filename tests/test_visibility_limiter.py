@@ -162,3 +162,99 @@ def test_model_rung_yaw_pi_turn_from_5_m():
     assert np.linalg.norm(on.xbar_h[-1]) < 0.1
     old = _run_seed(line_stops_yaw_pi("scale"), 4.0, loss=True)
     assert abs(old.e_theta[-1][2]) > 2.0
+
+
+def _moved(uv, Z, v_L_C, w_C, h):
+    """The features after h s, from the geometry (no interaction matrix): points on the
+    leader at depth Z moving at v_L_C in C, the camera turning at ω_C (Ṗ = v_L − ω × P),
+    projected through the pinhole."""
+    from vtrack.geometry.so3 import exp_so3
+    x = (uv[:, 0] - C[0]) / F
+    y = (uv[:, 1] - C[1]) / F
+    P = np.column_stack((x * Z, y * Z, np.full(len(uv), Z)))
+    P = P @ exp_so3(-np.asarray(w_C) * h).T + np.asarray(v_L_C) * h
+    return np.column_stack((F * P[:, 0] / P[:, 2] + C[0], F * P[:, 1] / P[:, 2] + C[1]))
+
+
+def test_the_leaders_own_motion_is_budgeted_against_the_rotation():
+    """roa10, controller.visibility.leader_motion: the 400 px pattern 19 px from the
+    margin line at the right edge, the leader moving right at 0.8 m/s (16 px over the
+    horizon at 5 m) and an ask that pans the features 10 px right.  Without the leader's
+    motion the ask passes and the corners, moved by the true geometry, cross the line;
+    with it the rotation is cut to the 3 px the leader leaves, the corners stay inside
+    (to second order), and the part of the ask that moves nothing outward stays."""
+    uv = PATTERN + np.array([90.0, 0.0])  # right corners at u = 610, line at 629
+    Z = np.full(len(uv), 5.0)
+    M = M_of(0.0, 0.0)
+    w_C = np.array([0.0, -10.0 / (H * F * (1 + (290.5 / F) ** 2)), 0.0])  # +10 px at u=610
+    u_ask = np.linalg.lstsq(M, w_C, rcond=None)[0]
+    Un = np.concatenate(([-6.0], u_ask))
+    v_L = np.array([0.8, 0.0, 0.0])
+    hi = SIZE[0] - 1 - MARGIN
+    out0, s0 = limit_rates(Un, uv, Z, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN)
+    assert s0 == 1.0  # the roa9 limiter: the leader left out, the ask passes ...
+    assert _moved(uv, Z, v_L, M @ out0[1:6], H)[:, 0].max() > hi + 5  # ... and crosses
+    out1, s1 = limit_rates(Un, uv, Z, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN,
+                           v_L_C=v_L)
+    assert s1 < 1.0
+    new = _moved(uv, Z, v_L, M @ out1[1:6], H)
+    assert new[:, 0].max() <= hi + 0.5  # px: the first-order prediction's error
+    assert out1[0] == Un[0]  # thrust untouched
+    # the leader's motion toward the centre leaves more room, never less
+    out2, s2 = limit_rates(Un, uv, Z, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN,
+                           v_L_C=-v_L)
+    assert s2 == 1.0
+    # and the same limiter is the roa9 one with the relative velocity (v − v_L) for v
+    R = R_F_C(0.3, -0.2)
+    v_F = np.array([0.1, -0.2, 0.05])
+    a, _ = limit_rates(Un, uv, Z, F, C, SIZE, 0.3, -0.2, v_F, H, MARGIN, v_L_C=v_L)
+    b, _ = limit_rates(Un, uv, Z, F, C, SIZE, 0.3, -0.2, v_F - R @ v_L, H, MARGIN)
+    np.testing.assert_allclose(a, b)
+
+
+def test_the_unknown_leader_speed_is_a_reserve_that_shrinks_with_height():
+    """roa10, controller.visibility.leader_speed_max_m_s: the margin line moves inward by
+    f h V/Z — 20 px at 5 m for 1 m/s, 6.7 px at 15 m — the same limiter as a wider
+    margin, and an outward ask that the 10 px margin passes is cut where the leader could
+    move the corners past the line before the estimate knows it."""
+    uv = PATTERN + np.array([90.0, 0.0])  # right corners 19 px from the 10 px line
+    M = M_of(0.0, 0.0)
+    w_C = np.array([0.0, -10.0 / (H * F * (1 + (290.5 / F) ** 2)), 0.0])  # +10 px
+    Un = np.concatenate(([-6.0], np.linalg.lstsq(M, w_C, rcond=None)[0]))
+    for Z, extra in ((5.0, 20.0), (15.0, 20.0 / 3)):
+        Zs = np.full(len(uv), Z)
+        a, sa = limit_rates(Un, uv, Zs, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN,
+                            reserve_m_s=1.0)
+        b, sb = limit_rates(Un, uv, Zs, F, C, SIZE, 0.0, 0.0, np.zeros(3), H, MARGIN + extra)
+        np.testing.assert_allclose(a, b)
+        assert sa == pytest.approx(sb)
+    _, s_plain = limit_rates(Un, uv, np.full(len(uv), 5.0), F, C, SIZE, 0.0, 0.0,
+                             np.zeros(3), H, MARGIN)
+    out, s_res = limit_rates(Un, uv, np.full(len(uv), 5.0), F, C, SIZE, 0.0, 0.0,
+                             np.zeros(3), H, MARGIN, reserve_m_s=1.0)
+    assert s_plain == 1.0 and s_res < 0.5
+    # whatever the leader does at ≤ 1 m/s over the horizon, the rotation takes the
+    # corners no further out than the leader alone does (here they start inside the
+    # reserve band: the rotation outward is cut to nothing)
+    Z5 = np.full(len(uv), 5.0)
+    for v_L in ([1.0, 0, 0], [0.7, 0.7, 0], [0, 0, -1.0]):
+        alone = _moved(uv, Z5, v_L, np.zeros(3), H)[:, 0].max()
+        assert _moved(uv, Z5, v_L, M @ out[1:6], H)[:, 0].max() <= alone + 0.5
+
+
+def test_leader_motion_keys_default_off_and_validated():
+    """roa10's keys: off in every scenario as shipped (the seed's and the -ff ones), and
+    a bad value is a ScenarioError naming the key."""
+    for name in ("leader-follow", "leader-follow-ff"):
+        v = scenario.load(name).controller.visibility
+        assert (v.leader_motion, v.leader_speed_max_m_s) == ("none", 0.0)
+    t, _ = scenario.load_table("leader-follow-ff")
+    t.setdefault("controller", {})["visibility"] = {"leader_motion": "estimate",
+                                                    "leader_speed_max_m_s": 1.0}
+    v = scenario.parse(t).controller.visibility
+    assert (v.leader_motion, v.leader_speed_max_m_s) == ("estimate", 1.0)
+    for bad in ({"leader_motion": "truth"}, {"leader_speed_max_m_s": -1.0}):
+        t["controller"]["visibility"] = bad
+        with pytest.raises(scenario.ScenarioError) as e:
+            scenario.parse(t)
+        assert e.value.key == "controller.visibility." + next(iter(bad))

@@ -183,12 +183,23 @@ class Visibility:
     ``margin_px`` inside the image.  ``limiter``: "project" = the rates closest to the
     law's ask with only the outward image motion of the features at an edge bounded
     (roa9); "scale" = one factor on all of them (roa8: froze a yaw-π turn).
+    ``leader_motion`` / ``leader_speed_max_m_s`` (roa10): the leader's estimated velocity in
+    the prediction, and the unknown rest of a leader speed bound as a margin reserve.
     vtrack/companion/control/visibility.py."""
 
     enabled: bool = _f(False)
     horizon_s: float = _f(0.2, gt=0.0, le=2.0)
     margin_px: float = _f(10.0, ge=0.0, le=200.0)
     limiter: str = _f("project", choices=("project", "scale"))
+    # roa10: the leader's own predicted image motion in the translation part: "none" =
+    # only the follower's velocity (roa9); "fed" = the velocity the feed-forward feeds
+    # (slew-limited, faded by its confidence); "estimate" = the estimator's v̂_L
+    # unfaded (clipped to the feed-forward's max speed).  Needs controller.feedforward.
+    leader_motion: str = _f("none", choices=("none", "fed", "estimate"))
+    # roa10: a leader speed bound V (m/s; 0 = off) budgeted as a reserve: the margin line
+    # moves inward by f·horizon·V·(1 − c)/Z px, c the feed-forward's confidence in v̂_L
+    # (0 without feed-forward or with leader_motion "none")
+    leader_speed_max_m_s: float = _f(0.0, ge=0.0, le=5.0)
 
 
 @dataclass(frozen=True)
