@@ -272,22 +272,16 @@ def _check(a) -> str | None:
             return f"--{flag.replace('_', '-')} {v:g}: must be a finite number >= 0"
     if a.camera_rate is not None and not (math.isfinite(a.camera_rate) and a.camera_rate > 0):
         return f"--camera-rate {a.camera_rate:g}: must be a finite number > 0"
-    if a.lockstep_lag is None:
-        env = os.environ.get("VTRACK_LOCKSTEP_LAG", "").strip()
-        try:
-            a.lockstep_lag = int(env) if env else 1
-        except ValueError:
-            return f"VTRACK_LOCKSTEP_LAG={env!r}: must be 1 or 2"
-    if a.lockstep_lag not in (1, 2):
-        return f"--lockstep-lag {a.lockstep_lag}: must be 1 or 2"
-    if a.lockstep_frame_lag is None:
-        env = os.environ.get("VTRACK_LOCKSTEP_FRAME_LAG", "").strip()
-        try:
-            a.lockstep_frame_lag = int(env) if env else 1
-        except ValueError:
-            return f"VTRACK_LOCKSTEP_FRAME_LAG={env!r}: must be 1 or 2"
-    if a.lockstep_frame_lag not in (1, 2):
-        return f"--lockstep-frame-lag {a.lockstep_frame_lag}: must be 1 or 2"
+    for flag, env_name in (("lockstep_lag", "VTRACK_LOCKSTEP_LAG"),
+                           ("lockstep_frame_lag", "VTRACK_LOCKSTEP_FRAME_LAG")):
+        if getattr(a, flag) is None:  # the option's default: its variable, else 1
+            env = os.environ.get(env_name, "").strip()
+            try:
+                setattr(a, flag, int(env) if env else 1)
+            except ValueError:
+                return f"{env_name}={env!r}: must be 1 or 2"
+        if getattr(a, flag) not in (1, 2):
+            return f"--{flag.replace('_', '-')} {getattr(a, flag)}: must be 1 or 2"
     if a.lockstep_clients < 1:
         return f"--lockstep-clients {a.lockstep_clients}: at least 1"
     if a.stats_out:
