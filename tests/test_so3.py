@@ -27,3 +27,16 @@ def test_skew_vee_and_rpy():
     # yaw rotates body x (forward) from north towards east
     np.testing.assert_allclose(rpy_to_R([0, 0, math.pi / 2]) @ [1.0, 0, 0], [0, 1.0, 0],
                                atol=1e-15)
+
+
+def test_vnorm_is_np_linalg_norm_bit_for_bit():
+    """vnorm keeps the GIL but must compute what np.linalg.norm does, to the last bit
+    (the lockstep runs' digits depend on it: the rate loop (76), L_ω (26), quat_from_R)."""
+    from vtrack.geometry.so3 import vnorm
+
+    rng = np.random.default_rng(7)
+    for scale in (1e-12, 1e-3, 1.0, 1e3, 1e12):
+        for v in rng.standard_normal((20000, 3)) * scale:
+            assert vnorm(v) == float(np.linalg.norm(v))
+    q = rng.standard_normal((2000, 4))
+    assert all(vnorm(x) == float(np.linalg.norm(x)) for x in q)

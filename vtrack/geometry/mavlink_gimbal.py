@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 from .pantilt import J_c, R_F_C
+from .so3 import vnorm
 
 __all__ = ["R_C_G", "pan_tilt_rates_from_mavlink", "mavlink_rates_from_pan_tilt",
            "pan_tilt_from_pitch_yaw", "pitch_yaw_from_pan_tilt", "quat_from_R", "R_from_quat",
@@ -82,7 +83,7 @@ def quat_from_R(R: np.ndarray):
         s = math.sqrt(1.0 + r22 - r00 - r11) * 2
         q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
     q = np.array(q)
-    q /= math.sqrt(float(q @ q))  # np.linalg.norm's ddot, without its GIL release
+    q /= vnorm(q)
     return q if q[0] >= 0 else -q
 
 

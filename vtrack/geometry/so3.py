@@ -30,7 +30,17 @@ __all__ = [
     "orthonormalize",
     "project_to_SO3",
     "orthonormality_error",
+    "vnorm",
 ]
+
+
+def vnorm(v: np.ndarray) -> float:
+    """‖v‖ of a 1-D array, bit for bit as ``np.linalg.norm`` computes it (the same ddot),
+    but through ``v @ v``, which keeps the GIL: ``np.linalg.norm`` and ``ndarray.dot``
+    release it, and a thread beside a vision or render thread then waits up to the
+    switch interval to get it back (0.28 ms a call on the companion's control thread,
+    28 µs in the world's physics loop; issue 12, turn 9)."""
+    return math.sqrt(float(v @ v))
 
 
 def skew(w: np.ndarray) -> np.ndarray:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vtrack.geometry.pantilt import J_c, R_F_C
-from vtrack.geometry.so3 import exp_so3, log_so3, skew
+from vtrack.geometry.so3 import exp_so3, log_so3, skew, vnorm
 
 __all__ = ["Gains", "L_omega", "L_omega_inv", "B2_matrix", "check_remark6", "LFState",
            "auxiliary", "robust_U", "solve_B2", "solve_Bbar", "control_inputs", "command_limits", "torque", "Un_dot_known", "lyapunov"]
@@ -88,17 +88,10 @@ def _sinc(x):
     return 1.0 - x * x / 6.0 + x ** 4 / 120.0 if abs(x) < 1e-4 else math.sin(x) / x
 
 
-def _norm(v) -> float:
-    """‖v‖ as np.linalg.norm computes it (the same ddot, bit for bit), without the GIL
-    release of ndarray.dot: on the control thread, each release waited up to the switch
-    interval for the vision thread (0.28 ms a call in cProfile, issue 12)."""
-    return math.sqrt(float(v @ v))
-
-
 def L_omega(e_theta: np.ndarray) -> np.ndarray:
     """L_ω of (26), the inverse left Jacobian of SO(3), from e_θ = μφ.
     Series form near φ = 0: the S(μ)² coefficient over φ² tends to 1/12."""
-    phi = _norm(e_theta)
+    phi = vnorm(e_theta)
     S = skew(e_theta)  # = φ S(μ)
     if phi < 1e-3:
         c = 1.0 / 12.0 + phi * phi / 720.0
@@ -109,7 +102,7 @@ def L_omega(e_theta: np.ndarray) -> np.ndarray:
 
 def L_omega_inv(e_theta: np.ndarray) -> np.ndarray:
     """L_ω⁻¹ of (122): I + (φ/2) sinc²(φ/2) S(μ) + (1 − sinc φ) S(μ)²."""
-    phi = _norm(e_theta)
+    phi = vnorm(e_theta)
     S = skew(e_theta)
     a = 0.5 * _sinc(phi / 2) ** 2
     b = 1.0 / 6.0 - phi * phi / 120.0 if phi < 1e-3 else (1.0 - _sinc(phi)) / (phi * phi)
@@ -239,7 +232,7 @@ def seen_error(pos_err: np.ndarray, g: Gains, fed: float = 1.0) -> np.ndarray:
         return pos_err
     if g.position_error_limit_speed > 0:
         L = L + (1.0 - min(1.0, max(0.0, fed))) * g.position_error_limit_speed / g.kp
-    n = _norm(pos_err)
+    n = vnorm(pos_err)
     return pos_err * (L / n) if n > L else pos_err
 
 

@@ -34,6 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vtrack.geometry.so3 import vnorm
+
 
 __all__ = ["PositionGains", "position_control", "RateController"]
 
@@ -154,10 +156,7 @@ class RateController:
             k = a / dt
             d0, d1, d2 = (n0 - f0) * k, (n1 - f1) * k, (n2 - f2) * k  # mean ω̇_r over the step
             self._ref = (f0 + (n0 - f0) * a, f1 + (n1 - f1) * a, f2 + (n2 - f2) * a)
-        # (76); v @ v: the same ddot as ndarray.dot, bit for bit, without dot's GIL release
-        # (a world stepping airframes beside render threads waited up to a switch
-        # interval for the GIL at each: 28 µs a call in sitl fleet, 2 a physics step)
-        zeta2 = self.gv * math.sqrt(float(v @ v)) + self.gw * math.sqrt(float(w @ w))
+        zeta2 = self.gv * vnorm(v) + self.gw * vnorm(w)  # (76)
         M0, M1, M2 = self._M
         h0, h1, h2 = M0 * w0, M1 * w1, M2 * w2
         c = zeta2 ** 2 / self.eps2
