@@ -689,12 +689,7 @@ def _in_channel(maxlen: int, max_bytes: int, wake):
     input (a wake-up and a poll of every queue each time, 2-4 a tick before)."""
     from vtrack.wire.bounded import BoundedChannel
 
-    class InputChannel(BoundedChannel):
-        def callback(self, sample) -> None:
-            super().callback(sample)
-            wake()
-
-    return InputChannel(maxlen, max_bytes)
+    return BoundedChannel(maxlen, max_bytes, on_sample=wake)
 
 
 IN_SAMPLES = 4096  # mavlink/in samples queued at most (drained every physics step)

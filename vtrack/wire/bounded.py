@@ -55,10 +55,14 @@ def _finalise(x):
 
 
 class BoundedChannel:
-    def __init__(self, maxlen: int = 100000, max_bytes: int = 8 << 20):
+    def __init__(self, maxlen: int = 100000, max_bytes: int = 8 << 20, on_sample=None):
+        """``on_sample``: called (no argument) after each sample is queued, outside the
+        lock, e.g. to wake a reader that waits on another channel (sitl vehicle's
+        ``mavlink/in`` wakes its wait for acks)."""
         if maxlen < 1 or max_bytes < 1:
             raise ValueError("maxlen and max_bytes must be at least 1")
         self.maxlen, self.max_bytes = int(maxlen), int(max_bytes)
+        self._on_sample = on_sample
         self._q: collections.deque = collections.deque()  # (sample, bytes)
         self._lock = threading.Lock()
         self._ev = threading.Event()
@@ -88,6 +92,8 @@ class BoundedChannel:
                 self._ev.set()
         for x in out:
             _finalise(x)
+        if self._on_sample is not None:
+            self._on_sample()
 
     def handler(self):
         """The zenoh handler to declare with: :meth:`callback` called *directly* on the
