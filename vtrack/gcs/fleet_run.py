@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 from vtrack.gcs.run_support import (_KeepAlive, _preexec, finish,
-                                    _summary, _write_atomic, install_stop_handlers)
+                                    _summary, _truth_t, _write_atomic, install_stop_handlers)
 
 __all__ = ["fly_fleet", "fleet_summary"]
 
@@ -271,14 +271,6 @@ def fly_fleet(a, table: dict, sc, scen_path: Path, run_dir: Path, progress) -> i
     finally:
         for s_, h in old.items():
             signal.signal(s_, signal.SIG_IGN if stop["flag"] else h)
-
-
-def _truth_t(data: bytes, default: float) -> float:
-    """The sim time ``t`` of a ground-truth sample (``default`` if it has none)."""
-    try:
-        return float(json.loads(data)["t"])
-    except (ValueError, KeyError, TypeError):
-        return default
 
 
 def _tables(table):

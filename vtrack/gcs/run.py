@@ -40,7 +40,8 @@ import time
 from pathlib import Path
 
 from vtrack.gcs.run_support import (EXIT_DIVERGED, _child_env, _finish, _KeepAlive, _preexec,
-                                    _stop_children, _write_atomic, install_stop_handlers)
+                                    _stop_children, _truth_t, _write_atomic,
+                                    install_stop_handlers)
 
 __all__ = ["build_parser", "main", "EXIT_DIVERGED"]
 
@@ -685,14 +686,6 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         else:
             for s, h in old.items():
                 signal.signal(s, h)
-
-
-def _truth_t(data: bytes, default: float) -> float:
-    """The sim time ``t`` of a ground-truth sample (``default`` if it has none)."""
-    try:
-        return float(json.loads(data)["t"])
-    except (ValueError, KeyError, TypeError):
-        return default
 
 
 class _Mission:

@@ -317,6 +317,14 @@ def _lockstep_block(veh: dict) -> dict:
             "acks_ignored": int(veh.get("lockstep_acks_ignored", 0))}
 
 
+def _truth_t(data: bytes, default: float) -> float:
+    """The sim time ``t`` of a ground-truth sample (``default`` if it has none)."""
+    try:
+        return float(json.loads(data)["t"])
+    except (ValueError, KeyError, TypeError):
+        return default
+
+
 def install_stop_handlers():
     """SIGINT/SIGTERM set ``stop`` (flag, the first signal's name, how many came) instead
     of raising: kept until summary.json is written, so a second Ctrl-C hurries the
