@@ -336,12 +336,9 @@ def _copy_sequence(seq: str, run_dir: Path) -> str:
 
 def _sequence_cache(seq: Path) -> Path:
     """The measurement cache of a sequence (vtrack/companion/vision/sequence.py)."""
-    from vtrack.companion.vision.sequence import CACHE_SUFFIX
+    from vtrack.companion.vision.sequence import cache_file
 
-    if seq.is_dir() and (seq / "flight.mcap").is_file():
-        seq = seq / "flight.mcap"
-    return seq.with_name(f"{seq.stem}.{CACHE_SUFFIX}") if seq.suffix == ".mcap" \
-        else seq / CACHE_SUFFIX
+    return cache_file(seq)
 
 
 def _return_sequence_cache(src: str, dst: str):

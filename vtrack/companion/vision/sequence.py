@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["SequenceError", "DesiredSequence", "load_sequence", "DesiredTrack", "desired_track",
-           "desired_track_cached", "cache_path", "measurement_key", "MEASURE_VERSION"]
+           "desired_track_cached", "cache_path", "cache_file", "measurement_key", "MEASURE_VERSION"]
 
 #: bump when desired_track's or GroundVision's results change in a way the hash of the
 #: package's sources would not show (a dependency's behaviour, say)
@@ -231,13 +231,20 @@ def desired_track(seq: DesiredSequence, vision) -> DesiredTrack:
 
 
 # ------------------------------------------------------------------ measurement cache
-def cache_path(seq: DesiredSequence) -> Path | None:
-    """Where ``seq``'s measurement cache lives: beside its ``.mcap`` (``flight.mcap`` →
-    ``flight.desired-cache.npz``) or inside its folder; None for an in-memory sequence."""
-    if not seq.origin:
-        return None
-    o = Path(seq.origin)
+def cache_file(origin) -> Path:
+    """The measurement cache of the sequence at ``origin`` (a ``.mcap``, a run folder
+    holding ``flight.mcap``, or a folder sequence): beside the ``.mcap`` (``flight.mcap``
+    → ``flight.desired-cache.npz``) or inside the folder."""
+    o = Path(origin)
+    if o.is_dir() and (o / "flight.mcap").is_file():
+        o = o / "flight.mcap"
     return o.with_name(f"{o.stem}.{CACHE_SUFFIX}") if o.suffix == ".mcap" else o / CACHE_SUFFIX
+
+
+def cache_path(seq: DesiredSequence) -> Path | None:
+    """Where ``seq``'s measurement cache lives (:func:`cache_file`); None for an
+    in-memory sequence."""
+    return cache_file(seq.origin) if seq.origin else None
 
 
 def _code_hash() -> str:
