@@ -377,31 +377,34 @@ def main(argv=None) -> int:
         pub_clock = session.declare_publisher(k("clock"), express=True,
                                               priority=zenoh.Priority.INTERACTIVE_HIGH,
                                               congestion_control=zenoh.CongestionControl.BLOCK)
-        from vtrack.wire.wake import WakeChannel
+        from vtrack.wire.handoff import HandoffChannel
 
+        # clock/ack: the lockstep hand-off.  Queued on zenoh's side (a RingChannel: its
+        # receive thread takes no GIL for an ack) and read by this loop blocking in
+        # recv(), which releases the GIL (vtrack/wire/handoff.py): one GIL acquisition per
+        # hand-off instead of two (the callback queue before session 10 waited for the GIL
+        # on the receive thread, then again on this one).  Bounded by count (256 samples:
+        # a few acks a tick are read every tick); a wait ends early by a local-only wake
+        # sample: from mavlink/in's callback (below), from a UDP datagram or a deadline
+        # (the waker thread, which select()s on the links' sockets)
+        acks = HandoffChannel(session, k("clock/ack"), sockets=[ln.sock for ln in links])
         # mavlink/in: a byte-bounded queue called directly on zenoh's receiving thread
         # (BoundedChannel.handler), so it is filled in arrival order and a client's MAVLink
-        # is queued before the ack it sends after it (the ack goes through a Python
-        # callback, which zenoh runs on a thread of its own: later).  Bounded by bytes and
-        # count: a flood the vehicle cannot parse as fast as it comes (pymavlink, ~0.1-0.6
-        # ms a sample) drops the oldest (counted: dropped_queue_full) instead of queueing
-        # 10^5 samples (zenoh's FifoChannel(100000): +25 MB of RSS a fuzz round).  A
-        # command sent after a flood still arrives; its COMMAND_ACK may follow those of
-        # the flood's own commands (test_vehicle_fuzz: why it once saw DENIED, docs/MAVLINK.md)
-        sub_in = _in_channel(IN_SAMPLES, IN_BYTES, lambda: acks.wake())
-        # woken at once by an ack: the lockstep hand-off.  A few acks a tick (one per
-        # client, keep-alives): 1024 samples is ample, and unread in --clock free, a flood
-        # there held up to 10^5 samples' objects (~30 MB)
-        # Called directly on zenoh's receiving thread (handler(), as mavlink/in): zenoh-
-        # python's default ran it on a thread of its own, one more wake-up between the
-        # client's ack and this loop at every hand-off (≈ 11 ms CPU per simulated s, and
-        # its scheduling latency on a busy box).  A client's mavlink/in sent before its
-        # ack still comes first: the same link, the ack at no higher priority
-        acks = WakeChannel(1024, 1 << 20)
-        ack_sub = session.declare_subscriber(k("clock/ack"), acks.handler())  # noqa: F841 (kept: declared)
+        # is queued before the ack it sends after it (same link, the ack at no higher
+        # priority: the ack reaches the ring after this callback has queued the input).
+        # Bounded by bytes and count: a flood the vehicle cannot parse as fast as it comes
+        # (pymavlink, ~0.1-0.6 ms a sample) drops the oldest (counted: dropped_queue_full)
+        # instead of queueing 10^5 samples (zenoh's FifoChannel(100000): +25 MB of RSS a
+        # fuzz round).  A command sent after a flood still arrives; its COMMAND_ACK may
+        # follow those of the flood's own commands (test_vehicle_fuzz: why it once saw
+        # DENIED, docs/MAVLINK.md).  Each sample wakes a blocked wait for acks
+        sub_in = _in_channel(IN_SAMPLES, IN_BYTES, acks.wake)
         in_sub = session.declare_subscriber(k("mavlink/in"), sub_in.handler())  # noqa: F841 (kept: declared)
-        return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, acks,
-                    links)
+        try:
+            return _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in,
+                        acks, links)
+        finally:
+            acks.close()
     finally:
         for link in links:
             link.close()
@@ -542,9 +545,9 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 while_waiting, lambda: pub_clock.put(tick, attachment=tel_bytes), released,
                 attached=attached,
                 lag=lag,
-                # woken by an ack or a mavlink/in sample (_in_channel); UDP sockets are
-                # not, so with UDP links they are read every 1 ms as before
-                poll_s=0.001 if links else 0.02)
+                # woken by an ack, a mavlink/in sample (_in_channel) or a UDP datagram
+                # (HandoffChannel's waker); else every 20-70 ms (republish, silence)
+                poll_s=0.02)
             if ok and wait_for >= 0:
                 # the period's MAVLink of each client rides on its ack (one sample a tick):
                 # applied now, at the tick's time (pipelined: one period late)
