@@ -183,8 +183,12 @@ def _lockstep_run(tmp_path, name):
             sub_cam = s.declare_subscriber(keys.key("camera/jpeg", 1), zenoh.handlers.FifoChannel(10 ** 4))
             sub_clk = s.declare_subscriber(keys.key("clock", 1), zenoh.handlers.FifoChannel(10 ** 5))
             link = VehicleLink.zenoh(1, session=s)
+            # BLOCK, as every client of the vehicle's: under DROP an ack sent right behind
+            # the two commands was now and then dropped by zenoh (≈ 0.4 % of acks in a
+            # loopback test) and the run stopped at step 50 for lack of it
             ack = s.declare_publisher(keys.key("clock/ack", 1), express=True,
-                                      priority=zenoh.Priority.INTERACTIVE_HIGH)
+                                      priority=zenoh.Priority.INTERACTIVE_HIGH,
+                                      congestion_control=zenoh.CongestionControl.BLOCK)
             n, last = 0, -1
             while vp.proc.poll() is None:
                 smp = sub_clk.try_recv()
@@ -207,6 +211,11 @@ def _lockstep_run(tmp_path, name):
                 n += 1
             vp.stop()
             while (smp := sub_out.try_recv()) is not None:
+                if smp.attachment is not None and smp.attachment.to_bytes() == b"0":
+                    # tick 0's: published once, before this session may have subscribed
+                    # (the vehicle starts its clock as soon as its session is open), so
+                    # one run has them and the next not
+                    continue
                 out += split_packets(smp.payload.to_bytes())  # a sample: a step's packets
             while (smp := sub_cam.try_recv()) is not None:
                 frames.append(smp.payload.to_bytes())

@@ -135,11 +135,24 @@ class Links:
         # a lockstep tick never overtakes the telemetry sent before it
         self.tel = Q(100000, QUEUE_BYTES["mavlink/out"])
         self.cam = Q(1000, QUEUE_BYTES["camera/jpeg"]) if lockstep else None
-        self.clk = WakeChannel(100000, QUEUE_BYTES["clock"])  # a tick wakes the loop at once
+        if lockstep:
+            # the tick wakes the loop at once, queued on zenoh's side and read in a
+            # GIL-free recv() (vtrack/wire/handoff.py): the receive thread takes no GIL for
+            # it.  Bounded by count: ticks come one a period and are read each period (a
+            # tick re-published every 0.25 s while this side is busy); the callback queues
+            # below still run on the same receive thread, so what the vehicle published
+            # before a tick is queued before the tick reaches the ring
+            from vtrack.wire.handoff import HandoffChannel
+
+            self.clk = HandoffChannel(session, k("clock"), capacity=256)
+        else:
+            self.clk = WakeChannel(100000, QUEUE_BYTES["clock"])
         # logged only (never used for control): ground truth and others' MAVLink
         self.truth = Q(100000, QUEUE_BYTES["truth"])
         self.others = Q(100000, QUEUE_BYTES["mavlink/in"])
-        self.qbl = Q(100, QUEUE_BYTES["companion/command"])
+        # a command wakes the lockstep wait for the clock (it is served at the loop's top)
+        self.qbl = Q(100, QUEUE_BYTES["companion/command"],
+                     on_sample=self.clk.wake if lockstep else None)
         # lockstep: the last tick computed (None in real time), and the commands stamped
         # with a later tick, held until it is computed (serve_commands)
         self.last_tick: int | None = -1 if lockstep else None
@@ -147,6 +160,8 @@ class Links:
         self._tel_later: collections.deque = collections.deque()  # (stamp, bytes)
         self.queues = {"mavlink/out": self.tel, "clock": self.clk, "truth": self.truth,
                        "mavlink/in": self.others, "companion/command": self.qbl}
+        if lockstep:
+            del self.queues["clock"]  # subscribed already (HandoffChannel), drops uncounted
         # lockstep: called on the receiving thread (arrival order across keys, for a
         # reproducible run); real time: from zenoh-python's callback thread, so the
         # receiving thread never waits for the GIL — called directly, it stalled every
@@ -204,6 +219,8 @@ class Links:
             self._keepalive.join(timeout=2)
         if self.worker is not None:
             self.worker.close()
+        if hasattr(self.clk, "close"):  # lockstep's HandoffChannel: its waker thread
+            self.clk.close()
 
     def drain_tel(self, comp, stages, upto: int | None = None):
         """Feed the vehicle's MAVLink to the companion.  Lockstep (``upto`` = the tick

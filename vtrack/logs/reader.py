@@ -321,11 +321,95 @@ def messages(path, topics=None):
 
 
 def load(path, topics=None) -> dict:
-    """{topic: [(t_s, obj), ...]} in write order."""
+    """{topic: [(t_s, obj), ...]} in write order.
+
+    With ``topics`` and a complete file (its summary and message indexes written at
+    close), only the messages of those topics are read: each chunk that holds one is
+    decompressed and its wanted records parsed at the offsets its message indexes give
+    (:func:`_load_indexed`), instead of every record of every chunk (``sitl run``'s
+    summary reads /truth and /companion/state, ≈ 1 % of a flight's records: the frames and
+    MAVLink were ≈ 12 ms per simulated second of parsing).  The same result as the linear
+    read (tested); a file without a summary (cut short) is read linearly as before."""
+    if topics is not None:
+        fast = _load_indexed(path, topics)
+        if fast is not None:
+            return fast
     out = defaultdict(list)
     for topic, t, obj in messages(path, topics):
         out[topic].append((t, obj))
     return dict(out)
+
+
+def _load_indexed(path, topics) -> dict | None:
+    """:func:`load` of ``topics`` through the file's summary and message indexes (mcap's
+    own record readers at the indexed offsets); None when the file has no usable index
+    (then the caller reads it linearly, which also reports what is wrong with it)."""
+    import io
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.reader import make_reader
+    from mcap.records import Chunk, Message, MessageIndex
+    from mcap.stream_reader import get_chunk_data_stream
+    from mcap_protobuf.decoder import DecoderFactory
+
+    want_topics = set(topics)
+    try:
+        f = open(path, "rb")
+    except OSError:
+        return None
+    with f:
+        try:
+            summary = make_reader(f).get_summary()
+        except Exception:  # no footer / summary: cut short, or not MCAP
+            return None
+        if summary is None or not summary.chunk_indexes:
+            return None
+        chans = {cid: ch for cid, ch in summary.channels.items() if ch.topic in want_topics}
+        factory = DecoderFactory()
+        decoders = {cid: _decoder(path, ch, summary.schemas.get(ch.schema_id), factory)
+                    for cid, ch in chans.items()}
+        out = defaultdict(list)
+        try:
+            for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                idx = [o for cid, o in ci.message_index_offsets.items() if cid in chans]
+                if not idx:
+                    if chans and not ci.message_index_offsets:
+                        return None  # a chunk without message indexes: read linearly
+                    continue
+                offsets = []
+                for o in idx:
+                    f.seek(o)
+                    rs = ReadDataStream(f)
+                    if rs.read1() != Opcode.MESSAGE_INDEX:
+                        return None
+                    rs.read8()
+                    offsets.extend(off for _t, off in MessageIndex.read(rs).records)
+                f.seek(ci.chunk_start_offset)
+                rs = ReadDataStream(f)
+                if rs.read1() != Opcode.CHUNK:
+                    return None
+                chunk = Chunk.read(ReadDataStream(io.BytesIO(rs.read(rs.read8()))))
+                data_stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+                bio = io.BytesIO(data_stream.read(n))
+                for off in sorted(offsets):  # write order within the chunk
+                    bio.seek(off)
+                    ms = ReadDataStream(bio)
+                    if ms.read1() != Opcode.MESSAGE:
+                        return None
+                    msg = Message.read(ms, ms.read8())
+                    topic = chans[msg.channel_id].topic
+                    try:
+                        obj = decoders[msg.channel_id](msg.data)
+                    except Exception as e:
+                        raise LogReadError(f"{path}: message {msg.sequence} on {topic} does "
+                                           f"not decode ({type(e).__name__}: {e})") from None
+                    out[topic].append((msg.log_time * 1e-9, obj))
+        except LogReadError:
+            raise
+        except Exception:  # an index that does not match the data: read linearly
+            return None
+        return dict(out)
 
 
 def metadata(path) -> dict:

@@ -755,6 +755,12 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
                     gate.ignored += 1
         except BadSample:
             gate.ignored += 1
+    # what arrived before the last ack is served as in the wait, whether or not the wait
+    # woke for it first: a client's mavlink/in sent before its ack is queued before the ack
+    # (same link, one receive thread), and its replies then go out stamped for the next
+    # tick in every run (read at once, the ack's ring could hand the ack over before the
+    # wait had served the input: runs differed in the order of their replies)
+    while_waiting()
     gate.forget_before(step_id - 1 - lag)
     return True
 
