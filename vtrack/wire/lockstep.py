@@ -212,7 +212,21 @@ def parse_tick(payload: bytes | str) -> Tick:
                 _int(d, "frames", "clock tick", 0, MAX_STEP, default=0), *flags)
 
 
+# the exact form a companion's ack takes (json.dumps of {"step", "client"[, "until"]}, one
+# a tick): read without json.loads; anything else takes the validated JSON path below
+_ACK_RE = re.compile(rb'\{"step": (0|[1-9][0-9]{0,18}), "client": "([A-Za-z0-9_.:-]{1,64})"'
+                     rb'(?:, "until": (0|[1-9][0-9]{0,18}))?\}')
+
+
 def parse_ack(payload: bytes | str) -> Ack:
+    if isinstance(payload, bytes):
+        m = _ACK_RE.fullmatch(payload)
+        if m is not None:
+            step = int(m[1])
+            if step <= MAX_STEP:
+                until = None if m[3] is None else min(int(m[3]), MAX_STEP)
+                if until is None or int(m[3]) <= 2 ** 63:
+                    return Ack(step, m[2].decode(), until)
     d = _json_object(payload, "clock ack")
     client = d.get("client", "")
     if not isinstance(client, str) or not 0 < len(client) <= MAX_CLIENT_LEN:
