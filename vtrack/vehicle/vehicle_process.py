@@ -547,7 +547,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 lag=lag,
                 # woken by an ack, a mavlink/in sample (_in_channel) or a UDP datagram
                 # (HandoffChannel's waker); else every 20-70 ms (republish, silence)
-                poll_s=0.02)
+                poll_s=0.02, serve_last=True)
             if ok and wait_for >= 0:
                 # the period's MAVLink of each client rides on its ack (one sample a tick):
                 # applied now, at the tick's time (pipelined: one period late)
@@ -702,7 +702,7 @@ MAX_ATTACHED = 65536  # bytes of MAVLink one ack may carry (a period's packets: 
 
 def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, republish,
                 released=None, republish_every=0.25, attached=None, lag=0,
-                poll_s=0.001) -> bool:
+                poll_s=0.001, serve_last: bool = False) -> bool:
     """Wait for ``n_clients`` acks of ``step_id`` (``lag`` = 1, pipelined: of
     ``step_id − 1``, but a holder's of ``step_id``: :meth:`AckGate.waiting_for`).
     The tick is re-published every
@@ -759,8 +759,10 @@ def _await_acks(sub_ack, step_id, n_clients, timeout, stop, while_waiting, repub
     # woke for it first: a client's mavlink/in sent before its ack is queued before the ack
     # (same link, one receive thread), and its replies then go out stamped for the next
     # tick in every run (read at once, the ack's ring could hand the ack over before the
-    # wait had served the input: runs differed in the order of their replies)
-    while_waiting()
+    # wait had served the input: runs differed in the order of their replies).
+    # ``serve_last``: sitl vehicle's HandoffChannel; the fleet's world (a WakeChannel) not
+    if serve_last:
+        while_waiting()
     gate.forget_before(step_id - 1 - lag)
     return True
 

@@ -62,7 +62,8 @@ class HandoffChannel:
             raise ValueError("capacity must be at least 2 (a sample and a wake)")
         self._session, self._key = session, key
         self._local = zenoh.Locality.SESSION_LOCAL
-        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(int(capacity)))
+        self._capacity = int(capacity)
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(self._capacity))
         self._peek = None  # a sample a wait() took, for the next try_recv()
         self._sockets = list(sockets)
         self._period = float(period_s)
@@ -82,10 +83,11 @@ class HandoffChannel:
         if s is not None:
             self._peek = None
             return s
-        while True:
+        for _ in range(self._capacity):  # bounded: a flood of empty samples cannot hold it
             s = self._sub.try_recv()
             if s is None or len(s.payload) or s.attachment is not None:
                 return s
+        return None
 
     def wait(self, timeout: float) -> bool:
         """Block until a sample is queued (True: :meth:`try_recv` returns it) or woken
