@@ -314,6 +314,11 @@ class Links:
                 self.deferred.append((q, cmd))
                 continue
             due.append((q, cmd))
+        if due and self.last_tick is not None:
+            # lockstep: log what arrived before the command first (a record.stop after the
+            # flight must not leave the last ground truth unlogged: the clock's wait wakes
+            # for a command at once, but for the logged keys only every WAKER_PERIOD_S)
+            self.drain_logged(comp)
         for q, cmd in due:
             if not isinstance(cmd, str) and cmd.cmd in HEAVY and self.worker is not None:
                 self.worker.submit(q, cmd)  # replied once applied
