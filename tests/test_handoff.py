@@ -152,3 +152,37 @@ def test_a_flood_keeps_at_most_capacity_samples_the_newest_in_order(sessions):
     finally:
         ch.close()
         count.undeclare()
+
+
+class _In:
+    payload = b"\xfd mavlink"
+    attachment = None
+
+
+@pytest.mark.parametrize("serve_last", [True, False])
+def test_input_queued_before_the_ack_is_served_in_the_wait(sessions, serve_last):
+    """sitl vehicle's wait for acks on a HandoffChannel: a client's mavlink/in queued before
+    its ack is served by the wait even when the ack is read first (``serve_last``), so the
+    replies go out stamped for the next tick in every run (test_vehicle_process's
+    byte-identical lockstep runs)."""
+    from vtrack.vehicle import vehicle_process as vpm
+
+    a, b = sessions
+    acks = HandoffChannel(a, "ho/v/ack")
+    sub_in = vpm._in_channel(16, 1 << 16, acks.wake)
+    try:
+        pub = b.declare_publisher("ho/v/ack")
+        while not pub.matching_status.matching:
+            threading.Event().wait(0.01)
+        sub_in.callback(_In())  # the input, queued before the ack (not waiting: no wake)
+        pub.put(b'{"step": 0, "client": "c"}')
+        while not acks.wait(LIVE):  # the ack is in the ring: nothing served yet
+            pass
+        served = []
+        ok = vpm._await_acks(acks, 0, 1, 7200.0, {"flag": False},
+                             lambda: served.extend(sub_in.drain()), lambda: None, {},
+                             poll_s=3600.0, serve_last=serve_last)
+        assert ok is True
+        assert len(served) == (1 if serve_last else 0)
+    finally:
+        acks.close()
