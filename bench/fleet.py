@@ -8,6 +8,9 @@
     python bench/fleet.py realtime [--duration 10] [--counts 1,2,4,8,12,16] [--physics-rate HZ]
         camera-less vehicles holding position at 1x in one `sitl fleet` process (and split
         over two): how late the loop fell behind the wall clock (late_max_ms, steps late > 5 ms)
+        (--floor: after each run, the platform's floor: a trivial loop with that run's
+        period, busy share and scheduling, `part floor`)
+    python bench/fleet.py floor [--period-ms 4] [--busy-ms 1] [--rt-priority P]   that loop
     python bench/fleet.py hold [--duration 14] [--rates 1000,500,250]   what a coarser
         physics step costs a camera-less vehicle in accuracy: in-process VehicleSims
         holding, then a 5 m step of the held position at 2 s (+ 2 m up at 6 s), each rate's
@@ -208,6 +211,58 @@ def part_realtime(a):
                   f"{sum(r['steps'] for r in res)}, "
                   f"RTF {min(r['real_time_factor'] for r in res):.3f}, CPU {cpu:.3f} s per "
                   f"vehicle per simulated s   [{load}]", flush=True)
+            if a.floor and split == 1:
+                # the platform's floor right after, with this run's period and busy share
+                r = res[0]
+                period = 1e3 / r["physics_rate_hz"]
+                busy = min(0.95, r["cpu_time_s"] / r["wall_time_s"]) * period
+                load = uptime()
+                f = _floor(a.duration, period, busy, a.rt_priority)
+                ok = "OK " if f["late_max_ms"] <= 5.0 else "LATE"
+                print(f"{ok} floor  (run {rep + 1}): a trivial loop busy {busy:.2f} of every "
+                      f"{period:g} ms, {f['runtime']['sched']}: late p50 "
+                      f"{f['late_p50_ms']:6.2f} p99 {f['late_p99_ms']:7.2f} max "
+                      f"{f['late_max_ms']:8.2f} ms (at t = {f['late_max_at_s'] or 0:.2f} s), "
+                      f"steps > 5 ms {f['steps_late_over_5ms']} of {f['steps']}   [{load}]",
+                      flush=True)
+
+
+def part_floor(a):
+    """The platform's floor for the real-time row: a trivial loop with the deadline and
+    the scheduling of `sitl fleet --clock realtime` (the same period, the same Lateness
+    histogram, the same start-up tuning, SCHED_RR at --rt-priority set the same way, the
+    same ≤ 1 ms sleeps while ahead) whose only work is spinning --busy-ms of every
+    period: how late it falls behind is what the machine alone costs.  Prints the same
+    summary line as sitl fleet."""
+    from vtrack.vehicle.fleet import Lateness, _realtime_setup
+
+    if a.rt_priority:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(a.rt_priority))
+    a.tuning = _realtime_setup(a)
+    dt, busy = a.period_ms * 1e-3, a.busy_ms * 1e-3
+    late, n = Lateness(), int(round(a.duration / dt))
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    for k in range(1, n + 1):
+        t_end = time.perf_counter() + busy
+        while time.perf_counter() < t_end:  # the "physics step": busy_ms of CPU
+            pass
+        t = k * dt
+        late.add(((time.perf_counter() - wall0) - t) * 1e3, t)
+        while (ahead := t - (time.perf_counter() - wall0)) > 0.0:
+            time.sleep(min(ahead, 0.001))
+    wall = time.perf_counter() - wall0
+    print("floor: " + json.dumps({**late.as_dict(), "sim_time_s": n * dt, "wall_time_s": wall,
+                                  "real_time_factor": n * dt / wall,
+                                  "cpu_time_s": time.process_time() - cpu0,
+                                  "busy_ms": a.busy_ms, "period_ms": a.period_ms,
+                                  "runtime": a.tuning}), file=sys.stderr)
+
+
+def _floor(duration, period_ms, busy_ms, rt=0) -> dict:
+    p = subprocess.run([sys.executable, __file__, "floor", "--duration", f"{duration:g}",
+                        "--period-ms", f"{period_ms:g}", "--busy-ms", f"{busy_ms:.3f}",
+                        "--rt-priority", str(rt)], capture_output=True, text=True)
+    return _last_json(p.stderr, "floor: ")
 
 
 def part_hold(a):
@@ -449,7 +504,13 @@ def part_layout(a):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout", "hold", "where"))
+    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout", "hold", "where",
+                                     "floor"))
+    ap.add_argument("--floor", action="store_true",
+                    help="realtime: after each run, the platform's floor (part floor) with "
+                         "that run's period, busy share and scheduling")
+    ap.add_argument("--period-ms", type=float, default=4.0, help="floor: the loop's period")
+    ap.add_argument("--busy-ms", type=float, default=1.0, help="floor: busy ms a period")
     ap.add_argument("--durations", default="4,14", help="where: the two flights, simulated s")
     ap.add_argument("--cases", default="formation,single",
                     help="where: formation, single (one sitl run leader-follow) or both")
@@ -485,11 +546,14 @@ def main():
         f.close()
         SCENARIO = f.name
     a.duration = a.duration or {"formation": 60.0, "cost": 10.0, "realtime": 10.0,
-                                "layout": 5.0, "hold": 14.0, "where": 0.0}[a.part]
-    print("command: python bench/fleet.py " + " ".join(sys.argv[1:]))
+                                "layout": 5.0, "hold": 14.0, "where": 0.0,
+                                "floor": 10.0}[a.part]
+    if a.part != "floor":
+        print("command: python bench/fleet.py " + " ".join(sys.argv[1:]))
     os.environ.setdefault("MAVLINK20", "1")
     {"formation": part_formation, "cost": part_cost, "realtime": part_realtime,
-     "layout": part_layout, "hold": part_hold, "where": part_where}[a.part](a)
+     "layout": part_layout, "hold": part_hold, "where": part_where,
+     "floor": part_floor}[a.part](a)
 
 
 if __name__ == "__main__":

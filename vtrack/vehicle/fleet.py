@@ -280,6 +280,10 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
                          "own while the physics steps on, as sitl vehicle's (default on; in "
                          "lockstep a frame is published one tick later than inline, before "
                          "the tick that counts it)")
+    ap.add_argument("--render-threads", type=int, default=0, metavar="N",
+                    help="with --render-thread: the cameras spread over N worker threads "
+                         "(vehicle i renders on thread i mod N, each camera's frames in "
+                         "order); default 0: a thread per vehicle")
     ap.add_argument("--camera-rate", type=float, help="frames per second (default: scenario's)")
     ap.add_argument("--truth-rate", type=float, default=50.0,
                     help="ground-truth samples per second per vehicle (default 50, 0 = off)")
@@ -303,6 +307,8 @@ def _check(a) -> str | None:
             return f"--{flag.replace('_', '-')} {v:g}: must be a finite number > 0"
     if a.count < 0 or (a.count and not 1 <= a.first_sysid <= 256 - a.count):
         return f"--count {a.count} from --first-sysid {a.first_sysid}: sysids are 1..255"
+    if a.render_threads < 0:
+        return f"--render-threads {a.render_threads}: 0 (a thread per vehicle) or more"
     if a.lockstep_clients < 1:
         return f"--lockstep-clients {a.lockstep_clients}: at least 1"
     if a.rt_priority:
@@ -780,9 +786,15 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
 
     socks = [ln.sock for p in ports for ln in p.links]
 
+    pools = []
     if a.render_thread and not a.no_camera:
-        for p in ports:  # lockstep: the ticks count the frames (_Port.open_tick)
-            p.sim.start_render_thread(hold=lockstep)
+        from concurrent.futures import ThreadPoolExecutor
+        n = a.render_threads
+        pools = [ThreadPoolExecutor(1, thread_name_prefix=f"render{j}")
+                 for j in range(min(n, len(ports)))] if n > 0 else []
+        for i, p in enumerate(ports):  # lockstep: the ticks count the frames (open_tick)
+            p.sim.start_render_thread(hold=lockstep,
+                                      pool=pools[i % len(pools)] if pools else None)
 
     def while_waiting():
         # answer commands while the clock is held, at the current sim time; lockstep:
@@ -854,6 +866,8 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
             p.publish(p.held)
         p.publish_frames(p.sim.take_frames())  # renders still in flight
         p.sim.stop_render_thread()
+    for pool in pools:
+        pool.shutdown(wait=True)
     wall = time.perf_counter() - wall0
     per = [p.summary(wall) for p in ports]
     summary = {"vehicles": len(ports), "sysids": [p.sim.sysid for p in ports],

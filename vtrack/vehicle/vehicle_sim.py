@@ -87,19 +87,25 @@ class VehicleSim:
         self._in_flight: list = []  # (t_exposure, Future of a Frame or None), in order
         self._hold_frames = False  # lockstep: the shell takes them (take_frames) at ticks
 
-    def start_render_thread(self, hold: bool = False):
+    def start_render_thread(self, hold: bool = False, pool=None):
         """Render frames on a worker thread: :meth:`step` then returns only the frames
         already finished (none with ``hold``), and :meth:`take_frames` the ones exposed
         before a time (the lockstep shell publishes a period's frames before the next
-        period's tick)."""
+        period's tick).  ``pool``: an executor shared with other airframes (``sitl
+        fleet``: one render thread for every camera of the world), which its owner shuts
+        down; by default a thread of this vehicle's own."""
         from concurrent.futures import ThreadPoolExecutor
 
         self._hold_frames = hold
-        self.render_pool = ThreadPoolExecutor(1, thread_name_prefix="render")
+        self._own_pool = pool is None
+        self.render_pool = pool or ThreadPoolExecutor(1, thread_name_prefix="render")
 
     def stop_render_thread(self):
         if self.render_pool is not None:
-            self.render_pool.shutdown(wait=True)
+            if getattr(self, "_own_pool", True):
+                self.render_pool.shutdown(wait=True)
+            else:
+                self.take_frames()  # this vehicle's renders, joined
             self.render_pool = None
 
     def take_frames(self, before_t: float | None = None, wait: bool = True) -> list:
