@@ -397,6 +397,30 @@ class _SharedWake:
 
 
 
+class _RenderPool:
+    """One render thread (a single-worker executor: each camera's frames in order) whose
+    every finished render sets the world's wake event, so the lockstep wait publishes a
+    frame the moment it is ready, as an ack or an input wakes it (it polled every 1 ms
+    while a frame the last tick counts was rendering)."""
+
+    def __init__(self, wake, name: str):
+        from concurrent.futures import ThreadPoolExecutor
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=name)
+        self._wake = wake
+
+    def _done(self, _fut) -> None:
+        self._wake.set()
+
+    def submit(self, fn, *args):
+        fut = self._pool.submit(fn, *args)
+        if self._wake is not None:
+            fut.add_done_callback(self._done)
+        return fut
+
+    def shutdown(self, wait: bool = True) -> None:
+        self._pool.shutdown(wait=wait)
+
+
 class _Port:
     """One vehicle's zenoh keys, UDP links and counters."""
 
@@ -758,11 +782,11 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
         if not moved:
             while_waiting()
             if wake is not None:
-                # any vehicle's ack or mavlink/in sample wakes it at once; UDP sockets
-                # and finished renders do not, so with UDP links, or while a frame a tick
-                # counts is still rendering (published as it finishes), every 1 ms; else
-                # every 20 ms (was 1 ms throughout: ≈ 2-8 empty wake-ups a tick)
-                wake.wait(poll_s if not any(p.frames_due() for p in live) else 0.001)
+                # any vehicle's ack, mavlink/in sample or finished render (_RenderPool)
+                # wakes it at once; UDP sockets do not, so with UDP links every 1 ms;
+                # else every 20 ms (was 1 ms throughout: ≈ 2-8 empty wake-ups a tick;
+                # then 1 ms while a frame a tick counts was rendering)
+                wake.wait(poll_s)
                 wake.clear()
                 polls += 1
                 a.lockstep_polls = polls  # the exit summary's: waits woken or timed out
@@ -788,13 +812,10 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
 
     pools = []
     if a.render_thread and not a.no_camera:
-        from concurrent.futures import ThreadPoolExecutor
-        n = a.render_threads
-        pools = [ThreadPoolExecutor(1, thread_name_prefix=f"render{j}")
-                 for j in range(min(n, len(ports)))] if n > 0 else []
+        n = a.render_threads or len(ports)
+        pools = [_RenderPool(wake, f"render{j}") for j in range(min(n, len(ports)))]
         for i, p in enumerate(ports):  # lockstep: the ticks count the frames (open_tick)
-            p.sim.start_render_thread(hold=lockstep,
-                                      pool=pools[i % len(pools)] if pools else None)
+            p.sim.start_render_thread(hold=lockstep, pool=pools[i % len(pools)])
 
     def while_waiting():
         # answer commands while the clock is held, at the current sim time; lockstep:
@@ -829,7 +850,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                 ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
                                  stop, while_waiting, p.republish,
                                  p.released, attached=p.attached, lag=lag,
-                                 poll_s=0.001 if socks or p.frames_due() else 0.02)
+                                 poll_s=0.001 if socks else 0.02)  # renders wake it
                 if ok:
                     p.apply_attached(step_id - lag)
                 p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
