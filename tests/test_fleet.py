@@ -507,3 +507,38 @@ def test_a_vehicles_input_and_acks_wake_the_worlds_wait_and_are_served():
     finally:
         client.close()
         world.close()
+
+
+def test_cameras_on_one_shared_render_thread_give_the_frames_of_a_thread_each():
+    """``sitl fleet --render-threads 1``: the three followers' cameras on one render thread
+    (a single-worker pool: each camera's frames in order, so its noise draws too) give the
+    same JPEG bytes, frame for frame, as a render thread per vehicle (the default); and
+    every finished render sets the world's wake event (_RenderPool), which the lockstep
+    wait would otherwise poll for."""
+    import threading
+
+    from vtrack.config.fleet import follower_scenarios
+    from vtrack.vehicle.fleet import FleetSim, _RenderPool
+
+    got = {}
+    for n_threads in (1, 3):
+        fl = FleetSim(follower_scenarios(_formation_table(3)), start="air", camera=True,
+                      camera_rate=50.0)
+        wake = threading.Event()
+        pools = [_RenderPool(wake, f"render{j}") for j in range(n_threads)]
+        for i, sim in enumerate(fl.sims):
+            sim.start_render_thread(hold=True, pool=pools[i % n_threads])
+        for _ in range(60):  # 60 ms of simulated time: 3 frames a camera at 50 Hz
+            for sim in fl.sims:
+                sim.step()
+        frames = {sim.sysid: sim.take_frames() for sim in fl.sims}
+        assert wake.is_set(), "a finished render did not set the wake event"
+        for sim in fl.sims:
+            sim.stop_render_thread()
+        for pool in pools:
+            pool.shutdown()
+        got[n_threads] = {s: [(f.meta.seq, f.jpeg) for f in fr] for s, fr in frames.items()}
+    assert all(len(v) == 3 for v in got[1].values()), {s: len(v) for s, v in got[1].items()}
+    assert [seq for seq, _ in got[1][1]] == [0, 1, 2]
+    assert got[1] == got[3]
+    assert got[1][1][0][1] != got[1][2][0][1]  # each camera its own view
