@@ -74,7 +74,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"  # any free port, loopback only
 
 
-CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 100, "period_increase_factor": 2}
 SCOUTING_DELAY_MS = 50  # zenoh's default is 500 ms
 
 
@@ -107,10 +107,13 @@ def make_config(listen=(), connect=(), mode: str = "peer", multicast: bool = Fal
         if connect:
             c.insert_json5("connect/endpoints", json.dumps(list(connect)))
         # A peer started beside the one it connects to (sitl run starts both at once)
-        # retries every 50 ms, not zenoh's default 1 s doubling to 4 s, and zenoh.open
-        # waits 50 ms for it, not 500: those idle waits were ≈ 1.5 s of every run's
-        # start-up.  Our processes wait for their peers by query, never by this delay.
-        # A config file's own values win.
+        # retries after 50 ms, then every 100 ms, not zenoh's default 1 s doubling to
+        # 4 s, and zenoh.open waits 50 ms for it, not 500: those idle waits were ≈ 1.5 s
+        # of every run's start-up.  (Doubling up to 1 s, as until turn 10, left a peer
+        # that connected while the vehicle was still importing 0.06-0.57 s late, all
+        # processes of the run idle meanwhile; 100 ms: 0.07-0.08 s.)  Our processes
+        # wait for their peers by query, never by this delay.  A config file's own
+        # values win.
         if c.get_json("connect/retry") == "null":
             c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         if c.get_json("scouting/delay") == default.get_json("scouting/delay") and not (
