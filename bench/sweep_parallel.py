@@ -2,6 +2,12 @@
 another (``--jobs 1``), in the same invocation (issue 16 target: ≤ 0.6×).
 
     python bench/sweep_parallel.py [--seeds 8] [--duration 60]
+    python bench/sweep_parallel.py --startup [--delays 0.5,1,1.5,2]   what the start-up of
+        each run waits for zenoh: a session that connects to a peer not listening yet (sitl
+        run and the companion connect while the vehicle still imports) reaches it only at
+        its next retry (vtrack.wire.session.CONNECT_RETRY), every process of the run idle
+        meanwhile; printed for each delay of the listener, with the retry's period capped
+        at 100 ms (vtrack's) and at 1 s (until turn 10)
 
 Both sweeps run the same grid (same perturbed starts); the figure is the ratio of their
 wall times, printed with each sweep's median position RMS (the runs are lockstep, so the
@@ -31,6 +37,38 @@ def sweep(out: Path, seeds: int, duration: float, jobs: int) -> dict:
     return s
 
 
+def startup(delays) -> None:
+    import socket
+    import time
+
+    import vtrack.wire.session as ses
+
+    for cap in (ses.CONNECT_RETRY["period_max_ms"], 1000):
+        retry = dict(ses.CONNECT_RETRY, period_max_ms=cap)
+        late = []
+        for delay in delays:
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+            old, ses.CONNECT_RETRY = ses.CONNECT_RETRY, retry
+            try:
+                t0 = time.perf_counter()
+                c = ses.open_session(connect=[ep])
+                time.sleep(max(0.0, delay - (time.perf_counter() - t0)))
+                t_listen = time.perf_counter()
+                v = ses.open_session([ep])
+                while not list(c.info.peers_zid()):
+                    time.sleep(0.002)
+                late.append(time.perf_counter() - t_listen)
+                c.close()
+                v.close()
+            finally:
+                ses.CONNECT_RETRY = old
+        print(f"connect retry capped at {cap} ms: the peer reached "
+              + ", ".join(f"{x:.3f}" for x in late) + " s after it listened (listening "
+              + ", ".join(f"{d:g}" for d in delays) + " s after the connect)", flush=True)
+
+
 def uptime() -> str:
     return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
 
@@ -39,7 +77,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--startup", action="store_true", help="the connect retry's wait only")
+    ap.add_argument("--delays", default="0.5,1,1.5,2", help="--startup: listener delays, s")
     a = ap.parse_args()
+    if a.startup:
+        print(f"command: python bench/sweep_parallel.py --startup --delays {a.delays}   "
+              f"[{uptime()}]")
+        startup([float(x) for x in a.delays.split(",")])
+        return
     print(f"command: python bench/sweep_parallel.py --seeds {a.seeds} --duration {a.duration:g}")
     print(f"load before: {uptime()}", flush=True)
     with tempfile.TemporaryDirectory() as d:
