@@ -386,10 +386,12 @@ class _ThreadCpu:
                                                  (int(f[11]) + int(f[12])) / self.tick)
 
     def stop(self) -> dict:
-        """{role: {"main", "zenoh", "other python", "all"}: CPU s} of the run."""
+        """{role: {"main", "zenoh", "other python", "all"}: CPU s} of the run, and under
+        "threads" {role: {thread name: CPU s}} (the threads of one name summed)."""
         self._stop.set()
         self._t.join()
         out: dict = {}
+        names: dict = {}
         for (pid, tid), (role, comm, cpu) in self.cpu.items():
             kind = "main" if pid == tid else "zenoh" if comm.startswith(ZENOH_THREADS) \
                 else "other python"
@@ -397,6 +399,10 @@ class _ThreadCpu:
                                       "all": 0.0})
             r[kind] += cpu
             r["all"] += cpu
+            n = names.setdefault(role, {})
+            name = "main" if pid == tid else comm
+            n[name] = n.get(name, 0.0) + cpu
+        self.threads = names
         return out
 
 
@@ -425,6 +431,7 @@ def _flight_where(table_or_name, out: Path, duration: float) -> dict:
     err = p.communicate()[1]
     i1, a1 = _cpu_idle()
     per = tc.stop()
+    threads = tc.threads  # as polled (not scaled to the exit summaries' totals)
     if p.returncode not in (0, 3):
         raise SystemExit(f"sitl run failed ({p.returncode}): {err[-1500:]}")
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -448,7 +455,7 @@ def _flight_where(table_or_name, out: Path, duration: float) -> dict:
         for key in ("main", "zenoh", "other python"):
             t[key] *= k
         t["all"] = cpu
-    return {"sim": s["sim_time_s"], "wall": s["wall_time_s"], "per": per,
+    return {"sim": s["sim_time_s"], "wall": s["wall_time_s"], "per": per, "threads": threads,
             "idle": (i1 - i0) / max(1, a1 - a0), "rtf": s["real_time_factor"]}
 
 
@@ -475,6 +482,12 @@ def part_where(a):
                     print(f"  {role:12s} {f['all']:.3f}  (main thread {f['main']:.3f}, zenoh "
                           f"{f['zenoh']:.3f}, other Python threads {f['other python']:.3f})")
                 print(f"  {'all':12s} {total:.3f}", flush=True)
+                if a.threads:  # each thread name, as polled (--threads)
+                    for role in sorted(long["threads"]):
+                        L, S = long["threads"][role], short["threads"].get(role, {})
+                        row = sorted(((L[k] - S.get(k, 0.0)) / dt, k) for k in L)[::-1]
+                        print(f"    {role:12s} " + ", ".join(
+                            f"{k} {v:.3f}" for v, k in row if abs(v) >= 0.004))
 
 
 def part_layout(a):
@@ -514,6 +527,8 @@ def main():
     ap.add_argument("--durations", default="4,14", help="where: the two flights, simulated s")
     ap.add_argument("--cases", default="formation,single",
                     help="where: formation, single (one sitl run leader-follow) or both")
+    ap.add_argument("--threads", action="store_true",
+                    help="where: every thread name's CPU too (as /proc showed it)")
     ap.add_argument("--rates", default="1000,500,250", help="hold: physics rates, Hz")
     ap.add_argument("--keep", metavar="DIR", help="formation/cost: copy a failed run here")
     ap.add_argument("--zenoh-config", metavar="FILE",
