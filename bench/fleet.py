@@ -147,6 +147,7 @@ def part_cost(a):
 
 KEEP = None  # --keep DIR: failed run folders copied there
 ZENOH_CONFIG = None  # --zenoh-config FILE, handed to sitl run
+FLEET_ARGS = ""  # where: --fleet-args, handed to sitl run (e.g. "--render-threads 1")
 SCENARIO = "leader-follow"  # what --count clones; --physics-rate writes a copy (main)
 
 
@@ -425,8 +426,8 @@ def _flight_where(table_or_name, out: Path, duration: float) -> dict:
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "run", scen, "--duration",
                           f"{duration:g}", "--out", str(out / "run"), "--no-progress",
-                          "--no-report"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         text=True)
+                          "--no-report"] + (["--fleet-args", FLEET_ARGS] if FLEET_ARGS else []),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     tc = _ThreadCpu(p.pid)
     err = p.communicate()[1]
     i1, a1 = _cpu_idle()
@@ -527,6 +528,8 @@ def main():
     ap.add_argument("--durations", default="4,14", help="where: the two flights, simulated s")
     ap.add_argument("--cases", default="formation,single",
                     help="where: formation, single (one sitl run leader-follow) or both")
+    ap.add_argument("--fleet-args", default="",
+                    help="where: sitl run --fleet-args ARGS (a fleet's own options)")
     ap.add_argument("--threads", action="store_true",
                     help="where: every thread name's CPU too (as /proc showed it)")
     ap.add_argument("--rates", default="1000,500,250", help="hold: physics rates, Hz")
@@ -549,9 +552,10 @@ def main():
     ap.add_argument("--physics-rate", type=float, default=None,
                     help="realtime/layout: vehicle.physics_rate_hz of the cloned scenario")
     a = ap.parse_args()
-    global KEEP, ZENOH_CONFIG
+    global KEEP, ZENOH_CONFIG, FLEET_ARGS
     KEEP = a.keep
     ZENOH_CONFIG = a.zenoh_config
+    FLEET_ARGS = a.fleet_args
     if a.physics_rate:
         global SCENARIO
         table, _ = scn.load_table("leader-follow")
