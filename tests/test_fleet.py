@@ -455,6 +455,7 @@ def test_each_vehicle_on_its_own_udp_ports_and_in_one_status_table():
     (["--lockstep-period", "0"], "--lockstep-period 0"),
     (["--count", "2", "--rt-priority", "5", "--clock", "lockstep"], "goes with --clock realtime"),
     (["--count", "2", "--rt-priority", "100"], "must be 1..99"),
+    (["--count", "2", "--render-threads", "-1"], "--render-threads -1"),
 ])
 def test_sitl_fleet_bad_input_is_one_line_and_exit_2(argv, words, capsys):
     from vtrack.vehicle.fleet import main

@@ -84,6 +84,7 @@ class VehicleSim:
         # a worker thread that renders and encodes frames while the physics steps on
         # (OpenCV releases the GIL); set by the shell (start_render_thread), else inline
         self.render_pool = None
+        self._own_pool = True  # the render pool is this vehicle's (shut down with it)
         self._in_flight: list = []  # (t_exposure, Future of a Frame or None), in order
         self._hold_frames = False  # lockstep: the shell takes them (take_frames) at ticks
 
@@ -91,9 +92,9 @@ class VehicleSim:
         """Render frames on a worker thread: :meth:`step` then returns only the frames
         already finished (none with ``hold``), and :meth:`take_frames` the ones exposed
         before a time (the lockstep shell publishes a period's frames before the next
-        period's tick).  ``pool``: an executor shared with other airframes (``sitl
-        fleet``: one render thread for every camera of the world), which its owner shuts
-        down; by default a thread of this vehicle's own."""
+        period's tick).  ``pool``: an executor shared with other airframes (``sitl fleet
+        --render-threads``), which its owner shuts down; by default a thread of this
+        vehicle's own."""
         from concurrent.futures import ThreadPoolExecutor
 
         self._hold_frames = hold
@@ -102,7 +103,7 @@ class VehicleSim:
 
     def stop_render_thread(self):
         if self.render_pool is not None:
-            if getattr(self, "_own_pool", True):
+            if self._own_pool:
                 self.render_pool.shutdown(wait=True)
             else:
                 self.take_frames()  # this vehicle's renders, joined
