@@ -8,6 +8,9 @@
     python bench/fleet.py realtime [--duration 10] [--counts 1,2,4,8,12,16] [--physics-rate HZ]
         camera-less vehicles holding position at 1x in one `sitl fleet` process (and split
         over two): how late the loop fell behind the wall clock (late_max_ms, steps late > 5 ms)
+        (--floor: after each run, the platform's floor: a trivial loop with that run's
+        period, busy share and scheduling, `part floor`)
+    python bench/fleet.py floor [--period-ms 4] [--busy-ms 1] [--rt-priority P]   that loop
     python bench/fleet.py hold [--duration 14] [--rates 1000,500,250]   what a coarser
         physics step costs a camera-less vehicle in accuracy: in-process VehicleSims
         holding, then a 5 m step of the held position at 2 s (+ 2 m up at 6 s), each rate's
@@ -144,6 +147,7 @@ def part_cost(a):
 
 KEEP = None  # --keep DIR: failed run folders copied there
 ZENOH_CONFIG = None  # --zenoh-config FILE, handed to sitl run
+FLEET_ARGS = ""  # where: --fleet-args, handed to sitl run (e.g. "--render-threads 1")
 SCENARIO = "leader-follow"  # what --count clones; --physics-rate writes a copy (main)
 
 
@@ -208,6 +212,58 @@ def part_realtime(a):
                   f"{sum(r['steps'] for r in res)}, "
                   f"RTF {min(r['real_time_factor'] for r in res):.3f}, CPU {cpu:.3f} s per "
                   f"vehicle per simulated s   [{load}]", flush=True)
+            if a.floor and split == 1:
+                # the platform's floor right after, with this run's period and busy share
+                r = res[0]
+                period = 1e3 / r["physics_rate_hz"]
+                busy = min(0.95, r["cpu_time_s"] / r["wall_time_s"]) * period
+                load = uptime()
+                f = _floor(a.duration, period, busy, a.rt_priority)
+                ok = "OK " if f["late_max_ms"] <= 5.0 else "LATE"
+                print(f"{ok} floor  (run {rep + 1}): a trivial loop busy {busy:.2f} of every "
+                      f"{period:g} ms, {f['runtime']['sched']}: late p50 "
+                      f"{f['late_p50_ms']:6.2f} p99 {f['late_p99_ms']:7.2f} max "
+                      f"{f['late_max_ms']:8.2f} ms (at t = {f['late_max_at_s'] or 0:.2f} s), "
+                      f"steps > 5 ms {f['steps_late_over_5ms']} of {f['steps']}   [{load}]",
+                      flush=True)
+
+
+def part_floor(a):
+    """The platform's floor for the real-time row: a trivial loop with the deadline and
+    the scheduling of `sitl fleet --clock realtime` (the same period, the same Lateness
+    histogram, the same start-up tuning, SCHED_RR at --rt-priority set the same way, the
+    same ≤ 1 ms sleeps while ahead) whose only work is spinning --busy-ms of every
+    period: how late it falls behind is what the machine alone costs.  Prints the same
+    summary line as sitl fleet."""
+    from vtrack.vehicle.fleet import Lateness, _realtime_setup
+
+    if a.rt_priority:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(a.rt_priority))
+    a.tuning = _realtime_setup(a)
+    dt, busy = a.period_ms * 1e-3, a.busy_ms * 1e-3
+    late, n = Lateness(), int(round(a.duration / dt))
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    for k in range(1, n + 1):
+        t_end = time.perf_counter() + busy
+        while time.perf_counter() < t_end:  # the "physics step": busy_ms of CPU
+            pass
+        t = k * dt
+        late.add(((time.perf_counter() - wall0) - t) * 1e3, t)
+        while (ahead := t - (time.perf_counter() - wall0)) > 0.0:
+            time.sleep(min(ahead, 0.001))
+    wall = time.perf_counter() - wall0
+    print("floor: " + json.dumps({**late.as_dict(), "sim_time_s": n * dt, "wall_time_s": wall,
+                                  "real_time_factor": n * dt / wall,
+                                  "cpu_time_s": time.process_time() - cpu0,
+                                  "busy_ms": a.busy_ms, "period_ms": a.period_ms,
+                                  "runtime": a.tuning}), file=sys.stderr)
+
+
+def _floor(duration, period_ms, busy_ms, rt=0) -> dict:
+    p = subprocess.run([sys.executable, __file__, "floor", "--duration", f"{duration:g}",
+                        "--period-ms", f"{period_ms:g}", "--busy-ms", f"{busy_ms:.3f}",
+                        "--rt-priority", str(rt)], capture_output=True, text=True)
+    return _last_json(p.stderr, "floor: ")
 
 
 def part_hold(a):
@@ -331,10 +387,12 @@ class _ThreadCpu:
                                                  (int(f[11]) + int(f[12])) / self.tick)
 
     def stop(self) -> dict:
-        """{role: {"main", "zenoh", "other python", "all"}: CPU s} of the run."""
+        """{role: {"main", "zenoh", "other python", "all"}: CPU s} of the run, and under
+        "threads" {role: {thread name: CPU s}} (the threads of one name summed)."""
         self._stop.set()
         self._t.join()
         out: dict = {}
+        names: dict = {}
         for (pid, tid), (role, comm, cpu) in self.cpu.items():
             kind = "main" if pid == tid else "zenoh" if comm.startswith(ZENOH_THREADS) \
                 else "other python"
@@ -342,6 +400,10 @@ class _ThreadCpu:
                                       "all": 0.0})
             r[kind] += cpu
             r["all"] += cpu
+            n = names.setdefault(role, {})
+            name = "main" if pid == tid else comm
+            n[name] = n.get(name, 0.0) + cpu
+        self.threads = names
         return out
 
 
@@ -364,12 +426,13 @@ def _flight_where(table_or_name, out: Path, duration: float) -> dict:
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.Popen([sys.executable, "-m", "vtrack.cli", "run", scen, "--duration",
                           f"{duration:g}", "--out", str(out / "run"), "--no-progress",
-                          "--no-report"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         text=True)
+                          "--no-report"] + (["--fleet-args", FLEET_ARGS] if FLEET_ARGS else []),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     tc = _ThreadCpu(p.pid)
     err = p.communicate()[1]
     i1, a1 = _cpu_idle()
     per = tc.stop()
+    threads = tc.threads  # as polled (not scaled to the exit summaries' totals)
     if p.returncode not in (0, 3):
         raise SystemExit(f"sitl run failed ({p.returncode}): {err[-1500:]}")
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -393,7 +456,7 @@ def _flight_where(table_or_name, out: Path, duration: float) -> dict:
         for key in ("main", "zenoh", "other python"):
             t[key] *= k
         t["all"] = cpu
-    return {"sim": s["sim_time_s"], "wall": s["wall_time_s"], "per": per,
+    return {"sim": s["sim_time_s"], "wall": s["wall_time_s"], "per": per, "threads": threads,
             "idle": (i1 - i0) / max(1, a1 - a0), "rtf": s["real_time_factor"]}
 
 
@@ -420,6 +483,12 @@ def part_where(a):
                     print(f"  {role:12s} {f['all']:.3f}  (main thread {f['main']:.3f}, zenoh "
                           f"{f['zenoh']:.3f}, other Python threads {f['other python']:.3f})")
                 print(f"  {'all':12s} {total:.3f}", flush=True)
+                if a.threads:  # each thread name, as polled (--threads)
+                    for role in sorted(long["threads"]):
+                        L, S = long["threads"][role], short["threads"].get(role, {})
+                        row = sorted(((L[k] - S.get(k, 0.0)) / dt, k) for k in L)[::-1]
+                        print(f"    {role:12s} " + ", ".join(
+                            f"{k} {v:.3f}" for v, k in row if abs(v) >= 0.004))
 
 
 def part_layout(a):
@@ -449,10 +518,20 @@ def part_layout(a):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout", "hold", "where"))
+    ap.add_argument("part", choices=("formation", "cost", "realtime", "layout", "hold", "where",
+                                     "floor"))
+    ap.add_argument("--floor", action="store_true",
+                    help="realtime: after each run, the platform's floor (part floor) with "
+                         "that run's period, busy share and scheduling")
+    ap.add_argument("--period-ms", type=float, default=4.0, help="floor: the loop's period")
+    ap.add_argument("--busy-ms", type=float, default=1.0, help="floor: busy ms a period")
     ap.add_argument("--durations", default="4,14", help="where: the two flights, simulated s")
     ap.add_argument("--cases", default="formation,single",
                     help="where: formation, single (one sitl run leader-follow) or both")
+    ap.add_argument("--fleet-args", default="",
+                    help="where: sitl run --fleet-args ARGS (a fleet's own options)")
+    ap.add_argument("--threads", action="store_true",
+                    help="where: every thread name's CPU too (as /proc showed it)")
     ap.add_argument("--rates", default="1000,500,250", help="hold: physics rates, Hz")
     ap.add_argument("--keep", metavar="DIR", help="formation/cost: copy a failed run here")
     ap.add_argument("--zenoh-config", metavar="FILE",
@@ -473,9 +552,10 @@ def main():
     ap.add_argument("--physics-rate", type=float, default=None,
                     help="realtime/layout: vehicle.physics_rate_hz of the cloned scenario")
     a = ap.parse_args()
-    global KEEP, ZENOH_CONFIG
+    global KEEP, ZENOH_CONFIG, FLEET_ARGS
     KEEP = a.keep
     ZENOH_CONFIG = a.zenoh_config
+    FLEET_ARGS = a.fleet_args
     if a.physics_rate:
         global SCENARIO
         table, _ = scn.load_table("leader-follow")
@@ -485,11 +565,14 @@ def main():
         f.close()
         SCENARIO = f.name
     a.duration = a.duration or {"formation": 60.0, "cost": 10.0, "realtime": 10.0,
-                                "layout": 5.0, "hold": 14.0, "where": 0.0}[a.part]
-    print("command: python bench/fleet.py " + " ".join(sys.argv[1:]))
+                                "layout": 5.0, "hold": 14.0, "where": 0.0,
+                                "floor": 10.0}[a.part]
+    if a.part != "floor":
+        print("command: python bench/fleet.py " + " ".join(sys.argv[1:]))
     os.environ.setdefault("MAVLINK20", "1")
     {"formation": part_formation, "cost": part_cost, "realtime": part_realtime,
-     "layout": part_layout, "hold": part_hold, "where": part_where}[a.part](a)
+     "layout": part_layout, "hold": part_hold, "where": part_where,
+     "floor": part_floor}[a.part](a)
 
 
 if __name__ == "__main__":

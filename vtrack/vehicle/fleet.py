@@ -280,6 +280,10 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
                          "own while the physics steps on, as sitl vehicle's (default on; in "
                          "lockstep a frame is published one tick later than inline, before "
                          "the tick that counts it)")
+    ap.add_argument("--render-threads", type=int, default=0, metavar="N",
+                    help="with --render-thread: the cameras spread over N worker threads "
+                         "(vehicle i renders on thread i mod N, each camera's frames in "
+                         "order); default 0: a thread per vehicle")
     ap.add_argument("--camera-rate", type=float, help="frames per second (default: scenario's)")
     ap.add_argument("--truth-rate", type=float, default=50.0,
                     help="ground-truth samples per second per vehicle (default 50, 0 = off)")
@@ -303,6 +307,8 @@ def _check(a) -> str | None:
             return f"--{flag.replace('_', '-')} {v:g}: must be a finite number > 0"
     if a.count < 0 or (a.count and not 1 <= a.first_sysid <= 256 - a.count):
         return f"--count {a.count} from --first-sysid {a.first_sysid}: sysids are 1..255"
+    if a.render_threads < 0:
+        return f"--render-threads {a.render_threads}: 0 (a thread per vehicle) or more"
     if a.lockstep_clients < 1:
         return f"--lockstep-clients {a.lockstep_clients}: at least 1"
     if a.rt_priority:
@@ -389,6 +395,30 @@ class _SharedWake:
         self._ev.clear()
         return got
 
+
+
+class _RenderPool:
+    """One render thread (a single-worker executor: each camera's frames in order) whose
+    every finished render sets the world's wake event, so the lockstep wait publishes a
+    frame the moment it is ready, as an ack or an input wakes it (it polled every 1 ms
+    while a frame the last tick counts was rendering)."""
+
+    def __init__(self, wake, name: str):
+        from concurrent.futures import ThreadPoolExecutor
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=name)
+        self._wake = wake
+
+    def _done(self, _fut) -> None:
+        self._wake.set()
+
+    def submit(self, fn, *args):
+        fut = self._pool.submit(fn, *args)
+        if self._wake is not None:
+            fut.add_done_callback(self._done)
+        return fut
+
+    def shutdown(self, wait: bool = True) -> None:
+        self._pool.shutdown(wait=wait)
 
 
 class _Port:
@@ -752,11 +782,11 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
         if not moved:
             while_waiting()
             if wake is not None:
-                # any vehicle's ack or mavlink/in sample wakes it at once; UDP sockets
-                # and finished renders do not, so with UDP links, or while a frame a tick
-                # counts is still rendering (published as it finishes), every 1 ms; else
-                # every 20 ms (was 1 ms throughout: ≈ 2-8 empty wake-ups a tick)
-                wake.wait(poll_s if not any(p.frames_due() for p in live) else 0.001)
+                # any vehicle's ack, mavlink/in sample or finished render (_RenderPool)
+                # wakes it at once; UDP sockets do not, so with UDP links every 1 ms;
+                # else every 20 ms (was 1 ms throughout: ≈ 2-8 empty wake-ups a tick;
+                # then 1 ms while a frame a tick counts was rendering)
+                wake.wait(poll_s)
                 wake.clear()
                 polls += 1
                 a.lockstep_polls = polls  # the exit summary's: waits woken or timed out
@@ -780,9 +810,12 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
 
     socks = [ln.sock for p in ports for ln in p.links]
 
+    pools = []
     if a.render_thread and not a.no_camera:
-        for p in ports:  # lockstep: the ticks count the frames (_Port.open_tick)
-            p.sim.start_render_thread(hold=lockstep)
+        n = a.render_threads or len(ports)
+        pools = [_RenderPool(wake, f"render{j}") for j in range(min(n, len(ports)))]
+        for i, p in enumerate(ports):  # lockstep: the ticks count the frames (open_tick)
+            p.sim.start_render_thread(hold=lockstep, pool=pools[i % len(pools)])
 
     def while_waiting():
         # answer commands while the clock is held, at the current sim time; lockstep:
@@ -817,7 +850,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                 ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
                                  stop, while_waiting, p.republish,
                                  p.released, attached=p.attached, lag=lag,
-                                 poll_s=0.001 if socks or p.frames_due() else 0.02)
+                                 poll_s=0.001 if socks else 0.02)  # renders wake it
                 if ok:
                     p.apply_attached(step_id - lag)
                 p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
@@ -854,6 +887,8 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
             p.publish(p.held)
         p.publish_frames(p.sim.take_frames())  # renders still in flight
         p.sim.stop_render_thread()
+    for pool in pools:
+        pool.shutdown(wait=True)
     wall = time.perf_counter() - wall0
     per = [p.summary(wall) for p in ports]
     summary = {"vehicles": len(ports), "sysids": [p.sim.sysid for p in ports],
