@@ -15,7 +15,6 @@ import numpy as np
 
 from vtrack.config.schema import OFFBOARD_MAX_BODY_RATE_RAD_S
 from vtrack.geometry.mavlink_gimbal import pan_tilt_from_quaternion
-from vtrack.geometry.pantilt import J_c
 from vtrack.wire.mav import mavlink
 
 __all__ = ["rates_and_thrust", "hold_setpoint", "attitude_target_msg", "gimbal_rate_msg",
@@ -49,9 +48,12 @@ def gimbal_rate_msg(sysid: int, pan: float, pan_rate: float, tilt_rate: float,
                     max_rate: float = 3.0):
     pr = max(-max_rate, min(max_rate, float(pan_rate)))
     tr = max(-max_rate, min(max_rate, float(tilt_rate)))
-    w = J_c(pan) @ np.array([pr, tr])
+    # w = J_c(θ_p) [θ̇_p, θ̇_t]ᵀ of (9) on floats, in the order NumPy's 3×2 product sums
+    # (from 0, left to right: the same bits, signed zeros included; tests/test_float_paths.py)
+    cp, sp = math.cos(pan), math.sin(pan)
     return mavlink.MAVLink_gimbal_manager_set_attitude_message(
-        sysid, 1, 0, 0, [NAN, NAN, NAN, NAN], float(w[0]), float(w[1]), float(w[2]))
+        sysid, 1, 0, 0, [NAN, NAN, NAN, NAN], 0.0 + 1.0 * pr + 0.0 * tr,
+        0.0 + 0.0 * pr + cp * tr, 0.0 + 0.0 * pr + sp * tr)
 
 
 def pan_tilt_from_status(msg):

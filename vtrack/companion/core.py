@@ -36,6 +36,7 @@ from vtrack.companion import missions, reacquire
 from vtrack.companion.commands import (attitude_target_msg, gimbal_rate_msg, hold_setpoint,
                                        pan_tilt_from_status, rates_and_thrust)
 from vtrack.companion.config import CompanionConfig
+from vtrack.companion.estimator.relative_pose import Telemetry
 from vtrack.geometry.mavlink_gimbal import R_from_quat
 from vtrack.wire.mav import PX4, Codec, Parser, mavlink, packet_header, split_packets
 from vtrack.wire.records import COUNTERS, CompanionReply, CompanionState, Event, px4_mode_name
@@ -54,6 +55,27 @@ _MODE_COMMANDS = {mavlink.MAV_CMD_DO_SET_MODE: "mode change", mavlink.MAV_CMD_NA
 _USED_IDS = {-1, mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
              mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
              mavlink.MAVLINK_MSG_ID_ODOMETRY}
+
+
+#: the key orders of a lockstep tick's dict (vtrack.wire.lockstep.Tick.as_dict)
+_TICK_KEYS = {("step", "t_ns", "frames") + f for f in
+              ((), ("pipelined",), ("telemetry",), ("pipelined", "telemetry"))}
+
+
+def _tick_json(tick: dict):
+    """``json.dumps(tick, separators=(",", ":")).encode()`` of a lockstep tick (the
+    recorder's bytes for ``/clock``), formatted directly for the usual one (three ints,
+    then flags that are true; one a tick: ≈ 2.5 → 0.6 µs); anything else is the dict
+    itself, which the recorder serialises."""
+    if tuple(tick) not in _TICK_KEYS or not all(
+            type(tick[k]) is int for k in ("step", "t_ns", "frames")) or not all(
+            tick[k] is True for k in ("pipelined", "telemetry") if k in tick):
+        return tick
+    s = f'{{"step":{tick["step"]},"t_ns":{tick["t_ns"]},"frames":{tick["frames"]}'
+    for k in ("pipelined", "telemetry"):
+        if k in tick:
+            s += f',"{k}":true'
+    return (s + "}").encode()
 
 
 class Engagement:
@@ -291,7 +313,7 @@ class Companion:
     def tick(self, tick: dict) -> list[bytes]:
         """A lockstep tick: time moves on, due vision results apply, one control period."""
         if self.recorder is not None:
-            self.recorder.json("/clock", tick["t_ns"] * 1e-9, tick)
+            self.recorder.json("/clock", tick["t_ns"] * 1e-9, _tick_json(tick))
         self.t = max(self.t, tick["t_ns"] * 1e-9)
         while self.pending and self.pending[0][0] <= self.t + 1e-9:
             r = self.pending.pop(0)[1]
@@ -335,8 +357,6 @@ class Companion:
         if not self._tel_pending or self.est is None:
             return
         self._tel_pending = False
-        from vtrack.companion.estimator.relative_pose import Telemetry
-
         t, v, w = self.odo
         p, tl, pr, tr = self.gim
         self.est.on_telemetry(Telemetry(t, v, w, p, tl, pr, tr))

@@ -70,8 +70,8 @@ def propagate(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float,
         return R_bar, xbar_h
     cp, sp = math.cos(tel.pan), math.sin(tel.pan)
     ct, st = math.cos(tel.tilt), math.sin(tel.tilt)
-    w0, w1, w2 = (float(c) for c in tel.w)
-    v0, v1, v2 = (float(c) for c in tel.v)
+    w0, w1, w2 = _floats3(tel.w)
+    v0, v1, v2 = _floats3(tel.v)
     # ω + ω_FC^F in F, then its components in C: R_F^C = (R_C^F)ᵀ, R_C^F of (8) =
     # [[ct, 0, st], [sp st, cp, −sp ct], [−cp st, sp, cp ct]]
     W0, W1, W2 = w0 + tel.pan_rate, w1 + cp * tel.tilt_rate, w2 + sp * tel.tilt_rate
@@ -100,15 +100,23 @@ def propagate(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float,
     q0, q1, q2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
     r0, r1, r2 = a1 * q2 - a2 * q1, a2 * q0 - a0 * q2, a0 * q1 - a1 * q0
     j0, j1, j2 = b0 + B * q0 + C * r0, b1 + B * q1 + C * r1, b2 + B * q2 + C * r2
-    x0, x1, x2 = (float(c) for c in xbar_h)
-    xn = [E[i][0] * x0 + E[i][1] * x1 + E[i][2] * x2 + dt * (j0, j1, j2)[i] for i in range(3)]
+    x0, x1, x2 = _floats3(xbar_h)
+    E0, E1, E2 = E
+    xn0 = E0[0] * x0 + E0[1] * x1 + E0[2] * x2 + dt * j0
+    xn1 = E1[0] * x0 + E1[1] * x1 + E1[2] * x2 + dt * j1
+    xn2 = E2[0] * x0 + E2[1] * x1 + E2[2] * x2 + dt * j2
     R = np.array(E) @ R_bar
     if w_extra is not None:
         R = exp_so3(w_extra) @ R
-    x = np.array(xn)
-    if x_extra is not None:
-        x = x + x_extra
-    return R, x
+    if x_extra is not None:  # x̄_h + x_extra element by element: NumPy's sum, the same bits
+        e0, e1, e2 = _floats3(x_extra)
+        xn0, xn1, xn2 = xn0 + e0, xn1 + e1, xn2 + e2
+    return R, np.array((xn0, xn1, xn2))
+
+
+def _floats3(v):
+    """The three components of a 3-vector (a NumPy array, a list or a tuple) as floats."""
+    return v.tolist() if isinstance(v, np.ndarray) else (float(v[0]), float(v[1]), float(v[2]))
 
 
 def propagate_reference(R_bar, xbar_h, tel: Telemetry, dt: float, d_star: float):
@@ -288,11 +296,19 @@ class RelativePoseEstimator:
     def _prop(self, R_bar, xbar_h, tel, dt, t0):
         """:func:`propagate` over [t0, t0 + dt], plus the drift rates and the share of
         the correction in flight that falls in the interval."""
-        wd, xd = self.w_drift * dt, self.x_drift * dt
+        # on floats, element by element as NumPy's vector operations were (the same bits:
+        # one IEEE operation each); a call a telemetry sample and one a control period
+        w0, w1, w2 = _floats3(self.w_drift)
+        x0, x1, x2 = _floats3(self.x_drift)
+        wd = (w0 * dt, w1 * dt, w2 * dt)
+        xd = (x0 * dt, x1 * dt, x2 * dt)
         if self._spread is not None:
             t_end, wr, xr = self._spread
             f = max(0.0, min(t0 + dt, t_end) - t0)
-            wd, xd = wd + wr * f, xd + xr * f
-        if not (wd.any() or xd.any()):
+            r0, r1, r2 = _floats3(wr)
+            q0, q1, q2 = _floats3(xr)
+            wd = (wd[0] + r0 * f, wd[1] + r1 * f, wd[2] + r2 * f)
+            xd = (xd[0] + q0 * f, xd[1] + q1 * f, xd[2] + q2 * f)
+        if not (any(wd) or any(xd)):
             return propagate(R_bar, xbar_h, tel, dt, self.d_star)
         return propagate(R_bar, xbar_h, tel, dt, self.d_star, wd, xd)
