@@ -53,7 +53,7 @@ def load_inputs(path):
     return path, out
 
 
-def run_once(path, inputs, vision=True, thread=False):
+def run_once(path, inputs, vision=True, thread=False, until=None):
     from vtrack.companion.companion import Companion, CompanionConfig
     from vtrack.ladder.replay import _scenario, compare
     from vtrack.logs.reader import metadata
@@ -75,6 +75,8 @@ def run_once(path, inputs, vision=True, thread=False):
     cpu = {"telemetry in": 0.0, "tick": 0.0, "vision": 0.0, "commands": 0.0}
     produced, expected = [], []
     for kind, obj in inputs:
+        if until is not None and comp.t >= until:
+            break
         if kind == "mav":
             t0 = tt()
             comp.feed_mavlink(obj)
@@ -100,6 +102,8 @@ def run_once(path, inputs, vision=True, thread=False):
         pool.shutdown(wait=True)
         comp.vision_pool = None
         cpu["vision"] = time.process_time() - p0 - sum(cpu.values())  # the other threads
+    if until is not None:  # what was sent up to there (the same number of packets)
+        expected = expected[:len(produced)]
     return comp, cpu, compare(produced, expected), len(comp.vision_ms)
 
 
@@ -110,6 +114,8 @@ def main():
     ap.add_argument("--no-vision", action="store_true",
                     help="leave the frames out (the control thread's stages only; the "
                          "commands then differ from the recorded ones)")
+    ap.add_argument("--until", type=float, default=None, metavar="S",
+                    help="replay up to this sim time only (the commands compared up to it)")
     ap.add_argument("--vision-thread", action="store_true",
                     help="vision on a worker thread as in a lockstep flight (its CPU: the "
                          "process's less the control thread's)")
@@ -120,7 +126,8 @@ def main():
     path, inputs = load_inputs(a.log)
     best, res = {}, None
     for _ in range(a.rounds):
-        comp, cpu, res, frames = run_once(path, inputs, not a.no_vision, a.vision_thread)
+        comp, cpu, res, frames = run_once(path, inputs, not a.no_vision, a.vision_thread,
+                                           a.until)
         for k, v in cpu.items():
             best[k] = min(best.get(k, v), v)
     sim = comp.t

@@ -14,11 +14,10 @@ import math
 import numpy as np
 
 from vtrack.config.schema import OFFBOARD_MAX_BODY_RATE_RAD_S
-from vtrack.geometry.mavlink_gimbal import pan_tilt_from_quaternion
 from vtrack.wire.mav import mavlink
 
 __all__ = ["rates_and_thrust", "hold_setpoint", "attitude_target_msg", "gimbal_rate_msg",
-           "pan_tilt_from_status"]
+           "pan_tilt_from_status", "pan_tilt_of_quaternion"]
 
 NAN = math.nan
 
@@ -58,6 +57,27 @@ def gimbal_rate_msg(sysid: int, pan: float, pan_rate: float, tilt_rate: float,
 
 def pan_tilt_from_status(msg):
     """(θ_p, θ_t, θ̇_p, θ̇_t) from GIMBAL_DEVICE_ATTITUDE_STATUS (docs/MAVLINK.md)."""
-    pan, tilt = pan_tilt_from_quaternion(msg.q)
+    pan, tilt = pan_tilt_of_quaternion(msg.q)
     wx, wy, wz = msg.angular_velocity_x, msg.angular_velocity_y, msg.angular_velocity_z
     return pan, tilt, wx, math.cos(pan) * wy + math.sin(pan) * wz
+
+
+def pan_tilt_of_quaternion(q):
+    """:func:`vtrack.geometry.mavlink_gimbal.pan_tilt_from_quaternion` on floats, the same
+    bits (a status a telemetry sample: ≈ 10 → 3 µs): R_C^F = R_F^G R_C_Gᵀ of the gimbal's
+    quaternion (``R_from_quat``'s arithmetic), of which the angles need four entries; with
+    R_C_G's 0/1 entries each is one entry of R_F^G plus exact zeros, summed in the 3×3
+    product's order (tests/test_companion_float_paths.py, signed zeros included)."""
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    m00, m01 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z)
+    m02, m10 = 2 * (x * z + w * y), 2 * (x * y + w * z)
+    m11, m12 = 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    m20, m21, m22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    # R_C^F[2,1], [1,1], [0,2], [0,0] (R_C_G = [[0,1,0],[0,0,1],[1,0,0]])
+    r21 = m20 * 0.0 + m21 * 0.0 + m22 * 1.0
+    r11 = m10 * 0.0 + m11 * 0.0 + m12 * 1.0
+    r02 = m00 * 1.0 + m01 * 0.0 + m02 * 0.0
+    r00 = m00 * 0.0 + m01 * 1.0 + m02 * 0.0
+    return math.atan2(r21, r11), math.atan2(r02, r00)

@@ -161,7 +161,9 @@ class Companion:
         self.engagement_factory = Engagement
         self.ref = self.vision = self.est = None
         self.odo = None  # (t, v_IF^F, ω_IF^F)
-        self.att = None  # R_I^F (body → inertial) from ODOMETRY, for gravity feed-forward
+        # R_I^F (body → inertial) from ODOMETRY, for gravity feed-forward: the attitude
+        # quaternion is kept and the matrix made when read (the ``att`` property)
+        self._att, self._att_q = None, None
         self._tel_pending = False
         self.intervals_requested = False
         self.gim = (0.0, 0.0, 0.0, 0.0)  # pan, tilt, pan rate, tilt rate (rad, rad/s)
@@ -199,6 +201,19 @@ class Companion:
             if ref is None:
                 raise ValueError("--follow needs --reference and --intrinsics")
             self.start_following()
+
+    @property
+    def att(self):
+        """R_I^F of the last ODOMETRY (None before one; only with ``wants_attitude``):
+        ``R_from_quat`` of its quaternion, made at the first read (a leader-follow flight
+        without feed-forward reads it only for ``/companion/state``, at 10 Hz)."""
+        if self._att is None and self._att_q is not None:
+            self._att = R_from_quat(self._att_q)
+        return self._att
+
+    @att.setter
+    def att(self, R):
+        self._att, self._att_q = R, None
 
     # ---------------------------------------------------------------- reference
     @property
@@ -333,7 +348,7 @@ class Companion:
             self.odo = (self.t, np.array([msg.vx, msg.vy, msg.vz]),
                         np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
             if self.mission.wants_attitude:
-                self.att = R_from_quat(msg.q)
+                self._att, self._att_q = None, msg.q  # R_from_quat(q) once it is read
             self._tel_pending = True  # handed over once the same step's gimbal status is in
         elif t == "GIMBAL_DEVICE_ATTITUDE_STATUS":
             self.gim = pan_tilt_from_status(msg)
