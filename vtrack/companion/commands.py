@@ -29,7 +29,9 @@ def rates_and_thrust(Un: np.ndarray, thrust_max: float,
     so a setpoint is never refused; the law's own limit, controller.body_rate_limit_rad_s,
     is applied before, in the law (command_limits)."""
     thrust = min(1.0, max(0.0, -float(Un[0]) / thrust_max))
-    rates = np.clip(np.asarray(Un[1:4], dtype=float), -max_rate, max_rate)
+    u = Un.tolist() if isinstance(Un, np.ndarray) else [float(x) for x in Un]
+    # np.clip's result element by element (a NaN stays NaN, as np.clip keeps it)
+    rates = np.array([x if x != x else min(max_rate, max(-max_rate, x)) for x in u[1:4]])
     return rates, thrust
 
 

@@ -88,25 +88,41 @@ def _sinc(x):
     return 1.0 - x * x / 6.0 + x ** 4 / 120.0 if abs(x) < 1e-4 else math.sin(x) / x
 
 
+_SKEW_PARTS = (None, None)  # (e_θ's bytes, (φ, S, S²)) of the last call
+
+
+def _skew_parts(e_theta: np.ndarray):
+    """(φ = ‖e_θ‖, S = S(e_θ), S²) shared by L_ω and L_ω⁻¹ of the same e_θ (a control
+    period computes both: the same operations once, the same bits)."""
+    global _SKEW_PARTS
+    key = e_theta.tobytes() if isinstance(e_theta, np.ndarray) else None
+    last = _SKEW_PARTS  # one tuple, read once: another thread may replace it
+    if key is not None and last[0] == key:
+        return last[1]
+    S = skew(e_theta)
+    parts = (vnorm(np.asarray(e_theta, dtype=float)), S, S @ S)
+    if key is not None:
+        _SKEW_PARTS = (key, parts)
+    return parts
+
+
 def L_omega(e_theta: np.ndarray) -> np.ndarray:
     """L_ω of (26), the inverse left Jacobian of SO(3), from e_θ = μφ.
     Series form near φ = 0: the S(μ)² coefficient over φ² tends to 1/12."""
-    phi = vnorm(e_theta)
-    S = skew(e_theta)  # = φ S(μ)
+    phi, S, SS = _skew_parts(e_theta)  # S = φ S(μ)
     if phi < 1e-3:
         c = 1.0 / 12.0 + phi * phi / 720.0
     else:
         c = (1.0 - _sinc(phi) / _sinc(phi / 2) ** 2) / (phi * phi)
-    return _I3 - 0.5 * S + c * (S @ S)
+    return _I3 - 0.5 * S + c * SS
 
 
 def L_omega_inv(e_theta: np.ndarray) -> np.ndarray:
     """L_ω⁻¹ of (122): I + (φ/2) sinc²(φ/2) S(μ) + (1 − sinc φ) S(μ)²."""
-    phi = vnorm(e_theta)
-    S = skew(e_theta)
+    phi, S, SS = _skew_parts(e_theta)
     a = 0.5 * _sinc(phi / 2) ** 2
     b = 1.0 / 6.0 - phi * phi / 120.0 if phi < 1e-3 else (1.0 - _sinc(phi)) / (phi * phi)
-    return _I3 + a * S + b * (S @ S)
+    return _I3 + a * S + b * SS
 
 
 def B2_matrix(delta, pan: float, mass: float) -> np.ndarray:
@@ -240,7 +256,14 @@ def robust_U(r: np.ndarray, pos_err: np.ndarray, v: np.ndarray, g: Gains) -> np.
     """U = −k_r r − [pos_err; 0] − r ζ1²/ε1, ζ1 = g1 ‖v‖_s: (57), and (103) with e_p."""
     vs = math.sqrt(float(v @ v) + g.sigma)  # (56)
     zeta1 = g.zeta1_gain * vs  # (75)
-    return -g.kr * r - np.concatenate((pos_err, np.zeros(3))) - r * (zeta1 ** 2 / g.eps1)
+    # element by element on floats, each the IEEE operation NumPy's vector form did
+    # (−k_r r_i − p_i − r_i k with p = [pos_err; 0]: the same bits, ≈ 4 → 1.5 µs)
+    kr, k = -g.kr, zeta1 ** 2 / g.eps1
+    r0, r1, r2, r3, r4, r5 = r.tolist()
+    p0, p1, p2 = pos_err.tolist() if isinstance(pos_err, np.ndarray) else \
+        (float(pos_err[0]), float(pos_err[1]), float(pos_err[2]))
+    return np.array((kr * r0 - p0 - r0 * k, kr * r1 - p1 - r1 * k, kr * r2 - p2 - r2 * k,
+                     kr * r3 - 0.0 - r3 * k, kr * r4 - 0.0 - r4 * k, kr * r5 - 0.0 - r5 * k))
 
 
 def control_inputs(s: LFState, g: Gains, with_B: bool = True):
