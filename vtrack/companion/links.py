@@ -13,6 +13,7 @@ import threading
 import time
 
 from vtrack.wire import keys
+from vtrack.wire.lockstep import parse_tel_stamp
 from vtrack.wire.mav import split_packets
 
 __all__ = ["Links", "Liveness", "CommandWorker", "QUEUE_BYTES"]
@@ -211,8 +212,6 @@ class Links:
         (vtrack.wire.lockstep.tel_stamp); later ones wait, in order, for their tick."""
         if self.tel_on_ticks and not self._tel_later and not len(self.tel):
             return  # the ticks carry the telemetry and nothing is queued: every idle loop
-        from vtrack.wire.lockstep import parse_tel_stamp
-
         t0 = time.perf_counter()
         n = 0
         later = self._tel_later
@@ -232,8 +231,6 @@ class Links:
         vtrack.wire.lockstep): feed it.  At the first such tick ``mavlink/out`` is no
         longer listened to (one zenoh delivery a tick saved); what had arrived there is
         fed if it was stamped for an earlier tick and dropped if not (the ticks carry it)."""
-        from vtrack.wire.lockstep import parse_tel_stamp
-
         t0 = time.perf_counter()
         if not self.tel_on_ticks:
             self.tel_on_ticks = True

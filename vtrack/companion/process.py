@@ -52,6 +52,7 @@ from vtrack.companion.core import Companion
 from vtrack.wire import keys
 from vtrack.companion.links import CommandWorker, Links, Liveness
 from vtrack.companion.realtime import run_realtime  # (real time: its own module)
+from vtrack.wire.lockstep import BadSample, parse_tick
 from vtrack.wire.timing import Stages
 
 __all__ = ["main", "build_parser", "make_companion", "Links", "run_lockstep", "run_realtime",
@@ -226,8 +227,6 @@ SWITCH_INTERVAL_S = float(__import__("os").environ.get("VTRACK_SWITCH_INTERVAL_S
 
 def _tick_of(smp) -> dict | None:
     """A validated tick (vtrack.wire.lockstep), as the dict Companion.tick takes."""
-    from vtrack.wire.lockstep import BadSample, parse_tick
-
     try:
         return parse_tick(smp.payload.to_bytes()).as_dict()
     except BadSample:
@@ -292,8 +291,9 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
         # every frame the vehicle has published before this tick, in order (the tick says
         # how many), so that a lockstep run is reproducible
         want = int(tick.get("frames", 0))
-        deadline = time.perf_counter() + 5.0
         new_frames = []
+        if frames_seen < want:
+            deadline = time.perf_counter() + 5.0
         while frames_seen < want and time.perf_counter() < deadline:
             before = links.taken
             got = links.take_frames(limit=links.taken + want - frames_seen)
@@ -311,8 +311,9 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
                   f"the vehicle published never arrived; counted lost", file=sys.stderr,
                   flush=True)
             frames_seen = want
-        with stages("control"):
-            packets = comp.tick(tick)
+        t0 = time.perf_counter()  # (not a `with stages(...)`: ≈ 2 µs a tick less)
+        packets = comp.tick(tick)
+        stages.add("control", time.perf_counter() - t0)
         # the period's packets ride on the ack: one zenoh sample a tick (a put costs
         # 20-200 µs here), applied by the vehicle as it takes the ack
         links.ack(last_tick, b"".join(packets))
@@ -323,8 +324,9 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             with stages("vision (after the ack)" if comp.vision_pool is None else
                         "frames handed to vision"):
                 comp.feed_frame(data, meta, meta_json, comp.cfg.vision_latency_s)
-        with stages("log truth + others' MAVLink"):
-            links.drain_logged(comp)
+        t0 = time.perf_counter()
+        links.drain_logged(comp)
+        stages.add("log truth + others' MAVLink", time.perf_counter() - t0)
         last_state = _publish_state(comp, links, last_state)
         if args.duration and comp.t >= args.duration:
             break

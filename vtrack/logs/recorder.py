@@ -69,6 +69,7 @@ QUEUE_S = 0.1             # threaded: sim time queued at most before the caller 
 WAKE_S = 0.02
 WAKE_WALL_S = 0.05
 _MESSAGE_RECORD = 31      # bytes of an MCAP Message record besides its data
+_TLOG_STAMP = struct.Struct(">Q")  # a tlog record's time: µs since the Unix epoch
 _MAX_T_S = 9.2e9           # log times below 2**63 ns (292 years)
 
 _PACKET = {"type": "object", "properties": {
@@ -179,6 +180,9 @@ class FlightRecorder:
         self.epoch = time.time() if epoch_unix is None else float(epoch_unix)
         self._mcap_f = open(self.folder / "flight.mcap", "wb")
         self._tlog = open(self.folder / "flight.tlog", "wb")
+        # the tlog's records since the last chunk, written with it (one write a chunk, not
+        # one a packet: the same file, flushed at the same moments)
+        self._tlog_buf = bytearray()
         # zstd chunks: 40 % smaller than uncompressed for +0.1 s per minute of flight
         # chunks are closed here (_close_chunk), never by the Writer's own size test
         self.w = Writer(self._mcap_f, compression=CompressionType.ZSTD, chunk_size=1 << 62)
@@ -310,6 +314,7 @@ class FlightRecorder:
     def _close_chunk(self):
         """Compress, write and flush the open chunk (and the tlog) to the OS."""
         self.w.flush()  # mcap: finish the chunk, write it and its indexes, flush the file
+        self._write_tlog()
         self._tlog.flush()
         self._disk_t_ns = max(self._disk_t_ns, self._open_t_ns)
         self._open_n = self._open_bytes = 0
@@ -330,18 +335,25 @@ class FlightRecorder:
                          [bytes(p) for p in packets])
 
     def _mavlink_many(self, direction: str, t_s: float, packets):
+        """:meth:`_mavlink` of each packet, the time's tlog stamp packed once."""
+        topic = "/mavlink/" + direction
+        stamp = _TLOG_STAMP.pack(int(round((self.epoch + t_s) * 1e6)))
+        put, buf, protobuf = self._put, self._tlog_buf, topic in self._pb
         for data in packets:
-            self._mavlink(direction, t_s, data)
+            msgid, sysid, compid = packet_header(data)
+            put(topic, t_s, pb.encode_packet(msgid, sysid, compid, data) if protobuf else
+                {"msgid": msgid, "sysid": sysid, "compid": compid,
+                 "data": base64.b64encode(data).decode()})
+            buf += stamp
+            buf += data
 
     def _mavlink(self, direction: str, t_s: float, data: bytes):
-        msgid, sysid, compid = packet_header(data)
-        topic = f"/mavlink/{direction}"
-        if topic in self._pb:
-            self._put(topic, t_s, pb.encode_packet(msgid, sysid, compid, data))
-        else:
-            self._put(topic, t_s, {"msgid": msgid, "sysid": sysid, "compid": compid,
-                                   "data": base64.b64encode(data).decode()})
-        self._tlog.write(struct.pack(">Q", int(round((self.epoch + t_s) * 1e6))) + data)
+        self._mavlink_many(direction, t_s, (data,))
+
+    def _write_tlog(self):
+        if self._tlog_buf:
+            self._tlog.write(self._tlog_buf)
+            self._tlog_buf.clear()  # (in place: _mavlink_many holds it across a chunk)
 
     def frame(self, t_s: float, jpeg: bytes, meta_json: bytes):
         if not self.closed:
@@ -384,5 +396,8 @@ class FlightRecorder:
                 self.chunks += 1
             self.w.finish()
         finally:
-            self._mcap_f.close()
-            self._tlog.close()
+            try:
+                self._write_tlog()
+            finally:
+                self._mcap_f.close()
+                self._tlog.close()
