@@ -468,7 +468,8 @@ class Companion:
                 and in_offboard:
             Rb, xh = self.est.estimate(t)
             Un, ev = self.mission.law(self.g, t, Rb, xh, self.odo[1], self.odo[2], pan, tilt,
-                                      self.att)
+                                      self.att if self.mission.law_needs_attitude(self.g)
+                                      else None)
             if ev is not None:
                 self.events.append((t, ev.value))
             rates, thrust = rates_and_thrust(Un, self.thrust_max)

@@ -105,6 +105,11 @@ class Mission:
         """Ū_n of the mission's law; returns (Ū_n, an event to log or None)."""
         raise NotImplementedError
 
+    def law_needs_attitude(self, g) -> bool:
+        """Does :meth:`law` read ``att`` now?  (If not, the companion passes None and
+        skips making R_I^F from the quaternion: one a control period.)"""
+        return True
+
     def feedforward_state(self, t, pan, tilt, att) -> dict | None:
         """``/companion/state``'s ``feedforward`` block (None: nothing to report)."""
         return None
@@ -153,6 +158,11 @@ class LeaderFollow(Mission):
         Un = self._visible(Un, Rb, xh, v, pan, tilt, att)
         self._applied(Un)
         return Un, None
+
+    def law_needs_attitude(self, g) -> bool:
+        # law() hands att to the feed-forward (and controller.visibility's leader motion
+        # through it), the engage ramp and, for gravity feed-forward, control_inputs
+        return self.ff is not None or self.engage_ramp is not None or g.gravity_feedforward
 
     def on_reference(self, vision, desired=None):
         self.A = getattr(getattr(vision, "ref", None), "A", None)

@@ -189,9 +189,10 @@ def choose_solution(sols, n_star: np.ndarray, H: np.ndarray | None = None,
     if H is not None:
         R, t = known_normal_solution(H, n_star)
         if np.linalg.norm(t) >= t_observable:
-            agree = [s for s in sols if np.linalg.norm(s[2]) > 0 and
-                     angle(s[2]) <= max_normal_angle and
-                     np.linalg.norm(project_to_SO3(s[0]) - R) < max_disagreement]
+            # any one agreeing is enough: the rest are not projected (an SVD each)
+            agree = any(np.linalg.norm(s[2]) > 0 and angle(s[2]) <= max_normal_angle and
+                        np.linalg.norm(project_to_SO3(s[0]) - R) < max_disagreement
+                        for s in sols)
             if not agree:
                 raise VisionError(Reason.DECOMPOSITION, "no visible solution agrees with n*")
         return R, t, n_star / np.linalg.norm(n_star)
