@@ -36,6 +36,24 @@ __all__ = ["PatternDetection", "detect_pattern", "signed_area", "refine_quad", "
 
 SMOOTH = True
 _POLARITY = np.array([True, False])  # outer square dark inside, inner light
+# a quad's corners taken one on (np.roll(q, -1, axis=1)) and one back (np.roll(q, 1, axis=1)):
+# the same values, without np.roll's Python (≈ 10 µs a call)
+_NEXT, _PREV = np.array([1, 2, 3, 0]), np.array([3, 0, 1, 2])
+_FRACTIONS: dict = {}
+
+
+def _fractions(band: float, n: int) -> np.ndarray:
+    """``np.linspace(band, 1 − band, n)``, made once per (band, n) (≈ 40 µs a call;
+    read only)."""
+    key = (float(band), int(n))
+    fr = _FRACTIONS.get(key)
+    if fr is None:
+        fr = np.linspace(band, 1.0 - band, n)
+        fr.flags.writeable = False
+        if len(_FRACTIONS) > 32:
+            _FRACTIONS.clear()
+        _FRACTIONS[key] = fr
+    return fr
 
 
 @dataclass
@@ -114,7 +132,7 @@ def refine_quads(img, quads, dark_inside, n_samples=24, band=0.12, step=0.5,
     why: list = [None] * n
     if n == 0:
         return out, rms, why
-    d = np.roll(quads, -1, axis=1) - quads  # N×4×2, side i from corner i to i+1
+    d = quads[:, _NEXT] - quads  # N×4×2, side i from corner i to i+1
     L = np.hypot(d[..., 0], d[..., 1])
     Lmin = L.min(axis=1)
     half = np.clip(0.05 * Lmin, 2.5, 10.0) if half_px is None else np.full(n, float(half_px))
@@ -143,8 +161,9 @@ def _refine_group(img, a, d, L, half, K, dark, n_samples, band, step, dither=Fal
     M, S = len(a), n_samples
     Kmax = int(K.max())
     t_hat = d / L[..., None]
-    n_in = np.stack((-t_hat[..., 1], t_hat[..., 0]), axis=-1)  # positive orientation: inside
-    fr = np.linspace(band, 1.0 - band, S)
+    n_in = np.empty_like(t_hat)  # positive orientation: inside
+    n_in[..., 0], n_in[..., 1] = -t_hat[..., 1], t_hat[..., 0]
+    fr = _fractions(band, S)
     offs = -half[:, None] + step * np.arange(Kmax)[None, :]  # M×K, as arange(-half, half, step)
     base = a[:, :, None, :] + fr[None, None, :, None] * d[:, :, None, :]  # M×4×S×2
     o = offs[:, None, None, :]
@@ -203,7 +222,7 @@ def _refine_group(img, a, d, L, half, K, dark, n_samples, band, step, dither=Fal
         sel = refit[:, None, None]
         c, dirn, r = np.where(sel, c2, c), np.where(sel, dirn2, dirn), np.where(sel, r2, r)
     # corner i is where side i-1 meets side i
-    p1, d1 = np.roll(c, 1, axis=1), np.roll(dirn, 1, axis=1)
+    p1, d1 = c[:, _PREV], dirn[:, _PREV]
     det = d1[..., 0] * (-dirn[..., 1]) + dirn[..., 0] * d1[..., 1]  # M×4
     rr = c - p1
     parallel = np.abs(det) < 1e-6
@@ -226,7 +245,8 @@ def _tls(pts, w):
     syy = (w * d[..., 1] ** 2).sum(axis=-1)
     sxy = (w * d[..., 0] * d[..., 1]).sum(axis=-1)
     ang = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of largest spread
-    dirn = np.stack((np.cos(ang), np.sin(ang)), axis=-1)
+    dirn = np.empty(ang.shape + (2,))
+    dirn[..., 0], dirn[..., 1] = np.cos(ang), np.sin(ang)
     r = d[..., 0] * (-dirn[..., 1:2]) + d[..., 1] * dirn[..., 0:1]
     return c, dirn, r
 
