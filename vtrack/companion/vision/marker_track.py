@@ -37,6 +37,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from .leader_pattern import _NEXT
 from .result import Reason, VisionError
 
 __all__ = ["marker_codes", "project_quads", "quads_in_view", "predict_collineation",
@@ -79,8 +80,9 @@ def quads_in_view(quads: np.ndarray, w: np.ndarray, size, min_side_px: float,
     ok &= np.all((qs[..., 0] >= margin_px) & (qs[..., 0] <= W - 1 - margin_px) &
                  (qs[..., 1] >= margin_px) & (qs[..., 1] <= H - 1 - margin_px), axis=1)
     x, y = qs[..., 0], qs[..., 1]
-    area = 0.5 * np.sum(x * np.roll(y, -1, axis=1) - y * np.roll(x, -1, axis=1), axis=1)
-    side = np.mean(np.linalg.norm(qs - np.roll(qs, -1, axis=1), axis=2), axis=1)
+    nxt = qs[:, _NEXT]  # np.roll(qs, -1, axis=1): each corner's next, without np.roll's Python
+    area = 0.5 * np.sum(x * nxt[..., 1] - y * nxt[..., 0], axis=1)
+    side = np.mean(np.linalg.norm(qs - nxt, axis=2), axis=1)
     return ok & (area > 0) & (side >= min_side_px)
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from .frames import check_exposure, decode_grey
 from .homography import choose_solution, decompose, estimate_collineation, euclidean_homography
-from .leader_pattern import refine_quads
+from .leader_pattern import _NEXT, refine_quads
 from .marker_track import (half_size, marker_codes, predict_collineation, project_quads,
                            quads_in_view, verify_codes)
 from .reference import planar_pose, read_reference_image
@@ -251,7 +251,7 @@ class GroundVision:
                                           n_samples=self.track_samples,
                                           half_px=self.track_search, dither=True)
         ok = np.array([y is None for y in why], bool)
-        side = np.mean(np.linalg.norm(refined - np.roll(refined, -1, axis=1), axis=2), axis=1) \
+        side = np.mean(np.linalg.norm(refined - refined[:, _NEXT], axis=2), axis=1) \
             if len(cand) else np.zeros(0)
         ok &= side >= self.min_side
         ok[ok] = verify_codes(img, refined[ok], self._codes[cand[ok]])
