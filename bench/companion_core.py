@@ -17,8 +17,10 @@ only the companion's own work is timed: per input, the calling thread's CPU time
   vision         Companion.feed_frame with the vision inline: JPEG decode, the pattern,
                  the homography and its decomposition
 
-A vision-rung replay of a log recorded by another tree checks that the numbers are the
-same: ``exact`` means every packet the companion sent is the recorded one.
+A replay of a log recorded by another tree checks that the numbers are the same:
+``exact`` means every packet the companion sent is the recorded one.  ``--tree DIR``
+imports that tree's ``vtrack`` instead of this one's (an A/B from one copy of the script:
+``bench/_common.py`` puts the script's own tree first on ``sys.path``).
 """
 
 import argparse
@@ -119,10 +121,19 @@ def main():
     ap.add_argument("--vision-thread", action="store_true",
                     help="vision on a worker thread as in a lockstep flight (its CPU: the "
                          "process's less the control thread's)")
+    ap.add_argument("--tree", metavar="DIR",
+                    help="the repository whose vtrack to measure (default: this script's)")
     a = ap.parse_args()
+    if a.tree:
+        sys.path.insert(0, str(a.tree))
+    import vtrack
+
+    print(f"vtrack from {vtrack.__file__}")
     print(f"command: python bench/companion_core.py {a.log} --rounds {a.rounds}"
           + (" --no-vision" if a.no_vision else "")
-          + (" --vision-thread" if a.vision_thread else ""))
+          + (" --vision-thread" if a.vision_thread else "")
+          + (f" --until {a.until:g}" if a.until is not None else "")
+          + (f" --tree {a.tree}" if a.tree else ""))
     path, inputs = load_inputs(a.log)
     best, res = {}, None
     for _ in range(a.rounds):

@@ -20,7 +20,7 @@ from vtrack.companion.estimator.relative_pose import (RelativePoseEstimator, Tel
 from vtrack.geometry.mavlink_gimbal import gimbal_quaternion, pan_tilt_from_quaternion
 from vtrack.geometry.pantilt import J_c
 from vtrack.geometry.so3 import exp_so3
-from vtrack.wire.mav import Codec, mavlink
+from vtrack.wire.mav import Codec, Parser, mavlink
 
 _SPECIAL = [0.0, -0.0, 1e-300, -1e-300, 1e-12, 0.3, -0.3, 1.5, -1.5, 3.0, -3.0, 7.0, -7.0]
 
@@ -155,3 +155,35 @@ def test_estimator_propagation_on_floats_is_the_numpy_form_bit_for_bit():
         c = propagate(R, x, tel, dt, 10.0)
         d = _propagate_numpy_tail(R, x, tel, dt, 10.0)
         assert c[0].tobytes() == d[0].tobytes() and c[1].tobytes() == d[1].tobytes(), i
+
+
+def test_the_attitude_is_made_when_read_and_the_law_gets_it_when_it_needs_it():
+    """ODOMETRY's quaternion becomes R_I^F only when read (the same function, later), and
+    the leader-follow law is handed it only with a feed-forward or gravity feed-forward."""
+    import dataclasses
+
+    from vtrack import config as scenario
+    from vtrack.companion.config import CompanionConfig
+    from vtrack.companion.core import Companion
+    from vtrack.geometry.mavlink_gimbal import R_from_quat
+    from vtrack.wire.mav import Codec
+
+    sc = scenario.load("leader-follow")
+    comp = Companion(sc, None, CompanionConfig.from_scenario(sc))
+    assert comp.att is None
+    q = [0.9, 0.1, -0.2, 0.3]
+    odo = mavlink.MAVLink_odometry_message(
+        4000, 1, 12, 1.0, 2.0, 3.0, q, 0.5, -0.25, 0.125, 0.01, 0.02, 0.03, [math.nan] * 21,
+        [math.nan] * 21, 0, 0, 100)
+    pkt = Codec(1, 1).pack(odo)
+    comp.feed_mavlink(pkt)
+    assert comp._att is None and comp.odo is not None  # not made yet
+    (seen,) = Parser().feed(pkt)  # the quaternion as the wire carries it (float32)
+    assert comp.att.tobytes() == R_from_quat(seen.q).tobytes()
+    assert not np.allclose(comp.att, np.eye(3))
+    assert comp.att is comp.att  # made once
+    g = comp.g
+    assert comp.mission.law_needs_attitude(g) is False  # the default leader-follow law
+    assert comp.mission.law_needs_attitude(dataclasses.replace(g, gravity_feedforward=True))
+    comp.mission.ff = object()  # a feed-forward session reads it
+    assert comp.mission.law_needs_attitude(g)

@@ -449,7 +449,8 @@ class Companion:
             return out + self._preempt(self.eng.preempted)
         seen = self.last_ok if self.last_ok is not None else self.follow_since
         lost_for = t - seen
-        searching = reacquire.control(self, t, lost_for)  # controller.reacquire: a search
+        # controller.reacquire: a search (none in the session: nothing to ask it)
+        searching = reacquire.control(self, t, lost_for) if self.search is not None else None
         if searching is not None:
             return out + searching
         if lost_for > self.cfg.loss_stop_s:
