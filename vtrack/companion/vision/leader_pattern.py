@@ -260,9 +260,10 @@ def _regions(mask, offset):
     hier = hier[0]
     off_i = offset.astype(np.int32)
     out = []
-    for i, c in enumerate(contours):
-        if hier[i][3] != -1:  # a hole; outer contours have no parent in RETR_CCOMP
-            continue
+    # outer contours (no parent in RETR_CCOMP; the others are holes) that have a hole: a
+    # region without one is never kept, so the specks of noise are not looked at in Python
+    for i in np.flatnonzero((hier[:, 3] == -1) & (hier[:, 2] != -1)).tolist():
+        c = contours[i]
         area = cv2.contourArea(c)
         if area < 300:
             continue
