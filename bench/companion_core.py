@@ -2,7 +2,13 @@
 simulated second of each stage of the control thread and of the vision, and whether the
 commands are the recorded ones byte for byte (``sitl replay``'s check).
 
-    python bench/companion_core.py RUN_DIR [--rounds 3] [--no-vision]
+    python bench/companion_core.py RUN_DIR [--rounds 3] [--no-vision] [--vision-thread]
+                                   [--until S] [--tree DIR]
+
+Measured (issue 12, turn 10, load 10-11, A/B alternating with --tree, a 20 s
+leader-follow log): telemetry in 12.0 / 12.8 → 8.9 / 9.3 ms per simulated s, a tick
+0.163 / 0.169 → 0.119 / 0.126 ms, vision 2.61 / 2.81 → 2.41 / 2.72 ms a frame; every
+command of the log byte for byte in all four.
 
 RUN_DIR is a ``sitl run`` folder (its flight.mcap holds every input the companion had:
 ``sitl run`` records from the companion's start).  The log is read into memory first, so
