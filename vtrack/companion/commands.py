@@ -14,12 +14,10 @@ import math
 import numpy as np
 
 from vtrack.config.schema import OFFBOARD_MAX_BODY_RATE_RAD_S
-from vtrack.geometry.mavlink_gimbal import pan_tilt_from_quaternion
-from vtrack.geometry.pantilt import J_c
 from vtrack.wire.mav import mavlink
 
 __all__ = ["rates_and_thrust", "hold_setpoint", "attitude_target_msg", "gimbal_rate_msg",
-           "pan_tilt_from_status"]
+           "pan_tilt_from_status", "pan_tilt_of_quaternion"]
 
 NAN = math.nan
 
@@ -31,7 +29,9 @@ def rates_and_thrust(Un: np.ndarray, thrust_max: float,
     so a setpoint is never refused; the law's own limit, controller.body_rate_limit_rad_s,
     is applied before, in the law (command_limits)."""
     thrust = min(1.0, max(0.0, -float(Un[0]) / thrust_max))
-    rates = np.clip(np.asarray(Un[1:4], dtype=float), -max_rate, max_rate)
+    u = Un.tolist() if isinstance(Un, np.ndarray) else [float(x) for x in Un]
+    # np.clip's result element by element (a NaN stays NaN, as np.clip keeps it)
+    rates = np.array([x if x != x else min(max_rate, max(-max_rate, x)) for x in u[1:4]])
     return rates, thrust
 
 
@@ -49,13 +49,37 @@ def gimbal_rate_msg(sysid: int, pan: float, pan_rate: float, tilt_rate: float,
                     max_rate: float = 3.0):
     pr = max(-max_rate, min(max_rate, float(pan_rate)))
     tr = max(-max_rate, min(max_rate, float(tilt_rate)))
-    w = J_c(pan) @ np.array([pr, tr])
+    # w = J_c(θ_p) [θ̇_p, θ̇_t]ᵀ of (9) on floats, in the order NumPy's 3×2 product sums
+    # (from 0, left to right: the same bits, signed zeros included; tests/test_float_paths.py)
+    cp, sp = math.cos(pan), math.sin(pan)
     return mavlink.MAVLink_gimbal_manager_set_attitude_message(
-        sysid, 1, 0, 0, [NAN, NAN, NAN, NAN], float(w[0]), float(w[1]), float(w[2]))
+        sysid, 1, 0, 0, [NAN, NAN, NAN, NAN], 0.0 + 1.0 * pr + 0.0 * tr,
+        0.0 + 0.0 * pr + cp * tr, 0.0 + 0.0 * pr + sp * tr)
 
 
 def pan_tilt_from_status(msg):
     """(θ_p, θ_t, θ̇_p, θ̇_t) from GIMBAL_DEVICE_ATTITUDE_STATUS (docs/MAVLINK.md)."""
-    pan, tilt = pan_tilt_from_quaternion(msg.q)
+    pan, tilt = pan_tilt_of_quaternion(msg.q)
     wx, wy, wz = msg.angular_velocity_x, msg.angular_velocity_y, msg.angular_velocity_z
     return pan, tilt, wx, math.cos(pan) * wy + math.sin(pan) * wz
+
+
+def pan_tilt_of_quaternion(q):
+    """:func:`vtrack.geometry.mavlink_gimbal.pan_tilt_from_quaternion` on floats, the same
+    bits (a status a telemetry sample: ≈ 10 → 3 µs): R_C^F = R_F^G R_C_Gᵀ of the gimbal's
+    quaternion (``R_from_quat``'s arithmetic), of which the angles need four entries; with
+    R_C_G's 0/1 entries each is one entry of R_F^G plus exact zeros, summed in the 3×3
+    product's order (tests/test_companion_float_paths.py, signed zeros included)."""
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    m00, m01 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z)
+    m02, m10 = 2 * (x * z + w * y), 2 * (x * y + w * z)
+    m11, m12 = 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    m20, m21, m22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    # R_C^F[2,1], [1,1], [0,2], [0,0] (R_C_G = [[0,1,0],[0,0,1],[1,0,0]])
+    r21 = m20 * 0.0 + m21 * 0.0 + m22 * 1.0
+    r11 = m10 * 0.0 + m11 * 0.0 + m12 * 1.0
+    r02 = m00 * 1.0 + m01 * 0.0 + m02 * 0.0
+    r00 = m00 * 0.0 + m01 * 1.0 + m02 * 0.0
+    return math.atan2(r21, r11), math.atan2(r02, r00)

@@ -36,6 +36,7 @@ from vtrack.companion import missions, reacquire
 from vtrack.companion.commands import (attitude_target_msg, gimbal_rate_msg, hold_setpoint,
                                        pan_tilt_from_status, rates_and_thrust)
 from vtrack.companion.config import CompanionConfig
+from vtrack.companion.estimator.relative_pose import Telemetry
 from vtrack.geometry.mavlink_gimbal import R_from_quat
 from vtrack.wire.mav import PX4, Codec, Parser, mavlink, packet_header, split_packets
 from vtrack.wire.records import COUNTERS, CompanionReply, CompanionState, Event, px4_mode_name
@@ -54,6 +55,27 @@ _MODE_COMMANDS = {mavlink.MAV_CMD_DO_SET_MODE: "mode change", mavlink.MAV_CMD_NA
 _USED_IDS = {-1, mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
              mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
              mavlink.MAVLINK_MSG_ID_ODOMETRY}
+
+
+#: the key orders of a lockstep tick's dict (vtrack.wire.lockstep.Tick.as_dict)
+_TICK_KEYS = {("step", "t_ns", "frames") + f for f in
+              ((), ("pipelined",), ("telemetry",), ("pipelined", "telemetry"))}
+
+
+def _tick_json(tick: dict):
+    """``json.dumps(tick, separators=(",", ":")).encode()`` of a lockstep tick (the
+    recorder's bytes for ``/clock``), formatted directly for the usual one (three ints,
+    then flags that are true; one a tick: ≈ 2.5 → 0.6 µs); anything else is the dict
+    itself, which the recorder serialises."""
+    if tuple(tick) not in _TICK_KEYS or not all(
+            type(tick[k]) is int for k in ("step", "t_ns", "frames")) or not all(
+            tick[k] is True for k in ("pipelined", "telemetry") if k in tick):
+        return tick
+    s = f'{{"step":{tick["step"]},"t_ns":{tick["t_ns"]},"frames":{tick["frames"]}'
+    for k in ("pipelined", "telemetry"):
+        if k in tick:
+            s += f',"{k}":true'
+    return (s + "}").encode()
 
 
 class Engagement:
@@ -139,7 +161,9 @@ class Companion:
         self.engagement_factory = Engagement
         self.ref = self.vision = self.est = None
         self.odo = None  # (t, v_IF^F, ω_IF^F)
-        self.att = None  # R_I^F (body → inertial) from ODOMETRY, for gravity feed-forward
+        # R_I^F (body → inertial) from ODOMETRY, for gravity feed-forward: the attitude
+        # quaternion is kept and the matrix made when read (the ``att`` property)
+        self._att, self._att_q = None, None
         self._tel_pending = False
         self.intervals_requested = False
         self.gim = (0.0, 0.0, 0.0, 0.0)  # pan, tilt, pan rate, tilt rate (rad, rad/s)
@@ -177,6 +201,19 @@ class Companion:
             if ref is None:
                 raise ValueError("--follow needs --reference and --intrinsics")
             self.start_following()
+
+    @property
+    def att(self):
+        """R_I^F of the last ODOMETRY (None before one; only with ``wants_attitude``):
+        ``R_from_quat`` of its quaternion, made at the first read (a leader-follow flight
+        without feed-forward reads it only for ``/companion/state``, at 10 Hz)."""
+        if self._att is None and self._att_q is not None:
+            self._att = R_from_quat(self._att_q)
+        return self._att
+
+    @att.setter
+    def att(self, R):
+        self._att, self._att_q = R, None
 
     # ---------------------------------------------------------------- reference
     @property
@@ -291,7 +328,7 @@ class Companion:
     def tick(self, tick: dict) -> list[bytes]:
         """A lockstep tick: time moves on, due vision results apply, one control period."""
         if self.recorder is not None:
-            self.recorder.json("/clock", tick["t_ns"] * 1e-9, tick)
+            self.recorder.json("/clock", tick["t_ns"] * 1e-9, _tick_json(tick))
         self.t = max(self.t, tick["t_ns"] * 1e-9)
         while self.pending and self.pending[0][0] <= self.t + 1e-9:
             r = self.pending.pop(0)[1]
@@ -311,7 +348,7 @@ class Companion:
             self.odo = (self.t, np.array([msg.vx, msg.vy, msg.vz]),
                         np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
             if self.mission.wants_attitude:
-                self.att = R_from_quat(msg.q)
+                self._att, self._att_q = None, msg.q  # R_from_quat(q) once it is read
             self._tel_pending = True  # handed over once the same step's gimbal status is in
         elif t == "GIMBAL_DEVICE_ATTITUDE_STATUS":
             self.gim = pan_tilt_from_status(msg)
@@ -335,8 +372,6 @@ class Companion:
         if not self._tel_pending or self.est is None:
             return
         self._tel_pending = False
-        from vtrack.companion.estimator.relative_pose import Telemetry
-
         t, v, w = self.odo
         p, tl, pr, tr = self.gim
         self.est.on_telemetry(Telemetry(t, v, w, p, tl, pr, tr))
@@ -414,7 +449,8 @@ class Companion:
             return out + self._preempt(self.eng.preempted)
         seen = self.last_ok if self.last_ok is not None else self.follow_since
         lost_for = t - seen
-        searching = reacquire.control(self, t, lost_for)  # controller.reacquire: a search
+        # controller.reacquire: a search (none in the session: nothing to ask it)
+        searching = reacquire.control(self, t, lost_for) if self.search is not None else None
         if searching is not None:
             return out + searching
         if lost_for > self.cfg.loss_stop_s:
@@ -433,7 +469,8 @@ class Companion:
                 and in_offboard:
             Rb, xh = self.est.estimate(t)
             Un, ev = self.mission.law(self.g, t, Rb, xh, self.odo[1], self.odo[2], pan, tilt,
-                                      self.att)
+                                      self.att if self.mission.law_needs_attitude(self.g)
+                                      else None)
             if ev is not None:
                 self.events.append((t, ev.value))
             rates, thrust = rates_and_thrust(Un, self.thrust_max)
