@@ -128,3 +128,40 @@ def test_current_desired_and_reference_share_four_coplanar_features_along_the_fl
         shared = _whole_markers(K, x, rot_z(yaw), ms, 18.0) & in_ref
         worst = min(worst, len(shared))
     assert worst >= 2, f"a pose along the flight shares only {worst} whole markers with F*"
+
+
+STAIRCASE = ((0, 0, -10), (12, 0, -0.4), (16, 0, -0.4), (28, 9.6, -0.4), (32, 9.6, -0.4),
+             (44, 9.6, 9.2))  # bench/region_of_attraction.py "line stops": east, north, east
+
+
+def test_a_stopped_waypoint_leader_holds_its_heading_or_turns_in_place():
+    """roa11: standing between legs, the leader keeps the heading it stopped with (it was
+    0, north, whatever the leg: a 90° jump at the stop); with turn_rate it turns in place
+    toward the next leg at that rate, by the shorter way, the rate reported in ψ̇."""
+    east, north = math.pi / 2, 0.0
+    w = Waypoints(STAIRCASE)
+    for t, psi in ((-1.0, east), (6.0, east), (12.0, east), (15.9, east), (16.0, north),
+                   (30.0, north), (33.0, east), (50.0, east)):
+        s = w(t)
+        assert s.heading == pytest.approx(psi) and s.heading_rate == 0.0
+    assert not w(14.0).vxy.any() and np.allclose(w(14.0).xy, [0.0, -0.4])
+    turn = Waypoints(STAIRCASE, turn_rate=0.6)
+    hs = [turn(t).heading for t in np.arange(12.0, 16.0, 0.01)]
+    assert hs[0] == pytest.approx(east) and hs[-1] == pytest.approx(north)
+    assert np.max(np.abs(np.diff(hs))) <= 0.6 * 0.01 + 1e-12  # never faster than 0.6 rad/s
+    h = 1e-5
+    for t in (12.5, 13.5, 14.5, 28.5, 30.0):  # ψ̇ while turning / once turned
+        s = turn(t)
+        assert (turn(t + h).heading - turn(t - h).heading) / (2 * h) == \
+            pytest.approx(s.heading_rate, abs=1e-6)
+    assert turn(13.0).heading_rate == pytest.approx(-0.6)  # east → north: left, ψ̇ < 0
+    assert turn(29.0).heading_rate == pytest.approx(0.6)  # north → east: right
+    # the key reaches the path; a shipped scenario's leader path is not waypoints
+    t, _ = scenario.load_table("leader-follow-ff")
+    t["leader"]["path"] = {"kind": "waypoints", "waypoints": [list(p) for p in STAIRCASE],
+                           "turn_rate_rad_s": 0.6}
+    L = Leader.from_scenario(scenario.parse(t))
+    assert L.state(13.0).w_IL_L[2] == pytest.approx(-0.6)
+    t["leader"]["path"]["turn_rate_rad_s"] = -1.0
+    with pytest.raises(scenario.ScenarioError, match="turn_rate_rad_s"):
+        scenario.parse(t)

@@ -119,6 +119,10 @@ class LeaderPath:
     heading_rad: float = _f(0.0)  # line
     period_s: float = _f(120.0, gt=0.0)  # figure-eight
     waypoints: list[list[float]] = _f([], item_length=3)  # [[t_s, x_m, y_m], ...]
+    # waypoints, not in the seed (issue 15, roa11): while stopped the leader turns in place
+    # toward its next leg at this rate (rad/s); 0 = it holds the heading it stopped with
+    # and takes the next leg's when it sets off (vtrack/vehicle/world/paths.py Waypoints)
+    turn_rate_rad_s: float = _f(0.0, ge=0.0, le=10.0)
     start_delay_s: float = _f(0.0, ge=0.0)  # stands still at its start pose until then
 
 

@@ -6,7 +6,7 @@ The leader's body frame L is x forward, y right, z down, so R_I_L = Rz(ψ).
 
 Kinds: ``circle`` (the seed's section 5; default 10 m radius, 0.5 m/s), ``line``,
 ``figure-eight`` (lemniscate of Gerono) and ``waypoints`` (timed, linear in between,
-heading along the current segment, held after the last).
+heading along the current segment, held while stopped and after the last).
 """
 
 from __future__ import annotations
@@ -79,27 +79,63 @@ class FigureEight:
 
 @dataclass(frozen=True)
 class Waypoints:
-    """Timed waypoints ``[(t, x, y), ...]`` with strictly increasing t."""
+    """Timed waypoints ``[(t, x, y), ...]`` with strictly increasing t, linear in between.
+
+    The heading is the current segment's while it moves.  While the leader stands (a
+    segment with two equal points, before the first point, after the last) it keeps the
+    heading it had when it stopped (the first moving segment's before it has moved), as a
+    real ground vehicle does; until roa11 a stopped leader had heading 0 (north), so a
+    stop on a leg that was not northbound turned it by up to 180° in no time.  With
+    ``turn_rate`` ω > 0 (rad/s, ``leader.path.turn_rate_rad_s``) it turns in place during
+    each stop toward the heading of its next leg, at ω from the start of the stop, by the
+    shorter way (what a skid-steer robot does); with ω = 0 it takes the next leg's
+    heading when it sets off.
+    """
 
     points: tuple
+    turn_rate: float = 0.0  # rad/s; 0: hold the last heading while stopped
+
+    def _moving(self, i: int):
+        """The heading of segment i if it moves, else None."""
+        (t0, x0, y0), (t1, x1, y1) = self.points[i], self.points[i + 1]
+        return math.atan2(y1 - y0, x1 - x0) if (x1 != x0 or y1 != y0) else None
+
+    def _stopped_heading(self, i: int, tau: float):
+        """(ψ, ψ̇) while standing in segment i (−1: before the first point, n−1: after the
+        last), ``tau`` s after the stop began (inf if unknown)."""
+        n = len(self.points) - 1
+        before = next((h for k in range(min(i, n) - 1, -1, -1)
+                       if (h := self._moving(k)) is not None), None)
+        after = next((h for k in range(max(i + 1, 0), n) if (h := self._moving(k)) is not None),
+                     None)
+        if before is None:
+            return (after if after is not None else 0.0), 0.0
+        if after is None or self.turn_rate <= 0.0 or i < 0:
+            return before, 0.0
+        d = math.remainder(after - before, 2.0 * math.pi)
+        turned = self.turn_rate * tau
+        if turned >= abs(d):
+            return before + d, 0.0
+        return before + math.copysign(turned, d), math.copysign(self.turn_rate, d)
 
     def __call__(self, t: float) -> PathSample:
         P = self.points
         if t <= P[0][0]:
-            i = 0
-        elif t >= P[-1][0]:
-            i = len(P) - 2
-        else:
-            i = max(k for k in range(len(P) - 1) if P[k][0] <= t)
+            h, _ = self._stopped_heading(-1, math.inf)
+            return PathSample(np.array(P[0][1:3], float), np.zeros(2), h, 0.0)
+        if t >= P[-1][0]:
+            h, _ = self._stopped_heading(len(P) - 1, math.inf)
+            return PathSample(np.array(P[-1][1:3], float), np.zeros(2), h, 0.0)
+        i = max(k for k in range(len(P) - 1) if P[k][0] <= t)
         (t0, x0, y0), (t1, x1, y1) = P[i], P[i + 1]
         vx, vy = (x1 - x0) / (t1 - t0), (y1 - y0) / (t1 - t0)
-        heading = math.atan2(vy, vx) if (vx or vy) else 0.0
-        if t >= P[-1][0] or t <= P[0][0]:
-            xy = np.array([x1, y1]) if t >= P[-1][0] else np.array([x0, y0])
-            return PathSample(xy, np.zeros(2), heading, 0.0)
         f = (t - t0) / (t1 - t0)
-        return PathSample(np.array([x0 + f * (x1 - x0), y0 + f * (y1 - y0)]),
-                          np.array([vx, vy]), heading, 0.0)
+        xy = np.array([x0 + f * (x1 - x0), y0 + f * (y1 - y0)])
+        h = self._moving(i)
+        if h is None:
+            h, rate = self._stopped_heading(i, t - t0)
+            return PathSample(xy, np.zeros(2), h, rate)
+        return PathSample(xy, np.array([vx, vy]), h, 0.0)
 
 
 class Delayed:
@@ -130,5 +166,5 @@ def _make_path(cfg) -> object:
     if cfg.kind == "figure-eight":
         return FigureEight(tuple(cfg.center_m), cfg.radius_m, cfg.period_s)
     if cfg.kind == "waypoints":
-        return Waypoints(tuple(tuple(p) for p in cfg.waypoints))
+        return Waypoints(tuple(tuple(p) for p in cfg.waypoints), cfg.turn_rate_rad_s)
     raise ValueError(f"unknown path kind {cfg.kind!r}")
