@@ -77,13 +77,27 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=24.0)
     ap.add_argument("--scenario", default="leader-follow-ff")
-    ap.add_argument("--paths", default="line stops,line stops real,line stops straight,"
-                    "line stops straight real")
+    ap.add_argument("--paths", default="line stops,line stops hold,line stops real,"
+                    "line stops straight,line stops straight real")
     ap.add_argument("--every", type=float, default=1.0)
     ap.add_argument("--plain", action="store_true", help="without the ff+ options")
+    ap.add_argument("--roa10", action="store_true", help="also controller.visibility's "
+                    "leader_motion = estimate and leader_speed_max_m_s = 1 (the roa10 keys)")
+    ap.add_argument("--observer", default=None, metavar="ALPHA,BETA[,GAMMA]",
+                    help="controller.feedforward_velocity_observer (roa11)")
+    ap.add_argument("--recovery", type=int, default=None, metavar="N",
+                    help="controller.feedforward_recovery_frames (roa11)")
+    ap.add_argument("--fade-up", type=float, default=None, metavar="A",
+                    help="controller.feedforward_fade_up_m_s2 (roa11)")
+    ap.add_argument("--seed", type=int, default=0, help="the start's perturbation (0: none)")
     a = ap.parse_args()
     print(f"command: python bench/line_stops.py --duration {a.duration:g} --scenario "
-          f"{a.scenario} --paths '{a.paths}' --every {a.every:g}{' --plain' if a.plain else ''}")
+          f"{a.scenario} --paths '{a.paths}' --every {a.every:g}{' --plain' if a.plain else ''}"
+          + (" --roa10" if a.roa10 else "")
+          + "".join(f" --{k.replace('_', '-')} {v}" for k, v in
+                    (("observer", a.observer), ("recovery", a.recovery),
+                     ("fade_up", a.fade_up)) if v is not None)
+          + (f" --seed {a.seed}" if a.seed else ""))
     roa.args_scenario[0] = a.scenario
     roa.args_scenario[1] = None if a.plain else 0.05
     roa.args_scenario[2] = {"loss": True, "reacquire": not a.plain, "visibility": not a.plain,
@@ -91,11 +105,15 @@ def main():
                             "search_after": None if a.plain else 0.3,
                             "fade_mismatch": None if a.plain else [0.2, 0.6],
                             "settle_law": None, "fade_down": None, "limiter": None,
-                            "vis_margin": None, "leader_motion": None,
-                            "leader_speed_max": None}
+                            "vis_margin": None,
+                            "leader_motion": "estimate" if a.roa10 else None,
+                            "leader_speed_max": 1.0 if a.roa10 else None,
+                            "fade_up": a.fade_up, "recovery": a.recovery,
+                            "observer": None if a.observer is None else
+                            [float(x) for x in a.observer.split(",")]}
     for name in a.paths.split(","):
         _args, cls, rms, wall, _r = roa._one(("model", name, 5.0, 0.0, math.pi, 0.0,
-                                              a.duration, 0))
+                                              a.duration, a.seed))
         log, sc = roa.LAST["log"], roa.LAST["sc"]
         d = sc.follow.desired_height_m
         x_s = np.array([0.0, 0.0, d])

@@ -13,13 +13,15 @@ diverged.
                                          [--limiter project|scale] [--vis-margin PX]
                                          [--leader-motion none|fed|estimate]
                                          [--leader-speed-max V]
+                                         [--fade-up A] [--observer A,B[,G]] [--recovery N]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
 0 or 0.2 rad; a start is kept only if all eight features are inside the image at t = 0.
 Leader paths: circles of r 10 m at 0.3, 0.5 (the default) and 1.0 m/s, a sharper circle
-(r 6 m, 1.0 m/s), a figure-eight (half-length 10 m, peak ≈ 0.9 m/s) and a line with stops
-(waypoints at 0.8 m/s, 4 s stops).  ``--seeds N`` perturbs each start by ±0.3 m (seed
+(r 6 m, 1.0 m/s), a figure-eight (half-length 10 m, peak ≈ 0.9 m/s) and lines with stops
+(waypoints at 0.8 m/s, 4 s stops: a staircase whose leader turns in place during the
+stops, the same holding its heading, a straight line).  ``--seeds N`` perturbs each start by ±0.3 m (seed
 0 unperturbed); ``--position-error-limit`` overrides controller.position_error_limit
 (issue 15: the law's x̄_h seen at most this norm, the region's widening).
 
@@ -30,7 +32,9 @@ sees the pattern when all eight ideal features are in view); ``--reacquire`` tur
 vtrack/companion/reacquire.py) and ``--visibility`` ``controller.visibility``
 (control/visibility.py; ``--limiter`` its ``limiter``, "project" by default, "scale" the
 roa8 single factor; ``--vis-margin`` its ``margin_px``; ``--leader-motion`` and
-``--leader-speed-max`` its roa10 ``leader_motion`` and ``leader_speed_max_m_s``).  With ``--loss`` a run whose follow ended (stopped, or the
+``--leader-speed-max`` its roa10 ``leader_motion`` and ``leader_speed_max_m_s``;
+``--fade-up``, ``--observer``, ``--recovery`` the roa11 feed-forward keys
+``controller.feedforward_fade_up_m_s2``, ``_velocity_observer``, ``_recovery_frames``).  With ``--loss`` a run whose follow ended (stopped, or the
 search gave up) is **lost**; the table also counts the re-acquisitions.
 
 ``--rung sitl`` flies each start as ``sitl run`` does (vehicle and companion as separate
@@ -69,17 +73,24 @@ from vtrack.ladder.model_flight import _run_seed
 from vtrack.vehicle.camera.sensor import intrinsics_from_scenario
 from vtrack.vehicle.world.leader import Leader
 
+STAIRCASE = [[0, 0, -10], [12, 0, -0.4], [16, 0, -0.4], [28, 9.6, -0.4], [32, 9.6, -0.4],
+             [44, 9.6, 9.2]]
 PATHS = {
     "circle 0.3": dict(kind="circle", radius_m=10.0, speed_m_s=0.3),
     "circle 0.5": dict(kind="circle", radius_m=10.0, speed_m_s=0.5),
     "circle 1.0": dict(kind="circle", radius_m=10.0, speed_m_s=1.0),
     "circle 1.0 r6": dict(kind="circle", radius_m=6.0, speed_m_s=1.0),
     "figure-eight": dict(kind="figure-eight", radius_m=10.0, period_s=70.0),
-    "line stops": dict(kind="waypoints", waypoints=[[0, 0, -10], [12, 0, -0.4], [16, 0, -0.4],
-                                                     [28, 9.6, -0.4], [32, 9.6, -0.4],
-                                                     [44, 9.6, 9.2]]),
-    # the same stops on one straight line north: the path model's heading at a stop is 0
-    # (north), so the staircase above turns the leader by ±90° in no time at every stop
+    # a staircase east, north, east at 0.8 m/s with 4 s stops; the leader turns in place
+    # by 90° during each stop at ≤ 0.6 rad/s (leader.path.turn_rate_rad_s, roa11).  Until
+    # roa10 the path model gave a stopped leader heading 0 (north): a 90° turn in no time at
+    # the first stop (and at the second re-start); the roa7-roa10 figures of this path are
+    # of that leader (docs/REACQUIRE.md, roa11)
+    "line stops": dict(kind="waypoints", waypoints=STAIRCASE, turn_rate_rad_s=0.6),
+    # the same, the heading held while stopped and the next leg's taken at the re-start
+    # (turn_rate_rad_s = 0): a 90° turn in no time at each re-start
+    "line stops hold": dict(kind="waypoints", waypoints=STAIRCASE, turn_rate_rad_s=0.0),
+    # the same stops on one straight line north (no turn: the roa7-roa10 leader exactly)
     "line stops straight": dict(kind="waypoints", waypoints=[
         [0, -6, 0], [12, 3.6, 0], [16, 3.6, 0], [28, 13.2, 0], [32, 13.2, 0], [44, 22.8, 0]]),
 }
@@ -115,7 +126,7 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
     t, _ = scenario.load_table(base_name)
     t["seed"] = seed
     lp = dict(t["leader"].get("path", {}))
-    for k in ("radius_m", "speed_m_s", "period_s", "waypoints"):
+    for k in ("radius_m", "speed_m_s", "period_s", "waypoints", "turn_rate_rad_s"):
         lp.pop(k, None)
     lp.update(PATHS[path_name])
     t["leader"]["path"] = lp
@@ -141,6 +152,12 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["feedforward_fade_mismatch_m_s"] = list(opts["fade_mismatch"])
     if opts.get("fade_down"):
         c["feedforward_fade_down_m_s2"] = opts["fade_down"]
+    if opts.get("fade_up"):
+        c["feedforward_fade_up_m_s2"] = opts["fade_up"]
+    if opts.get("observer"):
+        c["feedforward_velocity_observer"] = list(opts["observer"])
+    if opts.get("recovery"):
+        c["feedforward_recovery_frames"] = int(opts["recovery"])
     if opts.get("search_after") and opts["reacquire"]:
         c["reacquire"] = dict(c.get("reacquire", {}), search_after_s=opts["search_after"])
     if opts.get("settle_law") and opts["reacquire"]:
@@ -246,6 +263,12 @@ def _one(args):
         c = dataclasses.replace(c, feedforward_fade_mismatch_m_s=list(opts["fade_mismatch"]))
     if opts.get("fade_down"):
         c = dataclasses.replace(c, feedforward_fade_down_m_s2=opts["fade_down"])
+    if opts.get("fade_up"):
+        c = dataclasses.replace(c, feedforward_fade_up_m_s2=opts["fade_up"])
+    if opts.get("observer"):
+        c = dataclasses.replace(c, feedforward_velocity_observer=list(opts["observer"]))
+    if opts.get("recovery"):
+        c = dataclasses.replace(c, feedforward_recovery_frames=int(opts["recovery"]))
     if opts.get("search_after"):
         c = dataclasses.replace(c, reacquire=dataclasses.replace(
             c.reacquire, search_after_s=opts["search_after"]))
@@ -336,6 +359,14 @@ def main():
     ap.add_argument("--leader-speed-max", type=float, default=None, metavar="V",
                     help="controller.visibility.leader_speed_max_m_s (with --visibility): "
                     "the unknown part of a leader speed ≤ V as a margin reserve (roa10)")
+    ap.add_argument("--fade-up", type=float, default=None, metavar="A",
+                    help="controller.feedforward_fade_up_m_s2 (m/s², roa11)")
+    ap.add_argument("--observer", default=None, metavar="ALPHA,BETA[,GAMMA]",
+                    help="controller.feedforward_velocity_observer (the feed-forward's own "
+                    "leader-velocity observer, roa11)")
+    ap.add_argument("--recovery", type=int, default=None, metavar="N",
+                    help="controller.feedforward_recovery_frames (release the mismatch hold "
+                    "after N agreeing frames, roa11)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -351,12 +382,15 @@ def main():
                         [float(x) for x in a.settle_law.split(",")],
                         "fade_down": a.fade_down, "limiter": a.limiter,
                         "vis_margin": a.vis_margin, "leader_motion": a.leader_motion,
-                        "leader_speed_max": a.leader_speed_max}
+                        "leader_speed_max": a.leader_speed_max, "fade_up": a.fade_up,
+                        "observer": None if a.observer is None else
+                        [float(x) for x in a.observer.split(",")],
+                        "recovery": a.recovery}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
                              "settle_law", "fade_down", "limiter", "vis_margin", "leader_motion", "leader_speed_max",
-                             "tilts", "cells")
+                             "tilts", "cells", "fade_up", "observer", "recovery")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
     extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"

@@ -269,6 +269,19 @@ class Controller:
     # (k_r/δ3 = 20 s/m) within what 5 N·m gives; 2.0 is the behaviour before, whose fades
     # saturated τ_y after a re-acquisition (docs/FEEDFORWARD.md, feedforward.FadeLimits).
     feedforward_fade_down_m_s2: float = _f(0.5, gt=0.0, le=20.0)
+    # Not in the seed (issue 15, roa11), with feedforward ≠ "none": how fast the fed leader
+    # velocity may grow (m/s²; feedforward.FadeLimits.accel_up_m_s2, the behaviour before).
+    feedforward_fade_up_m_s2: float = _f(0.25, gt=0.0, le=20.0)
+    # Not in the seed (issue 15, roa11), leader-following with feedforward ≠ "none": the
+    # leader's velocity for the feed-forward from its own observer, a second relative-pose
+    # estimator with gains [α, β] (or [α, β, γ]: a constant-acceleration model) fed the
+    # same telemetry and frames, instead of the law's estimator's drift rates ([] = those,
+    # as before).  leader_velocity.py Observer; docs/FEEDFORWARD.md (roa11).
+    feedforward_velocity_observer: list[float] = _f([], ge=0.0)
+    # Not in the seed (issue 15, roa11): the mismatch's held peak is released once this many
+    # frames in a row agree with the estimate (mismatch below the fade's full end) instead
+    # of decaying over 1 s (0 = the hold, as before).  leader_velocity.py.
+    feedforward_recovery_frames: int = _f(0, ge=0, le=300)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)
@@ -552,6 +565,10 @@ def _cross_checks(obj, prefix):
         # det B2 = δ3 α1 / m (43), (121): δ3 = 0 makes B̄ singular at every pan angle (the
         # pan-dependent condition α1 ≠ 0 is checked with the gimbal's range, see
         # autopilot/control/leader_follower.check_remark6).
+        obs = obj.feedforward_velocity_observer
+        if obs and (len(obs) not in (2, 3) or not 0.0 < obs[0] <= 1.0):
+            raise ScenarioError(k("feedforward_velocity_observer"), "needs [] or [α, β] or "
+                                f"[α, β, γ] with 0 < α <= 1, β, γ >= 0, got {obs}")
         lo, hi = obj.feedforward_fade_mismatch_m_s
         if not 0.0 <= lo < hi:
             raise ScenarioError(k("feedforward_fade_mismatch_m_s"), "needs 0 <= full < zero "

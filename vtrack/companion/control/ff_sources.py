@@ -124,13 +124,18 @@ class LeaderFeedForward:
             return None
         fm = tuple(getattr(g, "fade_mismatch", ()))  # controller.feedforward_fade_mismatch_m_s
         fd = float(getattr(g, "fade_down_seen", self.lim.accel_down_seen_m_s2))
-        if len(fm) == 2 and (fm, fd) != ((self.lim.mismatch_full_m_s,
-                                          self.lim.mismatch_zero_m_s),
-                                         self.lim.accel_down_seen_m_s2):
-            self.lim = dataclasses.replace(self.lim, mismatch_full_m_s=float(fm[0]),
-                                           mismatch_zero_m_s=float(fm[1]),
-                                           accel_down_seen_m_s2=fd)
+        fu = float(getattr(g, "fade_up", self.lim.accel_up_m_s2))
+        want = dataclasses.replace(self.lim, accel_down_seen_m_s2=fd, accel_up_m_s2=fu)
+        if len(fm) == 2:
+            want = dataclasses.replace(want, mismatch_full_m_s=float(fm[0]),
+                                       mismatch_zero_m_s=float(fm[1]))
+        if want != self.lim:
+            self.lim = want
             self.vel.lim = self.fed.lim = self.lim
+        obs = tuple(getattr(g, "velocity_observer", ())) or None  # roa11
+        rec = int(getattr(g, "recovery_frames", 0))
+        if (obs, rec) != (self.vel.observer_gains, self.vel.recovery_frames):
+            self.vel = LeaderVelocity(self.lim, observer=obs, recovery_frames=rec)
         d = self.dob.step(g, t, v, w_body, R_I_F) if v is not None else None
         R_I_C = np.asarray(R_I_F, float) @ R_F_C(pan, tilt)  # camera → inertial
         v, w, c = self.vel.update(est, t, R_I_C)

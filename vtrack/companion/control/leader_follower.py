@@ -67,6 +67,10 @@ class Gains:
     fade_mismatch: tuple = (0.05, 0.25)
     # controller.feedforward_fade_down_m_s2: the fed velocity's fade while frames are fresh
     fade_down_seen: float = 0.5
+    # controller.feedforward_fade_up_m_s2, _velocity_observer, _recovery_frames (roa11)
+    fade_up: float = 0.25
+    velocity_observer: tuple = ()
+    recovery_frames: int = 0
     # controller.rate_limit_shape == "vector": command_limits scales ω_n and θ̇_c together
     rate_limit_vector: bool = False
 
@@ -81,7 +85,8 @@ class Gains:
                    c.disturbance_observer_tau_s, c.position_error_limit,
                    c.position_error_limit_speed_m_s,
                    tuple(c.feedforward_fade_mismatch_m_s), c.feedforward_fade_down_m_s2,
-                   c.rate_limit_shape == "vector")
+                   c.rate_limit_shape == "vector", c.feedforward_fade_up_m_s2,
+                   tuple(c.feedforward_velocity_observer), c.feedforward_recovery_frames)
 
 
 def _sinc(x):

@@ -36,16 +36,78 @@ import numpy as np
 
 from vtrack.companion.control.feedforward import FadeLimits, confidence
 
-__all__ = ["LeaderVelocity"]
+__all__ = ["LeaderVelocity", "Observer"]
+
+
+class Observer:
+    """The feed-forward's own observer of the leader's terms (roa11; not in the seed, key
+    ``controller.feedforward_velocity_observer`` = [α, β] or [α, β, γ]): a second
+    :class:`RelativePoseEstimator` with its own gains, fed the same telemetry and the same
+    measured frames as the law's, whose drift rates are v̂_L, ω̂_IL.  Only the
+    feed-forward (and controller.visibility's leader motion) reads it; the law's R̄, x̄_h
+    and their drift stay the estimator's (whose small α is what keeps the torque quiet).
+
+    As an α-β filter per frame (T = 1/30 s) the law's estimator (α 0.04, β 0.005) has
+    ω_n T = √β, ζ = α/(2√β) = 0.28: a 40 % overshoot and ≈ 7 s to settle after a step of
+    the leader's speed; [0.25, 0.03] gives ζ = 0.72 and ≈ 1 s.  γ > 0 adds an
+    acceleration state (an α-β-γ filter, the constant-acceleration model): x_drift grows
+    by a·T each frame, a by γ·ix/T², so a ramp of the leader's speed is followed without
+    the constant lag of the two-state filter (≈ a·T/β·... of the ramp, m/s).
+    """
+
+    def __init__(self, d_star: float, gain: float, drift_gain: float, accel_gain: float = 0.0):
+        from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
+        self.est = RelativePoseEstimator(d_star, gain=gain, drift_gain=drift_gain)
+        self.accel_gain = float(accel_gain)
+        self.x_acc = np.zeros(3)  # d/dt of x_drift (1/s², C)
+        self.w_acc = np.zeros(3)
+        self._t_tel = -math.inf
+        self._t_meas = None
+
+    def follow(self, src):
+        """Feed what ``src`` (the law's estimator) has received since the last call."""
+        o = self.est
+        new = [tel for tel in reversed(src.tel) if tel.t > self._t_tel]
+        for tel in reversed(new):
+            o.on_telemetry(tel)
+            self._t_tel = tel.t
+        m = getattr(src, "last_measurement", None)
+        if m is None or m[0] == self._t_meas:
+            return False
+        t_prev = o._t_prev_meas
+        o.on_measurement(*m)
+        self._t_meas = m[0]
+        if self.accel_gain > 0 and o.innovation is not None and t_prev is not None \
+                and m[0] > t_prev:
+            T = m[0] - t_prev
+            _, ir, ix, _ = o.innovation
+            self.x_acc = self.x_acc + self.accel_gain * np.asarray(ix) / (T * T)
+            self.w_acc = self.w_acc + self.accel_gain * np.asarray(ir) / (T * T)
+            o.x_drift = o.x_drift + self.x_acc * T
+            o.w_drift = o.w_drift + self.w_acc * T
+        return True
 
 
 class LeaderVelocity:
-    """Reads a :class:`RelativePoseEstimator` each control period: (v̂_L^I, ω̂_IL^I, c)."""
+    """Reads a :class:`RelativePoseEstimator` each control period: (v̂_L^I, ω̂_IL^I, c).
 
-    def __init__(self, lim: FadeLimits = FadeLimits(), ema_frames: float = 8.0):
+    ``observer`` = (α, β[, γ]): v̂_L, ω̂_IL and the mismatch from the feed-forward's own
+    :class:`Observer` instead of the estimator's drift rates (None: those, as before).
+    ``recovery_frames`` N > 0: the mismatch's held peak is released once N frames in a row
+    show a mismatch below ``mismatch_full_m_s`` — the estimate agrees with the frames
+    again — instead of decaying over ``mismatch_hold_s`` (0: the hold, as before).
+    """
+
+    def __init__(self, lim: FadeLimits = FadeLimits(), ema_frames: float = 8.0,
+                 observer=None, recovery_frames: int = 0):
         self.lim = lim
         self.k_ema = 2.0 / (ema_frames + 1.0)
+        self.observer_gains = tuple(observer) if observer else None
+        self.recovery_frames = int(recovery_frames)
+        self.obs = None  # Observer, made at the first valid estimate
+        self._src = None  # the estimator it follows (a fresh one after a search: restart)
         self.frames = 0  # frames used since the pattern was (re)acquired
+        self.agree = 0  # frames in a row with the mismatch below mismatch_full_m_s
         self.t_frame = None  # exposure time of the last frame seen
         self.ema_x = np.zeros(3)
         self.ema_r = np.zeros(3)
@@ -55,12 +117,14 @@ class LeaderVelocity:
         self.weight = 0.0
 
     def reset(self):
-        self.__init__(self.lim, 2.0 / self.k_ema - 1.0)
+        self.__init__(self.lim, 2.0 / self.k_ema - 1.0, self.observer_gains,
+                      self.recovery_frames)
 
     def _on_frame(self, est, t_exp: float):
         gap = math.inf if self.t_frame is None else t_exp - self.t_frame
         if gap > self.lim.age_zero_s:  # first frame, or re-acquired after a loss
             self.frames = 0
+            self.agree = 0
             self.ema_x[:] = 0.0
             self.ema_r[:] = 0.0
             self.mismatch = math.inf
@@ -78,17 +142,30 @@ class LeaderVelocity:
                                          float(np.linalg.norm(self.ema_r))) / T
             held = self.mismatch * math.exp(-T / self.lim.mismatch_hold_s) \
                 if math.isfinite(self.mismatch) else 0.0
-            self.mismatch = max(m, held)  # peak, held and decaying
+            self.agree = self.agree + 1 if m < self.lim.mismatch_full_m_s else 0
+            if self.recovery_frames > 0 and self.agree >= self.recovery_frames:
+                self.mismatch = m  # the innovation test passed: no hold
+            else:
+                self.mismatch = max(m, held)  # peak, held and decaying
 
     def update(self, est, t: float, R_I_C):
         """(v̂_L^I m/s, ω̂_IL^I rad/s, c) at time t; ``R_I_C`` camera → inertial now."""
         if est is None or not est.valid or R_I_C is None:
             self.weight = 0.0
             return self.v_L_I, self.w_L_I, 0.0
-        if est.t_meas is not None and est.t_meas != self.t_frame:
-            self._on_frame(est, est.t_meas)
+        src = est
+        if self.observer_gains is not None:
+            if self.obs is None or self._src is not est:  # first, or a fresh estimator
+                self.obs, self._src = Observer(est.d_star, *self.observer_gains), est
+            self.obs.follow(est)
+            src = self.obs.est
+            if not src.valid:
+                self.weight = 0.0
+                return self.v_L_I, self.w_L_I, 0.0
+        if src.t_meas is not None and src.t_meas != self.t_frame:
+            self._on_frame(src, src.t_meas)
         R_I_C = np.asarray(R_I_C, dtype=float)
-        self.v_L_I = R_I_C @ (est.d_star * np.asarray(est.x_drift, float))
-        self.w_L_I = R_I_C @ np.asarray(est.w_drift, float)
+        self.v_L_I = R_I_C @ (src.d_star * np.asarray(src.x_drift, float))
+        self.w_L_I = R_I_C @ np.asarray(src.w_drift, float)
         self.weight = confidence(est.age(t), self.frames, self.mismatch, self.lim)
         return self.v_L_I, self.w_L_I, self.weight

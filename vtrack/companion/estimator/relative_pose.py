@@ -186,6 +186,7 @@ class RelativePoseEstimator:
         # the last frame's (t_exposure, rotation innovation, x̄_h innovation, frame
         # interval s): what the propagation did not explain (leader_velocity.py reads it)
         self.innovation = None
+        self.last_measurement = None  # the last frame's (t_exposure, R̄, x̄_h) as measured
         # the exposure-time uncertainty (s) of the frames now coming (the standard link
         # sets it from its clock map; 0: exact) and the last frame's (w_R, w_x) from it
         self.t_sigma_s = 0.0
@@ -239,6 +240,7 @@ class RelativePoseEstimator:
         now = self._t[-1] if self._t else t_exposure
         R_m, x_m = np.array(R_bar, float), np.array(xbar_h, float)
         self.t_meas = t_exposure
+        self.last_measurement = (t_exposure, R_m, x_m)  # as measured (leader_velocity.py)
         past = self._at(t_exposure) if self.valid else None
         if past is None or self.gain == 1.0:
             self.R_bar, self.xbar_h, self.t = R_m, x_m, t_exposure
