@@ -131,13 +131,13 @@ def test_disturbance_observer_follows_a_constant_force():
 
 # ------------------------------------------------------------------ the leader's velocity
 
-def _fly(v_of_t, frames_ok, T, d=10.0, probe=None):
+def _fly(v_of_t, frames_ok, T, d=10.0, probe=None, g=None):
     """A hovering follower (level, gimbal at zero) over a leader moving at v_of_t(t) in I;
     frames at 30 Hz when frames_ok(t); the estimator and the feed-forward's sources as
     the companion runs them.  Returns (t, fed v (I), c, true v) per 4 ms."""
     est = RelativePoseEstimator(d, gain=0.04, drift_gain=0.005, spread_s=2 / 30)
     src = LeaderFeedForward()
-    g = Gains(feedforward="velocity")
+    g = Gains(feedforward="velocity") if g is None else g
     R_I_F = np.eye(3)
     R_I_C = R_I_F @ R_F_C(0.0, 0.0)
     x_C, x_L = np.array([0.0, 0.0, -d]), np.zeros(3)
@@ -249,6 +249,123 @@ def test_a_dithering_confidence_moves_the_fed_velocity_at_most_at_the_seen_rate(
         assert np.min(steps) == pytest.approx(-rate * dt)  # the dips hit the limit ...
         assert np.min(steps) >= -rate * dt - 1e-12  # ... and no more
     assert lim.accel_down_seen_m_s2 < lim.accel_down_m_s2
+
+
+OBS = Gains(feedforward="velocity", velocity_observer=(0.25, 0.03))  # roa11
+
+
+def test_the_observer_relearns_a_stop_and_a_restart_within_a_second():
+    """controller.feedforward_velocity_observer (roa11): the feed-forward's own observer
+    [α, β] = [0.25, 0.03] (ζ 0.72) has v̂_L within 0.03 m/s of a leader that stopped or
+    set off again 1 s before; the law's estimator's drift (ζ 0.28) is still 0.05 m/s or more
+    off then.  What is fed keeps its slew limits, so it is never the stale velocity faster
+    than the fade allows; and the law's estimator is not touched (its drift is its own)."""
+    v_of_t = lambda t: V if t < 8 or t >= 12 else np.zeros(3)  # noqa: E731
+    seen = {}
+
+    def probe(t, src, _R):
+        for tk in (9.0, 13.0):
+            if abs(t - tk) < 1e-6:
+                seen[tk] = (src.vel.v_L_I.copy(), src.vel.obs is not None)
+    _fly(v_of_t, lambda t: True, 14.0, g=OBS, probe=probe)
+    base = {}
+    _fly(v_of_t, lambda t: True, 14.0,
+         probe=lambda t, src, _R: base.update({tk: src.vel.v_L_I.copy() for tk in (9.0, 13.0)
+                                               if abs(t - tk) < 1e-6}))
+    for tk in (9.0, 13.0):
+        v_true = v_of_t(tk)
+        assert seen[tk][1]  # the observer is the source
+        assert np.linalg.norm(seen[tk][0] - v_true) < 0.03
+        assert np.linalg.norm(base[tk] - v_true) > 0.05
+    out = _fly(v_of_t, lambda t: True, 14.0, g=OBS)
+    lim = ffm.FadeLimits()
+    t_02 = 8.0 + 0.2 + (float(np.linalg.norm(V)) - 0.2) / lim.accel_down_seen_m_s2
+    assert _max_fed(out, t_02, 12.0) < 0.2  # the stop: as fast as without the observer
+    assert _max_fed(out, 11.0, 12.0) < 0.02
+
+
+def test_the_observer_fades_a_lost_pattern_and_restarts_with_the_estimator():
+    """The stale-velocity rules hold with the observer: gone ≈ 0.7 s after the last frame,
+    never the stale 0.54 m/s after re-acquisition; a fresh estimator (a search) gives a
+    fresh observer."""
+    out = _fly(lambda t: V if t < 11 else np.zeros(3), lambda t: not (10 <= t < 12), 20.0,
+               g=OBS)
+    lim = ffm.FadeLimits()
+    t_gone = 10.0 + lim.age_zero_s + float(np.linalg.norm(V)) / lim.accel_down_m_s2 + 0.05
+    assert _max_fed(out, t_gone, 12.0) == 0.0
+    assert _max_fed(out, 12.0, 20.0) < 0.2
+    assert _max_fed(out, 14.0, 20.0) < 0.05
+    src = LeaderFeedForward()
+    e1, e2 = (RelativePoseEstimator(10.0, gain=0.04, drift_gain=0.005) for _ in range(2))
+    for e in (e1, e2):
+        e.on_telemetry(Telemetry(0.0, np.zeros(3), np.zeros(3), 0.0, 0.0))
+        e.on_measurement(0.0, np.eye(3), np.zeros(3))
+    src.step(OBS, 0.0, e1, np.eye(3), 0.0, 0.0)
+    o1 = src.vel.obs
+    src.step(OBS, 0.01, e2, np.eye(3), 0.0, 0.0)
+    assert src.vel.obs is not o1 and src.vel.obs.est.valid
+
+
+def test_the_recovery_test_gives_the_confidence_back_once_the_frames_agree():
+    """controller.feedforward_recovery_frames N (roa11): after a stop the mismatch's peak
+    is held (decaying over 1 s) and the confidence stays down while the innovations
+    ring; with N = 10 it is back as soon as 10 frames in a row agree with the estimate,
+    and never while they do not (the first frames after the stop: c = 0)."""
+    v_of_t = lambda t: V if t < 8 else np.zeros(3)  # noqa: E731
+    cs = {}
+    for n in (0, 10):
+        g = dataclasses.replace(OBS, recovery_frames=n)
+        out = _fly(v_of_t, lambda t: True, 12.0, g=g)
+        cs[n] = [(t, c) for t, _v, c, _vt in out]
+    after = lambda n, t0, t1: [c for t, c in cs[n] if t0 <= t < t1]  # noqa: E731
+    assert max(after(10, 8.2, 8.5)) == 0.0 == max(after(0, 8.2, 8.5))  # the stop: faded
+    back = lambda n: next(t for t, c in cs[n] if t > 8.2 and c == 1.0)  # noqa: E731
+    assert back(10) < back(0) - 0.3
+    assert back(10) < 9.3
+
+
+@pytest.mark.parametrize("gamma", [0.0, 0.002])
+def test_the_observer_follows_a_ramp_with_an_acceleration_state(gamma):
+    """[α, β, γ] (roa11): a leader speeding up at 0.5 m/s² for 1.6 s; in the ramp's last
+    0.6 s the α-β observer lags by a constant ≈ 0.13 m/s, the α-β-γ one by < 0.03 m/s (it
+    pays for it after the ramp: ≈ 0.1 m/s of overshoot while the acceleration unlearns)."""
+    ramp_v = lambda t: V / np.linalg.norm(V) * min(max(t - 6.0, 0.0) * 0.5, 0.8)  # noqa: E731
+    g = Gains(feedforward="velocity", velocity_observer=(0.25, 0.03, gamma))
+    errs = []
+    _fly(ramp_v, lambda t: True, 7.6, g=g,
+         probe=lambda t, src, _R: errs.append(np.linalg.norm(src.vel.v_L_I - ramp_v(t)))
+         if 7.0 <= t < 7.6 else None)
+    if gamma == 0.0:
+        assert 0.1 < min(errs) and max(errs) < 0.16
+    else:
+        assert max(errs) < 0.03
+
+
+def test_the_roa11_keys_default_to_the_behaviour_before_and_are_validated():
+    for name in ("leader-follow", "leader-follow-ff", "track-circle", "track-circle-ff"):
+        c = scenario.load(name).controller
+        assert c.feedforward_velocity_observer == [] and c.feedforward_recovery_frames == 0
+        assert c.feedforward_fade_up_m_s2 == ffm.FadeLimits().accel_up_m_s2 == 0.25
+    sc = scenario.load("leader-follow-ff")
+    t, _ = scenario.load_table("leader-follow-ff")
+    t["controller"].update(feedforward_velocity_observer=[0.25, 0.03],
+                           feedforward_recovery_frames=10, feedforward_fade_up_m_s2=0.6)
+    g = Gains.from_scenario(scenario.parse(t))
+    assert (g.velocity_observer, g.recovery_frames, g.fade_up) == ((0.25, 0.03), 10, 0.6)
+    ff = LeaderFeedForward()
+    ff.step(g, 0.0, RelativePoseEstimator(10.0, gain=0.04, drift_gain=0.005), np.eye(3),
+            0.0, 0.0)
+    assert ff.fed.lim.accel_up_m_s2 == 0.6 and ff.vel.recovery_frames == 10
+    assert ff.vel.observer_gains == (0.25, 0.03)
+    g0 = Gains.from_scenario(sc)
+    assert (g0.velocity_observer, g0.recovery_frames, g0.fade_up) == ((), 0, 0.25)
+    for key, bad in (("feedforward_velocity_observer", [0.0, 0.03]),
+                     ("feedforward_velocity_observer", [0.25]),
+                     ("feedforward_recovery_frames", -1), ("feedforward_fade_up_m_s2", 0.0)):
+        t, _ = scenario.load_table("leader-follow-ff")
+        t["controller"][key] = bad
+        with pytest.raises(scenario.ScenarioError, match=key):
+            scenario.parse(t)
 
 
 # ------------------------------------------------------------------ desired rates

@@ -199,6 +199,10 @@ class LeaderFollow(Mission):
         d = {"mode": self.sc.controller.feedforward,
              "leader_velocity_m_s": _vec(R_I_C @ (est.d_star * est.x_drift)),
              "leader_rate_rad_s": _vec(R_I_C @ est.w_drift)}
+        obs = getattr(getattr(self.ff, "vel", None), "obs", None)
+        if obs is not None and obs.est.valid:  # controller.feedforward_velocity_observer
+            d.update(leader_velocity_m_s=_vec(R_I_C @ (obs.est.d_star * obs.est.x_drift)),
+                     leader_rate_rad_s=_vec(R_I_C @ obs.est.w_drift))
         if self.ff is not None and self.ff.last is not None:
             d.update(weight=round(self.ff.last.weight, 4), fed_velocity_m_s=_vec(self.ff.fed.v),
                      mismatch_m_s=(round(self.ff.vel.mismatch, 4)

@@ -67,12 +67,12 @@ class Gains:
     fade_mismatch: tuple = (0.05, 0.25)
     # controller.feedforward_fade_down_m_s2: the fed velocity's fade while frames are fresh
     fade_down_seen: float = 0.5
+    # controller.rate_limit_shape == "vector": command_limits scales ω_n and θ̇_c together
+    rate_limit_vector: bool = False
     # controller.feedforward_fade_up_m_s2, _velocity_observer, _recovery_frames (roa11)
     fade_up: float = 0.25
     velocity_observer: tuple = ()
     recovery_frames: int = 0
-    # controller.rate_limit_shape == "vector": command_limits scales ω_n and θ̇_c together
-    rate_limit_vector: bool = False
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
