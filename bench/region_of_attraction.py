@@ -96,6 +96,50 @@ PATHS = {
 }
 
 
+# the lines with stops as a ground robot drives them (roa10, bench/line_stops.py)
+ACCEL = 0.5  # m/s², a ground robot's gentle stop
+V = 0.8
+
+
+def real_path(start, legs, stop_s=4.0, dt=0.1, accel=ACCEL, v=V):
+    """Timed waypoints [(t, x, y)] for ``legs`` [(heading rad, length m), ...] with a stop
+    of ``stop_s`` between legs: trapezoidal speed (±accel), the heading turned in place
+    during each stop (a half-cosine over the middle 3 s)."""
+    t_r = v / accel
+    out, t, p = [], 0.0, np.asarray(start, float)
+    out.append((0.0, *p))
+    for i, (psi, L) in enumerate(legs):
+        d = np.array([math.cos(psi), math.sin(psi)])
+        cruise = (L - v * t_r) / v
+        T = 2 * t_r + cruise
+        for tau in np.arange(dt, T + 1e-9, dt):
+            if tau < t_r:
+                s = 0.5 * accel * tau ** 2
+            elif tau < t_r + cruise:
+                s = 0.5 * v * t_r + v * (tau - t_r)
+            else:
+                r = T - tau
+                s = L - 0.5 * accel * r ** 2
+            out.append((t + tau, *(p + d * s)))
+        t += T
+        p = p + d * L
+        if i + 1 < len(legs):
+            psi_b = legs[i + 1][0]
+            for tau in np.arange(dt, stop_s + 1e-9, dt):
+                f = min(max((tau - 0.5) / (stop_s - 1.0), 0.0), 1.0)
+                h = psi + (psi_b - psi) * 0.5 * (1 - math.cos(math.pi * f))
+                p = p + 1e-4 * dt * np.array([math.cos(h), math.sin(h)])
+                out.append((t + tau, *p))
+            t += stop_s
+    return [[float(a) for a in row] for row in out]
+
+
+PATHS["line stops real"] = dict(kind="waypoints", waypoints=real_path(
+    (0.0, -10.0), [(math.pi / 2, 9.6), (0.0, 9.6), (math.pi / 2, 9.6)]))
+PATHS["line stops straight real"] = dict(kind="waypoints", waypoints=real_path(
+    (-6.0, 0.0), [(0.0, 9.6)] * 3))  # the bench's straight line: 9.6 m north per leg
+
+
 def scenario_for(base, path_name, height, lateral, yaw_off, tilt):
     sc = base
     lp = dataclasses.replace(sc.leader.path, **PATHS[path_name])
