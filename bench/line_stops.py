@@ -50,6 +50,8 @@ def main():
     ap.add_argument("--fade-up", type=float, default=None, metavar="A",
                     help="controller.feedforward_fade_up_m_s2 (roa11)")
     ap.add_argument("--seed", type=int, default=0, help="the start's perturbation (0: none)")
+    ap.add_argument("--rung", choices=("model", "vision"), default="model",
+                    help="vision: rendered frames through the companion's vision (slow)")
     a = ap.parse_args()
     print(f"command: python bench/line_stops.py --duration {a.duration:g} --scenario "
           f"{a.scenario} --paths '{a.paths}' --every {a.every:g}{' --plain' if a.plain else ''}"
@@ -57,7 +59,8 @@ def main():
           + "".join(f" --{k.replace('_', '-')} {v}" for k, v in
                     (("observer", a.observer), ("recovery", a.recovery),
                      ("fade_up", a.fade_up)) if v is not None)
-          + (f" --seed {a.seed}" if a.seed else ""))
+          + (f" --seed {a.seed}" if a.seed else "")
+          + (f" --rung {a.rung}" if a.rung != "model" else ""))
     roa.args_scenario[0] = a.scenario
     roa.args_scenario[1] = None if a.plain else 0.05
     roa.args_scenario[2] = {"loss": True, "reacquire": not a.plain, "visibility": not a.plain,
@@ -72,7 +75,7 @@ def main():
                             "observer": None if a.observer is None else
                             [float(x) for x in a.observer.split(",")]}
     for name in a.paths.split(","):
-        _args, cls, rms, wall, _r = roa._one(("model", name, 5.0, 0.0, math.pi, 0.0,
+        _args, cls, rms, wall, _r = roa._one((a.rung, name, 5.0, 0.0, math.pi, 0.0,
                                               a.duration, a.seed))
         log, sc = roa.LAST["log"], roa.LAST["sc"]
         d = sc.follow.desired_height_m

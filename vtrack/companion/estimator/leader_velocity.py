@@ -67,7 +67,11 @@ class Observer:
     def follow(self, src):
         """Feed what ``src`` (the law's estimator) has received since the last call."""
         o = self.est
-        new = [tel for tel in reversed(src.tel) if tel.t > self._t_tel]
+        new = []
+        for tel in reversed(src.tel):  # the samples since the last call, newest first
+            if tel.t <= self._t_tel:
+                break
+            new.append(tel)
         for tel in reversed(new):
             o.on_telemetry(tel)
             self._t_tel = tel.t
