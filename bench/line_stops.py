@@ -1,21 +1,27 @@
-"""What holds the error on the lines with stops (issue 15, roa10; docs/REACQUIRE.md).
+"""What holds the error on the lines with stops (issue 15, roa10-roa11; docs/REACQUIRE.md).
 
     python bench/line_stops.py [--duration 24] [--scenario leader-follow-ff]
                                [--paths 'line stops,line stops straight,...'] [--every 1.0]
+                               [--roa10] [--observer A,B[,G]] [--recovery N] [--fade-up A]
+                               [--seed S] [--rung model|vision] [--plain]
 
 The model rung (ideal frames, the companion's loss rules, the ff+ options of the sweep:
 ``--position-error-limit 0.05 --reacquire --visibility --limit-speed 1.0 --search-after 0.3
---fade-mismatch 0.2,0.6``), one start (5 m, yaw π, no lateral offset or tilt), per path:
+--fade-mismatch 0.2,0.6``; ``--roa10`` adds controller.visibility's ``leader_motion =
+"estimate"`` and ``leader_speed_max_m_s = 1``; ``--observer``, ``--recovery``,
+``--fade-up`` the roa11 feed-forward keys; ``--rung vision`` renders the frames through the
+companion's vision), one start (5 m, yaw π, no lateral offset or tilt), per path:
 the position error ‖x_CL − x_CL*‖ per ``--every`` s beside the leader's speed, the
 feed-forward's weight c and ‖v̂_L − v_L‖, and the window's RMS/max ([0.6 T, T]) split into
 "the leader moving at constant velocity for ≥ 3 s" and the rest (the stops and the
-re-starts).  Besides the bench's two step paths (the staircase and the straight line: the
-leader's velocity jumps 0.8 → 0 m/s in no time, and on the staircase its heading jumps by
-90° at every stop, the waypoint model's heading 0 of a stationary leader), the same paths
-as a real ground vehicle drives them (``... real``): ±``ACCEL`` m/s² ramps into and out of
-each stop and, on the staircase, the 90° turn made in place during the stop at ≤ 0.6
-rad/s (sampled every 0.1 s as timed waypoints that creep 0.1 mm/s in the heading while
-stopped, so the waypoint model's heading is the turning one).
+re-starts).  The paths are region_of_attraction.PATHS': the step paths (the staircase,
+whose leader turns in place by 90° during each stop at 0.6 rad/s since roa11; ``line stops
+hold``, the same holding its heading and turning at the re-start in no time; the straight
+line: the leader's velocity jumps 0.8 → 0 m/s in no time), and the same as a real ground
+vehicle drives them (``... real``): ±``ACCEL`` m/s² ramps into and out of each stop and,
+on the staircase, the 90° turn made in place during the stop at ≤ 0.6 rad/s (sampled
+every 0.1 s as timed waypoints that creep 0.1 mm/s in the heading while stopped, so the
+waypoint model's heading is the turning one).
 """
 
 from __future__ import annotations

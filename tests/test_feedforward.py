@@ -259,14 +259,21 @@ def test_the_observer_relearns_a_stop_and_a_restart_within_a_second():
     [α, β] = [0.25, 0.03] (ζ 0.72) has v̂_L within 0.03 m/s of a leader that stopped or
     set off again 1 s before; the law's estimator's drift (ζ 0.28) is still 0.05 m/s or more
     off then.  What is fed keeps its slew limits, so it is never the stale velocity faster
-    than the fade allows; and the law's estimator is not touched (its drift is its own)."""
+    than the fade allows; the law's estimator is not touched (its drift is its own), and
+    controller.visibility's leader motion and reserve still read that estimator."""
     v_of_t = lambda t: V if t < 8 or t >= 12 else np.zeros(3)  # noqa: E731
     seen = {}
 
-    def probe(t, src, _R):
+    def probe(t, src, R):
         for tk in (9.0, 13.0):
             if abs(t - tk) < 1e-6:
                 seen[tk] = (src.vel.v_L_I.copy(), src.vel.obs is not None)
+                # controller.visibility keeps reading the law's estimator (its drift, and
+                # its confidence for the reserve), not the observer
+                np.testing.assert_allclose(src.leader_velocity_C("estimate", R),
+                                           R.T @ src.vel_vis.v_L_I)
+                assert src.reserve_m_s("estimate", 1.0) == pytest.approx(
+                    1.0 - src.vel_vis.weight)
     _fly(v_of_t, lambda t: True, 14.0, g=OBS, probe=probe)
     base = {}
     _fly(v_of_t, lambda t: True, 14.0,

@@ -94,6 +94,12 @@ class LeaderFeedForward:
         self.lim = lim
         self.dob = Disturbance(dob_tau)
         self.vel = LeaderVelocity(lim)
+        # controller.visibility's leader motion and reserve (roa10) read the law's estimator
+        # (its drift and their confidence) even when the feed-forward has its own observer
+        # (roa11): with the observer's faster confidence the reserve went too early and the
+        # figure-eight from 5 m at yaw π lost the pattern on SITL (docs/REACQUIRE.md)
+        self.vel_vis = None
+        self.v_vis_I = None
         self.dbar = _DeltaBar()
         self.fed = _Fed(lim)
         self.last: FeedForward | None = None
@@ -104,7 +110,8 @@ class LeaderFeedForward:
         ``leader_motion`` (control/visibility.py): "fed" = what the feed-forward feeds
         (c·v̂ slew-limited, in I), "estimate" = v̂_L unfaded while the last frame is younger
         than ``age_zero_s`` (never a stale one); None for "none" or nothing yet."""
-        v = self.fed.v if mode == "fed" else self.v_est_I if mode == "estimate" else None
+        v_est = self.v_est_I if self.vel_vis is None else self.v_vis_I
+        v = self.fed.v if mode == "fed" else v_est if mode == "estimate" else None
         if v is None or R_I_C is None:
             return None
         return np.asarray(R_I_C, float).T @ np.asarray(v, float)
@@ -113,7 +120,8 @@ class LeaderFeedForward:
         """The leader speed (m/s) controller.visibility must budget beyond the velocity
         :meth:`leader_velocity_C` gives it: v_max (1 − c), c the confidence in v̂_L (0 for
         ``mode`` "none")."""
-        c = 0.0 if mode == "none" else float(np.clip(self.vel.weight, 0.0, 1.0))
+        vel = self.vel if self.vel_vis is None else self.vel_vis
+        c = 0.0 if mode == "none" else float(np.clip(vel.weight, 0.0, 1.0))
         return float(v_max) * (1.0 - c)
 
     def step(self, g, t: float, est, R_I_F, pan: float, tilt: float, v=None,
@@ -136,9 +144,16 @@ class LeaderFeedForward:
         rec = int(getattr(g, "recovery_frames", 0))
         if (obs, rec) != (self.vel.observer_gains, self.vel.recovery_frames):
             self.vel = LeaderVelocity(self.lim, observer=obs, recovery_frames=rec)
+            self.vel_vis = LeaderVelocity(self.lim) if obs is not None else None
+        if self.vel_vis is not None:
+            self.vel_vis.lim = self.lim
         d = self.dob.step(g, t, v, w_body, R_I_F) if v is not None else None
         R_I_C = np.asarray(R_I_F, float) @ R_F_C(pan, tilt)  # camera → inertial
         v, w, c = self.vel.update(est, t, R_I_C)
+        if self.vel_vis is not None:
+            fresh_v = est is not None and est.valid and est.age(t) <= self.lim.age_zero_s
+            v_vis = self.vel_vis.update(est, t, R_I_C)[0]
+            self.v_vis_I = clip_norm(v_vis, self.lim.max_speed_m_s) if fresh_v else None
         fresh = est is not None and est.valid and est.age(t) <= self.lim.age_zero_s
         self.v_est_I = clip_norm(v, self.lim.max_speed_m_s) if fresh and v is not None \
             else None
