@@ -44,15 +44,17 @@ class Observer:
     ``controller.feedforward_velocity_observer`` = [α, β] or [α, β, γ]): a second
     :class:`RelativePoseEstimator` with its own gains, fed the same telemetry and the same
     measured frames as the law's, whose drift rates are v̂_L, ω̂_IL.  Only the
-    feed-forward (and controller.visibility's leader motion) reads it; the law's R̄, x̄_h
-    and their drift stay the estimator's (whose small α is what keeps the torque quiet).
+    feed-forward reads it (controller.visibility's leader motion and reserve keep the
+    estimator's drift and confidence: ff_sources.LeaderFeedForward.vel_vis); the law's
+    R̄, x̄_h and their drift stay the estimator's (whose small α keeps the torque quiet).
 
     As an α-β filter per frame (T = 1/30 s) the law's estimator (α 0.04, β 0.005) has
     ω_n T = √β, ζ = α/(2√β) = 0.28: a 40 % overshoot and ≈ 7 s to settle after a step of
     the leader's speed; [0.25, 0.03] gives ζ = 0.72 and ≈ 1 s.  γ > 0 adds an
     acceleration state (an α-β-γ filter, the constant-acceleration model): x_drift grows
     by a·T each frame, a by γ·ix/T², so a ramp of the leader's speed is followed without
-    the constant lag of the two-state filter (≈ a·T/β·... of the ramp, m/s).
+    the constant lag of the two-state filter (0.13 m/s on a 0.5 m/s² ramp for [0.25,
+    0.03]; < 0.03 with γ = 0.002, which overshoots ≈ 0.1 m/s once the ramp ends).
     """
 
     def __init__(self, d_star: float, gain: float, drift_gain: float, accel_gain: float = 0.0):
