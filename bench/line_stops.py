@@ -3,7 +3,8 @@
     python bench/line_stops.py [--duration 24] [--scenario leader-follow-ff]
                                [--paths 'line stops,line stops straight,...'] [--every 1.0]
                                [--roa10] [--observer A,B[,G]] [--recovery N] [--fade-up A]
-                               [--seed S] [--rung model|vision] [--plain]
+                               [--fade-mismatch FULL,ZERO] [--seed S] [--rung model|vision]
+                               [--plain]
 
 The model rung (ideal frames, the companion's loss rules, the ff+ options of the sweep:
 ``--position-error-limit 0.05 --reacquire --visibility --limit-speed 1.0 --search-after 0.3
@@ -55,6 +56,8 @@ def main():
                     help="controller.feedforward_recovery_frames (roa11)")
     ap.add_argument("--fade-up", type=float, default=None, metavar="A",
                     help="controller.feedforward_fade_up_m_s2 (roa11)")
+    ap.add_argument("--fade-mismatch", default=None, metavar="FULL,ZERO",
+                    help="controller.feedforward_fade_mismatch_m_s instead of ff+'s 0.2,0.6")
     ap.add_argument("--seed", type=int, default=0, help="the start's perturbation (0: none)")
     ap.add_argument("--rung", choices=("model", "vision"), default="model",
                     help="vision: rendered frames through the companion's vision (slow)")
@@ -64,7 +67,8 @@ def main():
           + (" --roa10" if a.roa10 else "")
           + "".join(f" --{k.replace('_', '-')} {v}" for k, v in
                     (("observer", a.observer), ("recovery", a.recovery),
-                     ("fade_up", a.fade_up)) if v is not None)
+                     ("fade_up", a.fade_up), ("fade_mismatch", a.fade_mismatch))
+                    if v is not None)
           + (f" --seed {a.seed}" if a.seed else "")
           + (f" --rung {a.rung}" if a.rung != "model" else ""))
     roa.args_scenario[0] = a.scenario
@@ -72,7 +76,8 @@ def main():
     roa.args_scenario[2] = {"loss": True, "reacquire": not a.plain, "visibility": not a.plain,
                             "limit_speed": None if a.plain else 1.0,
                             "search_after": None if a.plain else 0.3,
-                            "fade_mismatch": None if a.plain else [0.2, 0.6],
+                            "fade_mismatch": None if a.plain else
+                            [float(x) for x in (a.fade_mismatch or "0.2,0.6").split(",")],
                             "settle_law": None, "fade_down": None, "limiter": None,
                             "vis_margin": None,
                             "leader_motion": "estimate" if a.roa10 else None,
