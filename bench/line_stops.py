@@ -1,21 +1,28 @@
-"""What holds the error on the lines with stops (issue 15, roa10; docs/REACQUIRE.md).
+"""What holds the error on the lines with stops (issue 15, roa10-roa11; docs/REACQUIRE.md).
 
     python bench/line_stops.py [--duration 24] [--scenario leader-follow-ff]
                                [--paths 'line stops,line stops straight,...'] [--every 1.0]
+                               [--roa10] [--observer A,B[,G]] [--recovery N] [--fade-up A]
+                               [--fade-mismatch FULL,ZERO] [--seed S] [--rung model|vision]
+                               [--plain]
 
 The model rung (ideal frames, the companion's loss rules, the ff+ options of the sweep:
 ``--position-error-limit 0.05 --reacquire --visibility --limit-speed 1.0 --search-after 0.3
---fade-mismatch 0.2,0.6``), one start (5 m, yaw π, no lateral offset or tilt), per path:
+--fade-mismatch 0.2,0.6``; ``--roa10`` adds controller.visibility's ``leader_motion =
+"estimate"`` and ``leader_speed_max_m_s = 1``; ``--observer``, ``--recovery``,
+``--fade-up`` the roa11 feed-forward keys; ``--rung vision`` renders the frames through the
+companion's vision), one start (5 m, yaw π, no lateral offset or tilt), per path:
 the position error ‖x_CL − x_CL*‖ per ``--every`` s beside the leader's speed, the
 feed-forward's weight c and ‖v̂_L − v_L‖, and the window's RMS/max ([0.6 T, T]) split into
 "the leader moving at constant velocity for ≥ 3 s" and the rest (the stops and the
-re-starts).  Besides the bench's two step paths (the staircase and the straight line: the
-leader's velocity jumps 0.8 → 0 m/s in no time, and on the staircase its heading jumps by
-90° at every stop, the waypoint model's heading 0 of a stationary leader), the same paths
-as a real ground vehicle drives them (``... real``): ±``ACCEL`` m/s² ramps into and out of
-each stop and, on the staircase, the 90° turn made in place during the stop at ≤ 0.6
-rad/s (sampled every 0.1 s as timed waypoints that creep 0.1 mm/s in the heading while
-stopped, so the waypoint model's heading is the turning one).
+re-starts).  The paths are region_of_attraction.PATHS': the step paths (the staircase,
+whose leader turns in place by 90° during each stop at 0.6 rad/s since roa11; ``line stops
+hold``, the same holding its heading and turning at the re-start in no time; the straight
+line: the leader's velocity jumps 0.8 → 0 m/s in no time), and the same as a real ground
+vehicle drives them (``... real``): ±``ACCEL`` m/s² ramps into and out of each stop and,
+on the staircase, the 90° turn made in place during the stop at ≤ 0.6 rad/s (sampled
+every 0.1 s as timed waypoints that creep 0.1 mm/s in the heading while stopped, so the
+waypoint model's heading is the turning one).
 """
 
 from __future__ import annotations
@@ -30,72 +37,57 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import region_of_attraction as roa  # noqa: E402
 
-ACCEL = 0.5  # m/s², a ground robot's gentle stop
-V = 0.8
-
-
-def real_path(start, legs, stop_s=4.0, dt=0.1, accel=ACCEL, v=V):
-    """Timed waypoints [(t, x, y)] for ``legs`` [(heading rad, length m), ...] with a stop
-    of ``stop_s`` between legs: trapezoidal speed (±accel), the heading turned in place
-    during each stop (a half-cosine over the middle 3 s)."""
-    t_r = v / accel
-    out, t, p = [], 0.0, np.asarray(start, float)
-    out.append((0.0, *p))
-    for i, (psi, L) in enumerate(legs):
-        d = np.array([math.cos(psi), math.sin(psi)])
-        cruise = (L - v * t_r) / v
-        T = 2 * t_r + cruise
-        for tau in np.arange(dt, T + 1e-9, dt):
-            if tau < t_r:
-                s = 0.5 * accel * tau ** 2
-            elif tau < t_r + cruise:
-                s = 0.5 * v * t_r + v * (tau - t_r)
-            else:
-                r = T - tau
-                s = L - 0.5 * accel * r ** 2
-            out.append((t + tau, *(p + d * s)))
-        t += T
-        p = p + d * L
-        if i + 1 < len(legs):
-            psi_b = legs[i + 1][0]
-            for tau in np.arange(dt, stop_s + 1e-9, dt):
-                f = min(max((tau - 0.5) / (stop_s - 1.0), 0.0), 1.0)
-                h = psi + (psi_b - psi) * 0.5 * (1 - math.cos(math.pi * f))
-                p = p + 1e-4 * dt * np.array([math.cos(h), math.sin(h)])
-                out.append((t + tau, *p))
-            t += stop_s
-    return [[float(a) for a in row] for row in out]
-
-
-roa.PATHS["line stops real"] = dict(kind="waypoints", waypoints=real_path(
-    (0.0, -10.0), [(math.pi / 2, 9.6), (0.0, 9.6), (math.pi / 2, 9.6)]))
-roa.PATHS["line stops straight real"] = dict(kind="waypoints", waypoints=real_path(
-    (-6.0, 0.0), [(0.0, 9.6)] * 3))  # the bench's straight line: 9.6 m north per leg
+ACCEL, V, real_path = roa.ACCEL, roa.V, roa.real_path  # the "... real" paths: roa.PATHS
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=24.0)
     ap.add_argument("--scenario", default="leader-follow-ff")
-    ap.add_argument("--paths", default="line stops,line stops real,line stops straight,"
-                    "line stops straight real")
+    ap.add_argument("--paths", default="line stops,line stops hold,line stops real,"
+                    "line stops straight,line stops straight real")
     ap.add_argument("--every", type=float, default=1.0)
     ap.add_argument("--plain", action="store_true", help="without the ff+ options")
+    ap.add_argument("--roa10", action="store_true", help="also controller.visibility's "
+                    "leader_motion = estimate and leader_speed_max_m_s = 1 (the roa10 keys)")
+    ap.add_argument("--observer", default=None, metavar="ALPHA,BETA[,GAMMA]",
+                    help="controller.feedforward_velocity_observer (roa11)")
+    ap.add_argument("--recovery", type=int, default=None, metavar="N",
+                    help="controller.feedforward_recovery_frames (roa11)")
+    ap.add_argument("--fade-up", type=float, default=None, metavar="A",
+                    help="controller.feedforward_fade_up_m_s2 (roa11)")
+    ap.add_argument("--fade-mismatch", default=None, metavar="FULL,ZERO",
+                    help="controller.feedforward_fade_mismatch_m_s instead of ff+'s 0.2,0.6")
+    ap.add_argument("--seed", type=int, default=0, help="the start's perturbation (0: none)")
+    ap.add_argument("--rung", choices=("model", "vision"), default="model",
+                    help="vision: rendered frames through the companion's vision (slow)")
     a = ap.parse_args()
     print(f"command: python bench/line_stops.py --duration {a.duration:g} --scenario "
-          f"{a.scenario} --paths '{a.paths}' --every {a.every:g}{' --plain' if a.plain else ''}")
+          f"{a.scenario} --paths '{a.paths}' --every {a.every:g}{' --plain' if a.plain else ''}"
+          + (" --roa10" if a.roa10 else "")
+          + "".join(f" --{k.replace('_', '-')} {v}" for k, v in
+                    (("observer", a.observer), ("recovery", a.recovery),
+                     ("fade_up", a.fade_up), ("fade_mismatch", a.fade_mismatch))
+                    if v is not None)
+          + (f" --seed {a.seed}" if a.seed else "")
+          + (f" --rung {a.rung}" if a.rung != "model" else ""))
     roa.args_scenario[0] = a.scenario
     roa.args_scenario[1] = None if a.plain else 0.05
     roa.args_scenario[2] = {"loss": True, "reacquire": not a.plain, "visibility": not a.plain,
                             "limit_speed": None if a.plain else 1.0,
                             "search_after": None if a.plain else 0.3,
-                            "fade_mismatch": None if a.plain else [0.2, 0.6],
+                            "fade_mismatch": None if a.plain else
+                            [float(x) for x in (a.fade_mismatch or "0.2,0.6").split(",")],
                             "settle_law": None, "fade_down": None, "limiter": None,
-                            "vis_margin": None, "leader_motion": None,
-                            "leader_speed_max": None}
+                            "vis_margin": None,
+                            "leader_motion": "estimate" if a.roa10 else None,
+                            "leader_speed_max": 1.0 if a.roa10 else None,
+                            "fade_up": a.fade_up, "recovery": a.recovery,
+                            "observer": None if a.observer is None else
+                            [float(x) for x in a.observer.split(",")]}
     for name in a.paths.split(","):
-        _args, cls, rms, wall, _r = roa._one(("model", name, 5.0, 0.0, math.pi, 0.0,
-                                              a.duration, 0))
+        _args, cls, rms, wall, _r = roa._one((a.rung, name, 5.0, 0.0, math.pi, 0.0,
+                                              a.duration, a.seed))
         log, sc = roa.LAST["log"], roa.LAST["sc"]
         d = sc.follow.desired_height_m
         x_s = np.array([0.0, 0.0, d])
