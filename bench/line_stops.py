@@ -3,6 +3,7 @@
     python bench/line_stops.py [--duration 24] [--scenario leader-follow-ff]
                                [--paths 'line stops,line stops straight,...'] [--every 1.0]
                                [--roa10] [--observer A,B[,G]] [--recovery N] [--fade-up A]
+                               [--observer-drift TAU]
                                [--fade-mismatch FULL,ZERO] [--seed S] [--rung model|vision]
                                [--plain]
 
@@ -56,6 +57,8 @@ def main():
                     help="controller.feedforward_recovery_frames (roa11)")
     ap.add_argument("--fade-up", type=float, default=None, metavar="A",
                     help="controller.feedforward_fade_up_m_s2 (roa11)")
+    ap.add_argument("--observer-drift", type=float, default=None, metavar="TAU",
+                    help="controller.feedforward_observer_drift_s (roa12)")
     ap.add_argument("--fade-mismatch", default=None, metavar="FULL,ZERO",
                     help="controller.feedforward_fade_mismatch_m_s instead of ff+'s 0.2,0.6")
     ap.add_argument("--seed", type=int, default=0, help="the start's perturbation (0: none)")
@@ -67,7 +70,8 @@ def main():
           + (" --roa10" if a.roa10 else "")
           + "".join(f" --{k.replace('_', '-')} {v}" for k, v in
                     (("observer", a.observer), ("recovery", a.recovery),
-                     ("fade_up", a.fade_up), ("fade_mismatch", a.fade_mismatch))
+                     ("fade_up", a.fade_up), ("fade_mismatch", a.fade_mismatch),
+                     ("observer_drift", a.observer_drift))
                     if v is not None)
           + (f" --seed {a.seed}" if a.seed else "")
           + (f" --rung {a.rung}" if a.rung != "model" else ""))
@@ -83,6 +87,7 @@ def main():
                             "leader_motion": "estimate" if a.roa10 else None,
                             "leader_speed_max": 1.0 if a.roa10 else None,
                             "fade_up": a.fade_up, "recovery": a.recovery,
+                            "observer_drift": a.observer_drift,
                             "observer": None if a.observer is None else
                             [float(x) for x in a.observer.split(",")]}
     for name in a.paths.split(","):

@@ -14,6 +14,7 @@ diverged.
                                          [--leader-motion none|fed|estimate]
                                          [--leader-speed-max V]
                                          [--fade-up A] [--observer A,B[,G]] [--recovery N]
+                                         [--observer-drift TAU]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -34,7 +35,9 @@ vtrack/companion/reacquire.py) and ``--visibility`` ``controller.visibility``
 roa8 single factor; ``--vis-margin`` its ``margin_px``; ``--leader-motion`` and
 ``--leader-speed-max`` its roa10 ``leader_motion`` and ``leader_speed_max_m_s``;
 ``--fade-up``, ``--observer``, ``--recovery`` the roa11 feed-forward keys
-``controller.feedforward_fade_up_m_s2``, ``_velocity_observer``, ``_recovery_frames``).  With ``--loss`` a run whose follow ended (stopped, or the
+``controller.feedforward_fade_up_m_s2``, ``_velocity_observer``, ``_recovery_frames``;
+``--observer-drift`` roa12's ``controller.feedforward_observer_drift_s``; with
+``$VTRACK_ROA_KEEP`` = a folder each SITL flight's run folder is kept there).  With ``--loss`` a run whose follow ended (stopped, or the
 search gave up) is **lost**; the table also counts the re-acquisitions.
 
 ``--rung sitl`` flies each start as ``sitl run`` does (vehicle and companion as separate
@@ -202,6 +205,8 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["feedforward_velocity_observer"] = list(opts["observer"])
     if opts.get("recovery"):
         c["feedforward_recovery_frames"] = int(opts["recovery"])
+    if opts.get("observer_drift"):
+        c["feedforward_observer_drift_s"] = float(opts["observer_drift"])
     if opts.get("search_after") and opts["reacquire"]:
         c["reacquire"] = dict(c.get("reacquire", {}), search_after_s=opts["search_after"])
     if opts.get("settle_law") and opts["reacquire"]:
@@ -245,6 +250,12 @@ def _sitl(args):
                         "--no-progress", "--no-report"], env=env, cwd=d,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=3600)
         wall = time.perf_counter() - t0
+        keep = os.environ.get("VTRACK_ROA_KEEP")  # a folder: keep each flight's run there
+        if keep:
+            import shutil
+            name = f"{path_name}_{height:g}_{lateral:g}_{yaw_off:.2f}_{tilt:g}_s{seed}"
+            shutil.copytree(Path(d) / "run", Path(keep) / name.replace(" ", "-"),
+                            dirs_exist_ok=True)
         try:
             s = json.loads((Path(d) / "run" / "summary.json").read_text())
         except (OSError, ValueError):
@@ -313,6 +324,8 @@ def _one(args):
         c = dataclasses.replace(c, feedforward_velocity_observer=list(opts["observer"]))
     if opts.get("recovery"):
         c = dataclasses.replace(c, feedforward_recovery_frames=int(opts["recovery"]))
+    if opts.get("observer_drift"):
+        c = dataclasses.replace(c, feedforward_observer_drift_s=float(opts["observer_drift"]))
     if opts.get("search_after"):
         c = dataclasses.replace(c, reacquire=dataclasses.replace(
             c.reacquire, search_after_s=opts["search_after"]))
@@ -411,6 +424,9 @@ def main():
     ap.add_argument("--recovery", type=int, default=None, metavar="N",
                     help="controller.feedforward_recovery_frames (release the mismatch hold "
                     "after N agreeing frames, roa11)")
+    ap.add_argument("--observer-drift", type=float, default=None, metavar="TAU",
+                    help="controller.feedforward_observer_drift_s (the law's estimator "
+                    "propagated with the observer's rates, pulled to it over TAU s, roa12)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -429,12 +445,13 @@ def main():
                         "leader_speed_max": a.leader_speed_max, "fade_up": a.fade_up,
                         "observer": None if a.observer is None else
                         [float(x) for x in a.observer.split(",")],
-                        "recovery": a.recovery}
+                        "recovery": a.recovery, "observer_drift": a.observer_drift}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
                              "settle_law", "fade_down", "limiter", "vis_margin", "leader_motion", "leader_speed_max",
-                             "tilts", "cells", "fade_up", "observer", "recovery")
+                             "tilts", "cells", "fade_up", "observer", "recovery",
+                             "observer_drift")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
     extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"

@@ -572,3 +572,78 @@ def test_fade_down_key_reaches_the_slew_and_is_validated():
         t["controller"]["feedforward_fade_down_m_s2"] = bad
         with pytest.raises(scenario.ScenarioError, match="feedforward_fade_down_m_s2"):
             scenario.parse(t)
+
+
+def _fly_estimate_error(v_of_t, T, g, d=10.0):
+    """As _fly; returns (t, d*·‖x̄_h estimated − x̄_h true‖ m) per 4 ms: what the law's
+    estimator misses of the position (the law acts on the estimate)."""
+    est = RelativePoseEstimator(d, gain=0.04, drift_gain=0.005, spread_s=2 / 30)
+    src = LeaderFeedForward()
+    R_I_C = R_F_C(0.0, 0.0)
+    x_C, x_L = np.array([0.0, 0.0, -d]), np.zeros(3)
+    dt, next_frame, out = 1 / 250, 0.0, []
+    for k in range(int(T / dt) + 1):
+        t = k * dt
+        est.on_telemetry(Telemetry(t, np.zeros(3), np.zeros(3), 0.0, 0.0))
+        xh = (R_I_C.T @ (x_L - x_C) - np.array([0.0, 0.0, d])) / d  # (15), (30)
+        if t + 1e-9 >= next_frame:
+            next_frame += 1 / 30
+            est.on_measurement(t, np.eye(3), xh)
+        src.step(g, t, est, np.eye(3), 0.0, 0.0)
+        out.append((t, d * float(np.linalg.norm(est.estimate(t)[1] - xh))))
+        x_L = x_L + np.asarray(v_of_t(t), float) * dt
+    return np.array(out)
+
+
+def test_the_observer_drift_keeps_the_law_s_estimate_on_a_ramping_leader():
+    """controller.feedforward_observer_drift_s τ (roa12): a leader ramping 0 → 0.8 m/s at
+    0.5 m/s² and back to 0 (a line with stops as a ground vehicle drives it).  The law's
+    estimator with its own drift (α 0.04, β 0.005) lets x̄_h lag by ≈ 0.16 m during the
+    ramps (a T² (1 − α)/β ≈ 0.11 m in steady state, more through its underdamped
+    transient); the observer's velocity alone (τ = 0) does not change that; with τ = 0.3 s
+    it is within 0.05 m, and the drift rates move as rates (no step of x̄_h)."""
+    u = V / np.linalg.norm(V)
+    ramp = lambda t: u * (min(max(t - 6.0, 0.0) * 0.5, 0.8)  # noqa: E731
+                          - min(max(t - 10.0, 0.0) * 0.5, 0.8))
+    own = _fly_estimate_error(ramp, 14.0, OBS)
+    drv = _fly_estimate_error(ramp, 14.0, dataclasses.replace(OBS, observer_drift=0.3))
+    w = own[:, 0] >= 6.0
+    assert own[w, 1].max() > 0.12
+    assert drv[w, 1].max() < 0.05
+    assert np.sqrt(np.mean(drv[w, 1] ** 2)) < 0.4 * np.sqrt(np.mean(own[w, 1] ** 2))
+    # before the observer has 30 frames the estimator keeps its own drift: the same bits
+    early = own[:, 0] < 0.9
+    assert np.array_equal(own[early, 1], drv[early, 1])
+    # off (τ = 0) and without an observer it is the behaviour before
+    base = _fly_estimate_error(ramp, 8.0, Gains(feedforward="velocity", observer_drift=0.3))
+    assert np.array_equal(base[:, 1], _fly_estimate_error(ramp, 8.0,
+                                                          Gains(feedforward="velocity"))[:, 1])
+
+
+def test_drive_drift_is_a_rate_toward_the_observer():
+    """leader_velocity.drive_drift: the estimator takes the observer's drift plus its
+    pose difference over τ (x̄_h in 1/s, R̄ in rad/s, frame C)."""
+    from vtrack.companion.estimator.leader_velocity import drive_drift
+    e, o = (RelativePoseEstimator(10.0, gain=0.04, drift_gain=0.005) for _ in range(2))
+    for est, R, x in ((e, np.eye(3), np.zeros(3)),
+                      (o, rot_z(0.03), np.array([0.02, -0.01, 0.0]))):
+        est.on_telemetry(Telemetry(0.0, np.zeros(3), np.zeros(3), 0.0, 0.0))
+        est.on_measurement(0.0, R, x)
+    o.x_drift, o.w_drift = np.array([0.05, 0.0, 0.0]), np.array([0.0, 0.0, 0.01])
+    drive_drift(e, o, 0.0, 0.5)
+    assert np.allclose(e.x_drift, [0.05 + 0.04, -0.02, 0.0])
+    assert np.allclose(e.w_drift, [0.0, 0.0, 0.01 + 0.06])
+    x0 = e.xbar_h.copy()
+    drive_drift(e, o, 0.0, 0.0)  # τ = 0: nothing
+    assert np.allclose(e.x_drift, [0.09, -0.02, 0.0]) and np.array_equal(e.xbar_h, x0)
+
+
+def test_the_observer_drift_key_defaults_off_and_is_validated():
+    c = scenario.parse(scenario.load_table("leader-follow-ff")[0]).controller
+    assert c.feedforward_observer_drift_s == 0.0
+    t, _ = scenario.load_table("leader-follow-ff")
+    t["controller"]["feedforward_observer_drift_s"] = 0.3
+    assert Gains.from_scenario(scenario.parse(t)).observer_drift == 0.3
+    t["controller"]["feedforward_observer_drift_s"] = -1.0
+    with pytest.raises(scenario.ScenarioError):
+        scenario.parse(t)

@@ -282,6 +282,14 @@ class Controller:
     # frames in a row agree with the estimate (mismatch below the fade's full end) instead
     # of decaying over 1 s (0 = the hold, as before).  leader_velocity.py.
     feedforward_recovery_frames: int = _f(0, ge=0, le=300)
+    # Not in the seed (issue 15, roa12), with feedforward_velocity_observer set: τ > 0 (s)
+    # makes the law's relative-pose estimator propagate R̄, x̄_h with the observer's drift
+    # rates plus a pull toward the observer's own R̄, x̄_h over τ (a rate, never a step),
+    # once the observer has seen 30 frames since (re)acquisition; 0 = its own drift, as
+    # before.  Its own (α 0.04, β 0.005) leaves x̄_h ≈ a T² (1 − α)/β ≈ 0.11 m behind a
+    # leader ramping at a = 0.5 m/s², which the law does not see (leader_velocity.py
+    # drive_drift; docs/REACQUIRE.md, roa12).
+    feedforward_observer_drift_s: float = _f(0.0, ge=0.0, le=10.0)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)

@@ -142,8 +142,11 @@ class LeaderFeedForward:
             self.vel.lim = self.fed.lim = self.lim
         obs = tuple(getattr(g, "velocity_observer", ())) or None  # roa11
         rec = int(getattr(g, "recovery_frames", 0))
-        if (obs, rec) != (self.vel.observer_gains, self.vel.recovery_frames):
-            self.vel = LeaderVelocity(self.lim, observer=obs, recovery_frames=rec)
+        drv = float(getattr(g, "observer_drift", 0.0)) if obs is not None else 0.0  # roa12
+        if (obs, rec, drv) != (self.vel.observer_gains, self.vel.recovery_frames,
+                               self.vel.drive_estimator):
+            self.vel = LeaderVelocity(self.lim, observer=obs, recovery_frames=rec,
+                                      drive_estimator=drv)
             self.vel_vis = LeaderVelocity(self.lim) if obs is not None else None
         if self.vel_vis is not None:
             self.vel_vis.lim = self.lim

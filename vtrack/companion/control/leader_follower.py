@@ -73,6 +73,7 @@ class Gains:
     fade_up: float = 0.25
     velocity_observer: tuple = ()
     recovery_frames: int = 0
+    observer_drift: float = 0.0  # controller.feedforward_observer_drift_s τ (roa12; 0 = off)
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -86,7 +87,8 @@ class Gains:
                    c.position_error_limit_speed_m_s,
                    tuple(c.feedforward_fade_mismatch_m_s), c.feedforward_fade_down_m_s2,
                    c.rate_limit_shape == "vector", c.feedforward_fade_up_m_s2,
-                   tuple(c.feedforward_velocity_observer), c.feedforward_recovery_frames)
+                   tuple(c.feedforward_velocity_observer), c.feedforward_recovery_frames,
+                   c.feedforward_observer_drift_s)
 
 
 def _sinc(x):

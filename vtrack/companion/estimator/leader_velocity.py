@@ -36,7 +36,7 @@ import numpy as np
 
 from vtrack.companion.control.feedforward import FadeLimits, confidence
 
-__all__ = ["LeaderVelocity", "Observer"]
+__all__ = ["LeaderVelocity", "Observer", "drive_drift"]
 
 
 class Observer:
@@ -94,6 +94,40 @@ class Observer:
         return True
 
 
+def drive_drift(est, obs_est, t: float, tau: float) -> None:
+    """The law's estimator ``est`` propagates with the observer's rates (roa12; both
+    :class:`RelativePoseEstimator`, rates in the camera frame C) plus a pull toward the
+    observer's estimate at time t over ``tau`` s:
+
+        x_drift = x_drift_obs + (x̄_h,obs − x̄_h) / τ            (1/s; the leader's term of (34) / d*)
+        w_drift = w_drift_obs + log(R̄_obs R̄ᵀ) / τ             (rad/s; ω_IL^C of (25))
+
+    so from now on ``est`` carries the observer's v̂_L, ω̂_IL in its propagation (_prop) and
+    converges to the observer's R̄, x̄_h with time constant τ as a rate, never as a step
+    (each step of R̄ or x̄_h is a torque kick through (58)).  Its own β learning restarts
+    from these at its next frame and is overwritten at the next call.
+
+    Why: the estimator's own drift is an α-β filter, α = 0.04, β = 0.005 per frame
+    (T = 1/30 s; ω_n = √β/T = 2.1 rad/s, ζ = α/(2√β) = 0.28).  Against a leader ramping at
+    a its steady-state errors are e_v = a T (α/β − ½) ≈ 0.125 m/s and, in x̄_h,
+    e_x = a T² (1 − α)/β /d*: d* e_x ≈ 0.107 m at a = 0.5 m/s², what the law does not see
+    (and more through the transient of a 1.6 s ramp: underdamped).  Handing it only the
+    observer's velocity does not remove that: with a velocity error e_v its α corrections
+    leave e_v T (1 − α)/α ≈ 0.10 m for the observer's e_v ≈ 0.13 m/s.  The observer
+    ([0.25, 0.03]) has d* e_x = a T² (1 − α)/β ≈ 0.014 m; with the pull the estimator
+    follows that within τ, the frames' noise low-passed by τ on top of the observer's α."""
+    o = obs_est.estimate(t)
+    e = est.estimate(t)
+    if o is None or e is None or tau <= 0:
+        return
+    from vtrack.geometry.so3 import log_so3
+    Ro, xo = o
+    Re, xe = e
+    est.x_drift = np.asarray(obs_est.x_drift, float) + (np.asarray(xo, float) -
+                                                        np.asarray(xe, float)) / tau
+    est.w_drift = np.asarray(obs_est.w_drift, float) + log_so3(Ro @ Re.T) / tau
+
+
 class LeaderVelocity:
     """Reads a :class:`RelativePoseEstimator` each control period: (v̂_L^I, ω̂_IL^I, c).
 
@@ -102,14 +136,20 @@ class LeaderVelocity:
     ``recovery_frames`` N > 0: the mismatch's held peak is released once N frames in a row
     show a mismatch below ``mismatch_full_m_s`` — the estimate agrees with the frames
     again — instead of decaying over ``mismatch_hold_s`` (0: the hold, as before).
+    ``drive_estimator`` τ > 0 (roa12, key ``controller.feedforward_observer_drift_s``;
+    needs ``observer``): once the observer has seen ``lim.frames_full`` frames since
+    (re)acquisition, :func:`drive_drift` sets the drift rates of the estimator it follows
+    each call, so the law's R̄, x̄_h are propagated with the observer's v̂_L, ω̂_IL and pulled
+    toward its R̄, x̄_h over τ.
     """
 
     def __init__(self, lim: FadeLimits = FadeLimits(), ema_frames: float = 8.0,
-                 observer=None, recovery_frames: int = 0):
+                 observer=None, recovery_frames: int = 0, drive_estimator: float = 0.0):
         self.lim = lim
         self.k_ema = 2.0 / (ema_frames + 1.0)
         self.observer_gains = tuple(observer) if observer else None
         self.recovery_frames = int(recovery_frames)
+        self.drive_estimator = float(drive_estimator)
         self.obs = None  # Observer, made at the first valid estimate
         self._src = None  # the estimator it follows (a fresh one after a search: restart)
         self.frames = 0  # frames used since the pattern was (re)acquired
@@ -124,7 +164,7 @@ class LeaderVelocity:
 
     def reset(self):
         self.__init__(self.lim, 2.0 / self.k_ema - 1.0, self.observer_gains,
-                      self.recovery_frames)
+                      self.recovery_frames, self.drive_estimator)
 
     def _on_frame(self, est, t_exp: float):
         gap = math.inf if self.t_frame is None else t_exp - self.t_frame
@@ -170,6 +210,8 @@ class LeaderVelocity:
                 return self.v_L_I, self.w_L_I, 0.0
         if src.t_meas is not None and src.t_meas != self.t_frame:
             self._on_frame(src, src.t_meas)
+        if self.drive_estimator > 0 and src is not est and self.frames >= self.lim.frames_full:
+            drive_drift(est, src, t, self.drive_estimator)
         R_I_C = np.asarray(R_I_C, dtype=float)
         self.v_L_I = R_I_C @ (src.d_star * np.asarray(src.x_drift, float))
         self.w_L_I = R_I_C @ np.asarray(src.w_drift, float)
