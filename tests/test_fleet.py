@@ -466,15 +466,15 @@ def test_sitl_fleet_bad_input_is_one_line_and_exit_2(argv, words, capsys):
 
 
 def test_a_vehicles_input_and_acks_wake_the_worlds_wait_and_are_served():
-    """The world's one wait (the shared event of every vehicle's ack channel) is woken by
-    a vehicle's ``clock/ack`` and by its ``mavlink/in`` (so it need not poll every 1 ms),
-    both delivered by zenoh's receiving thread; the input is then drained and applied."""
-    import threading
-
+    """The world's one wait (_AckHub: every vehicle's ``clock/ack`` on one wildcard
+    subscriber into a HandoffChannel) is woken by a vehicle's ``clock/ack`` and by its
+    ``mavlink/in`` (so it need not poll every 1 ms), both delivered by zenoh's receiving
+    thread; the input is then drained and applied, and the ack reaches its own vehicle's
+    queue only (sorted by the sample's key)."""
     from pymavlink.dialects.v20 import common as mavlink
 
     from vtrack.config.fleet import follower_scenarios
-    from vtrack.vehicle.fleet import FleetSim, _Port
+    from vtrack.vehicle.fleet import FleetSim, _AckHub, _Port
     from vtrack.wire import keys
     from vtrack.wire.session import open_session
 
@@ -482,8 +482,8 @@ def test_a_vehicles_input_and_acks_wake_the_worlds_wait_and_are_served():
     ep = f"tcp/127.0.0.1:{free_port()}"
     world = open_session([ep])
     client = open_session(connect=[ep])
+    wake = _AckHub(world, keys.DEFAULT_FLEET, [s.sysid for s in fl.sims])
     try:
-        wake = threading.Event()
         ports = [_Port(world, sim, keys.DEFAULT_FLEET, [], wake) for sim in fl.sims]
         assert all(p.frames_due() == 0 for p in ports)
         ports[1].open_tick(0, time.perf_counter())
@@ -504,8 +504,17 @@ def test_a_vehicles_input_and_acks_wake_the_worlds_wait_and_are_served():
         assert any(b"\xfd" == r[:1] for r in fl.sims[1].replies())  # answered (COMMAND_ACK)
         pub_ack.put(json.dumps({"step": 0, "client": "companion"}))
         assert wake.wait(10.0), "an ack did not wake the world's wait"
+        assert ports[0].acks.try_recv() is None  # vehicle 2's ack is not vehicle 1's
         assert ports[1].poll_acks(1, 30.0) is True  # tick 0 answered by its one client
+        # a latched wake: set while nobody waits, the next wait returns at once
+        wake.clear()
+        wake.set()
+        t0 = time.perf_counter()
+        assert wake.wait(5.0) and time.perf_counter() - t0 < 1.0
+        wake.clear()
+        assert not wake.is_set()
     finally:
+        wake.close()
         client.close()
         world.close()
 

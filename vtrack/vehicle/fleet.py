@@ -355,46 +355,98 @@ def load_vehicles(a):
     return follower_scenarios(table, str(path))
 
 
-class _SharedWake:
-    """A WakeChannel whose event is shared by every vehicle's ack channel, so one wait on
-    that event wakes on any vehicle's ack (vtrack/wire/wake.py).  The reader waits on the
-    event itself, clears it, then polls every channel: a channel holding an ack it may
-    not take yet (its vehicle is ahead) must not keep waking it."""
+class _AckHub:
+    """Every vehicle's ``clock/ack`` on one subscriber, and the world's one wait.
 
-    def __init__(self, event):
+    One wildcard subscriber (``<fleet>/vehicle/*/clock/ack``) into a
+    :class:`vtrack.wire.handoff.HandoffChannel`, as ``sitl vehicle``'s ack channel: zenoh's
+    receive thread queues an ack on the Rust side (no Python, no GIL on that thread; a
+    callback per vehicle took the GIL there for every ack, ≈ 1500 a second for three
+    followers), and the world's loop blocks in ``recv()``, which releases the GIL, until
+    any vehicle's ack, any ``mavlink/in`` sample (:meth:`set`, from zenoh's thread), a
+    finished render (:meth:`set`, from the render thread) or a UDP datagram (the channel's
+    waker, which select()s on ``sockets``) ends it.  Event-like for the loop and the
+    render pool: :meth:`set`, :meth:`wait`, :meth:`clear` (latched: a set while the loop
+    was busy ends its next wait at once).  The samples read are sorted into a queue per
+    vehicle by their key (:meth:`queue`: each vehicle's acks in their order); a key of no
+    vehicle of the fleet is counted (``foreign``) and dropped.  Bounded: the ring holds at
+    most 256 samples a vehicle (zenoh drops the oldest beyond), and the loop empties it
+    into the queues at every look; a queue holds what its vehicle has not read yet (the
+    acks of a vehicle held back by ``--lockstep-lead``: a tick's worth)."""
+
+    def __init__(self, session, fleet: str, sysids, sockets=()):
         import collections
-        self._q: collections.deque = collections.deque(maxlen=100000)
-        self._ev = event
 
-    def callback(self, sample) -> None:
-        self._q.append(sample)
-        self._ev.set()
+        from vtrack.wire.handoff import HandoffChannel
 
-    def handler(self):
-        """The zenoh handler: :meth:`callback` called directly on zenoh's receiving thread
-        (``Callback(..., indirect=False)``, as ``sitl vehicle``'s ack channel): zenoh-
-        python's default ran it on a Python thread of its own, one more wake-up between a
-        companion's ack and the world's loop at every hand-off.  The callback is a deque
-        append and an event set."""
-        import zenoh
+        self._pre, self._suf = keys.vehicle_prefix("", fleet), "/clock/ack"
+        self.ch = HandoffChannel(session, keys.key("clock/ack", "*", fleet),
+                                 capacity=256 * max(1, len(sysids)), sockets=sockets,
+                                 # a wildcard is not put on: wakes go to a key it matches
+                                 # that is no vehicle's (sysids are numbers)
+                                 wake_key=keys.key("clock/ack", "wake", fleet))
+        self._q = {str(s): collections.deque() for s in sysids}
+        self.foreign = 0
 
-        return zenoh.handlers.Callback(self.callback, indirect=False)
+    def queue(self, sysid: int) -> "_AckQueue":
+        return _AckQueue(self, self._q[str(sysid)])
 
-    def try_recv(self):
-        try:
-            return self._q.popleft()
-        except IndexError:
-            return None
+    def pump(self) -> None:
+        """Every sample the ring holds, into its vehicle's queue."""
+        ch, pre, suf = self.ch, self._pre, self._suf
+        while (smp := ch.try_recv()) is not None:
+            k = str(smp.key_expr)
+            q = self._q.get(k[len(pre):-len(suf)]) if k.startswith(pre) and \
+                k.endswith(suf) else None
+            if q is None:
+                self.foreign += 1
+            else:
+                q.append(smp)
+
+    # -- Event-like: the world's one wait --------------------------------------------------
+    def set(self) -> None:
+        self.ch.set()
+
+    def clear(self) -> None:
+        self.ch.clear()
+
+    def is_set(self) -> bool:
+        return self.ch.pending
 
     def wait(self, timeout: float) -> bool:
-        """For a reader of this one channel (vehicle_process._await_acks, which empties it
-        before each wait): a queued sample, or the next one from any vehicle."""
+        """Until an ack is queued, a :meth:`set` (True) or ``timeout`` s (False; late by up
+        to the channel's waker period, vtrack/wire/handoff.py)."""
+        if self.ch.pending:
+            return True
+        got = self.ch.wait(timeout)
+        return got or self.ch.pending
+
+    def close(self) -> None:
+        self.ch.close()
+
+
+class _AckQueue:
+    """One vehicle's acks from the :class:`_AckHub` (the reading interface of
+    vtrack.wire.bounded's channels: ``try_recv``, ``wait``)."""
+
+    def __init__(self, hub: _AckHub, q):
+        self._hub, self._q = hub, q
+
+    def try_recv(self):
+        if not self._q:
+            self._hub.pump()
+            if not self._q:
+                return None
+        return self._q.popleft()
+
+    def wait(self, timeout: float) -> bool:
+        """For a reader of this one vehicle (vehicle_process._await_acks, which empties it
+        before each wait): a queued ack, or the next sample or wake of any vehicle."""
         if self._q:
             return True
-        got = self._ev.wait(timeout)
-        self._ev.clear()
+        got = self._hub.wait(timeout)
+        self._hub.clear()
         return got
-
 
 
 class _RenderPool:
@@ -440,9 +492,11 @@ class _Port:
         self.pub_clock = session.declare_publisher(
             k("clock"), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH,
             congestion_control=zenoh.CongestionControl.BLOCK)
-        self.acks = _SharedWake(wake) if wake is not None else WakeChannel()
-        # on zenoh's receiving thread (no Python thread per ack), as sitl vehicle's
-        self.ack_sub = session.declare_subscriber(k("clock/ack"), self.acks.handler())
+        if wake is not None:  # the world's one ack subscriber, sorted by vehicle (_AckHub)
+            self.acks = wake.queue(sim.sysid)
+        else:
+            self.acks = WakeChannel()  # a subscriber of its own, called on zenoh's thread
+            self.ack_sub = session.declare_subscriber(k("clock/ack"), self.acks.handler())
         # mavlink/in, bounded as sitl vehicle's; each sample wakes the wait for acks as
         # an ack does (vehicle_process._in_channel), so that wait need not poll every 1 ms
         # for input (only the UDP sockets are not woken: 1 ms with UDP links)
@@ -691,26 +745,34 @@ def main(argv=None) -> int:
         print(f"sitl fleet: {_zenoh_error(e, listen)}", file=sys.stderr)
         return 2
     ports: list[_Port] = []
-    import threading
-    wake = threading.Event()
+    links_of: dict = {}
+    wake = None
     try:
         for sim in fleet.sims:
             i = sim.sysid - 1  # PX4 SITL instance
             try:
-                links = [] if a.no_udp else [UdpLink(("127.0.0.1", 14550 + i)),
-                                             UdpLink(("127.0.0.1", 14540 + i))]
+                links_of[sim.sysid] = [] if a.no_udp else [UdpLink(("127.0.0.1", 14550 + i)),
+                                                           UdpLink(("127.0.0.1", 14540 + i))]
             except OSError as e:
                 print(f"sitl fleet: MAVLink UDP: cannot open a socket ({e.strerror}); use "
                       "--no-udp", file=sys.stderr)
                 return 2
+        # every vehicle's acks on one subscriber, the world's one wait (_AckHub); its
+        # waker select()s on the UDP links, so a datagram ends the wait too
+        wake = _AckHub(session, a.fleet, [s.sysid for s in fleet.sims],
+                       sockets=[ln.sock for lk in links_of.values() for ln in lk])
+        for sim in fleet.sims:
+            links = links_of[sim.sysid]
             ports.append(_Port(session, sim, a.fleet, links, wake))
             print(f"sitl fleet: vehicle {sim.sysid}: " + endpoints_line(
                 listen, [ln.remote for ln in links]), file=sys.stderr, flush=True)
         return _run(a, fleet, ports, stop, wake)
     finally:
-        for p in ports:
-            for link in p.links:
+        for lk in links_of.values():
+            for link in lk:
                 link.close()
+        if wake is not None:
+            wake.close()
         session.close()
 
 
@@ -739,7 +801,7 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
     for p in ports:
         p.open_tick(0, now, pipe, period)
     lead = int(a.lockstep_lead)
-    poll_s = 0.001 if any(p.links for p in ports) else 0.02
+    poll_s = 0.02  # acks, inputs, renders and UDP datagrams end the wait (_AckHub)
     polls = 0
     boundary_pos: dict = {}  # step k (a multiple of sep_every) -> {sysid: x}
     while not stop["flag"]:
@@ -782,10 +844,9 @@ def _lockstep_overlapped(a, fleet, ports, stop, spt, truth_every, n_max, sep, se
         if not moved:
             while_waiting()
             if wake is not None:
-                # any vehicle's ack, mavlink/in sample or finished render (_RenderPool)
-                # wakes it at once; UDP sockets do not, so with UDP links every 1 ms;
-                # else every 20 ms (was 1 ms throughout: ≈ 2-8 empty wake-ups a tick;
-                # then 1 ms while a frame a tick counts was rendering)
+                # any vehicle's ack, mavlink/in sample, finished render (_RenderPool) or
+                # UDP datagram (the hub's waker) wakes it at once; else every 20 ms
+                # (late by up to the waker's 50 ms: the re-publishing and silence bounds)
                 wake.wait(poll_s)
                 wake.clear()
                 polls += 1
@@ -850,7 +911,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                 ok = _await_acks(p.acks, step_id, a.lockstep_clients, a.lockstep_timeout,
                                  stop, while_waiting, p.republish,
                                  p.released, attached=p.attached, lag=lag,
-                                 poll_s=0.001 if socks else 0.02)  # renders wake it
+                                 poll_s=0.02)  # renders and datagrams wake it (_AckHub)
                 if ok:
                     p.apply_attached(step_id - lag)
                 p.sim.stages.add("lockstep wait", time.perf_counter() - t_wait)

@@ -36,7 +36,17 @@ attached MAVLink (vtrack.vehicle.vehicle_process.MAX_ATTACHED), so the default 2
 reading interface as :class:`vtrack.wire.bounded.BoundedChannel`: ``try_recv()``,
 ``wait(timeout)``, ``len()`` (0 or 1: samples still in zenoh's ring are not counted).
 
-Order: one channel, one key: its samples arrive in order.  A sample of another key that
+One channel for many keys (``sitl fleet``'s world: every vehicle's ``clock/ack`` on one
+wildcard subscriber, ``<fleet>/vehicle/*/clock/ack``, the sample's key telling the
+vehicle): a wildcard cannot be put on, so ``wake_key`` names the concrete key its wake
+samples go to (one the wildcard matches).  :meth:`set` is a *latched* wake for such a
+reader, as ``threading.Event.set``: it wakes a blocked :meth:`wait` and, if none is
+blocked, makes the next one return at once (False) until :meth:`clear` — so a wake that
+comes between the reader's last look and its wait is not lost (a finished render the
+world must publish).  :meth:`wake` (``sitl vehicle``) is not latched.
+
+Order: one channel, one key: its samples arrive in order (one channel, many keys: each
+key's samples in order).  A sample of another key that
 a Python callback queues on the same receive thread (``mavlink/in`` before an ack on the
 same link) is queued before the ack reaches this ring, so a reader that has taken the ack
 finds the input queued already.
@@ -55,12 +65,14 @@ WAKER_PERIOD_S = 0.05  # how often the waker looks at a blocked reader (a timeou
 
 class HandoffChannel:
     def __init__(self, session, key: str, capacity: int = 256, sockets=(),
-                 period_s: float = WAKER_PERIOD_S):
+                 period_s: float = WAKER_PERIOD_S, wake_key: str | None = None):
         import zenoh
 
         if capacity < 2:
             raise ValueError("capacity must be at least 2 (a sample and a wake)")
         self._session, self._key = session, key
+        self._wake_key = wake_key or key  # where wake samples go (a wildcard key: wake_key)
+        self.pending = False  # set(): a latched wake, cleared by clear()
         self._local = zenoh.Locality.SESSION_LOCAL
         self._capacity = int(capacity)
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(self._capacity))
@@ -100,6 +112,9 @@ class HandoffChannel:
             self._deadline = time.perf_counter() + max(0.0, timeout)
             self._gen += 1
             self.waiting = True
+            if self.pending:  # a latched set() came before the wait (after waiting: race-free)
+                self.waiting = False
+                return False
             try:
                 s = self._sub.recv()  # releases the GIL while it blocks
             finally:
@@ -118,9 +133,19 @@ class HandoffChannel:
         if self.waiting:
             self._put_wake()
 
+    def set(self) -> None:
+        """A latched wake (as ``threading.Event.set``): ends a blocked :meth:`wait` or, if
+        none is blocked, the next one at once, until :meth:`clear`.  From any thread."""
+        self.pending = True
+        if self.waiting:
+            self._put_wake()
+
+    def clear(self) -> None:
+        self.pending = False
+
     def _put_wake(self):
         try:
-            self._session.put(self._key, b"", allowed_destination=self._local)
+            self._session.put(self._wake_key, b"", allowed_destination=self._local)
             self.wakes += 1
         except Exception:  # the session is closing
             pass
