@@ -462,15 +462,17 @@ def _flight_where(table_or_name, out: Path, duration: float) -> dict:
 
 def part_where(a):
     d1, d2 = (float(x) for x in a.durations.split(","))
-    cases = [("formation (3 followers)", fleet_table(followers(3))),
-             ("leader-follow (one sitl run)", "leader-follow")]
-    cases = [c for c, k in zip(cases, ("formation", "single")) if k in a.cases.split(",")]
+    cases = [("formation (3 followers)", fleet_table(followers(3)), "formation"),
+             ("a fleet of one follower", fleet_table(followers(1)), "fleet1"),
+             ("leader-follow (one sitl run)", "leader-follow", "single")]
+    cases = [c for c in cases if c[2] in a.cases.split(",")]
     with tempfile.TemporaryDirectory(prefix="bench-fleet-", dir=a.keep) as d:
         for rep in range(a.repeat):
-            for name, what in cases:
+            for name, what, tag in cases:
                 load = uptime()
-                short = _flight_where(what, Path(d) / f"s{rep}", d1)
-                long = _flight_where(what, Path(d) / f"l{rep}", d2)
+                # a folder per case: a case must not read another's exit summaries
+                short = _flight_where(what, Path(d) / f"{tag}-s{rep}", d1)
+                long = _flight_where(what, Path(d) / f"{tag}-l{rep}", d2)
                 dt = long["sim"] - short["sim"]
                 print(f"{name}: CPU s per simulated s, {d1:g} s and {d2:g} s flights' "
                       f"difference (RTF {long['rtf']:.2f}; the box's cores idle "
@@ -527,7 +529,8 @@ def main():
     ap.add_argument("--busy-ms", type=float, default=1.0, help="floor: busy ms a period")
     ap.add_argument("--durations", default="4,14", help="where: the two flights, simulated s")
     ap.add_argument("--cases", default="formation,single",
-                    help="where: formation, single (one sitl run leader-follow) or both")
+                    help="where: formation, fleet1 (a fleet of one follower), single (one "
+                         "sitl run leader-follow), comma-separated")
     ap.add_argument("--fleet-args", default="",
                     help="where: sitl run --fleet-args ARGS (a fleet's own options)")
     ap.add_argument("--threads", action="store_true",

@@ -284,6 +284,10 @@ def build_parser(prog="sitl fleet") -> argparse.ArgumentParser:
                     help="with --render-thread: the cameras spread over N worker threads "
                          "(vehicle i renders on thread i mod N, each camera's frames in "
                          "order); default 0: a thread per vehicle")
+    ap.add_argument("--switch-interval", type=float, default=0.0, metavar="S",
+                    help="the GIL's switch interval (sys.setswitchinterval) in lockstep: "
+                         "how long a thread woken by an ack may wait for the GIL while a "
+                         "render thread holds it; default 0: CPython's 5 ms")
     ap.add_argument("--camera-rate", type=float, help="frames per second (default: scenario's)")
     ap.add_argument("--truth-rate", type=float, default=50.0,
                     help="ground-truth samples per second per vehicle (default 50, 0 = off)")
@@ -307,6 +311,8 @@ def _check(a) -> str | None:
             return f"--{flag.replace('_', '-')} {v:g}: must be a finite number > 0"
     if a.count < 0 or (a.count and not 1 <= a.first_sysid <= 256 - a.count):
         return f"--count {a.count} from --first-sysid {a.first_sysid}: sysids are 1..255"
+    if not math.isfinite(a.switch_interval) or not 0 <= a.switch_interval <= 0.1:
+        return f"--switch-interval {a.switch_interval:g}: 0 (CPython's) or up to 0.1 s"
     if a.render_threads < 0:
         return f"--render-threads {a.render_threads}: 0 (a thread per vehicle) or more"
     if a.lockstep_clients < 1:
@@ -866,6 +872,8 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     late = Lateness()
     if a.clock == "realtime":
         a.tuning = _realtime_setup(a)
+    elif a.switch_interval > 0:
+        sys.setswitchinterval(a.switch_interval)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     result = 0
 
