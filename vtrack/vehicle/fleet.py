@@ -55,7 +55,7 @@ from vtrack.wire.lockstep import Tick, TickTelemetry, tel_stamp
 
 from .vehicle_process import (IN_BYTES, IN_SAMPLES, MAX_ATTACHED, UdpLink, _await_acks,
                               _in_channel, _param, _zenoh_error, default_endpoint,
-                              endpoints_line)
+                              endpoints_line, thread_cpu)
 
 __all__ = ["FleetSim", "Lateness", "build_parser", "main", "LATE_MS"]
 
@@ -875,6 +875,7 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
     elif a.switch_interval > 0:
         sys.setswitchinterval(a.switch_interval)
     wall0, cpu0 = time.perf_counter(), time.process_time()
+    threads0 = thread_cpu()
     result = 0
 
     socks = [ln.sock for p in ports for ln in p.links]
@@ -955,6 +956,8 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
         if p.held:
             p.publish(p.held)
         p.publish_frames(p.sim.take_frames())  # renders still in flight
+    threads1 = thread_cpu()  # (before the render threads end)
+    for p in ports:
         p.sim.stop_render_thread()
     for pool in pools:
         pool.shutdown(wait=True)
@@ -968,7 +971,13 @@ def _run(a, fleet: FleetSim, ports: list[_Port], stop, wake=None) -> int:
                "lockstep_polls": getattr(a, "lockstep_polls", 0),
                "switch_interval_s": sys.getswitchinterval(),
                # CPU seconds of this process (all threads): the cost, whatever the load
-               "cpu_time_s": time.process_time() - cpu0}
+               "cpu_time_s": time.process_time() - cpu0,
+               # the loop's CPU per thread (main, render0_0..., zenoh's rx/tx/..., the ack
+               # hub's handoff-waker), s, as sitl vehicle's exit summary
+               "thread_cpu_s": {n: round(v - threads0.get(n, 0.0), 3) for n, v in
+                                sorted(threads1.items(), key=lambda kv: -kv[1])},
+               # clock/ack samples on a key of no vehicle of this fleet (_AckHub)
+               "acks_foreign": getattr(wake, "foreign", 0)}
     if a.clock == "realtime":
         summary.update(late.as_dict())
         summary["physics_rate_hz"] = 1.0 / fleet.dt
