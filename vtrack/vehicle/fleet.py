@@ -711,6 +711,13 @@ def main(argv=None) -> int:
     if why:
         print(f"sitl fleet: {why}", file=sys.stderr)
         return 2
+    from vtrack.wire.images import one_opencv_thread
+
+    # one OpenCV thread, as sitl vehicle (vtrack/wire/images.py): the world's render
+    # threads are its parallelism; OpenCV's own pool (a worker per core) beside them only
+    # added CPU (docs/FLEET.md, turn 11: its workers ≈ 0.12 CPU s per simulated s for three
+    # cameras, the render threads dearer too).  The pixels are the same either way
+    one_opencv_thread()
     try:
         vehicles = load_vehicles(a)
         if not a.min_separation or a.lockstep_pipeline is None:
