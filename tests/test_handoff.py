@@ -92,6 +92,38 @@ def test_wake_ends_a_blocked_wait_without_a_sample_and_is_never_on_the_wire(sess
         sub.undeclare()
 
 
+def test_a_wildcard_channel_wakes_on_its_wake_key_and_set_is_latched(sessions):
+    """``sitl fleet``'s ack hub: one channel on ``…/*/ack`` (a wildcard is not put on, so
+    its wakes go to ``wake_key``); ``set()`` ends a blocked wait, and a ``set()`` while
+    nobody waits ends the next wait at once until ``clear()`` (as threading.Event)."""
+    a, b = sessions
+    ch = HandoffChannel(a, "ho/f/*/ack", wake_key="ho/f/wake/ack")
+    try:
+        ch.set()  # nobody waits: latched, nothing sent
+        assert ch.wakes == 0 and ch.pending
+        assert ch.wait(3600.0) is False  # returns at once (the latch), not a timeout
+        assert ch.wait(3600.0) is False  # still set
+        ch.clear()
+        t, out = _wait_in_thread(ch, 3600.0)
+        _until_blocked(ch)
+        ch.set()  # blocked: a wake sample on wake_key, which the wildcard matches
+        t.join(LIVE)
+        assert not t.is_alive() and out["r"] is False and ch.wakes == 1
+        ch.clear()
+        assert ch.try_recv() is None
+        pub = b.declare_publisher("ho/f/7/ack")
+        t, out = _wait_in_thread(ch, 3600.0)
+        _until_blocked(ch)
+        while t.is_alive():  # until the subscription has reached the other session
+            pub.put(b"ack")
+            t.join(0.05)
+        assert out["r"] is True
+        smp = ch.try_recv()
+        assert smp.payload.to_bytes() == b"ack" and str(smp.key_expr) == "ho/f/7/ack"
+    finally:
+        ch.close()
+
+
 def test_the_waker_ends_a_wait_past_its_deadline(sessions):
     a, _ = sessions
     ch = HandoffChannel(a, "ho/d/ack", period_s=0.01)

@@ -144,11 +144,13 @@ class HandoffChannel:
         self.pending = False
 
     def _put_wake(self):
+        # counted before the put: the woken reader may look at ``wakes`` before this
+        # thread runs again (tests/test_handoff.py's UDP case saw 0 under load)
+        self.wakes += 1
         try:
             self._session.put(self._wake_key, b"", allowed_destination=self._local)
-            self.wakes += 1
         except Exception:  # the session is closing
-            pass
+            self.wakes -= 1
 
     def _waker_loop(self):
         woken = -1  # the wait already woken (once each)
