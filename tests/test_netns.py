@@ -112,12 +112,17 @@ def test_vehicle_and_companion_in_separate_namespaces_through_a_router(two_netwo
         gs = GroundStation(session=session, sysid=1, timeout=10.0)
         hb = gs.wait_vehicle(30)
         assert hb.get_srcSystem() == 1
-        deadline = time.monotonic() + (60 if mode == "client" else 15)
+        deadline = time.monotonic() + 60
         state = None
         while time.monotonic() < deadline:
             state = gs.companion_state()  # the companion in B, its frames from A
             if state is not None and state.frames_in > 10:
                 break
+            if state is not None and mode == "peer":
+                # peer: the companion is up (its first answer, through the router); the
+                # vehicle's 30 frames a second, were they heard, pass 10 within about a
+                # second of it (client mode, even at a load of 12): 5 s more of none
+                deadline = min(deadline, time.monotonic() + 5.0)
             time.sleep(0.5)
         assert state is not None  # the ground station's query reached B through the router
         if mode == "client":

@@ -32,15 +32,19 @@ def test_wheel_installs_and_flies_outside_the_checkout(tmp_path):
     wheels = list(dist.glob("vtrack-*.whl"))
     assert len(wheels) == 1, wheels
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    # no pip of its own (ensurepip was a third of this test): the test interpreter's pip
+    # installs into it and checks it (``pip --python``, pip >= 22.3)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True,
+                   timeout=120)
     vpy = venv / "bin" / "python"
-    subprocess.run([str(vpy), "-m", "pip", "install", "-q", "--no-deps", str(wheels[0])],
+    pip = [sys.executable, "-m", "pip", "--python", str(vpy)]
+    subprocess.run(pip + ["install", "-q", "--no-deps", str(wheels[0])],
                    check=True, env=env, timeout=300)
     own = subprocess.run([str(vpy), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                          env=env, capture_output=True, text=True, check=True).stdout.strip()
     deps = sysconfig.get_paths()["purelib"]
     Path(own, "vtrack-test-deps.pth").write_text(deps + "\n")
-    check = subprocess.run([str(vpy), "-m", "pip", "check"], env=env, capture_output=True,
+    check = subprocess.run(pip + ["check"], env=env, capture_output=True,
                            text=True, timeout=120)
     assert check.returncode == 0, check.stdout + check.stderr
     work = tmp_path / "elsewhere"
