@@ -131,12 +131,20 @@ def _steady_lag(sc):
     return d_star * c.kr * np.linalg.norm(v + c.delta) / (c.kr * c.kp + 1.0)
 
 
-@pytest.mark.slow
-def test_model_rung_converges_to_the_laws_ultimate_bound():
+@pytest.fixture(scope="module")
+def model_14s():
+    """The model rung of track-circle for 14 s, flown once for this file's tests: its
+    first 6 s are those of a 6 s flight, sample for sample (nothing in it depends on the
+    duration; test_vision_rung_tracks_like_the_model_rung checks the times)."""
     from vtrack.ladder.model_tracking import run_track_model
 
+    return run_track_model(scenario.load("track-circle"), 14.0)
+
+
+@pytest.mark.slow
+def test_model_rung_converges_to_the_laws_ultimate_bound(model_14s):
     sc = scenario.load("track-circle")
-    log = run_track_model(sc, 14.0)
+    log = model_14s
     err = np.linalg.norm(log.x_F - log.x_d, axis=1)
     bound = _steady_lag(sc)  # 4.6 m for d* = 60 m
     assert err[0] > 9.0
@@ -159,20 +167,23 @@ def test_without_gravity_feedforward_the_seeds_tracker_settles_far_below_the_pat
     sc = scenario.load("track-circle")
     sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller,
                                                                 gravity_feedforward=ff))
-    log = run_track_model(sc, 12.0)
+    log = run_track_model(sc, 9.0)  # past 12 m from 6.5 s on (12.35 m at 9 s, 12.53 at 12)
     assert log.x_F[-1, 2] - log.x_d[-1, 2] > expect_below_m
 
 
 @pytest.mark.slow
-def test_vision_rung_tracks_like_the_model_rung():
+def test_vision_rung_tracks_like_the_model_rung(model_14s):
     """R̄, x̄_h from rendered frames through GroundVision at 30 Hz (estimator between
-    frames) and R̄_d, x̄_dh from rendered desired frames: the flight matches the model's."""
+    frames) and R̄_d, x̄_dh from rendered desired frames: the flight matches the model's
+    (its first 6 s: the module's 14 s model flight)."""
     from vtrack.ladder.model_tracking import run_track_model
 
     sc = scenario.load("track-circle")
-    m = run_track_model(sc, 6.0)
     v = run_track_model(sc, 6.0, vision=True)
-    em = np.linalg.norm(m.x_F - m.x_d, axis=1)
+    n = len(v.t)
+    assert np.array_equal(model_14s.t[:n], v.t)
+    m = model_14s
+    em = np.linalg.norm(m.x_F[:n] - m.x_d[:n], axis=1)
     ev = np.linalg.norm(v.x_F - v.x_d, axis=1)
     assert ev[0] > 9.0 and ev[-1] < 5.0
     assert np.max(np.abs(ev - em)) < 0.3, np.max(np.abs(ev - em))
