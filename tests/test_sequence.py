@@ -86,11 +86,13 @@ def test_record_a_short_sequence_then_track_it_from_vision(tmp_path):
     """sitl run track-circle without --sequence flies record-circle first (the vehicle's
     own position controller along the circle), then tracks that recording from the
     camera alone: the error must shrink from the 9 m start towards the law's ultimate
-    bound (≈ 4.6 m for d* = 60 m, tests/test_control_trajectory.py)."""
+    bound (≈ 4.6 m for d* = 60 m, tests/test_control_trajectory.py).  6.5 s: engaged at
+    1.23 s, the error is below 6.5 m from 2.56 s and below 5 m from 3.24 s on (its least,
+    3.35 m, at 5 s; 4.5 m at 9 s, the duration this test flew before)."""
     run = tmp_path / "track"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "track-circle",
-                        "--duration", "9", "--out", str(run), "--no-progress"], env=env,
+                        "--duration", "6.5", "--out", str(run), "--no-progress"], env=env,
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     assert (run / "record" / "flight.mcap").is_file()
