@@ -419,14 +419,17 @@ def test_each_vehicle_on_its_own_udp_ports_and_in_one_status_table():
                           "--listen", ep], env=ENV, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     try:
-        for sysid in (201, 202):
-            for base in (14550, 14540):
-                m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{base + sysid - 1}")
-                try:
-                    hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
-                finally:
-                    m.close()
+        # all four ports listened to at once: a 1 Hz HEARTBEAT waited for once, not
+        # once per port in turn
+        links = {(sysid, base): mavutil.mavlink_connection(f"udpin:127.0.0.1:{base + sysid - 1}")
+                 for sysid in (201, 202) for base in (14550, 14540)}
+        try:
+            for (sysid, base), m in links.items():
+                hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
                 assert hb is not None and hb.get_srcSystem() == sysid, (sysid, base)
+        finally:
+            for m in links.values():
+                m.close()
         gcs = [sys.executable, "-m", "vtrack.gcs.cli", "--connect", ep]
         r = subprocess.run(gcs + ["status", "--all", "--json"], env=ENV, capture_output=True,
                            text=True, timeout=60)
