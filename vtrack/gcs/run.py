@@ -3,8 +3,8 @@
 It writes the effective scenario (``--seed``/``--duration`` applied) into the run folder,
 starts ``sitl vehicle`` and ``sitl companion`` as separate OS processes over zenoh, renders
 the scenario's reference image there while they come up (before them on the standard
-link, whose companion is given it at start), and acts as the ground station: it asks the companion
-to record (``flight.mcap``, ``flight.tlog``) and issues the scenario's ``[[run.steps]]``
+link, whose companion is given it at start), and acts as the ground station: it asks the
+companion to record (``flight.mcap``, ``flight.tlog``) and issues the scenario's ``[[run.steps]]``
 (``gcs`` command lines) at their simulated times.  In lockstep (the default) it is a
 lockstep client itself: it holds the clock only at the steps it has scheduled (its acks
 carry ``"until"``, simulator/vehicle_process.py), so a run is reproducible and the
