@@ -1,10 +1,9 @@
 """``sitl run [SCENARIO]``: the whole SITL with one command.
 
-It writes the effective scenario (``--seed``/``--duration`` applied) into the run folder,
-starts ``sitl vehicle`` and ``sitl companion`` as separate OS processes over zenoh, renders
-the scenario's reference image there while they come up (before them on the standard
-link, whose companion is given it at start), and acts as the ground station: it asks the
-companion to record (``flight.mcap``, ``flight.tlog``) and issues the scenario's ``[[run.steps]]``
+It writes the effective scenario (``--seed``/``--duration`` applied) and the scenario's
+reference image into the run folder, starts ``sitl vehicle`` and ``sitl companion`` as
+separate OS processes over zenoh, and acts as the ground station: it asks the companion
+to record (``flight.mcap``, ``flight.tlog``) and issues the scenario's ``[[run.steps]]``
 (``gcs`` command lines) at their simulated times.  In lockstep (the default) it is a
 lockstep client itself: it holds the clock only at the steps it has scheduled (its acks
 carry ``"until"``, simulator/vehicle_process.py), so a run is reproducible and the
@@ -466,6 +465,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     from vtrack.wire.session import SessionError, open_session
     from vtrack.wire.lockstep import BadSample, holder_ack_due, parse_tick
 
+    if sc.mode in ("leader-follow", "track"):
+        _reference(sc, run_dir)
     mission = _Mission(sc) if sc.mode == "record" else None
     endpoint, lockstep, env, zc, py = _children_setup(a, sc)
     vcmd = py + ["vehicle", "--scenario", str(scen_path), "--sysid", str(a.sysid),
@@ -517,7 +518,6 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                                                   _preexec(), a.nice), a.rt_priority))
 
         if standard:  # the companion listens first: it sees the stream from its start
-            _reference(sc, run_dir)  # (on its command line)
             start("companion", ccmd)
             if not _wait_line(run_dir / "companion.log", "sitl companion: MAVLink",
                               children["companion"]):
@@ -526,10 +526,6 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
         else:
             start("vehicle", vcmd)
             start("companion", ccmd)
-            # rendered while the children start up (their imports take a second or
-            # two): the companion reads it only at the [[run.steps]] `reference load`
-            if sc.mode in ("leader-follow", "track"):
-                _reference(sc, run_dir)
         session = open_session(connect=[endpoint], config_file=a.zenoh_config)
         gs = GroundStation(session=session, sysid=a.sysid, timeout=10.0)
         clk = session.declare_subscriber(keys.key("clock", a.sysid),
