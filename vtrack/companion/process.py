@@ -257,6 +257,10 @@ def run_lockstep(comp, links, args, stop, stages):
 
 
 def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last_state):
+    from vtrack.wire.ticktrace import open_trace
+    trace = open_trace("companion")  # $VTRACK_TICK_TRACE (measuring): None when unset
+    ns = time.perf_counter_ns
+    w0 = last_put = 0
     while not stop.is_set():
         if links.serve_commands(comp):
             links.alive.busy_until(time.perf_counter())  # our own work is not silence
@@ -268,9 +272,14 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
                 if not _vehicle_lost(comp, links, args):
                     return
             t0 = time.perf_counter()
+            if trace is not None:
+                w0 = ns()
             links.clk.wait(IDLE_WAIT_S)  # woken by the tick at once
             stages.add("waiting for the clock", time.perf_counter() - t0)
             continue
+        if trace is not None:
+            t_in = ns()  # the tick in hand; began waiting (now, if it did not wait)
+            tr_row = [w0 if w0 > last_put else t_in, t_in, time.thread_time_ns()]
         tick = _tick_of(smp)
         if tick is None:
             links.bad += 1
@@ -316,8 +325,13 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
         stages.add("control", time.perf_counter() - t0)
         # the period's packets ride on the ack: one zenoh sample a tick (a put costs
         # 20-200 µs here), applied by the vehicle as it takes the ack
+        if trace is not None:
+            tr_row += [ns(), time.thread_time_ns()]  # ack put begins
         links.ack(last_tick, b"".join(packets))
         links.last_tick = last_tick  # commands stamped with this tick may be served now
+        if trace is not None:
+            last_put = ns()  # ack put returned
+            trace.rows.append([last_tick] + tr_row + [last_put])
         # vision after the ack, while the vehicle steps on (the log keeps this order): on
         # the worker thread, or here
         for data, meta, meta_json in new_frames:

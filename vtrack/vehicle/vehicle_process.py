@@ -489,9 +489,14 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     wall0 = time.perf_counter()
     cpu0 = thread_cpu()
     result = 0
+    from vtrack.wire.ticktrace import open_trace
+    trace = open_trace("vehicle") if lockstep else None  # $VTRACK_TICK_TRACE (measuring)
+    ns = time.perf_counter_ns
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
             step_id = sim.k // steps_per_tick
+            if trace is not None:
+                tr_row = [step_id, ns(), time.thread_time_ns()]  # the period before done
             n_due = 0
             if sim.render_pool is not None:
                 # render thread: this tick counts the frames exposed in the period before
@@ -515,8 +520,12 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             held.clear()
             tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"] + n_due,
                         pipeline, telemetry=True).to_json()
+            if trace is not None:
+                tr_row += [ns(), time.thread_time_ns()]  # tick put begins
             pub_clock.put(tick, attachment=tel_bytes)
             sim.stages.add("tick publish", time.perf_counter() - t_tick)
+            if trace is not None:
+                tr_row.append(ns())  # tick put returned
 
             def while_waiting():
                 # answer commands while the clock is held (a ground station that holds
@@ -555,6 +564,10 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                     stats["mavlink_in_attached"] += 1
                     sim.receive(blob)
             sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
+            if trace is not None:
+                # wait began, acks in hand and applied (wall, this thread's CPU)
+                tr_row += [int(t_wait * 1e9), ns(), time.thread_time_ns()]
+                trace.rows.append(tr_row)
             if not ok:
                 if not stop["flag"]:
                     stats["lockstep_timeouts"] += 1
