@@ -324,6 +324,8 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
                   f"the vehicle published never arrived; counted lost", file=sys.stderr,
                   flush=True)
             frames_seen = want
+        if trace is not None:
+            tr_row.append(ns())  # the tick's frames in hand
         t0 = time.perf_counter()  # (not a `with stages(...)`: ≈ 2 µs a tick less)
         packets = comp.tick(tick)
         stages.add("control", time.perf_counter() - t0)
@@ -335,7 +337,7 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
         links.last_tick = last_tick  # commands stamped with this tick may be served now
         if trace is not None:
             last_put = ns()  # ack put returned
-            trace.rows.append([last_tick] + tr_row + [last_put])
+            trace.rows.append([last_tick] + tr_row + [last_put, int(comp.vision_wait_s * 1e9)])
         # vision after the ack, while the vehicle steps on (the log keeps this order): on
         # the worker thread, or here
         for data, meta, meta_json in new_frames:

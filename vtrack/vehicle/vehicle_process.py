@@ -566,7 +566,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
             if trace is not None:
                 # wait began, acks in hand and applied (wall, this thread's CPU)
-                tr_row += [int(t_wait * 1e9), ns(), time.thread_time_ns()]
+                tr_row += [int(t_wait * 1e9), ns(), time.thread_time_ns(),
+                           int(sim.stages.s.get("waiting for the render", 0.0) * 1e9)]
                 trace.rows.append(tr_row)
             if not ok:
                 if not stop["flag"]:
