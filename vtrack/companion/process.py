@@ -247,11 +247,7 @@ def run_lockstep(comp, links, args, stop, stages):
         # interval: 5 ms by default, a tick's budget 4 ms of sim time
         sys.setswitchinterval(SWITCH_INTERVAL_S)
 
-        from vtrack.wire.sched import lower_this_thread
-
-        # below the control thread's priority: a tick wakes it at once (wire/sched.py)
-        comp.vision_pool = ThreadPoolExecutor(1, thread_name_prefix="vision",
-                                              initializer=lower_this_thread)
+        comp.vision_pool = ThreadPoolExecutor(1, thread_name_prefix="vision")
     try:
         _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last_state)
     finally:

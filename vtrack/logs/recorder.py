@@ -264,9 +264,6 @@ class FlightRecorder:
             self.busy_s += time.perf_counter() - t0
 
     def _writer(self):
-        from vtrack.wire.sched import lower_this_thread
-
-        lower_this_thread()  # below the lockstep loops' threads (vtrack/wire/sched.py)
         while True:
             with self._cv:
                 if not self._woken and not self._stopping:

@@ -99,11 +99,7 @@ class VehicleSim:
 
         self._hold_frames = hold
         self._own_pool = pool is None
-        from vtrack.wire.sched import lower_this_thread
-
-        # the render thread at a lower priority than the lockstep hand-offs (wire/sched.py)
-        self.render_pool = pool or ThreadPoolExecutor(1, thread_name_prefix="render",
-                                                      initializer=lower_this_thread)
+        self.render_pool = pool or ThreadPoolExecutor(1, thread_name_prefix="render")
 
     def stop_render_thread(self):
         if self.render_pool is not None:
