@@ -436,7 +436,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
     def publish_frames(frames):
         for fr in frames:
-            pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
+            if not fr.published:  # (the render thread's are put as they are encoded)
+                pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
             stats["frames"] += 1
             if sim.video is not None:
                 sim.video.push_jpeg(fr.jpeg, fr.meta.t_exposure_s)  # a queue put
@@ -460,6 +461,12 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     lockstep = args.clock == "lockstep"
     if getattr(args, "render_thread", False) and sim.camera is not None:
         sim.start_render_thread(hold=lockstep)  # lockstep: the ticks count them (below)
+        # each frame put by the render thread as soon as it is encoded, in order (one
+        # thread): a companion waiting for a frame its tick counts gets it then, not at
+        # this loop's next physics step (or after its wait for acks); this loop still
+        # joins the renders a tick counts before the next tick (take_frames), so every
+        # frame is on the wire before that tick, as before
+        sim.frame_sink = lambda fr: pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
     pipeline = lockstep and bool(getattr(args, "lockstep_pipeline", False))
     if lockstep:  # periods a client's commands apply late (0: not pipelined)
         stats["lockstep_lag"] = int(getattr(args, "lockstep_lag", 1) or 1) if pipeline else 0

@@ -86,6 +86,11 @@ class VehicleSim:
         self.render_pool = None
         self._own_pool = True  # the render pool is this vehicle's (shut down with it)
         self._in_flight: list = []  # (t_exposure, Future of a Frame or None), in order
+        # render thread: called there with each frame as soon as it is encoded (the
+        # shell publishes it from that thread: a frame the companion waits for need not
+        # wait for the main loop's next step); such frames come back from take_frames
+        # too, marked published (Frame.published), in order
+        self.frame_sink = None
         self._hold_frames = False  # lockstep: the shell takes them (take_frames) at ticks
 
     def start_render_thread(self, hold: bool = False, pool=None):
@@ -136,6 +141,10 @@ class VehicleSim:
         if fault == 2:  # 2 = corrupt frames: the JPEG cut short after its header
             fr = dataclasses.replace(fr, jpeg=fr.jpeg[:600])
         self.stages.add("camera render+encode", time.perf_counter() - t0)
+        sink = self.frame_sink
+        if sink is not None and self.render_pool is not None:  # (on the render thread)
+            sink(fr)
+            fr = dataclasses.replace(fr, published=True)
         return fr
 
     @property

@@ -24,6 +24,7 @@ __all__ = ["FrameMeta", "Frame", "CameraSensor", "encode_jpeg", "intrinsics_from
 class Frame:
     meta: FrameMeta
     jpeg: bytes
+    published: bool = False  # put on the wire already (by the render thread, vehicle_sim)
 
 
 def encode_jpeg(img: np.ndarray, quality: int) -> bytes:
