@@ -158,7 +158,7 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
                          "behind a second period of integration")
     ap.add_argument("--lockstep-frame-lag", type=int, default=None, metavar="N",
                     help="lockstep with the render thread: a frame exposed in period P is "
-                         "counted (and so published) by tick P + 1 + N (1 or 2; default: "
+                         "counted (and its render joined) by tick P + 1 + N (1 or 2; default: "
                          "$VTRACK_LOCKSTEP_FRAME_LAG, else 1).  2 gives a render two periods; "
                          "the run is the same as long as the companion's vision_latency_s "
                          "is at least N + 1 periods")
