@@ -158,7 +158,7 @@ def build_parser(prog="sitl vehicle") -> argparse.ArgumentParser:
                          "behind a second period of integration")
     ap.add_argument("--lockstep-frame-lag", type=int, default=None, metavar="N",
                     help="lockstep with the render thread: a frame exposed in period P is "
-                         "counted (and so published) by tick P + 1 + N (1 or 2; default: "
+                         "counted (and its render joined) by tick P + 1 + N (1 or 2; default: "
                          "$VTRACK_LOCKSTEP_FRAME_LAG, else 1).  2 gives a render two periods; "
                          "the run is the same as long as the companion's vision_latency_s "
                          "is at least N + 1 periods")
@@ -436,7 +436,8 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
     def publish_frames(frames):
         for fr in frames:
-            pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
+            if not fr.published:  # (the render thread's are put as they are encoded)
+                pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
             stats["frames"] += 1
             if sim.video is not None:
                 sim.video.push_jpeg(fr.jpeg, fr.meta.t_exposure_s)  # a queue put
@@ -460,6 +461,12 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     lockstep = args.clock == "lockstep"
     if getattr(args, "render_thread", False) and sim.camera is not None:
         sim.start_render_thread(hold=lockstep)  # lockstep: the ticks count them (below)
+        # each frame put by the render thread as soon as it is encoded, in order (one
+        # thread): a companion waiting for a frame its tick counts gets it then, not at
+        # this loop's next physics step (or after its wait for acks); this loop still
+        # joins the renders a tick counts before the next tick (take_frames), so every
+        # frame is on the wire before that tick, as before
+        sim.frame_sink = lambda fr: pub_cam.put(fr.jpeg, attachment=fr.meta.to_json())
     pipeline = lockstep and bool(getattr(args, "lockstep_pipeline", False))
     if lockstep:  # periods a client's commands apply late (0: not pipelined)
         stats["lockstep_lag"] = int(getattr(args, "lockstep_lag", 1) or 1) if pipeline else 0
@@ -489,9 +496,14 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
     wall0 = time.perf_counter()
     cpu0 = thread_cpu()
     result = 0
+    from vtrack.wire.ticktrace import open_trace
+    trace = open_trace("vehicle") if lockstep else None  # $VTRACK_TICK_TRACE (measuring)
+    ns = time.perf_counter_ns
     while not stop["flag"] and (n_max is None or sim.k < n_max):
         if args.clock == "lockstep" and sim.k % steps_per_tick == 0:
             step_id = sim.k // steps_per_tick
+            if trace is not None:
+                tr_row = [step_id, ns(), time.thread_time_ns()]  # the period before done
             n_due = 0
             if sim.render_pool is not None:
                 # render thread: this tick counts the frames exposed in the period before
@@ -515,8 +527,12 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
             held.clear()
             tick = Tick(step_id, int(round(sim.t * 1e9)), stats["frames"] + n_due,
                         pipeline, telemetry=True).to_json()
+            if trace is not None:
+                tr_row += [ns(), time.thread_time_ns()]  # tick put begins
             pub_clock.put(tick, attachment=tel_bytes)
             sim.stages.add("tick publish", time.perf_counter() - t_tick)
+            if trace is not None:
+                tr_row.append(ns())  # tick put returned
 
             def while_waiting():
                 # answer commands while the clock is held (a ground station that holds
@@ -555,6 +571,11 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                     stats["mavlink_in_attached"] += 1
                     sim.receive(blob)
             sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
+            if trace is not None:
+                # wait began, acks in hand and applied (wall, this thread's CPU)
+                tr_row += [int(t_wait * 1e9), ns(), time.thread_time_ns(),
+                           int(sim.stages.s.get("waiting for the render", 0.0) * 1e9)]
+                trace.rows.append(tr_row)
             if not ok:
                 if not stop["flag"]:
                     stats["lockstep_timeouts"] += 1
