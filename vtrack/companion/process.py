@@ -53,7 +53,7 @@ from vtrack.wire import keys
 from vtrack.companion.links import CommandWorker, Links, Liveness
 from vtrack.companion.realtime import run_realtime  # (real time: its own module)
 from vtrack.wire.lockstep import BadSample, parse_tick
-from vtrack.wire.timing import Stages
+from vtrack.wire.timing import Stages, thread_cpu
 
 __all__ = ["main", "build_parser", "make_companion", "Links", "run_lockstep", "run_realtime",
            "CommandWorker", "Liveness"]
@@ -248,9 +248,12 @@ def run_lockstep(comp, links, args, stop, stages):
         sys.setswitchinterval(SWITCH_INTERVAL_S)
 
         comp.vision_pool = ThreadPoolExecutor(1, thread_name_prefix="vision")
+    cpu0 = thread_cpu()
     try:
         _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last_state)
     finally:
+        # CPU of each thread over the loop, before the vision thread ends (the summary)
+        comp.thread_cpu_s = {n: round(v - cpu0.get(n, 0.0), 3) for n, v in thread_cpu().items()}
         if comp.vision_pool is not None:
             comp.vision_pool.shutdown(wait=True, cancel_futures=True)
             comp.vision_pool = None
@@ -367,6 +370,8 @@ def summary(comp, stages, links=None) -> dict:
          "exposure_to_command_ms": _percentiles(comp.exposure_to_command_ms),
          "stages": stages.as_dict(),
          "cpu_s": time.process_time()}  # this process, all threads, user + sys
+    if getattr(comp, "thread_cpu_s", None):
+        s["thread_cpu_s"] = comp.thread_cpu_s  # lockstep: each thread's CPU over the loop
     if comp.preempted:
         s["preempted"] = comp.preempted
     if links is not None and links.bad:

@@ -38,6 +38,7 @@ import time
 from vtrack.wire import keys
 from vtrack.wire.lockstep import Tick, TickTelemetry, tel_stamp
 from vtrack.wire.session import DEFAULT_ENDPOINT
+from vtrack.wire.timing import thread_cpu  # noqa: F401  (also this module's, for tests)
 
 __all__ = ["main", "build_parser", "default_endpoint"]
 
@@ -625,37 +626,6 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
         with open(args.stats_out, "w") as f:
             json.dump(summary, f, indent=2)
     return result
-
-
-def thread_cpu() -> dict:
-    """CPU seconds (user + sys) of each thread of this process by name, from
-    ``/proc/self/task/*/stat`` (Linux; {} elsewhere): ``main``, Python threads by their
-    ``threading`` name (``render_0``), others (zenoh's ``rx-0``, ``tx-0``, ...) by the
-    kernel's; threads of one name summed."""
-    import os
-    import threading
-
-    names = {t.native_id: t.name for t in threading.enumerate()}
-    names[threading.main_thread().native_id] = "main"
-    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-    out: dict = {}
-    try:
-        tids = os.listdir("/proc/self/task")
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            with open(f"/proc/self/task/{tid}/stat", "rb") as f:
-                stat = f.read()
-            # the name is in parentheses and may hold spaces: fields after the last ')'
-            comm = stat[stat.index(b"(") + 1:stat.rindex(b")")].decode(errors="replace")
-            fields = stat[stat.rindex(b")") + 2:].split()
-            cpu = (int(fields[11]) + int(fields[12])) / tick  # utime, stime
-        except (OSError, ValueError, IndexError):
-            continue
-        name = names.get(int(tid), comm)
-        out[name] = out.get(name, 0.0) + cpu
-    return out
 
 
 def _wait_for_go(sub_ack, timeout, stop, serve) -> float:
