@@ -154,4 +154,4 @@ def test_measuring_a_desired_sequence_tracks_the_markers_from_frame_to_frame():
     assert max(dR) < 3e-3 and np.max(np.abs(tracked.xbar_dh - full.xbar_dh)) < 2e-3
     assert vis.paths[0] == "detect" and vis.paths[12] == "detect"  # after the blank frame
     assert vis.paths.count("track") >= 20
-    assert vis._prev_small is None  # the live frames start from a full detection
+    assert vis._prev_img is None  # the live frames start from a full detection

@@ -140,7 +140,7 @@ class GroundVision:
                  min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0,
                  track: bool = True, redetect_every: int = 60, track_max_rms_px: float = 1.0,
                  min_verified: float = 0.6, track_search_px: float | None = 3.0,
-                 track_edge_samples: int = 16):
+                 track_edge_samples: int = 16, track_extrapolate: bool = True):
         self.ref = reference
         self.det = MarkerDetector(dictionary, min_side_px)
         self.min_side = min_side_px
@@ -152,6 +152,7 @@ class GroundVision:
         self.min_verified = min_verified
         self.track_search = track_search_px
         self.track_samples = int(track_edge_samples)
+        self.track_extrapolate = bool(track_extrapolate)
         self._ids = np.array(sorted(reference.markers), dtype=int)
         self._ref_quads = np.array([reference.markers[i] for i in self._ids]).reshape(-1, 4, 2)
         self._codes = marker_codes(self.det.dictionary, self._ids)
@@ -170,7 +171,7 @@ class GroundVision:
         h.update(repr((type(self).__module__, type(self).__qualname__, self.min_side,
                        self.min_markers, self.max_rms, self.track, self.redetect_every,
                        self.track_max_rms, self.min_verified, self.track_search,
-                       self.track_samples,
+                       self.track_samples, self.track_extrapolate,
                        tuple(r.size) if r.size is not None else None, r.d_star)).encode())
         for a in (self.det.dictionary.bytesList, self._ids, self._ref_quads, r.A, r.n_star):
             h.update(np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes())
@@ -178,9 +179,10 @@ class GroundVision:
 
     def reset(self):
         """Forget the last frame: the next one is searched by a full detection."""
-        self._prev_small = None  # last grey image at half resolution (LK's first frame)
+        self._prev_img = None  # last grey image (LK's first frame, at half resolution)
         self._prev_pts = None  # its inlier corners, M×2 px
         self._prev_ref = None  # their reference corners p_i*, M×2 px in F*
+        self._G = []  # G of (19) of the last two frames measured in a row, oldest first
         self._since_detect = 0
 
     def process(self, data: bytes, meta=None) -> VisionResult:
@@ -214,15 +216,24 @@ class GroundVision:
         before anything else and leaves the tracking state alone."""
         timing = {} if timing is None else timing
         check_exposure(img)
-        small = half_size(img) if self.track else None
-        if self.track and self._prev_small is not None and small.shape == self._prev_small.shape \
+        if self.track and self._prev_img is not None and img.shape == self._prev_img.shape \
                 and (self.redetect_every <= 0 or self._since_detect < self.redetect_every):
-            try:
-                r = self._tracked(img, small, A, timing)
+            r = None
+            if self.track_extrapolate and len(self._G) == 2:
+                try:
+                    r = self._tracked(img, self._extrapolated(), A, timing)
+                except VisionError:
+                    pass  # doubtful: the markers followed by LK decide
+            if r is None:
+                try:
+                    G = predict_collineation(half_size(self._prev_img), half_size(img),
+                                             self._prev_pts, self._prev_ref)
+                    r = self._tracked(img, G, A, timing)
+                except VisionError:
+                    pass  # doubtful or lost: a full detection decides
+            if r is not None:
                 self._since_detect += 1
                 return r
-            except VisionError:
-                pass  # doubtful or lost: a full detection decides
         t = time.perf_counter()
         try:
             found = self.det.detect(img)
@@ -232,18 +243,31 @@ class GroundVision:
                 raise VisionError(Reason.TOO_FEW_MARKERS, f"{len(ids)} shared with the "
                                   f"reference ({len(found)} seen)")
             quads = np.array([found[i] for i in ids]).reshape(-1, 4, 2)
-            r = self._measure(small, A, ids, quads, "detect", timing)
+            r = self._measure(img, A, ids, quads, "detect", timing)
         except VisionError:
             self.reset()
             raise
+        self._G = []  # a new start: no motion to extrapolate yet
+        self._keep()
         self._since_detect = 0
         return r
 
-    def _tracked(self, img, small, A, timing) -> VisionResult:
-        """The tracked path (module docstring of :mod:`.marker_track`, steps 1-4);
-        ``small``: ``img`` at half resolution, for LK."""
+    def _extrapolated(self) -> np.ndarray:
+        """The predicted G⁻ of (19) from the last two measured frames, at constant image
+        motion: the collineation from frame k−2 to k−1, G_{k−1} G_{k−2}⁻¹, applied once
+        more, G⁻ = G_{k−1} G_{k−2}⁻¹ G_{k−1} (scaled to G_{k−1}'s norm; the sign is
+        G_{k−1}'s, whose w is positive in front of the camera)."""
+        G2, G1 = self._G
+        G = G1 @ np.linalg.solve(G2, G1)
+        G *= np.linalg.norm(G1) / np.linalg.norm(G)
+        if float(np.median(self._prev_ref @ G[2, :2] + G[2, 2])) < 0:
+            G = -G  # w > 0 in front of the camera, as predict_collineation's
+        return G
+
+    def _tracked(self, img, G, A, timing) -> VisionResult:
+        """The tracked path (module docstring of :mod:`.marker_track`, steps 1-4) from
+        the predicted collineation ``G`` (LK's, or :meth:`_extrapolated`)."""
         t = time.perf_counter()
-        G = predict_collineation(self._prev_small, small, self._prev_pts, self._prev_ref)
         quads, w = project_quads(G, self._ref_quads)
         cand = np.flatnonzero(quads_in_view(quads, w, (img.shape[1], img.shape[0]),
                                             0.9 * self.min_side))
@@ -261,17 +285,25 @@ class GroundVision:
         if n_ok < max(self.min_markers, 1) or n_ok < self.min_verified * n_pred:
             raise VisionError(Reason.TOO_FEW_MARKERS, f"{n_ok} of {n_pred} predicted markers "
                               "confirmed")
-        r = self._measure(small, A, self._ids[cand[ok]], refined[ok], "track", timing,
+        r = self._measure(img, A, self._ids[cand[ok]], refined[ok], "track", timing,
                           ref_index=cand[ok])
         if not r.reproj_rms_px <= self.track_max_rms:
             raise VisionError(Reason.REPROJECTION, f"tracked: {r.reproj_rms_px:.2f} px RMS")
+        self._keep()
         return r
 
-    def _measure(self, small, A, ids, quads, path, timing, ref_index=None) -> VisionResult:
+    def _keep(self):
+        """The accepted measurement's image, inlier corners (with their p_i*) and G: what
+        the next frame is tracked from (nothing when not tracking)."""
+        if self.track:
+            img, pts, ref, G = self._measured
+            self._prev_img, self._prev_pts, self._prev_ref = img, pts, ref
+            self._G = (self._G + [G])[-2:]
+
+    def _measure(self, img, A, ids, quads, path, timing, ref_index=None) -> VisionResult:
         """R̄, x̄/d*, n* from the markers ``ids`` seen at ``quads`` (N×4×2 px): G of (19)
         against their reference corners, H = A⁻¹ G A* of (17), its decomposition (82);
-        and the state the next frame is tracked from (``small``: the image at half
-        resolution, or None when not tracking)."""
+        the state the next frame would be tracked from is :meth:`_keep`'s to take."""
         t = time.perf_counter()
         if ref_index is None:
             ref_index = np.searchsorted(self._ids, ids)
@@ -285,6 +317,6 @@ class GroundVision:
         sols = decompose(H, m_ref[inl], m_cur[inl])  # (82)
         R, xh, n = choose_solution(sols, self.ref.n_star, H)
         timing["geometry"] = (time.perf_counter() - t) * 1e3
-        self._prev_small, self._prev_pts, self._prev_ref = small, p_cur[inl], p_ref[inl]
+        self._measured = (img, p_cur[inl], p_ref[inl], G)  # kept by _keep once accepted
         return VisionResult(True, R_bar=R, xbar_h=xh, n_star=n, features_used=int(inl.sum()),
                             reproj_rms_px=rms, condition=cond, path=path, points=p_cur[inl])
