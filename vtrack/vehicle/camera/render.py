@@ -239,17 +239,24 @@ class Scene:
     Where the atlas would be magnified (texels larger than ``detail`` pixels: the camera
     is close), the markers in view are drawn again from their own high-resolution
     textures, so corners stay sharp down to the 1 m start.
+
+    The atlas reaches ``atlas_margin`` (m) of bare ground beyond the outermost markers:
+    a view that the atlas wholly covers skips the full-frame warp of the ground tile
+    under it (one warp a frame instead of two).  8 m covers the track-circle flight's
+    views from 10-12 m up (a footprint's half-diagonal is ≈ 0.8 × the height), where
+    0.5 m left more than half of them to two warps (issue 12, docs/TRACKING.md).
     """
 
     def __init__(self, *, channels: int = 1, ground_texel: float = 0.02, seed: int = 1,
                  markers: list[Marker] = (), aruco_dictionary: str = "DICT_4X4_250",
                  pattern: LeaderPattern | None = None, atlas_texel: float = 0.01,
-                 detail: float = 1.0):
+                 detail: float = 1.0, atlas_margin: float = 8.0):
         self.channels = channels
         self.ground = ground_tile_texture(seed, ground_texel, channels)
         self.markers = list(markers)
         self.aruco_dictionary = aruco_dictionary
         self.detail = detail
+        self.atlas_margin = float(atlas_margin)
         self._marker_quads = []
         self.atlas = None
         if self.markers:
@@ -275,7 +282,7 @@ class Scene:
 
     def _bake_atlas(self, texel):
         pts = self._quad_corners.reshape(-1, 3)
-        margin = 0.5
+        margin = self.atlas_margin
         lo = np.floor((pts[:, :2].min(axis=0) - margin) / texel) * texel
         hi = pts[:, :2].max(axis=0) + margin
         n = np.ceil((hi - lo) / texel / 64.0).astype(int) * 64  # divisible for mip levels
