@@ -130,7 +130,11 @@ class GroundVision:
     edge points along each side of a tracked marker (16; a full detection's refinement
     keeps 24): with ~60 markers in view 16 suffice, 8 % less CPU a frame for the same
     accuracy against truth (bench/ground_vision.py, docs/TRACKING.md); 12 was 12 % less
-    but its worst frames worse than a full detection's.
+    but its worst frames worse than a full detection's.  ``track_extrapolate`` (default
+    on): once two frames in a row are measured, G⁻ is first their collineation carried on
+    at constant image motion (:meth:`_extrapolated`, no LK, no pyramid); LK runs only
+    when that prediction's measurement is doubtful (the same checks), then a full
+    detection.
 
     The result's ``path`` says which ran: "track" or "detect".  State is kept between
     calls: frames must come in flight order; :meth:`reset` forgets it (e.g. before a
