@@ -13,9 +13,10 @@ restricted to where each marker is predicted:
        p_i ~ G⁻ p_i*                                                                 (19)
 
    (LK gives the motion only: the corners used below are measured afresh).
-   ``GroundVision`` first tries the cheaper prediction of the last two measured frames
-   at constant image motion, G⁻ = G_{k−1} G_{k−2}⁻¹ G_{k−1}, and runs LK only when that
-   one's measurement is doubtful (markers/GroundVision._extrapolated).
+   ``GroundVision(track_extrapolate=True)`` (off by default) first tries the cheaper
+   prediction of the last two measured frames at constant image motion,
+   G⁻ = G_{k−1} G_{k−2}⁻¹ G_{k−1}, and runs LK only when that one's measurement is
+   doubtful (markers/GroundVision._extrapolated).
 2. **Prediction** (:func:`project_quads`, :func:`quads_in_view`): G⁻ maps every
    reference marker into this frame, so markers entering the view are found as well
    as those already tracked; only those wholly inside the image and at least

@@ -131,10 +131,11 @@ class GroundVision:
     keeps 24): with ~60 markers in view 16 suffice, 8 % less CPU a frame for the same
     accuracy against truth (bench/ground_vision.py, docs/TRACKING.md); 12 was 12 % less
     but its worst frames worse than a full detection's.  ``track_extrapolate`` (default
-    on): once two frames in a row are measured, G⁻ is first their collineation carried on
-    at constant image motion (:meth:`_extrapolated`, no LK, no pyramid); LK runs only
+    off): once two frames in a row are measured, G⁻ is first their collineation carried
+    on at constant image motion (:meth:`_extrapolated`, no LK, no pyramid); LK runs only
     when that prediction's measurement is doubtful (the same checks), then a full
-    detection.
+    detection.  Off because one frame of the climb in bench/ground_vision.py passed the
+    checks 33 mrad / 2 m wrong (docs/TRACKING.md, turn 11); off is the LK path as before.
 
     The result's ``path`` says which ran: "track" or "detect".  State is kept between
     calls: frames must come in flight order; :meth:`reset` forgets it (e.g. before a
@@ -144,7 +145,7 @@ class GroundVision:
                  min_side_px: float = 30.0, min_markers: int = 1, max_rms_px: float = 2.0,
                  track: bool = True, redetect_every: int = 60, track_max_rms_px: float = 1.0,
                  min_verified: float = 0.6, track_search_px: float | None = 3.0,
-                 track_edge_samples: int = 16, track_extrapolate: bool = True):
+                 track_edge_samples: int = 16, track_extrapolate: bool = False):
         self.ref = reference
         self.det = MarkerDetector(dictionary, min_side_px)
         self.min_side = min_side_px
