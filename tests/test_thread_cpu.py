@@ -1,4 +1,4 @@
-"""``vtrack.vehicle.vehicle_process.thread_cpu``: the CPU of each thread by name, from
+"""``vtrack.wire.timing.thread_cpu``: the CPU of each thread by name, from
 /proc (the vehicle's exit summary ``thread_cpu_s``; bench/sitl_run.py prints it)."""
 
 import sys
@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from vtrack.vehicle.vehicle_process import thread_cpu
+from vtrack.wire.timing import thread_cpu
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")

@@ -52,10 +52,11 @@ from pathlib import Path
 
 from vtrack.wire import keys
 from vtrack.wire.lockstep import Tick, TickTelemetry, tel_stamp
+from vtrack.wire.timing import thread_cpu
 
 from .vehicle_process import (IN_BYTES, IN_SAMPLES, MAX_ATTACHED, UdpLink, _await_acks,
                               _in_channel, _param, _zenoh_error, default_endpoint,
-                              endpoints_line, thread_cpu)
+                              endpoints_line)
 
 __all__ = ["FleetSim", "Lateness", "build_parser", "main", "LATE_MS"]
 

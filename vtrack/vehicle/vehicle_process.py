@@ -38,7 +38,7 @@ import time
 from vtrack.wire import keys
 from vtrack.wire.lockstep import Tick, TickTelemetry, tel_stamp
 from vtrack.wire.session import DEFAULT_ENDPOINT
-from vtrack.wire.timing import thread_cpu  # noqa: F401  (also this module's, for tests)
+from vtrack.wire.timing import thread_cpu
 
 __all__ = ["main", "build_parser", "default_endpoint"]
 
