@@ -9,22 +9,28 @@ of the test carries the bytes between the companion's serial device (or TCP sock
 the vehicle's UDP link, one whole MAVLink frame per datagram, as mavlink-router does.
 No video: the companion streams its hold setpoints while it waits for the leader, asks
 for OFFBOARD after 1 s of them (as PX4 requires) and stops after its loss bound — enough
-to show what the vehicle accepted.  Real time: the assertions are on counts, never on
-wall-clock times."""
+to show what the vehicle accepted.  Real time, so nothing is timed: the vehicle runs
+under a long bound, the test watches (with pymavlink) what the bridge carries to it, and
+SIGINTs the companion, then the vehicle, once what it checks has gone by (both write their
+summaries on SIGINT).  The assertions are on counts, never on wall-clock times."""
 
 from __future__ import annotations
 
 import json
 import os
 import select
+import signal
 import socket
 import subprocess
 import sys
 import threading
 import tty
+from collections import Counter
 from pathlib import Path
 
 import pytest
+
+from pymavlink.dialects.v20 import common as mavlink2
 
 from vehicle_helpers import ROOT, free_port, wait_until
 
@@ -52,7 +58,10 @@ def _frames(buf: bytearray) -> list[bytes]:
 
 
 class Bridge:
-    """A byte stream (pty master fd, or an accepted TCP socket) ⇄ the vehicle's UDP link."""
+    """A byte stream (pty master fd, or an accepted TCP socket), or a second UDP socket
+    (``udp``: the companion on ``udpin:``), ⇄ the vehicle's UDP link.  ``carried`` counts
+    what went to the vehicle by message name, COMMAND_LONGs by ``COMMAND_LONG/<command>``
+    (decoded by pymavlink; a signed frame decodes without the key, unverified)."""
 
     def __init__(self, kind: str):
         self.kind = kind
@@ -61,8 +70,18 @@ class Bridge:
         self.udp_port = self.udp.getsockname()[1]
         self.vehicle = None  # its address, from its first datagram
         self.to_vehicle = self.to_companion = 0
+        self.carried: Counter = Counter()
+        self._mav = mavlink2.MAVLink(None)
         self.stop = threading.Event()
-        if kind == "serial":
+        if kind == "udp":
+            self.comp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.comp.bind(("127.0.0.1", 0))
+            port = free_port(socket.SOCK_DGRAM)
+            self.url = f"udpin:127.0.0.1:{port}"
+            self.read = lambda: self.comp.recv(65536)
+            self.write = lambda b: self.comp.sendto(b, ("127.0.0.1", port))
+            self.fd = self.comp
+        elif kind == "serial":
             self.master, slave = os.openpty()
             tty.setraw(slave)  # no echo: a fresh pty echoes what the bridge writes
             self.url = f"{os.ttyname(slave)},115200"
@@ -115,6 +134,17 @@ class Bridge:
                     if self.vehicle is not None:
                         self.udp.sendto(f, self.vehicle)
                         self.to_vehicle += 1
+                        self._count(f)
+
+    def _count(self, frame: bytes):
+        try:
+            m = self._mav.decode(bytearray(frame))
+        except Exception:  # (pymavlink's MAVError, or a struct error): not counted
+            return
+        name = m.get_type()
+        self.carried[name] += 1
+        if name == "COMMAND_LONG":
+            self.carried[f"COMMAND_LONG/{m.command}"] += 1
 
     def close(self):
         self.stop.set()
@@ -123,6 +153,8 @@ class Bridge:
         if self.kind == "serial":
             os.close(self.master)
             os.close(self._slave)
+        elif self.kind == "udp":
+            self.comp.close()
         else:
             if self.conn is not None:
                 self.conn.close()
@@ -136,20 +168,20 @@ def _reference(tmp: Path):
     render(scn.load("leader-follow"), tmp)
 
 
-def _fly(tmp: Path, mavlink_url: str, udp_port: int, key_vehicle, key_companion,
-         duration: float = 6.0, extra=()):
-    """A vehicle (UDP MAVLink to ``udp_port``) and a standard-link companion on
-    ``mavlink_url``; returns (vehicle summary, companion summary, companion log)."""
+def _fly(tmp: Path, br: Bridge, key_vehicle, key_companion, until, extra=()):
+    """A vehicle (UDP MAVLink to the bridge) and a standard-link companion on the bridge's
+    other end, until ``until(br.carried)`` holds (within a bound of 150 s; real time):
+    SIGINT the companion, then the vehicle.  Returns (vehicle summary, companion summary,
+    companion log)."""
     _reference(tmp)
     vcmd = PY + ["vehicle", "--scenario", "leader-follow", "--listen",
-                 f"tcp/127.0.0.1:{free_port()}", "--mavlink-udp", f"127.0.0.1:{udp_port}",
-                 "--start", "air", "--no-camera", "--duration", f"{duration:g}",
+                 f"tcp/127.0.0.1:{free_port()}", "--mavlink-udp", f"127.0.0.1:{br.udp_port}",
+                 "--start", "air", "--no-camera", "--duration", "300",
                  "--stats-out", str(tmp / "v.json")]
-    ccmd = PY + ["companion", "--scenario", "leader-follow", "--mavlink", mavlink_url,
+    ccmd = PY + ["companion", "--scenario", "leader-follow", "--mavlink", br.url,
                  "--reference", str(tmp / "reference.png"),
                  "--intrinsics", str(tmp / "reference.yaml"), "--follow",
-                 "--duration", f"{duration - 1:g}", "--vehicle-timeout", "30",
-                 "--stats-out", str(tmp / "c.json"), *extra]
+                 "--vehicle-timeout", "30", "--stats-out", str(tmp / "c.json"), *extra]
     if key_vehicle:
         vcmd += ["--signing-key", str(key_vehicle)]
     if key_companion:
@@ -160,8 +192,17 @@ def _fly(tmp: Path, mavlink_url: str, udp_port: int, key_vehicle, key_companion,
     comp = None
     try:
         comp = subprocess.Popen(ccmd, stdout=clog, stderr=subprocess.STDOUT, env=ENV)
-        assert veh.wait(timeout=180) == 0, veh.stderr.read()[-2000:]
-        comp.wait(timeout=60)
+        try:
+            wait_until(lambda: until(br.carried) or comp.poll() is not None
+                       or veh.poll() is not None, 150, "the companion's messages", step=0.05)
+        except AssertionError as e:
+            raise AssertionError(f"{e}; carried to the vehicle {dict(br.carried)}") from None
+        finally:
+            for p in (comp, veh):  # the companion first: it stops streaming, then the vehicle
+                if p.poll() is None:
+                    p.send_signal(signal.SIGINT)
+                    p.wait(timeout=60)
+        assert veh.returncode == 0, veh.stderr.read()[-2000:]
     finally:
         for p in (comp, veh):
             if p is not None and p.poll() is None:
@@ -189,21 +230,29 @@ def test_signed_standard_link_over_serial_and_tcp(tmp_path, key, kind):
     signing with one key: the vehicle parses every frame it gets as good (none unsigned,
     none with a bad or out-of-order signature), and takes the companion's setpoints,
     gimbal setpoints, OFFBOARD request and hover-thrust parameter read."""
+    mode = mavlink2.MAV_CMD_DO_SET_MODE
+    at_mode = []
+
+    def until(n):  # its parameter read, TIMESYNC, gimbal setpoints and OFFBOARD request
+        # (after 1 s of setpoints) carried, and 10 setpoints more after that request
+        if not at_mode and n[f"COMMAND_LONG/{mode}"] and n["PARAM_REQUEST_READ"] \
+                and n["TIMESYNC"] and n["GIMBAL_MANAGER_SET_ATTITUDE"]:
+            at_mode.append(n["SET_ATTITUDE_TARGET"])
+        return bool(at_mode) and n["SET_ATTITUDE_TARGET"] >= at_mode[0] + 10
+
     br = Bridge(kind)
     try:
-        v, c, log = _fly(tmp_path, br.url, br.udp_port, key, key)
+        v, c, log = _fly(tmp_path, br, key, key, until)
     finally:
         br.close()
     assert c is not None, log[-2000:]
+    assert at_mode, (dict(br.carried), log[-2000:])
     got = v["mavlink_in_types"]
     assert br.to_vehicle > 0 and br.to_companion > 0
     s = c["standard_link"]
-    # (how many setpoints a real-time companion gets out depends on the machine's load)
-    assert s["sent"]["SET_ATTITUDE_TARGET"] > 0
+    assert s["sent"]["SET_ATTITUDE_TARGET"] >= at_mode[0] + 10
     assert got.get("SET_ATTITUDE_TARGET", 0) > 0 and got.get("GIMBAL_MANAGER_SET_ATTITUDE", 0) > 0
-    asked = sum("requested OFFBOARD" in str(e[1]) for e in c["events"])
-    # its OFFBOARD requests (after 1.2 s of setpoints: one unless the box is starved)
-    assert got.get("COMMAND_LONG/MAV_CMD_DO_SET_MODE", 0) >= min(1, asked)
+    assert got.get("COMMAND_LONG/MAV_CMD_DO_SET_MODE", 0) >= 1
     assert got.get("PARAM_REQUEST_READ", 0) >= 1 and got.get("TIMESYNC", 0) > 0
     assert v["parser_bad"] == 0, v  # every frame signed with the key, in order, none refused
     assert s["mavlink"] == br.url and s["hover_source"] == "MPC_THR_HOVER"
@@ -212,15 +261,20 @@ def test_signed_standard_link_over_serial_and_tcp(tmp_path, key, kind):
 
 @pytest.mark.slow
 def test_unsigned_standard_companion_is_refused_by_a_signed_vehicle(tmp_path, key):
-    """The same companion without the key, straight on UDP: the signed vehicle refuses
+    """The same companion without the key, on UDP: the signed vehicle refuses
     every frame but its HEARTBEAT (as PX4 with a key set): no setpoint, TIMESYNC or mode
     change is taken, it never goes OFFBOARD."""
-    port = free_port(socket.SOCK_DGRAM)
     # (--hover-thrust: its MPC_THR_HOVER read is refused too; it streams at once)
-    v, c, log = _fly(tmp_path, f"udpin:127.0.0.1:{port}", port, key, None,
-                     extra=["--hover-thrust", "0.294"])
+    br = Bridge("udp")
+    try:
+        v, c, log = _fly(tmp_path, br, key, None,
+                         lambda n: n["SET_ATTITUDE_TARGET"] >= 10 and n["TIMESYNC"],
+                         extra=["--hover-thrust", "0.294"])
+    finally:
+        br.close()
     got = v["mavlink_in_types"]
     assert c is not None, log[-2000:]
+    assert br.carried["SET_ATTITUDE_TARGET"] >= 10, dict(br.carried)
     sent = c["standard_link"]["sent"]
     assert sent.get("SET_ATTITUDE_TARGET", 0) > 0 and sent.get("TIMESYNC", 0) > 0, sent
     assert v["parser_bad"] > 0  # the setpoints, refused unsigned

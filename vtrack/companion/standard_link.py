@@ -805,8 +805,12 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
     comp.vision_ms = compact_series(comp.vision_ms)  # (a run may last hours)
     comp.exposure_to_command_ms = compact_series(comp.exposure_to_command_ms)
 
+    # (no --video, no vision thread: take_frame would return at once and the thread
+    # spin, a core's worth of CPU and every GIL hand-off of the control thread up to the
+    # switch interval late: at 115200 baud 8 setpoints/s instead of 50, or none)
     worker = threading.Thread(target=vision_loop, name="vision", daemon=True)
-    worker.start()
+    if link.video is not None:
+        worker.start()
     rts = comp.realtime = RealtimeStats()
     rts.tuning = tune_runtime()
     period = 1.0 / comp.cfg.control_rate_hz
@@ -880,4 +884,5 @@ def run_standard(comp, link: StandardLink, args, stop, stages):
                 break
     finally:
         stop.set()
-        worker.join(timeout=2)
+        if worker.is_alive():
+            worker.join(timeout=2)
