@@ -82,6 +82,14 @@ def main():
         print("CPU per process, ms per simulated second: " + ", ".join(
             f"{k} {v:.0f}" for k, v in per.items() if v is not None)
             + " (sitl_run: in flight; sitl_run_summary: reading flight.mcap after it)")
+        st0 = s.get("startup_cpu_s") or {}
+        if any(v is not None for v in st0.values()):
+            # of those, before the clock left step 0 (scene, imports, the t = 0 commands)
+            print(f"start-up (before the clock ran): {s.get('startup_wall_s') or 0:.1f} s wall; "
+                  "CPU " + ", ".join(f"{k} {v:.2f} s" for k, v in st0.items() if v is not None)
+                  + "; in flight, ms per simulated second: " + ", ".join(
+                      f"{k} {1e3 * (cpu[k] - v) / sim:.0f}" for k, v in st0.items()
+                      if v is not None and cpu.get(k) is not None))
     for name in ("vehicle", "companion"):
         d = json.loads((out / f"{name}.json").read_text())
         st = d.get("stages", {})

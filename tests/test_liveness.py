@@ -280,3 +280,47 @@ def test_heavy_commands_are_prepared_off_the_control_thread_and_applied_on_it():
     w.close()
     assert where == {"prepare": "commands", "apply": threading.current_thread().name}
     assert json.loads(q.replies[0])["ok"] and q.dropped and c.counts["commands"] == 1
+
+
+@pytest.mark.slow
+def test_a_start_up_longer_than_the_timeout_held_at_tick_0_does_not_stop_the_vehicle(tmp_path):
+    """Issue 12: a companion measuring a desired sequence at tick 0 (sitl run holds the
+    clock there for its t = 0 commands) for longer than the vehicle's lockstep timeout.
+    Here the client is this test: keep-alives only, for 2.5× the vehicle's 2 s silence
+    bound, then its ack of step 0; the vehicle waits, takes the ack, runs on, and says
+    what the start-up cost (vehicle.json ``startup_*``, summary.json's start-up fields)."""
+    import zenoh
+
+    from vtrack.wire.lockstep import KEEPALIVE_S, keepalive_json, parse_tick
+
+    stats = tmp_path / "vehicle.json"
+    with VehicleProcess("--clock", "lockstep", "--lockstep-clients", "1", "--lockstep-timeout",
+                        "2", "--no-camera", "--no-udp", "--duration", "0.2",
+                        stats=stats) as vp:
+        s = open_session(connect=[vp.endpoint])
+        try:
+            clk = s.declare_subscriber(keys.key("clock", 1), zenoh.handlers.FifoChannel(10 ** 4))
+            ack = s.declare_publisher(keys.key("clock/ack", 1))
+            held = time.monotonic() + 5.0  # "measuring": 2.5 × the timeout, alive only
+            while time.monotonic() < held:
+                assert vp.proc.poll() is None, vp.proc.stderr.read()[-2000:]
+                ack.put(keepalive_json("companion"))
+                time.sleep(KEEPALIVE_S / 2)
+            steps = set()
+            deadline = time.monotonic() + 120
+            while vp.proc.poll() is None and time.monotonic() < deadline:
+                smp = clk.try_recv()
+                if smp is None:
+                    time.sleep(0.001)
+                    continue
+                st = parse_tick(smp.payload.to_bytes()).step
+                if st not in steps:
+                    steps.add(st)
+                    ack.put(Ack(st, "companion").to_json())
+        finally:
+            s.close()
+        assert vp.stop() == 0, vp.stderr[-2000:]
+    v = json.loads(stats.read_text())
+    n = v["lockstep_ticks"]  # (0.2 s at the vehicle's own period)
+    assert v["lockstep_timeouts"] == 0 and n >= 2 and steps == set(range(n)), (v, steps)
+    assert 0 < v["startup_cpu_s"] <= v["cpu_s"] and v["startup_wall_s"] > 0, v

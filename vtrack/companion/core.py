@@ -185,6 +185,7 @@ class Companion:
         # control thread goes on (set by the process shell; None = vision inline).  The
         # result is joined at the tick it is due at, so a run stays reproducible.
         self.vision_pool = None
+        self.startup_cpu_s = None  # lockstep: process CPU when the clock left tick 0 (s)
         self.vision_wait_s = 0.0  # wall time the control thread waited for those results
         self.recorder = None
         self._recorder_closing = None

@@ -292,6 +292,11 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             links.ack(tick["step"])  # a re-published tick: its ack may have been lost
             continue
         last_tick = tick["step"]
+        if last_tick >= 1 and comp.startup_cpu_s is None:
+            # the clock has left tick 0, where it is held for the t = 0 commands (a
+            # reference, a sequence measured): what this process spent until now is
+            # start-up, not flight (summary.json ``startup_cpu_s``)
+            comp.startup_cpu_s = round(time.process_time(), 3)
         # the state at the tick, not later: the tick's own attachment, or (a vehicle whose
         # ticks do not carry it: the fleet's world) mavlink/out up to this tick
         if tick.get("telemetry"):
@@ -386,6 +391,8 @@ def summary(comp, stages, links=None) -> dict:
          "exposure_to_command_ms": _percentiles(comp.exposure_to_command_ms),
          "stages": stages.as_dict(),
          "cpu_s": time.process_time()}  # this process, all threads, user + sys
+    if getattr(comp, "startup_cpu_s", None) is not None:
+        s["startup_cpu_s"] = comp.startup_cpu_s  # of cpu_s, before the clock left tick 0
     if getattr(comp, "thread_cpu_s", None):
         s["thread_cpu_s"] = comp.thread_cpu_s  # lockstep: each thread's CPU over the loop
     if comp.preempted:

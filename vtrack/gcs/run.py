@@ -507,6 +507,9 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
     progress = _Progress(sc.duration_s, not a.no_progress)
     events, error = [], None
     sim_t = 0.0
+    # when the clock started (the t = 0 commands done): the flight's wall time counts from
+    # it; before it is start-up (companion up, reference loaded, a sequence measured)
+    clock0 = None
     session = gs = keepalive = truth_rec = None
     try:
         # children ignore the terminal's Ctrl-C: this process stops them in order
@@ -619,6 +622,7 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
             if paused and (i >= len(steps) or steps[i].at_s > 0):
                 ack.put(json.dumps({"step": 0, "client": "gcs"}))  # play (vehicle --paused)
                 events.append([sim_t, "gcs: clock started"])
+                clock0 = time.perf_counter()  # the flight's wall time counts from here
                 paused = False
                 replay = time.monotonic() + 0.25
             elif standard and "--paused" in vcmd and sim_t == 0.0 and \
@@ -637,6 +641,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 if holder_ack_due(last_tick, promised, nxt):
                     ack.put(json.dumps({"step": last_tick, "client": "gcs", "until": nxt}))
                     promised = nxt
+                    if clock0 is None:  # tick 0 released: the flight's clock runs
+                        clock0 = time.perf_counter()
                 if i >= len(steps) and mission is None and not tel_paused:
                     gs.link.pause()  # no command left: the vehicle's telemetry unheard
                     tel_paused = True
@@ -672,7 +678,8 @@ def _fly(a, sc, scen_path: Path, run_dir: Path) -> int:
                 f.close()
     try:
         return _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop,
-                       error, children, cpu_flight=time.process_time() - cpu0)
+                       error, children, cpu_flight=time.process_time() - cpu0,
+                       clock0=clock0)
     finally:
         if stop["flag"]:
             # interrupted: a late Ctrl-C while exiting stays harmless.  Ignored, not a

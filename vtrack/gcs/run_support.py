@@ -63,13 +63,18 @@ def _write_atomic(path: Path, text: str):
 
 
 def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, error,
-            children, cpu_flight: float | None = None) -> int:
-    """The summary, the report and the exit status (the signal handlers still ours)."""
-    wall = time.perf_counter() - wall0
+            children, cpu_flight: float | None = None, clock0: float | None = None) -> int:
+    """The summary, the report and the exit status (the signal handlers still ours).
+    ``clock0``: when the clock started (the t = 0 commands done); the flight's wall time
+    is counted from it, the start-up before it is ``startup_wall_s``."""
+    now = time.perf_counter()
+    wall = now - (wall0 if clock0 is None else clock0)
     cpu_sum0 = time.process_time()
     summary = _summary(sc, run_dir, wall, events, interrupted, stop["why"] or error,
                        children, a.sequence)
+    summary["startup_wall_s"] = None if clock0 is None else round(clock0 - wall0, 3)
     summary["cpu_s"] = _cpu_block(run_dir, cpu_flight, time.process_time() - cpu_sum0)
+    summary["startup_cpu_s"] = _cpu_block(run_dir, None, None, key="startup_cpu_s")
     # the vehicle's own last sim time (this process stops reading the clock once its last
     # command is done: sim_t is then the last ground-truth sample it read, if any)
     progress.update(max(sim_t, float(summary.get("sim_time_s") or 0.0)), final=True)
@@ -98,7 +103,8 @@ def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, e
     return finish(run_dir, summary, error, failed, stop, _diverged_why(summary))
 
 
-def _cpu_block(run_dir: Path, cpu_flight, cpu_summary: float) -> dict:
+def _cpu_block(run_dir: Path, cpu_flight, cpu_summary: float | None,
+               key: str = "cpu_s") -> dict:
     """summary.json's ``cpu_s``: CPU seconds (user + sys, all threads) of each process —
     the vehicle's and the companion's whole run (their exit summaries' ``cpu_s``), this
     process's from the children's start to their end (``sitl_run``) and for this summary
@@ -107,10 +113,12 @@ def _cpu_block(run_dir: Path, cpu_flight, cpu_summary: float) -> dict:
     out = {}
     for name in ("vehicle", "companion"):
         try:
-            v = json.loads((run_dir / f"{name}.json").read_text()).get("cpu_s")
+            v = json.loads((run_dir / f"{name}.json").read_text()).get(key)
         except (OSError, ValueError, AttributeError):
             v = None
         out[name] = round(float(v), 3) if isinstance(v, (int, float)) else None
+    if key != "cpu_s":  # startup_cpu_s: the two children's only
+        return out
     out["sitl_run"] = None if cpu_flight is None else round(cpu_flight, 3)
     out["sitl_run_summary"] = round(cpu_summary, 3)
     return out

@@ -310,7 +310,12 @@ FIELDS: dict[str, str] = {
     "scenario": "a shipped scenario's name, or the TOML path the run was started with",
     "seed": "random seed of the run (the scenario's seed unless overridden); null if unknown",
     "sim_time_s": "simulated time flown (s): the last /truth sample's t",
-    "wall_time_s": "wall-clock duration of the flight (s)",
+    "wall_time_s": "wall-clock duration of the flight (s), from the clock's start (sitl run's "
+                   "t = 0 commands done) to its end",
+    "startup_wall_s": "wall seconds from the children's start to the clock's start: imports, "
+                      "sessions, the scene, the t = 0 commands (a reference loaded, a desired "
+                      "sequence measured) while the clock is held at 0; not in wall_time_s; "
+                      "null if the clock never started",
     "real_time_factor": "sim_time_s / wall_time_s (> 1: faster than real time); null if wall_time_s is 0",
     "diverged": "true if the flight diverged: tracking.diverged, or the run stopped on a non-finite state",
     "frames": "camera frames (object)",
@@ -380,6 +385,9 @@ FIELDS: dict[str, str] = {
              "whole run, sitl_run this process from the children's start to their end, "
              "sitl_run_summary this summary (reading flight.mcap); per simulated second the "
              "figure the machine's load moves least (bench/sitl_run.py)",
+    "startup_cpu_s": "of cpu_s, the CPU seconds {vehicle, companion} spent before the clock "
+                     "left step 0 (lockstep; the vehicle's also in real time); a value is "
+                     "null if not known",
 }
 
 REQUIRED = ("scenario", "seed", "sim_time_s", "wall_time_s", "real_time_factor", "diverged",
@@ -414,7 +422,7 @@ _TYPES = {
     "tracking.note": (_STR,), "failsafe_events": (_LIST,), "interrupted": (_BOOL,),
     "files": (_LIST,), "clock": (_STR,), "companion_events": (_LIST,),
     "gcs_events": (_LIST,), "stop_reason": (_STR, _NULL), "exit_codes": (_OBJ,),
-    "cpu_s": (_OBJ,),
+    "cpu_s": (_OBJ,), "startup_cpu_s": (_OBJ,), "startup_wall_s": (_NUM, _NULL),
     "tracking.engaged_at_s": (_NUM, _NULL),
     "effort": (_OBJ,), "effort.window_s": (_LIST, _NULL), "effort.samples": (_INT,),
     "effort.at_limit_fraction": (_OBJ, _NULL), "effort.any_torque_at_limit_fraction": (_NUM, _NULL),

@@ -494,6 +494,7 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
 
         stats["paused_wall_s"] = _wait_for_go(sub_ack, args.lockstep_timeout, stop,
                                               serve_paused)
+        stats["startup_cpu_s"] = round(time.process_time(), 3)  # (as lockstep's tick 0)
     wall0 = time.perf_counter()
     cpu0 = thread_cpu()
     result = 0
@@ -565,13 +566,19 @@ def _run(args, sim, stop, pub_out, pub_cam, pub_truth, pub_clock, sub_in, sub_ac
                 # woken by an ack, a mavlink/in sample (_in_channel) or a UDP datagram
                 # (HandoffChannel's waker); else every 20-70 ms (republish, silence)
                 poll_s=0.02, serve_last=True)
+            if ok and step_id == 0:
+                # the clock starts: what came before (scene, sessions, the clients' and
+                # the ground station's t = 0 work at the held tick 0) is start-up, not flight
+                stats["startup_cpu_s"] = round(time.process_time(), 3)
+                stats["startup_wall_s"] = round(time.perf_counter() - wall0, 3)
             if ok and wait_for >= 0:
                 # the period's MAVLink of each client rides on its ack (one sample a tick):
                 # applied now, at the tick's time (pipelined: one period late)
                 for blob in attached.pop(wait_for, []):
                     stats["mavlink_in_attached"] += 1
                     sim.receive(blob)
-            sim.stages.add("lockstep wait", time.perf_counter() - t_wait)
+            sim.stages.add("lockstep wait" if step_id else "held at tick 0 (start-up)",
+                           time.perf_counter() - t_wait)
             if trace is not None:
                 # wait began, acks in hand and applied (wall, this thread's CPU)
                 tr_row += [int(t_wait * 1e9), ns(), time.thread_time_ns(),
