@@ -70,6 +70,12 @@ def test_sitl_run_writes_the_run_folder_and_replays_exactly(tmp_path):
     cpu = s["cpu_s"]
     assert set(cpu) == {"vehicle", "companion", "sitl_run", "sitl_run_summary"}, cpu
     assert cpu["vehicle"] > 0 and cpu["companion"] > 0 and cpu["sitl_run"] >= 0, cpu
+    # the start-up (children up, the t = 0 commands at the held tick 0) apart from the
+    # flight: its wall time, and of each child's CPU the part before the clock ran
+    assert s["startup_wall_s"] > 0, s
+    st = s["startup_cpu_s"]
+    assert set(st) == {"vehicle", "companion"}, st
+    assert all(0 < st[k] <= cpu[k] for k in st), (st, cpu)
     th = json.loads((run / "vehicle.json").read_text())["thread_cpu_s"]
     assert th["main"] > 0 and sum(th.values()) <= cpu["vehicle"] + 0.15, th
     # the progress line reaches the end although sitl run stopped reading the clock
@@ -114,7 +120,9 @@ def test_sitl_run_in_lockstep_repeats_exactly(tmp_path):
     before it, a command applied at whichever step it happened to arrive).  Lockstep is
     pipelined by default (run.lockstep_pipeline): the vehicle runs a period ahead, so
     this also catches a companion reading the next period's telemetry or frames early, or
-    a ground-station command applied mid-period."""
+    a ground-station command applied mid-period.  The second flight starts each frame's
+    vision at the tick that counts it (VTRACK_EARLY_VISION=0), the first as the frame
+    arrives (the default): the same flight either way."""
     from vtrack.logs.reader import load
 
     truths, summaries = [], []
@@ -122,7 +130,8 @@ def test_sitl_run_in_lockstep_repeats_exactly(tmp_path):
         run = tmp_path / f"run{k}"
         p = subprocess.run([sys.executable, "-m", "vtrack.cli", "run", "leader-follow",
                             "--duration", "4", "--seed", "2", "--out", str(run),
-                            "--no-progress", "--no-report"], env=ENV, capture_output=True,
+                            "--no-progress", "--no-report"],
+                           env=dict(ENV, VTRACK_EARLY_VISION=str(2 - k)), capture_output=True,
                            text=True, timeout=300)
         assert p.returncode == 0, p.stderr[-3000:]
         truth = [o for _t, o in load(run / "flight.mcap", ["/truth"])["/truth"]]

@@ -297,10 +297,21 @@ class Companion:
                 if m.get_srcSystem() == self.sysid:
                     self.on_mavlink(m)
 
+    def start_vision(self, data: bytes, meta):
+        """Lockstep with a vision thread: the frame's vision started now, on arrival, ahead
+        of the tick that counts it (given back to :meth:`feed_frame` as ``started``).
+        Returns ``(vision, Future)``, or None without a vision or a worker thread.  The
+        caller starts frames in arrival order on one vision, so its tracking state sees
+        the same frames in the same order as when they are fed at their tick."""
+        if self.vision is None or self.vision_pool is None:
+            return None
+        return self.vision, self.vision_pool.submit(self._run_vision, self.vision, data, meta)
+
     def feed_frame(self, data: bytes, meta, meta_json: bytes | None = None,
-                   latency: float = 0.0):
+                   latency: float = 0.0, started=None):
         """A camera frame, processed now (lockstep) and used ``latency`` s after exposure.
-        Its header is checked first (vtrack/wire/images.py): an oversized one is dropped."""
+        Its header is checked first (vtrack/wire/images.py): an oversized one is dropped.
+        ``started``: :meth:`start_vision`'s, used if it ran on the current vision."""
         from vtrack.wire import images
         try:
             images.check(data)
@@ -312,7 +323,9 @@ class Companion:
         self.last_frame = (data, meta)
         self.counts["frames_in"] += 1
         if self.vision is not None:
-            if self.vision_pool is not None:
+            if started is not None and started[0] is self.vision:
+                r = started[1]
+            elif self.vision_pool is not None:
                 r = self.vision_pool.submit(self._run_vision, self.vision, data, meta)
             else:
                 r = self._run_vision(self.vision, data, meta)

@@ -122,7 +122,7 @@ class Links:
     tell them from others' on ``mavlink/in``, which are logged only)."""
 
     def __init__(self, session, sysid: int, fleet: str, lockstep: bool,
-                 vehicle_timeout: float = 3.0):
+                 vehicle_timeout: float = 3.0, frame_wakes: bool = False):
         import zenoh
 
         from vtrack.wire.bounded import BoundedChannel as Q
@@ -135,7 +135,6 @@ class Links:
         # each queue filled directly on the session's receiving thread (handler()), so
         # a lockstep tick never overtakes the telemetry sent before it
         self.tel = Q(100000, QUEUE_BYTES["mavlink/out"])
-        self.cam = Q(1000, QUEUE_BYTES["camera/jpeg"]) if lockstep else None
         if lockstep:
             # the tick wakes the loop at once, queued on zenoh's side and read in a
             # GIL-free recv() (vtrack/wire/handoff.py): the receive thread takes no GIL for
@@ -148,6 +147,10 @@ class Links:
             self.clk = HandoffChannel(session, k("clock"), capacity=256)
         else:
             self.clk = WakeChannel(100000, QUEUE_BYTES["clock"])
+        # lockstep: a frame's arrival wakes the wait for the clock (``frame_wakes``), so
+        # its vision starts as it arrives, not at the tick that counts it (process.py)
+        self.cam = Q(1000, QUEUE_BYTES["camera/jpeg"],
+                     on_sample=self.clk.wake if frame_wakes else None) if lockstep else None
         # logged only (never used for control): ground truth and others' MAVLink
         self.truth = Q(100000, QUEUE_BYTES["truth"])
         self.others = Q(100000, QUEUE_BYTES["mavlink/in"])
@@ -328,9 +331,10 @@ class Links:
             n += 1
         return n
 
-    def take_frames(self, limit: int | None = None) -> list:
+    def take_frames(self, limit: int | None = None, placeholders: bool = False) -> list:
         """The camera samples received (at most ``limit``: lockstep takes exactly the
-        frames a tick counts, never the next period's), checked; bad ones counted."""
+        frames a tick counts, never the next period's), checked; bad ones counted (and,
+        with ``placeholders``, listed as None: one entry a sample)."""
         from vtrack.wire.frame_meta import FrameMeta
 
         from vtrack.wire import images
@@ -345,11 +349,15 @@ class Links:
                 data = smp.payload.to_bytes()
             except (AttributeError, ValueError, TypeError, KeyError):
                 self.bad += 1  # a frame without (valid) metadata
+                if placeholders:
+                    out.append(None)
                 continue
             try:
                 images.check(data)  # before anything decodes it
             except images.ImageRejected:
                 self.rejected_frames += 1
+                if placeholders:
+                    out.append(None)
                 continue
             out.append((data, meta, meta_json))
         return out

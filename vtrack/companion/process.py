@@ -39,6 +39,7 @@ Paths of ``record.start`` and ``sequence.load`` are confined to ``--data-dir`` (
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import signal
 import sys
@@ -223,6 +224,11 @@ LOCKSTEP_VEHICLE_TIMEOUT_S = 30.0
 #: bench/sitl_run.py --duration 30, two rounds (load 9-12), companion CPU per simulated s:
 #: 5 ms 347, 316; 0.5 ms 300, 301; 0.1 ms 350, 294 (env VTRACK_SWITCH_INTERVAL_S, benches)
 SWITCH_INTERVAL_S = float(__import__("os").environ.get("VTRACK_SWITCH_INTERVAL_S", "0.0005"))
+#: Lockstep with a vision thread: a frame's vision starts as the frame arrives (its
+#: arrival wakes the wait for the clock), not after the ack of the tick that counts it;
+#: the result is still applied at the tick its latency says, so a run is the same byte
+#: for byte (issue 12, docs/DESIGN.md turn 12).  VTRACK_EARLY_VISION=0: as before (A/B)
+EARLY_VISION = __import__("os").environ.get("VTRACK_EARLY_VISION", "1") != "0"
 
 
 def _tick_of(smp) -> dict | None:
@@ -259,14 +265,64 @@ def run_lockstep(comp, links, args, stop, stages):
             comp.vision_pool = None
 
 
+class _Inbox:
+    """Lockstep, vision started on arrival (:data:`EARLY_VISION`): the camera samples
+    taken ahead of the tick that counts them, in arrival order, one entry a sample:
+    ``[frame or None (a bad sample), started, time taken]`` (``started``:
+    ``Companion.start_vision``'s)."""
+
+    def __init__(self, comp, links):
+        self.comp, self.links = comp, links
+        self.q = collections.deque()
+
+    def take(self, limit: int | None = None) -> int:
+        """Take what has arrived (at most ``limit`` entries queued), start its vision."""
+        lim = None if limit is None else self.links.taken + max(0, limit - len(self.q))
+        got = self.links.take_frames(limit=lim, placeholders=True)
+        now = time.perf_counter()
+        self.q.extend([f, None, now] for f in got)
+        if got:
+            self.start()
+        return len(got)
+
+    def start(self):
+        """Every queued frame's vision started on the current vision, in order: a frame
+        started on another one (a reference loaded meanwhile: every queued frame then
+        was) is started again, so the current vision sees them in arrival order."""
+        v = self.comp.vision
+        if v is None:
+            return
+        for e in self.q:
+            if e[0] is not None and (e[1] is None or e[1][0] is not v):
+                e[1] = self.comp.start_vision(e[0][0], e[0][1])
+
+    def pop(self, n: int, stages=None) -> list:
+        """The first ``n`` entries' frames, as ``(data, meta, meta_json, started)``;
+        ``stages`` gets how long each was in hand before its tick (its vision's head start
+        over starting it at the tick)."""
+        self.start()
+        out = []
+        now = time.perf_counter()
+        for _ in range(min(n, len(self.q))):
+            f, st, t_in = self.q.popleft()
+            if f is not None:
+                out.append((*f, st))
+                if stages is not None:
+                    stages.add("frames in hand before their tick", now - t_in)
+        return out
+
+
 def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last_state):
     from vtrack.wire.ticktrace import open_trace
     trace = open_trace("companion")  # $VTRACK_TICK_TRACE (measuring): None when unset
     ns = time.perf_counter_ns
     w0 = last_put = 0
+    inbox = _Inbox(comp, links) if EARLY_VISION and comp.vision_pool is not None else None
     while not stop.is_set():
         if links.serve_commands(comp):
             links.alive.busy_until(time.perf_counter())  # our own work is not silence
+        if inbox is not None:
+            inbox.take()  # frames that arrived ahead of their tick: their vision starts
         smp = links.clk.try_recv()
         if smp is None:
             links.drain_tel(comp, stages, upto=last_tick)
@@ -309,9 +365,19 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
         # how many), so that a lockstep run is reproducible
         want = int(tick.get("frames", 0))
         new_frames = []
-        if frames_seen < want:
+        if inbox is not None:
+            need = want - frames_seen  # taken ahead already, or still to come
+            if len(inbox.q) < need:
+                deadline = time.perf_counter() + 5.0
+            while len(inbox.q) < need and time.perf_counter() < deadline:
+                if not inbox.take(limit=need):
+                    links.cam.wait(0.002)  # woken by the frame's arrival
+            k = min(need, len(inbox.q))
+            new_frames = inbox.pop(k, stages)
+            frames_seen += k
+        if frames_seen < want and inbox is None:
             deadline = time.perf_counter() + 5.0
-        while frames_seen < want and time.perf_counter() < deadline:
+        while inbox is None and frames_seen < want and time.perf_counter() < deadline:
             before = links.taken
             got = links.take_frames(limit=links.taken + want - frames_seen)
             if links.taken == before:
@@ -344,10 +410,11 @@ def _lockstep_loop(comp, links, args, stop, stages, frames_seen, last_tick, last
             trace.rows.append([last_tick] + tr_row + [last_put, int(comp.vision_wait_s * 1e9)])
         # vision after the ack, while the vehicle steps on (the log keeps this order): on
         # the worker thread, or here
-        for data, meta, meta_json in new_frames:
+        for data, meta, meta_json, *started in new_frames:
             with stages("vision (after the ack)" if comp.vision_pool is None else
                         "frames handed to vision"):
-                comp.feed_frame(data, meta, meta_json, comp.cfg.vision_latency_s)
+                comp.feed_frame(data, meta, meta_json, comp.cfg.vision_latency_s,
+                                started=started[0] if started else None)
         t0 = time.perf_counter()
         links.drain_logged(comp)
         stages.add("log truth + others' MAVLink", time.perf_counter() - t0)
@@ -464,7 +531,8 @@ def main(argv=None) -> int:
         return 2
     links = None
     try:
-        links = Links(session, args.sysid, args.fleet, args.lockstep, args.vehicle_timeout)
+        links = Links(session, args.sysid, args.fleet, args.lockstep, args.vehicle_timeout,
+                      frame_wakes=EARLY_VISION and bool(getattr(args, "vision_thread", False)))
         stages = Stages()
         if args.record:  # before the first tick is read: the log holds every input
             r = comp.command("record.start", _record_args(args, comp))
