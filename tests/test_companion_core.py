@@ -501,3 +501,55 @@ def test_frame_metadata_nested_too_deeply_or_not_an_object_is_a_value_error():
     for bad in (b"[" * 100000, b"[]", b"null", b'"x"'):
         with pytest.raises(ValueError):
             FrameMeta.from_json(bad)
+
+
+def test_frames_started_on_arrival_go_to_the_current_vision_in_arrival_order():
+    """process._Inbox (vision started as a frame arrives, issue 12): frames taken ahead of
+    their tick are started on the vision of the moment; after a new reference (a new
+    vision object) every frame still queued is started again on it, oldest first, so the
+    new vision's tracking state sees the frames in the order they came, as when each is
+    fed at its tick; bad samples hold their place in the count and start nothing."""
+    from vtrack.companion.process import _Inbox
+
+    class Links:
+        taken = 0
+
+        def __init__(self):
+            self.arrived = []
+
+        def take_frames(self, limit=None, placeholders=False):
+            assert placeholders
+            n = len(self.arrived) if limit is None else min(len(self.arrived),
+                                                            limit - self.taken)
+            got, self.arrived = self.arrived[:n], self.arrived[n:]
+            self.taken += n
+            return got
+
+    class Comp:
+        vision = None
+
+        def __init__(self):
+            self.calls = []
+
+        def start_vision(self, data, meta):
+            self.calls.append((self.vision, data))
+            return self.vision, f"{self.vision}:{data}"
+
+    links, comp = Links(), Comp()
+    inbox = _Inbox(comp, links)
+    f = lambda k: (f"f{k}", None, b"")  # noqa: E731  (data, meta, meta_json)
+    links.arrived = [f(0)]
+    assert inbox.take() == 1 and comp.calls == []  # no vision yet: nothing started
+    comp.vision = "V1"
+    links.arrived = [f(1), None, f(2)]
+    assert inbox.take() == 3
+    assert comp.calls == [("V1", "f0"), ("V1", "f1"), ("V1", "f2")]
+    assert [d for d, *_ in inbox.pop(1)] == ["f0"]  # counted by a tick: V1's result
+    comp.vision = "V2"  # a reference loaded: f1, f2 again on V2, before the newcomer f3
+    links.arrived = [f(3)]
+    inbox.take(limit=10)
+    assert comp.calls[3:] == [("V2", "f1"), ("V2", "f2"), ("V2", "f3")]
+    out = inbox.pop(4)  # f1, the bad sample, f2, f3: three frames
+    assert [(d, st) for d, _m, _j, st in out] == [
+        ("f1", ("V2", "V2:f1")), ("f2", ("V2", "V2:f2")), ("f3", ("V2", "V2:f3"))]
+    assert len(inbox.q) == 0 and links.taken == 5
