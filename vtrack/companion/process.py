@@ -5,11 +5,14 @@ vehicle's MAVLink telemetry, over zenoh.  The core does the rest; this module op
 session (:class:`.links.Links`), runs one loop per clock mode and writes the exit
 summary:
 
-- :func:`run_lockstep` — one control period per vehicle tick.  A tick's frames are
-  handed after its ack to a vision worker thread (``--vision-thread``, the default; OpenCV
-  releases the GIL, so vision overlaps the control thread and the vehicle's stepping);
-  each result is joined and applied ``vision_latency_s`` after exposure, by a later tick,
-  so a run is reproducible (the same results at the same ticks, thread or not).
+- :func:`run_lockstep` — one control period per vehicle tick.  Each frame's vision runs
+  on a worker thread (``--vision-thread``, the default; OpenCV releases the GIL, so
+  vision overlaps the control thread and the vehicle's stepping), started as the frame
+  arrives (its arrival wakes the wait for the clock; :data:`EARLY_VISION`), in arrival
+  order; the frame is logged and counted at the tick that counts it, after that tick's
+  ack, and its result is joined and applied ``vision_latency_s`` after exposure, by a
+  later tick, so a run is reproducible (the same results at the same ticks, thread or
+  not, started early or not).
 - :func:`run_realtime` — control periods at ``control_rate_hz`` of wall time; a worker
   thread takes the newest frame (older ones are dropped), so a frame in progress never
   delays a command.
