@@ -95,7 +95,9 @@ def _finish(a, sc, run_dir, wall0, progress, sim_t, events, interrupted, stop, e
     failed = _failure(summary, children)
     tr = summary.get("tracking") or {}
     print(f"sitl run: {sc.name}: {summary['sim_time_s']:.1f} s simulated in {wall:.1f} s "
-          f"({summary['real_time_factor'] or 0:.1f}x real time)"
+          f"({summary['real_time_factor'] or 0:.1f}x real time"
+          + (f", after {summary['startup_wall_s']:.1f} s of start-up"
+             if summary.get("startup_wall_s") is not None else "") + ")"
           + (f"; position error RMS {tr['position_error_rms_m']:.3f} m, orientation RMS "
              f"{tr['orientation_error_rms_rad']:.4f} rad over {tr['window_s']}"
              if tr.get("position_error_rms_m") is not None else "")
