@@ -192,15 +192,6 @@ class DesiredTrack:
         return float(self.t_s[-1] - self.t_s[0])
 
 
-def _decode_grey(im):
-    """A sequence's frame (JPEG/PNG bytes or an image path) as grey uint8 (None: unreadable)."""
-    import cv2
-
-    if isinstance(im, (bytes, bytearray)):
-        return cv2.imdecode(np.frombuffer(im, np.uint8), cv2.IMREAD_GRAYSCALE)
-    return cv2.imread(str(im), cv2.IMREAD_GRAYSCALE)
-
-
 def desired_track(seq: DesiredSequence, vision) -> DesiredTrack:
     """Measure every frame of ``seq`` with ``vision`` (a GroundVision on the reference F*);
     frames it cannot measure are left out.  Raises SequenceError if fewer than 2 remain.
@@ -210,21 +201,18 @@ def desired_track(seq: DesiredSequence, vision) -> DesiredTrack:
     runs a full detection only where tracking fails: 3.4x less time than detecting in
     every frame on a 900-frame recording (bench/ground_vision.py --sequence).  Its tracking state is cleared
     before and after, so the live frames that follow start from a full detection."""
-    from concurrent.futures import ThreadPoolExecutor
+    import cv2
 
     reset = getattr(vision, "reset", lambda: None)
     reset()
     ts, Rs, xs = [], [], []
     A = seq.A
-    # the next frame is decoded on a second thread while this one is measured (OpenCV
-    # releases the GIL: at `sequence load` the clock is held, the other core idle); the
-    # same pixels, one decoded frame ahead at most
-    pool = ThreadPoolExecutor(1, thread_name_prefix="sequence-decode")
     try:
-        nxt = pool.submit(_decode_grey, seq.images[0]) if len(seq) else None
-        for k, t in enumerate(seq.t_s):
-            img = nxt.result()
-            nxt = pool.submit(_decode_grey, seq.images[k + 1]) if k + 1 < len(seq) else None
+        for t, im in zip(seq.t_s, seq.images):
+            if isinstance(im, (bytes, bytearray)):
+                img = cv2.imdecode(np.frombuffer(im, np.uint8), cv2.IMREAD_GRAYSCALE)
+            else:
+                img = cv2.imread(str(im), cv2.IMREAD_GRAYSCALE)
             try:
                 r = vision.process_image(img, A)
             except Exception:  # VisionError and friends: this frame is left out
@@ -235,7 +223,6 @@ def desired_track(seq: DesiredSequence, vision) -> DesiredTrack:
                 Rs.append(r.R_bar)
                 xs.append(r.xbar_h)
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
         reset()
     if len(ts) < 2:
         raise SequenceError(f"{seq.source}: only {len(ts)} of {len(seq)} frames share markers "
