@@ -495,7 +495,8 @@ class _Port:
             congestion_control=zenoh.CongestionControl.BLOCK)
         self.pub_cam = session.declare_publisher(
             k("camera/jpeg"), congestion_control=zenoh.CongestionControl.BLOCK)
-        self.pub_truth = session.declare_publisher(k("truth"))
+        self.pub_truth = session.declare_publisher(  # never dropped (vehicle_process.py)
+            k("truth"), congestion_control=zenoh.CongestionControl.BLOCK)
         self.pub_clock = session.declare_publisher(
             k("clock"), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH,
             congestion_control=zenoh.CongestionControl.BLOCK)

@@ -374,7 +374,11 @@ def main(argv=None) -> int:
                                             congestion_control=zenoh.CongestionControl.BLOCK)
         pub_cam = session.declare_publisher(k("camera/jpeg"),
                                             congestion_control=zenoh.CongestionControl.BLOCK)
-        pub_truth = session.declare_publisher(k("truth"))
+        # truth is logged, never used for control; still never dropped (zenoh's default
+        # congestion control drops a sample when the queue is full: a record flight's log
+        # that lost its first truth sample moved track-circle's time origin by 20 ms)
+        pub_truth = session.declare_publisher(k("truth"),
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
         pub_clock = session.declare_publisher(k("clock"), express=True,
                                               priority=zenoh.Priority.INTERACTIVE_HIGH,
                                               congestion_control=zenoh.CongestionControl.BLOCK)
