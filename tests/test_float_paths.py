@@ -92,8 +92,9 @@ def test_unrolled_rk4_is_the_listwise_rk4_bit_for_bit():
                 u1s, taus = saturate(u1, tau, p)
                 c = step_saturated(s, u1s, *taus.tolist(), dt, p)
                 for f in ("x", "v", "R", "w"):
-                    assert np.array_equal(getattr(a, f), getattr(b, f)), (f, dt)
-                    assert np.array_equal(getattr(c, f), getattr(b, f)), (f, dt)
+                    # bytes: a zero's sign too
+                    assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (f, dt)
+                    assert getattr(c, f).tobytes() == getattr(b, f).tobytes(), (f, dt)
                 s = a
 
 

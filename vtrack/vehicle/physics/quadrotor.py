@@ -151,49 +151,200 @@ _3I = 3.0 * np.eye(3)  # orthonormalize's constant, made once (the same values)
 def step_saturated(s: QuadState, u1: float, t0: float, t1: float, t2: float, dt: float,
                    p: QuadParams) -> QuadState:
     """:func:`step` for inputs already saturated (:func:`saturate`), on floats: classical
-    RK4 of (1)-(4) unrolled (the same operations, in the same order, as the reference
-    form), then the Newton polar step of :func:`vtrack.geometry.so3.orthonormalize`."""
-    J = p.inertia
-    c = (p.mass, p.gravity, p.force_disturbance_gain, p.torque_disturbance_gain,
-         float(J[0]), float(J[1]), float(J[2]))
+    RK4 of (1)-(4) unrolled, then the Newton polar step of
+    :func:`vtrack.geometry.so3.orthonormalize`.
+
+    Each stage is :func:`_rhs` written out in place (the same operations, in the same
+    order: ``kf / m`` and ``u1 / m`` made once, as ``_rhs`` makes them each time, the same
+    doubles), so a step makes no Python call but ``tanh`` (issue 12, turn 12: 4 calls of
+    12 arguments and their tuples were ≈ 4-8 µs of a 1 kHz step; tests/test_float_paths.py
+    holds it to the listwise RK4 on ``_rhs`` bit for bit).  Stage k's derivatives: ẋ in
+    ``Xk*`` (I), v̇ in ``Ak*`` (F), Ṙ row-major in ``Bk*``, ω̇ in ``Ck*`` (F); its state
+    ``V*`` (F), ``S*`` (R, row-major), ``W*`` (F)."""
+    m, g, kf, kt = p.mass, p.gravity, p.force_disturbance_gain, p.torque_disturbance_gain
+    J0, J1, J2 = p.inertia
+    J0, J1, J2 = float(J0), float(J1), float(J2)
+    kfm, um = kf / m, u1 / m
+    tanh = math.tanh
     x0, x1, x2 = s.x.tolist()
     v0, v1, v2 = s.v.tolist()
-    r = s.R.ravel().tolist()
-    r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = s.R.ravel().tolist()
     w0, w1, w2 = s.w.tolist()
     h = 0.5 * dt
-    d1, a1, b1, c1 = _rhs(v0, v1, v2, r, w0, w1, w2, u1, t0, t1, t2, c)
-    _, a2, b2, c2 = k2 = _rhs(
-        v0 + h * a1[0], v1 + h * a1[1], v2 + h * a1[2],
-        (r0 + h * b1[0], r1 + h * b1[1], r2 + h * b1[2], r3 + h * b1[3], r4 + h * b1[4],
-         r5 + h * b1[5], r6 + h * b1[6], r7 + h * b1[7], r8 + h * b1[8]),
-        w0 + h * c1[0], w1 + h * c1[1], w2 + h * c1[2], u1, t0, t1, t2, c)
-    _, a3, b3, c3 = k3 = _rhs(
-        v0 + h * a2[0], v1 + h * a2[1], v2 + h * a2[2],
-        (r0 + h * b2[0], r1 + h * b2[1], r2 + h * b2[2], r3 + h * b2[3], r4 + h * b2[4],
-         r5 + h * b2[5], r6 + h * b2[6], r7 + h * b2[7], r8 + h * b2[8]),
-        w0 + h * c2[0], w1 + h * c2[1], w2 + h * c2[2], u1, t0, t1, t2, c)
-    _, a4, b4, c4 = k4 = _rhs(
-        v0 + dt * a3[0], v1 + dt * a3[1], v2 + dt * a3[2],
-        (r0 + dt * b3[0], r1 + dt * b3[1], r2 + dt * b3[2], r3 + dt * b3[3], r4 + dt * b3[4],
-         r5 + dt * b3[5], r6 + dt * b3[6], r7 + dt * b3[7], r8 + dt * b3[8]),
-        w0 + dt * c3[0], w1 + dt * c3[1], w2 + dt * c3[2], u1, t0, t1, t2, c)
-    d2, d3, d4 = k2[0], k3[0], k4[0]
+    # stage 1: (1)-(4) at (v0, v1, v2), R, (w0, w1, w2)
+    X10 = r0 * v0 + r1 * v1 + r2 * v2
+    X11 = r3 * v0 + r4 * v1 + r5 * v2
+    X12 = r6 * v0 + r7 * v1 + r8 * v2
+    A10 = -(w1 * v2 - w2 * v1) + g * r6
+    A11 = -(w2 * v0 - w0 * v2) + g * r7
+    A12 = -(w0 * v1 - w1 * v0) + g * r8 + um
+    if kf:
+        A10 -= kfm * tanh(v0)
+        A11 -= kfm * tanh(v1)
+        A12 -= kfm * tanh(v2)
+    B10 = r1 * w2 - r2 * w1
+    B11 = r2 * w0 - r0 * w2
+    B12 = r0 * w1 - r1 * w0
+    B13 = r4 * w2 - r5 * w1
+    B14 = r5 * w0 - r3 * w2
+    B15 = r3 * w1 - r4 * w0
+    B16 = r7 * w2 - r8 * w1
+    B17 = r8 * w0 - r6 * w2
+    B18 = r6 * w1 - r7 * w0
+    H0, H1, H2 = J0 * w0, J1 * w1, J2 * w2
+    Q0 = t0 - (w1 * H2 - w2 * H1)
+    Q1 = t1 - (w2 * H0 - w0 * H2)
+    Q2 = t2 - (w0 * H1 - w1 * H0)
+    if kt:
+        Q0 -= kt * tanh(w0)
+        Q1 -= kt * tanh(w1)
+        Q2 -= kt * tanh(w2)
+    C10, C11, C12 = Q0 / J0, Q1 / J1, Q2 / J2
+    # the state at stage 2
+    V0, V1, V2 = v0 + h * A10, v1 + h * A11, v2 + h * A12
+    S0 = r0 + h * B10
+    S1 = r1 + h * B11
+    S2 = r2 + h * B12
+    S3 = r3 + h * B13
+    S4 = r4 + h * B14
+    S5 = r5 + h * B15
+    S6 = r6 + h * B16
+    S7 = r7 + h * B17
+    S8 = r8 + h * B18
+    W0, W1, W2 = w0 + h * C10, w1 + h * C11, w2 + h * C12
+    # stage 2: (1)-(4) at (V0, V1, V2), R, (W0, W1, W2)
+    X20 = S0 * V0 + S1 * V1 + S2 * V2
+    X21 = S3 * V0 + S4 * V1 + S5 * V2
+    X22 = S6 * V0 + S7 * V1 + S8 * V2
+    A20 = -(W1 * V2 - W2 * V1) + g * S6
+    A21 = -(W2 * V0 - W0 * V2) + g * S7
+    A22 = -(W0 * V1 - W1 * V0) + g * S8 + um
+    if kf:
+        A20 -= kfm * tanh(V0)
+        A21 -= kfm * tanh(V1)
+        A22 -= kfm * tanh(V2)
+    B20 = S1 * W2 - S2 * W1
+    B21 = S2 * W0 - S0 * W2
+    B22 = S0 * W1 - S1 * W0
+    B23 = S4 * W2 - S5 * W1
+    B24 = S5 * W0 - S3 * W2
+    B25 = S3 * W1 - S4 * W0
+    B26 = S7 * W2 - S8 * W1
+    B27 = S8 * W0 - S6 * W2
+    B28 = S6 * W1 - S7 * W0
+    H0, H1, H2 = J0 * W0, J1 * W1, J2 * W2
+    Q0 = t0 - (W1 * H2 - W2 * H1)
+    Q1 = t1 - (W2 * H0 - W0 * H2)
+    Q2 = t2 - (W0 * H1 - W1 * H0)
+    if kt:
+        Q0 -= kt * tanh(W0)
+        Q1 -= kt * tanh(W1)
+        Q2 -= kt * tanh(W2)
+    C20, C21, C22 = Q0 / J0, Q1 / J1, Q2 / J2
+    # the state at stage 3
+    V0, V1, V2 = v0 + h * A20, v1 + h * A21, v2 + h * A22
+    S0 = r0 + h * B20
+    S1 = r1 + h * B21
+    S2 = r2 + h * B22
+    S3 = r3 + h * B23
+    S4 = r4 + h * B24
+    S5 = r5 + h * B25
+    S6 = r6 + h * B26
+    S7 = r7 + h * B27
+    S8 = r8 + h * B28
+    W0, W1, W2 = w0 + h * C20, w1 + h * C21, w2 + h * C22
+    # stage 3: (1)-(4) at (V0, V1, V2), R, (W0, W1, W2)
+    X30 = S0 * V0 + S1 * V1 + S2 * V2
+    X31 = S3 * V0 + S4 * V1 + S5 * V2
+    X32 = S6 * V0 + S7 * V1 + S8 * V2
+    A30 = -(W1 * V2 - W2 * V1) + g * S6
+    A31 = -(W2 * V0 - W0 * V2) + g * S7
+    A32 = -(W0 * V1 - W1 * V0) + g * S8 + um
+    if kf:
+        A30 -= kfm * tanh(V0)
+        A31 -= kfm * tanh(V1)
+        A32 -= kfm * tanh(V2)
+    B30 = S1 * W2 - S2 * W1
+    B31 = S2 * W0 - S0 * W2
+    B32 = S0 * W1 - S1 * W0
+    B33 = S4 * W2 - S5 * W1
+    B34 = S5 * W0 - S3 * W2
+    B35 = S3 * W1 - S4 * W0
+    B36 = S7 * W2 - S8 * W1
+    B37 = S8 * W0 - S6 * W2
+    B38 = S6 * W1 - S7 * W0
+    H0, H1, H2 = J0 * W0, J1 * W1, J2 * W2
+    Q0 = t0 - (W1 * H2 - W2 * H1)
+    Q1 = t1 - (W2 * H0 - W0 * H2)
+    Q2 = t2 - (W0 * H1 - W1 * H0)
+    if kt:
+        Q0 -= kt * tanh(W0)
+        Q1 -= kt * tanh(W1)
+        Q2 -= kt * tanh(W2)
+    C30, C31, C32 = Q0 / J0, Q1 / J1, Q2 / J2
+    # the state at stage 4
+    V0, V1, V2 = v0 + dt * A30, v1 + dt * A31, v2 + dt * A32
+    S0 = r0 + dt * B30
+    S1 = r1 + dt * B31
+    S2 = r2 + dt * B32
+    S3 = r3 + dt * B33
+    S4 = r4 + dt * B34
+    S5 = r5 + dt * B35
+    S6 = r6 + dt * B36
+    S7 = r7 + dt * B37
+    S8 = r8 + dt * B38
+    W0, W1, W2 = w0 + dt * C30, w1 + dt * C31, w2 + dt * C32
+    # stage 4: (1)-(4) at (V0, V1, V2), R, (W0, W1, W2)
+    X40 = S0 * V0 + S1 * V1 + S2 * V2
+    X41 = S3 * V0 + S4 * V1 + S5 * V2
+    X42 = S6 * V0 + S7 * V1 + S8 * V2
+    A40 = -(W1 * V2 - W2 * V1) + g * S6
+    A41 = -(W2 * V0 - W0 * V2) + g * S7
+    A42 = -(W0 * V1 - W1 * V0) + g * S8 + um
+    if kf:
+        A40 -= kfm * tanh(V0)
+        A41 -= kfm * tanh(V1)
+        A42 -= kfm * tanh(V2)
+    B40 = S1 * W2 - S2 * W1
+    B41 = S2 * W0 - S0 * W2
+    B42 = S0 * W1 - S1 * W0
+    B43 = S4 * W2 - S5 * W1
+    B44 = S5 * W0 - S3 * W2
+    B45 = S3 * W1 - S4 * W0
+    B46 = S7 * W2 - S8 * W1
+    B47 = S8 * W0 - S6 * W2
+    B48 = S6 * W1 - S7 * W0
+    H0, H1, H2 = J0 * W0, J1 * W1, J2 * W2
+    Q0 = t0 - (W1 * H2 - W2 * H1)
+    Q1 = t1 - (W2 * H0 - W0 * H2)
+    Q2 = t2 - (W0 * H1 - W1 * H0)
+    if kt:
+        Q0 -= kt * tanh(W0)
+        Q1 -= kt * tanh(W1)
+        Q2 -= kt * tanh(W2)
+    C40, C41, C42 = Q0 / J0, Q1 / J1, Q2 / J2
+
     e = dt / 6.0
-    R = np.array([r[i] + e * (b1[i] + 2.0 * (b2[i] + b3[i]) + b4[i]) for i in range(9)])
-    R = R.reshape(3, 3)
-    R = R @ (_3I - R.T @ R) * 0.5  # orthonormalize (so3.py), the constant made once
+    R = np.array([
+        r0 + e * (B10 + 2.0 * (B20 + B30) + B40), r1 + e * (B11 + 2.0 * (B21 + B31) + B41),
+        r2 + e * (B12 + 2.0 * (B22 + B32) + B42), r3 + e * (B13 + 2.0 * (B23 + B33) + B43),
+        r4 + e * (B14 + 2.0 * (B24 + B34) + B44), r5 + e * (B15 + 2.0 * (B25 + B35) + B45),
+        r6 + e * (B16 + 2.0 * (B26 + B36) + B46), r7 + e * (B17 + 2.0 * (B27 + B37) + B47),
+        r8 + e * (B18 + 2.0 * (B28 + B38) + B48)]).reshape(3, 3)
+    # orthonormalize (so3.py), the constant made once.  (NumPy's 3×3 products are
+    # OpenBLAS's, with fused multiply-adds: on floats they would differ in the last bit)
+    R = R @ (_3I - R.T @ R) * 0.5
     return QuadState(
-        np.array([x0 + e * (d1[0] + 2.0 * (d2[0] + d3[0]) + d4[0]),
-                  x1 + e * (d1[1] + 2.0 * (d2[1] + d3[1]) + d4[1]),
-                  x2 + e * (d1[2] + 2.0 * (d2[2] + d3[2]) + d4[2])]),
-        np.array([v0 + e * (a1[0] + 2.0 * (a2[0] + a3[0]) + a4[0]),
-                  v1 + e * (a1[1] + 2.0 * (a2[1] + a3[1]) + a4[1]),
-                  v2 + e * (a1[2] + 2.0 * (a2[2] + a3[2]) + a4[2])]),
+        np.array([x0 + e * (X10 + 2.0 * (X20 + X30) + X40),
+                  x1 + e * (X11 + 2.0 * (X21 + X31) + X41),
+                  x2 + e * (X12 + 2.0 * (X22 + X32) + X42)]),
+        np.array([v0 + e * (A10 + 2.0 * (A20 + A30) + A40),
+                  v1 + e * (A11 + 2.0 * (A21 + A31) + A41),
+                  v2 + e * (A12 + 2.0 * (A22 + A32) + A42)]),
         R,
-        np.array([w0 + e * (c1[0] + 2.0 * (c2[0] + c3[0]) + c4[0]),
-                  w1 + e * (c1[1] + 2.0 * (c2[1] + c3[1]) + c4[1]),
-                  w2 + e * (c1[2] + 2.0 * (c2[2] + c3[2]) + c4[2])]))
+        np.array([w0 + e * (C10 + 2.0 * (C20 + C30) + C40),
+                  w1 + e * (C11 + 2.0 * (C21 + C31) + C41),
+                  w2 + e * (C12 + 2.0 * (C22 + C32) + C42)]))
 
 
 def rotor_matrix(p: QuadParams) -> np.ndarray:
