@@ -10,11 +10,11 @@ import math
 
 import numpy as np
 
-from vtrack.geometry.so3 import orthonormalize, rpy_to_R
+from vtrack.geometry.so3 import orthonormalize, rpy_to_R, vnorm
 from vtrack.vehicle.flight_control.control import (PositionGains, RateController,
                                                    position_control)
-from vtrack.vehicle.physics.quadrotor import (QuadParams, QuadState, _rhs, saturate, step,
-                                              step_saturated)
+from vtrack.vehicle.physics.quadrotor import (QuadParams, QuadState, _rhs, saturate,
+                                              saturate4, step, step_saturated)
 
 
 def _rk4_listwise(s, u1, tau, dt, p):
@@ -109,7 +109,42 @@ def test_rate_loop_on_floats_is_the_numpy_form_bit_for_bit():
             w, v = rng.normal(size=3), rng.normal(size=3) * 3
             a, b = fast.torque(w_n, w, v, 0.001), ref.torque(w_n, w, v, 0.001)
             assert isinstance(a, np.ndarray) and a.shape == (3,)
-            assert np.array_equal(a, b), (i, a, b)
+            assert a.tobytes() == b.tobytes(), (i, a, b)
+
+
+def test_rate_loop_torque3_is_torque_bit_for_bit():
+    # the vehicle's path (floats in, floats out) against the array form, one trajectory
+    rng = np.random.default_rng(8)
+    arr, flt = RateController((0.4, 0.4, 0.6)), RateController((0.4, 0.4, 0.6))
+    for i in range(2000):
+        if i % 4 == 0:
+            w_n = rng.normal(size=3) * rng.choice([1e-3, 1.0, 10.0])
+        w, v = rng.normal(size=3), rng.normal(size=3) * rng.choice([1e-4, 1.0, 30.0])
+        a = arr.torque(w_n, w, v, 0.001)
+        b = flt.torque3(*w_n.tolist(), *w.tolist(), *v.tolist(), 0.001)
+        assert a.tobytes() == np.array(b).tobytes(), (i, a, b)
+
+
+def test_norm_of_a_3_vector_on_floats_is_vnorm_bit_for_bit():
+    # RateController.torque3's (76) sums x·x in order; vnorm (and np.linalg.norm) use
+    # OpenBLAS's ddot: for 3 elements a plain loop, no fused multiply-add.  Should a
+    # BLAS ever sum otherwise, this fails (and torque3 must go back to vnorm)
+    rng = np.random.default_rng(9)
+    for _ in range(20000):
+        v = rng.normal(size=3) * 10.0 ** rng.uniform(-8, 8, size=3)
+        x0, x1, x2 = v.tolist()
+        assert math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) == vnorm(v) == float(np.linalg.norm(v))
+
+
+def test_saturate4_is_saturate():
+    rng = np.random.default_rng(10)
+    p = QuadParams()
+    for _ in range(2000):
+        u1, tau = rng.uniform(-30, 5), rng.uniform(-8, 8, 3)
+        a_u1, a_tau = saturate(u1, tau, p)
+        b = saturate4(u1, *tau.tolist(), p)
+        assert (a_u1, *a_tau.tolist()) == b
+        assert np.array(b[1:]).tobytes() == a_tau.tobytes()
 
 
 def test_position_loop_attitude_error_is_the_sum_form_bit_for_bit():

@@ -29,7 +29,7 @@ from .physics.from_scenario import gimbal_params, initial_state, quad_params
 from .telemetry import Home, Telemetry
 from .physics.gimbal import gimbal_step
 from .physics.ground_contact import apply_ground_contact
-from .physics.quadrotor import QuadState, saturate, step_saturated
+from .physics.quadrotor import QuadState, saturate4, step_saturated
 from .world.leader import Leader
 
 __all__ = ["VehicleSim"]
@@ -77,7 +77,7 @@ class VehicleSim:
         self.received_types: dict = {}  # message name → count (_count_in)
         self.frame_period = 1.0 / (camera_rate or sc.camera.rate_hz)
         self.next_frame_t = 0.0  # frames at their own rate, on the first step at or after
-        self.u1, self.tau = 0.0, np.zeros(3)
+        self.u1, self._tau = 0.0, (0.0, 0.0, 0.0)  # the inputs applied over the last step
         self.frames_published = 0
         self.stages = Stages()  # wall time per part of step(), for the exit summary
         self._emitted_k = -1  # the step whose telemetry emit() has sent
@@ -146,6 +146,15 @@ class VehicleSim:
             sink(fr)
             fr = dataclasses.replace(fr, published=True)
         return fr
+
+    @property
+    def tau(self) -> np.ndarray:
+        """The torques applied over the last step (N·m, F), saturated."""
+        return np.array(self._tau)
+
+    @tau.setter
+    def tau(self, value):
+        self._tau = tuple(float(v) for v in value)
 
     @property
     def t(self) -> float:
@@ -266,10 +275,10 @@ class VehicleSim:
         u1, tau, pr, tr = self.fc.control(t, self.dt, self.q, self.g, self.on_ground)
         out += self._pack(self.fc.outbox)
         self.fc.outbox.clear()
-        self.u1, self.tau = u1, tau = saturate(u1, tau, self.qp)
+        u1, t0, t1_, t2 = saturate4(u1, *tau, self.qp)
+        self.u1, self._tau = u1, (t0, t1_, t2)
         self.telemetry.last_u1 = u1
         self.fc.battery_update(self.dt, u1, self.on_ground, t)  # the thrust applied
-        t0, t1_, t2 = tau.tolist()
         q = step_saturated(self.q, u1, t0, t1_, t2, self.dt, self.qp)  # saturated above
         self.q, self.on_ground = apply_ground_contact(q, self.u1, self.qp)
         self.g = gimbal_step(self.g, pr, tr, self.dt, self.gp)

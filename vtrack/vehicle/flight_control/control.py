@@ -34,7 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vtrack.geometry.so3 import vnorm
 
 
 __all__ = ["PositionGains", "position_control", "RateController"]
@@ -133,14 +132,20 @@ class RateController:
     def torque(self, w_n, w, v, dt: float) -> np.ndarray:
         """Torque (N·m, F) for the setpoint ``w_n`` (rad/s, F, sampled every step and held
         between offboard updates), the body rate ``w`` (rad/s, F) and velocity ``v``
-        (m/s, F), over a step of ``dt`` s.
+        (m/s, F), over a step of ``dt`` s: :meth:`torque3` as an array."""
+        w0, w1, w2 = np.asarray(w, dtype=float).tolist()
+        v0, v1, v2 = np.asarray(v, dtype=float).tolist()
+        return np.array(self.torque3(float(w_n[0]), float(w_n[1]), float(w_n[2]),
+                                     w0, w1, w2, v0, v1, v2, dt))
 
-        On floats, element by element in the order NumPy would (the same numbers); the
-        norms of (76) as NumPy's (√(x·x) with its dot)."""
-        n0, n1, n2 = float(w_n[0]), float(w_n[1]), float(w_n[2])
-        w = np.asarray(w, dtype=float)
-        v = np.asarray(v, dtype=float)
-        w0, w1, w2 = w.tolist()
+    def torque3(self, n0: float, n1: float, n2: float, w0: float, w1: float, w2: float,
+                v0: float, v1: float, v2: float, dt: float) -> tuple:
+        """:meth:`torque` on floats: ω_n = (n0, n1, n2), ω = (w0, w1, w2), v = (v0, v1, v2),
+        the torque as 3 floats (the vehicle's 1 kHz path: no array made or read).
+
+        Element by element in the order NumPy would (the same numbers); the norms of (76)
+        as NumPy's ``v @ v`` (a 3-element ddot sums in order, no fused multiply-add:
+        tests/test_float_paths.py holds the two to the same bits)."""
         ref = self._ref
         if ref is None or self.ref_tau <= 0.0:
             self._ref = (n0, n1, n2)
@@ -156,12 +161,14 @@ class RateController:
             k = a / dt
             d0, d1, d2 = (n0 - f0) * k, (n1 - f1) * k, (n2 - f2) * k  # mean ω̇_r over the step
             self._ref = (f0 + (n0 - f0) * a, f1 + (n1 - f1) * a, f2 + (n2 - f2) * a)
-        zeta2 = self.gv * vnorm(v) + self.gw * vnorm(w)  # (76)
+        # (76): ‖v‖, ‖ω‖ as vnorm's √(x·x), the dot summed in order
+        zeta2 = self.gv * math.sqrt(v0 * v0 + v1 * v1 + v2 * v2) + \
+            self.gw * math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         M0, M1, M2 = self._M
         h0, h1, h2 = M0 * w0, M1 * w1, M2 * w2
         c = zeta2 ** 2 / self.eps2
         ke = self.k_eta
-        return np.array([  # (58)
+        return (  # (58)
             M0 * d0 + (w1 * h2 - w2 * h1) + ke * e0 + e0 * c,
             M1 * d1 + (w2 * h0 - w0 * h2) + ke * e1 + e1 * c,
-            M2 * d2 + (w0 * h1 - w1 * h0) + ke * e2 + e2 * c])
+            M2 * d2 + (w0 * h1 - w1 * h0) + ke * e2 + e2 * c)

@@ -45,8 +45,9 @@ __all__ = ["Params", "scenario_params", "FlightController", "COMP_AUTOPILOT", "C
            "PARAM_SPEC", "GIMBAL_MANAGER_COMMANDS", "Setpoint"]
 
 A = mavlink  # short alias for constants
-_ZERO3 = np.zeros(3)  # disarmed: no torque, no rates (shared, never written to)
+_ZERO3 = np.zeros(3)  # disarmed: no rates (shared, never written to)
 _ZERO3.flags.writeable = False
+_NO_TORQUE = (0.0, 0.0, 0.0)  # disarmed: no torque
 
 
 @dataclass
@@ -382,12 +383,13 @@ class FlightController(AutoModes, GimbalManager, Services):
 
     # ------------------------------------------------------------------ control
     def control(self, t: float, dt: float, q, g, on_ground: bool):
-        """One physics step: mode logic, then (u1, τ, θ̇_p, θ̇_t)."""
+        """One physics step: mode logic, then (u1, τ, θ̇_p, θ̇_t); τ (N·m, F) as 3 floats
+        (:meth:`RateController.torque3`)."""
         self._mode_logic(t, q, on_ground)
         pr, tr = self.gimbal_cmd.rates_now(t, g.pan, g.tilt)
         if not self.armed:
             self.thrust_sp, self.rates_sp = 0.0, _ZERO3
-            return 0.0, _ZERO3, pr, tr
+            return 0.0, _NO_TORQUE, pr, tr
         p = self.quad
         gains = self.gains
         sp = self.setpoint
@@ -405,8 +407,11 @@ class FlightController(AutoModes, GimbalManager, Services):
             u1, w_n = position_control(q.x, v_I, q.R, x_sp, v_sp, yaw, p.mass, p.gravity,
                                        p.thrust_max, gains)
             self.thrust_sp = -u1 / p.thrust_max
-        self.rates_sp = np.asarray(w_n, dtype=float)
-        tau = self.rate.torque(w_n, q.w, q.v, dt)
+        self.rates_sp = w_n = np.asarray(w_n, dtype=float)
+        n0, n1, n2 = w_n.tolist()
+        w0, w1, w2 = q.w.tolist()
+        v0, v1, v2 = q.v.tolist()
+        tau = self.rate.torque3(n0, n1, n2, w0, w1, w2, v0, v1, v2, dt)
         return u1, tau, pr, tr
 
     def _position_target(self, q, v_I):

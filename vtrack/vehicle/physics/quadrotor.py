@@ -34,6 +34,7 @@ __all__ = [
     "QuadParams",
     "QuadState",
     "saturate",
+    "saturate4",
     "derivatives",
     "step",
     "step_saturated",
@@ -87,6 +88,14 @@ def saturate(u1: float, tau, p: QuadParams):
     tau = np.array([min(t, max(-t, float(tau[0]))), min(t, max(-t, float(tau[1]))),
                     min(t, max(-t, float(tau[2])))])
     return u1, tau
+
+
+def saturate4(u1: float, t0: float, t1: float, t2: float, p: QuadParams) -> tuple:
+    """:func:`saturate` on floats: ``(u1, t0, t1, t2)`` limited, the same numbers (the
+    vehicle's 1 kHz path: no array made)."""
+    t = p.torque_max
+    return (min(0.0, max(-p.thrust_max, float(u1))), min(t, max(-t, float(t0))),
+            min(t, max(-t, float(t1))), min(t, max(-t, float(t2))))
 
 
 def derivatives(v, R, w, u1, tau, p: QuadParams):
