@@ -179,3 +179,61 @@ def test_position_loop_attitude_error_is_the_sum_form_bit_for_bit():
         b2 = (b2[0] / nb2, b2[1] / nb2, b2[2] / nb2)
         b1 = C._cross(b2, b3)
         assert np.array_equal(w_n, _attitude_rates_sum_form(s.R, b1, b2, b3, g))
+
+
+_EDGES = (0.0, -0.0, 1e-300, -1e-300, math.pi / 2, -math.pi / 2, math.pi, -math.pi)
+
+
+def _angle(rng, lo=-3.0, hi=3.0):
+    # a third of the draws an edge: zeros of either sign, where a product's sign shows
+    return float(rng.choice(_EDGES)) if rng.random() < 0.3 else float(rng.uniform(lo, hi))
+
+
+def test_gimbal_status_on_floats_is_the_numpy_form_bit_for_bit():
+    # GIMBAL_DEVICE_ATTITUDE_STATUS at 250 Hz: the quaternion of R_F_C R_C_G and ω_FC^F
+    # = J_c [θ̇_p, θ̇_t], as bytes (a −0.0 packs differently from +0.0)
+    import struct
+
+    from vtrack.geometry.mavlink_gimbal import gimbal_quaternion, gimbal_quaternion4
+    from vtrack.vehicle.physics.gimbal import GimbalState
+
+    rng = np.random.default_rng(11)
+    for _ in range(20000):
+        pan, tilt = _angle(rng), _angle(rng)
+        a, b = gimbal_quaternion(pan, tilt), gimbal_quaternion4(pan, tilt)
+        assert a.tobytes() == struct.pack("<4d", *b), (pan, tilt, a, b)
+        g = GimbalState(pan, tilt, _angle(rng, -1, 1), _angle(rng, -1, 1))
+        assert g.omega_FC_F.tobytes() == struct.pack("<3d", *g.omega_FC_F3()), g
+
+
+def test_attitude_quaternion_on_floats_is_quat_from_R_bit_for_bit():
+    import struct
+
+    from vtrack.geometry.mavlink_gimbal import quat_from_R4
+
+    rng = np.random.default_rng(12)
+    for i in range(20000):
+        R = rpy_to_R([_angle(rng), _angle(rng, -1.5, 1.5), _angle(rng)])
+        if i % 3 == 0:  # every branch of the trace test: near-π turns
+            R = R @ np.diag(rng.choice([[1, -1, -1], [-1, 1, -1], [-1, -1, 1]]).astype(float))
+        r = R.ravel().tolist()
+        # the array form as it was: the branches on NumPy floats, then q / vnorm(q)
+        q = np.array(_quat_reference(*r))
+        q /= vnorm(q)
+        q = q if q[0] >= 0 else -q
+        assert q.tobytes() == struct.pack("<4d", *quat_from_R4(*r)), (R, q)
+
+
+def _quat_reference(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    tr = r00 + r11 + r22
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        return [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+    if r00 > r11 and r00 > r22:
+        s = math.sqrt(1.0 + r00 - r11 - r22) * 2
+        return [(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s]
+    if r11 > r22:
+        s = math.sqrt(1.0 + r11 - r00 - r22) * 2
+        return [(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s]
+    s = math.sqrt(1.0 + r22 - r00 - r11) * 2
+    return [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]

@@ -29,11 +29,10 @@ import math
 import numpy as np
 
 from .pantilt import J_c, R_F_C
-from .so3 import vnorm
 
 __all__ = ["R_C_G", "pan_tilt_rates_from_mavlink", "mavlink_rates_from_pan_tilt",
-           "pan_tilt_from_pitch_yaw", "pitch_yaw_from_pan_tilt", "quat_from_R", "R_from_quat",
-           "gimbal_quaternion", "pan_tilt_from_quaternion"]
+           "pan_tilt_from_pitch_yaw", "pitch_yaw_from_pan_tilt", "quat_from_R", "quat_from_R4",
+           "R_from_quat", "gimbal_quaternion", "gimbal_quaternion4", "pan_tilt_from_quaternion"]
 
 R_C_G = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 
@@ -65,26 +64,33 @@ def pitch_yaw_from_pan_tilt(pan: float, tilt: float):
 
 
 def quat_from_R(R: np.ndarray):
-    """(w, x, y, z) of a rotation matrix, w ≥ 0.  On the matrix's elements as Python
-    floats (the same double operations as on NumPy scalars, without their overhead: the
-    vehicle calls it for every ODOMETRY and gimbal status, issue 12)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R).tolist()
+    """(w, x, y, z) of a rotation matrix, w ≥ 0, as an array: :func:`quat_from_R4`."""
+    return np.array(quat_from_R4(*np.asarray(R).ravel().tolist()))
+
+
+def quat_from_R4(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
+                 r20: float, r21: float, r22: float) -> tuple:
+    """(w, x, y, z) of a rotation matrix given row-major as 9 floats, w ≥ 0, as 4 floats.
+    The same double operations as on NumPy scalars and arrays, without their overhead
+    (the vehicle calls it for every ODOMETRY and gimbal status, issue 12): the norm as
+    ``vnorm``'s √(q·q) (a 4-element ddot sums in order: tests/test_float_paths.py), the
+    division and the sign flip element by element, as NumPy does them."""
     tr = r00 + r11 + r22
     if tr > 0:
         s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+        q0, q1, q2, q3 = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
     elif r00 > r11 and r00 > r22:
         s = math.sqrt(1.0 + r00 - r11 - r22) * 2
-        q = [(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s]
+        q0, q1, q2, q3 = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
     elif r11 > r22:
         s = math.sqrt(1.0 + r11 - r00 - r22) * 2
-        q = [(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s]
+        q0, q1, q2, q3 = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
     else:
         s = math.sqrt(1.0 + r22 - r00 - r11) * 2
-        q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
-    q = np.array(q)
-    q /= vnorm(q)
-    return q if q[0] >= 0 else -q
+        q0, q1, q2, q3 = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    n = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    q0, q1, q2, q3 = q0 / n, q1 / n, q2 / n, q3 / n
+    return (q0, q1, q2, q3) if q0 >= 0 else (-q0, -q1, -q2, -q3)
 
 
 def R_from_quat(q) -> np.ndarray:
@@ -100,6 +106,21 @@ def R_from_quat(q) -> np.ndarray:
 def gimbal_quaternion(pan: float, tilt: float):
     """Quaternion of R_F_G (gimbal frame → vehicle FRD) for GIMBAL_DEVICE_ATTITUDE_STATUS."""
     return quat_from_R(R_F_C(pan, tilt) @ R_C_G)
+
+
+def gimbal_quaternion4(pan: float, tilt: float) -> tuple:
+    """:func:`gimbal_quaternion` on floats, the same bits (tests/test_float_paths.py).
+    R_C_G permutes columns: (R_F_C R_C_G)[:, j] is R_F_C[:, (2, 0, 1)[j]], each element
+    its product's single term added to a zero accumulator, as OpenBLAS's dgemm does
+    (``0.0 + a``: a −0.0 comes out +0.0; every other product is by 0 or 1, exact)."""
+    cp, sp = math.cos(pan), math.sin(pan)
+    ct, st = math.cos(tilt), math.sin(tilt)
+    # R_F_C of (8), row-major: [ct, 0, st], [sp st, cp, −sp ct], [−cp st, sp, cp ct]
+    a10, a20 = sp * st, -cp * st
+    a12, a22 = -sp * ct, cp * ct
+    return quat_from_R4(0.0 + st, 0.0 + ct, 0.0 + 0.0,
+                        0.0 + a12, 0.0 + a10, 0.0 + cp,
+                        0.0 + a22, 0.0 + a20, 0.0 + sp)
 
 
 def pan_tilt_from_quaternion(q):

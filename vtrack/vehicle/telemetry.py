@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vtrack.wire.mav import PX4, mavlink as A
-from .flight_control.gimbal_manager import gimbal_quaternion, quat_from_R
+from vtrack.geometry.mavlink_gimbal import gimbal_quaternion4, quat_from_R4
 from .flight_control.px4 import COMP_AUTOPILOT, COMP_GIMBAL, Mode
 
 __all__ = ["Home", "Telemetry", "DEFAULT_RATES_HZ"]
@@ -209,20 +209,21 @@ class Telemetry:
         if msg_id == A.MAVLINK_MSG_ID_ODOMETRY:  # the 250 Hz one first
             # the vectors as Python floats (the same values; struct packs them faster)
             return [(COMP_AUTOPILOT, A.MAVLink_odometry_message(
-                us, A.MAV_FRAME_LOCAL_NED, A.MAV_FRAME_BODY_FRD, *q.x.tolist(), d.qa.tolist(),
+                us, A.MAV_FRAME_LOCAL_NED, A.MAV_FRAME_BODY_FRD, *q.x.tolist(), list(d.qa4),
                 *q.v.tolist(), *q.w.tolist(), _NAN21, _NAN21, 0, A.MAV_ESTIMATOR_TYPE_NAIVE,
                 100))]
         if msg_id == A.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS:
-            w = g.omega_FC_F
+            # on floats, the same bits as gimbal_quaternion and omega_FC_F (250 Hz)
+            w0, w1, w2 = g.omega_FC_F3()
             flags = A.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | A.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
             return [(COMP_GIMBAL, A.MAVLink_gimbal_device_attitude_status_message(
-                0, 0, ms, flags, gimbal_quaternion(g.pan, g.tilt), *w, 0, math.nan, math.nan,
-                0))]
+                0, 0, ms, flags, list(gimbal_quaternion4(g.pan, g.tilt)), w0, w1, w2, 0,
+                math.nan, math.nan, 0))]
         if msg_id == A.MAVLINK_MSG_ID_ATTITUDE:
             return [(COMP_AUTOPILOT, A.MAVLink_attitude_message(ms, *d.rpy, *q.w))]
         if msg_id == A.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             return [(COMP_AUTOPILOT, A.MAVLink_attitude_quaternion_message(
-                ms, *d.qa, *q.w, [0.0, 0.0, 0.0, 0.0]))]
+                ms, *d.qa4, *q.w, [0.0, 0.0, 0.0, 0.0]))]
         if msg_id == A.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             return [(COMP_AUTOPILOT, A.MAVLink_local_position_ned_message(ms, *q.x, *d.v_I))]
         if msg_id == A.MAVLINK_MSG_ID_HIGHRES_IMU:
@@ -342,7 +343,7 @@ class _Derived:
 
     def __init__(self, q, home):
         self.q, self.home = q, home
-        self._rpy = self._qa = self._v_I = self._geo = None
+        self._rpy = self._qa = self._v_I = self._geo = None  # (_qa: 4 floats)
 
     @property
     def rpy(self):
@@ -351,10 +352,15 @@ class _Derived:
         return self._rpy
 
     @property
-    def qa(self):
+    def qa4(self) -> tuple:
+        """The attitude quaternion (w, x, y, z) as 4 floats (quat_from_R's bits)."""
         if self._qa is None:
-            self._qa = quat_from_R(self.q.R)
+            self._qa = quat_from_R4(*self.q.R.ravel().tolist())
         return self._qa
+
+    @property
+    def qa(self):
+        return np.array(self.qa4)
 
     @property
     def v_I(self):

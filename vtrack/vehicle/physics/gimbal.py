@@ -53,6 +53,16 @@ class GimbalState:
         """ω_FC^F, eq. (9), for the rates applied over the last step."""
         return J_c(self.pan) @ np.array([self.pan_rate, self.tilt_rate])
 
+    def omega_FC_F3(self) -> tuple:
+        """:attr:`omega_FC_F` as 3 floats, the same bits (the vehicle's 250 Hz gimbal
+        status; tests/test_float_paths.py): J_c = [[1, 0], [0, cos θ_p], [0, sin θ_p]]
+        times [θ̇_p, θ̇_t] as OpenBLAS's product sums it, from a zero accumulator, the
+        terms in order (a −0.0 comes out as NumPy gives it; one rounded product each)."""
+        pr, tr = float(self.pan_rate), float(self.tilt_rate)
+        cp, sp = math.cos(self.pan), math.sin(self.pan)
+        z = 0.0 * pr
+        return ((0.0 + 1.0 * pr) + 0.0 * tr, (0.0 + z) + cp * tr, (0.0 + z) + sp * tr)
+
     def copy(self) -> "GimbalState":
         return GimbalState(self.pan, self.tilt, self.pan_rate, self.tilt_rate)
 
