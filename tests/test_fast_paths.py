@@ -12,7 +12,8 @@ import struct
 
 import pytest
 
-from vtrack.wire.mav import Codec, Parser, decode_unsigned, mavlink as A, set_signing
+from vtrack.wire.mav import (Codec, Parser, decode_unsigned, fields_unsigned, mavlink as A,
+                             set_signing)
 
 
 def _same(a, b) -> bool:
@@ -69,6 +70,38 @@ def test_decode_unsigned_rejects_a_bad_crc_as_decode_does():
         A.MAVLink(None).decode(bytearray(frame))
     with pytest.raises(A.MAVError):
         decode_unsigned(bytes(frame))
+
+
+def test_fields_unsigned_are_the_decoded_messages_fields():
+    # the companion's ODOMETRY and gimbal status read from their fields: the values the
+    # parser's message holds (in the struct's order), the trimmed payload padded back
+    rng = random.Random(13)
+    for cls in (A.MAVLink_odometry_message, A.MAVLink_gimbal_device_attitude_status_message,
+                A.MAVLink_heartbeat_message):
+        for i in range(200):
+            payload = bytes(rng.randrange(256) if rng.random() < 0.7 else 0
+                            for _ in range(cls.unpacker.size))
+            if i % 10 == 0:  # trailing zeros: MAVLink 2 cuts them off the wire
+                payload = payload[:rng.randrange(1, len(payload))].ljust(len(payload), b"\0")
+            frame = _frame(cls, payload)
+            ref = decode_unsigned(frame)
+            f = fields_unsigned(frame, cls)
+            assert _same(list(f), list(cls.unpacker.unpack(payload)))
+            flat = []
+            for name, n in zip(cls.ordered_fieldnames, cls.lengths):  # (both in wire order)
+                v = getattr(ref, name)
+                flat += list(v) if n > 1 and isinstance(v, list) else [v]
+            assert _same(list(f), flat), cls.msgname
+    frame = _frame(A.MAVLink_odometry_message, bytes(range(230)))
+    assert fields_unsigned(frame, A.MAVLink_heartbeat_message) is None  # another message
+    assert fields_unsigned(frame[:-1], A.MAVLink_odometry_message) is None  # not whole
+    bad = bytearray(frame)
+    bad[-1] ^= 0xFF
+    with pytest.raises(A.MAVError):
+        fields_unsigned(bytes(bad), A.MAVLink_odometry_message)
+    signed = bytearray(frame)
+    signed[2] = 1
+    assert fields_unsigned(bytes(signed), A.MAVLink_odometry_message) is None
 
 
 def _sample_messages():

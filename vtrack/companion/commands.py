@@ -59,8 +59,14 @@ def gimbal_rate_msg(sysid: int, pan: float, pan_rate: float, tilt_rate: float,
 
 def pan_tilt_from_status(msg):
     """(θ_p, θ_t, θ̇_p, θ̇_t) from GIMBAL_DEVICE_ATTITUDE_STATUS (docs/MAVLINK.md)."""
-    pan, tilt = pan_tilt_of_quaternion(msg.q)
-    wx, wy, wz = msg.angular_velocity_x, msg.angular_velocity_y, msg.angular_velocity_z
+    return pan_tilt_from_fields(msg.q, msg.angular_velocity_x, msg.angular_velocity_y,
+                                msg.angular_velocity_z)
+
+
+def pan_tilt_from_fields(q, wx: float, wy: float, wz: float):
+    """:func:`pan_tilt_from_status` of the message's fields: the quaternion ``q`` and the
+    angular velocity (rad/s, vehicle frame)."""
+    pan, tilt = pan_tilt_of_quaternion(q)
     return pan, tilt, wx, math.cos(pan) * wy + math.sin(pan) * wz
 
 

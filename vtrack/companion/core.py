@@ -34,11 +34,13 @@ import numpy as np
 
 from vtrack.companion import missions, reacquire
 from vtrack.companion.commands import (attitude_target_msg, gimbal_rate_msg, hold_setpoint,
-                                       pan_tilt_from_status, rates_and_thrust)
+                                       pan_tilt_from_fields, pan_tilt_from_status,
+                                       rates_and_thrust)
 from vtrack.companion.config import CompanionConfig
 from vtrack.companion.estimator.relative_pose import Telemetry
 from vtrack.geometry.mavlink_gimbal import R_from_quat
-from vtrack.wire.mav import PX4, Codec, Parser, mavlink, packet_header, split_packets
+from vtrack.wire.mav import (PX4, Codec, Parser, fields_unsigned, mavlink, packet_header,
+                             split_packets)
 from vtrack.wire.records import COUNTERS, CompanionReply, CompanionState, Event, px4_mode_name
 
 __all__ = ["Companion", "Engagement", "COMP_COMPANION"]
@@ -55,6 +57,10 @@ _MODE_COMMANDS = {mavlink.MAV_CMD_DO_SET_MODE: "mode change", mavlink.MAV_CMD_NA
 _USED_IDS = {-1, mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
              mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
              mavlink.MAVLINK_MSG_ID_ODOMETRY}
+# the two a control period, read from their fields (Companion.feed_mavlink)
+_ODO, _ODO_CLS = mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLink_odometry_message
+_GIM = mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS
+_GIM_CLS = mavlink.MAVLink_gimbal_device_attitude_status_message
 
 
 #: the key orders of a lockstep tick's dict (vtrack.wire.lockstep.Tick.as_dict)
@@ -285,13 +291,36 @@ class Companion:
     # ---------------------------------------------------------------- inputs
     def feed_mavlink(self, data: bytes):
         """Raw MAVLink bytes from the vehicle (a zenoh ``mavlink/out`` sample: a physics
-        step's packets), logged and handled packet by packet."""
+        step's packets), logged and handled packet by packet.
+
+        ODOMETRY and GIMBAL_DEVICE_ATTITUDE_STATUS (one each a control period) are read
+        from their payload's fields (:func:`vtrack.wire.mav.fields_unsigned`: the CRC
+        checked, the same floats) without the parser's message object, unless signing is
+        on; a bad CRC is dropped as the parser drops it.  Everything else as before."""
         pkts = split_packets(data)
         if self.recorder is not None:
             self.recorder.mavlink_many("out", self.t, pkts)  # one queued job, same bytes
+        fast = self.parser.mav.signing.secret_key is None
         for pkt in pkts:
-            if packet_header(pkt)[0] not in _USED_IDS:
+            mid, src, _comp = packet_header(pkt)
+            if mid not in _USED_IDS:
                 continue  # a message the companion does not use: not parsed
+            if fast and (mid == _ODO or mid == _GIM):
+                try:
+                    f = fields_unsigned(pkt, _ODO_CLS if mid == _ODO else _GIM_CLS)
+                except mavlink.MAVError:
+                    self.parser.bad += 1
+                    continue
+                if f is not None:
+                    self.parser.received += 1
+                    if src != self.sysid:
+                        continue
+                    if mid == _ODO:  # time_usec, x, y, z, q[4], vx, vy, vz, p, q, r, ...
+                        self._on_odometry(f[0], f[8], f[9], f[10], f[11], f[12], f[13],
+                                          f[4:8])
+                    else:  # time_boot_ms, q[4], ω_x, ω_y, ω_z, ...
+                        self.gim = pan_tilt_from_fields(f[1:5], f[5], f[6], f[7])
+                    continue
             for m in self.parser.feed(pkt):
                 if m.get_srcSystem() == self.sysid:
                     self.on_mavlink(m)
@@ -343,13 +372,8 @@ class Companion:
     def on_mavlink(self, msg):
         t = msg.get_type()
         if t == "ODOMETRY":
-            self._flush_telemetry()
-            self.t = msg.time_usec * 1e-6
-            self.odo = (self.t, np.array([msg.vx, msg.vy, msg.vz]),
-                        np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
-            if self.mission.wants_attitude:
-                self._att, self._att_q = None, msg.q  # R_from_quat(q) once it is read
-            self._tel_pending = True  # handed over once the same step's gimbal status is in
+            self._on_odometry(msg.time_usec, msg.vx, msg.vy, msg.vz, msg.rollspeed,
+                              msg.pitchspeed, msg.yawspeed, msg.q)
         elif t == "GIMBAL_DEVICE_ATTITUDE_STATUS":
             self.gim = pan_tilt_from_status(msg)
         elif t == "HEARTBEAT" and msg.get_srcComponent() == COMP_AUTOPILOT:
@@ -364,6 +388,15 @@ class Companion:
                     self.eng.on_ack(self.t)  # while following, the only mode we ask for
             else:
                 self.eng.on_foreign_command(self.t, msg.command, to)
+
+    def _on_odometry(self, time_usec, vx, vy, vz, wx, wy, wz, q):
+        """An ODOMETRY's time, v_IF^F (m/s, F), ω_IF^F (rad/s, F) and attitude quaternion."""
+        self._flush_telemetry()
+        self.t = time_usec * 1e-6
+        self.odo = (self.t, np.array([vx, vy, vz]), np.array([wx, wy, wz]))
+        if self.mission.wants_attitude:
+            self._att, self._att_q = None, list(q)  # R_from_quat(q) once it is read
+        self._tel_pending = True  # handed over once the same step's gimbal status is in
 
     def _flush_telemetry(self):
         """Hand the last ODOMETRY sample, with the newest gimbal state, to the estimator.

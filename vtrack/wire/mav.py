@@ -31,6 +31,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 __all__ = ["mavlink", "Codec", "Parser", "PX4", "split_packets", "packet_header", "decode_unsigned",
+           "fields_unsigned",
            "SigningError", "load_signing_key", "set_signing", "signing_key",
            "UNSIGNED_ALLOWED"]
 
@@ -276,6 +277,30 @@ def decode_unsigned(frame: bytes):
     m._crc = crc
     m._header = mavlink.MAVLink_header(msgid, incompat, compat, mlen, seq, sysid, compid)
     return m
+
+
+def fields_unsigned(frame: bytes, cls):
+    """The payload of one whole, unsigned MAVLink 2 frame of message class ``cls`` as
+    ``cls.unpacker`` unpacks it (the wire order, arrays flat: what :func:`decode_unsigned`
+    hands the constructor, the same floats), without making the message object: the
+    companion's two 250 Hz messages (issue 12, turn 12).  None when it is not that case
+    (signed, MAVLink 1, not one whole frame, another message, no ``fastcrc``: the
+    caller parses as before);
+    ``MAVError`` on a bad CRC, as :func:`decode_unsigned`."""
+    if _MCRF4XX is None or len(frame) < 12 or frame[0] != 0xFD or frame[2] or \
+            len(frame) != 12 + frame[1]:  # (a whole frame, unsigned: nothing else)
+        return None
+    if (frame[7] | frame[8] << 8 | frame[9] << 16) != cls.id:
+        return None
+    crc = frame[-2] | frame[-1] << 8
+    if _MCRF4XX(frame[1:-2] + bytes((cls.crc_extra,)), 0xFFFF) != crc and \
+            not mavlink.MAVLINK_IGNORE_CRC:
+        raise mavlink.MAVError("invalid MAVLink CRC in msgID %u 0x%04x" % (cls.id, crc))
+    size = cls.unpacker.size
+    body = frame[10:-2]
+    if len(body) < size:
+        body += bytes(size - len(body))
+    return cls.unpacker.unpack(body[:size])
 
 
 def _whole_v2_frames(data: bytes):
