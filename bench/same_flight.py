@@ -22,7 +22,9 @@ import _common  # noqa: F401  (sets sys.path)
 TOPICS = ("/truth", "/mavlink/out", "/mavlink/in", "/clock", "/camera/meta", "/camera/image",
           "/companion/state")
 # fields of a topic's messages that are not the flight
-SKIP = {"/companion/state": ("recording",)}  # (the run folder: differs by name)
+# (the run folder differs by name; the first state line's command count races with the
+# ground station's start-up commands, wall-clock order: seen 1 / 2 on the same tree)
+SKIP = {"/companion/state": ("recording", "commands")}
 
 
 def _key(topic, obj) -> bytes:

@@ -150,3 +150,30 @@ def test_a_later_steps_ack_answers_a_lost_earlier_one():
     g.offer(Ack(113, "companion"))                     # ... whose ack was lost
     assert g.answered(113, lag=1) and g.late_answers == 1
     assert not g.answered(115, lag=1)                  # nothing later is assumed
+
+
+def test_answered_in_one_pass_decides_as_waiting_for():
+    # AckGate.answered (one pass, the vehicle's per-tick check) against its definition:
+    # not waiting_for(step, lag), late_answers counted when a client answered only
+    # through a later step; random gates, holders, promises, lost and late acks
+    import random
+
+    def reference(g, step, lag):
+        if g.waiting_for(step, lag):
+            return False, 0
+        return True, 0 if all(g._answers(c, step, lag) for c in g.clients) else 1
+
+    rng = random.Random(12)
+    for _ in range(300):
+        g = AckGate({}, admit=rng.randint(1, 3))
+        names = ["companion", "gcs", "other", "late"]
+        for _ in range(rng.randint(0, 30)):
+            c = rng.choice(names)
+            until = rng.choice([None, None, rng.randint(0, 40)])
+            g.offer(Ack(rng.randint(0, 30), c, until))
+        for step in range(0, 35):
+            for lag in (0, 1, 2):
+                want, inc = reference(g, step, lag)
+                before = g.late_answers
+                assert g.answered(step, lag) is want, (step, lag, g)
+                assert g.late_answers - before == inc

@@ -315,9 +315,22 @@ class AckGate:
         return out + ["?"] * max(0, self.admit - len(self.clients))
 
     def answered(self, step: int, lag: int = 0) -> bool:
-        if self.waiting_for(step, lag):
-            return False
-        if not all(self._answers(c, step, lag) for c in self.clients):
+        """``not waiting_for(step, lag)``, counting a step answered only through a later
+        step's ack (:attr:`late_answers`).  One pass over the clients, without the lists
+        (called at least twice a tick: issue 12, turn 12); the same decisions as
+        :meth:`waiting_for` and :meth:`_answers` (tests/test_lockstep.py)."""
+        late = False
+        seen, released, latest = self._seen, self.released, self.latest
+        for c in self.clients:
+            s = step if c in released else max(0, step - lag)  # _due
+            if c in seen.get(s, ()) or released.get(c, -1) > s:  # _answers
+                continue
+            if latest.get(c, -1) <= s:
+                return False  # waiting for c
+            late = True
+        if len(self.clients) < self.admit:
+            return False  # a client not heard yet ("?")
+        if late:
             self.late_answers += 1  # answered only through a later step's ack
         return True
 
