@@ -1,8 +1,8 @@
 """Are two lockstep runs the same flight, byte for byte?  Compares two ``sitl run``
 folders' flight.mcap topic by topic: the vehicle's ground truth (``/truth``), every
 MAVLink packet both ways (``/mavlink/out``, ``/mavlink/in``: raw bytes), the clock, the
-frames' metadata and JPEG bytes, the companion's state lines (less its run folder).  Log times (wall clock)
-are left out; what was logged is compared, in order.
+frames' metadata and JPEG bytes, the companion's state lines (less two fields, SKIP).
+Log times (wall clock) are left out; what was logged is compared, in order.
 
     python bench/same_flight.py RUN_A RUN_B [--topics /truth,/mavlink/out,...]
 
