@@ -146,13 +146,20 @@ class Telemetry:
         self.pending.clear()
         if not scheduled or t + 1e-9 < self._next_any:
             return out  # nothing scheduled is due (most physics steps): no loop
+        # every control period (ODOMETRY and the gimbal status at 250 Hz): the loop over
+        # the ~20 scheduled messages on local names, a comparison for min() (the same order,
+        # the same times)
         nxt = math.inf
+        thr = t + 1e-9
+        next_t = self.next_t
+        get = next_t.get
         for msg_id, iv in self.interval.items():
-            due_t = self.next_t.get(msg_id, 0.0)
-            if t + 1e-9 >= due_t:
-                due_t = self.next_t[msg_id] = max(due_t + iv, t)
+            due_t = get(msg_id, 0.0)
+            if thr >= due_t:
+                due_t = next_t[msg_id] = max(due_t + iv, t)
                 out += self._build(msg_id, t, q, g, on_ground, None)
-            nxt = min(nxt, due_t)
+            if due_t < nxt:
+                nxt = due_t
         self._next_any = nxt
         return out
 
