@@ -18,6 +18,9 @@ pymavlink's ``_pack`` unchanged.  ``Parser.feed`` of a datagram that is a run of
 MAVLink 2 frames hands each frame to pymavlink's ``MAVLink.decode`` (CRC, signature,
 payload) without the byte-by-byte ``parse_char`` state machine; anything else (garbage,
 a cut frame, MAVLink 1) still goes through ``parse_buffer``, counted as before.
+:func:`fields_unsigned` reads one whole unsigned frame of a known message straight into
+its struct's values (CRC checked, no message object): the companion's ODOMETRY and
+gimbal status, one each a control period (issue 12, turn 12).
 """
 
 from __future__ import annotations
