@@ -17,15 +17,21 @@ import cProfile
 import dataclasses
 import hashlib
 import math
+import os
 import pstats
 import struct
 import time
 
-import _common  # noqa: F401
+# one OpenBLAS thread, as every child of `sitl run` has (run_support._child_env): with
+# its pool the printed process CPU counted the pool's threads too, and under --profile a
+# 3×3 product took ~1 ms (turn 12)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from vtrack import config as scenario
-from vtrack.wire.mav import Codec, mavlink as A
-from vtrack.vehicle.vehicle_sim import VehicleSim
+import _common  # noqa: E402,F401
+
+from vtrack import config as scenario  # noqa: E402
+from vtrack.wire.mav import Codec, mavlink as A  # noqa: E402
+from vtrack.vehicle.vehicle_sim import VehicleSim  # noqa: E402
 
 
 def main():
