@@ -10,11 +10,11 @@ import math
 
 import numpy as np
 
-from vtrack.geometry.so3 import orthonormalize, rpy_to_R
+from vtrack.geometry.so3 import orthonormalize, rpy_to_R, vnorm
 from vtrack.vehicle.flight_control.control import (PositionGains, RateController,
                                                    position_control)
-from vtrack.vehicle.physics.quadrotor import (QuadParams, QuadState, _rhs, saturate, step,
-                                              step_saturated)
+from vtrack.vehicle.physics.quadrotor import (QuadParams, QuadState, _rhs, saturate,
+                                              saturate4, step, step_saturated)
 
 
 def _rk4_listwise(s, u1, tau, dt, p):
@@ -92,8 +92,9 @@ def test_unrolled_rk4_is_the_listwise_rk4_bit_for_bit():
                 u1s, taus = saturate(u1, tau, p)
                 c = step_saturated(s, u1s, *taus.tolist(), dt, p)
                 for f in ("x", "v", "R", "w"):
-                    assert np.array_equal(getattr(a, f), getattr(b, f)), (f, dt)
-                    assert np.array_equal(getattr(c, f), getattr(b, f)), (f, dt)
+                    # bytes: a zero's sign too
+                    assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (f, dt)
+                    assert getattr(c, f).tobytes() == getattr(b, f).tobytes(), (f, dt)
                 s = a
 
 
@@ -108,7 +109,42 @@ def test_rate_loop_on_floats_is_the_numpy_form_bit_for_bit():
             w, v = rng.normal(size=3), rng.normal(size=3) * 3
             a, b = fast.torque(w_n, w, v, 0.001), ref.torque(w_n, w, v, 0.001)
             assert isinstance(a, np.ndarray) and a.shape == (3,)
-            assert np.array_equal(a, b), (i, a, b)
+            assert a.tobytes() == b.tobytes(), (i, a, b)
+
+
+def test_rate_loop_torque3_is_torque_bit_for_bit():
+    # the vehicle's path (floats in, floats out) against the array form, one trajectory
+    rng = np.random.default_rng(8)
+    arr, flt = RateController((0.4, 0.4, 0.6)), RateController((0.4, 0.4, 0.6))
+    for i in range(2000):
+        if i % 4 == 0:
+            w_n = rng.normal(size=3) * rng.choice([1e-3, 1.0, 10.0])
+        w, v = rng.normal(size=3), rng.normal(size=3) * rng.choice([1e-4, 1.0, 30.0])
+        a = arr.torque(w_n, w, v, 0.001)
+        b = flt.torque3(*w_n.tolist(), *w.tolist(), *v.tolist(), 0.001)
+        assert a.tobytes() == np.array(b).tobytes(), (i, a, b)
+
+
+def test_norm_of_a_3_vector_on_floats_is_vnorm_bit_for_bit():
+    # RateController.torque3's (76) sums x·x in order; vnorm (and np.linalg.norm) use
+    # OpenBLAS's ddot: for 3 elements a plain loop, no fused multiply-add.  Should a
+    # BLAS ever sum otherwise, this fails (and torque3 must go back to vnorm)
+    rng = np.random.default_rng(9)
+    for _ in range(20000):
+        v = rng.normal(size=3) * 10.0 ** rng.uniform(-8, 8, size=3)
+        x0, x1, x2 = v.tolist()
+        assert math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) == vnorm(v) == float(np.linalg.norm(v))
+
+
+def test_saturate4_is_saturate():
+    rng = np.random.default_rng(10)
+    p = QuadParams()
+    for _ in range(2000):
+        u1, tau = rng.uniform(-30, 5), rng.uniform(-8, 8, 3)
+        a_u1, a_tau = saturate(u1, tau, p)
+        b = saturate4(u1, *tau.tolist(), p)
+        assert (a_u1, *a_tau.tolist()) == b
+        assert np.array(b[1:]).tobytes() == a_tau.tobytes()
 
 
 def test_position_loop_attitude_error_is_the_sum_form_bit_for_bit():
@@ -143,3 +179,61 @@ def test_position_loop_attitude_error_is_the_sum_form_bit_for_bit():
         b2 = (b2[0] / nb2, b2[1] / nb2, b2[2] / nb2)
         b1 = C._cross(b2, b3)
         assert np.array_equal(w_n, _attitude_rates_sum_form(s.R, b1, b2, b3, g))
+
+
+_EDGES = (0.0, -0.0, 1e-300, -1e-300, math.pi / 2, -math.pi / 2, math.pi, -math.pi)
+
+
+def _angle(rng, lo=-3.0, hi=3.0):
+    # a third of the draws an edge: zeros of either sign, where a product's sign shows
+    return float(rng.choice(_EDGES)) if rng.random() < 0.3 else float(rng.uniform(lo, hi))
+
+
+def test_gimbal_status_on_floats_is_the_numpy_form_bit_for_bit():
+    # GIMBAL_DEVICE_ATTITUDE_STATUS at 250 Hz: the quaternion of R_F_C R_C_G and ω_FC^F
+    # = J_c [θ̇_p, θ̇_t], as bytes (a −0.0 packs differently from +0.0)
+    import struct
+
+    from vtrack.geometry.mavlink_gimbal import gimbal_quaternion, gimbal_quaternion4
+    from vtrack.vehicle.physics.gimbal import GimbalState
+
+    rng = np.random.default_rng(11)
+    for _ in range(20000):
+        pan, tilt = _angle(rng), _angle(rng)
+        a, b = gimbal_quaternion(pan, tilt), gimbal_quaternion4(pan, tilt)
+        assert a.tobytes() == struct.pack("<4d", *b), (pan, tilt, a, b)
+        g = GimbalState(pan, tilt, _angle(rng, -1, 1), _angle(rng, -1, 1))
+        assert g.omega_FC_F.tobytes() == struct.pack("<3d", *g.omega_FC_F3()), g
+
+
+def test_attitude_quaternion_on_floats_is_quat_from_R_bit_for_bit():
+    import struct
+
+    from vtrack.geometry.mavlink_gimbal import quat_from_R4
+
+    rng = np.random.default_rng(12)
+    for i in range(20000):
+        R = rpy_to_R([_angle(rng), _angle(rng, -1.5, 1.5), _angle(rng)])
+        if i % 3 == 0:  # every branch of the trace test: near-π turns
+            R = R @ np.diag(rng.choice([[1, -1, -1], [-1, 1, -1], [-1, -1, 1]]).astype(float))
+        r = R.ravel().tolist()
+        # the array form as it was: the branches on NumPy floats, then q / vnorm(q)
+        q = np.array(_quat_reference(*r))
+        q /= vnorm(q)
+        q = q if q[0] >= 0 else -q
+        assert q.tobytes() == struct.pack("<4d", *quat_from_R4(*r)), (R, q)
+
+
+def _quat_reference(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    tr = r00 + r11 + r22
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        return [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+    if r00 > r11 and r00 > r22:
+        s = math.sqrt(1.0 + r00 - r11 - r22) * 2
+        return [(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s]
+    if r11 > r22:
+        s = math.sqrt(1.0 + r11 - r00 - r22) * 2
+        return [(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s]
+    s = math.sqrt(1.0 + r22 - r00 - r11) * 2
+    return [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
