@@ -4,6 +4,7 @@
                                [--paths 'line stops,line stops straight,...'] [--every 1.0]
                                [--roa10] [--observer A,B[,G]] [--recovery N] [--fade-up A]
                                [--observer-drift TAU]
+                               [--accel-max A] [--accel-gate C] [--fade-confident A]
                                [--fade-mismatch FULL,ZERO] [--seed S] [--rung model|vision]
                                [--plain]
 
@@ -59,6 +60,12 @@ def main():
                     help="controller.feedforward_fade_up_m_s2 (roa11)")
     ap.add_argument("--observer-drift", type=float, default=None, metavar="TAU",
                     help="controller.feedforward_observer_drift_s (roa12)")
+    ap.add_argument("--accel-max", type=float, default=None, metavar="A",
+                    help="controller.leader_accel_max_m_s2 (roa13)")
+    ap.add_argument("--accel-gate", type=float, default=None, metavar="C",
+                    help="controller.feedforward_accel_gate (roa13)")
+    ap.add_argument("--fade-confident", type=float, default=None, metavar="A",
+                    help="controller.feedforward_fade_confident_m_s2 (roa13)")
     ap.add_argument("--fade-mismatch", default=None, metavar="FULL,ZERO",
                     help="controller.feedforward_fade_mismatch_m_s instead of ff+'s 0.2,0.6")
     ap.add_argument("--seed", type=int, default=0, help="the start's perturbation (0: none)")
@@ -71,7 +78,8 @@ def main():
           + "".join(f" --{k.replace('_', '-')} {v}" for k, v in
                     (("observer", a.observer), ("recovery", a.recovery),
                      ("fade_up", a.fade_up), ("fade_mismatch", a.fade_mismatch),
-                     ("observer_drift", a.observer_drift))
+                     ("observer_drift", a.observer_drift), ("accel_max", a.accel_max),
+                     ("accel_gate", a.accel_gate), ("fade_confident", a.fade_confident))
                     if v is not None)
           + (f" --seed {a.seed}" if a.seed else "")
           + (f" --rung {a.rung}" if a.rung != "model" else ""))
@@ -88,6 +96,8 @@ def main():
                             "leader_speed_max": 1.0 if a.roa10 else None,
                             "fade_up": a.fade_up, "recovery": a.recovery,
                             "observer_drift": a.observer_drift,
+                            "accel_max": a.accel_max, "accel_gate": a.accel_gate,
+                            "fade_confident": a.fade_confident,
                             "observer": None if a.observer is None else
                             [float(x) for x in a.observer.split(",")]}
     for name in a.paths.split(","):

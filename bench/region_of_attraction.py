@@ -15,6 +15,7 @@ diverged.
                                          [--leader-speed-max V]
                                          [--fade-up A] [--observer A,B[,G]] [--recovery N]
                                          [--observer-drift TAU]
+                                         [--accel-max A] [--accel-gate C] [--fade-confident A]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -36,7 +37,9 @@ roa8 single factor; ``--vis-margin`` its ``margin_px``; ``--leader-motion`` and
 ``--leader-speed-max`` its roa10 ``leader_motion`` and ``leader_speed_max_m_s``;
 ``--fade-up``, ``--observer``, ``--recovery`` the roa11 feed-forward keys
 ``controller.feedforward_fade_up_m_s2``, ``_velocity_observer``, ``_recovery_frames``;
-``--observer-drift`` roa12's ``controller.feedforward_observer_drift_s``; with
+``--observer-drift`` roa12's ``controller.feedforward_observer_drift_s``; ``--accel-max``,
+``--accel-gate``, ``--fade-confident`` roa13's ``controller.leader_accel_max_m_s2``,
+``feedforward_accel_gate``, ``feedforward_fade_confident_m_s2``; with
 ``$VTRACK_ROA_KEEP`` = a folder each SITL flight's run folder is kept there).  With ``--loss`` a run whose follow ended (stopped, or the
 search gave up) is **lost**; the table also counts the re-acquisitions.
 
@@ -207,6 +210,12 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["feedforward_recovery_frames"] = int(opts["recovery"])
     if opts.get("observer_drift"):
         c["feedforward_observer_drift_s"] = float(opts["observer_drift"])
+    if opts.get("accel_max"):
+        c["leader_accel_max_m_s2"] = float(opts["accel_max"])
+    if opts.get("accel_gate"):
+        c["feedforward_accel_gate"] = float(opts["accel_gate"])
+    if opts.get("fade_confident"):
+        c["feedforward_fade_confident_m_s2"] = float(opts["fade_confident"])
     if opts.get("search_after") and opts["reacquire"]:
         c["reacquire"] = dict(c.get("reacquire", {}), search_after_s=opts["search_after"])
     if opts.get("settle_law") and opts["reacquire"]:
@@ -326,6 +335,12 @@ def _one(args):
         c = dataclasses.replace(c, feedforward_recovery_frames=int(opts["recovery"]))
     if opts.get("observer_drift"):
         c = dataclasses.replace(c, feedforward_observer_drift_s=float(opts["observer_drift"]))
+    if opts.get("accel_max"):
+        c = dataclasses.replace(c, leader_accel_max_m_s2=float(opts["accel_max"]))
+    if opts.get("accel_gate"):
+        c = dataclasses.replace(c, feedforward_accel_gate=float(opts["accel_gate"]))
+    if opts.get("fade_confident"):
+        c = dataclasses.replace(c, feedforward_fade_confident_m_s2=float(opts["fade_confident"]))
     if opts.get("search_after"):
         c = dataclasses.replace(c, reacquire=dataclasses.replace(
             c.reacquire, search_after_s=opts["search_after"]))
@@ -427,6 +442,15 @@ def main():
     ap.add_argument("--observer-drift", type=float, default=None, metavar="TAU",
                     help="controller.feedforward_observer_drift_s (the law's estimator "
                     "propagated with the observer's rates, pulled to it over TAU s, roa12)")
+    ap.add_argument("--accel-max", type=float, default=None, metavar="A",
+                    help="controller.leader_accel_max_m_s2 (the observer's γ state clipped "
+                    "to the leader's acceleration bound, roa13)")
+    ap.add_argument("--accel-gate", type=float, default=None, metavar="C",
+                    help="controller.feedforward_accel_gate (γ learns only while c >= C, "
+                    "roa13)")
+    ap.add_argument("--fade-confident", type=float, default=None, metavar="A",
+                    help="controller.feedforward_fade_confident_m_s2 (the fed velocity's "
+                    "slew while c = 1, roa13)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -445,13 +469,15 @@ def main():
                         "leader_speed_max": a.leader_speed_max, "fade_up": a.fade_up,
                         "observer": None if a.observer is None else
                         [float(x) for x in a.observer.split(",")],
-                        "recovery": a.recovery, "observer_drift": a.observer_drift}
+                        "recovery": a.recovery, "observer_drift": a.observer_drift,
+                        "accel_max": a.accel_max, "accel_gate": a.accel_gate,
+                        "fade_confident": a.fade_confident}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
                              "settle_law", "fade_down", "limiter", "vis_margin", "leader_motion", "leader_speed_max",
                              "tilts", "cells", "fade_up", "observer", "recovery",
-                             "observer_drift")
+                             "observer_drift", "accel_max", "accel_gate", "fade_confident")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
     extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"

@@ -647,3 +647,126 @@ def test_the_observer_drift_key_defaults_off_and_is_validated():
     t["controller"]["feedforward_observer_drift_s"] = -1.0
     with pytest.raises(scenario.ScenarioError):
         scenario.parse(t)
+
+
+# ------------------------------------------------------------------ roa13: γ clipped, gated
+
+def test_clip_accel_bounds_the_acceleration_state_to_the_leader_s():
+    """leader_velocity.clip_accel (controller.leader_accel_max_m_s2): ‖d*·x_acc‖ ≤ A
+    (m/s²), ‖w_acc‖ ≤ A/d* (rad/s²), directions kept; inside the bound or A = 0: as is."""
+    from vtrack.companion.estimator.leader_velocity import clip_accel
+    d = 5.0
+    x, w = np.array([0.3, -0.4, 0.0]) / d, np.array([0.0, 0.0, 0.5])  # 0.5 m/s², 0.5 rad/s²
+    xc, wc = clip_accel(x, w, d, 0.25)
+    assert np.linalg.norm(d * xc) == pytest.approx(0.25)
+    assert np.linalg.norm(wc) == pytest.approx(0.25 / d)
+    np.testing.assert_allclose(xc / np.linalg.norm(xc), x / np.linalg.norm(x))
+    np.testing.assert_allclose(wc, [0.0, 0.0, 0.05])
+    xs, ws = clip_accel(x, w * 0.01, d, 1.0)  # inside: unchanged
+    np.testing.assert_array_equal(xs, x)
+    np.testing.assert_array_equal(ws, w * 0.01)
+    x0, w0 = clip_accel(x, w, d, 0.0)  # off
+    np.testing.assert_array_equal(x0, x)
+    np.testing.assert_array_equal(w0, w)
+
+
+def test_accel_gate_open():
+    from vtrack.companion.estimator.leader_velocity import accel_gate_open
+    assert accel_gate_open(0.0, 0.0)  # off: always
+    assert accel_gate_open(1.0, 1.0) and not accel_gate_open(0.999, 1.0)
+    assert accel_gate_open(0.8, 0.7) and not accel_gate_open(0.6, 0.7)
+
+
+# with ff+'s mismatch ramp [0.2, 0.6] (bench/region_of_attraction.py): the two-state
+# filter's 0.13-0.15 m/s lag on a 0.5 m/s² ramp stays below its full end, so c = 1 there
+GAMMA = Gains(feedforward="velocity", velocity_observer=(0.25, 0.03, 0.002),
+              fade_mismatch=(0.2, 0.6))
+
+
+def _ramp_stop(t):
+    """0 → 0.8 m/s at 0.5 m/s² from 6 s, then a dead stop at 10 s (a step)."""
+    u = V / np.linalg.norm(V)
+    return u * min(max(t - 6.0, 0.0) * 0.5, 0.8) if t < 10.0 else np.zeros(3)
+
+
+def test_the_clipped_gated_acceleration_state_follows_a_ramp_and_drops_at_a_stop():
+    """controller.leader_accel_max_m_s2 A and feedforward_accel_gate (roa13), with the
+    observer's γ: a 0.5 m/s² ramp inside A = 0.6 is followed as by the unclipped γ (within
+    0.03 m/s, the two-state filter lags 0.1-0.16), c = 1 through it; a bound below the ramp
+    (A = 0.2) leaves a lag between; at the dead stop c falls, the gate drops the state, and
+    the acceleration state is within the bound throughout."""
+    def fly(g):
+        seen = []
+        _fly(_ramp_stop, lambda t: True, 11.5, g=g,
+             probe=lambda t, src, _R: seen.append(
+                 (t, float(np.linalg.norm(src.vel.v_L_I - _ramp_stop(t))), src.vel.weight,
+                  src.vel.obs.est.d_star * float(np.linalg.norm(src.vel.obs.x_acc))
+                  if src.vel.obs is not None else 0.0)))
+        return np.array(seen)
+    gated = fly(dataclasses.replace(GAMMA, leader_accel_max=0.6, accel_gate=1.0))
+    free = fly(GAMMA)
+    low = fly(dataclasses.replace(GAMMA, leader_accel_max=0.2, accel_gate=1.0))
+    ramp = (gated[:, 0] >= 7.0) & (gated[:, 0] < 7.6)
+    assert gated[ramp, 1].max() < 0.03 and free[ramp, 1].max() < 0.03
+    assert np.all(gated[ramp, 2] == 1.0)
+    assert 0.03 < low[ramp, 1].max() < 0.16
+    assert gated[:, 3].max() <= 0.6 + 1e-9 and low[:, 3].max() <= 0.2 + 1e-9
+    assert free[:, 3].max() > 0.6  # unclipped, the state overshoots the leader's 0.5
+    after = (gated[:, 0] >= 10.3) & (gated[:, 0] < 11.5)
+    assert gated[after, 2].min() < 1.0  # the stop is seen ...
+    shut = after & (gated[:, 2] < 1.0)
+    assert np.all(gated[shut, 3] == 0.0)  # ... and γ's state is dropped meanwhile
+
+
+def test_the_roa13_keys_are_off_by_default_and_bit_identical_when_off():
+    """Off in every shipped scenario; with γ but both keys 0 the observer is the roa11
+    one to the bit; validated."""
+    for name in ("leader-follow", "leader-follow-ff", "track-circle", "track-circle-ff"):
+        c = scenario.load(name).controller
+        assert (c.leader_accel_max_m_s2, c.feedforward_accel_gate,
+                c.feedforward_fade_confident_m_s2) == (0.0, 0.0, 0.0)
+    t, _ = scenario.load_table("leader-follow-ff")
+    t["controller"].update(leader_accel_max_m_s2=0.6, feedforward_accel_gate=1.0,
+                           feedforward_fade_confident_m_s2=0.8)
+    g = Gains.from_scenario(scenario.parse(t))
+    assert (g.leader_accel_max, g.accel_gate, g.fade_confident) == (0.6, 1.0, 0.8)
+    for key, bad in (("leader_accel_max_m_s2", -1.0), ("feedforward_accel_gate", 1.5),
+                     ("feedforward_fade_confident_m_s2", -0.1)):
+        t, _ = scenario.load_table("leader-follow-ff")
+        t["controller"][key] = bad
+        with pytest.raises(scenario.ScenarioError, match=key):
+            scenario.parse(t)
+    a = _fly(_ramp_stop, lambda t: True, 8.0, g=GAMMA)
+    b = _fly(_ramp_stop, lambda t: True, 8.0,
+             g=dataclasses.replace(GAMMA, leader_accel_max=0.0, accel_gate=0.0,
+                                   fade_confident=0.0))
+    assert all(np.array_equal(x[1], y[1]) and x[2] == y[2] for x, y in zip(a, b))
+
+
+def test_the_confident_fade_follows_a_decelerating_leader():
+    """controller.feedforward_fade_confident_m_s2 (roa13): a leader at 0.8 m/s that
+    brakes at 0.7 m/s² (above the fresh-frame fade-down 0.5): with the key at 1.0 the
+    fed velocity keeps within 0.1 m/s of the observer's estimate while c = 1; without it
+    the fed velocity lags by the slew's difference, (0.7 − 0.5)·t, and still carries
+    > 0.15 m/s once the leader has stopped.  While c < 1 the rates are the fade's own."""
+    u = V / np.linalg.norm(V)
+    brake = lambda t: u * float(np.clip(0.8 - 0.7 * max(t - 8.0, 0.0), 0.0, 0.8))  # noqa: E731
+    g = dataclasses.replace(OBS, recovery_frames=10, fade_up=0.6, fade_mismatch=(0.2, 0.6))
+    rows = {}
+    for f in (0.0, 1.0):
+        seen = []
+        _fly(brake, lambda t: True, 10.0, g=dataclasses.replace(g, fade_confident=f),
+             probe=lambda t, src, _R: seen.append(
+                 (t, float(np.linalg.norm(src.fed.v)), float(np.linalg.norm(src.vel.v_L_I)),
+                  src.vel.weight)))
+        rows[f] = np.array(seen)
+    stop_t = 8.0 + 0.8 / 0.7
+    on, off = rows[1.0], rows[0.0]
+    at = np.argmin(np.abs(on[:, 0] - (stop_t + 0.05)))
+    assert off[at, 1] > 0.15
+    conf = (on[:, 0] >= 8.0) & (on[:, 0] <= stop_t) & (on[:, 3] >= 1.0)
+    assert conf.any() and np.max(np.abs(on[conf, 1] - on[conf, 2])) < 0.1
+    assert np.max(np.abs(off[conf, 1] - off[conf, 2])) > 0.1
+    # the slew is still bounded: by the key's rate
+    dv = np.abs(np.diff(on[:, 1]))
+    assert dv.max() <= 1.0 / 250 + 1e-9

@@ -290,6 +290,21 @@ class Controller:
     # leader ramping at a = 0.5 m/s², which the law does not see (leader_velocity.py
     # drive_drift; docs/REACQUIRE.md, roa12).
     feedforward_observer_drift_s: float = _f(0.0, ge=0.0, le=10.0)
+    # Not in the seed (issue 15, roa13), with feedforward_velocity_observer = [α, β, γ]: a
+    # known bound A (m/s²) on the leader's acceleration; the observer's acceleration state
+    # is clipped to ‖a‖ ≤ A (its angular one to A/d* rad/s²); 0 = unclipped, as before
+    # (leader_velocity.clip_accel; docs/FEEDFORWARD.md, roa13).
+    leader_accel_max_m_s2: float = _f(0.0, ge=0.0, le=20.0)
+    # Not in the seed (issue 15, roa13), with γ: the observer's acceleration state learns
+    # only while the feed-forward's confidence c ≥ this (its innovations agree with its
+    # estimate), and is dropped otherwise; 0 = always, as before
+    # (leader_velocity.accel_gate_open).
+    feedforward_accel_gate: float = _f(0.0, ge=0.0, le=1.0)
+    # Not in the seed (issue 15, roa13), with feedforward ≠ "none": while c = 1 and the
+    # frames are fresh the fed leader velocity follows its estimate at up to this rate
+    # (m/s², both ways; at least feedforward_fade_up/_down); 0 = off, as before
+    # (ff_sources._Fed).
+    feedforward_fade_confident_m_s2: float = _f(0.0, ge=0.0, le=20.0)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)

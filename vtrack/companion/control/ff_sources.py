@@ -74,16 +74,22 @@ class _Fed:
     def __init__(self, lim: FadeLimits):
         self.lim, self.v, self.w, self.t = lim, None, None, None
 
-    def step(self, t, v_I, w_I, c, seen: bool = False):
+    def step(self, t, v_I, w_I, c, seen: bool = False, confident: float = 0.0):
         """``seen``: the frames are fresh (the law acts on every change): fade out at
-        ``accel_down_seen_m_s2``, else at ``accel_down_m_s2`` (FadeLimits)."""
+        ``accel_down_seen_m_s2``, else at ``accel_down_m_s2`` (FadeLimits).
+        ``confident`` A > 0 (roa13, ``controller.feedforward_fade_confident_m_s2``): while
+        c = 1 and the frames are fresh the fed velocity follows v̂ at up to A both ways
+        (at least the rates above): a leader decelerating at the fade-down rate was
+        otherwise never caught up with before its ramp ended (docs/REACQUIRE.md, roa12)."""
         lim = self.lim
         dt = 0.0 if self.t is None else t - self.t
         self.t = t
         down = min(lim.accel_down_m_s2, lim.accel_down_seen_m_s2) if seen \
             else lim.accel_down_m_s2
-        self.v = slew(self.v, c * clip_norm(v_I, lim.max_speed_m_s), dt, lim.accel_up_m_s2,
-                      down)
+        up = lim.accel_up_m_s2
+        if confident > 0 and seen and c >= 1.0:
+            up, down = max(up, confident), max(down, confident)
+        self.v = slew(self.v, c * clip_norm(v_I, lim.max_speed_m_s), dt, up, down)
         self.w = slew(self.w, c * clip_norm(w_I, lim.max_rate_rad_s), dt, lim.rate_up_rad_s2,
                       lim.rate_down_rad_s2)
         return self.v, self.w
@@ -143,10 +149,13 @@ class LeaderFeedForward:
         obs = tuple(getattr(g, "velocity_observer", ())) or None  # roa11
         rec = int(getattr(g, "recovery_frames", 0))
         drv = float(getattr(g, "observer_drift", 0.0)) if obs is not None else 0.0  # roa12
-        if (obs, rec, drv) != (self.vel.observer_gains, self.vel.recovery_frames,
-                               self.vel.drive_estimator):
+        amax = float(getattr(g, "leader_accel_max", 0.0))  # roa13
+        gate = float(getattr(g, "accel_gate", 0.0))
+        if (obs, rec, drv, amax, gate) != (self.vel.observer_gains, self.vel.recovery_frames,
+                                           self.vel.drive_estimator, self.vel.accel_max,
+                                           self.vel.accel_gate):
             self.vel = LeaderVelocity(self.lim, observer=obs, recovery_frames=rec,
-                                      drive_estimator=drv)
+                                      drive_estimator=drv, accel_max=amax, accel_gate=gate)
             self.vel_vis = LeaderVelocity(self.lim) if obs is not None else None
         if self.vel_vis is not None:
             self.vel_vis.lim = self.lim
@@ -161,7 +170,7 @@ class LeaderFeedForward:
         self.v_est_I = clip_norm(v, self.lim.max_speed_m_s) if fresh and v is not None \
             else None
         seen = est is not None and est.valid and est.age(t) <= self.lim.age_full_s
-        v, w = self.fed.step(t, v, w, c, seen)
+        v, w = self.fed.step(t, v, w, c, seen, float(getattr(g, "fade_confident", 0.0)))
         dbar = self.dbar.step(t, R_I_F, g.delta)
         ff = leader_follow_terms(g.feedforward, v, w, 1.0, R_I_C, dbar, self.lim)
         lead = (R_I_C.T @ v, float(est.d_star)) if g.feedforward != "none" and est is not None \

@@ -74,6 +74,11 @@ class Gains:
     velocity_observer: tuple = ()
     recovery_frames: int = 0
     observer_drift: float = 0.0  # controller.feedforward_observer_drift_s τ (roa12; 0 = off)
+    # controller.leader_accel_max_m_s2, feedforward_accel_gate,
+    # feedforward_fade_confident_m_s2 (roa13; 0 = off)
+    leader_accel_max: float = 0.0
+    accel_gate: float = 0.0
+    fade_confident: float = 0.0
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -88,7 +93,8 @@ class Gains:
                    tuple(c.feedforward_fade_mismatch_m_s), c.feedforward_fade_down_m_s2,
                    c.rate_limit_shape == "vector", c.feedforward_fade_up_m_s2,
                    tuple(c.feedforward_velocity_observer), c.feedforward_recovery_frames,
-                   c.feedforward_observer_drift_s)
+                   c.feedforward_observer_drift_s, c.leader_accel_max_m_s2,
+                   c.feedforward_accel_gate, c.feedforward_fade_confident_m_s2)
 
 
 def _sinc(x):

@@ -34,9 +34,9 @@ import math
 
 import numpy as np
 
-from vtrack.companion.control.feedforward import FadeLimits, confidence
+from vtrack.companion.control.feedforward import FadeLimits, clip_norm, confidence
 
-__all__ = ["LeaderVelocity", "Observer", "drive_drift"]
+__all__ = ["LeaderVelocity", "Observer", "drive_drift", "clip_accel", "accel_gate_open"]
 
 
 class Observer:
@@ -55,19 +55,30 @@ class Observer:
     by a·T each frame, a by γ·ix/T², so a ramp of the leader's speed is followed without
     the constant lag of the two-state filter (0.13 m/s on a 0.5 m/s² ramp for [0.25,
     0.03]; < 0.03 with γ = 0.002, which overshoots ≈ 0.1 m/s once the ramp ends).
+
+    ``accel_max`` A > 0 (roa13, key ``controller.leader_accel_max_m_s2``; 0 = off): the
+    acceleration state is clipped to the leader's known bound, ‖d*·x_acc‖ ≤ A (m/s², the
+    norm is the same in C and I), and ω's to ‖w_acc‖ ≤ A/d* (rad/s²) — :func:`clip_accel`.
+    ``follow(src, learn=False)`` (the gate of ``controller.feedforward_accel_gate``) drops the
+    acceleration state and does not learn it on that frame: the observer is then the
+    two-state α-β filter.
     """
 
-    def __init__(self, d_star: float, gain: float, drift_gain: float, accel_gain: float = 0.0):
+    def __init__(self, d_star: float, gain: float, drift_gain: float, accel_gain: float = 0.0,
+                 accel_max: float = 0.0):
         from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
         self.est = RelativePoseEstimator(d_star, gain=gain, drift_gain=drift_gain)
         self.accel_gain = float(accel_gain)
+        self.accel_max = float(accel_max)
+        self.d_star = float(d_star)
         self.x_acc = np.zeros(3)  # d/dt of x_drift (1/s², C)
         self.w_acc = np.zeros(3)
         self._t_tel = -math.inf
         self._t_meas = None
 
-    def follow(self, src):
-        """Feed what ``src`` (the law's estimator) has received since the last call."""
+    def follow(self, src, learn: bool = True):
+        """Feed what ``src`` (the law's estimator) has received since the last call;
+        ``learn`` False: no acceleration state on this frame (it is dropped)."""
         o = self.est
         new = []
         for tel in reversed(src.tel):  # the samples since the last call, newest first
@@ -83,15 +94,36 @@ class Observer:
         t_prev = o._t_prev_meas
         o.on_measurement(*m)
         self._t_meas = m[0]
-        if self.accel_gain > 0 and o.innovation is not None and t_prev is not None \
+        if self.accel_gain > 0 and not learn:
+            self.x_acc = np.zeros(3)
+            self.w_acc = np.zeros(3)
+        elif self.accel_gain > 0 and o.innovation is not None and t_prev is not None \
                 and m[0] > t_prev:
             T = m[0] - t_prev
             _, ir, ix, _ = o.innovation
             self.x_acc = self.x_acc + self.accel_gain * np.asarray(ix) / (T * T)
             self.w_acc = self.w_acc + self.accel_gain * np.asarray(ir) / (T * T)
+            if self.accel_max > 0:
+                self.x_acc, self.w_acc = clip_accel(self.x_acc, self.w_acc, self.d_star,
+                                                    self.accel_max)
             o.x_drift = o.x_drift + self.x_acc * T
             o.w_drift = o.w_drift + self.w_acc * T
         return True
+
+
+def clip_accel(x_acc, w_acc, d_star: float, a_max: float):
+    """The observer's acceleration state within a known bound on the leader's acceleration
+    (roa13; ``controller.leader_accel_max_m_s2``): x_acc (1/s², C; d*·x_acc is the leader's
+    term of (34) differentiated, m/s²) scaled to ‖d*·x_acc‖ ≤ a_max, w_acc (rad/s², C)
+    to ‖w_acc‖ ≤ a_max/d* (the tangential acceleration of a point d* away); a_max ≤ 0:
+    unchanged.  A ramp within the bound is followed as by the unclipped α-β-γ filter; what
+    the follower's own transient (a yaw turn, the climb) makes look like a larger leader
+    acceleration is cut to it."""
+    if a_max <= 0:
+        return np.asarray(x_acc, float), np.asarray(w_acc, float)
+    x = clip_norm(np.asarray(x_acc, float) * d_star, a_max) / d_star
+    w = clip_norm(w_acc, a_max / d_star)
+    return x, w
 
 
 def drive_drift(est, obs_est, t: float, tau: float) -> None:
@@ -128,6 +160,17 @@ def drive_drift(est, obs_est, t: float, tau: float) -> None:
     est.w_drift = np.asarray(obs_est.w_drift, float) + log_so3(Ro @ Re.T) / tau
 
 
+def accel_gate_open(c_prev: float, gate: float) -> bool:
+    """Whether the observer's acceleration state may learn on this frame (roa13, key
+    ``controller.feedforward_accel_gate`` g; 0 = always, as before): only while the last
+    confidence c ≥ g, i.e. while the observer's innovations agree with its estimate
+    (the mismatch below the fade's ramp) — a steady ramp of the leader's speed, followed
+    with the lag a·T·(α/β − ½) of the two-state filter, keeps c = 1; the follower's own
+    transient (a turn, the climb from a far start) and a stop do not, and there γ would
+    turn the innovations into an acceleration the leader does not have."""
+    return gate <= 0 or c_prev >= gate
+
+
 class LeaderVelocity:
     """Reads a :class:`RelativePoseEstimator` each control period: (v̂_L^I, ω̂_IL^I, c).
 
@@ -141,11 +184,18 @@ class LeaderVelocity:
     (re)acquisition, :func:`drive_drift` sets the drift rates of the estimator it follows
     each call, so the law's R̄, x̄_h are propagated with the observer's v̂_L, ω̂_IL and pulled
     toward its R̄, x̄_h over τ.
+    ``accel_max`` (m/s², roa13, ``controller.leader_accel_max_m_s2``) and ``accel_gate``
+    (``controller.feedforward_accel_gate``): the observer's γ state clipped to the
+    leader's known acceleration bound (:func:`clip_accel`) and learnt only while the
+    last c ≥ the gate (:func:`accel_gate_open`); 0 = off, as before.
     """
 
     def __init__(self, lim: FadeLimits = FadeLimits(), ema_frames: float = 8.0,
-                 observer=None, recovery_frames: int = 0, drive_estimator: float = 0.0):
+                 observer=None, recovery_frames: int = 0, drive_estimator: float = 0.0,
+                 accel_max: float = 0.0, accel_gate: float = 0.0):
         self.lim = lim
+        self.accel_max = float(accel_max)
+        self.accel_gate = float(accel_gate)
         self.k_ema = 2.0 / (ema_frames + 1.0)
         self.observer_gains = tuple(observer) if observer else None
         self.recovery_frames = int(recovery_frames)
@@ -164,7 +214,8 @@ class LeaderVelocity:
 
     def reset(self):
         self.__init__(self.lim, 2.0 / self.k_ema - 1.0, self.observer_gains,
-                      self.recovery_frames, self.drive_estimator)
+                      self.recovery_frames, self.drive_estimator, self.accel_max,
+                      self.accel_gate)
 
     def _on_frame(self, est, t_exp: float):
         gap = math.inf if self.t_frame is None else t_exp - self.t_frame
@@ -202,8 +253,9 @@ class LeaderVelocity:
         src = est
         if self.observer_gains is not None:
             if self.obs is None or self._src is not est:  # first, or a fresh estimator
-                self.obs, self._src = Observer(est.d_star, *self.observer_gains), est
-            self.obs.follow(est)
+                self.obs, self._src = Observer(est.d_star, *self.observer_gains,
+                                               accel_max=self.accel_max), est
+            self.obs.follow(est, learn=accel_gate_open(self.weight, self.accel_gate))
             src = self.obs.est
             if not src.valid:
                 self.weight = 0.0
