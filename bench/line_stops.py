@@ -5,6 +5,7 @@
                                [--roa10] [--observer A,B[,G]] [--recovery N] [--fade-up A]
                                [--observer-drift TAU]
                                [--accel-max A] [--accel-gate C] [--fade-confident A]
+                               [--yaw-lever L]
                                [--fade-mismatch FULL,ZERO] [--seed S] [--rung model|vision]
                                [--plain]
 
@@ -66,6 +67,8 @@ def main():
                     help="controller.feedforward_accel_gate (roa13)")
     ap.add_argument("--fade-confident", type=float, default=None, metavar="A",
                     help="controller.feedforward_fade_confident_m_s2 (roa13)")
+    ap.add_argument("--yaw-lever", type=float, default=None, metavar="L",
+                    help="controller.feedforward_mismatch_yaw_lever_m (roa13)")
     ap.add_argument("--fade-mismatch", default=None, metavar="FULL,ZERO",
                     help="controller.feedforward_fade_mismatch_m_s instead of ff+'s 0.2,0.6")
     ap.add_argument("--seed", type=int, default=0, help="the start's perturbation (0: none)")
@@ -79,7 +82,8 @@ def main():
                     (("observer", a.observer), ("recovery", a.recovery),
                      ("fade_up", a.fade_up), ("fade_mismatch", a.fade_mismatch),
                      ("observer_drift", a.observer_drift), ("accel_max", a.accel_max),
-                     ("accel_gate", a.accel_gate), ("fade_confident", a.fade_confident))
+                     ("accel_gate", a.accel_gate), ("fade_confident", a.fade_confident),
+                     ("yaw_lever", a.yaw_lever))
                     if v is not None)
           + (f" --seed {a.seed}" if a.seed else "")
           + (f" --rung {a.rung}" if a.rung != "model" else ""))
@@ -97,7 +101,7 @@ def main():
                             "fade_up": a.fade_up, "recovery": a.recovery,
                             "observer_drift": a.observer_drift,
                             "accel_max": a.accel_max, "accel_gate": a.accel_gate,
-                            "fade_confident": a.fade_confident,
+                            "fade_confident": a.fade_confident, "yaw_lever": a.yaw_lever,
                             "observer": None if a.observer is None else
                             [float(x) for x in a.observer.split(",")]}
     for name in a.paths.split(","):

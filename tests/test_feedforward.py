@@ -770,3 +770,44 @@ def test_the_confident_fade_follows_a_decelerating_leader():
     # the slew is still bounded: by the key's rate
     dv = np.abs(np.diff(on[:, 1]))
     assert dv.max() <= 1.0 / 250 + 1e-9
+
+
+def test_rotation_speed_weighs_the_optical_axis_by_the_lever():
+    """leader_velocity.rotation_speed (controller.feedforward_mismatch_yaw_lever_m): x, y of
+    C at d*, z (the optical axis) at ℓ; ℓ = d* is the mismatch's d*·‖ir‖ of before."""
+    from vtrack.companion.estimator.leader_velocity import rotation_speed
+    assert rotation_speed([0.0, 0.0, 0.1], 5.0, 1.0) == pytest.approx(0.1)
+    assert rotation_speed([0.03, 0.04, 0.0], 5.0, 1.0) == pytest.approx(0.25)
+    r = np.array([0.01, -0.02, 0.05])
+    assert rotation_speed(r, 5.0, 5.0) == pytest.approx(5.0 * np.linalg.norm(r))
+
+
+def test_the_yaw_lever_keeps_c_through_a_turn_in_place():
+    """A leader stopped under the camera turning in place (ω_z 0.6 rad/s for 2.6 s, the
+    staircase's stop): with the mismatch's optical-axis rotation at d* = 10 m c falls to 0
+    at the turn's start and end; at ℓ = 1 m it stays higher.  The velocity fed is the
+    leader's (0) either way; off (ℓ = 0) is the behaviour before to the bit."""
+    from vtrack.geometry.so3 import exp_so3
+
+    def fly(g, T=8.0, d=10.0):
+        est = RelativePoseEstimator(d, gain=0.04, drift_gain=0.005, spread_s=2 / 30)
+        src = LeaderFeedForward()
+        dt, next_frame, cs, psi = 1 / 250, 0.0, [], 0.0
+        for k in range(int(T / dt) + 1):
+            t = k * dt
+            est.on_telemetry(Telemetry(t, np.zeros(3), np.zeros(3), 0.0, 0.0))
+            if t + 1e-9 >= next_frame:
+                next_frame += 1 / 30
+                est.on_measurement(t, exp_so3(np.array([0.0, 0.0, psi])), np.zeros(3))
+            f = src.step(g, t, est, np.eye(3), 0.0, 0.0)
+            cs.append((t, f.weight))
+            psi += (0.6 if 3.0 <= t < 5.6 else 0.0) * dt
+        return np.array(cs)
+    g = dataclasses.replace(OBS, recovery_frames=10, fade_mismatch=(0.2, 0.6))
+    d_star = fly(g)
+    lever = fly(dataclasses.replace(g, mismatch_yaw_lever=1.0))
+    turn = (d_star[:, 0] >= 3.0) & (d_star[:, 0] < 7.0)
+    assert d_star[turn, 1].min() == 0.0
+    assert lever[turn, 1].mean() > d_star[turn, 1].mean() + 0.2
+    off = fly(dataclasses.replace(g, mismatch_yaw_lever=0.0))
+    assert np.array_equal(off, d_star)

@@ -305,6 +305,11 @@ class Controller:
     # (m/s², both ways; at least feedforward_fade_up/_down); 0 = off, as before
     # (ff_sources._Fed).
     feedforward_fade_confident_m_s2: float = _f(0.0, ge=0.0, le=20.0)
+    # Not in the seed (issue 15, roa13), leader-following with feedforward ≠ "none": the
+    # lever ℓ (m) at which the mismatch counts the rotation error about the optical axis
+    # (a leader turning in place under the camera: its pattern's radius) instead of d*;
+    # 0 = d* for every axis, as before (leader_velocity.rotation_speed).
+    feedforward_mismatch_yaw_lever_m: float = _f(0.0, ge=0.0, le=100.0)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)

@@ -151,11 +151,13 @@ class LeaderFeedForward:
         drv = float(getattr(g, "observer_drift", 0.0)) if obs is not None else 0.0  # roa12
         amax = float(getattr(g, "leader_accel_max", 0.0))  # roa13
         gate = float(getattr(g, "accel_gate", 0.0))
-        if (obs, rec, drv, amax, gate) != (self.vel.observer_gains, self.vel.recovery_frames,
-                                           self.vel.drive_estimator, self.vel.accel_max,
-                                           self.vel.accel_gate):
+        lever = float(getattr(g, "mismatch_yaw_lever", 0.0))
+        if (obs, rec, drv, amax, gate, lever) != (
+                self.vel.observer_gains, self.vel.recovery_frames, self.vel.drive_estimator,
+                self.vel.accel_max, self.vel.accel_gate, self.vel.yaw_lever):
             self.vel = LeaderVelocity(self.lim, observer=obs, recovery_frames=rec,
-                                      drive_estimator=drv, accel_max=amax, accel_gate=gate)
+                                      drive_estimator=drv, accel_max=amax, accel_gate=gate,
+                                      yaw_lever=lever)
             self.vel_vis = LeaderVelocity(self.lim) if obs is not None else None
         if self.vel_vis is not None:
             self.vel_vis.lim = self.lim

@@ -79,6 +79,7 @@ class Gains:
     leader_accel_max: float = 0.0
     accel_gate: float = 0.0
     fade_confident: float = 0.0
+    mismatch_yaw_lever: float = 0.0  # controller.feedforward_mismatch_yaw_lever_m (roa13)
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -94,7 +95,8 @@ class Gains:
                    c.rate_limit_shape == "vector", c.feedforward_fade_up_m_s2,
                    tuple(c.feedforward_velocity_observer), c.feedforward_recovery_frames,
                    c.feedforward_observer_drift_s, c.leader_accel_max_m_s2,
-                   c.feedforward_accel_gate, c.feedforward_fade_confident_m_s2)
+                   c.feedforward_accel_gate, c.feedforward_fade_confident_m_s2,
+                   c.feedforward_mismatch_yaw_lever_m)
 
 
 def _sinc(x):

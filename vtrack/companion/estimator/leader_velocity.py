@@ -36,7 +36,8 @@ import numpy as np
 
 from vtrack.companion.control.feedforward import FadeLimits, clip_norm, confidence
 
-__all__ = ["LeaderVelocity", "Observer", "drive_drift", "clip_accel", "accel_gate_open"]
+__all__ = ["LeaderVelocity", "Observer", "drive_drift", "clip_accel", "accel_gate_open",
+           "rotation_speed"]
 
 
 class Observer:
@@ -160,6 +161,19 @@ def drive_drift(est, obs_est, t: float, tau: float) -> None:
     est.w_drift = np.asarray(obs_est.w_drift, float) + log_so3(Ro @ Re.T) / tau
 
 
+def rotation_speed(ir, d_star: float, lever: float) -> float:
+    """The relative speed (m/s per unit of rate) a rotation error ``ir`` (C, rad or rad/s)
+    stands for in the mismatch (roa13): ‖diag(d*, d*, ℓ)·ir‖.  A rotation about C's x or y
+    axis moves the pattern, d* away along the optical axis, by d*·|ir| (what the
+    mismatch's d*·‖ir‖ assumed for every axis); one about the optical axis (z of C) turns
+    it about itself, its points moving by at most its own radius ℓ — the leader turning in
+    place under the camera, which does not make v̂_L wrong (the staircase's 90° turns held
+    c at 0 for 1.5 s up to the re-start, docs/REACQUIRE.md, roa12)."""
+    r = np.asarray(ir, float)
+    return float(math.sqrt(d_star * d_star * (r[0] * r[0] + r[1] * r[1]) +
+                           lever * lever * r[2] * r[2]))
+
+
 def accel_gate_open(c_prev: float, gate: float) -> bool:
     """Whether the observer's acceleration state may learn on this frame (roa13, key
     ``controller.feedforward_accel_gate`` g; 0 = always, as before): only while the last
@@ -188,12 +202,16 @@ class LeaderVelocity:
     (``controller.feedforward_accel_gate``): the observer's γ state clipped to the
     leader's known acceleration bound (:func:`clip_accel`) and learnt only while the
     last c ≥ the gate (:func:`accel_gate_open`); 0 = off, as before.
+    ``yaw_lever`` ℓ > 0 (m, roa13, ``controller.feedforward_mismatch_yaw_lever_m``): the
+    mismatch's rotation part weighs the rotation about the optical axis by ℓ instead of d*
+    (:func:`rotation_speed`); 0 = d* for every axis, as before.
     """
 
     def __init__(self, lim: FadeLimits = FadeLimits(), ema_frames: float = 8.0,
                  observer=None, recovery_frames: int = 0, drive_estimator: float = 0.0,
-                 accel_max: float = 0.0, accel_gate: float = 0.0):
+                 accel_max: float = 0.0, accel_gate: float = 0.0, yaw_lever: float = 0.0):
         self.lim = lim
+        self.yaw_lever = float(yaw_lever)
         self.accel_max = float(accel_max)
         self.accel_gate = float(accel_gate)
         self.k_ema = 2.0 / (ema_frames + 1.0)
@@ -215,7 +233,7 @@ class LeaderVelocity:
     def reset(self):
         self.__init__(self.lim, 2.0 / self.k_ema - 1.0, self.observer_gains,
                       self.recovery_frames, self.drive_estimator, self.accel_max,
-                      self.accel_gate)
+                      self.accel_gate, self.yaw_lever)
 
     def _on_frame(self, est, t_exp: float):
         gap = math.inf if self.t_frame is None else t_exp - self.t_frame
@@ -235,8 +253,12 @@ class LeaderVelocity:
         self.ema_x = (1 - k) * self.ema_x + k * np.asarray(ix, float)
         self.ema_r = (1 - k) * self.ema_r + k * np.asarray(ir, float)
         if self.frames >= 2:
-            m = est.d_star * est.gain * (float(np.linalg.norm(self.ema_x)) +
-                                         float(np.linalg.norm(self.ema_r))) / T
+            if self.yaw_lever > 0:  # roa13: the rotation about the optical axis at ℓ
+                m = est.gain * (est.d_star * float(np.linalg.norm(self.ema_x)) +
+                                rotation_speed(self.ema_r, est.d_star, self.yaw_lever)) / T
+            else:
+                m = est.d_star * est.gain * (float(np.linalg.norm(self.ema_x)) +
+                                             float(np.linalg.norm(self.ema_r))) / T
             held = self.mismatch * math.exp(-T / self.lim.mismatch_hold_s) \
                 if math.isfinite(self.mismatch) else 0.0
             self.agree = self.agree + 1 if m < self.lim.mismatch_full_m_s else 0
