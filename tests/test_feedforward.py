@@ -811,3 +811,50 @@ def test_the_yaw_lever_keeps_c_through_a_turn_in_place():
     assert lever[turn, 1].mean() > d_star[turn, 1].mean() + 0.2
     off = fly(dataclasses.replace(g, mismatch_yaw_lever=0.0))
     assert np.array_equal(off, d_star)
+
+
+def _ramp_waypoints(t0=1.0, a=0.5, v=0.8, T=6.0, dt=0.1):
+    """Timed waypoints [t, x, y] of a leader heading north (+x) from rest: at rest until
+    t0 (creeping 0.1 mm/s so that its heading is north), ramping at a to v, then at v."""
+    out = [[0.0, 0.0, 0.0]]
+    for t in np.arange(dt, T + 1e-9, dt):
+        u = max(t - t0, 0.0)
+        t_r = v / a
+        s = 1e-4 * t + (0.5 * a * u * u if u < t_r else 0.5 * v * t_r + v * (u - t_r))
+        out.append([float(t), float(s), 0.0])
+    return out
+
+
+def test_model_rung_a_ramping_leader_with_the_clipped_gated_acceleration():
+    """The model rung (one process, ideal frames at 30 Hz into the companion's estimator),
+    leader-follow-ff with ff+'s mismatch ramp, started on the desired pose over a leader
+    that sets off at 0.5 m/s²: with γ clipped to A = 0.6 m/s² and gated on c = 1 the
+    observer's v̂_L follows the ramp within 0.06 m/s (the two-state filter's lag is
+    0.13), c = 1 through it, and the follower is within 0.1 m of its desired pose from 3 s."""
+    from vtrack.ladder.model_flight import _run_seed
+    from vtrack.vehicle.world.leader import Leader
+
+    sc = scenario.load("leader-follow-ff")
+    lp = dataclasses.replace(sc.leader.path, kind="waypoints", waypoints=_ramp_waypoints())
+    sc = dataclasses.replace(sc, leader=dataclasses.replace(sc.leader, path=lp))
+    L0 = Leader.from_scenario(sc).state(0.0)
+    d = sc.follow.desired_height_m
+    yaw = math.atan2(L0.R_I_L[1, 0], L0.R_I_L[0, 0])
+    v = dataclasses.replace(sc.vehicle, initial_position_relative_to="leader",
+                            initial_position_m=[float(x) for x in L0.R_I_L @ [0, 0, -d]],
+                            initial_rpy_rad=[0.0, 0.0, yaw])
+    c = dataclasses.replace(sc.controller, feedforward_velocity_observer=[0.25, 0.03, 0.002],
+                            feedforward_recovery_frames=10, feedforward_fade_up_m_s2=0.6,
+                            feedforward_fade_mismatch_m_s=[0.2, 0.6],
+                            leader_accel_max_m_s2=0.6, feedforward_accel_gate=1.0)
+    log = _run_seed(dataclasses.replace(sc, vehicle=v, controller=c), 4.2)
+    ff, t = log.feedforward, log.t
+    ramp = (t >= 2.0) & (t <= 2.6)  # inside the ramp (1.0-2.6 s), after γ has settled
+    err = np.linalg.norm(ff[:, 1:4] - ff[:, 4:7], axis=1)
+    assert ramp.sum() > 10
+    assert err[ramp].max() < 0.06
+    assert np.all(ff[ramp, 0] == 1.0)
+    x_s = np.array([0.0, 0.0, d])
+    pos = np.array([np.linalg.norm(d * xh + (exp_so3(e) - np.eye(3)) @ x_s)
+                    for xh, e in zip(log.xbar_h, log.e_theta)])
+    assert pos[t >= 3.0].max() < 0.1  # (the first second: the engagement's own transient)
