@@ -16,7 +16,7 @@ diverged.
                                          [--fade-up A] [--observer A,B[,G]] [--recovery N]
                                          [--observer-drift TAU]
                                          [--accel-max A] [--accel-gate C] [--fade-confident A]
-                                         [--yaw-lever L]
+                                         [--yaw-lever L] [--drift-gate C]
 
 Starts (relative to the leader's start, leader frame = its heading): height above the
 leader's plate 5-15 m, lateral offset 0 or 2 m, yaw offset over ±π, initial tilt (roll)
@@ -39,9 +39,10 @@ roa8 single factor; ``--vis-margin`` its ``margin_px``; ``--leader-motion`` and
 ``--fade-up``, ``--observer``, ``--recovery`` the roa11 feed-forward keys
 ``controller.feedforward_fade_up_m_s2``, ``_velocity_observer``, ``_recovery_frames``;
 ``--observer-drift`` roa12's ``controller.feedforward_observer_drift_s``; ``--accel-max``,
-``--accel-gate``, ``--fade-confident``, ``--yaw-lever`` roa13's
+``--accel-gate``, ``--fade-confident``, ``--yaw-lever``, ``--drift-gate`` roa13's
 ``controller.leader_accel_max_m_s2``, ``feedforward_accel_gate``,
-``feedforward_fade_confident_m_s2``, ``feedforward_mismatch_yaw_lever_m``; with
+``feedforward_fade_confident_m_s2``, ``feedforward_mismatch_yaw_lever_m``,
+``feedforward_observer_drift_gate``; with
 ``$VTRACK_ROA_KEEP`` = a folder each SITL flight's run folder is kept there).  With ``--loss`` a run whose follow ended (stopped, or the
 search gave up) is **lost**; the table also counts the re-acquisitions.
 
@@ -220,6 +221,8 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
         c["feedforward_fade_confident_m_s2"] = float(opts["fade_confident"])
     if opts.get("yaw_lever"):
         c["feedforward_mismatch_yaw_lever_m"] = float(opts["yaw_lever"])
+    if opts.get("drift_gate"):
+        c["feedforward_observer_drift_gate"] = float(opts["drift_gate"])
     if opts.get("search_after") and opts["reacquire"]:
         c["reacquire"] = dict(c.get("reacquire", {}), search_after_s=opts["search_after"])
     if opts.get("settle_law") and opts["reacquire"]:
@@ -347,6 +350,8 @@ def _one(args):
         c = dataclasses.replace(c, feedforward_fade_confident_m_s2=float(opts["fade_confident"]))
     if opts.get("yaw_lever"):
         c = dataclasses.replace(c, feedforward_mismatch_yaw_lever_m=float(opts["yaw_lever"]))
+    if opts.get("drift_gate"):
+        c = dataclasses.replace(c, feedforward_observer_drift_gate=float(opts["drift_gate"]))
     if opts.get("search_after"):
         c = dataclasses.replace(c, reacquire=dataclasses.replace(
             c.reacquire, search_after_s=opts["search_after"]))
@@ -460,6 +465,9 @@ def main():
     ap.add_argument("--yaw-lever", type=float, default=None, metavar="L",
                     help="controller.feedforward_mismatch_yaw_lever_m (the mismatch's "
                     "rotation about the optical axis at L m instead of d*, roa13)")
+    ap.add_argument("--drift-gate", type=float, default=None, metavar="C",
+                    help="controller.feedforward_observer_drift_gate (the law's estimator "
+                    "driven only while c >= C, roa13)")
     ap.add_argument("--laterals", default=None, help="comma list (m, leader's right)")
     ap.add_argument("--tilts", default=None, help="comma list (rad, initial roll)")
     ap.add_argument("--ratio-to", type=float, default=None, metavar="R",
@@ -480,14 +488,15 @@ def main():
                         [float(x) for x in a.observer.split(",")],
                         "recovery": a.recovery, "observer_drift": a.observer_drift,
                         "accel_max": a.accel_max, "accel_gate": a.accel_gate,
-                        "fade_confident": a.fade_confident, "yaw_lever": a.yaw_lever}
+                        "fade_confident": a.fade_confident, "yaw_lever": a.yaw_lever,
+                        "drift_gate": a.drift_gate}
     extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(a).items()
                     if k in ("heights", "yaws", "yaw_values", "paths", "position_error_limit",
                              "limit_speed", "search_after", "fade_mismatch", "laterals",
                              "settle_law", "fade_down", "limiter", "vis_margin", "leader_motion", "leader_speed_max",
                              "tilts", "cells", "fade_up", "observer", "recovery",
                              "observer_drift", "accel_max", "accel_gate", "fade_confident",
-                             "yaw_lever")
+                             "yaw_lever", "drift_gate")
                     and v is not None)
     extra += "".join(f" --{k}" for k in ("loss", "reacquire", "visibility") if getattr(a, k))
     extra += "" if a.ratio_to is None else f" --ratio-to {a.ratio_to:g}"

@@ -310,6 +310,10 @@ class Controller:
     # (a leader turning in place under the camera: its pattern's radius) instead of d*;
     # 0 = d* for every axis, as before (leader_velocity.rotation_speed).
     feedforward_mismatch_yaw_lever_m: float = _f(0.0, ge=0.0, le=100.0)
+    # Not in the seed (issue 15, roa13), with feedforward_observer_drift_s: the law's
+    # estimator is driven by the observer only while the confidence c ≥ this (its own
+    # drift otherwise); 0 = always, as before (leader_velocity.LeaderVelocity).
+    feedforward_observer_drift_gate: float = _f(0.0, ge=0.0, le=1.0)
     # Not in the seed (issue 15): search and re-engage after a loss; keep the pattern in view
     reacquire: Reacquire = _f(None)
     visibility: Visibility = _f(None)

@@ -152,12 +152,14 @@ class LeaderFeedForward:
         amax = float(getattr(g, "leader_accel_max", 0.0))  # roa13
         gate = float(getattr(g, "accel_gate", 0.0))
         lever = float(getattr(g, "mismatch_yaw_lever", 0.0))
-        if (obs, rec, drv, amax, gate, lever) != (
+        dgate = float(getattr(g, "drift_gate", 0.0))
+        if (obs, rec, drv, amax, gate, lever, dgate) != (
                 self.vel.observer_gains, self.vel.recovery_frames, self.vel.drive_estimator,
-                self.vel.accel_max, self.vel.accel_gate, self.vel.yaw_lever):
+                self.vel.accel_max, self.vel.accel_gate, self.vel.yaw_lever,
+                self.vel.drift_gate):
             self.vel = LeaderVelocity(self.lim, observer=obs, recovery_frames=rec,
                                       drive_estimator=drv, accel_max=amax, accel_gate=gate,
-                                      yaw_lever=lever)
+                                      yaw_lever=lever, drift_gate=dgate)
             self.vel_vis = LeaderVelocity(self.lim) if obs is not None else None
         if self.vel_vis is not None:
             self.vel_vis.lim = self.lim

@@ -80,6 +80,7 @@ class Gains:
     accel_gate: float = 0.0
     fade_confident: float = 0.0
     mismatch_yaw_lever: float = 0.0  # controller.feedforward_mismatch_yaw_lever_m (roa13)
+    drift_gate: float = 0.0  # controller.feedforward_observer_drift_gate (roa13; 0 = off)
 
     @classmethod
     def from_scenario(cls, sc) -> "Gains":
@@ -96,7 +97,7 @@ class Gains:
                    tuple(c.feedforward_velocity_observer), c.feedforward_recovery_frames,
                    c.feedforward_observer_drift_s, c.leader_accel_max_m_s2,
                    c.feedforward_accel_gate, c.feedforward_fade_confident_m_s2,
-                   c.feedforward_mismatch_yaw_lever_m)
+                   c.feedforward_mismatch_yaw_lever_m, c.feedforward_observer_drift_gate)
 
 
 def _sinc(x):

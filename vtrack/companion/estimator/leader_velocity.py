@@ -205,12 +205,17 @@ class LeaderVelocity:
     ``yaw_lever`` ℓ > 0 (m, roa13, ``controller.feedforward_mismatch_yaw_lever_m``): the
     mismatch's rotation part weighs the rotation about the optical axis by ℓ instead of d*
     (:func:`rotation_speed`); 0 = d* for every axis, as before.
+    ``drift_gate`` g (roa13, ``controller.feedforward_observer_drift_gate``): with
+    ``drive_estimator``, the estimator is driven only while the last c ≥ g (its own drift
+    otherwise); 0 = always, as before.
     """
 
     def __init__(self, lim: FadeLimits = FadeLimits(), ema_frames: float = 8.0,
                  observer=None, recovery_frames: int = 0, drive_estimator: float = 0.0,
-                 accel_max: float = 0.0, accel_gate: float = 0.0, yaw_lever: float = 0.0):
+                 accel_max: float = 0.0, accel_gate: float = 0.0, yaw_lever: float = 0.0,
+                 drift_gate: float = 0.0):
         self.lim = lim
+        self.drift_gate = float(drift_gate)
         self.yaw_lever = float(yaw_lever)
         self.accel_max = float(accel_max)
         self.accel_gate = float(accel_gate)
@@ -233,7 +238,7 @@ class LeaderVelocity:
     def reset(self):
         self.__init__(self.lim, 2.0 / self.k_ema - 1.0, self.observer_gains,
                       self.recovery_frames, self.drive_estimator, self.accel_max,
-                      self.accel_gate, self.yaw_lever)
+                      self.accel_gate, self.yaw_lever, self.drift_gate)
 
     def _on_frame(self, est, t_exp: float):
         gap = math.inf if self.t_frame is None else t_exp - self.t_frame
@@ -284,7 +289,8 @@ class LeaderVelocity:
                 return self.v_L_I, self.w_L_I, 0.0
         if src.t_meas is not None and src.t_meas != self.t_frame:
             self._on_frame(src, src.t_meas)
-        if self.drive_estimator > 0 and src is not est and self.frames >= self.lim.frames_full:
+        if self.drive_estimator > 0 and src is not est and self.frames >= self.lim.frames_full \
+                and accel_gate_open(self.weight, self.drift_gate):
             drive_drift(est, src, t, self.drive_estimator)
         R_I_C = np.asarray(R_I_C, dtype=float)
         self.v_L_I = R_I_C @ (src.d_star * np.asarray(src.x_drift, float))
