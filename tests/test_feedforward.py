@@ -858,3 +858,17 @@ def test_model_rung_a_ramping_leader_with_the_clipped_gated_acceleration():
     pos = np.array([np.linalg.norm(d * xh + (exp_so3(e) - np.eye(3)) @ x_s)
                     for xh, e in zip(log.xbar_h, log.e_theta)])
     assert pos[t >= 3.0].max() < 0.1  # (the first second: the engagement's own transient)
+
+
+def test_the_drift_gate_drives_the_estimate_only_while_c_is_full():
+    """controller.feedforward_observer_drift_gate g (roa13): with g = 1 the law's estimator
+    is driven by the observer exactly as without the gate while c = 1 (the ramp: the same
+    bits), and left to its own drift once c < 1 (the dead stop at 10 s: it differs)."""
+    g = dataclasses.replace(GAMMA, observer_drift=0.3, leader_accel_max=0.6, accel_gate=1.0)
+    free = _fly_estimate_error(_ramp_stop, 11.5, g)
+    gated = _fly_estimate_error(_ramp_stop, 11.5, dataclasses.replace(g, drift_gate=1.0))
+    before = free[:, 0] < 10.0
+    assert np.array_equal(free[before, 1], gated[before, 1])
+    assert not np.array_equal(free[~before, 1], gated[~before, 1])
+    c = scenario.parse(scenario.load_table("leader-follow-ff")[0]).controller
+    assert c.feedforward_observer_drift_gate == 0.0
