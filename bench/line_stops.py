@@ -5,7 +5,7 @@
                                [--roa10] [--observer A,B[,G]] [--recovery N] [--fade-up A]
                                [--observer-drift TAU]
                                [--accel-max A] [--accel-gate C] [--fade-confident A]
-                               [--yaw-lever L]
+                               [--yaw-lever L] [--drift-gate C]
                                [--fade-mismatch FULL,ZERO] [--seed S] [--rung model|vision]
                                [--plain]
 
@@ -67,6 +67,8 @@ def main():
                     help="controller.feedforward_accel_gate (roa13)")
     ap.add_argument("--fade-confident", type=float, default=None, metavar="A",
                     help="controller.feedforward_fade_confident_m_s2 (roa13)")
+    ap.add_argument("--drift-gate", type=float, default=None, metavar="C",
+                    help="controller.feedforward_observer_drift_gate (roa13)")
     ap.add_argument("--yaw-lever", type=float, default=None, metavar="L",
                     help="controller.feedforward_mismatch_yaw_lever_m (roa13)")
     ap.add_argument("--fade-mismatch", default=None, metavar="FULL,ZERO",
@@ -83,7 +85,7 @@ def main():
                      ("fade_up", a.fade_up), ("fade_mismatch", a.fade_mismatch),
                      ("observer_drift", a.observer_drift), ("accel_max", a.accel_max),
                      ("accel_gate", a.accel_gate), ("fade_confident", a.fade_confident),
-                     ("yaw_lever", a.yaw_lever))
+                     ("yaw_lever", a.yaw_lever), ("drift_gate", a.drift_gate))
                     if v is not None)
           + (f" --seed {a.seed}" if a.seed else "")
           + (f" --rung {a.rung}" if a.rung != "model" else ""))
@@ -102,6 +104,7 @@ def main():
                             "observer_drift": a.observer_drift,
                             "accel_max": a.accel_max, "accel_gate": a.accel_gate,
                             "fade_confident": a.fade_confident, "yaw_lever": a.yaw_lever,
+                            "drift_gate": a.drift_gate,
                             "observer": None if a.observer is None else
                             [float(x) for x in a.observer.split(",")]}
     for name in a.paths.split(","):
