@@ -647,3 +647,228 @@ def test_the_observer_drift_key_defaults_off_and_is_validated():
     t["controller"]["feedforward_observer_drift_s"] = -1.0
     with pytest.raises(scenario.ScenarioError):
         scenario.parse(t)
+
+
+# ------------------------------------------------------------------ roa13: γ clipped, gated
+
+def test_clip_accel_bounds_the_acceleration_state_to_the_leader_s():
+    """leader_velocity.clip_accel (controller.leader_accel_max_m_s2): ‖d*·x_acc‖ ≤ A
+    (m/s²), ‖w_acc‖ ≤ A/d* (rad/s²), directions kept; inside the bound or A = 0: as is."""
+    from vtrack.companion.estimator.leader_velocity import clip_accel
+    d = 5.0
+    x, w = np.array([0.3, -0.4, 0.0]) / d, np.array([0.0, 0.0, 0.5])  # 0.5 m/s², 0.5 rad/s²
+    xc, wc = clip_accel(x, w, d, 0.25)
+    assert np.linalg.norm(d * xc) == pytest.approx(0.25)
+    assert np.linalg.norm(wc) == pytest.approx(0.25 / d)
+    np.testing.assert_allclose(xc / np.linalg.norm(xc), x / np.linalg.norm(x))
+    np.testing.assert_allclose(wc, [0.0, 0.0, 0.05])
+    xs, ws = clip_accel(x, w * 0.01, d, 1.0)  # inside: unchanged
+    np.testing.assert_array_equal(xs, x)
+    np.testing.assert_array_equal(ws, w * 0.01)
+    x0, w0 = clip_accel(x, w, d, 0.0)  # off
+    np.testing.assert_array_equal(x0, x)
+    np.testing.assert_array_equal(w0, w)
+
+
+def test_accel_gate_open():
+    from vtrack.companion.estimator.leader_velocity import accel_gate_open
+    assert accel_gate_open(0.0, 0.0)  # off: always
+    assert accel_gate_open(1.0, 1.0) and not accel_gate_open(0.999, 1.0)
+    assert accel_gate_open(0.8, 0.7) and not accel_gate_open(0.6, 0.7)
+
+
+# with ff+'s mismatch ramp [0.2, 0.6] (bench/region_of_attraction.py): the two-state
+# filter's 0.13-0.15 m/s lag on a 0.5 m/s² ramp stays below its full end, so c = 1 there
+GAMMA = Gains(feedforward="velocity", velocity_observer=(0.25, 0.03, 0.002),
+              fade_mismatch=(0.2, 0.6))
+
+
+def _ramp_stop(t):
+    """0 → 0.8 m/s at 0.5 m/s² from 6 s, then a dead stop at 10 s (a step)."""
+    u = V / np.linalg.norm(V)
+    return u * min(max(t - 6.0, 0.0) * 0.5, 0.8) if t < 10.0 else np.zeros(3)
+
+
+def test_the_clipped_gated_acceleration_state_follows_a_ramp_and_drops_at_a_stop():
+    """controller.leader_accel_max_m_s2 A and feedforward_accel_gate (roa13), with the
+    observer's γ: a 0.5 m/s² ramp inside A = 0.6 is followed as by the unclipped γ (within
+    0.03 m/s, the two-state filter lags 0.1-0.16), c = 1 through it; a bound below the ramp
+    (A = 0.2) leaves a lag between; at the dead stop c falls, the gate drops the state, and
+    the acceleration state is within the bound throughout."""
+    def fly(g):
+        seen = []
+        _fly(_ramp_stop, lambda t: True, 11.5, g=g,
+             probe=lambda t, src, _R: seen.append(
+                 (t, float(np.linalg.norm(src.vel.v_L_I - _ramp_stop(t))), src.vel.weight,
+                  src.vel.obs.est.d_star * float(np.linalg.norm(src.vel.obs.x_acc))
+                  if src.vel.obs is not None else 0.0)))
+        return np.array(seen)
+    gated = fly(dataclasses.replace(GAMMA, leader_accel_max=0.6, accel_gate=1.0))
+    free = fly(GAMMA)
+    low = fly(dataclasses.replace(GAMMA, leader_accel_max=0.2, accel_gate=1.0))
+    ramp = (gated[:, 0] >= 7.0) & (gated[:, 0] < 7.6)
+    assert gated[ramp, 1].max() < 0.03 and free[ramp, 1].max() < 0.03
+    assert np.all(gated[ramp, 2] == 1.0)
+    assert 0.03 < low[ramp, 1].max() < 0.16
+    assert gated[:, 3].max() <= 0.6 + 1e-9 and low[:, 3].max() <= 0.2 + 1e-9
+    assert free[:, 3].max() > 0.6  # unclipped, the state overshoots the leader's 0.5
+    after = (gated[:, 0] >= 10.3) & (gated[:, 0] < 11.5)
+    assert gated[after, 2].min() < 1.0  # the stop is seen ...
+    shut = after & (gated[:, 2] < 1.0)
+    assert np.all(gated[shut, 3] == 0.0)  # ... and γ's state is dropped meanwhile
+
+
+def test_the_roa13_keys_are_off_by_default_and_bit_identical_when_off():
+    """Off in every shipped scenario; with γ but both keys 0 the observer is the roa11
+    one to the bit; validated."""
+    for name in ("leader-follow", "leader-follow-ff", "track-circle", "track-circle-ff"):
+        c = scenario.load(name).controller
+        assert (c.leader_accel_max_m_s2, c.feedforward_accel_gate,
+                c.feedforward_fade_confident_m_s2) == (0.0, 0.0, 0.0)
+    t, _ = scenario.load_table("leader-follow-ff")
+    t["controller"].update(leader_accel_max_m_s2=0.6, feedforward_accel_gate=1.0,
+                           feedforward_fade_confident_m_s2=0.8)
+    g = Gains.from_scenario(scenario.parse(t))
+    assert (g.leader_accel_max, g.accel_gate, g.fade_confident) == (0.6, 1.0, 0.8)
+    for key, bad in (("leader_accel_max_m_s2", -1.0), ("feedforward_accel_gate", 1.5),
+                     ("feedforward_fade_confident_m_s2", -0.1)):
+        t, _ = scenario.load_table("leader-follow-ff")
+        t["controller"][key] = bad
+        with pytest.raises(scenario.ScenarioError, match=key):
+            scenario.parse(t)
+    a = _fly(_ramp_stop, lambda t: True, 8.0, g=GAMMA)
+    b = _fly(_ramp_stop, lambda t: True, 8.0,
+             g=dataclasses.replace(GAMMA, leader_accel_max=0.0, accel_gate=0.0,
+                                   fade_confident=0.0))
+    assert all(np.array_equal(x[1], y[1]) and x[2] == y[2] for x, y in zip(a, b))
+
+
+def test_the_confident_fade_follows_a_decelerating_leader():
+    """controller.feedforward_fade_confident_m_s2 (roa13): a leader at 0.8 m/s that
+    brakes at 0.7 m/s² (above the fresh-frame fade-down 0.5): with the key at 1.0 the
+    fed velocity keeps within 0.1 m/s of the observer's estimate while c = 1; without it
+    the fed velocity lags by the slew's difference, (0.7 − 0.5)·t, and still carries
+    > 0.15 m/s once the leader has stopped.  While c < 1 the rates are the fade's own."""
+    u = V / np.linalg.norm(V)
+    brake = lambda t: u * float(np.clip(0.8 - 0.7 * max(t - 8.0, 0.0), 0.0, 0.8))  # noqa: E731
+    g = dataclasses.replace(OBS, recovery_frames=10, fade_up=0.6, fade_mismatch=(0.2, 0.6))
+    rows = {}
+    for f in (0.0, 1.0):
+        seen = []
+        _fly(brake, lambda t: True, 10.0, g=dataclasses.replace(g, fade_confident=f),
+             probe=lambda t, src, _R: seen.append(
+                 (t, float(np.linalg.norm(src.fed.v)), float(np.linalg.norm(src.vel.v_L_I)),
+                  src.vel.weight)))
+        rows[f] = np.array(seen)
+    stop_t = 8.0 + 0.8 / 0.7
+    on, off = rows[1.0], rows[0.0]
+    at = np.argmin(np.abs(on[:, 0] - (stop_t + 0.05)))
+    assert off[at, 1] > 0.15
+    conf = (on[:, 0] >= 8.0) & (on[:, 0] <= stop_t) & (on[:, 3] >= 1.0)
+    assert conf.any() and np.max(np.abs(on[conf, 1] - on[conf, 2])) < 0.1
+    assert np.max(np.abs(off[conf, 1] - off[conf, 2])) > 0.1
+    # the slew is still bounded: by the key's rate
+    dv = np.abs(np.diff(on[:, 1]))
+    assert dv.max() <= 1.0 / 250 + 1e-9
+
+
+def test_rotation_speed_weighs_the_optical_axis_by_the_lever():
+    """leader_velocity.rotation_speed (controller.feedforward_mismatch_yaw_lever_m): x, y of
+    C at d*, z (the optical axis) at ℓ; ℓ = d* is the mismatch's d*·‖ir‖ of before."""
+    from vtrack.companion.estimator.leader_velocity import rotation_speed
+    assert rotation_speed([0.0, 0.0, 0.1], 5.0, 1.0) == pytest.approx(0.1)
+    assert rotation_speed([0.03, 0.04, 0.0], 5.0, 1.0) == pytest.approx(0.25)
+    r = np.array([0.01, -0.02, 0.05])
+    assert rotation_speed(r, 5.0, 5.0) == pytest.approx(5.0 * np.linalg.norm(r))
+
+
+def test_the_yaw_lever_keeps_c_through_a_turn_in_place():
+    """A leader stopped under the camera turning in place (ω_z 0.6 rad/s for 2.6 s, the
+    staircase's stop): with the mismatch's optical-axis rotation at d* = 10 m c falls to 0
+    at the turn's start and end; at ℓ = 1 m it stays higher.  The velocity fed is the
+    leader's (0) either way; off (ℓ = 0) is the behaviour before to the bit."""
+    from vtrack.geometry.so3 import exp_so3
+
+    def fly(g, T=8.0, d=10.0):
+        est = RelativePoseEstimator(d, gain=0.04, drift_gain=0.005, spread_s=2 / 30)
+        src = LeaderFeedForward()
+        dt, next_frame, cs, psi = 1 / 250, 0.0, [], 0.0
+        for k in range(int(T / dt) + 1):
+            t = k * dt
+            est.on_telemetry(Telemetry(t, np.zeros(3), np.zeros(3), 0.0, 0.0))
+            if t + 1e-9 >= next_frame:
+                next_frame += 1 / 30
+                est.on_measurement(t, exp_so3(np.array([0.0, 0.0, psi])), np.zeros(3))
+            f = src.step(g, t, est, np.eye(3), 0.0, 0.0)
+            cs.append((t, f.weight))
+            psi += (0.6 if 3.0 <= t < 5.6 else 0.0) * dt
+        return np.array(cs)
+    g = dataclasses.replace(OBS, recovery_frames=10, fade_mismatch=(0.2, 0.6))
+    d_star = fly(g)
+    lever = fly(dataclasses.replace(g, mismatch_yaw_lever=1.0))
+    turn = (d_star[:, 0] >= 3.0) & (d_star[:, 0] < 7.0)
+    assert d_star[turn, 1].min() == 0.0
+    assert lever[turn, 1].mean() > d_star[turn, 1].mean() + 0.2
+    off = fly(dataclasses.replace(g, mismatch_yaw_lever=0.0))
+    assert np.array_equal(off, d_star)
+
+
+def _ramp_waypoints(t0=1.0, a=0.5, v=0.8, T=6.0, dt=0.1):
+    """Timed waypoints [t, x, y] of a leader heading north (+x) from rest: at rest until
+    t0 (creeping 0.1 mm/s so that its heading is north), ramping at a to v, then at v."""
+    out = [[0.0, 0.0, 0.0]]
+    for t in np.arange(dt, T + 1e-9, dt):
+        u = max(t - t0, 0.0)
+        t_r = v / a
+        s = 1e-4 * t + (0.5 * a * u * u if u < t_r else 0.5 * v * t_r + v * (u - t_r))
+        out.append([float(t), float(s), 0.0])
+    return out
+
+
+def test_model_rung_a_ramping_leader_with_the_clipped_gated_acceleration():
+    """The model rung (one process, ideal frames at 30 Hz into the companion's estimator),
+    leader-follow-ff with ff+'s mismatch ramp, started on the desired pose over a leader
+    that sets off at 0.5 m/s²: with γ clipped to A = 0.6 m/s² and gated on c = 1 the
+    observer's v̂_L follows the ramp within 0.06 m/s (the two-state filter's lag is
+    0.13), c = 1 through it, and the follower is within 0.1 m of its desired pose from 3 s."""
+    from vtrack.ladder.model_flight import _run_seed
+    from vtrack.vehicle.world.leader import Leader
+
+    sc = scenario.load("leader-follow-ff")
+    lp = dataclasses.replace(sc.leader.path, kind="waypoints", waypoints=_ramp_waypoints())
+    sc = dataclasses.replace(sc, leader=dataclasses.replace(sc.leader, path=lp))
+    L0 = Leader.from_scenario(sc).state(0.0)
+    d = sc.follow.desired_height_m
+    yaw = math.atan2(L0.R_I_L[1, 0], L0.R_I_L[0, 0])
+    v = dataclasses.replace(sc.vehicle, initial_position_relative_to="leader",
+                            initial_position_m=[float(x) for x in L0.R_I_L @ [0, 0, -d]],
+                            initial_rpy_rad=[0.0, 0.0, yaw])
+    c = dataclasses.replace(sc.controller, feedforward_velocity_observer=[0.25, 0.03, 0.002],
+                            feedforward_recovery_frames=10, feedforward_fade_up_m_s2=0.6,
+                            feedforward_fade_mismatch_m_s=[0.2, 0.6],
+                            leader_accel_max_m_s2=0.6, feedforward_accel_gate=1.0)
+    log = _run_seed(dataclasses.replace(sc, vehicle=v, controller=c), 4.2)
+    ff, t = log.feedforward, log.t
+    ramp = (t >= 2.0) & (t <= 2.6)  # inside the ramp (1.0-2.6 s), after γ has settled
+    err = np.linalg.norm(ff[:, 1:4] - ff[:, 4:7], axis=1)
+    assert ramp.sum() > 10
+    assert err[ramp].max() < 0.06
+    assert np.all(ff[ramp, 0] == 1.0)
+    x_s = np.array([0.0, 0.0, d])
+    pos = np.array([np.linalg.norm(d * xh + (exp_so3(e) - np.eye(3)) @ x_s)
+                    for xh, e in zip(log.xbar_h, log.e_theta)])
+    assert pos[t >= 3.0].max() < 0.1  # (the first second: the engagement's own transient)
+
+
+def test_the_drift_gate_drives_the_estimate_only_while_c_is_full():
+    """controller.feedforward_observer_drift_gate g (roa13): with g = 1 the law's estimator
+    is driven by the observer exactly as without the gate while c = 1 (the ramp: the same
+    bits), and left to its own drift once c < 1 (the dead stop at 10 s: it differs)."""
+    g = dataclasses.replace(GAMMA, observer_drift=0.3, leader_accel_max=0.6, accel_gate=1.0)
+    free = _fly_estimate_error(_ramp_stop, 11.5, g)
+    gated = _fly_estimate_error(_ramp_stop, 11.5, dataclasses.replace(g, drift_gate=1.0))
+    before = free[:, 0] < 10.0
+    assert np.array_equal(free[before, 1], gated[before, 1])
+    assert not np.array_equal(free[~before, 1], gated[~before, 1])
+    c = scenario.parse(scenario.load_table("leader-follow-ff")[0]).controller
+    assert c.feedforward_observer_drift_gate == 0.0

@@ -34,9 +34,10 @@ import math
 
 import numpy as np
 
-from vtrack.companion.control.feedforward import FadeLimits, confidence
+from vtrack.companion.control.feedforward import FadeLimits, clip_norm, confidence
 
-__all__ = ["LeaderVelocity", "Observer", "drive_drift"]
+__all__ = ["LeaderVelocity", "Observer", "drive_drift", "clip_accel", "accel_gate_open",
+           "rotation_speed"]
 
 
 class Observer:
@@ -55,19 +56,30 @@ class Observer:
     by a·T each frame, a by γ·ix/T², so a ramp of the leader's speed is followed without
     the constant lag of the two-state filter (0.13 m/s on a 0.5 m/s² ramp for [0.25,
     0.03]; < 0.03 with γ = 0.002, which overshoots ≈ 0.1 m/s once the ramp ends).
+
+    ``accel_max`` A > 0 (roa13, key ``controller.leader_accel_max_m_s2``; 0 = off): the
+    acceleration state is clipped to the leader's known bound, ‖d*·x_acc‖ ≤ A (m/s², the
+    norm is the same in C and I), and ω's to ‖w_acc‖ ≤ A/d* (rad/s²) — :func:`clip_accel`.
+    ``follow(src, learn=False)`` (the gate of ``controller.feedforward_accel_gate``) drops the
+    acceleration state and does not learn it on that frame: the observer is then the
+    two-state α-β filter.
     """
 
-    def __init__(self, d_star: float, gain: float, drift_gain: float, accel_gain: float = 0.0):
+    def __init__(self, d_star: float, gain: float, drift_gain: float, accel_gain: float = 0.0,
+                 accel_max: float = 0.0):
         from vtrack.companion.estimator.relative_pose import RelativePoseEstimator
         self.est = RelativePoseEstimator(d_star, gain=gain, drift_gain=drift_gain)
         self.accel_gain = float(accel_gain)
+        self.accel_max = float(accel_max)
+        self.d_star = float(d_star)
         self.x_acc = np.zeros(3)  # d/dt of x_drift (1/s², C)
         self.w_acc = np.zeros(3)
         self._t_tel = -math.inf
         self._t_meas = None
 
-    def follow(self, src):
-        """Feed what ``src`` (the law's estimator) has received since the last call."""
+    def follow(self, src, learn: bool = True):
+        """Feed what ``src`` (the law's estimator) has received since the last call;
+        ``learn`` False: no acceleration state on this frame (it is dropped)."""
         o = self.est
         new = []
         for tel in reversed(src.tel):  # the samples since the last call, newest first
@@ -83,15 +95,36 @@ class Observer:
         t_prev = o._t_prev_meas
         o.on_measurement(*m)
         self._t_meas = m[0]
-        if self.accel_gain > 0 and o.innovation is not None and t_prev is not None \
+        if self.accel_gain > 0 and not learn:
+            self.x_acc = np.zeros(3)
+            self.w_acc = np.zeros(3)
+        elif self.accel_gain > 0 and o.innovation is not None and t_prev is not None \
                 and m[0] > t_prev:
             T = m[0] - t_prev
             _, ir, ix, _ = o.innovation
             self.x_acc = self.x_acc + self.accel_gain * np.asarray(ix) / (T * T)
             self.w_acc = self.w_acc + self.accel_gain * np.asarray(ir) / (T * T)
+            if self.accel_max > 0:
+                self.x_acc, self.w_acc = clip_accel(self.x_acc, self.w_acc, self.d_star,
+                                                    self.accel_max)
             o.x_drift = o.x_drift + self.x_acc * T
             o.w_drift = o.w_drift + self.w_acc * T
         return True
+
+
+def clip_accel(x_acc, w_acc, d_star: float, a_max: float):
+    """The observer's acceleration state within a known bound on the leader's acceleration
+    (roa13; ``controller.leader_accel_max_m_s2``): x_acc (1/s², C; d*·x_acc is the leader's
+    term of (34) differentiated, m/s²) scaled to ‖d*·x_acc‖ ≤ a_max, w_acc (rad/s², C)
+    to ‖w_acc‖ ≤ a_max/d* (the tangential acceleration of a point d* away); a_max ≤ 0:
+    unchanged.  A ramp within the bound is followed as by the unclipped α-β-γ filter; what
+    the follower's own transient (a yaw turn, the climb) makes look like a larger leader
+    acceleration is cut to it."""
+    if a_max <= 0:
+        return np.asarray(x_acc, float), np.asarray(w_acc, float)
+    x = clip_norm(np.asarray(x_acc, float) * d_star, a_max) / d_star
+    w = clip_norm(w_acc, a_max / d_star)
+    return x, w
 
 
 def drive_drift(est, obs_est, t: float, tau: float) -> None:
@@ -128,6 +161,30 @@ def drive_drift(est, obs_est, t: float, tau: float) -> None:
     est.w_drift = np.asarray(obs_est.w_drift, float) + log_so3(Ro @ Re.T) / tau
 
 
+def rotation_speed(ir, d_star: float, lever: float) -> float:
+    """The relative speed (m/s per unit of rate) a rotation error ``ir`` (C, rad or rad/s)
+    stands for in the mismatch (roa13): ‖diag(d*, d*, ℓ)·ir‖.  A rotation about C's x or y
+    axis moves the pattern, d* away along the optical axis, by d*·|ir| (what the
+    mismatch's d*·‖ir‖ assumed for every axis); one about the optical axis (z of C) turns
+    it about itself, its points moving by at most its own radius ℓ — the leader turning in
+    place under the camera, which does not make v̂_L wrong (the staircase's 90° turns held
+    c at 0 for 1.5 s up to the re-start, docs/REACQUIRE.md, roa12)."""
+    r = np.asarray(ir, float)
+    return float(math.sqrt(d_star * d_star * (r[0] * r[0] + r[1] * r[1]) +
+                           lever * lever * r[2] * r[2]))
+
+
+def accel_gate_open(c_prev: float, gate: float) -> bool:
+    """Whether the observer's acceleration state may learn on this frame (roa13, key
+    ``controller.feedforward_accel_gate`` g; 0 = always, as before): only while the last
+    confidence c ≥ g, i.e. while the observer's innovations agree with its estimate
+    (the mismatch below the fade's ramp) — a steady ramp of the leader's speed, followed
+    with the lag a·T·(α/β − ½) of the two-state filter, keeps c = 1; the follower's own
+    transient (a turn, the climb from a far start) and a stop do not, and there γ would
+    turn the innovations into an acceleration the leader does not have."""
+    return gate <= 0 or c_prev >= gate
+
+
 class LeaderVelocity:
     """Reads a :class:`RelativePoseEstimator` each control period: (v̂_L^I, ω̂_IL^I, c).
 
@@ -141,11 +198,27 @@ class LeaderVelocity:
     (re)acquisition, :func:`drive_drift` sets the drift rates of the estimator it follows
     each call, so the law's R̄, x̄_h are propagated with the observer's v̂_L, ω̂_IL and pulled
     toward its R̄, x̄_h over τ.
+    ``accel_max`` (m/s², roa13, ``controller.leader_accel_max_m_s2``) and ``accel_gate``
+    (``controller.feedforward_accel_gate``): the observer's γ state clipped to the
+    leader's known acceleration bound (:func:`clip_accel`) and learnt only while the
+    last c ≥ the gate (:func:`accel_gate_open`); 0 = off, as before.
+    ``yaw_lever`` ℓ > 0 (m, roa13, ``controller.feedforward_mismatch_yaw_lever_m``): the
+    mismatch's rotation part weighs the rotation about the optical axis by ℓ instead of d*
+    (:func:`rotation_speed`); 0 = d* for every axis, as before.
+    ``drift_gate`` g (roa13, ``controller.feedforward_observer_drift_gate``): with
+    ``drive_estimator``, the estimator is driven only while the last c ≥ g (its own drift
+    otherwise); 0 = always, as before.
     """
 
     def __init__(self, lim: FadeLimits = FadeLimits(), ema_frames: float = 8.0,
-                 observer=None, recovery_frames: int = 0, drive_estimator: float = 0.0):
+                 observer=None, recovery_frames: int = 0, drive_estimator: float = 0.0,
+                 accel_max: float = 0.0, accel_gate: float = 0.0, yaw_lever: float = 0.0,
+                 drift_gate: float = 0.0):
         self.lim = lim
+        self.drift_gate = float(drift_gate)
+        self.yaw_lever = float(yaw_lever)
+        self.accel_max = float(accel_max)
+        self.accel_gate = float(accel_gate)
         self.k_ema = 2.0 / (ema_frames + 1.0)
         self.observer_gains = tuple(observer) if observer else None
         self.recovery_frames = int(recovery_frames)
@@ -164,7 +237,8 @@ class LeaderVelocity:
 
     def reset(self):
         self.__init__(self.lim, 2.0 / self.k_ema - 1.0, self.observer_gains,
-                      self.recovery_frames, self.drive_estimator)
+                      self.recovery_frames, self.drive_estimator, self.accel_max,
+                      self.accel_gate, self.yaw_lever, self.drift_gate)
 
     def _on_frame(self, est, t_exp: float):
         gap = math.inf if self.t_frame is None else t_exp - self.t_frame
@@ -184,8 +258,12 @@ class LeaderVelocity:
         self.ema_x = (1 - k) * self.ema_x + k * np.asarray(ix, float)
         self.ema_r = (1 - k) * self.ema_r + k * np.asarray(ir, float)
         if self.frames >= 2:
-            m = est.d_star * est.gain * (float(np.linalg.norm(self.ema_x)) +
-                                         float(np.linalg.norm(self.ema_r))) / T
+            if self.yaw_lever > 0:  # roa13: the rotation about the optical axis at ℓ
+                m = est.gain * (est.d_star * float(np.linalg.norm(self.ema_x)) +
+                                rotation_speed(self.ema_r, est.d_star, self.yaw_lever)) / T
+            else:
+                m = est.d_star * est.gain * (float(np.linalg.norm(self.ema_x)) +
+                                             float(np.linalg.norm(self.ema_r))) / T
             held = self.mismatch * math.exp(-T / self.lim.mismatch_hold_s) \
                 if math.isfinite(self.mismatch) else 0.0
             self.agree = self.agree + 1 if m < self.lim.mismatch_full_m_s else 0
@@ -202,15 +280,17 @@ class LeaderVelocity:
         src = est
         if self.observer_gains is not None:
             if self.obs is None or self._src is not est:  # first, or a fresh estimator
-                self.obs, self._src = Observer(est.d_star, *self.observer_gains), est
-            self.obs.follow(est)
+                self.obs, self._src = Observer(est.d_star, *self.observer_gains,
+                                               accel_max=self.accel_max), est
+            self.obs.follow(est, learn=accel_gate_open(self.weight, self.accel_gate))
             src = self.obs.est
             if not src.valid:
                 self.weight = 0.0
                 return self.v_L_I, self.w_L_I, 0.0
         if src.t_meas is not None and src.t_meas != self.t_frame:
             self._on_frame(src, src.t_meas)
-        if self.drive_estimator > 0 and src is not est and self.frames >= self.lim.frames_full:
+        if self.drive_estimator > 0 and src is not est and self.frames >= self.lim.frames_full \
+                and accel_gate_open(self.weight, self.drift_gate):
             drive_drift(est, src, t, self.drive_estimator)
         R_I_C = np.asarray(R_I_C, dtype=float)
         self.v_L_I = R_I_C @ (src.d_star * np.asarray(src.x_drift, float))
