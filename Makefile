@@ -16,9 +16,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/sitl run leader-follow --out runs/leader-follow
 
-# everything (CI): the layer contracts, then the whole suite, multi-process flights included
+# everything (CI): the layer contracts, then the whole suite, multi-process flights included,
+# on two pytest-xdist workers (one per core; tests sharing a machine-wide resource carry
+# @pytest.mark.xdist_group and run on one worker in turn: docs/DESIGN.md, "The test suite")
+XDIST := -n 2 --dist loadgroup
 test: $(STAMP) lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(XDIST)
 
 # the fast set (no process started, under a minute): the layer contracts and unit tests
 check: $(STAMP) lint
@@ -29,7 +32,7 @@ lint: $(STAMP)
 
 # the whole suite with a CPU hog on both cores (tests must not depend on the machine's speed)
 test-under-load: $(STAMP)
-	$(BIN)/python tests/under_load.py $(BIN)/python -m pytest -q
+	$(BIN)/python tests/under_load.py $(BIN)/python -m pytest -q $(XDIST)
 
 bench: $(STAMP)
 	$(BIN)/python bench/physics_steps.py

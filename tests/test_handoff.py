@@ -9,16 +9,14 @@ import pytest
 
 from vtrack.wire.handoff import HandoffChannel
 from vtrack.wire.session import open_session
+from vehicle_helpers import free_port
 
 LIVE = 120.0  # a liveness bound: far above any wait these tests can take
 
 
 @pytest.fixture
 def sessions():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    ep = f"tcp/127.0.0.1:{port}"
+    ep = f"tcp/127.0.0.1:{free_port()}"  # this worker's own ports (vehicle_helpers)
     a = open_session(listen=[ep])
     b = open_session(connect=[ep])
     try:

@@ -242,9 +242,9 @@ def test_rtp_stream_decoded_through_an_sdp_file(tmp_path, demux):
     from vtrack.companion.standard_link import RtpH264Source, VideoSource, open_video
     from vtrack.vehicle.camera.stream import VideoStreamer
 
-    with socket.socket(type=socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    from vehicle_helpers import free_port
+
+    port = free_port(socket.SOCK_DGRAM)
     tx = VideoStreamer(320, 240, fps=30, dest=("127.0.0.1", port), gop=5)
     tx.write_sdp(tmp_path / "s.sdp")
     rx = open_video(str(tmp_path / "s.sdp"), demux)

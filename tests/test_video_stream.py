@@ -23,6 +23,7 @@ from vtrack.vehicle.physics.gimbal import GimbalState  # noqa: E402
 from vtrack.vehicle.world.leader import Leader  # noqa: E402
 from vtrack.wire.mav import mavlink as A  # noqa: E402 (MAVLink 2 before mavutil)
 from pymavlink import mavutil  # noqa: E402
+from vehicle_helpers import free_port  # noqa: E402
 
 FPS = 30.0
 TICKS = int(90000 / FPS)  # RTP ticks per frame
@@ -31,9 +32,7 @@ TICKS = int(90000 / FPS)  # RTP ticks per frame
 def free_rtp_port() -> int:
     """An even loopback port p with p + 1 free too (FFmpeg's receiver binds RTCP there)."""
     for _ in range(200):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            p = s.getsockname()[1] & ~1
+        p = free_port(socket.SOCK_DGRAM) & ~1  # this worker's own ports (vehicle_helpers)
         try:
             a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

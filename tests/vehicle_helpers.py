@@ -11,10 +11,48 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _port_block() -> range:
+    """This pytest process's own ports: a block of [10000, the kernel's ephemeral range),
+    one per pytest-xdist worker (``PYTEST_XDIST_WORKER`` = gw0, gw1, ...; the serial run
+    has a block of its own).  Below the ephemeral range no outgoing connection and no
+    ``bind(0)`` (``sitl run``'s own) is ever given one of them."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            top = int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        top = 32768
+    top = max(min(top, 65536), 12000)
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    index = int(worker[2:]) + 1 if worker[2:].isdigit() else 0
+    size = (top - 10000) // (count + 1)
+    first = 10000 + (index % (count + 1)) * size
+    return range(first, first + size)
+
+
+_BLOCK = _port_block()
+# a random start (another pytest on the machine has the same blocks), then in turn: a
+# port handed out is not handed out again before the whole block has been
+_NEXT = [int.from_bytes(os.urandom(4), "little") % len(_BLOCK)]
+
+
 def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port of ``kind`` free now, for a process the test starts to bind.
+
+    Not ``bind(0)``: under ``pytest -n 2`` (``make test``) the other worker's ``bind(0)``,
+    or any outgoing connection, may be given the same port between this close and the
+    child's bind.  Each worker draws from its own block (``_port_block``), in turn, and
+    keeps the first one it can bind now."""
+    for _ in range(len(_BLOCK)):
+        port = _BLOCK[_NEXT[0] % len(_BLOCK)]
+        _NEXT[0] += 1
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise OSError(f"no free port in {_BLOCK}")
 
 
 class VehicleProcess:
