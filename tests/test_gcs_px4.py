@@ -41,9 +41,16 @@ def test_gcs_px4_commands():
         assert rc == 1 and "unknown mode" in err
         assert gcs(ep, "arm")[0] == 0
         assert gcs(ep, "takeoff", "3")[0] == 0
-        time.sleep(3)
-        rc, out, err = gcs(ep, "goto", "47.39778", "8.5456", "4")
-        assert rc == 0 and out.startswith("going to"), err
+        # "Go to location" is refused until the vehicle is off the ground (PX4's "not
+        # flying"): asked again until it is taken, not after a fixed sleep
+        deadline = time.monotonic() + 120  # a liveness bound only
+        while True:
+            rc, out, err = gcs(ep, "goto", "47.39778", "8.5456", "4")
+            if rc == 0:
+                break
+            assert rc == 1 and "not flying" in err and time.monotonic() < deadline, (out, err)
+            time.sleep(0.2)
+        assert out.startswith("going to"), (out, err)
         rc, out, err = gcs(ep, "rtl")
         assert rc == 0, err
         rc, out, err = gcs(ep, "mission", "start")
