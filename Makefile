@@ -17,9 +17,10 @@ demo: $(STAMP)
 	$(BIN)/sitl run leader-follow --out runs/leader-follow
 
 # everything (CI): the layer contracts, then the whole suite, multi-process flights included,
-# on two pytest-xdist workers (one per core; tests sharing a machine-wide resource carry
-# @pytest.mark.xdist_group and run on one worker in turn: docs/DESIGN.md, "The test suite")
-XDIST := -n 2 --dist loadgroup
+# on two pytest-xdist workers, one per core; each test file on one worker (its module
+# fixtures, shared flights among them, computed once; tests that share a machine-wide
+# resource are in one file and so in turn): docs/DESIGN.md, "The test suite"
+XDIST := -n 2 --dist loadfile
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q $(XDIST)
 

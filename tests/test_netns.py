@@ -74,9 +74,8 @@ def _stop(p):
 
 
 @pytest.mark.slow
-# one at a time under ``pytest -n 2``: each worker's subnet 10.{net} is drawn from its pid
-# and a count, and two workers' draws can meet (two host routes to one subnet)
-@pytest.mark.xdist_group("netns")
+# one at a time under ``make test`` (``-n 2 --dist loadfile``: a file's tests on one
+# worker): two workers' subnets 10.{net}, drawn from their pids and a count, could meet
 @pytest.mark.parametrize("mode", ["client", "peer"])
 def test_vehicle_and_companion_in_separate_namespaces_through_a_router(two_networks, mode,
                                                                         tmp_path):
