@@ -14,8 +14,12 @@ pytestmark = pytest.mark.slow
 PLAN = ROOT / "docs" / "examples" / "square.plan"
 
 
-def gcs(endpoint, *args, timeout=60):
-    p = subprocess.run([sys.executable, "-m", "vtrack.gcs.cli", "--connect", endpoint, *args],
+def gcs(endpoint, *args, timeout=120):
+    # ``--timeout 60``: a liveness bound (each command returns on its HEARTBEAT and its
+    # acknowledgement), not gcs's 5 s default: the first command waits for the vehicle to
+    # start, and a starved vehicle (both cores busy) can be seconds between HEARTBEATs
+    p = subprocess.run([sys.executable, "-m", "vtrack.gcs.cli", "--connect", endpoint,
+                        "--timeout", "60", *args],
                        capture_output=True, text=True, timeout=timeout,
                        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     return p.returncode, p.stdout.strip(), p.stderr.strip()
