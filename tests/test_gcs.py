@@ -20,8 +20,13 @@ from vehicle_helpers import ROOT, VehicleProcess
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 
-def gcs(endpoint, *args, timeout=60):
-    p = subprocess.run([sys.executable, "-m", "vtrack.gcs.cli", "--connect", endpoint, *args],
+def gcs(endpoint, *args, timeout=120):
+    # ``--timeout 60``: a liveness bound (a command returns on the vehicle's HEARTBEAT and
+    # its acknowledgement), not gcs's 5 s default, which a vehicle starved of CPU (both
+    # cores busy) can miss at a 1 Hz HEARTBEAT; a test's own ``--timeout`` comes later
+    # and wins
+    p = subprocess.run([sys.executable, "-m", "vtrack.gcs.cli", "--connect", endpoint,
+                        "--timeout", "60", *args],
                        env=ENV, capture_output=True, text=True, timeout=timeout)
     return p.returncode, p.stdout.strip(), p.stderr.strip()
 
