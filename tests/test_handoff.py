@@ -159,7 +159,11 @@ def test_a_flood_keeps_at_most_capacity_samples_the_newest_in_order(sessions):
     count = a.declare_subscriber("ho/f/ack", lambda s: s.payload.to_bytes() == b"last"
                                  and arrived.set())
     try:
-        pub = b.declare_publisher("ho/f/ack")
+        # blocking: on a starved machine zenoh's default congestion control (Drop) may drop
+        # the flood's newest samples and the end marker at the sender; what is tested is
+        # the receiving ring, so every sample must leave b
+        import zenoh
+        pub = b.declare_publisher("ho/f/ack", congestion_control=zenoh.CongestionControl.BLOCK)
         while True:  # until the subscription has reached b
             pub.put(b"probe")
             if ch.wait(0.0):
