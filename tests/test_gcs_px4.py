@@ -14,8 +14,12 @@ pytestmark = pytest.mark.slow
 PLAN = ROOT / "docs" / "examples" / "square.plan"
 
 
-def gcs(endpoint, *args, timeout=60):
-    p = subprocess.run([sys.executable, "-m", "vtrack.gcs.cli", "--connect", endpoint, *args],
+def gcs(endpoint, *args, timeout=120):
+    # ``--timeout 60``: a liveness bound (each command returns on its HEARTBEAT and its
+    # acknowledgement), not gcs's 5 s default: the first command waits for the vehicle to
+    # start, and a starved vehicle (both cores busy) can be seconds between HEARTBEATs
+    p = subprocess.run([sys.executable, "-m", "vtrack.gcs.cli", "--connect", endpoint,
+                        "--timeout", "60", *args],
                        capture_output=True, text=True, timeout=timeout,
                        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     return p.returncode, p.stdout.strip(), p.stderr.strip()
@@ -41,9 +45,16 @@ def test_gcs_px4_commands():
         assert rc == 1 and "unknown mode" in err
         assert gcs(ep, "arm")[0] == 0
         assert gcs(ep, "takeoff", "3")[0] == 0
-        time.sleep(3)
-        rc, out, err = gcs(ep, "goto", "47.39778", "8.5456", "4")
-        assert rc == 0 and out.startswith("going to"), err
+        # "Go to location" is refused until the vehicle is off the ground (PX4's "not
+        # flying"): asked again until it is taken, not after a fixed sleep
+        deadline = time.monotonic() + 120  # a liveness bound only
+        while True:
+            rc, out, err = gcs(ep, "goto", "47.39778", "8.5456", "4")
+            if rc == 0:
+                break
+            assert rc == 1 and "not flying" in err and time.monotonic() < deadline, (out, err)
+            time.sleep(0.2)
+        assert out.startswith("going to"), (out, err)
         rc, out, err = gcs(ep, "rtl")
         assert rc == 0, err
         rc, out, err = gcs(ep, "mission", "start")

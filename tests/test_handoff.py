@@ -9,16 +9,14 @@ import pytest
 
 from vtrack.wire.handoff import HandoffChannel
 from vtrack.wire.session import open_session
+from vehicle_helpers import free_port
 
 LIVE = 120.0  # a liveness bound: far above any wait these tests can take
 
 
 @pytest.fixture
 def sessions():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    ep = f"tcp/127.0.0.1:{port}"
+    ep = f"tcp/127.0.0.1:{free_port()}"  # this worker's own ports (vehicle_helpers)
     a = open_session(listen=[ep])
     b = open_session(connect=[ep])
     try:
@@ -161,7 +159,11 @@ def test_a_flood_keeps_at_most_capacity_samples_the_newest_in_order(sessions):
     count = a.declare_subscriber("ho/f/ack", lambda s: s.payload.to_bytes() == b"last"
                                  and arrived.set())
     try:
-        pub = b.declare_publisher("ho/f/ack")
+        # blocking: on a starved machine zenoh's default congestion control (Drop) may drop
+        # the flood's newest samples and the end marker at the sender; what is tested is
+        # the receiving ring, so every sample must leave b
+        import zenoh
+        pub = b.declare_publisher("ho/f/ack", congestion_control=zenoh.CongestionControl.BLOCK)
         while True:  # until the subscription has reached b
             pub.put(b"probe")
             if ch.wait(0.0):
