@@ -30,9 +30,13 @@ TICKS = int(90000 / FPS)  # RTP ticks per frame
 
 
 def free_rtp_port() -> int:
-    """An even loopback port p with p + 1 free too (FFmpeg's receiver binds RTCP there)."""
+    """An even loopback port p with p + 1 free too (FFmpeg's receiver binds RTCP there),
+    both taken from this worker's ports (vehicle_helpers.free_port hands them out in turn):
+    p + 1 is consumed here, so the test's next free_port() is never FFmpeg's RTCP port."""
     for _ in range(200):
-        p = free_port(socket.SOCK_DGRAM) & ~1  # this worker's own ports (vehicle_helpers)
+        p = free_port(socket.SOCK_DGRAM)  # this worker's own ports, in turn
+        if p % 2 or free_port(socket.SOCK_DGRAM) != p + 1:
+            continue  # (odd, or p + 1 not free: the next pair)
         try:
             a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
