@@ -42,11 +42,14 @@ def discover(session, fleet: str = keys.DEFAULT_FLEET, seconds: float = 1.5) -> 
 def status_all(session, fleet: str = keys.DEFAULT_FLEET, timeout: float = 2.0,
                seconds: float = 1.5) -> list[dict]:
     """One dict per vehicle: ``{"sysid", "vehicle": vehicle_status() or None, "companion":
-    CompanionState dict or None}``."""
+    CompanionState dict or None}``, sorted by sysid.  The vehicles are asked at once (a
+    thread each, at most 16 at a time, on the one session), so a fleet whose companions
+    do not answer costs one ``timeout``, not one per vehicle."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from vtrack.gcs.client import GcsError, GroundStation
 
-    rows = []
-    for s in discover(session, fleet, seconds):
+    def row(s: int) -> dict:
         gs = GroundStation(session=session, sysid=s, fleet=fleet, timeout=timeout)
         try:
             try:
@@ -54,11 +57,15 @@ def status_all(session, fleet: str = keys.DEFAULT_FLEET, timeout: float = 2.0,
             except GcsError:
                 v = None
             c = gs.companion_state()
-            rows.append({"sysid": s, "vehicle": v, "companion": None if c is None else
-                         c.to_dict()})
+            return {"sysid": s, "vehicle": v, "companion": None if c is None else c.to_dict()}
         finally:
             gs.close()
-    return rows
+
+    sysids = discover(session, fleet, seconds)
+    if not sysids:
+        return []
+    with ThreadPoolExecutor(max_workers=min(16, len(sysids))) as pool:
+        return list(pool.map(row, sysids))
 
 
 def format_table(rows: list[dict]) -> str:
