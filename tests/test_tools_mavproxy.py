@@ -60,6 +60,18 @@ class MavProxy:
         self.send(cmd)
         return self.wait_for(expect, timeout, start=n)
 
+    def do_again(self, cmd, expect, tries=4, each=15.0):
+        """``do`` for a command the vehicle may take twice (takeoff: PX4 accepts it again),
+        sent again if its answer is not printed within ``each`` s: a UDP datagram may be
+        lost (seen once under ``-n 2``: MAVProxy, starved, missed the ACK and the
+        STATUSTEXT sent with it, while the takeoff itself ran)."""
+        for k in range(tries):
+            try:
+                return self.do(cmd, expect, each)
+            except AssertionError:
+                if k == tries - 1:
+                    raise
+
     def close(self):
         if self.proc.poll() is None:
             try:
@@ -128,7 +140,7 @@ def test_mavproxy_mode_arm_takeoff_wp_rtl(tmp_path):
             set_mode(mp, "POSCTL", 3)
             set_mode(mp, "LOITER", 4, 3)
             mp.do("arm throttle", "ARMED")
-            i = mp.do("takeoff 5", "NAV_TAKEOFF: ACCEPTED")
+            i = mp.do_again("takeoff 5", "NAV_TAKEOFF: ACCEPTED")
             mp.wait_for("Using minimum takeoff altitude", 30, start=i - 5)
             mp.wait_for("Takeoff complete", 60, start=i)
             n = wpl(tmp_path / "square.txt", 47.397742, 8.545594)
