@@ -199,30 +199,9 @@ def sitl_table(base_name, path_name, height, lateral, yaw_off, tilt, seed, opts,
     if opts.get("leader_speed_max") is not None:
         c["visibility"] = dict(c.get("visibility", {}),
                                leader_speed_max_m_s=opts["leader_speed_max"])
-    if opts.get("limit_speed"):
-        c["position_error_limit_speed_m_s"] = opts["limit_speed"]
-    if opts.get("fade_mismatch"):
-        c["feedforward_fade_mismatch_m_s"] = list(opts["fade_mismatch"])
-    if opts.get("fade_down"):
-        c["feedforward_fade_down_m_s2"] = opts["fade_down"]
-    if opts.get("fade_up"):
-        c["feedforward_fade_up_m_s2"] = opts["fade_up"]
-    if opts.get("observer"):
-        c["feedforward_velocity_observer"] = list(opts["observer"])
-    if opts.get("recovery"):
-        c["feedforward_recovery_frames"] = int(opts["recovery"])
-    if opts.get("observer_drift"):
-        c["feedforward_observer_drift_s"] = float(opts["observer_drift"])
-    if opts.get("accel_max"):
-        c["leader_accel_max_m_s2"] = float(opts["accel_max"])
-    if opts.get("accel_gate"):
-        c["feedforward_accel_gate"] = float(opts["accel_gate"])
-    if opts.get("fade_confident"):
-        c["feedforward_fade_confident_m_s2"] = float(opts["fade_confident"])
-    if opts.get("yaw_lever"):
-        c["feedforward_mismatch_yaw_lever_m"] = float(opts["yaw_lever"])
-    if opts.get("drift_gate"):
-        c["feedforward_observer_drift_gate"] = float(opts["drift_gate"])
+    for opt, (key, conv) in CONTROLLER_OPTS.items():  # the plain controller keys
+        if opts.get(opt):
+            c[key] = conv(opts[opt])
     if opts.get("search_after") and opts["reacquire"]:
         c["reacquire"] = dict(c.get("reacquire", {}), search_after_s=opts["search_after"])
     if opts.get("settle_law") and opts["reacquire"]:
@@ -328,30 +307,8 @@ def _one(args):
                                        if opts.get("leader_speed_max") is None else
                                        opts["leader_speed_max"])))
     c = base.controller
-    if opts.get("limit_speed"):
-        c = dataclasses.replace(c, position_error_limit_speed_m_s=opts["limit_speed"])
-    if opts.get("fade_mismatch"):
-        c = dataclasses.replace(c, feedforward_fade_mismatch_m_s=list(opts["fade_mismatch"]))
-    if opts.get("fade_down"):
-        c = dataclasses.replace(c, feedforward_fade_down_m_s2=opts["fade_down"])
-    if opts.get("fade_up"):
-        c = dataclasses.replace(c, feedforward_fade_up_m_s2=opts["fade_up"])
-    if opts.get("observer"):
-        c = dataclasses.replace(c, feedforward_velocity_observer=list(opts["observer"]))
-    if opts.get("recovery"):
-        c = dataclasses.replace(c, feedforward_recovery_frames=int(opts["recovery"]))
-    if opts.get("observer_drift"):
-        c = dataclasses.replace(c, feedforward_observer_drift_s=float(opts["observer_drift"]))
-    if opts.get("accel_max"):
-        c = dataclasses.replace(c, leader_accel_max_m_s2=float(opts["accel_max"]))
-    if opts.get("accel_gate"):
-        c = dataclasses.replace(c, feedforward_accel_gate=float(opts["accel_gate"]))
-    if opts.get("fade_confident"):
-        c = dataclasses.replace(c, feedforward_fade_confident_m_s2=float(opts["fade_confident"]))
-    if opts.get("yaw_lever"):
-        c = dataclasses.replace(c, feedforward_mismatch_yaw_lever_m=float(opts["yaw_lever"]))
-    if opts.get("drift_gate"):
-        c = dataclasses.replace(c, feedforward_observer_drift_gate=float(opts["drift_gate"]))
+    c = dataclasses.replace(c, **{key: conv(opts[opt]) for opt, (key, conv)
+                                  in CONTROLLER_OPTS.items() if opts.get(opt)})
     if opts.get("search_after"):
         c = dataclasses.replace(c, reacquire=dataclasses.replace(
             c.reacquire, search_after_s=opts["search_after"]))
@@ -397,6 +354,24 @@ def _one(args):
 LAST: dict = {}  # the last _one's ModelLog and Scenario
 
 # scenario, position_error_limit override, options
+# the options that set one controller key each, as they are applied to a scenario (SITL:
+# its TOML; model: its dataclass): option -> (controller key, conversion)
+_same = lambda v: v  # noqa: E731
+CONTROLLER_OPTS = {
+    "limit_speed": ("position_error_limit_speed_m_s", _same),
+    "fade_mismatch": ("feedforward_fade_mismatch_m_s", list),
+    "fade_down": ("feedforward_fade_down_m_s2", _same),
+    "fade_up": ("feedforward_fade_up_m_s2", _same),
+    "observer": ("feedforward_velocity_observer", list),
+    "recovery": ("feedforward_recovery_frames", int),
+    "observer_drift": ("feedforward_observer_drift_s", float),
+    "accel_max": ("leader_accel_max_m_s2", float),
+    "accel_gate": ("feedforward_accel_gate", float),
+    "fade_confident": ("feedforward_fade_confident_m_s2", float),
+    "yaw_lever": ("feedforward_mismatch_yaw_lever_m", float),
+    "drift_gate": ("feedforward_observer_drift_gate", float),
+}
+
 args_scenario = ["leader-follow", None, {"loss": False, "reacquire": False, "visibility": False}]
 
 
